@@ -1,0 +1,499 @@
+"""The rotation coach: where to turn the vehicle next, and when to stop.
+
+Geometry. With R the attitude (body → NED, quaternion [w, x, y, z]) and f the earth field in
+NED, the field seen in the body (fitting) frame is b = Rᵀ f. Coverage is kept on the directions
+of the corrected samples (:mod:`gcs_magcal.coverage`), so the pilot has to bring b onto the
+directions still missing. The coach picks a target direction u in the emptiest region (largest
+angle to every kept direction, within 30 % of the emptiest), the nearest one to the current b,
+and the rotation nearest to the current attitude that brings the field there: R_t = R Δ with
+Δ the shortest body-frame rotation taking u onto b (then R_tᵀ f = Δᵀ b = u). ``remaining_deg``
+is the angle of Δ. The instruction describes R_t as the pilot sees it: where gravity falls in the
+target body frame (g = R_tᵀ [0, 0, 1]: "nose down 45°", "roll onto the left side", "upside
+down"), plus the change of heading.
+
+Completion is decided by what the fit needs, not a sample count (all three):
+enough sections lit (default 68 of 80, ArduPilot §8 suggests ≥ 70 % plus balance), the fit's
+predicted heading uncertainty ``FitResult.heading_error_deg`` below a threshold (default 0.5°),
+and the residual steady (the last fits' RMS residuals agree within 15 % + 0.05 µT).
+
+Yaw-and-tilt mode, for a vehicle that cannot be turned over: the candidates are attitudes with
+roll and pitch within ``max_tilt_deg``; only the sections those attitudes can reach count; the
+fit then keeps the soft-iron matrix from the current calibration (model "offset", or
+"diagonal" when asked) with the field strength known from IGRF.
+
+Warnings come from the sample and attitude streams (vehicle timestamps only): turning too fast
+for the sample rate, not turning, a field-strength jump (a magnetic disturbance), an axis
+saturating (int16 limits of the stream, or flat-topped values), a compass that stops sending.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gcs_magcal.coverage import DISPLAY_CENTRES, NUM_SECTIONS, CoverageMap, sections_of
+
+# Where the field points when the session does not know (mid-northern latitudes, 60° down):
+# only used to phrase instructions, never to fit.
+DEFAULT_FIELD_NED = np.array([math.cos(math.radians(60)), 0.0, math.sin(math.radians(60))])
+_COS_5DEG = math.cos(math.radians(5))
+# int16 milligauss, the range of RAW_IMU / SCALED_IMU* (ArduPilot and PX4).
+INT16_LIMIT_UT = 32767 * 0.1
+
+
+# ---------------------------------------------------------------------------- quaternions
+def q_mul(p: ArrayLike, q: ArrayLike) -> NDArray[np.float64]:
+    """Hamilton product p ⊗ q, [w, x, y, z]."""
+    pw, px, py, pz = np.asarray(p, dtype=float)
+    qw, qx, qy, qz = np.asarray(q, dtype=float)
+    return np.array(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ]
+    )
+
+
+def q_to_matrix(q: ArrayLike) -> NDArray[np.float64]:
+    """Rotation matrix of a unit quaternion (body → NED when q is the attitude)."""
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def q_from_axis_angle(axis: ArrayLike, angle_rad: float) -> NDArray[np.float64]:
+    a = np.asarray(axis, dtype=float)
+    n = np.linalg.norm(a)
+    if n == 0:
+        return np.array([1.0, 0, 0, 0])
+    return np.r_[math.cos(angle_rad / 2), math.sin(angle_rad / 2) * a / n]
+
+
+def q_from_euler(roll: float, pitch: float, yaw: float) -> NDArray[np.float64]:
+    """ZYX Euler angles (radians, as MAVLink ATTITUDE) → quaternion body → NED."""
+    qz = q_from_axis_angle([0, 0, 1], yaw)
+    qy = q_from_axis_angle([0, 1, 0], pitch)
+    qx = q_from_axis_angle([1, 0, 0], roll)
+    return q_mul(q_mul(qz, qy), qx)
+
+
+def q_to_euler(q: ArrayLike) -> tuple[float, float, float]:
+    """Quaternion → ZYX (roll, pitch, yaw) radians."""
+    R = q_to_matrix(q)
+    pitch = -math.asin(max(-1.0, min(1.0, R[2, 0])))
+    return math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])
+
+
+def q_angle_deg(p: ArrayLike, q: ArrayLike) -> float:
+    """Angle of the rotation between two attitudes, degrees (0..180)."""
+    d = abs(float(np.dot(np.asarray(p, float) / np.linalg.norm(p), np.asarray(q, float) / np.linalg.norm(q))))
+    return math.degrees(2 * math.acos(min(1.0, d)))
+
+
+def _rotation_between(u: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Shortest rotation (quaternion) taking unit u onto unit b."""
+    axis = np.cross(u, b)
+    s, c = np.linalg.norm(axis), float(np.dot(u, b))
+    if s < 1e-9:
+        if c > 0:
+            return np.array([1.0, 0, 0, 0])
+        # Opposite: any axis perpendicular to u.
+        axis = np.cross(u, [1.0, 0, 0]) if abs(u[0]) < 0.9 else np.cross(u, [0, 1.0, 0])
+    return q_from_axis_angle(axis, math.atan2(s, c))
+
+
+def _unit(v: ArrayLike) -> NDArray[np.float64]:
+    a = np.asarray(v, dtype=float)
+    return a / np.linalg.norm(a, axis=-1, keepdims=True)
+
+
+# ---------------------------------------------------------------------------- phrasing
+def describe_attitude(q: ArrayLike) -> str:
+    """An attitude in the pilot's words, from where gravity falls in the body frame."""
+    g = q_to_matrix(q).T @ np.array([0.0, 0.0, 1.0])  # down, in body axes
+    tilt = math.degrees(math.acos(max(-1.0, min(1.0, g[2]))))
+    if tilt < 20:
+        return "level"
+    if tilt > 160:
+        return "upside down"
+    horiz = math.degrees(math.atan2(g[1], g[0]))  # which body side is lowest
+    sides = [(0, "nose"), (90, "right side"), (180, "tail"), (-90, "left side"), (-180, "tail")]
+    side = min(sides, key=lambda s: abs(horiz - s[0]))[1]
+    if tilt > 110:
+        return f"upside down, {side} down {round(180 - tilt, -1):.0f}°"
+    if 70 <= tilt <= 110:
+        return {"nose": "nose straight down", "tail": "nose straight up"}.get(side, f"roll onto the {side}")
+    if side == "tail":
+        return f"nose up {round(tilt / 5) * 5:.0f}°"
+    return f"{side} down {round(tilt / 5) * 5:.0f}°"
+
+
+def _yaw_phrase(q_from: ArrayLike, q_to: ArrayLike) -> str:
+    """Change of heading between two attitudes, when it is meaningful (not pointing vertically)."""
+    g_to = q_to_matrix(q_to).T @ np.array([0.0, 0.0, 1.0])
+    if abs(g_to[0]) > 0.85:  # nose (or tail) near vertical: heading undefined
+        return ""
+    d = math.degrees(q_to_euler(q_to)[2] - q_to_euler(q_from)[2])
+    d = (d + 180) % 360 - 180
+    if abs(d) < 30:
+        return ""
+    return f", yaw {'right' if d > 0 else 'left'} {round(abs(d) / 15) * 15:.0f}°"
+
+
+# ---------------------------------------------------------------------------- advice
+@dataclass(frozen=True)
+class Advice:
+    """What the pilot should do next.
+
+    ``target_q``: attitude to reach (body → NED), None without an attitude stream;
+    ``remaining_deg``: rotation still to go; ``progress`` 0..1 toward ``done``;
+    ``target_direction``: unit field direction wanted in the body frame; ``fit_model`` and
+    ``kept_parameters``: in yaw-and-tilt mode, what the fit keeps from the current calibration.
+    """
+
+    target_q: NDArray[np.float64] | None
+    instruction: str
+    remaining_deg: float
+    done: bool
+    warnings: list[str] = field(default_factory=list)
+    progress: float = 0.0
+    target_direction: NDArray[np.float64] | None = None
+    sections_lit: int = 0
+    sections_needed: int = NUM_SECTIONS
+    fit_model: str = "auto"
+    kept_parameters: tuple[str, ...] = ()
+    reasons_not_done: tuple[str, ...] = ()
+
+
+def most_needed(advices: Sequence[Advice]) -> Advice:
+    """Of several compasses' advice, the one to show: the least advanced not yet done."""
+    if not advices:
+        raise ValueError("no advice to choose from")
+    pending = [a for a in advices if not a.done]
+    return min(pending or advices, key=lambda a: a.progress)
+
+
+class Coach:
+    """Coaches one compass. Feed it samples and attitudes (vehicle timestamps), then ``advise``.
+
+    mode "full": every orientation is reachable; "tilt": yaw plus roll/pitch within
+    ``max_tilt_deg`` only (a vehicle that cannot be turned over), fitting ``tilt_model``.
+    """
+
+    def __init__(
+        self,
+        mode: str = "full",
+        *,
+        heading_threshold_deg: float = 0.5,
+        min_sections: int = 68,
+        max_tilt_deg: float = 30.0,
+        tilt_model: str = "offset",
+        max_rate_deg_s: float = 180.0,
+        still_timeout_s: float = 3.0,
+        silence_timeout_s: float = 2.0,
+    ):
+        if mode not in ("full", "tilt"):
+            raise ValueError(f"unknown coach mode {mode!r} (full or tilt)")
+        if tilt_model not in ("offset", "diagonal"):
+            raise ValueError("tilt_model must be 'offset' or 'diagonal'")
+        self.mode = mode
+        self.heading_threshold_deg = heading_threshold_deg
+        self.min_sections = min_sections
+        self.max_tilt_deg = max_tilt_deg
+        self.tilt_model = tilt_model
+        self.max_rate_deg_s = max_rate_deg_s
+        self.still_timeout_s = still_timeout_s
+        self.silence_timeout_s = silence_timeout_s
+        self._residuals: deque[float] = deque(maxlen=4)
+        self._last_fit_id: int | None = None
+        self._last_sample_us: int | None = None
+        self._last_dir: NDArray[np.float64] | None = None
+        self._last_raw: NDArray[np.float64] | None = None
+        self._spacing_deg: deque[float] = deque(maxlen=25)
+        self._sample_dt_s: deque[float] = deque(maxlen=25)
+        self._last_att: tuple[int, NDArray[np.float64]] | None = None
+        self._att_rate_deg_s = 0.0
+        self._now_us: int | None = None
+        self._bad_field_run = 0
+        self._field_ratio = 1.0
+        self._saturated: set[str] = set()
+        self._extreme: list[dict[str, object]] = [
+            {"hi": -np.inf, "lo": np.inf, "at_hi": [], "at_lo": []} for _ in range(3)
+        ]
+        # Last time the vehicle was seen turning: an anchor moves on once it is 5° away.
+        self._moved_us: int | None = None
+        self._anchor_dir: NDArray[np.float64] | None = None
+        self._anchor_q: NDArray[np.float64] | None = None
+        self._tilt_reach: tuple[bytes, NDArray[np.bool_]] | None = None
+
+    # -- streams -----------------------------------------------------------------------------
+    def observe_sample(
+        self,
+        time_us: int,
+        raw_ut: ArrayLike,
+        coverage: CoverageMap,
+        *,
+        streamed_ut: ArrayLike | None = None,
+    ) -> None:
+        """Note one sample (raw, fitting frame; ``streamed_ut`` as sent, for the int16 limit)."""
+        x = np.asarray(raw_ut, dtype=float).reshape(3)
+        if not np.all(np.isfinite(x)):
+            return
+        if self._last_sample_us is not None and time_us > self._last_sample_us:
+            self._sample_dt_s.append((time_us - self._last_sample_us) * 1e-6)
+        self._last_sample_us = time_us
+        self._now_us = max(self._now_us or 0, time_us)
+        d = coverage.directions(x)[0]
+        if self._anchor_dir is None or float(d @ self._anchor_dir) < _COS_5DEG:
+            self._anchor_dir, self._moved_us = d, time_us
+        if self._last_dir is not None:
+            self._spacing_deg.append(math.degrees(math.acos(max(-1.0, min(1.0, float(d @ self._last_dir))))))
+        self._last_dir, self._last_raw = d, x
+        cal = coverage.calibration
+        if cal is not None:
+            self._field_ratio = float(np.linalg.norm(cal.correct(x))) / cal.field_strength
+            self._bad_field_run = self._bad_field_run + 1 if abs(self._field_ratio - 1) > 0.15 else 0
+        s = x if streamed_ut is None else np.asarray(streamed_ut, dtype=float).reshape(3)
+        self._check_saturation(s, coverage.radius_ut)
+
+    def observe_attitude(self, time_us: int, q: ArrayLike) -> None:
+        """Note one attitude (ATTITUDE_QUATERNION, body → NED) for the turn rate."""
+        qa = _unit(q)
+        if self._last_att is not None and time_us > self._last_att[0]:
+            dt = (time_us - self._last_att[0]) * 1e-6
+            rate = q_angle_deg(self._last_att[1], qa) / dt
+            a = min(1.0, dt / 0.3)  # ~0.3 s smoothing
+            self._att_rate_deg_s += a * (rate - self._att_rate_deg_s)
+        self._last_att = (time_us, qa)
+        if self._anchor_q is None or q_angle_deg(self._anchor_q, qa) > 5.0:
+            self._anchor_q, self._moved_us = qa, time_us
+        self._now_us = max(self._now_us or 0, time_us)
+
+    def _check_saturation(self, s: NDArray[np.float64], radius_ut: float) -> None:
+        for i, name in enumerate("XYZ"):
+            if abs(s[i]) >= INT16_LIMIT_UT - 0.1:
+                self._saturated.add(f"{name} axis at the int16 limit ({s[i]:.0f} µT): the sensor saturates")
+            # Flat top: many samples exactly at an axis extreme while the other axes move a lot,
+            # impossible for a real peak (there the field is along the axis and the others still).
+            ext = self._extreme[i]
+            others = np.delete(s, i)
+            for key, better in (("hi", s[i] > ext["hi"]), ("lo", s[i] < ext["lo"])):
+                at = ext["at_" + key]
+                if better:
+                    ext[key] = s[i]
+                    at.clear()
+                if s[i] == ext[key]:
+                    at.append(others)
+                    if len(at) >= 8 and np.ptp(np.array(at), axis=0).max() > 0.3 * radius_ut:
+                        self._saturated.add(f"{name} axis flat-topped at {s[i]:.1f} µT: the sensor saturates")
+                    del at[:-50]
+
+    # -- warnings ----------------------------------------------------------------------------
+    def warnings(self, now_us: int | None = None) -> list[str]:
+        out: list[str] = []
+        now = now_us if now_us is not None else self._now_us
+        if self._last_sample_us is None:
+            return out
+        if now is not None and (now - self._last_sample_us) * 1e-6 > self.silence_timeout_s:
+            out.append(f"Compass stopped sending: no sample for {(now - self._last_sample_us) * 1e-6:.0f} s")
+        if self._att_rate_deg_s > self.max_rate_deg_s:
+            out.append(f"Turning too fast ({self._att_rate_deg_s:.0f}°/s): slow down")
+        elif len(self._spacing_deg) >= 10 and self._sample_dt_s:
+            step = float(np.median(self._spacing_deg))
+            rate_hz = 1.0 / max(1e-3, float(np.median(self._sample_dt_s)))
+            if step > 12.0:  # twice the thinning angle: gaps between samples
+                out.append(f"Turning too fast for a {rate_hz:.0f} Hz compass ({step:.0f}° per sample): slow down")
+        if now is not None and self._moved_us is not None:
+            idle = (now - self._moved_us) * 1e-6
+            if idle > self.still_timeout_s:
+                out.append(f"Not turning for {idle:.0f} s: keep the vehicle moving")
+        if self._bad_field_run >= 3:
+            out.append(
+                f"Field strength {self._field_ratio * 100:.0f}% of expected: magnetic disturbance nearby,"
+                " move away from metal and electronics"
+            )
+        out.extend(sorted(self._saturated))
+        return out
+
+    # -- reachability (tilt mode) ------------------------------------------------------------
+    def _tilt_candidates(self, f: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Attitudes with |roll|, |pitch| ≤ max tilt (grid) and the body field direction of each."""
+        t = math.radians(self.max_tilt_deg)
+        qs = [
+            q_from_euler(r, p, y)
+            for y in np.radians(np.arange(0, 360, 15))
+            for r in (-t, -t / 2, 0, t / 2, t)
+            for p in (-t, -t / 2, 0, t / 2, t)
+        ]
+        q = np.array(qs)
+        u = np.array([q_to_matrix(qi).T @ f for qi in q])
+        return q, u
+
+    def reachable_sections(self, field_ned_ut: ArrayLike | None = None) -> NDArray[np.bool_]:
+        """80 bools: sections the mode can reach (all in full mode)."""
+        if self.mode == "full":
+            return np.ones(NUM_SECTIONS, dtype=bool)
+        f = _unit(DEFAULT_FIELD_NED if field_ned_ut is None else field_ned_ut)
+        key = np.round(f, 3).tobytes()
+        if self._tilt_reach is None or self._tilt_reach[0] != key:
+            t = math.radians(self.max_tilt_deg)
+            u = np.array(
+                [
+                    q_to_matrix(q_from_euler(r, p, y)).T @ f
+                    for y in np.radians(np.arange(0, 360, 3))
+                    for r in np.linspace(-t, t, 9)
+                    for p in np.linspace(-t, t, 9)
+                ]
+            )
+            reach = np.zeros(NUM_SECTIONS, dtype=bool)
+            reach[sections_of(u)] = True
+            self._tilt_reach = (key, reach)
+        return self._tilt_reach[1]
+
+    # -- the decision ------------------------------------------------------------------------
+    def _completion(self, coverage: CoverageMap, fit_result: object | None, needed: int, lit: int):
+        reasons: list[str] = []
+        if lit < needed:
+            reasons.append(f"{needed - lit} more sections to cover")
+        herr = getattr(fit_result, "heading_error_deg", None) if fit_result is not None else None
+        if fit_result is not None and id(fit_result) != self._last_fit_id:
+            self._last_fit_id = id(fit_result)
+            self._residuals.append(float(fit_result.residual_rms))
+        if herr is None or not math.isfinite(herr):
+            reasons.append("no fit yet")
+        elif herr > self.heading_threshold_deg:
+            reasons.append(f"heading uncertainty {herr:.2f}° > {self.heading_threshold_deg:.2f}°")
+        steady = len(self._residuals) >= 3 and (
+            max(self._residuals) - min(self._residuals) <= 0.15 * max(self._residuals) + 0.05
+        )
+        if not steady:
+            reasons.append("residual not steady yet")
+        p_cov = min(1.0, lit / max(1, needed))
+        p_head = 0.0
+        if herr is not None and math.isfinite(herr):
+            p_head = min(1.0, self.heading_threshold_deg / max(herr, 1e-9))
+        progress = 0.6 * p_cov + 0.3 * p_head + 0.1 * steady
+        return not reasons, progress, tuple(reasons)
+
+    def advise(
+        self,
+        coverage: CoverageMap,
+        fit_result: object | None = None,
+        attitude_q: ArrayLike | None = None,
+        field_ned_ut: ArrayLike | None = None,
+        *,
+        now_us: int | None = None,
+    ) -> Advice:
+        """The next target and instruction for this compass (pure given the observed streams)."""
+        f = _unit(DEFAULT_FIELD_NED if field_ned_ut is None else field_ned_ut)
+        q_now = None if attitude_q is None else _unit(attitude_q)
+        reach = self.reachable_sections(field_ned_ut)
+        mask = coverage.mask
+        needed = self.min_sections if self.mode == "full" else math.ceil(0.85 * int(reach.sum()))
+        lit = int(np.count_nonzero(mask & reach))
+        done, progress, reasons = self._completion(coverage, fit_result, needed, lit)
+        warns = self.warnings(now_us)
+        kept = ()
+        model = "auto"
+        if self.mode == "tilt":
+            model = self.tilt_model
+            kept = (
+                ("soft-iron matrix (off-diagonals and scales)",)
+                if self.tilt_model == "offset"
+                else ("soft-iron off-diagonals",)
+            )
+        common = dict(
+            warnings=warns, progress=1.0 if done else progress, sections_lit=lit, sections_needed=needed,
+            fit_model=model, kept_parameters=kept, reasons_not_done=reasons,
+        )
+        if done:
+            return Advice(q_now, "Done: hold still", 0.0, True, **common)
+
+        # Current body-frame field direction: from the samples once a fit exists (consistent with
+        # the map), else from the attitude and the expected field.
+        if coverage.calibration is not None and self._last_dir is not None:
+            b = self._last_dir
+        elif q_now is not None:
+            b = q_to_matrix(q_now).T @ f
+        else:
+            b = self._last_dir
+        dirs = coverage.directions()
+
+        if self.mode == "tilt":
+            return self._advise_tilt(dirs, q_now, f, mask, common)
+
+        cand = DISPLAY_CENTRES
+        empt = _emptiness(cand, dirs)
+        ok = empt >= 0.7 * empt.max()
+        if b is None:
+            i = int(np.argmax(empt))
+        else:
+            travel = np.arccos(np.clip(cand @ b, -1, 1))
+            # Prefer a target a little away from here, so that reaching it means turning.
+            far = ok & (travel >= math.radians(15))
+            pool = np.flatnonzero(far if far.any() else ok)
+            i = int(pool[np.argmin(travel[pool])])
+        u = cand[i]
+        if b is None:
+            instr = "Turn the vehicle slowly in every direction"
+            return Advice(None, instr, 180.0, False, target_direction=u, **common)
+        dq = _rotation_between(u, b)
+        remaining = q_angle_deg(dq, [1, 0, 0, 0])
+        if q_now is None:
+            # No attitude: assume the field is mostly vertical, so direction u should face down
+            # (north of the magnetic equator) or up.
+            g = u if f[2] >= 0 else -u
+            q_like = _rotation_between(g, np.array([0.0, 0, 1]))
+            instr = f"{_capital(describe_attitude(q_like))} (approximate: no attitude stream)"
+            return Advice(None, instr, remaining, False, target_direction=u, **common)
+        q_t = q_mul(q_now, dq)
+        instr = self._phrase(q_now, q_t, remaining, f, mask)
+        return Advice(q_t, instr, remaining, False, target_direction=u, **common)
+
+    def _advise_tilt(self, dirs, q_now, f, mask, common) -> Advice:
+        qs, us = self._tilt_candidates(f)
+        empt = _emptiness(us, dirs)
+        ok = np.flatnonzero(empt >= 0.7 * empt.max())
+        if q_now is None:
+            i = int(ok[0])
+            instr = f"{_capital(describe_attitude(qs[i]))}, then yaw slowly through a full turn"
+            return Advice(None, instr, 180.0, False, target_direction=us[i], **common)
+        travel = np.array([q_angle_deg(q_now, qs[j]) for j in ok])
+        i = int(ok[np.argmin(travel)])
+        remaining = float(travel.min())
+        instr = self._phrase(q_now, qs[i], remaining, f, mask)
+        return Advice(qs[i], instr, remaining, False, target_direction=us[i], **common)
+
+    def _phrase(self, q_now, q_t, remaining, f, mask) -> str:
+        if remaining < 10:
+            return "Hold it like this, turning slowly"
+        text = _capital(describe_attitude(q_t)) + _yaw_phrase(q_now, q_t)
+        # If a slow yaw at that tilt sweeps through several empty sections, say so.
+        yaws = [q_mul(q_from_axis_angle([0, 0, 1], a), q_t) for a in np.radians(np.arange(0, 360, 15))]
+        swept = set(sections_of(np.array([q_to_matrix(q).T @ f for q in yaws])).tolist())
+        if sum(not mask[s] for s in swept if s >= 0) >= 4:
+            text += ", then yaw slowly"
+        return f"{text} ({remaining:.0f}° to go)"
+
+
+def _capital(s: str) -> str:
+    return s[:1].upper() + s[1:]
+
+
+def _emptiness(candidates: NDArray[np.float64], dirs: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Angle (rad) from each candidate direction to the nearest kept direction (π if none)."""
+    if len(dirs) == 0:
+        return np.full(len(candidates), math.pi)
+    return np.arccos(np.clip((candidates @ dirs.T).max(axis=1), -1, 1))

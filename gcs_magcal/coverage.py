@@ -1,0 +1,276 @@
+"""Sphere coverage: which directions of the field the samples have seen.
+
+The sphere of field directions is cut into ArduPilot's 80-section geodesic grid
+(AP_Math/AP_GeodesicGrid): the 20 faces of the icosahedron with vertices (±g, ±1, 0),
+(0, ±g, ±1), (±1, 0, ±g) (g the golden ratio), faces 10..19 the negation of faces 0..9, each
+face (a, b, c) split by its edge midpoints ma = (a+b)/2, mb = (b+c)/2, mc = (c+a)/2 into four:
+sub 0 = (ma, mb, mc), 1 = (a, ma, mc), 2 = (ma, b, mb), 3 = (mc, mb, c); section = 4·face + sub.
+A ray v crosses face (a, b, c) iff its coefficients in the basis (a, b, c) are all ≥ 0 (the
+identity in AP_GeodesicGrid.cpp's header comment); the sub-triangle follows from the signs of
+its coefficients in the basis (ma, mb, mc): x < 0 → 3, else y < 0 → 1, else z < 0 → 2, else 0
+(the order ``_subtriangle_index`` tests them). The 80-bit mask is laid out as
+MAG_CAL_PROGRESS.completion_mask: bit ``section % 8`` of byte ``section // 8``, so a mask
+compares bit for bit with the firmware's (rays exactly on an edge may fall on either side).
+
+A finer display grid splits every section once more the same way (320 cells, nested in the
+sections), for drawing the sphere.
+
+Directions are those of the corrected sample, A (raw − b) / |A (raw − b)|, with the current
+calibration estimate; :meth:`CoverageMap.recentre` recomputes every kept sample's section when
+the estimate moves (as the onboard calibrator recomputes its mask after each fit step), so early
+samples are neither wasted nor counted twice.
+
+Thinning follows the onboard calibrators: a sample adds nothing to coverage when it lies closer
+than an angle θ to one already kept (ArduPilot CompassCalibrator ``accept_sample``: chord
+R·2 sin(θ/2) with θ ≈ 6.3°). The angle is measured as the corrected chord |A (x − y)| / R,
+which does not depend on the offset estimate b, so a wrong early centre cannot thin wrongly; R
+is the field strength of the current estimate (20 µT, ArduPilot's 200 mG start, before any fit,
+so that early thinning errs on the side of keeping).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gcs_magcal.calibration import Calibration
+
+NUM_SECTIONS = 80
+NUM_DISPLAY_CELLS = 320
+MASK_BYTES = NUM_SECTIONS // 8
+
+# ArduPilot CompassCalibrator: θ = ½·acos(cos A / (1 − cos A)), A = 4π/(3F) + π/3, F = 596.
+_F = 2 * 300 - 4
+_A = 4 * math.pi / (3 * _F) + math.pi / 3
+DEFAULT_MIN_ANGLE_DEG = math.degrees(0.5 * math.acos(math.cos(_A) / (1 - math.cos(_A))))
+INITIAL_RADIUS_UT = 20.0
+
+_G = (1 + math.sqrt(5)) / 2
+_FIRST_HALF = np.array(
+    [
+        [(-_G, 1, 0), (-1, 0, -_G), (-_G, -1, 0)],
+        [(-1, 0, -_G), (-_G, -1, 0), (0, -_G, -1)],
+        [(-_G, -1, 0), (0, -_G, -1), (0, -_G, 1)],
+        [(-1, 0, -_G), (0, -_G, -1), (1, 0, -_G)],
+        [(0, -_G, -1), (0, -_G, 1), (_G, -1, 0)],
+        [(0, -_G, -1), (1, 0, -_G), (_G, -1, 0)],
+        [(_G, -1, 0), (1, 0, -_G), (_G, 1, 0)],
+        [(1, 0, -_G), (_G, 1, 0), (0, _G, -1)],
+        [(1, 0, -_G), (0, _G, -1), (-1, 0, -_G)],
+        [(0, _G, -1), (-_G, 1, 0), (-1, 0, -_G)],
+    ],
+    dtype=float,
+)
+#: The 20 icosahedron faces, (20, 3 vertices, 3), in ArduPilot's order.
+TRIANGLES: NDArray[np.float64] = np.concatenate([_FIRST_HALF, -_FIRST_HALF])
+
+
+def _split(tri: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Mid triangles (..., 3, 3) and the 4 sub-triangles (..., 4, 3, 3) in ArduPilot's order."""
+    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    ma, mb, mc = (a + b) / 2, (b + c) / 2, (c + a) / 2
+    mid = np.stack([ma, mb, mc], axis=-2)
+    subs = np.stack(
+        [mid, np.stack([a, ma, mc], -2), np.stack([ma, b, mb], -2), np.stack([mc, mb, c], -2)], axis=-3
+    )
+    return mid, subs
+
+
+def _inverse_bases(tri: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Inverse of the matrix whose columns are the triangle's vertices: coefficients of a ray."""
+    return np.linalg.inv(np.swapaxes(tri, -1, -2))
+
+
+_FACE_INV = _inverse_bases(TRIANGLES)
+_MID, _SECTION_TRIANGLES = _split(TRIANGLES)
+_MID_INV = _inverse_bases(_MID)
+#: The 80 section triangles (80, 3, 3): section s = 4·face + sub.
+SECTION_TRIANGLES: NDArray[np.float64] = _SECTION_TRIANGLES.reshape(NUM_SECTIONS, 3, 3)
+_SECTION_MID, _CELL_TRIANGLES = _split(SECTION_TRIANGLES)
+_SECTION_MID_INV = _inverse_bases(_SECTION_MID)
+
+
+def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+#: Unit vectors through the centre of each section (80, 3) and display cell (320, 3).
+SECTION_CENTRES: NDArray[np.float64] = _unit(SECTION_TRIANGLES.mean(axis=1))
+DISPLAY_CENTRES: NDArray[np.float64] = _unit(_CELL_TRIANGLES.reshape(NUM_DISPLAY_CELLS, 3, 3).mean(axis=1))
+
+
+def _sub_index(coef: NDArray[np.float64]) -> NDArray[np.int64]:
+    """AP_GeodesicGrid ``_subtriangle_index``: x < 0 → 3, else y < 0 → 1, else z < 0 → 2, else 0."""
+    return np.where(coef[:, 0] < 0, 3, np.where(coef[:, 1] < 0, 1, np.where(coef[:, 2] < 0, 2, 0)))
+
+
+def sections_of(vectors: ArrayLike) -> NDArray[np.int64]:
+    """Geodesic section (0..79) of each vector (N, 3) or (3,); −1 for a zero or non-finite vector."""
+    v = np.atleast_2d(np.asarray(vectors, dtype=float))
+    out = np.full(len(v), -1, dtype=np.int64)
+    ok = np.all(np.isfinite(v), axis=1) & np.any(v != 0, axis=1)
+    if not np.any(ok):
+        return out
+    w = v[ok]
+    # The face the ray crosses has all three coefficients ≥ 0; picking the largest minimum also
+    # settles rays on an edge deterministically.
+    coef = np.einsum("fij,nj->nfi", _FACE_INV, w)
+    face = np.argmax(coef.min(axis=2), axis=1)
+    sub = _sub_index(np.einsum("nij,nj->ni", _MID_INV[face], w))
+    out[ok] = 4 * face + sub
+    return out
+
+
+def section_of(vector: ArrayLike) -> int:
+    """Geodesic section (0..79) of one vector, −1 for the zero vector (AP_GeodesicGrid::section)."""
+    return int(sections_of(vector)[0])
+
+
+def display_cells_of(vectors: ArrayLike) -> NDArray[np.int64]:
+    """Display cell (0..319, nested: cell // 4 is the section) of each vector; −1 if undefined."""
+    v = np.atleast_2d(np.asarray(vectors, dtype=float))
+    sec = sections_of(v)
+    out = np.full(len(v), -1, dtype=np.int64)
+    ok = sec >= 0
+    if np.any(ok):
+        sub = _sub_index(np.einsum("nij,nj->ni", _SECTION_MID_INV[sec[ok]], v[ok]))
+        out[ok] = 4 * sec[ok] + sub
+    return out
+
+
+def mask_to_bytes(mask: ArrayLike) -> bytes:
+    """80 bools → MAG_CAL_PROGRESS.completion_mask: bit ``s % 8`` of byte ``s // 8``."""
+    m = np.asarray(mask, dtype=bool).reshape(NUM_SECTIONS)
+    out = bytearray(MASK_BYTES)
+    for s in np.flatnonzero(m):
+        out[s // 8] |= 1 << (s % 8)
+    return bytes(out)
+
+
+def mask_from_bytes(data: ArrayLike | bytes) -> NDArray[np.bool_]:
+    """MAG_CAL_PROGRESS.completion_mask (10 bytes or ints) → 80 bools."""
+    raw = bytes(bytearray(int(b) & 0xFF for b in data))
+    if len(raw) != MASK_BYTES:
+        raise ValueError(f"a completion mask has {MASK_BYTES} bytes, got {len(raw)}")
+    return np.array([bool(raw[s // 8] >> (s % 8) & 1) for s in range(NUM_SECTIONS)])
+
+
+class CoverageMap:
+    """Coverage of one compass: thinned samples, their sections and display cells.
+
+    ``add`` decides whether a sample is kept (the one place that does); kept samples are what the
+    fitter should be fed for even weighting over the sphere. The caller keeps the raw stream.
+    """
+
+    def __init__(self, calibration: Calibration | None = None, *, min_angle_deg: float = DEFAULT_MIN_ANGLE_DEG):
+        if not 0 <= min_angle_deg < 90:
+            raise ValueError("min_angle_deg must be in [0, 90)")
+        self.min_angle_deg = float(min_angle_deg)
+        self._chord = 2 * math.sin(math.radians(self.min_angle_deg) / 2)
+        self._kept = np.empty((256, 3))
+        self._n = 0
+        self.n_seen = 0
+        self.n_rejected_nonfinite = 0
+        self._calibration = calibration
+        self._sections = np.empty(0, dtype=np.int64)
+        self._cells = np.empty(0, dtype=np.int64)
+        self._dirty = True
+
+    # -- the estimate ------------------------------------------------------------------------
+    @property
+    def calibration(self) -> Calibration | None:
+        """The estimate directions are measured with (None: raw directions, radius 20 µT)."""
+        return self._calibration
+
+    @property
+    def radius_ut(self) -> float:
+        return self._calibration.field_strength if self._calibration is not None else INITIAL_RADIUS_UT
+
+    def recentre(self, calibration: Calibration) -> None:
+        """Adopt a new estimate and re-bin every kept sample (the kept set itself is unchanged)."""
+        self._calibration = calibration
+        self._dirty = True
+
+    # -- samples -----------------------------------------------------------------------------
+    def add(self, raw_ut: ArrayLike) -> bool:
+        """Offer one raw sample (3,) µT; True if it was kept (far enough from every kept one)."""
+        x = np.asarray(raw_ut, dtype=float).reshape(3)
+        self.n_seen += 1
+        if not np.all(np.isfinite(x)):
+            self.n_rejected_nonfinite += 1
+            return False
+        if self._n:
+            d = self._kept[: self._n] - x
+            if self._calibration is not None:
+                d = d @ self._calibration.matrix.T
+            if np.min(np.einsum("ij,ij->i", d, d)) < (self._chord * self.radius_ut) ** 2:
+                return False
+        if self._n == len(self._kept):
+            self._kept = np.concatenate([self._kept, np.empty_like(self._kept)])
+        self._kept[self._n] = x
+        self._n += 1
+        self._dirty = True
+        return True
+
+    def extend(self, raw_ut: ArrayLike) -> int:
+        """Offer many samples (N, 3) in order; returns how many were kept."""
+        return sum(self.add(row) for row in np.atleast_2d(np.asarray(raw_ut, dtype=float)))
+
+    @property
+    def kept_ut(self) -> NDArray[np.float64]:
+        """The kept raw samples (M, 3) µT, in arrival order (a copy)."""
+        return self._kept[: self._n].copy()
+
+    @property
+    def n_kept(self) -> int:
+        return self._n
+
+    def directions(self, raw_ut: ArrayLike | None = None) -> NDArray[np.float64]:
+        """Unit corrected directions A (raw − b)/|…| of ``raw_ut`` (default: the kept samples)."""
+        x = self._kept[: self._n] if raw_ut is None else np.atleast_2d(np.asarray(raw_ut, dtype=float))
+        v = self._calibration.correct(x) if self._calibration is not None else x
+        n = np.linalg.norm(v, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(n > 0, v / n, 0.0)
+
+    # -- coverage ----------------------------------------------------------------------------
+    def _rebin(self) -> None:
+        if self._dirty:
+            v = self.directions()
+            self._cells = display_cells_of(v) if self._n else np.empty(0, dtype=np.int64)
+            self._sections = np.where(self._cells >= 0, self._cells // 4, -1)
+            self._dirty = False
+
+    @property
+    def section_counts(self) -> NDArray[np.int64]:
+        """Kept samples per section (80,)."""
+        self._rebin()
+        s = self._sections[self._sections >= 0]
+        return np.bincount(s, minlength=NUM_SECTIONS)
+
+    @property
+    def mask(self) -> NDArray[np.bool_]:
+        """80 bools: section lit by at least one kept sample."""
+        return self.section_counts > 0
+
+    @property
+    def display_mask(self) -> NDArray[np.bool_]:
+        """320 bools on the display grid."""
+        self._rebin()
+        c = self._cells[self._cells >= 0]
+        return np.bincount(c, minlength=NUM_DISPLAY_CELLS) > 0
+
+    @property
+    def n_lit(self) -> int:
+        return int(np.count_nonzero(self.mask))
+
+    @property
+    def fraction(self) -> float:
+        """Share of the 80 sections lit (0..1)."""
+        return self.n_lit / NUM_SECTIONS
+
+    def completion_mask_bytes(self) -> bytes:
+        """The mask as MAG_CAL_PROGRESS.completion_mask (10 bytes)."""
+        return mask_to_bytes(self.mask)
