@@ -1,0 +1,175 @@
+"""The upload plan: exactly which parameters are written, in which order, old → new.
+
+Pure. Values come from ``Firmware.encode`` (the firmware's names, signs and units) and are
+rounded to what the vehicle will store (float32, or an integer for integer types), so the echo
+check and the backup compare like with like.
+
+Order (ardupilot.md §6, from the correction formula ``M·(s·(raw + OFS))``): the matrix and scale
+(DIA/ODI/SCALE, PX4 SCALE/ODIAG) first, then the offsets, then — ArduPilot only — the
+command that saves COMPASS_DEV_IDn, because a PARAM_SET of COMPASS_OFS_* does not, and a stale
+dev id reads as "Compass not calibrated" (§2.4): MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS (242) with
+p1 = 2/5/6 for compass 1/2/3 and the new offsets in p2..p4 (it calls ``set_and_save_offsets``),
+falling back to MAV_CMD_PREFLIGHT_CALIBRATION p2 = 76 (force-save every dev id).
+
+ArduPilot also reads an offset vector of exactly zero as "not calibrated" (§1.4): such a vector
+is nudged by 0.01 mG (0.001 µT, far below the sensor's resolution).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from gcs_magcal.calibration import Calibration
+
+MAV_CMD_PREFLIGHT_CALIBRATION = 241
+MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS = 242
+_INT_TYPES = {1, 2, 3, 4, 5, 6, 7, 8}  # MAV_PARAM_TYPE_UINT8 … INT64
+_AP_MAG_SENSOR = {0: 2, 1: 5, 2: 6}  # SET_SENSOR_OFFSETS p1 per compass (priority) index
+_AP_ZERO_NUDGE_MG = 0.01
+
+# Which part of the correction a parameter is (decides the write order and the gate's window).
+_ROLE_PATTERNS = (
+    ("offset", re.compile(r"^(COMPASS\d?_OFS\d?_[XYZ]|CAL_MAG\d_[XYZ]OFF)$")),
+    ("diag", re.compile(r"^(COMPASS\d?_DIA\d?_[XYZ]|CAL_MAG\d_[XYZ]SCALE)$")),
+    ("offdiag", re.compile(r"^(COMPASS\d?_ODI\d?_[XYZ]|CAL_MAG\d_[XYZ]ODIAG)$")),
+    ("scale", re.compile(r"^COMPASS\d?_SCALE\d?$")),
+)
+_ROLE_ORDER = {"diag": 0, "offdiag": 0, "scale": 0, "offset": 1}
+
+
+def param_role(name: str) -> str:
+    """"offset", "diag", "offdiag", "scale" or "other" for a firmware parameter name."""
+    for role, pattern in _ROLE_PATTERNS:
+        if pattern.match(name):
+            return role
+    return "other"
+
+
+def stored_value(value: float, param_type: int) -> float:
+    """The value the vehicle stores for ``value``: an integer for integer types, else float32."""
+    if param_type in _INT_TYPES:
+        return float(round(value))
+    return float(np.float32(value))
+
+
+def same_value(a: float | None, b: float | None, param_type: int = 9) -> bool:
+    """Equal as stored: exact for integers, within float32 rounding for REAL32."""
+    if a is None or b is None or not (math.isfinite(a) and math.isfinite(b)):
+        return False
+    if param_type in _INT_TYPES:
+        return round(a) == round(b)
+    return abs(a - b) <= 2e-7 * max(abs(a), abs(b)) + 1e-9
+
+
+@dataclass(frozen=True)
+class ParamChange:
+    """One parameter write: ``old`` is the vehicle's value (None when it was not read)."""
+
+    name: str
+    old: float | None
+    new: float
+    param_type: int
+    stream_index: int | None = None
+    role: str = "other"
+
+    @property
+    def changed(self) -> bool:
+        return not same_value(self.old, self.new, self.param_type)
+
+
+@dataclass(frozen=True)
+class CommandStep:
+    """A COMMAND_LONG sent after the writes (ArduPilot's dev-id save), with an optional fallback."""
+
+    description: str
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    fallback: CommandStep | None = None
+
+
+@dataclass(frozen=True)
+class UploadPlan:
+    """Everything an upload does, in order: parameter writes, then commands."""
+
+    autopilot: str
+    changes: tuple[ParamChange, ...]
+    commands: tuple[CommandStep, ...] = ()
+    notes: tuple[str, ...] = ()
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.changes]
+
+    @property
+    def new_values(self) -> dict[str, float]:
+        return {c.name: c.new for c in self.changes}
+
+    @property
+    def old_values(self) -> dict[str, float | None]:
+        return {c.name: c.old for c in self.changes}
+
+    def with_old(self, current: Mapping[str, float | None]) -> UploadPlan:
+        """The same plan with ``old`` replaced by freshly read values."""
+        changes = tuple(ParamChange(c.name, current.get(c.name, c.old), c.new, c.param_type, c.stream_index, c.role)
+                        for c in self.changes)
+        return UploadPlan(self.autopilot, changes, self.commands, self.notes)
+
+    def format_table(self) -> str:
+        """The old → new table shown before the pilot says yes."""
+        width = max([len(c.name) for c in self.changes] + [9])
+        lines = [f"{'parameter':<{width}}  {'now':>14}    {'new':>14}"]
+        for c in self.changes:
+            old = "?" if c.old is None else _fmt(c.old, c.param_type)
+            mark = "" if c.changed else "   (unchanged)"
+            lines.append(f"{c.name:<{width}}  {old:>14} -> {_fmt(c.new, c.param_type):>14}{mark}")
+        lines += [f"then: {step.description}" for step in self.commands]
+        lines += [f"note: {note}" for note in self.notes]
+        return "\n".join(lines)
+
+
+def _fmt(value: float, param_type: int) -> str:
+    return f"{round(value)}" if param_type in _INT_TYPES else f"{value:.6g}"
+
+
+def make_plan(firmware, params: Mapping[str, float], calibrations: Mapping[int, Calibration]) -> UploadPlan:
+    """The plan for writing ``calibrations`` (stream index → Calibration) with ``firmware``."""
+    changes: list[ParamChange] = []
+    notes: list[str] = []
+    commands: list[CommandStep] = []
+    ardupilot = firmware.name == "ardupilot"
+    for index in sorted(calibrations):
+        encoded = {name: stored_value(value, firmware.param_type(name))
+                   for name, value in firmware.encode(calibrations[index], params, index).items()}
+        offsets = sorted(n for n in encoded if param_role(n) == "offset")
+        if ardupilot and offsets and all(encoded[n] == 0.0 for n in offsets):
+            encoded[offsets[0]] = _AP_ZERO_NUDGE_MG
+            notes.append(f"compass {index + 1}: offsets are exactly zero, which ArduPilot reads as "
+                         f"'not calibrated'; {offsets[0]} is set to {_AP_ZERO_NUDGE_MG} mG instead")
+        for name, value in encoded.items():
+            changes.append(ParamChange(name, params.get(name), value, firmware.param_type(name), index,
+                                       param_role(name)))
+        if ardupilot and offsets and index in _AP_MAG_SENSOR:
+            ofs = [encoded[n] for n in offsets]  # sorted names: _X, _Y, _Z
+            commands.append(CommandStep(
+                f"save compass {index + 1}'s device id (MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS)",
+                MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS, (float(_AP_MAG_SENSOR[index]), *ofs, 0.0, 0.0, 0.0),
+                fallback=CommandStep("save all compass device ids (MAV_CMD_PREFLIGHT_CALIBRATION p2=76)",
+                                     MAV_CMD_PREFLIGHT_CALIBRATION, (0.0, 76.0, 0.0, 0.0, 0.0, 0.0, 0.0))))
+    changes.sort(key=lambda c: _ROLE_ORDER.get(c.role, 2))  # stable: compass order kept within a role
+    return UploadPlan(firmware.name, tuple(changes), tuple(commands), tuple(notes))
+
+
+def plan_from_values(autopilot: str, targets: Mapping[str, float], current: Mapping[str, float | None],
+                     param_types: Mapping[str, int] | None = None) -> UploadPlan:
+    """A plan that writes ``targets`` (e.g. a backup being restored) in the safe role order."""
+    types = param_types or {}
+    changes = [ParamChange(name, current.get(name), stored_value(value, types.get(name, 9)), types.get(name, 9),
+                           None, param_role(name)) for name, value in targets.items()]
+    changes.sort(key=lambda c: _ROLE_ORDER.get(c.role, 2))
+    return UploadPlan(autopilot, tuple(changes))
+

@@ -1,0 +1,145 @@
+"""After the write: is the new calibration really in force, and does it make |B| steady?
+
+Two checks:
+
+* **read-back** — done by the writer (every parameter re-read by name);
+* **field** — stream the magnetometers again for a few seconds of *vehicle* time and look at the
+  corrected magnitude: its median must be within ``tolerance`` of the expected strength and its
+  spread (RMS of |B|/median − 1) below ``steadiness``. On ArduPilot the stream is already
+  corrected by the parameters just written (ardupilot.md §9: a change shows on the next sample),
+  so it is used as is. PX4's SCALED_IMU* is raw, so the firmware's own correction
+  (``Firmware.correct`` with the new parameters) is applied here; HIGHRES_IMU must not be used
+  (it subtracts the EKF's wandering bias, px4-gcs-peers.md §8).
+
+A still vehicle only tests one direction; the angular spread of the samples is reported so a
+pilot can tell a "steady because it did not move" from a "steady while rotating".
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FieldCheck:
+    """The field check of one compass after an upload."""
+
+    stream_index: int
+    samples: int
+    median_ut: float
+    spread: float  # RMS of |B|/median − 1
+    expected_ut: float
+    direction_spread_deg: float  # largest angle between a sample direction and their mean
+    ok: bool
+    message: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"stream_index": self.stream_index, "samples": self.samples, "median_ut": self.median_ut,
+                "spread": self.spread, "expected_ut": self.expected_ut,
+                "direction_spread_deg": self.direction_spread_deg, "verified": self.ok, "message": self.message}
+
+
+def judge_field(stream_index: int, corrected_ut: np.ndarray, expected_ut: float, *, tolerance: float = 0.05,
+                steadiness: float = 0.03, min_samples: int = 10) -> FieldCheck:
+    """Pure verdict on corrected readings (N, 3) µT of one compass."""
+    field = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
+    n = len(field)
+    if n < min_samples:
+        return FieldCheck(stream_index, n, float("nan"), float("nan"), expected_ut, 0.0, False,
+                          f"compass {stream_index + 1}: only {n} readings arrived after the upload "
+                          f"({min_samples} needed), so the new calibration could not be checked")
+    magnitude = np.linalg.norm(field, axis=1)
+    median = float(np.median(magnitude))
+    spread = float(np.sqrt(np.mean((magnitude / median - 1.0) ** 2)))
+    mean_dir = field.sum(axis=0)
+    mean_dir /= np.linalg.norm(mean_dir) or 1.0
+    cosines = np.clip((field / magnitude[:, None]) @ mean_dir, -1.0, 1.0)
+    direction_spread = float(np.degrees(np.arccos(cosines.min())))
+    off = median / expected_ut - 1.0
+    problems = []
+    if abs(off) > tolerance:
+        problems.append(f"the corrected field is {median:.1f} µT, {abs(off):.0%} "
+                        f"{'above' if off > 0 else 'below'} the expected {expected_ut:.1f} µT")
+    if spread > steadiness:
+        problems.append(f"its strength varies by {spread:.1%} (at most {steadiness:.0%} expected)")
+    moved = "" if direction_spread > 20.0 else " (the vehicle hardly moved, so only one direction was checked)"
+    if problems:
+        return FieldCheck(stream_index, n, median, spread, expected_ut, direction_spread, False,
+                          f"compass {stream_index + 1}: NOT verified — " + "; ".join(problems)
+                          + ". Something magnetic may be near the vehicle; if it persists, restore the backup")
+    return FieldCheck(stream_index, n, median, spread, expected_ut, direction_spread, True,
+                      f"compass {stream_index + 1}: verified — corrected field {median:.1f} µT "
+                      f"(expected {expected_ut:.1f}), steady within {spread:.1%}{moved}")
+
+
+def corrected_field(firmware: Any, sample: Any, params: Mapping[str, float]) -> np.ndarray:
+    """The field after the firmware's correction with ``params``, for one :class:`Sample`."""
+    if firmware.profile.data.get("streamed") == "corrected":
+        return np.asarray(sample.streamed_ut, dtype=float)
+    return np.asarray(firmware.correct(sample.raw_ut, params, sample.instance), dtype=float).reshape(3)
+
+
+def verify_field(link: Any, params: Mapping[str, float], expected_ut: Mapping[int, float], *,
+                 duration_s: float = 3.0, rate_hz: float = 50.0, timeout_s: float = 15.0,
+                 tolerance: float = 0.05, steadiness: float = 0.03) -> list[FieldCheck]:
+    """Stream every compass in ``expected_ut`` (stream index → µT) for ``duration_s`` of vehicle
+    time (bounded by ``timeout_s`` of wall time) and judge the corrected field of each."""
+    from gcs_magcal.firmware import MagDecoder
+    from gcs_magcal.link.samples import stream_samples
+
+    firmware = link.firmware
+    decoder = MagDecoder(firmware, dict(params))
+    fields: dict[int, list[np.ndarray]] = {i: [] for i in expected_ut}
+    first_us: dict[int, int] = {}
+    last_us: dict[int, int] = {}
+    wall_end = time.monotonic() + timeout_s
+    span_us = int(duration_s * 1e6)
+    samples = stream_samples(link, decoder, rate_hz=rate_hz)
+    try:
+        for sample in samples:
+            if sample is not None and sample.instance in fields:
+                first_us.setdefault(sample.instance, sample.time_us)
+                last_us[sample.instance] = sample.time_us
+                fields[sample.instance].append(corrected_field(firmware, sample, params))
+            done = all(last_us.get(i, 0) - first_us.get(i, 0) >= span_us for i in fields)
+            if done or time.monotonic() > wall_end:
+                break
+    finally:
+        close = getattr(samples, "close", None)
+        if close is not None:
+            close()
+    return [judge_field(i, np.array(fields[i]).reshape(-1, 3), float(expected_ut[i]),
+                        tolerance=tolerance, steadiness=steadiness) for i in sorted(fields)]
+
+
+def notices(plan: Any, firmware: Any) -> list[str]:
+    """What the pilot must know after an upload (reboots, arming blocks, PX4's own later edits)."""
+    out = []
+    if firmware.name == "ardupilot":
+        out.append("ArduPilot uses the new compass values at once; no reboot is needed. But if an onboard "
+                   "compass calibration was started since the vehicle was powered on (even one that was "
+                   "cancelled), it refuses to arm with 'Compass calibrated requires reboot' until you reboot it.")
+    elif firmware.name == "px4":
+        limits = firmware.limits
+        small = [c.name for c in plan.changes if c.changed and c.old is not None
+                 and abs(c.new - c.old) < _apply_threshold(c.role, limits)]
+        out.append("PX4 applies CAL_MAG changes at once while disarmed; no reboot is needed.")
+        if small:
+            out.append("PX4 ignores changes this small until it restarts (" + ", ".join(small)
+                       + "): reboot the vehicle for them to take effect.")
+        out.append("PX4 adjusts the offsets itself after flights (in-flight learning, SENS_MAG_AUTOCAL), so "
+                   "they will drift a little from the uploaded values; that is normal.")
+    return out
+
+
+def _apply_threshold(role: str, limits: Mapping[str, float]) -> float:
+    if role == "offset":
+        return float(limits.get("apply_threshold_offset_g", 0.0))
+    if role in ("diag", "offdiag"):
+        return float(limits.get("apply_threshold_scale", 0.0))
+    return 0.0
