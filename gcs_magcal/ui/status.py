@@ -1,0 +1,88 @@
+"""The snapshot the session hands to the views: immutable, cheap, everything a screen needs.
+
+Views draw only the latest snapshot, so a slow screen never holds up the sample stream.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gcs_magcal.coach import Advice
+from gcs_magcal.coverage import NUM_DISPLAY_CELLS, NUM_SECTIONS, CoverageMap
+
+
+@dataclass(frozen=True)
+class CompassStatus:
+    """One compass: coverage, fit quality, stream health."""
+
+    instance: int
+    device_id: int | None = None
+    label: str = ""
+    mask: tuple[bool, ...] = (False,) * NUM_SECTIONS
+    display_mask: tuple[bool, ...] = (False,) * NUM_DISPLAY_CELLS
+    fraction: float = 0.0
+    progress: float = 0.0
+    samples: int = 0
+    kept: int = 0
+    rate_hz: float = 0.0
+    residual_ut: float | None = None
+    heading_error_deg: float | None = None
+    field_ut: float | None = None
+    done: bool = False
+    warnings: tuple[str, ...] = ()
+    target_direction: tuple[float, float, float] | None = None
+
+    @property
+    def sections_lit(self) -> int:
+        return sum(self.mask)
+
+
+@dataclass(frozen=True)
+class LiveStatus:
+    """The whole screen: session state, every compass, the advice to show, the attitude."""
+
+    state: str
+    compasses: tuple[CompassStatus, ...] = ()
+    advice: Advice | None = None
+    attitude_q: tuple[float, float, float, float] | None = None
+    elapsed_s: float = 0.0
+    autopilot: str = ""
+    message: str = ""
+
+
+def compass_status(
+    instance: int,
+    coverage: CoverageMap,
+    fit_result: object | None = None,
+    advice: Advice | None = None,
+    *,
+    device_id: int | None = None,
+    label: str = "",
+    rate_hz: float = 0.0,
+    field_ut: float | None = None,
+) -> CompassStatus:
+    """Build a :class:`CompassStatus` from the live objects of one compass."""
+    heading = getattr(fit_result, "heading_error_deg", None) if fit_result is not None else None
+    target = None
+    if advice is not None and advice.target_direction is not None:
+        target = tuple(float(v) for v in advice.target_direction)
+    return CompassStatus(
+        instance=instance,
+        device_id=device_id,
+        label=label,
+        mask=tuple(bool(m) for m in coverage.mask),
+        display_mask=tuple(bool(m) for m in coverage.display_mask),
+        fraction=coverage.fraction,
+        progress=advice.progress if advice is not None else 0.0,
+        samples=coverage.n_seen,
+        kept=coverage.n_kept,
+        rate_hz=float(rate_hz),
+        residual_ut=None if fit_result is None else float(fit_result.residual_rms),
+        heading_error_deg=None if heading is None else float(heading),
+        field_ut=None if field_ut is None or not np.isfinite(field_ut) else float(field_ut),
+        done=bool(advice.done) if advice is not None else False,
+        warnings=tuple(advice.warnings) if advice is not None else (),
+        target_direction=target,
+    )

@@ -1,0 +1,253 @@
+"""The live terminal screen (rich), sized for an 80×24 SSH session.
+
+Per compass: the coverage sphere as two hemispheres seen from above the vehicle (nose up the
+screen, right side to the right; the "belly" half holds field directions with body z > 0, the
+"top" half z < 0), lit cells of the display grid drawn solid, the coach's target marked ◆; a
+progress bar; samples, sample rate, residual and heading uncertainty. Above them the instruction
+in a large bold banner; below, the warnings.
+
+:class:`TerminalView` draws only the latest snapshot, on rich's own refresh thread (10 Hz), so
+it never falls behind the stream; on a non-terminal (a pipe, CI) it prints one plain progress
+line a second instead. :func:`render_text` renders a snapshot to plain text at a given size (tests,
+the README capture).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import threading
+import time
+from functools import lru_cache
+from typing import IO
+
+import numpy as np
+from rich.console import Console, Group, RenderableType
+from rich.live import Live
+from rich.panel import Panel
+from rich.table import Table
+from rich.text import Text
+
+from gcs_magcal.coverage import display_cells_of
+from gcs_magcal.ui.status import CompassStatus, LiveStatus
+
+LIT, EMPTY, TARGET = "█", "·", "◆"
+
+
+@lru_cache(maxsize=16)
+def _hemisphere_cells(rows: int, cols: int, sign: int) -> tuple[tuple[int, ...], ...]:
+    """Display cell under each character of a hemisphere disc (−1 outside the disc).
+
+    Orthographic view along body z: screen up = body +x (nose), right = body +y; z = sign·√(1−x²−y²).
+    """
+    out = []
+    for r in range(rows):
+        x = 1 - 2 * (r + 0.5) / rows
+        row = []
+        for c in range(cols):
+            y = 2 * (c + 0.5) / cols - 1
+            rr = x * x + y * y
+            if rr > 1:
+                row.append(-1)
+                continue
+            row.append(int(display_cells_of([x, y, sign * math.sqrt(1 - rr)])[0]))
+        out.append(tuple(row))
+    return tuple(out)
+
+
+def _target_pos(target: tuple[float, float, float] | None, rows: int, cols: int, sign: int) -> tuple[int, int] | None:
+    if target is None or np.sign(target[2] or 1) != sign:
+        return None
+    x, y = target[0], target[1]
+    return (min(rows - 1, int((1 - x) / 2 * rows)), min(cols - 1, int((y + 1) / 2 * cols)))
+
+
+def _hemisphere(c: CompassStatus, rows: int, cols: int, sign: int) -> Text:
+    cells = _hemisphere_cells(rows, cols, sign)
+    mark = _target_pos(c.target_direction, rows, cols, sign)
+    t = Text()
+    for r, row in enumerate(cells):
+        for col, cell in enumerate(row):
+            if mark == (r, col):
+                t.append(TARGET, style="bold yellow")
+            elif cell < 0:
+                t.append(" ")
+            elif c.display_mask[cell]:
+                t.append(LIT, style="green")
+            else:
+                t.append(EMPTY, style="dim")
+        if r < rows - 1:
+            t.append("\n")
+    return t
+
+
+def _bar(fraction: float, width: int) -> Text:
+    n = max(0, min(width, round(fraction * width)))
+    t = Text("━" * n, style="green")
+    t.append("━" * (width - n), style="dim")
+    return t
+
+
+def _fmt(v: float | None, fmt: str, unit: str) -> str:
+    return "–" if v is None or not math.isfinite(v) else f"{v:{fmt}}{unit}"
+
+
+def _compass_block(c: CompassStatus, width: int, rows: int) -> RenderableType:
+    cols = max(7, min(2 * rows + 1, (width - 1) // 2))
+    grid = Table.grid(padding=(0, 1))
+    grid.add_column(no_wrap=True)
+    grid.add_column(no_wrap=True)
+    grid.add_row(_hemisphere(c, rows, cols, +1), _hemisphere(c, rows, cols, -1))
+    grid.add_row(Text("belly".center(cols), style="dim"), Text("top".center(cols), style="dim"))
+    title = f"compass {c.instance}" + (f"  id {c.device_id}" if c.device_id else "")
+    if c.label:
+        title += f"  {c.label}"
+    head = Text(title[:width], style="bold")
+    done = "  done" if c.done else ""
+    bar = _bar(c.progress, max(4, width - 6))
+    bar.append(f" {c.progress * 100:3.0f}%" + done, style="bold green" if c.done else "")
+    stats1 = Text(f"{c.sections_lit}/80 sect {c.kept} kept {c.rate_hz:.0f} Hz"[:width])
+    stats2 = Text(
+        f"res {_fmt(c.residual_ut, '.2f', ' µT')}  hdg ±{_fmt(c.heading_error_deg, '.2f', '°')}"
+        f"  |B| {_fmt(c.field_ut, '.1f', '')}"[:width]
+    )
+    return Group(head, grid, bar, stats1, stats2)
+
+
+def _banner(status: LiveStatus, width: int) -> RenderableType:
+    adv = status.advice
+    if adv is None:
+        text = Text(status.message or status.state.upper(), style="bold", justify="center")
+        return Panel(text, style="bold white on blue", width=width)
+    style = "bold black on green" if adv.done else "bold white on blue"
+    text = Text(adv.instruction.upper() if adv.done else adv.instruction, justify="center", style="bold")
+    return Panel(text, style=style, width=width)
+
+
+def build_screen(status: LiveStatus, width: int = 80, height: int = 24) -> RenderableType:
+    """The screen for one snapshot, laid out for ``width`` × ``height``."""
+    n = max(1, len(status.compasses))
+    col_w = max(20, (width - (n - 1)) // n)
+    # Vertical budget: header 1, banner 3, compass block (rows + 5), warnings, footer 1.
+    rows = max(3, min(9, height - 4 - 5 - 4))
+    if n > 2:
+        rows = min(rows, (col_w - 1) // 4 | 1)
+    header = Text(no_wrap=True, overflow="ellipsis")
+    header.append("gcs-magcal", style="bold")
+    if status.autopilot:
+        header.append(f"  {status.autopilot}")
+    header.append(f"  {status.state}", style="bold cyan")
+    m, s = divmod(int(status.elapsed_s), 60)
+    header.append(f"  {m:02d}:{s:02d}")
+    if status.attitude_q is not None:
+        from gcs_magcal.coach import describe_attitude
+
+        header.append(f"  now: {describe_attitude(status.attitude_q)}", style="dim")
+    parts: list[RenderableType] = [header, _banner(status, width)]
+    if status.compasses:
+        row = Table.grid(padding=(0, 1))
+        for _ in status.compasses:
+            row.add_column(width=col_w - 1, no_wrap=True)
+        row.add_row(*[_compass_block(c, col_w - 1, rows) for c in status.compasses])
+        parts.append(row)
+    used = 1 + 3 + (rows + 5 if status.compasses else 0)
+    warns: list[str] = []
+    for c in status.compasses:
+        warns += [f"compass {c.instance}: {w}" for w in c.warnings]
+    if status.advice is not None:
+        warns += [w for w in status.advice.warnings if not any(w in x for x in warns)]
+    room = max(0, height - used - (1 if status.message and status.advice is not None else 0))
+    for w in warns[:room]:
+        parts.append(Text(f"⚠ {w}", style="bold yellow", no_wrap=True, overflow="ellipsis"))
+    if status.message and status.advice is not None and used + min(room, len(warns)) < height:
+        parts.append(Text(status.message, style="dim", no_wrap=True, overflow="ellipsis"))
+    return Group(*parts)
+
+
+def render_text(status: LiveStatus, width: int = 80, height: int = 24) -> str:
+    """The screen as plain text, at most ``height`` lines of at most ``width`` cells."""
+    console = Console(
+        file=io.StringIO(), width=width, height=height, color_system=None, force_terminal=False, legacy_windows=False
+    )
+    console.print(build_screen(status, width, height))
+    lines = [ln.rstrip() for ln in console.file.getvalue().splitlines()]
+    return "\n".join(lines[:height])
+
+
+def plain_line(status: LiveStatus) -> str:
+    """One line of progress for a non-terminal."""
+    m, s = divmod(int(status.elapsed_s), 60)
+    bits = [f"[{m:02d}:{s:02d}] {status.state}"]
+    for c in status.compasses:
+        bits.append(
+            f"compass {c.instance}: {c.sections_lit}/80 {c.progress * 100:.0f}% {c.rate_hz:.0f} Hz"
+            f" res {_fmt(c.residual_ut, '.2f', 'µT')} hdg {_fmt(c.heading_error_deg, '.2f', '°')}"
+            + (" done" if c.done else "")
+        )
+    if status.advice is not None:
+        bits.append(status.advice.instruction)
+        bits += [f"warning: {w}" for w in status.advice.warnings]
+    return " | ".join(bits)
+
+
+class TerminalView:
+    """Live screen on a terminal, plain lines (≤ 1 a second) otherwise. Use as a context manager.
+
+    ``update(status)`` only stores the snapshot; drawing happens on rich's refresh thread.
+    """
+
+    def __init__(self, console: Console | None = None, *, refresh_hz: float = 10.0, file: IO[str] | None = None):
+        self.console = console or Console(file=file)
+        self.refresh_hz = refresh_hz
+        self._status: LiveStatus | None = None
+        self._lock = threading.Lock()
+        self._live: Live | None = None
+        self._last_line = -math.inf
+
+    @property
+    def is_live(self) -> bool:
+        return self.console.is_terminal
+
+    def _renderable(self) -> RenderableType:
+        with self._lock:
+            status = self._status
+        if status is None:
+            return Text("waiting for the vehicle…")
+        w, h = self.console.size
+        return build_screen(status, w, h)
+
+    def start(self) -> TerminalView:
+        if self.is_live and self._live is None:
+            self._live = Live(
+                get_renderable=self._renderable,
+                console=self.console,
+                refresh_per_second=self.refresh_hz,
+                screen=False,
+                transient=False,
+                redirect_stdout=False,
+                redirect_stderr=False,
+            )
+            self._live.start()
+        return self
+
+    def update(self, status: LiveStatus) -> None:
+        with self._lock:
+            self._status = status
+        if not self.is_live:
+            now = time.monotonic()
+            if now - self._last_line >= 1.0:
+                self._last_line = now
+                self.console.print(plain_line(status), markup=False, highlight=False, soft_wrap=True)
+
+    def stop(self) -> None:
+        if self._live is not None:
+            self._live.stop()
+            self._live = None
+        elif self._status is not None and not self.is_live:
+            self.console.print(plain_line(self._status), markup=False, highlight=False, soft_wrap=True)
+
+    def __enter__(self) -> TerminalView:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
