@@ -415,8 +415,13 @@ class Coach:
                 else ("soft-iron off-diagonals",)
             )
         common = dict(
-            warnings=warns, progress=1.0 if done else progress, sections_lit=lit, sections_needed=needed,
-            fit_model=model, kept_parameters=kept, reasons_not_done=reasons,
+            warnings=warns,
+            progress=1.0 if done else progress,
+            sections_lit=lit,
+            sections_needed=needed,
+            fit_model=model,
+            kept_parameters=kept,
+            reasons_not_done=reasons,
         )
         if done:
             return Advice(q_now, "Done: hold still", 0.0, True, **common)

@@ -72,9 +72,7 @@ def _split(tri: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.fl
     a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
     ma, mb, mc = (a + b) / 2, (b + c) / 2, (c + a) / 2
     mid = np.stack([ma, mb, mc], axis=-2)
-    subs = np.stack(
-        [mid, np.stack([a, ma, mc], -2), np.stack([ma, b, mb], -2), np.stack([mc, mb, c], -2)], axis=-3
-    )
+    subs = np.stack([mid, np.stack([a, ma, mc], -2), np.stack([ma, b, mb], -2), np.stack([mc, mb, c], -2)], axis=-3)
     return mid, subs
 
 

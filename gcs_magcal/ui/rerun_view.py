@@ -1,0 +1,214 @@
+"""3-D view in rerun (``--rerun``, ``--rerun-save FILE.rrd``).
+
+Entities (time line ``vehicle_time``, seconds from the vehicle's own timestamps):
+
+- ``mag/compass{i}/raw``: the kept raw samples (µT), coloured by compass;
+- ``mag/compass{i}/ellipsoid``: the fitted ellipsoid {x : |A (x − b)| = H}, i.e. centre b,
+  half-sizes H/λₖ along the eigenvectors of A (A = V diag(λ) Vᵀ, V made a proper rotation);
+- ``corrected/compass{i}/samples``: A (x − b)/H on the unit sphere (the seed's Figure 5.39),
+  over a unit wire sphere ``corrected/unit_sphere``;
+- ``corrected/compass{i}/coverage``: the 80 geodesic sections as a mesh, lit ones coloured;
+- ``vehicle/attitude`` and ``vehicle/target``: the body as a box with a nose arrow in NED
+  (front-right-down axes), the coach's target as a ghost;
+- ``plots/compass{i}/field_ut`` (|corrected field|) and ``plots/compass{i}/residual_ut``.
+
+Analytics. rerun 0.41 sends usage analytics from the *viewer* unless its config says
+``analytics_enabled: false`` (``rerun analytics disable``) or the ``CI`` environment variable is
+set (re_analytics ``Pipeline::new``; ``RERUN_ANALYTICS`` is *not* read by this version — checked
+on the installed build: with only that set, a viewer still created its analytics session file).
+So the viewer is started here as a child process with ``CI=1`` in its environment only. The SDK
+side (saving a file, streaming over gRPC) starts no analytics pipeline (also checked: no config
+or data file is created).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from gcs_magcal.coverage import NUM_SECTIONS, SECTION_TRIANGLES, CoverageMap
+
+COMPASS_COLOURS = [(230, 80, 60), (60, 140, 230), (90, 200, 90), (220, 180, 40)]
+_LIT = (60, 200, 90, 200)
+_DARK = (70, 70, 80, 90)
+
+
+def analytics_off_env(env: dict[str, str] | None = None) -> dict[str, str]:
+    """An environment for a rerun child process with analytics off (``CI`` set, see above)."""
+    out = dict(os.environ if env is None else env)
+    out.setdefault("CI", "1")
+    out["RERUN_APP_ONLY"] = "true"
+    return out
+
+
+def can_show_viewer() -> bool:
+    """A native viewer window can be opened (a desktop session, not a bare SSH/CI shell)."""
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _viewer_executable() -> str | None:
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).with_name("rerun.exe" if sys.platform == "win32" else "rerun")
+        if exe.exists():
+            return str(exe)
+    except ImportError:
+        pass
+    return shutil.which("rerun")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _ellipsoid(cal) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centre, half-sizes and quaternion [x, y, z, w] of {x : |A (x − b)| = H}."""
+    lam, V = np.linalg.eigh(cal.matrix)
+    if np.linalg.det(V) < 0:
+        V[:, 0] = -V[:, 0]
+    half = cal.field_strength / lam
+    R = V
+    # Rotation matrix → quaternion (Shepperd), returned xyzw for rerun.
+    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = np.copysign(np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
+    y = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
+    z = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
+    return cal.offset, half, np.array([x, y, z, w])
+
+
+class RerunView:
+    """Streams the calibration to a rerun viewer or an .rrd file.
+
+    ``save_path``: write there (``--rerun-save``). Otherwise (``--rerun``) spawn a viewer when one
+    can be shown, else save to ``gcs_magcal-<UTC time>.rrd`` in the current directory;
+    ``message`` then says how to open it.
+    """
+
+    def __init__(self, save_path: str | os.PathLike[str] | None = None, *, spawn: bool | None = None):
+        import rerun as rr
+
+        self._rr = rr
+        self.rec = rr.RecordingStream("gcs_magcal")
+        self.viewer: subprocess.Popen[bytes] | None = None
+        self.path: Path | None = None
+        want_spawn = (save_path is None and can_show_viewer()) if spawn is None else spawn
+        exe = _viewer_executable() if want_spawn else None
+        if exe is not None:
+            port = _free_port()
+            self.viewer = subprocess.Popen(
+                [exe, "--port", str(port), "--memory-limit", "75%", "--hide-welcome-screen"],
+                env=analytics_off_env(),
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                start_new_session=True,
+            )
+            self.rec.connect_grpc(f"rerun+http://127.0.0.1:{port}/proxy")
+            self.message = f"rerun viewer started (port {port})"
+        else:
+            if save_path is None:
+                stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+                save_path = f"gcs_magcal-{stamp}.rrd"
+            self.path = Path(save_path)
+            self.rec.save(str(self.path))
+            self.message = f"rerun recording saved to {self.path}; open it with: rerun {self.path}"
+        self._log_static()
+
+    def _log_static(self) -> None:
+        rr, rec = self._rr, self.rec
+        rec.log("vehicle", rr.ViewCoordinates.FRD, static=True)
+        rec.log(
+            "corrected/unit_sphere",
+            rr.Ellipsoids3D(half_sizes=[[1.0, 1.0, 1.0]], colors=[(150, 150, 150, 80)], line_radii=0.002),
+            static=True,
+        )
+        tris = SECTION_TRIANGLES / np.linalg.norm(SECTION_TRIANGLES, axis=2, keepdims=True)
+        self._mesh_vertices = (tris * 0.99).reshape(-1, 3)
+        self._mesh_indices = np.arange(3 * NUM_SECTIONS).reshape(NUM_SECTIONS, 3)
+
+    def _time(self, time_s: float) -> None:
+        self.rec.set_time("vehicle_time", duration=float(time_s))
+
+    def log_compass(
+        self, time_s: float, instance: int, coverage: CoverageMap, fit_result: object | None = None
+    ) -> None:
+        """The kept cloud, its correction and coverage, and the fit of one compass."""
+        rr, rec = self._rr, self.rec
+        self._time(time_s)
+        colour = COMPASS_COLOURS[instance % len(COMPASS_COLOURS)]
+        base = f"compass{instance}"
+        kept = coverage.kept_ut
+        rec.log(f"mag/{base}/raw", rr.Points3D(kept, colors=colour, radii=0.4))
+        cal = coverage.calibration
+        if cal is not None:
+            rec.log(
+                f"corrected/{base}/samples",
+                rr.Points3D(cal.correct(kept) / cal.field_strength, colors=colour, radii=0.008),
+            )
+            centre, half, quat = _ellipsoid(cal)
+            rec.log(
+                f"mag/{base}/ellipsoid",
+                rr.Ellipsoids3D(
+                    centers=[centre],
+                    half_sizes=[half],
+                    quaternions=[rr.Quaternion(xyzw=quat)],
+                    colors=[(*colour, 120)],
+                    line_radii=0.15,
+                ),
+            )
+        lit = coverage.mask
+        colours = np.repeat(np.where(lit[:, None], _LIT, _DARK), 3, axis=0).astype(np.uint8)
+        rec.log(
+            f"corrected/{base}/coverage",
+            rr.Mesh3D(vertex_positions=self._mesh_vertices, triangle_indices=self._mesh_indices, vertex_colors=colours),
+        )
+        if fit_result is not None:
+            rec.log(f"plots/{base}/residual_ut", rr.Scalars(float(fit_result.residual_rms)))
+
+    def log_field(self, time_s: float, instance: int, field_ut: float) -> None:
+        """|B| of the latest sample (corrected with the current estimate), µT."""
+        self._time(time_s)
+        self.rec.log(f"plots/compass{instance}/field_ut", self._rr.Scalars(float(field_ut)))
+
+    def log_attitude(self, time_s: float, attitude_q, target_q=None) -> None:
+        """The vehicle (body → NED quaternion [w, x, y, z]) and the coach's target attitude."""
+        self._time(time_s)
+        self._log_body("vehicle/attitude", attitude_q, (200, 200, 210))
+        if target_q is not None:
+            self._log_body("vehicle/target", target_q, (250, 210, 60, 90))
+
+    def _log_body(self, path: str, q, colour) -> None:
+        rr, rec = self._rr, self.rec
+        w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+        rec.log(path, rr.Transform3D(quaternion=rr.Quaternion(xyzw=[x, y, z, w])))
+        rec.log(f"{path}/body", rr.Boxes3D(half_sizes=[[0.5, 0.35, 0.08]], colors=[colour]))
+        rec.log(f"{path}/nose", rr.Arrows3D(vectors=[[0.8, 0, 0]], colors=[(230, 60, 60)]))
+
+    def log_field_arrow(self, time_s: float, field_ned_ut) -> None:
+        """The expected earth field direction in NED (unit arrow)."""
+        self._time(time_s)
+        f = np.asarray(field_ned_ut, dtype=float)
+        self.rec.log("vehicle/earth_field", self._rr.Arrows3D(vectors=[f / np.linalg.norm(f)], colors=[(90, 160, 250)]))
+
+    def close(self) -> None:
+        """Flush and close the recording (the viewer, if spawned, stays open for the user)."""
+        self.rec.flush()
+        self.rec.disconnect()
+
+    def __enter__(self) -> RerunView:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
