@@ -112,7 +112,7 @@ LAT_DEG, LON_DEG, ALT_M = -35.363261, 149.165230, 584.0
 START = dt.datetime(2026, 6, 1, 10, 0, 0)
 
 
-def write_log(path: Path, *, legacy: bool = False, duration_s: float = 60.0, rate_hz: float = 10.0,
+def write_log(path: Path, *, legacy: bool = False, duration_s: float = 90.0, rate_hz: float = 10.0,
               noise_ut: float = 0.25, seed: int = 7) -> dict:
     """Write the log to ``path``; return the sidecar dict (truth in µT, fitting frame = body)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -179,7 +179,7 @@ def write_log(path: Path, *, legacy: bool = False, duration_s: float = 60.0, rat
             scale = in_force[f"COMPASS_SCALE{suffix}"]
             s = scale if 1 / 1.5 <= scale <= 1.5 else 1.0
             corrected_mg = M @ (s * (raw_ut * 10.0 + ofs_mg))
-            mag = np.rint(corrected_mg).astype(int).tolist()
+            mag = np.trunc(corrected_mg).astype(int).tolist()  # int16 cast truncates, as the firmware does
             ofs = np.rint(ofs_mg).astype(int).tolist()
             if legacy:
                 log.write(mag_names[i], time_us + i * 100, *mag, *ofs, 0, 0, 0, 1)

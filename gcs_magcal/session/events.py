@@ -1,0 +1,112 @@
+"""What drives a calibration session: events from the link, the pilot and the upload.
+
+The link side (live or replayed) turns MAVLink messages into :class:`SampleEvent`,
+:class:`AttitudeEvent`, :class:`PositionEvent`, :class:`ParamEvent` and :class:`LinkLostEvent`;
+the runner adds the results of the slow actions it performs (:class:`ParamsRead`,
+:class:`ReviewDecision`, :class:`UploadFinished`, :class:`VerifyFinished`) and the pilot's
+:class:`StopCollect`. Timestamps are the vehicle's (µs since boot), never the wall clock.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class Connected:
+    """The autopilot's heartbeat was heard."""
+
+    autopilot: str
+    target_system: int
+
+
+@dataclass(frozen=True)
+class ParamsRead:
+    """The vehicle's parameters (every name the session may need)."""
+
+    params: Mapping[str, float]
+
+
+@dataclass(frozen=True)
+class SampleEvent:
+    """One magnetometer reading decoded by ``gcs_magcal.firmware.MagDecoder`` (a ``Sample``)."""
+
+    sample: Any  # Sample(time_us, instance, raw_ut, streamed_ut, calibration_known)
+
+
+@dataclass(frozen=True)
+class AttitudeEvent:
+    time_us: int
+    q_wxyz: NDArray[np.float64]  # body → NED, Hamilton
+
+
+@dataclass(frozen=True)
+class PositionEvent:
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+
+@dataclass(frozen=True)
+class ParamEvent:
+    """A PARAM_VALUE seen on the link (an echo, another GCS's write, a replayed change)."""
+
+    name: str
+    value: float
+
+
+@dataclass(frozen=True)
+class LinkLostEvent:
+    reason: str = "no message from the vehicle"
+
+
+@dataclass(frozen=True)
+class StopCollect:
+    """Stop collecting and fit what there is (the pilot pressed Enter, or the recording ended)."""
+
+    reason: str
+
+
+@dataclass(frozen=True)
+class ReviewDecision:
+    """The pilot's yes/no on the parameter plan (``--yes`` answers yes)."""
+
+    upload: bool
+
+
+@dataclass(frozen=True)
+class UploadFinished:
+    ok: bool
+    message: str = ""
+    details: Any = None  # the upload module's result
+
+
+@dataclass(frozen=True)
+class VerifyFinished:
+    ok: bool
+    message: str = ""
+    details: Any = None
+
+
+@dataclass(frozen=True)
+class Failed:
+    """Something the runner could not do (connect, read parameters, Ctrl-C …)."""
+
+    reason: str
+    hint: str | None = None
+    exit_code: int | None = None
+
+
+@dataclass(frozen=True)
+class Transition:
+    """A state change, as observers see it."""
+
+    old: str
+    new: str
+    reason: str
+    extra: dict[str, Any] = field(default_factory=dict)

@@ -1,0 +1,432 @@
+"""The calibration state machine: connect → read parameters → collect → fit → review → upload → verify.
+
+Modelled on ArduPilot's CompassCalibrator: :meth:`CalibrationSession._go` is the one place that
+changes state (and it refuses a transition the table :data:`TRANSITIONS` does not allow), and
+:meth:`CalibrationSession.accept_sample` is the one place that decides whether a sample enters
+the session. The machine is pure: it never touches a socket, a file or a screen. Events come in
+through :meth:`CalibrationSession.handle` — from a live link, a replayed tlog or a DataFlash log
+alike — and observers see every transition; the runner performs the slow actions a state asks
+for (connect, read parameters, ask the pilot, upload, verify) and reports back with an event.
+
+Every compass is tracked in parallel (:class:`CompassTrack`): its accepted raw samples, its
+coverage map (which also thins the samples the fitter sees, for even weight over the sphere,
+ArduPilot's ``accept_sample`` rule), a live fit refreshed once a second of *vehicle* time, and
+the coach's advice. Collection ends when the coach says every selected compass is done, when
+the pilot stops it, or when the recording ends; the final fit, the gate and the parameter plan
+are then computed on entering FIT.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import Counter
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gcs_magcal.calibration import Calibration
+from gcs_magcal.report import CompassOutcome
+from gcs_magcal.session import events as ev
+
+
+class State(StrEnum):
+    CONNECT = "connect"
+    READ_PARAMS = "read_parameters"
+    COLLECT = "collect"
+    FIT = "fit"
+    REVIEW = "review"
+    UPLOAD = "upload"
+    VERIFY = "verify"
+    DONE = "done"
+    FAILED = "failed"
+
+
+#: allowed transitions; FAILED is reachable from every non-terminal state
+TRANSITIONS: dict[State, frozenset[State]] = {
+    State.CONNECT: frozenset({State.READ_PARAMS}),
+    State.READ_PARAMS: frozenset({State.COLLECT}),
+    State.COLLECT: frozenset({State.FIT}),
+    State.FIT: frozenset({State.REVIEW}),
+    State.REVIEW: frozenset({State.UPLOAD, State.DONE}),
+    State.UPLOAD: frozenset({State.VERIFY}),
+    State.VERIFY: frozenset({State.DONE}),
+    State.DONE: frozenset(),
+    State.FAILED: frozenset(),
+}
+TERMINAL = frozenset({State.DONE, State.FAILED})
+
+#: int16 milligauss, the widest field any streamed magnetometer message can carry
+_SATURATION_UT = 3276.7
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """Tunables of one session (defaults suit a hand-held vehicle)."""
+
+    compasses: frozenset[int] | None = None  # stream indices to calibrate; None = every one present
+    refit_interval_s: float = 1.0  # live fit for the coach, in vehicle time
+    min_fit_samples: int = 40  # before this many kept samples a live fit is not tried
+    live_fit: bool = True  # False for offline replay: fit once at the end
+    force: bool = False  # gate refusals become warnings
+    heavy: bool = False  # yaw-and-tilt only: fit offsets, keep the current soft-iron matrix
+    max_collect_s: float | None = None  # give up collecting after this much vehicle time
+    sensor_noise_ut: float | None = None  # σ from a still period, when known (gate's residual check)
+
+
+@dataclass
+class CompassTrack:
+    """One compass being calibrated."""
+
+    instance: int
+    device_id: int | None
+    coverage: Any  # gcs_magcal.coverage.CoverageMap
+    raw: list[NDArray[np.float64]] = field(default_factory=list)  # every accepted raw sample
+    first_time_us: int | None = None
+    last_time_us: int | None = None
+    last_fit_time_us: int | None = None
+    fit: Any = None  # latest FitResult (live or final)
+    fit_error: str | None = None
+    coach: Any = None  # gcs_magcal.coach.Coach of this compass (None: not coached)
+    advice: Any = None  # latest coach Advice
+    rejected: Counter = field(default_factory=Counter)
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.raw)
+
+    @property
+    def done(self) -> bool:
+        return bool(self.advice is not None and self.advice.done)
+
+    def rate_hz(self) -> float:
+        if self.first_time_us is None or self.last_time_us is None or self.last_time_us <= self.first_time_us:
+            return 0.0
+        return (len(self.raw) - 1) / ((self.last_time_us - self.first_time_us) * 1e-6)
+
+
+class CalibrationSession:
+    """The state machine of one calibration (see module docstring)."""
+
+    def __init__(self, firmware: Any, *, config: SessionConfig | None = None,
+                 coach_factory: Callable[[], Any] | None = None,
+                 field_ned_ut: NDArray[np.float64] | None = None) -> None:
+        self.firmware = firmware
+        self.config = config or SessionConfig()
+        self.coach_factory = coach_factory  # one gcs_magcal.coach.Coach per compass; None = no coaching
+        self.state = State.CONNECT
+        self.params: dict[str, float] = {}
+        self.tracks: dict[int, CompassTrack] = {}
+        self.transitions: list[ev.Transition] = []
+        self.observers: list[Callable[[ev.Transition], None]] = []
+        self.attitude_q: NDArray[np.float64] | None = None
+        self.position: tuple[float, float, float] | None = None
+        self.field_ned_ut = field_ned_ut
+        self.outcomes: list[CompassOutcome] = []
+        self.plan: Any = None  # gcs_magcal.upload.plan.UploadPlan of the accepted compasses
+        self.failure: ev.Failed | None = None
+        self.upload_result: ev.UploadFinished | None = None
+        self.verify_result: ev.VerifyFinished | None = None
+        self.rejected: Counter = Counter()  # samples refused before reaching a track
+        self.last_time_us: int | None = None
+        self._collect_start_us: int | None = None
+
+    # -- transitions (the one place) ---------------------------------------------------------
+    def _go(self, new: State, reason: str, **extra: Any) -> None:
+        if new is not State.FAILED and new not in TRANSITIONS[self.state]:
+            raise RuntimeError(f"session cannot go from {self.state.value} to {new.value}")
+        if self.state in TERMINAL:
+            raise RuntimeError(f"session already ended ({self.state.value})")
+        transition = ev.Transition(self.state.value, new.value, reason, dict(extra))
+        self.state = new
+        self.transitions.append(transition)
+        for observer in list(self.observers):
+            observer(transition)
+        if new is State.FIT:
+            self._final_fit()
+
+    def fail(self, reason: str, hint: str | None = None, exit_code: int | None = None) -> None:
+        """Go to FAILED from any live state (Ctrl-C, a lost link, an error in an action)."""
+        if self.state not in TERMINAL:
+            self.failure = ev.Failed(reason, hint, exit_code)
+            self._go(State.FAILED, reason)
+
+    @property
+    def ended(self) -> bool:
+        return self.state in TERMINAL
+
+    # -- events ------------------------------------------------------------------------------
+    def handle(self, event: Any) -> None:
+        """Feed one event; an event that means nothing in the current state is ignored."""
+        if self.ended:
+            return
+        handler = self._HANDLERS.get(type(event))
+        if handler is not None:
+            handler(self, event)
+
+    def _on_failed(self, event: ev.Failed) -> None:
+        self.fail(event.reason, event.hint, event.exit_code)
+
+    def _on_connected(self, event: ev.Connected) -> None:
+        if self.state is State.CONNECT:
+            self._go(State.READ_PARAMS, f"heard {event.autopilot} system {event.target_system}")
+
+    def _on_params_read(self, event: ev.ParamsRead) -> None:
+        if self.state is State.READ_PARAMS:
+            self.params = dict(event.params)
+            self._open_tracks()
+
+    def _on_param(self, event: ev.ParamEvent) -> None:
+        self.params[event.name] = float(event.value)
+
+    def _on_sample_event(self, event: ev.SampleEvent) -> None:
+        if self.state is State.COLLECT:
+            self._on_sample(event.sample)
+
+    def _on_attitude(self, event: ev.AttitudeEvent) -> None:
+        self.attitude_q = np.asarray(event.q_wxyz, dtype=float)
+        for track in self.tracks.values():
+            if track.coach is not None:
+                track.coach.observe_attitude(event.time_us, self.attitude_q)
+
+    def _on_stop(self, event: ev.StopCollect) -> None:
+        if self.state is State.COLLECT:
+            self._go(State.FIT, event.reason)
+
+    def _on_link_lost(self, event: ev.LinkLostEvent) -> None:
+        if self.state is State.COLLECT:
+            self.fail(f"the link to the vehicle was lost during collection ({event.reason})")
+
+    def _on_review(self, event: ev.ReviewDecision) -> None:
+        if self.state is not State.REVIEW:
+            return
+        if event.upload and self.plan is not None:
+            self._go(State.UPLOAD, "the pilot said yes")
+        else:
+            self._go(State.DONE, "nothing to upload" if event.upload else "the pilot said no")
+
+    def _on_upload(self, event: ev.UploadFinished) -> None:
+        if self.state is not State.UPLOAD:
+            return
+        self.upload_result = event
+        if event.ok:
+            self._go(State.VERIFY, event.message or "parameters written and confirmed")
+        else:
+            self.fail(event.message or "the upload did not complete")
+
+    def _on_verify(self, event: ev.VerifyFinished) -> None:
+        if self.state is not State.VERIFY:
+            return
+        self.verify_result = event
+        if event.ok:
+            self._go(State.DONE, event.message or "verified")
+        else:
+            self.fail(event.message or "verification failed")
+
+    def feed(self, events: Iterable[Any]) -> None:
+        for event in events:
+            self.handle(event)
+            if self.ended:
+                break
+
+    # -- parameters and compasses ------------------------------------------------------------
+    def _open_tracks(self) -> None:
+        from gcs_magcal.coverage import CoverageMap
+
+        slots = {slot.stream_index: slot for slot in self.firmware.compass_slots(self.params)}
+        wanted = self.config.compasses
+        if wanted is None:
+            indices = [i for i, s in slots.items() if getattr(s, "present", True)]
+        else:
+            missing = sorted(set(wanted) - set(slots))
+            if missing:
+                self.fail(f"the vehicle has no compass {', '.join(map(str, missing))} "
+                          f"(it reports {', '.join(map(str, sorted(slots))) or 'none'})",
+                          hint="use --compass all, or one of the compasses listed")
+                return
+            indices = sorted(wanted)
+        if not indices:
+            self.fail("the vehicle reports no compass", hint="check COMPASS_ENABLE / the compass wiring, then reboot")
+            return
+        for index in sorted(indices):
+            slot = slots.get(index)
+            coach = self.coach_factory() if self.coach_factory is not None else None
+            self.tracks[index] = CompassTrack(index, getattr(slot, "device_id", None), CoverageMap(), coach=coach)
+        self._go(State.COLLECT, f"calibrating compass {', '.join(map(str, sorted(self.tracks)))}")
+
+    def _on_position(self, event: ev.PositionEvent) -> None:
+        if self.position is None and np.isfinite([event.lat_deg, event.lon_deg]).all() \
+                and (event.lat_deg, event.lon_deg) != (0.0, 0.0):
+            from gcs_magcal.geomag import earth_field
+
+            self.position = (event.lat_deg, event.lon_deg, event.alt_m)
+            if self.field_ned_ut is None:
+                self.field_ned_ut = earth_field(event.lat_deg, event.lon_deg, event.alt_m).ned_ut
+
+    @property
+    def expected_strength_ut(self) -> float | None:
+        return None if self.field_ned_ut is None else float(np.linalg.norm(self.field_ned_ut))
+
+    # -- samples (the one place that decides) ------------------------------------------------
+    def accept_sample(self, sample: Any) -> bool:
+        """Decide whether ``sample`` enters the session; count the reason when it does not.
+
+        Refused: compasses not being calibrated; samples whose calibration in force is unknown
+        (a replay before the first PARAM_VALUE — un-applying a guess would bias the fit); non-
+        finite values; a reading at the int16 limit of the message (a saturated axis); and a
+        repeat of the previous timestamp (a duplicated frame).
+        """
+        track = self.tracks.get(int(sample.instance))
+        if track is None:
+            self.rejected["not selected"] += 1
+            return False
+        raw = np.asarray(sample.raw_ut, dtype=float).reshape(3)
+        reason = None
+        if not sample.calibration_known:
+            reason = "calibration in force unknown"
+        elif not np.all(np.isfinite(raw)):
+            reason = "not finite"
+        elif np.any(np.abs(np.asarray(sample.streamed_ut, dtype=float)) >= _SATURATION_UT):
+            reason = "saturated"
+        elif track.last_time_us is not None and int(sample.time_us) == track.last_time_us:
+            reason = "duplicate"
+        if reason is not None:
+            track.rejected[reason] += 1
+            return False
+        track.raw.append(raw)
+        if track.first_time_us is None:
+            track.first_time_us = int(sample.time_us)
+        track.last_time_us = int(sample.time_us)
+        kept = track.coverage.add(raw)
+        if track.coach is not None:
+            track.coach.observe_sample(int(sample.time_us), raw, track.coverage, kept=kept,
+                                       streamed_ut=sample.streamed_ut)
+        return True
+
+    def _on_sample(self, sample: Any) -> None:
+        if not self.accept_sample(sample):
+            return
+        now = int(sample.time_us)
+        self.last_time_us = now
+        if self._collect_start_us is None:
+            self._collect_start_us = now
+        track = self.tracks[int(sample.instance)]
+        since_fit_us = None if track.last_fit_time_us is None else now - track.last_fit_time_us
+        # a negative interval: the vehicle rebooted, or a resumed session's clock started again
+        if self.config.live_fit and (since_fit_us is None or since_fit_us < 0
+                                     or since_fit_us >= self.config.refit_interval_s * 1e6):
+            track.last_fit_time_us = now
+            self._live_fit(track)
+            if self.coach_factory is not None and all(t.done for t in self.tracks.values()):
+                self._go(State.FIT, "the coach says every compass is covered")
+                return
+        limit = self.config.max_collect_s
+        if limit is not None and now - self._collect_start_us > limit * 1e6:
+            self._go(State.FIT, f"collection time limit of {limit:g} s reached")
+
+    # -- fitting -----------------------------------------------------------------------------
+    def _fit(self, track: CompassTrack) -> Any:
+        """Fit one compass on its coverage-thinned samples (raises the fit's FitError)."""
+        from gcs_magcal.fit import fit
+
+        samples = track.coverage.kept_ut
+        if not self.config.heavy:
+            return fit(samples, field_strength=self.expected_strength_ut, model="auto")
+        # Yaw-and-tilt: the data cannot pin a soft-iron matrix, so keep the vehicle's current one
+        # A₀ and fit only a sphere to y = A₀ x: A₀ (x − b) = y − A₀ b, so b = A₀⁻¹ c and A = s A₀.
+        current = self.current_calibration(track.instance)
+        a0 = current.matrix / np.cbrt(max(np.linalg.det(current.matrix), 1e-12))
+        result = fit(samples @ a0.T, field_strength=self.expected_strength_ut, model="offset")
+        inner = result.calibration
+        cal = Calibration(np.linalg.solve(a0, inner.offset), inner.matrix @ a0, inner.field_strength)
+        a0_inv = np.linalg.inv(a0)
+        cov = np.asarray(getattr(result, "covariance", np.diag(np.square(result.offset_std))))[:3, :3]
+        std = np.sqrt(np.clip(np.diag(a0_inv @ cov @ a0_inv.T), 0.0, None))
+        return dataclasses.replace(result, calibration=cal, offset_std=std)
+
+    def _live_fit(self, track: CompassTrack) -> None:
+        from gcs_magcal.fit import FitError
+
+        if track.coverage.n_kept >= self.config.min_fit_samples:
+            try:
+                track.fit = self._fit(track)
+                track.fit_error = None
+                track.coverage.recentre(track.fit.calibration)
+            except FitError as err:
+                track.fit_error = str(err)
+            except (ValueError, np.linalg.LinAlgError) as err:  # an early, degenerate sample set
+                track.fit_error = f"fit not possible yet ({err})"
+        if track.coach is not None:
+            track.advice = track.coach.advise(track.coverage, track.fit, self.attitude_q, self.field_ned_ut,
+                                              now_us=track.last_time_us)
+
+    def current_calibration(self, instance: int) -> Calibration:
+        return self.firmware.current_calibration(self.params, instance)
+
+    def _final_fit(self) -> None:
+        from gcs_magcal.fit import FitError
+        from gcs_magcal.gate import evaluate
+        from gcs_magcal.upload.plan import make_plan
+
+        outcomes = []
+        accepted: dict[int, Calibration] = {}
+        for index, track in sorted(self.tracks.items()):
+            outcome = CompassOutcome(index, track.device_id, track.coverage.kept_ut, track.coverage.fraction)
+            try:
+                outcome.current = self.current_calibration(index)
+            except (KeyError, ValueError):
+                outcome.current = None
+            try:
+                result = self._fit(track)
+            except FitError as err:
+                outcome.fit_error = str(err)
+                outcome.reasons = [str(err)]
+            except (ValueError, np.linalg.LinAlgError) as err:
+                outcome.fit_error = f"the samples cannot be fitted ({err})"
+                outcome.reasons = [outcome.fit_error]
+            else:
+                track.fit = result
+                track.coverage.recentre(result.calibration)  # coverage is judged on the corrected sphere
+                outcome.coverage = track.coverage.fraction
+                outcome.fit = result
+                decision = evaluate(result, outcome.raw_ut, firmware=self.firmware, params=self.params,
+                                    stream_index=index, coverage_fraction=outcome.coverage,
+                                    expected_strength_ut=self.expected_strength_ut,
+                                    sensor_noise_ut=self.config.sensor_noise_ut, current=outcome.current,
+                                    force=self.config.force)
+                outcome.accepted = decision.accepted
+                outcome.reasons = list(decision.reasons)
+                outcome.warnings = list(decision.warnings)
+                single = make_plan(self.firmware, self.params, {index: result.calibration})
+                outcome.params = dict(single.new_values)
+                outcome.old_params = {k: v for k, v in single.old_values.items() if v is not None}
+                if decision.accepted:
+                    accepted[index] = result.calibration
+            outcomes.append(outcome)
+        self.outcomes = outcomes
+        self.plan = make_plan(self.firmware, self.params, accepted) if accepted else None
+        n_ok = len(accepted)
+        self._go(State.REVIEW, f"{n_ok} of {len(outcomes)} compasses passed the gate")
+
+    # -- observation ---------------------------------------------------------------------------
+    def lead_advice(self) -> Any:
+        """The advice to show the pilot: the least advanced compass not yet done (coach.most_needed)."""
+        from gcs_magcal.coach import most_needed
+
+        advices = [t.advice for t in self.tracks.values() if t.advice is not None]
+        return most_needed(advices) if advices else None
+
+    def summary(self) -> Mapping[str, Any]:
+        return {"state": self.state.value, "compasses": {i: t.n_samples for i, t in self.tracks.items()},
+                "rejected": dict(self.rejected)}
+
+    _HANDLERS: ClassVar[dict[type, Callable[[CalibrationSession, Any], None]]] = {
+        ev.Failed: _on_failed, ev.Connected: _on_connected, ev.ParamsRead: _on_params_read,
+        ev.ParamEvent: _on_param, ev.SampleEvent: _on_sample_event, ev.AttitudeEvent: _on_attitude,
+        ev.PositionEvent: _on_position, ev.StopCollect: _on_stop,
+        ev.LinkLostEvent: _on_link_lost, ev.ReviewDecision: _on_review, ev.UploadFinished: _on_upload,
+        ev.VerifyFinished: _on_verify,
+    }

@@ -1,0 +1,81 @@
+"""From MAVLink messages (live or replayed) to session events, in arrival order.
+
+One ordered stream matters: a PARAM_VALUE that changes the calibration in force must reach the
+decoder before the next magnetometer message is un-applied, so magnetometer, attitude, position
+and parameter messages all come through a single subscription and :class:`MessageEvents` turns
+each into events. Attitude is taken from ATTITUDE_QUATERNION ([w, x, y, z], body → NED) or,
+when only ATTITUDE is streamed, from its ZYX Euler angles; position from GLOBAL_POSITION_INT
+(1e-7 deg, mm) or a GPS_RAW_INT with at least a 2D fix.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from gcs_magcal.session import events as ev
+
+ATTITUDE_TYPES = frozenset({"ATTITUDE_QUATERNION", "ATTITUDE"})
+POSITION_TYPES = frozenset({"GLOBAL_POSITION_INT", "GPS_RAW_INT"})
+#: MAVLink message ids the runner asks the vehicle to stream besides the magnetometers
+AUX_MESSAGE_IDS = {"ATTITUDE_QUATERNION": 31, "ATTITUDE": 30, "GLOBAL_POSITION_INT": 33}
+
+
+def message_types(firmware: Any) -> set[str]:
+    """Every message type a session subscribes to for ``firmware``."""
+    return set(firmware.mag_messages) | ATTITUDE_TYPES | POSITION_TYPES | {"PARAM_VALUE"}
+
+
+def _param_name(msg: Any) -> str:
+    name = msg.param_id
+    if isinstance(name, bytes):
+        name = name.decode("ascii", "replace")
+    return name.rstrip("\x00")
+
+
+def euler_to_q(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """ZYX Euler angles (MAVLink ATTITUDE) to a [w, x, y, z] quaternion, body → NED."""
+    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
+    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
+    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+
+
+class MessageEvents:
+    """Turns messages into events, keeping ``decoder`` (a ``MagDecoder``) in step with PARAM_VALUE."""
+
+    def __init__(self, firmware: Any, decoder: Any) -> None:
+        self.firmware = firmware
+        self.decoder = decoder
+        self._have_quaternion = False
+        self.counts: dict[str, int] = {}
+
+    def events(self, msg: Any) -> Iterator[Any]:
+        kind = msg.get_type()
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        if kind in self.firmware.mag_messages:
+            sample = self.decoder.decode(msg)
+            if sample is not None:
+                yield ev.SampleEvent(sample)
+        elif kind == "PARAM_VALUE":
+            name = _param_name(msg)
+            value = self.firmware.param_from_wire(float(msg.param_value), int(msg.param_type))
+            self.decoder.update_param(name, value)
+            yield ev.ParamEvent(name, value)
+        elif kind == "ATTITUDE_QUATERNION":
+            self._have_quaternion = True
+            q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
+            if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5:
+                yield ev.AttitudeEvent(int(msg.time_boot_ms) * 1000, q / np.linalg.norm(q))
+        elif kind == "ATTITUDE" and not self._have_quaternion:
+            angles = (msg.roll, msg.pitch, msg.yaw)
+            if np.all(np.isfinite(angles)):
+                yield ev.AttitudeEvent(int(msg.time_boot_ms) * 1000, euler_to_q(*angles))
+        elif kind == "GLOBAL_POSITION_INT":
+            if msg.lat != 0 or msg.lon != 0:
+                yield ev.PositionEvent(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
+        elif kind == "GPS_RAW_INT" and msg.fix_type >= 2:
+            yield ev.PositionEvent(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
