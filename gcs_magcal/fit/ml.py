@@ -1,0 +1,167 @@
+"""Maximum-likelihood (orthogonal-distance) refinement of an ellipsoid, by Levenberg–Marquardt.
+
+Model: x_i = x̄_i + e_i, e_i ~ N(0, σ²I), x̄_i on |W (x̄ − b)| = 1, directions unknown. The ML
+estimate minimises Σ d_i², d_i the orthogonal distance of x_i to the surface (Vasconcelos et al.
+2011). d_i is approximated to first order (Sampson): with y = W(x − b), f = |y| − 1 and
+∇ₓf = W ŷ,  d ≈ f / |W ŷ| — exact for a sphere, error O(f²·anisotropy) otherwise.
+
+Parameters θ = (b, φ) with the six entries w = [W11, W22, W33, W12, W13, W23] = P φ + w0, so
+one solver serves every model: "full" (P = I), "diagonal" (3 diagonal entries), "offset"
+(W = w·I, a sphere) and each of them with the radius held at the known field
+strength. Holding the radius r = det(W)^(−1/3) at the known field strength (any model) adds one
+stiff pseudo-residual ρ·(⅓ log det W + log r): the constraint that fixes the vertical offset
+of a vehicle that can only be yawed. The Jacobian rows are ∂f/∂b = −(Wŷ)ᵀ, ∂f/∂W_jk = ŷ_j d_k + ŷ_k d_j (j≠k),
+ŷ_j d_j (j = k), each divided by |Wŷ| (whose own derivative is second order and is ignored).
+At convergence σ̂² = Σd²/(N − p) and Cov(θ) = σ̂² (JᵀJ)⁻¹ (Gauss–Newton information).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gcs_magcal.fit.quadric import Ellipsoid
+
+_MAX_ITER = 50
+_TOL = 1e-9  # relative cost change that counts as converged
+
+
+@dataclass(frozen=True)
+class ShapeModel:
+    """w = P φ (P is 6 × n_shape); ``held_radius`` (normalised units) or None for a free radius."""
+
+    name: str
+    basis: NDArray[np.float64]
+    held_radius: float | None = None
+
+    @property
+    def n_params(self) -> int:
+        """Free parameters (the held radius removes one)."""
+        return 3 + self.basis.shape[1] - (self.held_radius is not None)
+
+    @classmethod
+    def of(cls, name: str, held_radius: float | None = None) -> ShapeModel:
+        eye = np.eye(6)
+        bases = {"full": eye, "diagonal": eye[:, :3], "offset": np.array([[1.0, 1, 1, 0, 0, 0]]).T}
+        if name not in bases:
+            raise ValueError(f"unknown model {name!r}")
+        return cls(name, bases[name], held_radius)
+
+    def phi(self, w: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Least-squares projection of a full shape vector onto the model (a starting point)."""
+        phi = np.linalg.lstsq(self.basis, w, rcond=None)[0]
+        if self.held_radius is not None:  # rescale so the start already has the held radius
+            phi *= np.linalg.det(shape_matrix(self.basis @ phi)) ** (-1 / 3) / self.held_radius
+        return phi
+
+
+def shape_vector(w_mat: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.array([w_mat[0, 0], w_mat[1, 1], w_mat[2, 2], w_mat[0, 1], w_mat[0, 2], w_mat[1, 2]])
+
+
+def shape_matrix(w: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.array([[w[0], w[3], w[4]], [w[3], w[1], w[5]], [w[4], w[5], w[2]]])
+
+
+def residuals_and_jacobian(x: NDArray[np.float64], b: NDArray[np.float64],
+                           w: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Approximate orthogonal distances d (N,) and ∂d/∂(b, w) (N, 9)."""
+    w_mat = shape_matrix(w)
+    dx = x - b
+    y = dx @ w_mat
+    ny = np.sqrt(np.einsum("ij,ij->i", y, y))
+    yh = y / ny[:, None]
+    grad = yh @ w_mat
+    inv_g = 1.0 / np.sqrt(np.einsum("ij,ij->i", grad, grad))
+    d = (ny - 1.0) * inv_g
+    jac = np.empty((len(x), 9))
+    jac[:, :3] = -grad
+    jac[:, 3:6] = yh * dx
+    jac[:, 6] = yh[:, 0] * dx[:, 1] + yh[:, 1] * dx[:, 0]
+    jac[:, 7] = yh[:, 0] * dx[:, 2] + yh[:, 2] * dx[:, 0]
+    jac[:, 8] = yh[:, 1] * dx[:, 2] + yh[:, 2] * dx[:, 1]
+    jac *= inv_g[:, None]
+    return d, jac
+
+
+def distances(x: NDArray[np.float64], e: Ellipsoid) -> NDArray[np.float64]:
+    """Approximate orthogonal distance of each sample to the ellipsoid (same units as x)."""
+    y = (x - e.offset) @ e.shape
+    ny = np.sqrt(np.einsum("ij,ij->i", y, y))
+    grad = (y / ny[:, None]) @ e.shape
+    return (ny - 1.0) / np.sqrt(np.einsum("ij,ij->i", grad, grad))
+
+
+@dataclass(frozen=True)
+class MLFit:
+    ellipsoid: Ellipsoid
+    model: ShapeModel
+    jacobian: NDArray[np.float64]  # (N [+1], n) ∂d/∂(b, φ) at the solution (+ the held-radius row)
+    residuals: NDArray[np.float64]  # (N,) d at the solution
+    iterations: int
+
+
+_HOLD_WEIGHT = 1e4  # ρ / √N: makes the held radius a constraint to ~1e-8 relative
+
+
+def _system(x: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel
+            ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Residuals and Jacobian in the model's parameters, plus the held-radius row if any.
+
+    Returns (d, J_d, extra_residual, extra_row): the sample part (reported as residuals) and
+    the constraint part (only in the normal equations)."""
+    w = model.basis @ phi
+    d, jac = residuals_and_jacobian(x, b, w)
+    j = np.hstack([jac[:, :3], jac[:, 3:] @ model.basis])
+    if model.held_radius is None:
+        return d, j, np.zeros(0), np.zeros((0, j.shape[1]))
+    w_mat = shape_matrix(w)
+    rho = _HOLD_WEIGHT * np.sqrt(len(x))
+    sign, logdet = np.linalg.slogdet(w_mat)
+    g = rho * (logdet / 3.0 + np.log(model.held_radius)) if sign > 0 else np.inf
+    inv = np.linalg.inv(w_mat)
+    dg = rho / 3.0 * np.array([inv[0, 0], inv[1, 1], inv[2, 2], 2 * inv[0, 1], 2 * inv[0, 2], 2 * inv[1, 2]])
+    row = np.concatenate([np.zeros(3), dg @ model.basis])
+    return d, j, np.array([g]), row[None, :]
+
+
+def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter: int = _MAX_ITER) -> MLFit:
+    """Levenberg–Marquardt on Σ d_i² (+ the held-radius constraint) from ``start`` (normalised samples)."""
+    b = start.offset.copy()
+    phi = model.phi(shape_vector(start.shape))
+    d, j, g, gj = _system(x, b, phi, model)
+    cost = float(d @ d + g @ g)
+    lam = 1e-3
+    it = 0
+    for it in range(1, max_iter + 1):  # noqa: B007 - reported as MLFit.iterations
+        jtj = j.T @ j + gj.T @ gj
+        jtd = j.T @ d + gj.T @ g
+        improved = False
+        while lam < 1e8:
+            step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtd)
+            b_new, phi_new = b + step[:3], phi + step[3:]
+            d_new, j_new, g_new, gj_new = _system(x, b_new, phi_new, model)
+            cost_new = float(d_new @ d_new + g_new @ g_new)
+            if np.isfinite(cost_new) and cost_new <= cost:
+                improved = True
+                break
+            lam *= 10.0
+        if not improved:
+            break
+        converged = cost - cost_new <= _TOL * cost
+        b, phi, d, j, g, gj, cost = b_new, phi_new, d_new, j_new, g_new, gj_new, cost_new
+        lam = max(lam / 10.0, 1e-9)
+        if converged:
+            break
+    return MLFit(Ellipsoid(b, shape_matrix(model.basis @ phi)), model, np.vstack([j, gj]), d, it)
+
+
+def covariance(fit: MLFit, noise_var: float) -> NDArray[np.float64]:
+    """σ² (JᵀJ)⁻¹ for (b, w) (9 × 9); entries of parameters the model does not fit are zero."""
+    cov_m = noise_var * np.linalg.pinv(fit.jacobian.T @ fit.jacobian)
+    lift = np.zeros((9, 3 + fit.model.basis.shape[1]))  # (b, w) = lift · (b, φ), w = P φ
+    lift[:3, :3] = np.eye(3)
+    lift[3:, 3:] = fit.model.basis
+    return lift @ cov_m @ lift.T

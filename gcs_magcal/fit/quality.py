@@ -1,0 +1,47 @@
+"""How good a calibration is: residuals, parameter covariance, predicted heading error.
+
+Covariance order (9 × 9, µT units): (b_x, b_y, b_z, A_xx, A_yy, A_zz, A_xy, A_xz, A_yz) with
+A = H·W and H held fixed; rows of parameters the model does not fit are zero.
+
+Heading error: a level vehicle turning through 360° in a field of inclination I sees the true
+corrected field h(ψ) = H (cos I cos ψ, −cos I sin ψ, sin I) from the raw reading m = A⁻¹h + b.
+Its heading ψ̂ = atan2(−c_y, c_x) with c = A(m − b) moves by dψ = (c_y dc_x − c_x dc_y)/(c_x² + c_y²)
+when the parameters move, dc = −A db + dA (m − b). With the gradient g(ψ) the variance is
+gᵀ C g; the reported figure is 1.96 σ at the worst heading (about a 95 % bound), in degrees.
+It covers the estimation noise only, not an unmodelled distortion a reduced model leaves out.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gcs_magcal.calibration import Calibration
+
+# (j, k) of A's six free entries in covariance order
+_ENTRIES = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+_HEADING_STEPS = 72
+_Z95 = 1.96
+
+
+def magnitude_residuals(calibration: Calibration, raw_ut: NDArray[np.float64]) -> NDArray[np.float64]:
+    """|A (raw − b)| − H for each sample (µT)."""
+    return np.linalg.norm(calibration.correct(raw_ut), axis=1) - calibration.field_strength
+
+
+def heading_error_deg(calibration: Calibration, covariance: NDArray[np.float64], inclination_deg: float) -> float:
+    """Predicted 95 % heading error (degrees) of a level vehicle at its worst heading."""
+    a, h_ut = calibration.matrix, calibration.field_strength
+    psi = np.linspace(0, 2 * np.pi, _HEADING_STEPS, endpoint=False)
+    inc = np.radians(inclination_deg)
+    c = h_ut * np.column_stack([np.cos(inc) * np.cos(psi), -np.cos(inc) * np.sin(psi), np.full(len(psi), np.sin(inc))])
+    m_minus_b = np.linalg.solve(a, c.T).T
+    dpsi_dc = np.column_stack([c[:, 1], -c[:, 0], np.zeros(len(psi))]) / (c[:, 0] ** 2 + c[:, 1] ** 2)[:, None]
+    grad = np.empty((len(psi), 9))
+    grad[:, :3] = -dpsi_dc @ a
+    for n, (j, k) in enumerate(_ENTRIES):
+        # dc = E_jk (m − b): row j gains (m − b)_k, and row k gains (m − b)_j when j ≠ k
+        dc_j = dpsi_dc[:, j] * m_minus_b[:, k]
+        grad[:, 3 + n] = dc_j if j == k else dc_j + dpsi_dc[:, k] * m_minus_b[:, j]
+    var = np.einsum("ij,jk,ik->i", grad, covariance, grad)
+    return float(np.degrees(_Z95 * np.sqrt(max(float(var.max()), 0.0))))
