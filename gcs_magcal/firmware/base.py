@@ -1,0 +1,329 @@
+"""What every firmware profile offers, and the pieces shared by ArduPilot and PX4.
+
+A :class:`Firmware` turns magnetometer messages into fields in µT, reads the calibration in
+force from parameters, un-applies it (``unapply``), models it forward (``apply``), and encodes a
+:class:`~gcs_magcal.calibration.Calibration` (``corrected = A (raw − b)``, µT) into the
+firmware's own parameters, signs and units. Everything here is pure: no sockets, no clocks.
+
+Device ids (``COMPASS_DEV_IDn``, ``CAL_MAGn_ID``) use the same bit layout on both firmwares
+(ArduPilot ``AP_HAL::Device::DeviceStructure``, PX4 ``device::Device::DeviceStructure``), least
+significant bits first: ``bus_type:3 | bus:5 | address:8 | devtype:8`` — 24 bits, so the id
+travels exactly in a float. Only the names of the bus types and devtypes differ (profiles).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gcs_magcal.calibration import Calibration
+from gcs_magcal.errors import InputError
+from gcs_magcal.firmware.profile import Profile
+
+MAV_PARAM_TYPE_REAL32 = 9
+_INT_PARAM_TYPES = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}  # bytewise layouts
+
+# Field units the profiles may name, as µT per unit.
+UT_PER_UNIT = {"uT": 1.0, "mG": 0.1, "G": 100.0}
+
+
+class FirmwareError(InputError):
+    """A firmware mapping cannot be done as asked (unknown autopilot, parameter, slot)."""
+
+
+class CalibrationUnknownError(FirmwareError):
+    """The calibration in force cannot be determined from the parameters (and state) known."""
+
+
+class SlotError(FirmwareError):
+    """No calibration parameter slot belongs to the compass."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Device ids
+
+
+@dataclass(frozen=True)
+class DeviceId:
+    """A decoded device id: bus type, bus instance, address on the bus, driver devtype."""
+
+    device_id: int
+    bus_type: int
+    bus: int
+    address: int
+    devtype: int
+    bus_type_name: str
+    devtype_name: str | None
+
+    def __str__(self) -> str:
+        driver = self.devtype_name or f"devtype 0x{self.devtype:02X}"
+        return f"{driver} on {self.bus_type_name} bus {self.bus} address 0x{self.address:02X} (id {self.device_id})"
+
+
+def decode_device_id(
+    device_id: int,
+    bus_types: Mapping[int, str] | None = None,
+    devtypes: Mapping[int, str] | None = None,
+    *,
+    wide_layout: bool = False,
+    sensor_index_bus_types: tuple[int, ...] = (),
+) -> DeviceId:
+    """Split a device id into ``bus_type:3 | bus:5 | address:8 | devtype:8`` (LSB first).
+
+    ``wide_layout`` (ArduPilot only): newer ArduPilot headers widen ``bus_type`` to 4 bits; GCC
+    then moves ``bus`` to the second byte and the id grows to 32 bits (devtype in the top byte).
+    Ids ≥ 2²⁴ can only come from that layout, so they are decoded that way; smaller ids always
+    use the 24-bit layout every released firmware writes. On ``sensor_index_bus_types``
+    (ArduPilot DroneCAN) devtype is the node's sensor index + 1, not a driver.
+    """
+    dev = int(device_id) & 0xFFFFFFFF
+    if wide_layout and dev >= 1 << 24:
+        bus_type, bus, address, devtype = dev & 0xF, (dev >> 8) & 0x1F, (dev >> 16) & 0xFF, dev >> 24
+    else:
+        bus_type, bus, address, devtype = dev & 0x7, (dev >> 3) & 0x1F, (dev >> 8) & 0xFF, (dev >> 16) & 0xFF
+    return DeviceId(
+        device_id=dev,
+        bus_type=bus_type,
+        bus=bus,
+        address=address,
+        devtype=devtype,
+        bus_type_name=(bus_types or {}).get(bus_type, f"bus type {bus_type}"),
+        devtype_name=f"sensor {devtype - 1}" if bus_type in sensor_index_bus_types else (devtypes or {}).get(devtype),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Value types
+
+
+@dataclass(frozen=True)
+class MotorState:
+    """What the motor-interference term needs: throttle 0..1, battery current (A), armed.
+
+    ``None`` means unknown. Disarmed (or unknown arming) with no throttle known counts as
+    throttle 0; a current is never guessed.
+    """
+
+    throttle: float | None = None
+    current_a: float | None = None
+    armed: bool | None = None
+
+
+@dataclass(frozen=True)
+class CompassSlot:
+    """One compass as the firmware sees it, matched to its calibration parameters.
+
+    ``param_slot``: ArduPilot's parameter set (0 = COMPASS_OFS…, 1 = COMPASS_OFS2…, equal to the
+    stream/priority index); PX4's CAL_MAGk index (None when no CAL_MAGk_ID holds the device).
+    ``slot_assumed``: the match is a convention, not proven by a device id (see the profile docs).
+    ``names``: role → parameter name(s) as spelled on this vehicle.
+    """
+
+    stream_index: int
+    message: str
+    param_slot: int | None
+    device_id: int
+    device: DeviceId | None
+    present: bool
+    enabled: bool
+    external: bool | None = None
+    orientation: int | None = None
+    priority: int | None = None
+    slot_assumed: bool = False
+    names: dict[str, Any] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class Sample:
+    """One magnetometer reading: vehicle time, stream index, raw field in the fitting frame (µT),
+    the field as streamed (µT), and whether the calibration in force at that moment was known.
+
+    When ``calibration_known`` is False, ``raw_ut`` is just the streamed field and ``reason``
+    says what was missing; such samples must not be mixed with un-applied ones.
+    """
+
+    time_us: int
+    instance: int
+    raw_ut: NDArray[np.float64]
+    streamed_ut: NDArray[np.float64]
+    calibration_known: bool
+    reason: str | None = None
+
+
+# ---------------------------------------------------------------------------------------------
+# The protocol
+
+
+@runtime_checkable
+class Firmware(Protocol):
+    """The firmware mapping (pinned interface, BRIEF §4)."""
+
+    name: str
+    mag_messages: dict[str, int]
+    mag_message_ids: dict[str, int]
+    limits: dict[str, float]
+
+    def decode(self, msg: Any) -> tuple[int, NDArray[np.float64]] | None: ...
+
+    def message_time_us(self, msg: Any) -> int: ...
+
+    def compass_slots(self, params: Mapping[str, float]) -> list[CompassSlot]: ...
+
+    def current_calibration(self, params: Mapping[str, float], stream_index: int) -> Calibration: ...
+
+    def unapply(
+        self, streamed_ut: ArrayLike, params: Mapping[str, float], stream_index: int
+    ) -> NDArray[np.float64]: ...
+
+    def apply(self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int) -> NDArray[np.float64]: ...
+
+    def correct(self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int) -> NDArray[np.float64]: ...
+
+    def encode(
+        self, calibration: Calibration, params: Mapping[str, float], stream_index: int
+    ) -> dict[str, float]: ...
+
+    def check(self, encoded: Mapping[str, float], params: Mapping[str, float], stream_index: int) -> list[str]: ...
+
+    def param_type(self, name: str) -> int: ...
+
+    def affects_unapply(self, name: str) -> set[int]: ...
+
+    def param_from_wire(self, value: float, param_type: int) -> float: ...
+
+    def param_to_wire(self, value: float, param_type: int) -> float: ...
+
+
+class FirmwareBase:
+    """Shared mechanics driven by a :class:`Profile`: message decoding, names, types, wire values."""
+
+    def __init__(self, profile: Profile) -> None:
+        self.profile = profile
+        self.name: str = profile.name
+        self.limits: dict[str, float] = profile.limits
+        self._instances = {inst["stream_index"]: inst for inst in profile.instances}
+        self.mag_messages: dict[str, int] = {inst["message"]: i for i, inst in self._instances.items()}
+        self.mag_message_ids: dict[str, int] = {
+            inst["message"]: inst["message_id"] for inst in self._instances.values()
+        }
+        self._stream_scale = UT_PER_UNIT[profile.data["stream_unit"]]
+        self._bytewise = profile.data.get("param_encoding", "c_cast") == "bytewise"
+        self._types: dict[str, int] = {}
+        self._roles: dict[str, tuple[str, int | None]] = {}  # name → (role, stream index or None)
+
+    # -- names and types ---------------------------------------------------------------------
+
+    def _register(self, role: str, names: Any, stream_index: int | None) -> None:
+        for name in names if isinstance(names, list) else [names]:
+            self._types[name] = int(self.profile.param_types[role])
+            self._roles[name] = (role, stream_index)
+
+    def param_type(self, name: str) -> int:
+        """MAV_PARAM_TYPE of a parameter this profile knows."""
+        try:
+            return self._types[name]
+        except KeyError:
+            raise FirmwareError(f"{self.name} profile does not know the parameter {name!r}") from None
+
+    def known_params(self) -> set[str]:
+        """Every parameter name (all spellings) the profile maps."""
+        return set(self._types)
+
+    def param_from_wire(self, value: float, param_type: int) -> float:
+        """The numeric value carried in PARAM_VALUE.param_value (PX4 sends integers bytewise)."""
+        if self._bytewise and param_type in _INT_PARAM_TYPES:
+            raw = struct.pack("<f", value)
+            fmt = _INT_PARAM_TYPES[param_type]
+            return float(struct.unpack(fmt, raw[: struct.calcsize(fmt)])[0])
+        return float(value)
+
+    def param_to_wire(self, value: float, param_type: int) -> float:
+        """The float to put in PARAM_SET.param_value (inverse of :meth:`param_from_wire`)."""
+        if self._bytewise and param_type in _INT_PARAM_TYPES:
+            fmt = _INT_PARAM_TYPES[param_type]
+            raw = struct.pack(fmt, int(value)).ljust(4, b"\0")
+            return struct.unpack("<f", raw)[0]
+        return float(value)
+
+    @staticmethod
+    def _resolve(params: Mapping[str, float], canonical: Any, alternate: Any) -> Any:
+        """The spelling present on this vehicle: canonical if listed, else the alternate if listed."""
+        if isinstance(canonical, list):
+            alts = alternate if isinstance(alternate, list) else [None] * len(canonical)
+            return [FirmwareBase._resolve(params, c, a) for c, a in zip(canonical, alts, strict=True)]
+        if canonical in params or alternate is None or alternate not in params:
+            return canonical
+        return alternate
+
+    # -- messages ----------------------------------------------------------------------------
+
+    def decode(self, msg: Any) -> tuple[int, NDArray[np.float64]] | None:
+        """(stream index, field µT as streamed) for a magnetometer message, else None.
+
+        None also for a message without magnetometer data: an all-zero int16 triple (the
+        firmware fills zeros when the compass is absent; Earth's field is never exactly 0) and
+        a RAW_IMU from an IMU other than the first (its ``id`` extension field).
+        """
+        index = self.mag_messages.get(msg.get_type())
+        if index is None:
+            return None
+        if getattr(msg, "id", 0) not in (0, None) and msg.get_type() == "RAW_IMU":
+            return None
+        fields = self._instances[index]["fields"]
+        counts = np.array([getattr(msg, f) for f in fields], dtype=float)
+        if not np.any(counts):
+            return None
+        return index, counts * self._stream_scale
+
+    def message_time_us(self, msg: Any) -> int:
+        """Vehicle time of a magnetometer message in µs (time_usec, or time_boot_ms × 1000)."""
+        index = self.mag_messages[msg.get_type()]
+        time_field = self._instances[index]["time_field"]
+        value = int(getattr(msg, time_field))
+        return value if time_field == "time_usec" else value * 1000
+
+    # -- helpers for subclasses --------------------------------------------------------------
+
+    def _check_index(self, stream_index: int) -> dict[str, Any]:
+        try:
+            return self._instances[int(stream_index)]
+        except (KeyError, ValueError, TypeError):
+            raise FirmwareError(
+                f"{self.name} has no compass stream index {stream_index!r}",
+                hint=f"valid indices: {sorted(self._instances)}",
+            ) from None
+
+
+def float32(value: float) -> float:
+    """The value as the firmware stores it (IEEE single), back as a Python float."""
+    return float(np.float32(value))
+
+
+def symmetric_matrix(matrix: ArrayLike, what: str) -> NDArray[np.float64]:
+    """``matrix`` symmetrised; refuses one that is not symmetric (firmwares store only 6 numbers)."""
+    m = np.asarray(matrix, dtype=float).reshape(3, 3)
+    if not np.allclose(m, m.T, rtol=1e-6, atol=1e-9 * max(1.0, float(np.abs(m).max()))):
+        raise FirmwareError(
+            f"the {what} matrix is not symmetric, so it cannot be stored in the firmware's 6 parameters",
+            hint="fit with the symmetric (SPD root) soft-iron form",
+        )
+    return (m + m.T) / 2.0
+
+
+def as_rows(values: ArrayLike) -> tuple[NDArray[np.float64], bool]:
+    """(N, 3) float rows and whether the input was a single (3,) vector."""
+    arr = np.asarray(values, dtype=float)
+    single = arr.ndim == 1
+    rows = arr.reshape(-1, 3)
+    return rows, single
+
+
+def param_values(params: Mapping[str, float], names: Iterable[str]) -> list[float | None]:
+    """Values of ``names`` in ``params`` (None where absent)."""
+    return [None if params.get(n) is None else float(params[n]) for n in names]

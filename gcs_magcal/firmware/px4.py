@@ -1,0 +1,290 @@
+"""PX4: CAL_MAGn_* parameters, streamed fields raw.
+
+SCALED_IMU / SCALED_IMU2 / SCALED_IMU3 carry sensor_mag uORB instance 0/1/2 as int16 mG in the
+driver-rotated sensor frame, *before* any calibration, so un-applying is the identity. The
+firmware corrects (Magnetometer.hpp ``Correct``), gauss::
+
+    corrected_body = R · S · ((raw + power · COMP) − OFF)
+    S = [[XSCALE, XODIAG, YODIAG], [XODIAG, YSCALE, ZODIAG], [YODIAG, ZODIAG, ZSCALE]]
+
+with R from CAL_MAGn_ROT (−1: board rotation). A fit ``corrected = A (raw − b)`` in µT in the
+sensor frame divides by 100 on both sides to reach gauss, so ``S = A`` (dimensionless — the
+same unit on both sides) and ``OFF = b / 100`` G. R stays as it is: the fit lives in the frame
+before R, exactly where PX4 applies S and OFF.
+
+Slots: PX4 uses the CAL_MAGk whose CAL_MAGk_ID equals the sensor's device id, not the stream
+index. SCALED_IMU* do not carry device ids, so pass ``device_ids`` (stream index → id) when you
+know them; without it the convention PX4's own onboard calibration enforces (CAL_MAGi ↔ uORB
+instance i) is assumed and the slot is marked ``slot_assumed``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gcs_magcal.calibration import Calibration
+from gcs_magcal.firmware.base import (
+    UT_PER_UNIT,
+    CalibrationUnknownError,
+    CompassSlot,
+    DeviceId,
+    FirmwareBase,
+    MotorState,
+    SlotError,
+    as_rows,
+    decode_device_id,
+    float32,
+    param_values,
+    symmetric_matrix,
+)
+from gcs_magcal.firmware.profile import load_profile
+
+_UT_PER_G = UT_PER_UNIT["G"]  # 100
+
+
+class PX4Firmware(FirmwareBase):
+    """The PX4 profile (``mavlink_defs/px4.toml``)."""
+
+    def __init__(self) -> None:
+        super().__init__(load_profile("px4"))
+        self._slots = {s["index"]: s["params"] for s in self.profile.data["slot"]}
+        for slot in self._slots.values():
+            for role, names in slot.items():
+                self._register(role, names, None)
+        for role, name in self.profile.globals.items():
+            self._register(role, name, None)
+
+    def affects_unapply(self, name: str) -> set[int]:
+        """Nothing: the stream is raw, so no parameter changes what un-applying does."""
+        return set()
+
+    def slot_names(self, slot: int) -> dict[str, Any]:
+        """Role → parameter name(s) of calibration slot CAL_MAG<slot>."""
+        try:
+            return dict(self._slots[slot])
+        except KeyError:
+            raise SlotError(f"PX4 has no calibration slot CAL_MAG{slot}") from None
+
+    # -- inventory ---------------------------------------------------------------------------
+
+    def decode_device_id(self, device_id: int) -> DeviceId:
+        """CAL_MAGn_ID split into bus type, bus, address, driver (PX4 names)."""
+        return decode_device_id(device_id, self.profile.bus_types, self.profile.devtypes)
+
+    def slot_for(
+        self, params: Mapping[str, float], stream_index: int, device_ids: Mapping[int, int] | None = None
+    ) -> tuple[int | None, int, bool]:
+        """(CAL_MAGk index or None, device id, assumed) for stream ``stream_index``.
+
+        With ``device_ids`` the slot is the k whose CAL_MAGk_ID equals the sensor's id (PX4
+        FindCurrentCalibrationIndex); without, k = stream index (assumed).
+        """
+        self._check_index(stream_index)
+        if device_ids is not None and stream_index in device_ids:
+            dev = int(device_ids[stream_index])
+            for k, names in self._slots.items():
+                if dev != 0 and int(params.get(names["device_id"]) or 0) == dev:
+                    return k, dev, False
+            return None, dev, False
+        k = stream_index
+        return k, int(params.get(self._slots[k]["device_id"]) or 0), True
+
+    def compass_slots(
+        self, params: Mapping[str, float], device_ids: Mapping[int, int] | None = None
+    ) -> list[CompassSlot]:
+        """One entry per stream index, matched to its CAL_MAGk slot (see :meth:`slot_for`)."""
+        lim = self.limits
+        out = []
+        for i, inst in self._instances.items():
+            k, dev, assumed = self.slot_for(params, i, device_ids)
+            names = self._slots[k] if k is not None else {}
+            prio = params.get(names["priority"]) if names else None
+            rot = params.get(names["rotation"]) if names else None
+            notes = []
+            if assumed and dev:
+                notes.append(f"slot CAL_MAG{k} assumed from the stream index (device id not on the wire)")
+            if k is None:
+                notes.append(f"no CAL_MAGk_ID holds device {dev}: PX4 runs this sensor uncalibrated")
+            out.append(
+                CompassSlot(
+                    stream_index=i,
+                    message=inst["message"],
+                    param_slot=k,
+                    device_id=dev,
+                    device=self.decode_device_id(dev) if dev else None,
+                    present=dev != 0,
+                    enabled=dev != 0 and (prio is None or int(prio) != lim["priority_disabled"]),
+                    external=None if rot is None else int(rot) != lim["rotation_internal"],
+                    orientation=None if rot is None else int(rot),
+                    priority=None if prio is None else int(prio),
+                    slot_assumed=assumed,
+                    names=names,
+                    notes=tuple(notes),
+                )
+            )
+        return out
+
+    # -- the model ---------------------------------------------------------------------------
+
+    def _slot_model(
+        self, params: Mapping[str, float], stream_index: int, device_ids: Mapping[int, int] | None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], dict[str, Any] | None]:
+        """(S, OFF in G, slot names) in force; identity when no slot holds the sensor."""
+        k, dev, _ = self.slot_for(params, stream_index, device_ids)
+        if k is None or dev == 0:
+            return np.eye(3), np.zeros(3), None
+        n = self._slots[k]
+        off = param_values(params, n["offset"])
+        diag = param_values(params, n["scale"])
+        odi = param_values(params, n["offdiagonal"])
+        missing = [name for name, v in zip(n["offset"] + n["scale"] + n["offdiagonal"], off + diag + odi,
+                                           strict=True) if v is None]
+        if missing:
+            raise CalibrationUnknownError(
+                f"the calibration in force for compass {stream_index} is unknown: {', '.join(missing)} not read",
+                hint="read the CAL_MAG* parameters first",
+            )
+        xo, yo, zo = odi
+        S = np.array([[diag[0], xo, yo], [xo, diag[1], zo], [yo, zo, diag[2]]], dtype=float)
+        return S, np.array(off, dtype=float), n
+
+    def current_calibration(
+        self, params: Mapping[str, float], stream_index: int, *,
+        device_ids: Mapping[int, int] | None = None, field_strength_ut: float = float("nan"),
+    ) -> Calibration:
+        """The calibration in force, sensor frame, µT: A = S, b = 100 · OFF (COMP term excluded)."""
+        S, off_g, _ = self._slot_model(params, stream_index, device_ids)
+        return Calibration(off_g * _UT_PER_G, S, field_strength_ut)
+
+    def unapply(
+        self, streamed_ut: ArrayLike, params: Mapping[str, float], stream_index: int, **_: Any
+    ) -> NDArray[np.float64]:
+        """Identity: SCALED_IMU* is already the raw sensor-frame field."""
+        self._check_index(stream_index)
+        return np.array(streamed_ut, dtype=float)
+
+    def apply(
+        self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int, *, quantize: bool = False, **_: Any
+    ) -> NDArray[np.float64]:
+        """What SCALED_IMU* carries for a raw field: the raw field itself (int16 mG when quantized)."""
+        self._check_index(stream_index)
+        out = np.array(raw_ut, dtype=float)
+        if quantize:
+            out = np.clip(np.trunc(out * 10.0), -32768, 32767) / 10.0
+        return out
+
+    def correct(
+        self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int, *,
+        device_ids: Mapping[int, int] | None = None, motor: MotorState | None = None,
+    ) -> NDArray[np.float64]:
+        """PX4's correction in the sensor frame (before R), µT: ``S ((raw + power·COMP) − OFF)``.
+
+        power: throttle (CAL_MAG_COMP_TYP = 1, only while armed) or battery current in kA (2, 3).
+        """
+        rows, single = as_rows(raw_ut)
+        S, off_g, n = self._slot_model(params, stream_index, device_ids)
+        comp = self._power_term_g(params, n, motor or MotorState())
+        out = ((rows / _UT_PER_G + comp - off_g) @ S.T) * _UT_PER_G
+        return out[0] if single else out
+
+    def _power_term_g(self, params: Mapping[str, float], n: dict[str, Any] | None, motor: MotorState) -> NDArray:
+        comp_type = int(params.get(self.profile.globals["power_comp_type"]) or 0)
+        if n is None or comp_type == 0:
+            return np.zeros(3)
+        comp = np.array([params.get(name) or 0.0 for name in n["power_comp"]], dtype=float)
+        if not np.any(comp):
+            return np.zeros(3)
+        if comp_type == 1:
+            return comp * float(motor.throttle or 0.0) if motor.armed else np.zeros(3)
+        if motor.current_a is None:
+            raise CalibrationUnknownError(
+                "current-based magnetometer power compensation is active but the battery current is unknown"
+            )
+        return comp * float(motor.current_a) / 1000.0
+
+    # -- encoding ----------------------------------------------------------------------------
+
+    def encode(
+        self, calibration: Calibration, params: Mapping[str, float], stream_index: int, *,
+        device_ids: Mapping[int, int] | None = None,
+    ) -> dict[str, float]:
+        """CAL_MAGk_* values (float32-exact): SCALE and ODIAG first, then OFF.
+
+        CAL_MAGk_ID, PRIO and ROT are left alone (the fit is in the frame before ROT).
+        """
+        k, dev, _ = self.slot_for(params, stream_index, device_ids)
+        if k is None:
+            raise SlotError(
+                f"no CAL_MAGk_ID holds device {dev} of compass {stream_index}: there is no slot to write",
+                hint="let PX4 assign a slot (reboot, or run its calibration once), then retry",
+            )
+        if dev == 0:
+            raise SlotError(
+                f"CAL_MAG{k}_ID is 0: compass {stream_index} has no calibration slot yet",
+                hint="let PX4 assign a slot (reboot, or run its calibration once), then retry",
+            )
+        n = self._slots[k]
+        S = symmetric_matrix(calibration.matrix, "soft-iron")
+        out: dict[str, float] = {}
+        for name, value in zip(n["scale"], np.diag(S), strict=True):
+            out[name] = float32(value)
+        for name, value in zip(n["offdiagonal"], (S[0, 1], S[0, 2], S[1, 2]), strict=True):
+            out[name] = float32(value)
+        for name, value in zip(n["offset"], calibration.offset / _UT_PER_G, strict=True):
+            out[name] = float32(value)
+        return out
+
+    def check(
+        self, encoded: Mapping[str, float], params: Mapping[str, float], stream_index: int, *,
+        device_ids: Mapping[int, int] | None = None,
+    ) -> list[str]:
+        """Why PX4 would reject these values: SCALE outside [0.1, 3], S not positive definite."""
+        k, _, _ = self.slot_for(params, stream_index, device_ids)
+        if k is None:
+            return [f"compass {stream_index} has no calibration slot"]
+        merged = {**params, **encoded}
+        n = self._slots[k]
+        lim = self.limits
+        reasons = []
+        for name in n["scale"]:
+            v = float(merged.get(name, 1.0))
+            if not lim["scale_min"] <= v <= lim["scale_max"]:
+                reasons.append(f"{name} = {v:.3f} is outside [{lim['scale_min']}, {lim['scale_max']}]")
+        d = [float(merged.get(name, 1.0)) for name in n["scale"]]
+        o = [float(merged.get(name, 0.0)) for name in n["offdiagonal"]]
+        S = np.array([[d[0], o[0], o[1]], [o[0], d[1], o[2]], [o[1], o[2], d[2]]])
+        if np.linalg.eigvalsh(S).min() <= 0:
+            reasons.append("the scale matrix is not positive definite")
+        return reasons
+
+    def notes(
+        self, encoded: Mapping[str, float], params: Mapping[str, float], stream_index: int, *,
+        device_ids: Mapping[int, int] | None = None,
+    ) -> list[str]:
+        """Soft findings: large offsets (PX4 warns above 1.3 G) and changes too small to apply live.
+
+        PX4 applies a new calibration live only when OFF moves by more than 0.005 G or SCALE/ODIAG
+        by more than 0.01; smaller changes are echoed, stored, and take effect after a reboot.
+        """
+        k, _, _ = self.slot_for(params, stream_index, device_ids)
+        if k is None:
+            return []
+        n = self._slots[k]
+        lim = self.limits
+        merged = {**params, **encoded}
+        out = []
+        off = np.array([float(merged.get(name, 0.0)) for name in n["offset"]])
+        if np.linalg.norm(off) > lim["offset_warn_g"]:
+            out.append(f"offset length {np.linalg.norm(off):.2f} G exceeds {lim['offset_warn_g']} G (PX4 warns)")
+        for role, threshold in (("offset", lim["apply_threshold_offset_g"]), ("scale", lim["apply_threshold_scale"]),
+                                ("offdiagonal", lim["apply_threshold_scale"])):
+            for name in n[role]:
+                if name in encoded and name in params:
+                    delta = abs(float(encoded[name]) - float(params[name]))
+                    if 0 < delta <= threshold:
+                        out.append(f"{name} changes by {delta:.4f} (≤ {threshold}): PX4 applies it only after a reboot")
+        return out
