@@ -6,11 +6,21 @@ since the Unix epoch followed by one raw MAVLink frame (v1 0xFE or v2 0xFD, sign
 
 from __future__ import annotations
 
+import re
 import struct
 import threading
 import time
+from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from gcs_magcal.errors import InputError, LinkError
+from gcs_magcal.link.base import Link, is_autopilot_heartbeat
+from gcs_magcal.link.params import ParamClient, ParamResult
 
 _TS = struct.Struct(">Q")
 
@@ -66,3 +76,361 @@ class TlogWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# --- record walking (shared by the scanner and the replay link) --------------------------------
+_V1, _V2 = 0xFE, 0xFD
+_MIN_FRAME = 8  # a MAVLink 1 frame with an empty payload
+
+
+@dataclass
+class WalkStats:
+    """What a walk over a tlog found besides good records."""
+
+    records: int = 0
+    skipped_bytes: int = 0  # garbage between records, resynchronised over
+    resyncs: int = 0
+    truncated_bytes: int = 0  # an incomplete last record
+
+
+def _frame_geometry(buf: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """Total frame length at each candidate magic byte (0 where the header is impossible)."""
+    n = len(buf)
+    plen = buf[np.minimum(cand + 1, n - 1)].astype(np.int64)
+    flags = buf[np.minimum(cand + 2, n - 1)]
+    v2 = buf[cand] == _V2
+    length = np.where(v2, plen + 12 + np.where(flags & 1, 13, 0), plen + 8)
+    return np.where(v2 & (flags > 1), 0, length)  # MAVLink 2 defines incompat flag 0x01 only
+
+
+def walk_records(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, WalkStats]:
+    """Frame start offsets and lengths of the records of a tlog held in ``buf`` (uint8).
+
+    A record is 8 timestamp bytes then a frame whose length its header gives, so records
+    chain: the next frame's magic sits 8 bytes after this frame's end. All candidate magic
+    bytes are found at once (numpy); the chain is followed through a precomputed next-index
+    list. Where it breaks (a corrupt byte) the walk resynchronises at the next candidate
+    whose chain continues for two more records — a random 0xFD/0xFE in a payload passes
+    that with probability ≈ (3/256)². Frames are not CRC-checked here (the consumers do).
+    """
+    stats = WalkStats()
+    n = len(buf)
+    empty = np.zeros(0, np.int64)
+    if n < 8 + _MIN_FRAME:
+        stats.truncated_bytes = n
+        return empty, empty, stats
+    body = buf[8:]
+    cand = np.flatnonzero((body == _V2) | (body == _V1)).astype(np.int64) + 8
+    length = _frame_geometry(buf, cand)
+    end = cand + length
+    valid = (length > 0) & (end <= n)
+    j = np.searchsorted(cand, end + 8)
+    jc = np.minimum(j, max(len(cand) - 1, 0))
+    linked = valid & (j < len(cand)) & (cand[jc] == end + 8) & valid[jc]
+    # −1: the chain breaks after this frame; −2: the frame ends exactly at the end of the file.
+    nxt = np.where(linked, j, np.where(valid & (end == n), -2, -1)).tolist()
+    cand_l = cand.tolist()
+    end_l = end.tolist()
+    valid_l = valid.tolist()
+
+    def plausible(i: int) -> bool:
+        k = nxt[i]
+        return valid_l[i] and (k == -2 or (k >= 0 and nxt[k] != -1))
+
+    chain: list[int] = []
+    i = int(np.searchsorted(cand, 8))
+    search_from = 8
+    covered_to = 0  # end of the last accepted record
+    while i < len(cand_l):
+        if cand_l[i] < search_from or not plausible(i):
+            i += 1  # resynchronising: try the next candidate
+            continue
+        if cand_l[i] - 8 != covered_to:
+            stats.skipped_bytes += max(0, cand_l[i] - 8 - covered_to)
+            stats.resyncs += 1
+        while True:
+            chain.append(i)
+            k = nxt[i]
+            if k < 0:
+                break
+            i = k
+        covered_to = end_l[i]
+        if k == -2:
+            break
+        # The record after frame i is not where frame i's length says: either that record is
+        # damaged or frame i's own length byte is. Search again from just after frame i's magic.
+        search_from = cand_l[i] + 1
+        i += 1
+    stats.records = len(chain)
+    tail = n - covered_to
+    if tail > 0:
+        magic_at = covered_to + 8
+        if magic_at < n and buf[magic_at] in (_V1, _V2) and (
+                magic_at + 2 >= n or magic_at + int(_frame_geometry(buf, np.array([magic_at]))[0]) > n):
+            stats.truncated_bytes = tail  # the recording stopped mid-record (a crash, a copy in progress)
+        else:
+            stats.skipped_bytes += tail
+    if not chain:
+        return empty, empty, stats
+    return cand[chain], length[chain], stats
+
+
+def _message_ids(buf: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(is MAVLink 2, message id) of the frames at ``starts`` (complete frames from walk_records)."""
+    v2 = buf[starts] == _V2
+    at = lambda off: buf[np.where(v2, starts + off, starts)].astype(np.int64)  # noqa: E731 — v1 frames read byte 0
+    msgid = np.where(v2, at(7) | (at(8) << 8) | (at(9) << 16), buf[starts + 5].astype(np.int64))
+    return v2, msgid
+
+
+def _read_buffer(path: str | Path) -> np.ndarray:
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise InputError(f"Cannot read tlog {path} ({exc.strerror}).") from None
+    if size == 0:
+        return np.zeros(0, np.uint8)
+    return np.memmap(path, dtype=np.uint8, mode="r")
+
+
+# --- fast scanner ------------------------------------------------------------------------------
+SCAN_TYPES = ("HEARTBEAT", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "ATTITUDE",
+              "GLOBAL_POSITION_INT", "GPS_RAW_INT", "PARAM_VALUE")
+
+_STRUCT_TO_NUMPY = {"Q": "<u8", "q": "<i8", "I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2", "B": "u1",
+                    "b": "i1", "f": "<f4", "d": "<f8", "c": "S1"}
+
+
+def _payload_dtype(msg_class: Any) -> np.dtype:
+    """numpy dtype of a message's wire payload (fields in wire order, packed, little-endian)."""
+    tokens = re.findall(r"(\d*)([a-zA-Z])", msg_class.unpacker.format.lstrip("<"))
+    fields = []
+    for name, (count, code) in zip(msg_class.ordered_fieldnames, tokens, strict=True):
+        if code == "s":
+            fields.append((name, f"S{count}"))
+        elif count and int(count) > 1:
+            fields.append((name, _STRUCT_TO_NUMPY[code], (int(count),)))
+        else:
+            fields.append((name, _STRUCT_TO_NUMPY[code]))
+    dtype = np.dtype(fields)
+    assert dtype.itemsize == msg_class.unpacker.size
+    return dtype
+
+
+def _x25_crc(rows: np.ndarray, lengths: np.ndarray, crc_extra: int) -> np.ndarray:
+    """MAVLink's CRC-16/MCRF4XX over the first ``lengths[i]`` bytes of each row, then crc_extra.
+
+    Vectorised across frames, sequential over byte positions (≤ 265 steps).
+    """
+    crc = np.full(len(rows), 0xFFFF, np.uint32)
+
+    def step(crc: np.ndarray, byte: np.ndarray) -> np.ndarray:
+        tmp = (byte ^ (crc & 0xFF)) & 0xFF
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+
+    for k in range(rows.shape[1]):
+        active = k < lengths
+        crc = np.where(active, step(crc, rows[:, k].astype(np.uint32)), crc)
+    return step(crc, np.uint32(crc_extra))
+
+
+@dataclass
+class TlogScan:
+    """Result of :func:`scan_tlog`: per message type a dict of columns (numpy arrays).
+
+    Every type has ``t_us`` (tlog timestamp, µs since the epoch), ``sysid``, ``compid`` and one
+    column per MAVLink field (wire names; char arrays as bytes). ``counts`` are frames per
+    message id over the whole log; ``bad_crc`` frames of wanted types failing their CRC
+    (excluded); ``walk`` the skipped/truncated byte counts.
+    """
+
+    messages: dict[str, dict[str, np.ndarray]]
+    counts: dict[int, int]
+    bad_crc: dict[str, int]
+    walk: WalkStats
+    size_bytes: int
+
+    @property
+    def frames(self) -> int:
+        return self.walk.records
+
+    def param_values(self) -> list[tuple[int, int, str, float, int]]:
+        """PARAM_VALUE rows as (t_us, sysid, name, raw float field, param_type), in log order."""
+        cols = self.messages.get("PARAM_VALUE")
+        if cols is None:
+            return []
+        names = [raw.split(b"\0", 1)[0].decode("ascii", "replace") for raw in cols["param_id"].tolist()]
+        return list(zip(cols["t_us"].tolist(), cols["sysid"].tolist(), names, cols["param_value"].tolist(),
+                        cols["param_type"].tolist(), strict=True))
+
+
+def scan_tlog(path: str | Path, types: tuple[str, ...] = SCAN_TYPES) -> TlogScan:
+    """Pull the ``types`` messages out of a tlog without decoding anything else.
+
+    Walks the records with :func:`walk_records`, then per wanted message id gathers the
+    frames at once: checks their CRC (with the id's crc_extra), zero-pads MAVLink 2 payloads
+    whose trailing zeros were trimmed, and views them as a packed numpy record. Corrupt and
+    truncated bytes are skipped and counted, never raised.
+    """
+    buf = _read_buffer(path)
+    starts, _, walk = walk_records(buf)
+    n = len(buf)
+    v2, msgid = _message_ids(buf, starts)
+    hdr = np.where(v2, 10, 6)
+    plen = buf[starts + 1].astype(np.int64)
+    ids, id_counts = np.unique(msgid, return_counts=True)
+    messages: dict[str, dict[str, np.ndarray]] = {}
+    bad_crc: dict[str, int] = {}
+    for name in types:
+        msg_id = getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")
+        cls = mavlink2.mavlink_map[msg_id]
+        sel = np.flatnonzero(msgid == msg_id)
+        s, h, p = starts[sel], hdr[sel], plen[sel]
+        # CRC over bytes 1 … header+payload−1 of the frame, then crc_extra.
+        crc_len = h - 1 + p
+        width = int(crc_len.max()) if len(sel) else 0
+        rows = buf[np.minimum(s[:, None] + 1 + np.arange(width)[None, :], n - 1)]
+        crc_at = s + h + p
+        stored = buf[crc_at].astype(np.uint32) | (buf[np.minimum(crc_at + 1, n - 1)].astype(np.uint32) << 8)
+        good = _x25_crc(rows, crc_len, cls.crc_extra) == stored
+        bad_crc[name] = int((~good).sum())
+        s, h, p = s[good], h[good], p[good]
+        dtype = _payload_dtype(cls)
+        size = dtype.itemsize
+        cols_idx = np.arange(size)[None, :]
+        payload = buf[np.minimum(s[:, None] + h[:, None] + cols_idx, n - 1)]
+        payload = np.where(cols_idx < p[:, None], payload, 0).astype(np.uint8)  # trimmed zeros back
+        records = np.ascontiguousarray(payload).view(dtype).reshape(-1)
+        stamp = buf[np.minimum(s[:, None] - 8 + np.arange(8)[None, :], n - 1)]
+        cols = {"t_us": np.ascontiguousarray(stamp).view(">u8").reshape(-1).astype(np.uint64),
+                "sysid": buf[s + np.where(h == 10, 5, 3)].astype(np.uint8),
+                "compid": buf[s + np.where(h == 10, 6, 4)].astype(np.uint8)}
+        for field in dtype.names:
+            cols[field] = records[field].copy()
+        messages[name] = cols
+    return TlogScan(messages, dict(zip(ids.tolist(), id_counts.tolist(), strict=True)), bad_crc, walk, n)
+
+
+# --- replay link -------------------------------------------------------------------------------
+class _ReplayParams(ParamClient):
+    """Parameters as the recording knew them **at the current replay position**.
+
+    ``cache`` follows every PARAM_VALUE as the replay passes it, so a calibration written
+    mid-session takes effect for later samples only. A recording cannot be written to.
+    """
+
+    def fetch_all(self, timeout_s: float = 30.0, **_: Any) -> dict[str, float]:
+        with self._lock:
+            return dict(self.cache)
+
+    def read(self, names: Iterable[str], timeout_s: float = 5.0) -> dict[str, float | None]:
+        with self._lock:
+            return {name: self.cache.get(name) for name in names}
+
+    def set(self, name: str, value: float, *, timeout_s: float = 5.0, retries: int = 3) -> ParamResult:
+        raise LinkError(f"Cannot set {name} on a recording ({self._link.url}).",
+                        hint="upload to a live vehicle instead (replay --upload URL)")
+
+
+class TlogLink(Link):
+    """Replays a tlog as a link: the same subscriptions, in log order, from the caller's thread.
+
+    Messages are decoded lazily when a subscriber waits (``pump``), as fast as possible or,
+    with ``realtime``, paced by the recorded timestamps. The target is the first autopilot
+    heartbeat in the log (or ``sysid``). Frames that fail to decode (bad CRC) are counted in
+    ``stats["bad"]``, bytes skipped to resynchronise in ``stats["skipped_bytes"]``. Each
+    message gets the tlog time in ``msg._timestamp`` (seconds, pymavlink's convention).
+    """
+
+    def __init__(self, path: str | Path, *, sysid: int | None = None, realtime: bool = False) -> None:
+        super().__init__(str(path))
+        self.path = Path(path)
+        self.realtime = realtime
+        self._buf = _read_buffer(path)
+        self._starts, self._lengths, walk = walk_records(self._buf)
+        self.stats = {"frames": 0, "bad": 0, "skipped_bytes": walk.skipped_bytes,
+                      "truncated_bytes": walk.truncated_bytes, "resyncs": walk.resyncs}
+        self._parser = mavlink2.MAVLink(None)
+        self._next = 0
+        self._lock = threading.RLock()
+        self._t0: tuple[int, float] | None = None  # (first log µs, wall monotonic) when pacing
+        heartbeat = self._first_autopilot_heartbeat(sysid)
+        from gcs_magcal.firmware import firmware_from_heartbeat
+
+        self.firmware = firmware_from_heartbeat(heartbeat)
+        self.autopilot = self.firmware.name
+        self.target_system = heartbeat.get_srcSystem()
+        self.target_component = heartbeat.get_srcComponent()
+        self.params = _ReplayParams(self, bytewise=self.autopilot == "px4", default_types=self.firmware.param_type)
+
+    def _decode(self, index: int) -> Any | None:
+        start, length = int(self._starts[index]), int(self._lengths[index])
+        try:
+            msg = self._parser.decode(bytearray(self._buf[start:start + length].tobytes()))
+        except (mavlink2.MAVError, struct.error, IndexError):
+            return None
+        msg._timestamp = int(self._buf[start - 8:start].view(">u8")[0]) / 1e6
+        return msg
+
+    def _first_autopilot_heartbeat(self, sysid: int | None) -> Any:
+        _, msgid = _message_ids(self._buf, self._starts)
+        for index in np.flatnonzero(msgid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT).tolist():
+            msg = self._decode(index)
+            if msg is None or not is_autopilot_heartbeat(msg):
+                continue
+            if sysid is None or msg.get_srcSystem() == sysid:
+                return msg
+        which = "an autopilot" if sysid is None else f"autopilot system {sysid}"
+        raise InputError(f"The recording {self.path} holds no heartbeat from {which} "
+                         f"({len(self._starts)} readable records).",
+                         hint="is it a MAVLink telemetry log (.tlog), not a DataFlash log (.bin)?")
+
+    def pump(self, sub: Any, deadline: float | None) -> bool:
+        """Decode and dispatch records until ``sub`` has a message, the deadline, or the end."""
+        with self._lock:
+            while not sub.pending():
+                if self._next >= len(self._starts):
+                    self.ended = True
+                    return False
+                if self.realtime and not self._wait_for_record(deadline):
+                    return False
+                msg = self._decode(self._next)
+                self._next += 1
+                if msg is None:
+                    self.stats["bad"] += 1
+                    continue
+                self.stats["frames"] += 1
+                self.dispatch(msg)
+            return True
+
+    def _wait_for_record(self, deadline: float | None) -> bool:
+        start = int(self._starts[self._next])
+        t_us = int(self._buf[start - 8:start].view(">u8")[0])
+        if self._t0 is None:
+            self._t0 = (t_us, time.monotonic())
+        due = self._t0[1] + max(0, t_us - self._t0[0]) / 1e6
+        if deadline is not None and due > deadline:
+            time.sleep(max(0.0, deadline - time.monotonic()))
+            return False
+        time.sleep(max(0.0, due - time.monotonic()))
+        return True
+
+    @property
+    def progress(self) -> float:
+        """Fraction of the records replayed so far."""
+        return self._next / len(self._starts) if len(self._starts) else 1.0
+
+    def send(self, msg: Any) -> None:
+        """Nothing to send to: a recording only plays back."""
+
+    def command_long(self, command: int, params: tuple[float, ...] = (0.0,) * 7, timeout_s: float = 3.0,
+                     *, retries: int = 2) -> int | None:
+        return None
+
+    def set_message_rate(self, msg_id: int, rate_hz: float) -> bool:
+        return False  # the recording has the rates it has
+
+    def restore_rates(self) -> None:
+        """Nothing was changed."""
