@@ -12,13 +12,14 @@ Pure logic (no I/O). A fit is accepted only when every check passes:
 3. **Field strength** — the fitted radius (before anchoring) must lie inside the firmware's
    radius window (ArduPilot 150–950 mG, PX4 0.2–0.7 G) and, when the vehicle's position is known,
    within a relative tolerance of the IGRF total intensity there.
-4. **Offsets** — |b| below the firmware's limit: ArduPilot refuses to arm when the OFS vector
-   length exceeds COMPASS_OFFS_MAX (the vehicle's value is used when known); PX4 only warns above
-   1.3 G (``MAG_MAX_OFFSET_LEN``), so that is a warning here too.
-5. **Matrix window** — the encoded parameters as the firmware will see them: ArduPilot
-   0.2 < DIA < 5, |ODI| < 1, SCALE in [1/1.5, 1.5] (outside it the firmware silently ignores the
-   scale); PX4 scales 0.1–3 and positive. The matrix must also be positive definite.
-6. **Not worse than now** — on the same raw samples, the relative spread of |corrected|
+4. **Offsets and matrix window** — the parameters as encoded for the firmware
+   (``Firmware.encode``) must pass the firmware's own acceptance rules (``Firmware.check``,
+   limits from its profile and the vehicle's parameters): ArduPilot |OFS_i| and the OFS vector
+   length below COMPASS_OFFS_MAX (else "Compass offsets too high" at arming), 0.2 < DIA < 5,
+   |ODI| < 1 (COMPASS_SCALE is written only inside its 1/1.5–1.5 window); PX4 SCALE 0.1–3 and a
+   positive-definite S. Soft findings (``Firmware.notes``: PX4 warns above 1.3 G of offset) are
+   warnings, never refusals.
+5. **Not worse than now** — on the same raw samples, the relative spread of |corrected|
    (RMS of |c|/median|c| − 1) of the new calibration must not exceed the current one's by more
    than a small margin; a refit that degrades a good calibration is refused.
 
@@ -36,7 +37,6 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.upload.plan import param_role
 
 _MG_PER_UT = 10.0
 
@@ -81,25 +81,23 @@ class GateDecision:
 
 @dataclass(frozen=True)
 class FirmwareLimits:
-    """The firmware's acceptance window, in tool units (µT) where physical."""
+    """The parts of the firmware's window the gate checks itself, in µT.
 
-    offset_max_ut: float | None  # refuse above (vector length)
-    offset_warn_ut: float | None  # warn above (vector length)
+    The parameter windows (offsets vs COMPASS_OFFS_MAX, DIA/ODI, PX4 SCALE, positive definite)
+    are the firmware module's own ``check``/``notes``; this adds what it cannot see: the fitted
+    radius window and the fitness limit.
+    """
+
     radius_min_ut: float
     radius_max_ut: float
     fit_rms_max_ut: float | None
-    diag_min: float
-    diag_max: float
-    offdiag_abs_max: float | None
-    scale_min: float | None
-    scale_max: float | None
 
 
 _UNIT_TO_UT = (("_ut", 1.0), ("_mg", 0.1), ("_g", 100.0))
 
 
 def _limit_ut(limits: Mapping[str, float], base: str) -> float | None:
-    """``limits[base + "_mg" | "_g" | "_ut"]`` converted to µT (the profile states its unit in the key)."""
+    """``limits[base + "_ut" | "_mg" | "_g"]`` in µT (the profile states the unit in the key)."""
     for suffix, factor in _UNIT_TO_UT:
         if base + suffix in limits:
             return float(limits[base + suffix]) * factor
@@ -107,42 +105,21 @@ def _limit_ut(limits: Mapping[str, float], base: str) -> float | None:
 
 
 def firmware_limits(firmware: Any, params: Mapping[str, float], stream_index: int) -> FirmwareLimits:
-    """The window of ``firmware`` for one compass, from its profile's ``[limits]`` with the vehicle's
-    own settings applied (ArduPilot COMPASS_OFFS_MAX and COMPASS_CAL_FIT, the latter doubled for a
-    secondary or internal compass as the onboard calibrator does, ardupilot.md §1.4)."""
-    from gcs_magcal.firmware.profile import load_profile
-
-    limits = dict(firmware.limits)
-    profile = load_profile(firmware.name)
-    names = profile.globals
-    offset_max = _limit_ut(limits, "offsets_max_default")
-    if names.get("offsets_max") in params:
-        offset_max = float(params[names["offsets_max"]]) * 0.1  # COMPASS_OFFS_MAX is in mG
+    """The radius window (profile ``[limits]`` radius_min/max) and, on ArduPilot, the vehicle's
+    COMPASS_CAL_FIT (RMS mG), doubled for a secondary or internal compass as the onboard
+    calibrator does (ardupilot.md §1.4)."""
+    limits = firmware.limits
     fit_rms_max = None
-    if names.get("cal_fit") in params:
-        fit_rms_max = float(params[names["cal_fit"]]) * 0.1
-        instance = next((i for i in profile.instances if i["stream_index"] == stream_index), {})
-        external = instance.get("params", {}).get("external")
+    cal_fit = firmware.profile.globals.get("cal_fit")
+    if cal_fit in params:
+        fit_rms_max = float(params[cal_fit]) * 0.1  # mG → µT
+        external = firmware.names(params, stream_index).get("external")
         if stream_index > 0 or (external in params and params[external] == 0):
             fit_rms_max *= 2.0
-    if "diagonal_min" in limits:  # ArduPilot: DIA window, plus a separate COMPASS_SCALE window
-        diag = (limits["diagonal_min"], limits["diagonal_max"])
-        scale = (limits.get("scale_min"), limits.get("scale_max"))
-    else:  # PX4: the diagonal *is* CAL_MAGn_xSCALE
-        diag = (limits["scale_min"], limits["scale_max"])
-        scale = (None, None)
     radius_min = _limit_ut(limits, "radius_min")
     radius_max = _limit_ut(limits, "radius_max")
-    return FirmwareLimits(
-        offset_max_ut=offset_max,
-        offset_warn_ut=_limit_ut(limits, "offset_warn"),
-        radius_min_ut=radius_min if radius_min is not None else 0.0,
-        radius_max_ut=radius_max if radius_max is not None else float("inf"),
-        fit_rms_max_ut=fit_rms_max,
-        diag_min=float(diag[0]), diag_max=float(diag[1]),
-        offdiag_abs_max=limits.get("offdiagonal_abs_max"),
-        scale_min=scale[0], scale_max=scale[1],
-    )
+    return FirmwareLimits(radius_min if radius_min is not None else 0.0,
+                          radius_max if radius_max is not None else float("inf"), fit_rms_max)
 
 
 def relative_spread(calibration: Calibration, raw_ut: ArrayLike) -> float:
@@ -174,15 +151,13 @@ def evaluate(result: Any, raw_ut: ArrayLike, *, firmware: Any, params: Mapping[s
     inliers = np.asarray(getattr(result, "inliers", np.ones(len(raw), bool)), dtype=bool)
     used = raw[inliers] if inliers.shape == (len(raw),) else raw[np.all(np.isfinite(raw), axis=1)]
     if current is None:
-        current = firmware.current_calibration(params, stream_index)
-    encoded = firmware.encode(cal, params, stream_index)
+        current = _current_calibration(firmware, params, stream_index)
 
     checks = [
         _check_residual(result, limits, policy, sensor_noise_ut),
         _check_coverage(coverage_fraction, policy),
         *_check_strength(result, limits, policy, expected_strength_ut),
-        *_check_offsets(cal, limits),
-        *_check_matrix(cal, encoded, limits),
+        *_check_firmware_window(cal, firmware, params, stream_index),
         _check_not_worse(cal, current, used, policy),
     ]
     checks = [c for c in checks if c is not None]
@@ -193,6 +168,16 @@ def evaluate(result: Any, raw_ut: ArrayLike, *, firmware: Any, params: Mapping[s
         warnings = [f"FORCED past the gate: {r}" for r in reasons] + warnings
         accepted = True
     return GateDecision(stream_index, accepted, bool(reasons) and force, tuple(checks), reasons, warnings)
+
+
+def _current_calibration(firmware: Any, params: Mapping[str, float], stream_index: int) -> Calibration | None:
+    """The calibration in force, or None when the parameters do not tell (the comparison is then skipped)."""
+    from gcs_magcal.firmware import FirmwareError
+
+    try:
+        return firmware.current_calibration(params, stream_index)
+    except FirmwareError:
+        return None
 
 
 def _check_residual(result: Any, limits: FirmwareLimits, policy: GatePolicy,
@@ -247,45 +232,33 @@ def _check_strength(result: Any, limits: FirmwareLimits, policy: GatePolicy,
     return checks
 
 
-def _check_offsets(cal: Calibration, limits: FirmwareLimits) -> list[Check]:
-    length = float(np.linalg.norm(cal.offset))
+def _check_firmware_window(cal: Calibration, firmware: Any, params: Mapping[str, float],
+                           stream_index: int) -> list[Check]:
+    """The encoded parameters against the firmware's own acceptance rules (``Firmware.check``:
+    COMPASS_OFFS_MAX, 0.2 < DIA < 5, |ODI| < 1; PX4 SCALE 0.1–3, positive definite) and its soft
+    findings (``Firmware.notes``: PX4's 1.3 G offset warning) as warnings."""
+    from gcs_magcal.firmware import FirmwareError
+
+    try:
+        encoded = firmware.encode(cal, params, stream_index)
+    except FirmwareError as err:
+        return [Check("firmware_window", False, f"the calibration cannot be stored on this vehicle: {err}"
+                      + (f" ({err.hint})" if err.hint else ""))]
     checks = []
-    if limits.offset_max_ut is not None:
-        if length < limits.offset_max_ut:
-            checks.append(Check("offsets", True, f"offset length {length:.1f} µT is within the firmware limit"))
-        else:
-            checks.append(Check("offsets", False,
-                                f"the compass offsets are too large: {length:.1f} µT ({length * _MG_PER_UT:.0f} mG) "
-                                f"against the limit of {limits.offset_max_ut:.0f} µT "
-                                f"({limits.offset_max_ut * _MG_PER_UT:.0f} mG, COMPASS_OFFS_MAX) — the vehicle "
-                                f"would refuse to arm; move the compass away from magnets, motors and power wires"))
-    if limits.offset_warn_ut is not None and length > limits.offset_warn_ut:
-        checks.append(Check("offsets_large", False,
-                            f"the compass offsets are large ({length:.1f} µT, {length / 100:.2f} G; the firmware "
-                            f"warns above {limits.offset_warn_ut / 100:.2f} G): consider moving the compass away "
-                            f"from magnetic parts", warning=True))
+    problems = firmware.check(encoded, params, stream_index)
+    offset_mg = float(np.linalg.norm(cal.offset)) * _MG_PER_UT
+    if problems:
+        checks.append(Check("firmware_window", False,
+                            "the firmware would reject this calibration: " + "; ".join(problems)
+                            + f" — the compass sees a strong local distortion (offset {offset_mg:.0f} mG); "
+                            "move it away from magnets, motors, steel and power wires"))
+    else:
+        checks.append(Check("firmware_window", True, "the parameters are inside the firmware's accepted window"))
+    notes = getattr(firmware, "notes", None)
+    if notes is not None:
+        checks += [Check("firmware_note", False, note, warning=True)
+                   for note in notes(encoded, params, stream_index)]
     return checks
-
-
-def _check_matrix(cal: Calibration, encoded: Mapping[str, float], limits: FirmwareLimits) -> list[Check]:
-    problems = []
-    if not np.all(np.linalg.eigvalsh(0.5 * (cal.matrix + cal.matrix.T)) > 0):
-        problems.append("the soft-iron matrix is not positive definite (it would mirror the field)")
-    for name, value in encoded.items():
-        role = param_role(name)
-        if role == "diag" and not (limits.diag_min < value < limits.diag_max):
-            problems.append(f"{name} = {value:.3f} (allowed {limits.diag_min:g} to {limits.diag_max:g})")
-        elif role == "offdiag" and limits.offdiag_abs_max is not None and not abs(value) < limits.offdiag_abs_max:
-            problems.append(f"{name} = {value:.3f} (allowed −{limits.offdiag_abs_max:g} to {limits.offdiag_abs_max:g})")
-        elif (role == "scale" and limits.scale_min is not None and limits.scale_max is not None
-              and value != 0.0 and not (limits.scale_min <= value <= limits.scale_max)):
-            problems.append(f"{name} = {value:.3f} (the firmware ignores scales outside "
-                            f"{limits.scale_min:.3f} to {limits.scale_max:.3f})")
-    if not problems:
-        return [Check("matrix", True, "soft-iron correction is inside the firmware's accepted window")]
-    return [Check("matrix", False,
-                  "the soft-iron correction is outside what the firmware accepts: " + "; ".join(problems)
-                  + " — the compass is badly distorted by nearby metal; mount it further from it")]
 
 
 def _check_not_worse(cal: Calibration, current: Calibration | None, raw: np.ndarray,

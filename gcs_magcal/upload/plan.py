@@ -11,8 +11,9 @@ dev id reads as "Compass not calibrated" (§2.4): MAV_CMD_PREFLIGHT_SET_SENSOR_O
 p1 = 2/5/6 for compass 1/2/3 and the new offsets in p2..p4 (it calls ``set_and_save_offsets``),
 falling back to MAV_CMD_PREFLIGHT_CALIBRATION p2 = 76 (force-save every dev id).
 
-ArduPilot also reads an offset vector of exactly zero as "not calibrated" (§1.4): such a vector
-is nudged by 0.01 mG (0.001 µT, far below the sensor's resolution).
+ArduPilot also reads an offset vector of exactly zero as "not calibrated" (§1.4);
+``ArduPilotFirmware.encode`` never produces one (it nudges such a vector by 0.1 mG) and
+:func:`make_plan` refuses a plan that would still write one.
 """
 
 from __future__ import annotations
@@ -25,12 +26,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from gcs_magcal.calibration import Calibration
+from gcs_magcal.firmware import FirmwareError
 
 MAV_CMD_PREFLIGHT_CALIBRATION = 241
 MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS = 242
 _INT_TYPES = {1, 2, 3, 4, 5, 6, 7, 8}  # MAV_PARAM_TYPE_UINT8 … INT64
 _AP_MAG_SENSOR = {0: 2, 1: 5, 2: 6}  # SET_SENSOR_OFFSETS p1 per compass (priority) index
-_AP_ZERO_NUDGE_MG = 0.01
 
 # Which part of the correction a parameter is (decides the write order and the gate's window).
 _ROLE_PATTERNS = (
@@ -140,6 +141,7 @@ def make_plan(firmware, params: Mapping[str, float], calibrations: Mapping[int, 
     """The plan for writing ``calibrations`` (stream index → Calibration) with ``firmware``."""
     changes: list[ParamChange] = []
     notes: list[str] = []
+    firmware_notes = getattr(firmware, "notes", None)  # PX4: large offsets, changes applied only after reboot
     commands: list[CommandStep] = []
     ardupilot = firmware.name == "ardupilot"
     for index in sorted(calibrations):
@@ -147,9 +149,10 @@ def make_plan(firmware, params: Mapping[str, float], calibrations: Mapping[int, 
                    for name, value in firmware.encode(calibrations[index], params, index).items()}
         offsets = sorted(n for n in encoded if param_role(n) == "offset")
         if ardupilot and offsets and all(encoded[n] == 0.0 for n in offsets):
-            encoded[offsets[0]] = _AP_ZERO_NUDGE_MG
-            notes.append(f"compass {index + 1}: offsets are exactly zero, which ArduPilot reads as "
-                         f"'not calibrated'; {offsets[0]} is set to {_AP_ZERO_NUDGE_MG} mG instead")
+            raise FirmwareError(f"compass {index + 1}'s offsets encode as exactly zero, which ArduPilot "
+                                f"reads as 'not calibrated'; refusing to write them")
+        if firmware_notes is not None:
+            notes += [f"compass {index + 1}: {note}" for note in firmware_notes(encoded, params, index)]
         for name, value in encoded.items():
             changes.append(ParamChange(name, params.get(name), value, firmware.param_type(name), index,
                                        param_role(name)))

@@ -119,27 +119,15 @@ def verify_field(link: Any, params: Mapping[str, float], expected_ut: Mapping[in
 
 def notices(plan: Any, firmware: Any) -> list[str]:
     """What the pilot must know after an upload (reboots, arming blocks, PX4's own later edits)."""
-    out = []
     if firmware.name == "ardupilot":
-        out.append("ArduPilot uses the new compass values at once; no reboot is needed. But if an onboard "
-                   "compass calibration was started since the vehicle was powered on (even one that was "
-                   "cancelled), it refuses to arm with 'Compass calibrated requires reboot' until you reboot it.")
-    elif firmware.name == "px4":
-        limits = firmware.limits
-        small = [c.name for c in plan.changes if c.changed and c.old is not None
-                 and abs(c.new - c.old) < _apply_threshold(c.role, limits)]
-        out.append("PX4 applies CAL_MAG changes at once while disarmed; no reboot is needed.")
-        if small:
-            out.append("PX4 ignores changes this small until it restarts (" + ", ".join(small)
-                       + "): reboot the vehicle for them to take effect.")
-        out.append("PX4 adjusts the offsets itself after flights (in-flight learning, SENS_MAG_AUTOCAL), so "
-                   "they will drift a little from the uploaded values; that is normal.")
-    return out
-
-
-def _apply_threshold(role: str, limits: Mapping[str, float]) -> float:
-    if role == "offset":
-        return float(limits.get("apply_threshold_offset_g", 0.0))
-    if role in ("diag", "offdiag"):
-        return float(limits.get("apply_threshold_scale", 0.0))
-    return 0.0
+        return ["ArduPilot uses the new compass values at once; no reboot is needed. But if an onboard "
+                "compass calibration was started since the vehicle was powered on (even one that was "
+                "cancelled), it refuses to arm with 'Compass calibrated requires reboot' until you reboot it."]
+    if firmware.name == "px4":
+        later = [note for note in plan.notes if "after a reboot" in note]
+        applied = "PX4 applies CAL_MAG changes at once while disarmed; no reboot is needed"
+        if later:
+            applied += " — except these small changes, which PX4 applies only after a reboot: " + "; ".join(later)
+        return [applied, "PX4 adjusts the offsets itself after flights (in-flight learning, SENS_MAG_AUTOCAL), so "
+                         "they will drift a little from the uploaded values; that is normal."]
+    return []
