@@ -128,3 +128,22 @@ def test_check_and_notes():
     notes = PX4.notes({"CAL_MAG0_XOFF": 0.104}, p, 0)
     assert notes and "reboot" in notes[0]
     assert not PX4.notes({"CAL_MAG0_XOFF": 0.2}, p, 0)
+
+
+def test_device_ids_learned_from_mag_cal_report():
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+    from test_firmware_wire import over_the_wire
+
+    from gcs_magcal.firmware import MagDecoder
+
+    p = {**slot_params(0, 197644, off=(0.3, 0.01, 0), scale=(1.1, 1, 1)),
+         **slot_params(1, 197388, off=(-0.2, 0, 0.05), odiag=(0.01, 0, 0))}
+    dec = MagDecoder(PX4, p)
+    # uORB instance 0 reports the values held in CAL_MAG1, instance 1 those of CAL_MAG0.
+    for compass_id, (ofs, diag, odiag) in enumerate((((-0.2, 0, 0.05), (1, 1, 1), (0.01, 0, 0)),
+                                                     ((0.3, 0.01, 0), (1.1, 1, 1), (0, 0, 0)))):
+        rep = mavlink.MAVLink_mag_cal_report_message(compass_id, 0, 4, 1, 0.0, *ofs, *diag, *odiag)
+        assert dec.decode(over_the_wire(rep)) is None
+    assert dec.device_ids == {0: 197388, 1: 197644}
+    assert [s.param_slot for s in PX4.compass_slots(p, dec.device_ids)][:2] == [1, 0]
+    assert PX4.names(p, 0, dec.device_ids)["offset"][0] == "CAL_MAG1_XOFF"

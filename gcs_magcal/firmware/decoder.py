@@ -3,7 +3,8 @@
 The decoder keeps its own copy of the vehicle's parameters and follows every PARAM_VALUE it is
 shown, so a tlog that writes a calibration mid-session is un-applied with the values in force
 at each sample's time. It also follows the vehicle state the motor term needs (HEARTBEAT armed
-flag, SYS_STATUS battery current, VFR_HUD throttle).
+flag, SYS_STATUS battery current, VFR_HUD throttle), and on PX4 the MAG_CAL_REPORTs that tell
+which calibration slot each stream's sensor uses.
 
 A PARAM_SET seen for a parameter the un-apply depends on (the tool's own writes, recorded in
 the tlog) makes that compass's samples *unknown* until the matching PARAM_VALUE arrives:
@@ -38,6 +39,7 @@ class MagDecoder:
         self.params: dict[str, float] = dict(params or {})
         self.motor = MotorState()
         self._pending: dict[str, set[int]] = {}  # parameter → stream indices waiting for its echo
+        self._cal_reports: dict[int, Any] = {}  # PX4 MAG_CAL_REPORT per compass_id, for device ids
 
     def update_param(self, name: str, value: float) -> None:
         """Record a parameter value in force (from PARAM_VALUE, or a fetch)."""
@@ -75,6 +77,15 @@ class MagDecoder:
                 self.update_motor(current_a=msg.current_battery / 100.0)
         elif kind == "VFR_HUD":
             self.update_motor(throttle=msg.throttle / 100.0)
+        elif kind == "MAG_CAL_REPORT":
+            self._cal_reports[int(msg.compass_id)] = msg
+
+    @property
+    def device_ids(self) -> dict[int, int]:
+        """Stream index → device id where the vehicle has told (PX4 MAG_CAL_REPORT; see
+        ``PX4Firmware.device_ids_from_reports``); pass it to ``compass_slots(params, device_ids)``."""
+        learn = getattr(self.firmware, "device_ids_from_reports", None)
+        return learn(self._cal_reports, self.params) if learn is not None and self._cal_reports else {}
 
     def decode(self, msg: Any) -> Sample | None:
         """A :class:`Sample` for a magnetometer message; None for anything else (state is tracked)."""

@@ -62,6 +62,38 @@ class PX4Firmware(FirmwareBase):
         """Nothing: the stream is raw, so no parameter changes what un-applying does."""
         return set()
 
+    def names(
+        self, params: Mapping[str, float], stream_index: int, device_ids: Mapping[int, int] | None = None
+    ) -> dict[str, Any]:
+        """Role → parameter name(s) of the slot compass ``stream_index`` uses ({} when none)."""
+        k, _, _ = self.slot_for(params, stream_index, device_ids)
+        return {} if k is None else self.slot_names(k)
+
+    def device_ids_from_reports(self, reports: Mapping[int, Any], params: Mapping[str, float]) -> dict[int, int]:
+        """Stream index → device id, read off PX4's MAG_CAL_REPORT messages.
+
+        PX4 sends MAG_CAL_REPORT on parameter updates, one per calibrated sensor, with
+        ``compass_id`` = uORB instance (= stream index) and the offsets/scales of the slot that
+        holds that sensor (MAG_CAL_REPORT.hpp). A report whose nine values match exactly one
+        CAL_MAGk (to float32 precision) names that slot's CAL_MAGk_ID as the sensor's id;
+        ambiguous or unmatched reports are left out.
+        """
+        out: dict[int, int] = {}
+        for stream_index, rep in reports.items():
+            got = np.array([rep.ofs_x, rep.ofs_y, rep.ofs_z, rep.diag_x, rep.diag_y, rep.diag_z,
+                            rep.offdiag_x, rep.offdiag_y, rep.offdiag_z], dtype=float)
+            matches = []
+            for n in self._slots.values():
+                names = n["offset"] + n["scale"] + n["offdiagonal"]
+                values = [params.get(name) for name in names]
+                dev = int(params.get(n["device_id"]) or 0)
+                if dev and None not in values and np.allclose(got, np.array(values, dtype=float),
+                                                              rtol=1e-6, atol=1e-7):
+                    matches.append(dev)
+            if len(matches) == 1:
+                out[int(stream_index)] = matches[0]
+        return out
+
     def slot_names(self, slot: int) -> dict[str, Any]:
         """Role → parameter name(s) of calibration slot CAL_MAG<slot>."""
         try:
