@@ -1,0 +1,118 @@
+"""How the simulated vehicle is turned: still, scripted tumbles, or a pilot following advice.
+
+Every motion answers ``attitude(t_s) -> q`` (body → NED, [w, x, y, z]) for sim time t_s;
+the scripted ones are closed-form in t so a recording is the same whatever the loop timing.
+
+* still: level, nose 30° east of north.
+* tumble: q = q_z(ψ) ⊗ q_y(θ) ⊗ q_x(φ) with ψ = 23 °/s · t, φ = 41 °/s · t and
+  θ = 80° · sin(2π t / 17 s): the body-frame field direction sweeps the whole sphere.
+* yaw: a heavy vehicle that can only be yawed: ψ = 20 °/s · t, roll/pitch within ±8°.
+* sides: PX4's six sides (level, upside down, nose down, nose up, left, right side down):
+  2 s to turn onto a side, then 8 s turning about the vertical at 45 °/s.
+* follow: a hand-held vehicle turned toward ``set_target`` at a human 30–90 °/s (drawn per
+  target) with a little hand jitter (±1.5°, 0.7 Hz and 1.9 Hz).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gcs_magcal.sim.frames import (
+    quat_angle_between,
+    quat_from_axis_angle,
+    quat_from_euler,
+    quat_multiply,
+    quat_normalize,
+    quat_slerp,
+)
+
+Quat = NDArray[np.float64]
+MOTIONS = ("still", "tumble", "yaw", "sides", "follow")
+
+# PX4 side order (calibration_routines detect_orientation): roll, pitch in degrees
+_SIDES_DEG = ((0, 0), (180, 0), (0, -90), (0, 90), (-90, 0), (90, 0))
+_SIDE_TURN_S, _SIDE_HOLD_S, _SIDE_YAW_RATE_DEG = 2.0, 8.0, 45.0
+
+
+class Motion:
+    """Base: a closed-form attitude of sim time."""
+
+    def attitude(self, t_s: float) -> Quat:
+        raise NotImplementedError
+
+
+class Still(Motion):
+    def attitude(self, t_s: float) -> Quat:
+        return quat_from_euler(0.0, 0.0, math.radians(30.0))
+
+
+class Tumble(Motion):
+    def attitude(self, t_s: float) -> Quat:
+        return quat_from_euler(math.radians(41.0 * t_s), math.radians(80.0) * math.sin(2 * math.pi * t_s / 17.0),
+                               math.radians(23.0 * t_s))
+
+
+class YawOnly(Motion):
+    def attitude(self, t_s: float) -> Quat:
+        return quat_from_euler(math.radians(8.0) * math.sin(2 * math.pi * t_s / 11.0),
+                               math.radians(8.0) * math.sin(2 * math.pi * t_s / 7.0 + 1.0),
+                               math.radians(20.0 * t_s))
+
+
+class Sides(Motion):
+    def attitude(self, t_s: float) -> Quat:
+        period = _SIDE_TURN_S + _SIDE_HOLD_S
+        n = int(t_s // period)
+        into = t_s - n * period
+        side = self._side(n % 6)
+        if into < _SIDE_TURN_S:
+            prev = quat_multiply(quat_from_axis_angle((0, 0, 1), math.radians(_SIDE_YAW_RATE_DEG * _SIDE_HOLD_S)),
+                                 self._side((n - 1) % 6)) if n > 0 else side
+            return quat_slerp(prev, side, into / _SIDE_TURN_S)
+        yaw = math.radians(_SIDE_YAW_RATE_DEG * (into - _SIDE_TURN_S))
+        return quat_multiply(quat_from_axis_angle((0, 0, 1), yaw), side)  # about the vertical (NED z)
+
+    @staticmethod
+    def _side(k: int) -> Quat:
+        roll, pitch = _SIDES_DEG[k]
+        return quat_from_euler(math.radians(roll), math.radians(pitch), 0.0)
+
+
+class Follow(Motion):
+    """A pilot turning the vehicle toward the latest target attitude (the coach's advice)."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._q = Still().attitude(0.0)
+        self._target: Quat | None = None
+        self._rate_rad_s = math.radians(60.0)
+        self._t_s = 0.0
+
+    def set_target(self, q_wxyz: ArrayLike) -> None:
+        q = quat_normalize(np.asarray(q_wxyz, dtype=float).reshape(4))
+        if self._target is None or quat_angle_between(q, self._target) > 1e-3:
+            self._rate_rad_s = math.radians(float(self._rng.uniform(30.0, 90.0)))
+        self._target = q
+
+    def attitude(self, t_s: float) -> Quat:
+        dt = max(0.0, t_s - self._t_s)
+        self._t_s = t_s
+        if self._target is not None and dt > 0.0:
+            remaining = quat_angle_between(self._q, self._target)
+            if remaining > 1e-6:
+                self._q = quat_slerp(self._q, self._target, min(1.0, self._rate_rad_s * dt / remaining))
+        jitter = math.radians(1.5)
+        wobble = (jitter * math.sin(2 * math.pi * 0.7 * t_s), jitter * math.sin(2 * math.pi * 1.9 * t_s + 0.5), 0.0)
+        return quat_multiply(self._q, quat_from_euler(*wobble))
+
+
+def make_motion(name: str, seed: int = 0) -> Motion:
+    classes = {"still": Still, "tumble": Tumble, "yaw": YawOnly, "sides": Sides}
+    if name == "follow":
+        return Follow(seed)
+    if name not in classes:
+        raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, not {name!r}")
+    return classes[name]()

@@ -1,0 +1,619 @@
+"""SimVehicle: the simulated autopilot's clock, links and main loop.
+
+One thread runs everything (a ``selectors`` loop over every transport), so the firmware
+emulation needs no locks; calls from other threads (new endpoints, ``inject``,
+``set_target_attitude``) are queued and the loop is woken. Sim time runs ``speed``× wall
+time; message rates, motion, fault durations and every timestamp use sim time.
+
+Behaviour (reference ardupilot.md §3, §9; px4-gcs-peers.md §3, §8): HEARTBEAT at 1 Hz on
+every link, sysid 1 compid 1, MAVLink 2; every other stream is off on a fresh link until
+asked for with MAV_CMD_SET_MESSAGE_INTERVAL (both) or REQUEST_DATA_STREAM (ArduPilot).
+Rates are per link, as each firmware keeps them per MAVLink channel; a reboot keeps the
+parameters and resets every rate.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+import itertools
+import random
+import selectors
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from gcs_magcal.sim import firmware_ardupilot, firmware_px4, params_ardupilot, params_px4, telemetry
+from gcs_magcal.sim.frames import body_rate, quat_to_dcm
+from gcs_magcal.sim.magnetometer import Magnetometer
+from gcs_magcal.sim.motion import Follow, make_motion
+from gcs_magcal.sim.transport import FaultConfig, FaultyWire, PtyEndpoint, TcpListener, UdpEndpoint
+from gcs_magcal.sim.truth import AP_SUFFIX, complete_truth, generate_truth, load_truth
+
+BOOT_TIME_S = 2.0  # silence after a reboot before the first heartbeat
+PARAM_STREAM_RATE_HZ = 1000.0
+_MAX_CATCH_UP_S = 0.5  # a stream more than this behind skips ahead instead of bursting
+
+M = mavlink
+_COMMON_STREAMS = {M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_GPS_RAW_INT,
+                   M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                   M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_SCALED_IMU2, M.MAVLINK_MSG_ID_SCALED_IMU3}
+STREAMS = {"ardupilot": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_RAW_IMU},
+           "px4": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_SCALED_IMU, M.MAVLINK_MSG_ID_HIGHRES_IMU}}
+#: ArduPilot REQUEST_DATA_STREAM groups (GCS_Mavlink.cpp STREAM_*_msgs, the parts simulated)
+DATA_STREAM_GROUPS = {
+    M.MAV_DATA_STREAM_RAW_SENSORS: (M.MAVLINK_MSG_ID_RAW_IMU, M.MAVLINK_MSG_ID_SCALED_IMU2,
+                                    M.MAVLINK_MSG_ID_SCALED_IMU3),
+    M.MAV_DATA_STREAM_EXTENDED_STATUS: (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT),
+    M.MAV_DATA_STREAM_POSITION: (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,),
+    M.MAV_DATA_STREAM_EXTRA1: (M.MAVLINK_MSG_ID_ATTITUDE,),
+    M.MAV_DATA_STREAM_EXTRA3: (M.MAVLINK_MSG_ID_SYSTEM_TIME,),
+}
+FIRMWARE_VERSION = {"ardupilot": (4 << 24) | (7 << 16) | (0 << 8) | 0, "px4": (1 << 24) | (16 << 16) | (0 << 8) | 255}
+CAPABILITIES = {
+    "ardupilot": (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                  | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                  | M.MAV_PROTOCOL_CAPABILITY_COMPASS_CALIBRATION | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET),
+    "px4": (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | M.MAV_PROTOCOL_CAPABILITY_FTP | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET),
+}
+BOOT_BANNER = {"ardupilot": ("ArduCopter V4.7.0-dev (gcs_magcal sim)", "Frame: QUAD/X"),
+               "px4": ("PX4 v1.16.0 (gcs_magcal sim)", "[commander] Ready for takeoff!")}
+
+
+class _Channel:
+    """One peer link: its own MAVLink parser/encoder (sequence numbers), rates and faulty wire."""
+
+    def __init__(self, transport: Any, faults: FaultConfig, rng: random.Random) -> None:
+        self.transport = transport
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.mav.robust_parsing = True
+        self.wire = FaultyWire(faults, rng)
+        self.intervals_s: dict[int, float] = {}
+        self.next_due_s: dict[int, float] = {}
+        self.param_queue: deque[Any] = deque()
+        self.param_credit = 0.0
+
+    def encode(self, msg: Any) -> bytes:
+        frame = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return frame
+
+    def set_interval(self, msg_id: int, interval_s: float | None, now_s: float) -> None:
+        if interval_s is None or interval_s <= 0.0:
+            self.intervals_s.pop(msg_id, None)
+            self.next_due_s.pop(msg_id, None)
+        else:
+            self.intervals_s[msg_id] = interval_s
+            self.next_due_s[msg_id] = now_s
+
+    def reset_rates(self) -> None:
+        self.intervals_s.clear()
+        self.next_due_s.clear()
+        self.param_queue.clear()
+
+
+class _Reply:
+    """Outbox for one incoming message (gcs_magcal.sim.outbox.Outbox)."""
+
+    def __init__(self, vehicle: SimVehicle, channel: _Channel) -> None:
+        self.vehicle = vehicle
+        self.channel = channel
+
+    def reply(self, msg: Any) -> None:
+        self.vehicle._send(self.channel, msg)
+
+    def broadcast(self, msg: Any) -> None:
+        for channel in self.vehicle._channels:
+            self.vehicle._send(channel, msg)
+
+    def reply_later(self, msg: Any, delay_s: float) -> None:
+        self.vehicle._later(self.vehicle._now_s() + delay_s, self.channel, msg)
+
+    def reply_stream(self, msgs: Iterable[Any]) -> None:
+        self.channel.param_queue.clear()
+        self.channel.param_queue.extend(msgs)
+
+    def statustext(self, severity: int, text: str) -> None:
+        self.broadcast(telemetry.statustext(severity, text))
+
+
+class SimVehicle:
+    """A simulated ArduPilot or PX4 vehicle on real MAVLink links (team brief §3)."""
+
+    def __init__(self, autopilot: str = "ardupilot", *, seed: int = 0,
+                 truth: Mapping[str, Any] | str | Path | None = None, motion: str = "still", speed: float = 1.0,
+                 param_file: str | Path | None = None,
+                 faults: FaultConfig | None = None, lat_deg: float = 47.397742, lon_deg: float = 8.545594,
+                 alt_m: float = 488.0) -> None:
+        if autopilot not in ("ardupilot", "px4"):
+            raise ValueError(f"autopilot must be 'ardupilot' or 'px4', not {autopilot!r}")
+        if not speed > 0.0:
+            raise ValueError(f"speed must be > 0, not {speed}")
+        if truth is None:
+            truth = generate_truth(autopilot, seed, lat_deg=lat_deg, lon_deg=lon_deg, alt_m=alt_m)
+        elif isinstance(truth, (str, Path)):
+            truth = load_truth(truth)
+        else:
+            truth = complete_truth(truth)
+        if truth["autopilot"] != autopilot:
+            raise ValueError(f"truth is for {truth['autopilot']}, the vehicle is {autopilot}")
+        self.autopilot = autopilot
+        self.speed = float(speed)
+        self.faults = faults or FaultConfig()
+        self._truth = truth
+        pos = truth.get("position", {})
+        self.lat_deg = float(pos.get("lat_deg", lat_deg))
+        self.lon_deg = float(pos.get("lon_deg", lon_deg))
+        self.alt_m = float(pos.get("alt_m", alt_m))
+        self.field_ned_ut = np.asarray(truth["field_ned_ut"], dtype=float)
+        noise_rng = np.random.default_rng(seed)
+        self._rng = random.Random(seed)
+        specs = sorted(truth["compasses"], key=lambda c: c["instance"])
+        self._mags = [Magnetometer(spec, noise_rng) for spec in specs]
+        self._motion = make_motion(motion, seed)
+        self._setup_firmware(specs, param_file)
+
+        self._selector = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._selector.register(self._wake_r, selectors.EVENT_READ, None)
+        self._channels: list[_Channel] = []
+        self._listeners: list[TcpListener] = []
+        self._ops: deque[Callable[[], None]] = deque()
+        self._later_heap: list[tuple[float, int, _Channel, Any]] = []
+        self._later_seq = itertools.count()
+        self._disturbances: list[tuple[float, np.ndarray]] = []
+        self._releases: list[tuple[float, Magnetometer]] = []
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self._wall0 = time.monotonic()
+        self._started = False
+        self._boot_s = 0.0
+        self._booting_until_s = -1.0
+        self._next_heartbeat_s = 0.0
+        self._q = self._motion.attitude(0.0)
+        self._q_time_s = 0.0
+        self._rate = np.zeros(3)
+        self.stats = {"sent": 0, "received": 0, "max_lag_s": 0.0}
+
+    # ------------------------------------------------------------------ setup
+    def _setup_firmware(self, specs: list[dict[str, Any]], param_file: str | Path | None) -> None:
+        f = self.faults
+        if self.autopilot == "ardupilot":
+            self.store = params_ardupilot.new_store(param_file)
+            boot = {}
+            for spec in specs:
+                sfx = AP_SUFFIX[spec["slot"]]
+                boot[f"COMPASS_PRIO{spec['slot'] + 1}_ID"] = spec["device_id"]
+                boot[f"COMPASS_DEV_ID{sfx}"] = spec["device_id"]
+                boot[firmware_ardupilot._EXTERN[spec["slot"]]] = 1 if spec["external"] else 0
+                boot[f"COMPASS_ORIENT{sfx}"] = max(0, spec["orientation"])
+                boot.update(spec.get("current_params", {}))
+            self.store.set_initial(boot)
+            self.compasses = firmware_ardupilot.ArduPilotCompasses(self.store, self._mags)
+            self.param_protocol = params_ardupilot.ArduPilotParamProtocol(
+                self.store, lose_echo=f.lose_param_echo, refuse=f.refuse_params, rng=self._rng)
+        else:
+            self.store = params_px4.new_store(param_file, len(specs))
+            boot = {}
+            for spec in specs:
+                p = f"CAL_MAG{spec['slot']}_"
+                boot[p + "ID"] = spec["device_id"]
+                boot[p + "PRIO"] = 75 if spec["external"] else 50
+                boot[p + "ROT"] = spec["orientation"] if spec["external"] else -1
+                boot.update(spec.get("current_params", {}))
+            self.store.set_initial(boot)
+            self.compasses = firmware_px4.PX4Magnetometers(self.store, self._mags)
+            self.param_protocol = params_px4.PX4ParamProtocol(
+                self.store, lose_echo=f.lose_param_echo, refuse=f.refuse_params, rng=self._rng,
+                on_change=lambda _name: self.compasses.parameters_update())
+        self.store.save_all()
+        self.compasses.boot()
+
+    # ------------------------------------------------------------------ public API
+    def listen_tcp(self, host: str = "127.0.0.1", port: int = 0) -> int:
+        """Listen for TCP clients (each one a link, like SITL's 5760); returns the port."""
+        listener = TcpListener(host, port)
+        self._call(lambda: self._add_listener(listener))
+        return listener.port
+
+    def add_udp_out(self, host: str, port: int) -> None:
+        """Send to a ground station's UDP port (``--out udp:127.0.0.1:14550``); its replies are read."""
+        endpoint = UdpEndpoint(("0.0.0.0", 0), (host, port))
+        self._call(lambda: self._add_channel(endpoint))
+
+    def listen_udp(self, host: str = "127.0.0.1", port: int = 0) -> int:
+        """Listen on a UDP port and talk to whoever last sent to it; returns the port."""
+        endpoint = UdpEndpoint((host, port), None)
+        self._call(lambda: self._add_channel(endpoint))
+        return endpoint.port
+
+    def open_pty(self) -> str:
+        """A pseudo-terminal serial link; returns the device path for the client to open."""
+        endpoint = PtyEndpoint()
+        self._call(lambda: self._add_channel(endpoint))
+        return endpoint.device
+
+    def start(self) -> SimVehicle:
+        if self._thread is not None:
+            return self
+        self._running = True
+        self._wall0 = time.monotonic()
+        self._started = True
+        self._boot_s = 0.0
+        self._next_heartbeat_s = 0.0
+        for text in BOOT_BANNER[self.autopilot]:
+            self._later(0.0, None, telemetry.statustext(M.MAV_SEVERITY_INFO, text))
+        self._thread = threading.Thread(target=self._run, name="sim-vehicle", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._running = False
+        if self._thread is not None:
+            self._wake()
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        for channel in self._channels:
+            channel.transport.close()
+        for listener in self._listeners:
+            listener.close()
+        self._channels.clear()
+        self._listeners.clear()
+        self._selector.close()
+        self._wake_r.close()
+        self._wake_w.close()
+
+    def __enter__(self) -> SimVehicle:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def sim_time_s(self) -> float:
+        return self._now_s()
+
+    @property
+    def truth(self) -> dict[str, Any]:
+        """The truth dict; ArduPilot instances follow the current priority order."""
+        out = dict(self._truth)
+        compasses = [dict(c) for c in self._truth["compasses"]]
+        if self.autopilot == "ardupilot":
+            order = {m.device_id: k for k, m in enumerate(self.compasses.by_priority)}
+            for c in compasses:
+                c["instance"] = order.get(c["device_id"], c["instance"])
+        out["compasses"] = compasses
+        return out
+
+    @property
+    def params(self) -> dict[str, float]:
+        """A snapshot of every parameter value (for test assertions; the tool never uses it)."""
+        return dict(self.store.values)
+
+    def set_target_attitude(self, q_wxyz: ArrayLike) -> None:
+        """The simulated pilot's hands (motion "follow"): turn toward this attitude."""
+        if not isinstance(self._motion, Follow):
+            raise ValueError("set_target_attitude needs motion='follow'")
+        q = np.asarray(q_wxyz, dtype=float).reshape(4)
+        self._call(lambda: self._motion.set_target(q))
+
+    def inject(self, kind: str, **kw: Any) -> None:
+        """Fault on demand: "drop_link"(duration_s), "reboot", "disturbance"(field_ut, duration_s),
+        "saturate"(instance, axis, duration_s=None)."""
+        if kind == "drop_link":
+            duration = float(kw["duration_s"])
+            self._call(lambda: self._drop_link(duration))
+        elif kind == "reboot":
+            self._call(self._reboot)
+        elif kind == "disturbance":
+            field = np.asarray(kw["field_ut"], dtype=float).reshape(3)
+            duration = float(kw["duration_s"])
+            self._call(lambda: self._disturbances.append((self._now_s() + duration, field)))
+        elif kind == "saturate":
+            mag = self._mag_by_instance(int(kw["instance"]))
+            axis = int(kw["axis"])
+            duration = kw.get("duration_s")
+            mag.saturate(axis)
+            if duration is not None:
+                self._call(lambda: self._releases.append((self._now_s() + float(duration), mag)))
+        else:
+            raise ValueError(f"unknown fault {kind!r} (drop_link, reboot, disturbance, saturate)")
+
+    # ------------------------------------------------------------------ loop plumbing
+    def _now_s(self) -> float:
+        return (time.monotonic() - self._wall0) * self.speed if self._started else 0.0
+
+    def _call(self, op: Callable[[], None]) -> None:
+        if self._thread is None:
+            op()
+        else:
+            self._ops.append(op)
+            self._wake()
+
+    def _wake(self) -> None:
+        with contextlib.suppress(OSError):  # the loop is stopping: nothing to wake
+            self._wake_w.send(b"\0")
+
+    def _add_listener(self, listener: TcpListener) -> None:
+        self._listeners.append(listener)
+        self._selector.register(listener, selectors.EVENT_READ, listener)
+
+    def _add_channel(self, transport: Any) -> _Channel:
+        channel = _Channel(transport, self.faults, self._rng)
+        self._channels.append(channel)
+        self._selector.register(transport, selectors.EVENT_READ, channel)
+        return channel
+
+    def _remove_channel(self, channel: _Channel) -> None:
+        self._selector.unregister(channel.transport)
+        channel.transport.close()
+        self._channels.remove(channel)
+
+    def _later(self, at_s: float, channel: _Channel | None, msg: Any) -> None:
+        heapq.heappush(self._later_heap, (at_s, next(self._later_seq), channel, msg))
+
+    def _send(self, channel: _Channel, msg: Any) -> None:
+        channel.wire.send(channel.encode(msg), self._now_s())
+
+    def _run(self) -> None:
+        while self._running:
+            now = self._now_s()
+            timeout_wall = max(0.0, (self._next_event_s(now) - now) / self.speed)
+            for key, _ in self._selector.select(min(timeout_wall, 0.05)):
+                self._on_readable(key.data)
+            while self._ops:
+                self._ops.popleft()()
+            self._tick(self._now_s())
+
+    def _next_event_s(self, now: float) -> float:
+        times = [self._next_heartbeat_s, now + 0.05]
+        for channel in self._channels:
+            times.extend(channel.next_due_s.values())
+            due = channel.wire.next_due_s()
+            if due is not None:
+                times.append(due)
+            if channel.param_queue:
+                times.append(now + 0.002)
+        if self._later_heap:
+            times.append(self._later_heap[0][0])
+        return min(times)
+
+    def _on_readable(self, data: Any) -> None:
+        if data is None:
+            self._wake_r.recv(4096)
+        elif isinstance(data, TcpListener):
+            conn = data.accept()
+            if conn is not None:
+                self._add_channel(conn)
+        else:
+            chunk = data.transport.read()
+            if chunk is None:
+                self._remove_channel(data)
+                return
+            if not chunk:
+                return
+            now = self._now_s()
+            msgs = data.mav.parse_buffer(chunk) or []
+            for msg in msgs:
+                if msg.get_type() == "BAD_DATA" or data.wire.is_down(now) or now < self._booting_until_s:
+                    continue
+                if self.faults.loss and self._rng.random() < self.faults.loss:
+                    continue
+                self.stats["received"] += 1
+                self._handle(msg, data)
+
+    # ------------------------------------------------------------------ per tick
+    def _tick(self, now: float) -> None:
+        if now < self._booting_until_s:
+            self._flush(now)
+            return
+        if self._booting_until_s >= 0.0:
+            self._finish_reboot(now)
+        self._advance_motion(now)
+        self._disturbances = [d for d in self._disturbances if d[0] > now]
+        for until, mag in [r for r in self._releases if r[0] <= now]:
+            mag.saturate(None)
+            self._releases.remove((until, mag))
+        if now >= self._next_heartbeat_s:
+            for channel in self._channels:
+                self._send(channel, self._heartbeat())
+            self._next_heartbeat_s = max(self._next_heartbeat_s + 1.0, now + 0.5)
+        state = self._state(now)
+        for channel in self._channels:
+            for msg_id in list(channel.next_due_s):
+                due = channel.next_due_s[msg_id]
+                if due > now:
+                    continue
+                self.stats["max_lag_s"] = max(self.stats["max_lag_s"], now - due)
+                msg = self._build(msg_id, state)
+                if msg is not None:
+                    self._send(channel, msg)
+                interval = channel.intervals_s[msg_id]
+                nxt = due + interval
+                channel.next_due_s[msg_id] = nxt if now - nxt < _MAX_CATCH_UP_S else now + interval
+            self._pace_params(channel, now)
+        while self._later_heap and self._later_heap[0][0] <= now:
+            _, _, channel, msg = heapq.heappop(self._later_heap)
+            for target in self._channels if channel is None else [channel]:
+                if target in self._channels:
+                    self._send(target, msg)
+        self._flush(now)
+
+    def _flush(self, now: float) -> None:
+        for channel in self._channels:
+            for frame in channel.wire.due(now):
+                channel.transport.write(frame)
+                self.stats["sent"] += 1
+            channel.transport.flush()
+
+    def _pace_params(self, channel: _Channel, now: float) -> None:
+        if not channel.param_queue:
+            channel.param_credit = now
+            return
+        budget = int((now - channel.param_credit) * PARAM_STREAM_RATE_HZ)
+        for _ in range(min(budget, 100)):
+            if not channel.param_queue:
+                break
+            self._send(channel, channel.param_queue.popleft())
+        if budget > 0:
+            channel.param_credit = now
+
+    def _advance_motion(self, now: float) -> None:
+        q = self._motion.attitude(now)
+        dt = now - self._q_time_s
+        if dt > 1e-4:
+            self._rate = body_rate(self._q, q, dt)
+            self._q, self._q_time_s = q, now
+
+    def _state(self, now: float) -> telemetry.State:
+        return telemetry.State(int((now - self._boot_s) * 1e6), self._q, self._rate, self.lat_deg, self.lon_deg,
+                               self.alt_m)
+
+    def _field_body_ut(self) -> np.ndarray:
+        field = quat_to_dcm(self._q).T @ self.field_ned_ut
+        for _, extra in self._disturbances:
+            field = field + extra
+        return field
+
+    # ------------------------------------------------------------------ messages
+    def _heartbeat(self) -> Any:
+        if self.autopilot == "ardupilot":
+            return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 81, 0,
+                                               M.MAV_STATE_STANDBY, 3)
+        return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 81, 1 << 16,
+                                           M.MAV_STATE_STANDBY, 3)
+
+    def _build(self, msg_id: int, s: telemetry.State) -> Any:
+        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
+            return telemetry.attitude(s)
+        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            return telemetry.attitude_quaternion(s)
+        if msg_id == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            return telemetry.global_position_int(s)
+        if msg_id == M.MAVLINK_MSG_ID_GPS_RAW_INT:
+            return telemetry.gps_raw_int(s)
+        if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
+            return telemetry.sys_status(self._mag_healthy())
+        if msg_id == M.MAVLINK_MSG_ID_SYSTEM_TIME:
+            return M.MAVLink_system_time_message(int(time.time() * 1e6), s.time_boot_ms)
+        if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return self._autopilot_version()
+        if self.autopilot == "ardupilot":
+            kinds = firmware_ardupilot.MAG_MESSAGES
+            names = {M.MAVLINK_MSG_ID_RAW_IMU: 0, M.MAVLINK_MSG_ID_SCALED_IMU2: 1, M.MAVLINK_MSG_ID_SCALED_IMU3: 2}
+            k = names.get(msg_id)
+            if k is None or k >= len(self.compasses.by_priority):
+                return None
+            raw = self.compasses.by_priority[k].read(self._field_body_ut())
+            mag = self.compasses.streamed(k, raw, telemetry.BATTERY_CURRENT_A)
+            return telemetry.raw_imu(s, mag) if k == 0 else telemetry.scaled_imu(kinds[k], s, mag)
+        if msg_id == M.MAVLINK_MSG_ID_HIGHRES_IMU:
+            primary = self.compasses.primary()
+            if primary is None:
+                return None
+            raw = self._mags[primary].read(self._field_body_ut())
+            return telemetry.highres_imu(s, self.compasses.corrected_g(primary, raw))
+        names = {M.MAVLINK_MSG_ID_SCALED_IMU: 0, M.MAVLINK_MSG_ID_SCALED_IMU2: 1, M.MAVLINK_MSG_ID_SCALED_IMU3: 2}
+        i = names.get(msg_id)
+        if i is None or i >= len(self._mags):
+            return None
+        raw = self._mags[i].read(self._field_body_ut())
+        return telemetry.scaled_imu(firmware_px4.MAG_MESSAGES[i], s, self.compasses.streamed(raw))
+
+    def _autopilot_version(self) -> Any:
+        uid = 0x5349_4D00_0000_0001 if self.autopilot == "ardupilot" else 0x5349_4D00_0000_0002
+        return M.MAVLink_autopilot_version_message(CAPABILITIES[self.autopilot], FIRMWARE_VERSION[self.autopilot],
+                                                   0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5741, uid)
+
+    def _mag_healthy(self) -> bool:
+        if self.autopilot == "ardupilot":
+            return all(self.compasses.configured(k) for k in range(len(self.compasses.by_priority)))
+        return all(self.compasses.slot(i) is not None for i in range(len(self._mags)))
+
+    def _mag_by_instance(self, instance: int) -> Magnetometer:
+        mags = self.compasses.by_priority if self.autopilot == "ardupilot" else self._mags
+        if not 0 <= instance < len(mags):
+            raise ValueError(f"no compass with stream index {instance} (this vehicle has {len(mags)})")
+        return mags[instance]
+
+    # ------------------------------------------------------------------ incoming
+    def _handle(self, msg: Any, channel: _Channel) -> None:
+        target = getattr(msg, "target_system", 0)
+        if target not in (0, 1):
+            return
+        out = _Reply(self, channel)
+        if self.param_protocol.handle(msg, out):
+            return
+        kind = msg.get_type()
+        if kind == "COMMAND_LONG":
+            self._command(msg, channel, out)
+        elif kind == "REQUEST_DATA_STREAM" and self.autopilot == "ardupilot":
+            self._request_data_stream(msg, channel)
+
+    def _request_data_stream(self, msg: Any, channel: _Channel) -> None:
+        groups = DATA_STREAM_GROUPS.keys() if msg.req_stream_id == M.MAV_DATA_STREAM_ALL else [msg.req_stream_id]
+        rate = msg.req_message_rate if msg.start_stop else 0
+        for group in groups:
+            for msg_id in DATA_STREAM_GROUPS.get(group, ()):
+                channel.set_interval(msg_id, 1.0 / rate if rate > 0 else None, self._now_s())
+
+    def _command(self, msg: Any, channel: _Channel, out: _Reply) -> None:
+        cmd = msg.command
+        then: Callable[[], None] | None = None
+        if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval_us = int(msg.param1), msg.param2
+            if msg_id not in STREAMS[self.autopilot]:
+                result = M.MAV_RESULT_FAILED
+            else:
+                channel.set_interval(msg_id, interval_us / 1e6 if interval_us > 0 else None, self._now_s())
+                result = M.MAV_RESULT_ACCEPTED
+        elif cmd in (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            msg_id = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION if cmd != M.MAV_CMD_REQUEST_MESSAGE else int(msg.param1)
+            reply = self._build(msg_id, self._state(self._now_s())) if msg_id in (
+                STREAMS[self.autopilot] | {M.MAVLINK_MSG_ID_AUTOPILOT_VERSION}) else None
+            result = M.MAV_RESULT_ACCEPTED if reply is not None else M.MAV_RESULT_FAILED
+            if reply is not None:
+                then = lambda: out.reply(reply)  # noqa: E731
+        elif cmd == M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN and int(msg.param1) == 1:
+            result, then = M.MAV_RESULT_ACCEPTED, self._reboot
+        elif self.autopilot == "ardupilot":
+            fw = self.compasses.handle_command(msg, out)
+            result = M.MAV_RESULT_UNSUPPORTED if fw is None else fw
+        else:
+            result = M.MAV_RESULT_DENIED if cmd == M.MAV_CMD_PREFLIGHT_CALIBRATION else M.MAV_RESULT_UNSUPPORTED
+        out.reply(M.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+        if then is not None:
+            then()
+
+    # ------------------------------------------------------------------ faults
+    def _drop_link(self, duration_s: float) -> None:
+        until = self._now_s() + duration_s
+        for channel in self._channels:
+            channel.wire.down_until_s = until
+
+    def _reboot(self) -> None:
+        self._booting_until_s = self._now_s() + BOOT_TIME_S
+        for channel in self._channels:
+            channel.reset_rates()
+        self._later_heap.clear()
+
+    def _finish_reboot(self, now: float) -> None:
+        self._booting_until_s = -1.0
+        self._boot_s = now
+        self._next_heartbeat_s = now
+        for channel in self._channels:
+            channel.reset_rates()
+        self.compasses.boot()
+        for text in BOOT_BANNER[self.autopilot]:
+            self._later(now, None, telemetry.statustext(M.MAV_SEVERITY_INFO, text))
