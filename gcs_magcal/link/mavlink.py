@@ -220,6 +220,8 @@ class MavlinkLink(Link):
             return
         with self._send_lock:
             self.mav.send(msg)
+        if msg.get_type() == "PARAM_SET":
+            self.dispatch(msg)  # any_system subscribers see the tool's own writes, as a replay of the tlog does
 
     def _heartbeat_loop(self) -> None:
         was_lost = False

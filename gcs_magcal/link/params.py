@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from gcs_magcal.errors import LinkError
+from gcs_magcal.errors import InputError, LinkError
 
 if TYPE_CHECKING:
     from gcs_magcal.link.base import Link
@@ -233,7 +233,7 @@ class ParamClient:
         if self._default_types is not None:
             try:
                 return int(self._default_types(name))
-            except (KeyError, ValueError, LookupError):
+            except (InputError, KeyError):  # the profile does not know this name
                 return None
         return None
 
