@@ -12,7 +12,8 @@ target body frame (g = R_tᵀ [0, 0, 1]: "nose down 45°", "roll onto the left s
 down"), plus the change of heading.
 
 Completion is decided by what the fit needs, not a sample count (all three):
-enough sections lit (default 68 of 80, ArduPilot §8 suggests ≥ 70 % plus balance), the fit's
+enough sections lit (default 48 of 80) with every half of the sphere at least half lit (so
+the fit is not one-sided), the fit's
 predicted heading uncertainty ``FitResult.heading_error_deg`` below a threshold (default 0.5°),
 and the residual steady (the last fits' RMS residuals agree within 15 % + 0.05 µT).
 
@@ -36,12 +37,26 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gcs_magcal.coverage import DISPLAY_CENTRES, NUM_SECTIONS, CoverageMap, sections_of
+from gcs_magcal.coverage import DISPLAY_CENTRES, NUM_SECTIONS, SECTION_CENTRES, CoverageMap, sections_of
+from gcs_magcal.fit import FitResult
 
 # Where the field points when the session does not know (mid-northern latitudes, 60° down):
 # only used to phrase instructions, never to fit.
 DEFAULT_FIELD_NED = np.array([math.cos(math.radians(60)), 0.0, math.sin(math.radians(60))])
 _COS_5DEG = math.cos(math.radians(5))
+# The six half-spheres of body-field directions, named by the attitude that shows them when the
+# field points mostly down (gravity and field roughly along the same body axis).
+_HALVES = [
+    (name, SECTION_CENTRES[:, axis] * sign > 0.3)
+    for name, axis, sign in [
+        ("level", 2, 1),
+        ("upside down", 2, -1),
+        ("nose down", 0, 1),
+        ("nose up", 0, -1),
+        ("right side down", 1, 1),
+        ("left side down", 1, -1),
+    ]
+]
 # int16 milligauss, the range of RAW_IMU / SCALED_IMU* (ArduPilot and PX4).
 INT16_LIMIT_UT = 32767 * 0.1
 
@@ -62,14 +77,22 @@ def q_mul(p: ArrayLike, q: ArrayLike) -> NDArray[np.float64]:
 
 
 def q_to_matrix(q: ArrayLike) -> NDArray[np.float64]:
-    """Rotation matrix of a unit quaternion (body → NED when q is the attitude)."""
-    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array(
+    """Rotation matrix of a quaternion (body → NED when q is the attitude)."""
+    return q_to_matrices(np.asarray(q, dtype=float).reshape(1, 4))[0]
+
+
+def q_to_matrices(q: ArrayLike) -> NDArray[np.float64]:
+    """Rotation matrices (N, 3, 3) of quaternions (N, 4)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack(
         [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=1,
     )
 
 
@@ -197,7 +220,8 @@ class Coach:
         mode: str = "full",
         *,
         heading_threshold_deg: float = 0.5,
-        min_sections: int = 68,
+        min_sections: int = 48,
+        min_half_fraction: float = 0.5,
         max_tilt_deg: float = 30.0,
         tilt_model: str = "offset",
         max_rate_deg_s: float = 180.0,
@@ -211,6 +235,7 @@ class Coach:
         self.mode = mode
         self.heading_threshold_deg = heading_threshold_deg
         self.min_sections = min_sections
+        self.min_half_fraction = min_half_fraction
         self.max_tilt_deg = max_tilt_deg
         self.tilt_model = tilt_model
         self.max_rate_deg_s = max_rate_deg_s
@@ -237,6 +262,7 @@ class Coach:
         self._anchor_dir: NDArray[np.float64] | None = None
         self._anchor_q: NDArray[np.float64] | None = None
         self._tilt_reach: tuple[bytes, NDArray[np.bool_]] | None = None
+        self._tilt_cand: tuple[bytes, NDArray[np.float64], NDArray[np.float64]] | None = None
 
     # -- streams -----------------------------------------------------------------------------
     def observe_sample(
@@ -330,16 +356,19 @@ class Coach:
     # -- reachability (tilt mode) ------------------------------------------------------------
     def _tilt_candidates(self, f: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Attitudes with |roll|, |pitch| ≤ max tilt (grid) and the body field direction of each."""
-        t = math.radians(self.max_tilt_deg)
-        qs = [
-            q_from_euler(r, p, y)
-            for y in np.radians(np.arange(0, 360, 15))
-            for r in (-t, -t / 2, 0, t / 2, t)
-            for p in (-t, -t / 2, 0, t / 2, t)
-        ]
-        q = np.array(qs)
-        u = np.array([q_to_matrix(qi).T @ f for qi in q])
-        return q, u
+        key = np.round(f, 3).tobytes()
+        if self._tilt_cand is None or self._tilt_cand[0] != key:
+            t = math.radians(self.max_tilt_deg)
+            q = np.array(
+                [
+                    q_from_euler(r, p, y)
+                    for y in np.radians(np.arange(0, 360, 15))
+                    for r in (-t, -t / 2, 0, t / 2, t)
+                    for p in (-t, -t / 2, 0, t / 2, t)
+                ]
+            )
+            self._tilt_cand = (key, q, np.einsum("nji,j->ni", q_to_matrices(q), f))
+        return self._tilt_cand[1], self._tilt_cand[2]
 
     def reachable_sections(self, field_ned_ut: ArrayLike | None = None) -> NDArray[np.bool_]:
         """80 bools: sections the mode can reach (all in full mode)."""
@@ -363,11 +392,18 @@ class Coach:
         return self._tilt_reach[1]
 
     # -- the decision ------------------------------------------------------------------------
-    def _completion(self, coverage: CoverageMap, fit_result: object | None, needed: int, lit: int):
+    def _completion(
+        self, mask: NDArray[np.bool_], fit_result: FitResult | None, needed: int, lit: int, saturated: bool
+    ) -> tuple[bool, float, tuple[str, ...]]:
+        """(done, progress 0..1, reasons not done). ``saturated``: nothing reachable is left empty."""
         reasons: list[str] = []
-        if lit < needed:
+        if lit < needed and not saturated:
             reasons.append(f"{needed - lit} more sections to cover")
-        herr = getattr(fit_result, "heading_error_deg", None) if fit_result is not None else None
+        if self.mode == "full" and not saturated:
+            for name, half in _HALVES:
+                if np.count_nonzero(mask & half) < self.min_half_fraction * np.count_nonzero(half):
+                    reasons.append(f"few samples with the vehicle {name}")
+        herr = None if fit_result is None else fit_result.heading_error_deg
         if fit_result is not None and id(fit_result) != self._last_fit_id:
             self._last_fit_id = id(fit_result)
             self._residuals.append(float(fit_result.residual_rms))
@@ -380,7 +416,7 @@ class Coach:
         )
         if not steady:
             reasons.append("residual not steady yet")
-        p_cov = min(1.0, lit / max(1, needed))
+        p_cov = 1.0 if saturated else min(1.0, lit / max(1, needed))
         p_head = 0.0
         if herr is not None and math.isfinite(herr):
             p_head = min(1.0, self.heading_threshold_deg / max(herr, 1e-9))
@@ -390,7 +426,7 @@ class Coach:
     def advise(
         self,
         coverage: CoverageMap,
-        fit_result: object | None = None,
+        fit_result: FitResult | None = None,
         attitude_q: ArrayLike | None = None,
         field_ned_ut: ArrayLike | None = None,
         *,
@@ -399,32 +435,36 @@ class Coach:
         """The next target and instruction for this compass (pure given the observed streams)."""
         f = _unit(DEFAULT_FIELD_NED if field_ned_ut is None else field_ned_ut)
         q_now = None if attitude_q is None else _unit(attitude_q)
-        reach = self.reachable_sections(field_ned_ut)
         mask = coverage.mask
-        needed = self.min_sections if self.mode == "full" else math.ceil(0.85 * int(reach.sum()))
+        reach = self.reachable_sections(field_ned_ut)
+        needed = self.min_sections if self.mode == "full" else math.ceil(0.75 * int(reach.sum()))
         lit = int(np.count_nonzero(mask & reach))
-        done, progress, reasons = self._completion(coverage, fit_result, needed, lit)
-        warns = self.warnings(now_us)
-        kept = ()
-        model = "auto"
+        # Candidate targets: body-field directions (and, in tilt mode, the attitudes giving them).
         if self.mode == "tilt":
-            model = self.tilt_model
+            cand_q, cand = self._tilt_candidates(f)
+        else:
+            cand_q, cand = None, DISPLAY_CENTRES
+        empt = _emptiness(cand, coverage.directions())
+        saturated = coverage.n_kept > 0 and math.degrees(empt.max()) <= 2 * coverage.min_angle_deg
+        done, progress, reasons = self._completion(mask, fit_result, needed, lit, saturated)
+        kept: tuple[str, ...] = ()
+        if self.mode == "tilt":
             kept = (
-                ("soft-iron matrix (off-diagonals and scales)",)
-                if self.tilt_model == "offset"
-                else ("soft-iron off-diagonals",)
+                ("soft-iron scales and off-diagonals",) if self.tilt_model == "offset" else ("soft-iron off-diagonals",)
             )
         common = dict(
-            warnings=warns,
+            warnings=self.warnings(now_us),
             progress=1.0 if done else progress,
             sections_lit=lit,
             sections_needed=needed,
-            fit_model=model,
+            fit_model=self.tilt_model if self.mode == "tilt" else "auto",
             kept_parameters=kept,
             reasons_not_done=reasons,
         )
         if done:
             return Advice(q_now, "Done: hold still", 0.0, True, **common)
+        if cand_q is not None:
+            return self._advise_tilt(cand_q, cand, empt, q_now, f, mask, common)
 
         # Current body-frame field direction: from the samples once a fit exists (consistent with
         # the map), else from the attitude and the expected field.
@@ -434,26 +474,12 @@ class Coach:
             b = q_to_matrix(q_now).T @ f
         else:
             b = self._last_dir
-        dirs = coverage.directions()
-
-        if self.mode == "tilt":
-            return self._advise_tilt(dirs, q_now, f, mask, common)
-
-        cand = DISPLAY_CENTRES
-        empt = _emptiness(cand, dirs)
-        ok = empt >= 0.7 * empt.max()
         if b is None:
-            i = int(np.argmax(empt))
-        else:
-            travel = np.arccos(np.clip(cand @ b, -1, 1))
-            # Prefer a target a little away from here, so that reaching it means turning.
-            far = ok & (travel >= math.radians(15))
-            pool = np.flatnonzero(far if far.any() else ok)
-            i = int(pool[np.argmin(travel[pool])])
-        u = cand[i]
-        if b is None:
-            instr = "Turn the vehicle slowly in every direction"
-            return Advice(None, instr, 180.0, False, target_direction=u, **common)
+            u = cand[int(np.argmax(empt))]
+            return Advice(
+                None, "Turn the vehicle slowly in every direction", 180.0, False, target_direction=u, **common
+            )
+        u = cand[_choose(empt, np.degrees(np.arccos(np.clip(cand @ b, -1, 1))))]
         dq = _rotation_between(u, b)
         remaining = q_angle_deg(dq, [1, 0, 0, 0])
         if q_now is None:
@@ -467,27 +493,23 @@ class Coach:
         instr = self._phrase(q_now, q_t, remaining, f, mask)
         return Advice(q_t, instr, remaining, False, target_direction=u, **common)
 
-    def _advise_tilt(self, dirs, q_now, f, mask, common) -> Advice:
-        qs, us = self._tilt_candidates(f)
-        empt = _emptiness(us, dirs)
-        ok = np.flatnonzero(empt >= 0.7 * empt.max())
+    def _advise_tilt(self, qs, us, empt, q_now, f, mask, common) -> Advice:
         if q_now is None:
-            i = int(ok[0])
+            i = int(np.argmax(empt))
             instr = f"{_capital(describe_attitude(qs[i]))}, then yaw slowly through a full turn"
             return Advice(None, instr, 180.0, False, target_direction=us[i], **common)
-        travel = np.array([q_angle_deg(q_now, qs[j]) for j in ok])
-        i = int(ok[np.argmin(travel)])
-        remaining = float(travel.min())
-        instr = self._phrase(q_now, qs[i], remaining, f, mask)
-        return Advice(qs[i], instr, remaining, False, target_direction=us[i], **common)
+        travel = np.degrees(2 * np.arccos(np.clip(np.abs(qs @ q_now), 0, 1)))
+        i = _choose(empt, travel)
+        instr = self._phrase(q_now, qs[i], float(travel[i]), f, mask)
+        return Advice(qs[i], instr, float(travel[i]), False, target_direction=us[i], **common)
 
     def _phrase(self, q_now, q_t, remaining, f, mask) -> str:
         if remaining < 10:
             return "Hold it like this, turning slowly"
         text = _capital(describe_attitude(q_t)) + _yaw_phrase(q_now, q_t)
         # If a slow yaw at that tilt sweeps through several empty sections, say so.
-        yaws = [q_mul(q_from_axis_angle([0, 0, 1], a), q_t) for a in np.radians(np.arange(0, 360, 15))]
-        swept = set(sections_of(np.array([q_to_matrix(q).T @ f for q in yaws])).tolist())
+        yaws = np.array([q_mul(q_from_axis_angle([0, 0, 1], a), q_t) for a in np.radians(np.arange(0, 360, 15))])
+        swept = set(sections_of(np.einsum("nji,j->ni", q_to_matrices(yaws), f)).tolist())
         if sum(not mask[s] for s in swept if s >= 0) >= 4:
             text += ", then yaw slowly"
         return f"{text} ({remaining:.0f}° to go)"
@@ -495,6 +517,15 @@ class Coach:
 
 def _capital(s: str) -> str:
     return s[:1].upper() + s[1:]
+
+
+def _choose(emptiness: NDArray[np.float64], travel_deg: NDArray[np.float64]) -> int:
+    """Index of the target: among candidates within 30 % of the emptiest, the nearest one at least
+    15° away (so that reaching it means turning), else the nearest."""
+    ok = emptiness >= 0.7 * emptiness.max()
+    far = ok & (travel_deg >= 15)
+    pool = np.flatnonzero(far if far.any() else ok)
+    return int(pool[np.argmin(travel_deg[pool])])
 
 
 def _emptiness(candidates: NDArray[np.float64], dirs: NDArray[np.float64]) -> NDArray[np.float64]:

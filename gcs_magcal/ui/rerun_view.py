@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from gcs_magcal.coverage import NUM_SECTIONS, SECTION_TRIANGLES, CoverageMap
+from gcs_magcal.fit import FitResult
 
 COMPASS_COLOURS = [(230, 80, 60), (60, 140, 230), (90, 200, 90), (220, 180, 40)]
 _LIT = (60, 200, 90, 200)
@@ -142,7 +143,7 @@ class RerunView:
         self.rec.set_time("vehicle_time", duration=float(time_s))
 
     def log_compass(
-        self, time_s: float, instance: int, coverage: CoverageMap, fit_result: object | None = None
+        self, time_s: float, instance: int, coverage: CoverageMap, fit_result: FitResult | None = None
     ) -> None:
         """The kept cloud, its correction and coverage, and the fit of one compass."""
         rr, rec = self._rr, self.rec

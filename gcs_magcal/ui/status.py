@@ -11,6 +11,7 @@ import numpy as np
 
 from gcs_magcal.coach import Advice
 from gcs_magcal.coverage import NUM_DISPLAY_CELLS, NUM_SECTIONS, CoverageMap
+from gcs_magcal.fit import FitResult
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ class LiveStatus:
 def compass_status(
     instance: int,
     coverage: CoverageMap,
-    fit_result: object | None = None,
+    fit_result: FitResult | None = None,
     advice: Advice | None = None,
     *,
     device_id: int | None = None,
@@ -64,7 +65,7 @@ def compass_status(
     field_ut: float | None = None,
 ) -> CompassStatus:
     """Build a :class:`CompassStatus` from the live objects of one compass."""
-    heading = getattr(fit_result, "heading_error_deg", None) if fit_result is not None else None
+    heading = None if fit_result is None else fit_result.heading_error_deg
     target = None
     if advice is not None and advice.target_direction is not None:
         target = tuple(float(v) for v in advice.target_direction)
