@@ -65,24 +65,38 @@ def shape_matrix(w: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.array([[w[0], w[3], w[4]], [w[3], w[1], w[5]], [w[4], w[5], w[2]]])
 
 
+def _sym_products(a: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
+    """aᵀ E_jk c for the six symmetric unit matrices E_jk, row-wise: (N, 6)."""
+    return np.column_stack([a[:, 0] * c[:, 0], a[:, 1] * c[:, 1], a[:, 2] * c[:, 2],
+                            a[:, 0] * c[:, 1] + a[:, 1] * c[:, 0], a[:, 0] * c[:, 2] + a[:, 2] * c[:, 0],
+                            a[:, 1] * c[:, 2] + a[:, 2] * c[:, 1]])
+
+
 def residuals_and_jacobian(x: NDArray[np.float64], b: NDArray[np.float64],
                            w: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Approximate orthogonal distances d (N,) and ∂d/∂(b, w) (N, 9)."""
+    """Approximate orthogonal distances d = f/g (N,) and their exact derivatives ∂d/∂(b, w) (N, 9).
+
+    v = x − b, y = Wv, ŷ = y/|y|, q = Wŷ, g = |q|, p = (I − ŷŷᵀ) W q̂ / |y|:
+    ∂f = −qᵀdb + ŷᵀ dW v,  ∂g = −(Wp)ᵀdb + q̂ᵀ dW ŷ + pᵀ dW v,  ∂d = ∂f/g − f ∂g/g².
+    Dropping ∂g would shift the fixed point by σ²/r (the mean residual would not be zero).
+    """
     w_mat = shape_matrix(w)
-    dx = x - b
-    y = dx @ w_mat
+    v = x - b
+    y = v @ w_mat
     ny = np.sqrt(np.einsum("ij,ij->i", y, y))
     yh = y / ny[:, None]
-    grad = yh @ w_mat
-    inv_g = 1.0 / np.sqrt(np.einsum("ij,ij->i", grad, grad))
-    d = (ny - 1.0) * inv_g
+    q = yh @ w_mat
+    g = np.sqrt(np.einsum("ij,ij->i", q, q))
+    qh = q / g[:, None]
+    wq = qh @ w_mat
+    p = (wq - yh * np.einsum("ij,ij->i", yh, wq)[:, None]) / ny[:, None]
+    f = ny - 1.0
+    d = f / g
+    k = (f / g)[:, None]
     jac = np.empty((len(x), 9))
-    jac[:, :3] = -grad
-    jac[:, 3:6] = yh * dx
-    jac[:, 6] = yh[:, 0] * dx[:, 1] + yh[:, 1] * dx[:, 0]
-    jac[:, 7] = yh[:, 0] * dx[:, 2] + yh[:, 2] * dx[:, 0]
-    jac[:, 8] = yh[:, 1] * dx[:, 2] + yh[:, 2] * dx[:, 1]
-    jac *= inv_g[:, None]
+    jac[:, :3] = -q + k * (p @ w_mat)
+    jac[:, 3:] = _sym_products(yh, v) - k * (_sym_products(qh, yh) + _sym_products(p, v))
+    jac /= g[:, None]
     return d, jac
 
 
