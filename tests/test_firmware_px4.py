@@ -147,3 +147,30 @@ def test_device_ids_learned_from_mag_cal_report():
     assert dec.device_ids == {0: 197388, 1: 197644}
     assert [s.param_slot for s in PX4.compass_slots(p, dec.device_ids)][:2] == [1, 0]
     assert PX4.names(p, 0, dec.device_ids)["offset"][0] == "CAL_MAG1_XOFF"
+
+
+def _sphere(rng, n=300, strength=50.0):
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True) * strength
+
+
+def test_match_slots_by_which_calibration_makes_a_sphere():
+    rng = np.random.default_rng(5)
+    cal_a = Calibration(np.array([30.0, -12.0, 8.0]), np.diag([1.05, 0.97, 1.0]), 50.0)  # sensor 197388
+    cal_b = Calibration(np.array([-5.0, 22.0, -40.0]), np.eye(3), 50.0)  # sensor 197644
+    p = {**slot_params(0, 197644), **slot_params(1, 197388)}
+    p.update(PX4.encode(cal_b, p, 0))  # slot 0 holds sensor B's calibration (assumed mapping: stream 0 → slot 0)
+    p.update(PX4.encode(cal_a, p, 1))  # slot 1 holds sensor A's
+    raw = {0: cal_a.uncorrect(_sphere(rng)) + rng.normal(size=(300, 3)) * 0.3,  # stream 0 is sensor A
+           1: cal_b.uncorrect(_sphere(rng)) + rng.normal(size=(300, 3)) * 0.3}
+    ids = PX4.match_slots(raw, p)
+    assert ids == {0: 197388, 1: 197644}
+    bound = PX4.with_device_ids(ids)
+    assert [s.param_slot for s in bound.compass_slots(p)][:2] == [1, 0]
+    assert not bound.compass_slots(p)[0].slot_assumed and PX4.compass_slots(p)[0].slot_assumed  # shared one untouched
+    enc = bound.encode(Calibration.identity(), p, 0)
+    assert all(name.startswith("CAL_MAG1_") for name in enc)
+    assert np.allclose(bound.current_calibration(p, 0).offset, cal_a.offset, atol=1e-4)
+    # Two slots still at the default calibration tell nothing: no guess.
+    blank = {**slot_params(0, 197644), **slot_params(1, 197388)}
+    assert PX4.match_slots(raw, blank) == {}

@@ -81,6 +81,10 @@ class ArduPilotFirmware(FirmwareBase):
         canon, alt = inst["params"], inst.get("alt_params", {})
         return {role: self._resolve(params, canon[role], alt.get(role)) for role in canon}
 
+    def with_device_ids(self, device_ids: Mapping[int, int]) -> ArduPilotFirmware:
+        """ArduPilot maps streams to parameter sets by priority index, not by id: unchanged."""
+        return self
+
     def affects_unapply(self, name: str) -> set[int]:
         """Stream indices whose un-apply depends on parameter ``name`` (globals: all)."""
         role, index = self._roles.get(name, (None, None))

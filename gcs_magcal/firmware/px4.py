@@ -20,6 +20,8 @@ instance i) is assumed and the slot is marked ``slot_assumed``.
 
 from __future__ import annotations
 
+import copy
+import itertools
 from collections.abc import Mapping
 from typing import Any
 
@@ -51,12 +53,59 @@ class PX4Firmware(FirmwareBase):
 
     def __init__(self) -> None:
         super().__init__(load_profile("px4"))
+        self.device_ids: dict[int, int] = {}  # stream index → sensor device id, when known
         self._slots = {s["index"]: s["params"] for s in self.profile.data["slot"]}
         for slot in self._slots.values():
             for role, names in slot.items():
                 self._register(role, names, None)
         for role, name in self.profile.globals.items():
             self._register(role, name, None)
+
+    def with_device_ids(self, device_ids: Mapping[int, int]) -> PX4Firmware:
+        """A copy bound to this vehicle's sensors (stream index → device id): every method then
+        finds slots by CAL_MAGk_ID. Ids given here win over earlier ones; the shared
+        ``get_firmware("px4")`` instance is never changed."""
+        bound = copy.copy(self)
+        bound.device_ids = {**self.device_ids, **{int(k): int(v) for k, v in device_ids.items()}}
+        return bound
+
+    def match_slots(
+        self, raw_by_stream: Mapping[int, ArrayLike], params: Mapping[str, float], *, min_ratio: float = 2.0
+    ) -> dict[int, int]:
+        """Stream index → device id, inferred from which slot's calibration fits which sensor.
+
+        For every one-to-one pairing of streams with populated CAL_MAGk slots, each stream's raw
+        samples are corrected with its slot's S and OFF and the relative spread of |corrected|
+        (std / mean) is summed. A sensor corrected with its own slot's calibration lies on a
+        sphere; with another sensor's hard iron it does not. The best pairing is returned only
+        when its total spread is at least ``min_ratio`` times smaller than the next best
+        (otherwise {} — e.g. when all slots still hold the same default calibration).
+        Needs samples covering many directions (after collection), at least 20 per stream.
+        """
+        streams = [i for i, raw in raw_by_stream.items() if np.asarray(raw).reshape(-1, 3).shape[0] >= 20]
+        slots = [k for k, n in self._slots.items() if int(params.get(n["device_id"]) or 0) != 0]
+        if not streams or len(slots) < len(streams):
+            return {}
+        spread: dict[tuple[int, int], float] = {}
+        for i in streams:
+            raw_g = np.asarray(raw_by_stream[i], dtype=float).reshape(-1, 3) / _UT_PER_G
+            for k in slots:
+                n = self._slots[k]
+                values = [params.get(name) for name in n["offset"] + n["scale"] + n["offdiagonal"]]
+                if None in values:
+                    return {}
+                off, d, o = np.array(values[:3]), values[3:6], values[6:]
+                S = np.array([[d[0], o[0], o[1]], [o[0], d[1], o[2]], [o[1], o[2], d[2]]])
+                norms = np.linalg.norm((raw_g - off) @ S.T, axis=1)
+                spread[i, k] = float(np.std(norms) / max(np.mean(norms), 1e-12))
+        totals = sorted(
+            (sum(spread[i, k] for i, k in zip(streams, perm, strict=True)), perm)
+            for perm in itertools.permutations(slots, len(streams))
+        )
+        if len(totals) > 1 and totals[1][0] < min_ratio * totals[0][0]:
+            return {}
+        best = totals[0][1]
+        return {i: int(params[self._slots[k]["device_id"]]) for i, k in zip(streams, best, strict=True)}
 
     def affects_unapply(self, name: str) -> set[int]:
         """Nothing: the stream is raw, so no parameter changes what un-applying does."""
@@ -112,11 +161,13 @@ class PX4Firmware(FirmwareBase):
     ) -> tuple[int | None, int, bool]:
         """(CAL_MAGk index or None, device id, assumed) for stream ``stream_index``.
 
-        With ``device_ids`` the slot is the k whose CAL_MAGk_ID equals the sensor's id (PX4
+        With a device id for the stream (``device_ids``, else the ids this instance is bound to
+        by :meth:`with_device_ids`) the slot is the k whose CAL_MAGk_ID equals it (PX4
         FindCurrentCalibrationIndex); without, k = stream index (assumed).
         """
         self._check_index(stream_index)
-        if device_ids is not None and stream_index in device_ids:
+        device_ids = self.device_ids if device_ids is None else device_ids
+        if stream_index in device_ids:
             dev = int(device_ids[stream_index])
             for k, names in self._slots.items():
                 if dev != 0 and int(params.get(names["device_id"]) or 0) == dev:
