@@ -117,9 +117,6 @@ def scan_tlog_recording(path: Path) -> Recording:
 class _NullDecoder:
     """Stands in for a MagDecoder while only parameters are being collected."""
 
-    def update_param(self, name: str, value: float) -> None:
-        pass
-
     def decode(self, msg: Any) -> None:
         return None
 

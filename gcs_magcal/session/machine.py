@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gcs_magcal.calibration import Calibration
+from gcs_magcal.errors import ExitCode
 from gcs_magcal.report import CompassOutcome
 from gcs_magcal.session import events as ev
 
@@ -127,6 +128,8 @@ class CalibrationSession:
         self.field_ned_ut = field_ned_ut
         self.outcomes: list[CompassOutcome] = []
         self.plan: Any = None  # gcs_magcal.upload.plan.UploadPlan of the accepted compasses
+        self.fits: dict[int, Any] = {}  # final FitResult per compass
+        self.fit_errors: dict[int, str] = {}
         self.failure: ev.Failed | None = None
         self.upload_result: ev.UploadFinished | None = None
         self.verify_result: ev.VerifyFinished | None = None
@@ -198,7 +201,8 @@ class CalibrationSession:
 
     def _on_link_lost(self, event: ev.LinkLostEvent) -> None:
         if self.state is State.COLLECT:
-            self.fail(f"the link to the vehicle was lost during collection ({event.reason})")
+            self.fail(f"the link to the vehicle was lost during collection ({event.reason})",
+                      exit_code=ExitCode.LINK)
 
     def _on_review(self, event: ev.ReviewDecision) -> None:
         if self.state is not State.REVIEW:
@@ -245,11 +249,12 @@ class CalibrationSession:
             if missing:
                 self.fail(f"the vehicle has no compass {', '.join(map(str, missing))} "
                           f"(it reports {', '.join(map(str, sorted(slots))) or 'none'})",
-                          hint="use --compass all, or one of the compasses listed")
+                          hint="use --compass all, or one of the compasses listed", exit_code=ExitCode.USAGE)
                 return
             indices = sorted(wanted)
         if not indices:
-            self.fail("the vehicle reports no compass", hint="check COMPASS_ENABLE / the compass wiring, then reboot")
+            self.fail("the vehicle reports no compass", hint="check COMPASS_ENABLE / the compass wiring, then reboot",
+                      exit_code=ExitCode.INPUT)
             return
         for index in sorted(indices):
             slot = slots.get(index)
@@ -300,10 +305,9 @@ class CalibrationSession:
         if track.first_time_us is None:
             track.first_time_us = int(sample.time_us)
         track.last_time_us = int(sample.time_us)
-        kept = track.coverage.add(raw)
+        track.coverage.add(raw)
         if track.coach is not None:
-            track.coach.observe_sample(int(sample.time_us), raw, track.coverage, kept=kept,
-                                       streamed_ut=sample.streamed_ut)
+            track.coach.observe_sample(int(sample.time_us), raw, track.coverage, streamed_ut=sample.streamed_ut)
         return True
 
     def _on_sample(self, sample: Any) -> None:
@@ -368,6 +372,30 @@ class CalibrationSession:
 
     def _final_fit(self) -> None:
         from gcs_magcal.fit import FitError
+
+        self.fits, self.fit_errors = {}, {}
+        for index, track in sorted(self.tracks.items()):
+            try:
+                result = self._fit(track)
+            except FitError as err:
+                self.fit_errors[index] = str(err)
+                continue
+            except (ValueError, np.linalg.LinAlgError) as err:
+                self.fit_errors[index] = f"the samples cannot be fitted ({err})"
+                continue
+            track.fit = result
+            track.coverage.recentre(result.calibration)  # coverage is judged on the corrected sphere
+            self.fits[index] = result
+        self._judge()
+        n_ok = sum(o.accepted for o in self.outcomes)
+        self._go(State.REVIEW, f"{n_ok} of {len(self.outcomes)} compasses passed the gate")
+
+    def _judge(self, device_ids: Mapping[int, int | None] | None = None) -> None:
+        """Gate every fit against ``self.params`` and make the plan of the accepted ones.
+
+        ``device_ids`` (stream index → id) are the compasses of the vehicle the plan is for, when
+        it is not the one the samples came from (replay --upload): a different id refuses.
+        """
         from gcs_magcal.gate import evaluate
         from gcs_magcal.upload.plan import make_plan
 
@@ -375,41 +403,45 @@ class CalibrationSession:
         accepted: dict[int, Calibration] = {}
         for index, track in sorted(self.tracks.items()):
             outcome = CompassOutcome(index, track.device_id, track.coverage.kept_ut, track.coverage.fraction)
+            outcomes.append(outcome)
             try:
                 outcome.current = self.current_calibration(index)
             except (KeyError, ValueError):
                 outcome.current = None
-            try:
-                result = self._fit(track)
-            except FitError as err:
-                outcome.fit_error = str(err)
-                outcome.reasons = [str(err)]
-            except (ValueError, np.linalg.LinAlgError) as err:
-                outcome.fit_error = f"the samples cannot be fitted ({err})"
+            result = self.fits.get(index)
+            if result is None:
+                outcome.fit_error = self.fit_errors.get(index, "no fit")
                 outcome.reasons = [outcome.fit_error]
-            else:
-                track.fit = result
-                track.coverage.recentre(result.calibration)  # coverage is judged on the corrected sphere
-                outcome.coverage = track.coverage.fraction
-                outcome.fit = result
-                decision = evaluate(result, outcome.raw_ut, firmware=self.firmware, params=self.params,
-                                    stream_index=index, coverage_fraction=outcome.coverage,
-                                    expected_strength_ut=self.expected_strength_ut,
-                                    sensor_noise_ut=self.config.sensor_noise_ut, current=outcome.current,
-                                    force=self.config.force)
-                outcome.accepted = decision.accepted
-                outcome.reasons = list(decision.reasons)
-                outcome.warnings = list(decision.warnings)
-                single = make_plan(self.firmware, self.params, {index: result.calibration})
-                outcome.params = dict(single.new_values)
-                outcome.old_params = {k: v for k, v in single.old_values.items() if v is not None}
-                if decision.accepted:
-                    accepted[index] = result.calibration
-            outcomes.append(outcome)
+                continue
+            outcome.fit = result
+            decision = evaluate(result, outcome.raw_ut, firmware=self.firmware, params=self.params,
+                                stream_index=index, coverage_fraction=outcome.coverage,
+                                expected_strength_ut=self.expected_strength_ut,
+                                sensor_noise_ut=self.config.sensor_noise_ut, current=outcome.current,
+                                force=self.config.force)
+            outcome.accepted = decision.accepted
+            outcome.reasons = list(decision.reasons)
+            outcome.warnings = list(decision.warnings)
+            target_id = None if device_ids is None else device_ids.get(index)
+            if device_ids is not None and (target_id is None or (track.device_id and target_id != track.device_id)):
+                outcome.accepted = False
+                outcome.reasons.append(f"the vehicle's compass {index} is device {target_id}, but the samples are "
+                                       f"from device {track.device_id}: this calibration belongs to another compass")
+            single = make_plan(self.firmware, self.params, {index: result.calibration})
+            outcome.params = dict(single.new_values)
+            outcome.old_params = {k: v for k, v in single.old_values.items() if v is not None}
+            if outcome.accepted:
+                accepted[index] = result.calibration
         self.outcomes = outcomes
         self.plan = make_plan(self.firmware, self.params, accepted) if accepted else None
-        n_ok = len(accepted)
-        self._go(State.REVIEW, f"{n_ok} of {len(outcomes)} compasses passed the gate")
+
+    def retarget(self, params: Mapping[str, float]) -> None:
+        """In REVIEW: judge and plan the fits again for another vehicle's parameters (replay --upload)."""
+        if self.state is not State.REVIEW:
+            raise RuntimeError("only a reviewed session can be retargeted")
+        self.params = dict(params)
+        ids = {slot.stream_index: slot.device_id for slot in self.firmware.compass_slots(self.params)}
+        self._judge(device_ids=ids)
 
     # -- observation ---------------------------------------------------------------------------
     def lead_advice(self) -> Any:

@@ -19,13 +19,15 @@ from gcs_magcal.session import events as ev
 
 ATTITUDE_TYPES = frozenset({"ATTITUDE_QUATERNION", "ATTITUDE"})
 POSITION_TYPES = frozenset({"GLOBAL_POSITION_INT", "GPS_RAW_INT"})
+#: what MagDecoder follows besides the magnetometers (parameters, arming, current, throttle)
+DECODER_TYPES = frozenset({"PARAM_VALUE", "PARAM_SET", "HEARTBEAT", "SYS_STATUS", "VFR_HUD"})
 #: MAVLink message ids the runner asks the vehicle to stream besides the magnetometers
 AUX_MESSAGE_IDS = {"ATTITUDE_QUATERNION": 31, "ATTITUDE": 30, "GLOBAL_POSITION_INT": 33}
 
 
 def message_types(firmware: Any) -> set[str]:
     """Every message type a session subscribes to for ``firmware``."""
-    return set(firmware.mag_messages) | ATTITUDE_TYPES | POSITION_TYPES | {"PARAM_VALUE"}
+    return set(firmware.mag_messages) | ATTITUDE_TYPES | POSITION_TYPES | DECODER_TYPES
 
 
 def _param_name(msg: Any) -> str:
@@ -45,7 +47,7 @@ def euler_to_q(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 
 class MessageEvents:
-    """Turns messages into events, keeping ``decoder`` (a ``MagDecoder``) in step with PARAM_VALUE."""
+    """Turns messages into events; ``decoder`` (a ``MagDecoder``) sees every message, in order."""
 
     def __init__(self, firmware: Any, decoder: Any) -> None:
         self.firmware = firmware
@@ -56,15 +58,13 @@ class MessageEvents:
     def events(self, msg: Any) -> Iterator[Any]:
         kind = msg.get_type()
         self.counts[kind] = self.counts.get(kind, 0) + 1
-        if kind in self.firmware.mag_messages:
-            sample = self.decoder.decode(msg)
-            if sample is not None:
-                yield ev.SampleEvent(sample)
+        # the decoder sees every message: it follows parameters, arming, current and throttle
+        sample = self.decoder.decode(msg)
+        if sample is not None:
+            yield ev.SampleEvent(sample)
         elif kind == "PARAM_VALUE":
-            name = _param_name(msg)
-            value = self.firmware.param_from_wire(float(msg.param_value), int(msg.param_type))
-            self.decoder.update_param(name, value)
-            yield ev.ParamEvent(name, value)
+            yield ev.ParamEvent(_param_name(msg), self.firmware.param_from_wire(float(msg.param_value),
+                                                                                int(msg.param_type)))
         elif kind == "ATTITUDE_QUATERNION":
             self._have_quaternion = True
             q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)

@@ -1,0 +1,60 @@
+"""``gcs-magcal calibrate URL``: the live flow with the coach on screen.
+
+Connect, read the parameters, stream every compass while the coach says how to turn the
+vehicle, fit, show the report (per compass: heading error before → after, residual, offset
+uncertainty, the parameter plan old → new), ask yes/no on the terminal (``--yes`` for unattended
+use), write with echo checks and rollback, verify. Every session is a tlog under the sessions
+folder (``$GCS_MAGCAL_SESSIONS_DIR``, default ``~/.local/share/gcs-magcal/sessions``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from gcs_magcal.commands._session_cli import (
+    add_gate_arguments,
+    add_output_arguments,
+    emit,
+    human_stream,
+    terminal_views,
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("url", metavar="URL",
+                        help="vehicle connection: udpin:0.0.0.0:14550, tcp:127.0.0.1:5760, /dev/ttyACM0, "
+                             "serial:///dev/ttyUSB0:57600 …")
+    parser.add_argument("--baud", type=int, help="serial baud rate (default 115200 for USB, radios need 57600)")
+    parser.add_argument("--sysid", type=int, help="the vehicle's MAVLink system id when several are heard")
+    add_gate_arguments(parser)
+    parser.add_argument("--yes", action="store_true", help="upload without asking (unattended use)")
+    add_output_arguments(parser)
+    parser.add_argument("--resume", metavar="TLOG", type=Path,
+                        help="continue a session: re-read the samples of its tlog, then keep collecting")
+    parser.add_argument("--heavy", action="store_true",
+                        help="vehicle cannot be turned over: yaw and tilt only, fit the offsets and keep the "
+                             "current soft-iron matrix")
+    parser.add_argument("--sessions-dir", type=Path, metavar="DIR",
+                        help="where session folders (tlog, report) go (default ~/.local/share/gcs-magcal/sessions)")
+    parser.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
+                        help="MAVLink library for the link (default pymavlink)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from gcs_magcal.session.machine import SessionConfig
+    from gcs_magcal.session.runner import LiveOptions, SessionRunner
+
+    config = SessionConfig(compasses=args.compass, force=args.force, heavy=args.heavy)
+    options = LiveOptions(url=args.url, baud=args.baud, sysid=args.sysid, config=config, yes=args.yes,
+                          resume=args.resume, sessions_dir=args.sessions_dir, rerun=args.rerun,
+                          rerun_save=Path(args.rerun_save) if args.rerun_save else None, backend=args.backend)
+    runner = SessionRunner(options, out=human_stream(args), views=terminal_views(args))
+    result = runner.run()
+    closing = f"session saved in {result.folder}"
+    if result.session.failure is not None:
+        failure = result.session.failure
+        closing = f"error: {failure.reason}" + (f"\n  try: {failure.hint}" if failure.hint else "") + "\n" + closing
+    emit(args, result.report)
+    print(closing, file=human_stream(args), flush=True)
+    return result.exit_code

@@ -1,0 +1,100 @@
+"""``gcs-magcal demo``: the whole calibrate flow against the built-in simulated vehicle, unattended.
+
+A :class:`~gcs_magcal.sim.SimVehicle` (ArduPilot with three distorted compasses by default, or
+PX4) starts in this process on a free loopback TCP port in "follow" motion; the tool connects to
+it with the same ``open_link`` code as to a real drone, over a real socket. The coach's advice is
+published to the screen and to one more observer, the simulated pilot, who turns the vehicle
+toward each target attitude (``SimVehicle.set_target_attitude``) exactly as a person reads the
+screen. Then fit, gate, upload (``--yes``), verify, and the result beside the simulator's truth.
+The simulator runs ``--speed`` times faster than real time (default 4) so the demo takes well
+under two minutes; every timestamp is the vehicle's, so nothing else changes.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gcs_magcal.commands._session_cli import (
+    add_output_arguments,
+    emit,
+    human_stream,
+    positive_float,
+    terminal_views,
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
+                        help="firmware the simulated vehicle runs (default ardupilot, three compasses)")
+    add_output_arguments(parser)
+    parser.add_argument("--speed", type=positive_float, default=4.0,
+                        help="simulated time runs this many times faster than real time (default 4)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the simulated vehicle's compass errors")
+    parser.add_argument("--sessions-dir", type=Path, metavar="DIR",
+                        help="where the session folder (tlog, report) goes")
+
+
+def truth_by_instance(truth: dict[str, Any]) -> dict[int, dict[str, Any]]:
+    """The simulator's truth per stream index: the calibration that maps raw to the true field."""
+    out = {}
+    for c in truth["compasses"]:
+        cal = c["calibration"]
+        out[int(c["instance"])] = {"offset_ut": cal["offset_ut"], "matrix": cal["matrix"],
+                                   "field_strength_ut": cal.get("field_strength_ut"),
+                                   "params": c.get("ideal_params", {})}
+    return out
+
+
+def beside_truth(report: dict[str, Any]) -> str:
+    """The closing table: the tool's result next to the simulator's truth."""
+    lines = ["", "Result beside the simulator's truth:",
+             f"{'compass':<8}{'offset found (µT)':<28}{'true offset (µT)':<28}{'error':>8}  matrix err"]
+    for c in report["compasses"]:
+        truth = c.get("truth")
+        if truth is None or c["offset_ut"] is None:
+            lines.append(f"{c['instance']:<8}no fit: {'; '.join(c['reasons'])}")
+            continue
+        found = ", ".join(f"{v:+.2f}" for v in c["offset_ut"])
+        true = ", ".join(f"{v:+.2f}" for v in truth["offset_ut"])
+        matrix_error = float(np.max(np.abs(np.asarray(c["matrix"]) - np.asarray(truth["matrix"]))))
+        lines.append(f"{c['instance']:<8}{found:<28}{true:<28}{c['offset_error_ut']:>6.2f}µT  {matrix_error:.4f}")
+    lines.append(f"uploaded: {'yes' if report.get('uploaded') else 'no'}, "
+                 f"verified: {'yes' if report.get('verified') else 'no'}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from gcs_magcal.session.machine import SessionConfig
+    from gcs_magcal.session.runner import LiveOptions, SessionRunner
+    from gcs_magcal.sim import SimVehicle
+
+    out = human_stream(args)
+    sim = SimVehicle(args.autopilot, seed=args.seed, motion="follow", speed=args.speed)
+    port = sim.listen_tcp("127.0.0.1", 0)
+    with sim:
+        print(f"simulated {args.autopilot} vehicle on tcp:127.0.0.1:{port} (×{args.speed:g} speed, "
+              f"{len(sim.truth['compasses'])} compasses); the simulated pilot follows the coach", file=out)
+
+        def pilot(advice: Any) -> None:
+            # the pilot's hands: turn toward what the screen shows (nothing when there is no target)
+            if advice.target_q is not None:
+                sim.set_target_attitude(advice.target_q)
+
+        options = LiveOptions(url=f"tcp:127.0.0.1:{port}", config=SessionConfig(), yes=True,
+                              sessions_dir=args.sessions_dir, rerun=args.rerun,
+                              rerun_save=Path(args.rerun_save) if args.rerun_save else None)
+        runner = SessionRunner(options, out=out, views=terminal_views(args), advice_observers=[pilot],
+                               truth=lambda _session: truth_by_instance(sim.truth))
+        result = runner.run()
+    emit(args, result.report, beside_truth(result.report))
+    if args.json:
+        print(beside_truth(result.report), file=out)
+    failure = result.session.failure
+    if failure is not None:
+        print(f"error: {failure.reason}" + (f"\n  try: {failure.hint}" if failure.hint else ""), file=out)
+    print(f"session saved in {result.folder}", file=out)
+    return result.exit_code

@@ -1,0 +1,510 @@
+"""The live driver of a calibration session: performs what each state asks for, over a link.
+
+:class:`SessionRunner` connects (``open_link`` with the session tlog, so every frame is on disk
+as it arrives), reads the parameters, asks the vehicle for the magnetometer, attitude and
+position streams, feeds the :class:`~gcs_magcal.session.machine.CalibrationSession` from one
+ordered subscription, publishes a :class:`~gcs_magcal.ui.status.LiveStatus` to the views and the
+coach's advice to advice observers (a pilot's screen; in ``demo`` also the simulated pilot's
+hands), shows the report, asks yes/no, uploads through the upload module and verifies.
+
+Ctrl-C: before the upload nothing has been written to the vehicle (only message rates, which are
+restored); during the write the upload module rolls back; during verification the backup is
+written back. The samples stay in the tlog either way, and ``--resume TLOG`` continues.
+"""
+
+from __future__ import annotations
+
+import select
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from gcs_magcal.errors import ExitCode, GcsMagcalError, LinkError
+from gcs_magcal.report import build_report, format_report
+from gcs_magcal.session import events as ev
+from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
+from gcs_magcal.session.sources import AUX_MESSAGE_IDS, MessageEvents, message_types
+from gcs_magcal.session.store import TLOG_NAME, new_session_dir, write_report
+
+
+@dataclass
+class LiveOptions:
+    """Everything ``calibrate`` (and ``demo``) decide before connecting."""
+
+    url: str
+    baud: int | None = None
+    sysid: int | None = None
+    config: SessionConfig = field(default_factory=SessionConfig)
+    yes: bool = False  # upload without asking
+    resume: Path | None = None  # a previous session's tlog whose samples are re-read first
+    sessions_dir: Path | None = None
+    rerun: bool = False
+    rerun_save: Path | None = None
+    rate_hz: float = 50.0  # requested magnetometer rate
+    heartbeat_timeout_s: float = 10.0
+    param_timeout_s: float = 60.0
+    link_lost_timeout_s: float = 10.0  # wall time without messages before the session gives up
+    verify_s: float = 3.0  # vehicle time of streaming after the upload
+    backend: str = "pymavlink"
+    coach: bool = True
+
+
+@dataclass
+class SessionResult:
+    session: CalibrationSession
+    report: dict[str, Any]
+    folder: Path
+    tlog: Path
+    exit_code: int
+
+
+def _say_to(stream: IO[str]) -> Callable[[str], None]:
+    def say(text: str) -> None:
+        print(text, file=stream, flush=True)
+    return say
+
+
+def ask_yes_no(question: str, stream_in: IO[str] | None = None, stream_out: IO[str] | None = None) -> bool | None:
+    """Ask on the terminal; None when there is no terminal to ask (stdin is not a TTY)."""
+    stream_in = stream_in or sys.stdin
+    stream_out = stream_out or sys.stderr
+    if not stream_in.isatty():
+        return None
+    print(f"{question} [y/N] ", end="", file=stream_out, flush=True)
+    answer = stream_in.readline()
+    return answer.strip().lower() in ("y", "yes")
+
+
+class SessionRunner:
+    """Runs one live session (see the module docstring)."""
+
+    def __init__(self, options: LiveOptions, *, out: IO[str] | None = None, views: list[Any] | None = None,
+                 advice_observers: list[Callable[[Any], None]] | None = None,
+                 prompt: Callable[[str], bool | None] = ask_yes_no, stdin: IO[str] | None = None,
+                 truth: Callable[[CalibrationSession], dict[int, dict[str, Any]]] | None = None) -> None:
+        self.options = options
+        self.out = out or sys.stderr
+        self.say = _say_to(self.out)
+        self.views = list(views or [])
+        self.advice_observers = list(advice_observers or [])
+        self.prompt = prompt
+        self.stdin = stdin if stdin is not None else sys.stdin
+        self.truth = truth
+        self.link: Any = None
+        self.session: CalibrationSession | None = None
+        self.folder: Path | None = None
+        self.tlog: Path | None = None
+        self.rerun: Any = None
+        self._write_report: Any = None
+        self._verify_checks: list[Any] = []
+        self._last_advice: Any = None
+        self._interrupted = False
+
+    # -- the whole run -----------------------------------------------------------------------
+    def run(self) -> SessionResult:
+        self.folder = new_session_dir(self.options.sessions_dir)
+        self.tlog = self.folder / TLOG_NAME
+        self._warn_interrupted_uploads()
+        try:
+            self._connect()
+            session = self.session
+            assert session is not None
+            self._read_params()
+            if session.state is State.COLLECT:
+                self._collect()
+            if session.state is State.REVIEW:
+                self._review()
+            if session.state is State.UPLOAD:
+                self._upload()
+            if session.state is State.VERIFY:
+                self._verify()
+        except KeyboardInterrupt:
+            self._on_interrupt()
+        except GcsMagcalError as err:
+            if self.session is None:
+                raise
+            self.session.fail(str(err), err.hint, int(err.exit_code))
+        finally:
+            self._close()
+        return self._result()
+
+    def upload_reviewed(self, session: CalibrationSession) -> SessionResult:
+        """Send a session already in REVIEW (replay --upload) to the vehicle at ``options.url``:
+        its parameters replace the recording's, the gate and the plan are redone for it, then
+        review, upload and verify run exactly as in a live session."""
+        from gcs_magcal.link import open_link
+
+        o = self.options
+        self.folder = new_session_dir(o.sessions_dir, "upload")
+        self.tlog = self.folder / TLOG_NAME
+        self.session = session
+        session.observers.append(self._on_transition)
+        self._warn_interrupted_uploads()
+        try:
+            self.say(f"connecting to {o.url} …")
+            self.link = open_link(o.url, o.baud, sysid=o.sysid, heartbeat_timeout_s=o.heartbeat_timeout_s,
+                                  tlog_path=self.tlog, backend=o.backend)
+            if self.link.autopilot != session.firmware.name:
+                raise LinkError(f"the vehicle at {o.url} runs {self.link.autopilot}, but the recording is from "
+                                f"{session.firmware.name}", hint="upload to the vehicle the recording was made on")
+            self.say("reading parameters …")
+            session.retarget(self.link.params.fetch_all(timeout_s=o.param_timeout_s))
+            self._review()
+            if session.state is State.UPLOAD:
+                self._upload()
+            if session.state is State.VERIFY:
+                self._verify()
+        except KeyboardInterrupt:
+            self._on_interrupt()
+        except GcsMagcalError as err:
+            session.fail(str(err), err.hint, int(err.exit_code))
+        finally:
+            self._close()
+        return self._result()
+
+    # -- connect and parameters --------------------------------------------------------------
+    def _connect(self) -> None:
+        from gcs_magcal.link import open_link
+
+        o = self.options
+        self.say(f"connecting to {o.url} …")
+        self.link = open_link(o.url, o.baud, sysid=o.sysid, heartbeat_timeout_s=o.heartbeat_timeout_s,
+                              tlog_path=self.tlog, backend=o.backend)
+        firmware = self.link.firmware
+        coach_factory = None
+        if o.coach:
+            coach_factory = coach_factory_for(o.config)
+        self.session = CalibrationSession(firmware, config=o.config, coach_factory=coach_factory)
+        self.session.observers.append(self._on_transition)
+        self.say(f"connected: {self.link.autopilot} system {self.link.target_system}; session tlog {self.tlog}")
+        self.session.handle(ev.Connected(self.link.autopilot, self.link.target_system))
+
+    def _read_params(self) -> None:
+        assert self.session is not None
+        self.say("reading parameters …")
+        start = time.monotonic()
+        params = self.link.params.fetch_all(timeout_s=self.options.param_timeout_s)
+        self.say(f"read {len(params)} parameters in {time.monotonic() - start:.1f} s")
+        self.session.handle(ev.ParamsRead(params))
+        if self.options.resume is not None and self.session.state is State.COLLECT:
+            self._resume(self.options.resume)
+
+    def _resume(self, tlog: Path) -> None:
+        """Re-read a previous session's samples (un-applied with the calibration in force then)."""
+        from gcs_magcal.replay import recording_events, scan
+
+        session = self.session
+        assert session is not None
+        recording = scan(tlog)
+        if recording.autopilot != session.firmware.name:
+            raise LinkError(f"{tlog} is from a {recording.autopilot} vehicle, but this one runs "
+                            f"{session.firmware.name}", hint="resume with the tlog of this vehicle's session")
+        then = {s.stream_index: s.device_id for s in session.firmware.compass_slots(recording.params)}
+        for index, track in session.tracks.items():
+            if index in then and then[index] and track.device_id and then[index] != track.device_id:
+                raise LinkError(f"compass {index} of {tlog} had device id {then[index]}, this vehicle's has "
+                                f"{track.device_id}: the samples are from another compass",
+                                hint="resume only on the vehicle the tlog was recorded with")
+        n_before = sum(t.n_samples for t in session.tracks.values())
+        for event in recording_events(recording):
+            if isinstance(event, ev.SampleEvent | ev.AttitudeEvent | ev.PositionEvent):
+                session.handle(event)
+            if session.state is not State.COLLECT:
+                break
+        n = sum(t.n_samples for t in session.tracks.values()) - n_before
+        self.say(f"resumed {n} samples from {tlog}")
+
+    # -- collect -----------------------------------------------------------------------------
+    def _request_streams(self) -> None:
+        firmware = self.link.firmware
+        rates = {msg_id: self.options.rate_hz for msg_id in firmware.mag_message_ids.values()}
+        rates[AUX_MESSAGE_IDS["ATTITUDE_QUATERNION"]] = 10.0
+        rates[AUX_MESSAGE_IDS["GLOBAL_POSITION_INT"]] = 1.0
+        for msg_id, rate in rates.items():
+            self.link.set_message_rate(msg_id, rate)
+
+    def _collect(self) -> None:
+        from gcs_magcal.firmware import MagDecoder
+
+        session = self.session
+        assert session is not None
+        if self.options.rerun or self.options.rerun_save is not None:
+            from gcs_magcal.ui.rerun_view import RerunView
+
+            self.rerun = RerunView(self.options.rerun_save)
+            self.say(self.rerun.message)
+        source = MessageEvents(session.firmware, MagDecoder(session.firmware, session.params))
+        with self.link.subscribe(message_types(session.firmware), maxsize=50_000) as sub:
+            self._request_streams()
+            if self._stdin_is_tty():
+                self.say("turn the vehicle as the screen says; press Enter to stop early, Ctrl-C to abort")
+            for view in self.views:
+                view.start()
+            try:
+                self._collect_loop(sub, source)
+            finally:
+                for view in self.views:
+                    view.stop()
+
+    def _collect_loop(self, sub: Any, source: MessageEvents) -> None:
+        session = self.session
+        assert session is not None
+        last_status = 0.0
+        last_message = time.monotonic()
+        while session.state is State.COLLECT:
+            msg = sub.get(timeout_s=0.05)
+            now = time.monotonic()
+            if msg is not None:
+                last_message = now
+                for event in source.events(msg):
+                    session.handle(event)
+            elif now - last_message > self.options.link_lost_timeout_s:
+                session.handle(ev.LinkLostEvent(f"nothing heard for {self.options.link_lost_timeout_s:g} s"))
+                break
+            if now - last_status >= 0.1:
+                last_status = now
+                self._publish()
+                if self._enter_pressed():
+                    session.handle(ev.StopCollect("the pilot pressed Enter"))
+        self._publish()
+
+    def _stdin_is_tty(self) -> bool:
+        try:
+            return bool(self.stdin.isatty())
+        except (AttributeError, ValueError):
+            return False
+
+    def _enter_pressed(self) -> bool:
+        if not self._stdin_is_tty():
+            return False
+        try:
+            ready, _, _ = select.select([self.stdin], [], [], 0)
+        except (OSError, ValueError):
+            return False
+        if ready:
+            self.stdin.readline()
+            return True
+        return False
+
+    # -- observation -------------------------------------------------------------------------
+    def status(self) -> Any:
+        """The LiveStatus snapshot of the session right now."""
+        from gcs_magcal.ui.status import LiveStatus, compass_status
+
+        session = self.session
+        assert session is not None
+        compasses = []
+        for index, track in sorted(session.tracks.items()):
+            field_ut = None
+            if track.raw and track.fit is not None:
+                field_ut = float(np.linalg.norm(track.fit.calibration.correct(track.raw[-1])))
+            status = compass_status(index, track.coverage, track.fit, track.advice, device_id=track.device_id,
+                                    label=f"compass {index}", rate_hz=track.rate_hz(), field_ut=field_ut)
+            compasses.append(status)
+        start = session.tracks and min((t.first_time_us for t in session.tracks.values()
+                                        if t.first_time_us is not None), default=None)
+        elapsed = 0.0 if not start or session.last_time_us is None else (session.last_time_us - start) * 1e-6
+        q = None if session.attitude_q is None else tuple(float(v) for v in session.attitude_q)
+        return LiveStatus(state=session.state.value, compasses=tuple(compasses), advice=session.lead_advice(),
+                          attitude_q=q, elapsed_s=elapsed, autopilot=session.firmware.name)
+
+    def _publish(self) -> None:
+        session = self.session
+        assert session is not None
+        status = self.status()
+        for view in self.views:
+            view.update(status)
+        advice = status.advice
+        if advice is not None and advice is not self._last_advice:
+            self._last_advice = advice
+            for observer in self.advice_observers:
+                observer(advice)
+        if self.rerun is not None:
+            self._log_rerun(status)
+
+    def _log_rerun(self, status: Any) -> None:
+        session = self.session
+        assert session is not None
+        t = status.elapsed_s
+        for index, track in session.tracks.items():
+            self.rerun.log_compass(t, index, track.coverage, track.fit)
+        if session.attitude_q is not None:
+            target = None if status.advice is None else status.advice.target_q
+            self.rerun.log_attitude(t, session.attitude_q, target)
+
+    def _on_transition(self, transition: ev.Transition) -> None:
+        self.say(f"[{transition.old} → {transition.new}] {transition.reason}")
+
+    # -- review, upload, verify ----------------------------------------------------------------
+    def _review(self) -> None:
+        session = self.session
+        assert session is not None
+        print(format_report(self._report(final=False)), file=self.out, flush=True)
+        if session.plan is None:
+            self.say("no compass passed the gate: nothing will be written to the vehicle "
+                     "(--force overrides the gate, at your own risk)")
+            session.handle(ev.ReviewDecision(False))
+            return
+        if self.options.yes:
+            session.handle(ev.ReviewDecision(True))
+            return
+        answer = self.prompt("Write these parameters to the vehicle?")
+        if answer is None:
+            self.say("not asking: no terminal. Re-run with --yes to upload unattended; nothing was written.")
+            answer = False
+        session.handle(ev.ReviewDecision(bool(answer)))
+
+    def _upload(self) -> None:
+        from gcs_magcal.upload.writer import write_plan
+
+        session = self.session
+        assert session is not None
+        self.say("writing parameters …")
+        report = write_plan(self.link, session.plan, url=self.options.url, progress=self.say)
+        self._write_report = report
+        if report.interrupted:
+            self._interrupted = True
+        if not report.ok:
+            session.fail(report.summary(), None, int(ExitCode.INTERRUPTED if report.interrupted else ExitCode.UPLOAD))
+            if not report.rolled_back:
+                self.say(report.state_table())
+            return
+        session.handle(ev.UploadFinished(True, report.summary(), report))
+
+    def _verify(self) -> None:
+        from gcs_magcal.upload.verify import notices, verify_field
+
+        session = self.session
+        assert session is not None
+        params = dict(session.params) | dict(session.plan.new_values)
+        expected = {o.instance: float(o.fit.calibration.field_strength) for o in session.outcomes
+                    if o.accepted and o.fit is not None}
+        self.say(f"verifying: streaming the compasses for {self.options.verify_s:g} s …")
+        try:
+            checks = verify_field(self.link, params, expected, duration_s=self.options.verify_s)
+        except KeyboardInterrupt:
+            self._roll_back_after_write("interrupted during verification")
+            return
+        self._verify_checks = checks
+        for check in checks:
+            self.say(check.message)
+        for note in notices(session.plan, session.firmware):
+            self.say(f"note: {note}")
+        ok = bool(checks) and all(c.ok for c in checks)
+        session.handle(ev.VerifyFinished(ok, "the corrected field is steady at the expected strength" if ok
+                                         else "the corrected field did not verify (see above)", checks))
+
+    def _roll_back_after_write(self, why: str) -> None:
+        """Put the backup back (Ctrl-C after a completed write: leave the vehicle as it was)."""
+        from gcs_magcal.upload.backup import read_param_file
+        from gcs_magcal.upload.writer import restore_values
+
+        session = self.session
+        assert session is not None
+        self._interrupted = True
+        backup = self._write_report.backup_path
+        self.say(f"{why}: writing the previous values back from {backup} …")
+        report = restore_values(self.link, read_param_file(backup), url=self.options.url, progress=self.say)
+        state = "the vehicle is as before" if report.ok else "the restore did not complete: " + report.summary()
+        session.fail(f"{why}; {state}", None if report.ok else f"gcs-magcal restore URL {backup}",
+                     int(ExitCode.INTERRUPTED))
+
+    def _on_interrupt(self) -> None:
+        session = self.session
+        self._interrupted = True
+        if session is None:
+            return
+        if session.state is State.VERIFY and self._write_report is not None:
+            self._roll_back_after_write("interrupted")
+            return
+        session.fail("interrupted by Ctrl-C; nothing was written to the vehicle",
+                     f"the samples are kept: gcs-magcal calibrate URL --resume {self.tlog}", int(ExitCode.INTERRUPTED))
+
+    # -- the end -----------------------------------------------------------------------------
+    def _close(self) -> None:
+        if self.link is not None:
+            try:
+                if not getattr(self.link, "lost", False):
+                    self.link.restore_rates()
+            except (GcsMagcalError, OSError):
+                pass  # a vehicle we cannot reach keeps whatever rates it has; nothing else changed
+            except KeyboardInterrupt:
+                self._interrupted = True
+            self.link.close()
+        if self.rerun is not None:
+            self.rerun.close()
+
+    def _report(self, final: bool = True) -> dict[str, Any]:
+        session = self.session
+        assert session is not None
+        truth = self.truth(session) if self.truth is not None else {}
+        for outcome in session.outcomes:
+            outcome.truth = truth.get(outcome.instance)
+        extra: dict[str, Any] = {"state": session.state.value, "source": self.options.url,
+                                 "session_dir": str(self.folder), "tlog": str(self.tlog)}
+        if self.options.resume is not None:
+            extra["resumed_from"] = str(self.options.resume)
+        if self._write_report is not None:
+            extra["upload"] = self._write_report.to_dict()
+            extra["backup"] = str(self._write_report.backup_path)
+        if self._verify_checks:
+            extra["verify"] = [c.to_dict() for c in self._verify_checks]
+        if session.failure is not None:
+            extra["error"] = session.failure.reason
+        uploaded = self._write_report is not None and self._write_report.ok and not (
+            session.state is State.FAILED and self._interrupted)
+        verified = session.verify_result is not None and session.verify_result.ok
+        return build_report(session.firmware.name, session.outcomes, field_ned_ut=session.field_ned_ut,
+                            uploaded=uploaded if final else None, verified=verified if final else None,
+                            extra=extra)
+
+    def _result(self) -> SessionResult:
+        session = self.session
+        assert session is not None and self.folder is not None and self.tlog is not None
+        report = self._report()
+        write_report(self.folder, report)
+        return SessionResult(session, report, self.folder, self.tlog, exit_code_for(session, report))
+
+    def _warn_interrupted_uploads(self) -> None:
+        from gcs_magcal.upload.journal import find_interrupted
+
+        for upload in find_interrupted():
+            self.say(f"WARNING: {upload.message}")
+
+
+def coach_factory_for(config: SessionConfig) -> Callable[[], Any]:
+    """One Coach per compass, never done before the gate's coverage is reached.
+
+    The coach's own "done" asks for fewer sections than the gate accepts (and the final fit can
+    move a sample across a section edge), so a full-mode coach is given the gate's minimum plus
+    a margin of two sections: "done" on the screen then means the gate will not refuse coverage.
+    """
+    import math
+
+    from gcs_magcal.coach import Coach
+    from gcs_magcal.coverage import NUM_SECTIONS
+    from gcs_magcal.gate import GatePolicy
+
+    if config.heavy:
+        return lambda: Coach("tilt")
+    needed = min(NUM_SECTIONS, math.ceil(GatePolicy().coverage_min * NUM_SECTIONS) + 2)
+    return lambda: Coach("full", min_sections=needed)
+
+
+def exit_code_for(session: CalibrationSession, report: dict[str, Any]) -> int:
+    """The command's exit code for a finished session (gcs_magcal.errors.ExitCode)."""
+    if session.state is State.FAILED:
+        failure = session.failure
+        if failure is not None and failure.exit_code is not None:
+            return int(failure.exit_code)
+        if session.upload_result is not None or session.verify_result is not None:
+            return int(ExitCode.REFUSED)  # verification failed
+        return int(ExitCode.LINK)
+    if report["compasses"] and not any(c["accepted"] for c in report["compasses"]):
+        return int(ExitCode.REFUSED)
+    return int(ExitCode.OK)
