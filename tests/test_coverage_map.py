@@ -1,0 +1,87 @@
+"""CoverageMap: angle-based thinning and re-binning when the centre estimate moves."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gcs_magcal.calibration import Calibration
+from gcs_magcal.coverage import DEFAULT_MIN_ANGLE_DEG, CoverageMap
+
+
+def great_circle(step_deg: float, radius_ut: float = 50.0, offset=(0.0, 0.0, 0.0)) -> np.ndarray:
+    a = np.radians(np.arange(0.0, 360.0, step_deg))
+    return radius_ut * np.c_[np.cos(a), np.sin(a), np.zeros_like(a)] + np.asarray(offset)
+
+
+def test_thinning_angle_is_ardupilots():
+    # CompassCalibrator: θ = ½·acos(cos A/(1 − cos A)), A = 4π/(3·596) + π/3 → 0.1100 rad.
+    assert math.radians(DEFAULT_MIN_ANGLE_DEG) == pytest.approx(0.1100, abs=2e-4)
+
+
+def test_samples_closer_than_the_angle_add_nothing():
+    cal = Calibration(np.zeros(3), np.eye(3), 50.0)
+    cov = CoverageMap(cal)
+    kept = cov.extend(great_circle(1.0))
+    # A 1° stream around a circle keeps one sample per ≥ 6.3°: 360/6.3 → 57 at most.
+    assert 50 <= kept <= 57
+    assert cov.n_seen == 360 and cov.n_kept == kept
+    d = cov.directions()
+    cosines = d @ d.T - 2 * np.eye(len(d))
+    assert math.degrees(math.acos(cosines.max())) >= DEFAULT_MIN_ANGLE_DEG - 1e-9
+    # The same point again is rejected.
+    assert not cov.add(great_circle(1.0)[0])
+
+
+def test_thinning_does_not_depend_on_the_offset_estimate():
+    off = (40.0, -25.0, 10.0)
+    a = CoverageMap(Calibration(np.zeros(3), np.eye(3), 50.0))
+    b = CoverageMap(Calibration(np.array(off), np.eye(3), 50.0))
+    assert a.extend(great_circle(1.0, offset=off)) == b.extend(great_circle(1.0, offset=off))
+
+
+def test_before_any_fit_thinning_keeps_more_not_less():
+    # No estimate yet: chord measured against 20 µT, so a 50 µT field keeps ~2.5× as many.
+    fresh = CoverageMap()
+    fitted = CoverageMap(Calibration(np.zeros(3), np.eye(3), 50.0))
+    assert fresh.extend(great_circle(1.0)) > 2 * fitted.extend(great_circle(1.0))
+
+
+def test_recentre_rebins_kept_samples_without_loss_or_double_count():
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(1500, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    offset = np.array([60.0, -45.0, 30.0])  # larger than the field: raw directions are lopsided
+    raw = 48.0 * v + offset
+    cov = CoverageMap()
+    cov.extend(raw)
+    kept_before = cov.kept_ut
+    lopsided = cov.fraction
+    cov.recentre(Calibration(offset, np.eye(3), 48.0))
+    assert np.array_equal(cov.kept_ut, kept_before)  # the kept set is unchanged
+    assert cov.section_counts.sum() == cov.n_kept  # each kept sample counted exactly once
+    assert lopsided < 0.5 < 0.95 < cov.fraction
+    # Re-centring again on the same estimate changes nothing.
+    mask = cov.mask.copy()
+    cov.recentre(Calibration(offset, np.eye(3), 48.0))
+    assert np.array_equal(cov.mask, mask) and cov.section_counts.sum() == cov.n_kept
+
+
+def test_sections_follow_the_estimate_when_it_moves():
+    # One sample, seen from two centres: its section follows the direction from the centre.
+    cov = CoverageMap(Calibration(np.zeros(3), np.eye(3), 50.0))
+    sample = np.array([3.0, 4.0, 50.0])
+    cov.add(sample)
+    up = cov.mask.copy()
+    cov.recentre(Calibration(2 * sample, np.eye(3), 50.0))
+    assert cov.n_lit == 1 and not np.array_equal(cov.mask, up)
+    assert np.flatnonzero(cov.mask)[0] == (np.flatnonzero(up)[0] + 40) % 80  # now seen from above
+
+
+def test_non_finite_samples_are_refused_and_counted():
+    cov = CoverageMap()
+    assert not cov.add([np.nan, 1.0, 2.0])
+    assert not cov.add([np.inf, 1.0, 2.0])
+    assert cov.n_seen == 2 and cov.n_rejected_nonfinite == 2 and cov.n_kept == 0
+    with pytest.raises(ValueError):
+        CoverageMap(min_angle_deg=120)
