@@ -225,3 +225,15 @@ def test_param_types_and_heartbeat():
     hb.autopilot = mavlink.MAV_AUTOPILOT_INVALID
     with pytest.raises(Exception, match="GCS"):
         firmware_from_heartbeat(hb)
+
+
+def test_old_builds_add_the_motor_term_before_the_matrix():
+    # Before COMPASS_SCALE existed, correct_field did: += OFS; += MOT·thr_or_curr; M·.
+    p = vehicle_params(0, ofs=(10, 20, 30), dia=(1.1, 0.9, 1.0), mot=(5.0, -2.0, 1.0), motct=2)
+    del p["COMPASS_SCALE"]
+    raw_mg = np.array([100.0, -50.0, 300.0])
+    M = np.diag([1.1, 0.9, 1.0])
+    streamed_mg = M @ (raw_mg + [10, 20, 30] + 10.0 * np.array([5.0, -2.0, 1.0]))
+    motor = MotorState(current_a=10.0)
+    assert np.allclose(AP.apply(raw_mg / 10, p, 0, motor=motor) * 10, streamed_mg)
+    assert np.allclose(AP.unapply(streamed_mg / 10, p, 0, motor=motor), raw_mg / 10)

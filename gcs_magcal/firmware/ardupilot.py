@@ -12,6 +12,8 @@ RAW_IMU / SCALED_IMU2 / SCALED_IMU3 carry ``streamed`` of the priority-1/2/3 com
 
     raw = M⁻¹ (streamed − MOT_term) / s − OFS
 
+(Builds without COMPASS_SCALE, before 4.0, added MOT_term before M: ``M · (raw + OFS + MOT_term)``.)
+
 Encoding a fit ``corrected = A (raw − b)`` (µT; ×10 for mG) needs ``M·s = A`` and ``OFS = −10 b``.
 The scale is split the way ArduPilot's own calibrator stores it (CompassCalibrator ``fix_radius``:
 DIA/ODI describe the ellipsoid's shape, COMPASS_SCALE the ratio of expected to measured field):
@@ -165,6 +167,10 @@ class ArduPilotFirmware(FirmwareBase):
         s = float(scale) if scale is not None and self.scale_honoured(float(scale)) else 1.0
         return M, s, np.array(ofs, dtype=float), self._motor_term_mg(params, stream_index, n, motor)
 
+    def _motor_before_matrix(self, params: Mapping[str, float], stream_index: int) -> bool:
+        """Builds without COMPASS_SCALE (before ArduPilot 4.0) added MOT·thr before M, not after."""
+        return bool(params) and self.names(params, stream_index)["scale"] not in params
+
     def scale_honoured(self, scale: float) -> bool:
         """ArduPilot ``have_scale_factor``: SCALE is used only inside [1/1.5, 1.5]."""
         return self.limits["scale_min"] <= scale <= self.limits["scale_max"]
@@ -231,7 +237,10 @@ class ArduPilotFirmware(FirmwareBase):
         """
         rows, single = as_rows(raw_ut)
         M, s, ofs_mg, mot_mg = self._model(params, stream_index, motor)
-        out_mg = (s * (rows * _MG_PER_UT + ofs_mg)) @ M.T + mot_mg
+        if self._motor_before_matrix(params, stream_index):
+            out_mg = (rows * _MG_PER_UT + ofs_mg + mot_mg) @ M.T
+        else:
+            out_mg = (s * (rows * _MG_PER_UT + ofs_mg)) @ M.T + mot_mg
         if quantize:
             out_mg = np.clip(np.trunc(out_mg), -32768, 32767)
         out = out_mg / _MG_PER_UT
@@ -250,7 +259,10 @@ class ArduPilotFirmware(FirmwareBase):
         """Streamed (corrected) field → raw body field, µT: ``raw = M⁻¹(streamed − MOT)/s − OFS``."""
         rows, single = as_rows(streamed_ut)
         M, s, ofs_mg, mot_mg = self._model(params, stream_index, motor)
-        raw_mg = np.linalg.solve(M, (rows * _MG_PER_UT - mot_mg).T).T / s - ofs_mg
+        if self._motor_before_matrix(params, stream_index):
+            raw_mg = np.linalg.solve(M, (rows * _MG_PER_UT).T).T - mot_mg - ofs_mg
+        else:
+            raw_mg = np.linalg.solve(M, (rows * _MG_PER_UT - mot_mg).T).T / s - ofs_mg
         out = raw_mg / _MG_PER_UT
         return out[0] if single else out
 
