@@ -68,6 +68,24 @@ def crlb(distortion: NDArray[np.float64], directions: NDArray[np.float64], noise
     return np.linalg.inv(g.T @ g / noise_ut**2)
 
 
+def held_crlb(bound: NDArray[np.float64], distortion: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The bound with det(D) known (field strength given): J⁻¹ − J⁻¹cᵀ(cJ⁻¹cᵀ)⁻¹cJ⁻¹, c = ∂ log det D/∂θ."""
+    inv = np.linalg.inv(distortion)
+    c = np.r_[np.zeros(3), inv[0, 0], inv[1, 1], inv[2, 2], 2 * inv[0, 1], 2 * inv[0, 2], 2 * inv[1, 2]][None, :]
+    k = bound @ c.T
+    return bound - k @ k.T / float(c @ k)
+
+
+def ideal_calibration(rng: np.random.Generator, bound: NDArray[np.float64], distortion: NDArray[np.float64],
+                      bias: NDArray[np.float64]) -> Calibration:
+    """An efficient unbiased estimate: θ̂ ~ N(θ, CRLB), as a calibration (A = H·D̂⁻¹)."""
+    vals, vecs = np.linalg.eigh(0.5 * (bound + bound.T))
+    delta = vecs @ (np.sqrt(np.maximum(vals, 0)) * rng.normal(size=9))
+    e = delta[3:]
+    d_hat = distortion + np.array([[e[0], e[3], e[4]], [e[3], e[1], e[5]], [e[4], e[5], e[2]]])
+    return Calibration(bias + delta[:3], FIELD_UT * np.linalg.inv(d_hat), FIELD_UT)
+
+
 def d_entries(d: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.array([d[0, 0], d[1, 1], d[2, 2], d[0, 1], d[0, 2], d[1, 2]])
 
@@ -153,13 +171,15 @@ def run_scenario(sc: Scenario, trials: int, rng: np.random.Generator) -> tuple[d
                                                for m in METHODS}
     fails = dict.fromkeys(METHODS, 0)
     models: dict[str, int] = {}
-    bound_b, bound_d, times = [], [], []
+    bound_b, bound_d, times, ideal_heading = [], [], [], []
     for _ in range(trials):
         d, b = syn.random_distortion(rng, FIELD_UT)
         d *= FIELD_UT / np.linalg.det(d) ** (1 / 3)
         u = syn.body_directions(rng, sc.n, sc.tilt_max_deg, INCLINATION_DEG)
         x = syn.samples(rng, u, d, b, sc.noise_ut)
         c = crlb(d, u, sc.noise_ut)
+        ideal_heading.append(heading_errors_deg(
+            ideal_calibration(rng, held_crlb(c, d) if sc.field_given else c, d, b), d, b))
         bound_b.append(np.trace(c[:3, :3]))
         bound_d.append(np.trace(c[3:, 3:]))
         h = FIELD_UT if sc.field_given else None
@@ -203,7 +223,8 @@ def run_scenario(sc: Scenario, trials: int, rng: np.random.Generator) -> tuple[d
             "pred_p95": float(np.percentile(e["pred"], 95)) if e["pred"] else None,
             "fails": fails[m],
         }
-    info = {"crlb_offset": rb, "crlb_matrix": rd, "models": models, "ml_ms": 1e3 * float(np.median(times))}
+    info = {"crlb_offset": rb, "crlb_matrix": rd, "models": models, "ml_ms": 1e3 * float(np.median(times)),
+            "ideal_head_p95": float(np.percentile(ideal_heading, 95))}
     return table, info
 
 
@@ -240,6 +261,8 @@ def main() -> None:
         table, info = run_scenario(sc, args.trials, rng)
         md.append(f"\n## {sc.name}\n")
         md.append(f"CRLB: offset {info['crlb_offset']:.3g} µT, matrix {info['crlb_matrix']:.3g} µT. "
+                  f"Heading p95 of an ideal efficient estimator (θ̂ drawn from N(θ, CRLB){', det D known' if sc.field_given else ''}): "
+                  f"{info['ideal_head_p95']:.3g}°. "
                   f"Models chosen by `ml` auto: {info['models']}; median `ml` fit time {info['ml_ms']:.1f} ms.\n")
         md.append("| method | offset RMS / CRLB | matrix RMS / CRLB | offset RMS µT | worst offset µT | "
                   "heading p95 ° | heading max ° | failures |")

@@ -8,9 +8,9 @@ estimate minimises Σ d_i², d_i the orthogonal distance of x_i to the surface (
 Parameters θ = (b, φ) with the six entries w = [W11, W22, W33, W12, W13, W23] = P φ + w0, so
 one solver serves every model: "full" (P = I), "diagonal" (3 diagonal entries), "offset"
 (W = w·I, a sphere) and each of them with the radius held at the known field
-strength. Holding the radius r = det(W)^(−1/3) at the known field strength (any model) adds one
-stiff pseudo-residual ρ·(⅓ log det W + log r): the constraint that fixes the vertical offset
-of a vehicle that can only be yawed. The Jacobian rows are ∂f/∂b = −(Wŷ)ᵀ, ∂f/∂W_jk = ŷ_j d_k + ŷ_k d_j (j≠k),
+strength. Holding the radius r = det(W)^(−1/3) at the known field strength (any model) is done
+by parametrising W = Ŵ·det(Ŵ)^(−1/3)/r: the constraint that fixes the vertical offset of a
+vehicle that can only be yawed. The Jacobian rows are ∂f/∂b = −(Wŷ)ᵀ, ∂f/∂W_jk = ŷ_j d_k + ŷ_k d_j (j≠k),
 ŷ_j d_j (j = k), each divided by |Wŷ| (whose own derivative is second order and is ignored).
 At convergence σ̂² = Σd²/(N − p) and Cov(θ) = σ̂² (JᵀJ)⁻¹ (Gauss–Newton information).
 """
@@ -51,10 +51,7 @@ class ShapeModel:
 
     def phi(self, w: NDArray[np.float64]) -> NDArray[np.float64]:
         """Least-squares projection of a full shape vector onto the model (a starting point)."""
-        phi = np.linalg.lstsq(self.basis, w, rcond=None)[0]
-        if self.held_radius is not None:  # rescale so the start already has the held radius
-            phi *= np.linalg.det(shape_matrix(self.basis @ phi)) ** (-1 / 3) / self.held_radius
-        return phi
+        return np.linalg.lstsq(self.basis, w, rcond=None)[0]
 
 
 def shape_vector(w_mat: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -112,52 +109,63 @@ def distances(x: NDArray[np.float64], e: Ellipsoid) -> NDArray[np.float64]:
 class MLFit:
     ellipsoid: Ellipsoid
     model: ShapeModel
-    jacobian: NDArray[np.float64]  # (N [+1], n) ∂d/∂(b, φ) at the solution (+ the held-radius row)
+    jacobian: NDArray[np.float64]  # (N, n) ∂d/∂(b, φ) at the solution
+    lift: NDArray[np.float64]  # (9, n) ∂(b, w)/∂(b, φ)
     residuals: NDArray[np.float64]  # (N,) d at the solution
     iterations: int
 
 
-_HOLD_WEIGHT = 1e4  # ρ / √N: makes the held radius a constraint to ~1e-8 relative
+def _logdet_gradient(w_mat: NDArray[np.float64]) -> NDArray[np.float64]:
+    """∂ log det W / ∂w for the six entries (off-diagonals count twice)."""
+    inv = np.linalg.inv(w_mat)
+    return np.array([inv[0, 0], inv[1, 1], inv[2, 2], 2 * inv[0, 1], 2 * inv[0, 2], 2 * inv[1, 2]])
+
+
+def _shape_and_lift(phi: NDArray[np.float64], model: ShapeModel) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """w(φ) and ∂(b, w)/∂(b, φ) (9 × n).
+
+    Free radius: w = Pφ. Held radius r_h: w = ŵ · det(Ŵ)^(−1/3) / r_h with ŵ = Pφ, so
+    det(W)^(−1/3) = r_h exactly and ∂w/∂φ = c (I − ⅓ ŵ gᵀ) P, g = ∂ log det Ŵ/∂ŵ, c the factor.
+    (The overall scale of φ is then a free gauge direction, harmless to LM and to the pinv.)
+    """
+    w_hat = model.basis @ phi
+    lift = np.zeros((9, 3 + model.basis.shape[1]))
+    lift[:3, :3] = np.eye(3)
+    if model.held_radius is None:
+        lift[3:, 3:] = model.basis
+        return w_hat, lift
+    w_mat = shape_matrix(w_hat)
+    det = np.linalg.det(w_mat)
+    c = np.sign(det) * abs(det) ** (-1.0 / 3.0) / model.held_radius
+    lift[3:, 3:] = c * (np.eye(6) - np.outer(w_hat, _logdet_gradient(w_mat)) / 3.0) @ model.basis
+    return c * w_hat, lift
 
 
 def _system(x: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel
             ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Residuals and Jacobian in the model's parameters, plus the held-radius row if any.
-
-    Returns (d, J_d, extra_residual, extra_row): the sample part (reported as residuals) and
-    the constraint part (only in the normal equations)."""
-    w = model.basis @ phi
+    """Residuals d, Jacobian in the model's parameters, the shape vector w, and the lift to (b, w)."""
+    w, lift = _shape_and_lift(phi, model)
     d, jac = residuals_and_jacobian(x, b, w)
-    j = np.hstack([jac[:, :3], jac[:, 3:] @ model.basis])
-    if model.held_radius is None:
-        return d, j, np.zeros(0), np.zeros((0, j.shape[1]))
-    w_mat = shape_matrix(w)
-    rho = _HOLD_WEIGHT * np.sqrt(len(x))
-    sign, logdet = np.linalg.slogdet(w_mat)
-    g = rho * (logdet / 3.0 + np.log(model.held_radius)) if sign > 0 else np.inf
-    inv = np.linalg.inv(w_mat)
-    dg = rho / 3.0 * np.array([inv[0, 0], inv[1, 1], inv[2, 2], 2 * inv[0, 1], 2 * inv[0, 2], 2 * inv[1, 2]])
-    row = np.concatenate([np.zeros(3), dg @ model.basis])
-    return d, j, np.array([g]), row[None, :]
+    return d, jac @ lift, w, lift
 
 
 def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter: int = _MAX_ITER) -> MLFit:
-    """Levenberg–Marquardt on Σ d_i² (+ the held-radius constraint) from ``start`` (normalised samples)."""
+    """Levenberg–Marquardt on Σ d_i² from ``start`` (normalised samples)."""
     b = start.offset.copy()
     phi = model.phi(shape_vector(start.shape))
-    d, j, g, gj = _system(x, b, phi, model)
-    cost = float(d @ d + g @ g)
+    d, j, w, lift = _system(x, b, phi, model)
+    cost = float(d @ d)
     lam = 1e-3
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007 - reported as MLFit.iterations
-        jtj = j.T @ j + gj.T @ gj
-        jtd = j.T @ d + gj.T @ g
+        jtj = j.T @ j
+        jtd = j.T @ d
         improved = False
         while lam < 1e8:
-            step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtd)
+            step = np.linalg.lstsq(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtd, rcond=None)[0]
             b_new, phi_new = b + step[:3], phi + step[3:]
-            d_new, j_new, g_new, gj_new = _system(x, b_new, phi_new, model)
-            cost_new = float(d_new @ d_new + g_new @ g_new)
+            new = _system(x, b_new, phi_new, model)
+            cost_new = float(new[0] @ new[0])
             if np.isfinite(cost_new) and cost_new <= cost:
                 improved = True
                 break
@@ -165,17 +173,14 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
         if not improved:
             break
         converged = cost - cost_new <= _TOL * cost
-        b, phi, d, j, g, gj, cost = b_new, phi_new, d_new, j_new, g_new, gj_new, cost_new
+        b, phi, cost = b_new, phi_new, cost_new
+        d, j, w, lift = new
         lam = max(lam / 10.0, 1e-9)
         if converged:
             break
-    return MLFit(Ellipsoid(b, shape_matrix(model.basis @ phi)), model, np.vstack([j, gj]), d, it)
+    return MLFit(Ellipsoid(b, shape_matrix(w)), model, j, lift, d, it)
 
 
 def covariance(fit: MLFit, noise_var: float) -> NDArray[np.float64]:
     """σ² (JᵀJ)⁻¹ for (b, w) (9 × 9); entries of parameters the model does not fit are zero."""
-    cov_m = noise_var * np.linalg.pinv(fit.jacobian.T @ fit.jacobian)
-    lift = np.zeros((9, 3 + fit.model.basis.shape[1]))  # (b, w) = lift · (b, φ), w = P φ
-    lift[:3, :3] = np.eye(3)
-    lift[3:, 3:] = fit.model.basis
-    return lift @ cov_m @ lift.T
+    return fit.lift @ (noise_var * np.linalg.pinv(fit.jacobian.T @ fit.jacobian)) @ fit.lift.T
