@@ -261,7 +261,8 @@ def main() -> None:
         table, info = run_scenario(sc, args.trials, rng)
         md.append(f"\n## {sc.name}\n")
         md.append(f"CRLB: offset {info['crlb_offset']:.3g} µT, matrix {info['crlb_matrix']:.3g} µT. "
-                  f"Heading p95 of an ideal efficient estimator (θ̂ drawn from N(θ, CRLB){', det D known' if sc.field_given else ''}): "
+                  f"Heading p95 of an ideal efficient estimator (θ̂ drawn from N(θ, CRLB)"
+                  f"{', det D known' if sc.field_given else ''}): "
                   f"{info['ideal_head_p95']:.3g}°. "
                   f"Models chosen by `ml` auto: {info['models']}; median `ml` fit time {info['ml_ms']:.1f} ms.\n")
         md.append("| method | offset RMS / CRLB | matrix RMS / CRLB | offset RMS µT | worst offset µT | "
