@@ -126,8 +126,11 @@ def test_check_and_notes():
     assert PX4.check({"CAL_MAG0_XODIAG": 1.5}, p, 0)  # not positive definite
     assert not PX4.check({"CAL_MAG0_XSCALE": 1.2}, p, 0)
     notes = PX4.notes({"CAL_MAG0_XOFF": 0.104}, p, 0)
-    assert notes and "reboot" in notes[0]
+    assert len(notes) == 1 and "reboot" in notes[0]
     assert not PX4.notes({"CAL_MAG0_XOFF": 0.2}, p, 0)
+    two = {**p, **slot_params(1, 197644)}
+    assert any("assumed" in n for n in PX4.notes({"CAL_MAG0_XOFF": 0.2}, two, 0))
+    assert not PX4.notes({"CAL_MAG0_XOFF": 0.2}, two, 0, device_ids={0: 197388})
 
 
 def test_device_ids_learned_from_mag_cal_report():

@@ -348,18 +348,23 @@ class PX4Firmware(FirmwareBase):
         self, encoded: Mapping[str, float], params: Mapping[str, float], stream_index: int, *,
         device_ids: Mapping[int, int] | None = None,
     ) -> list[str]:
-        """Soft findings: large offsets (PX4 warns above 1.3 G) and changes too small to apply live.
+        """Soft findings: an assumed slot, large offsets (PX4 warns above 1.3 G), and changes too
+        small to apply live.
 
         PX4 applies a new calibration live only when OFF moves by more than 0.005 G or SCALE/ODIAG
         by more than 0.01; smaller changes are echoed, stored, and take effect after a reboot.
         """
-        k, _, _ = self.slot_for(params, stream_index, device_ids)
+        k, _, assumed = self.slot_for(params, stream_index, device_ids)
         if k is None:
             return []
         n = self._slots[k]
         lim = self.limits
         merged = {**params, **encoded}
         out = []
+        populated = sum(1 for m in self._slots.values() if int(params.get(m["device_id"]) or 0) != 0)
+        if assumed and populated > 1:
+            out.append(f"CAL_MAG{k} is assumed to belong to compass {stream_index} (stream index = slot): "
+                       "PX4 matches slots by device id, which the stream does not carry")
         off = np.array([float(merged.get(name, 0.0)) for name in n["offset"]])
         if np.linalg.norm(off) > lim["offset_warn_g"]:
             out.append(f"offset length {np.linalg.norm(off):.2f} G exceeds {lim['offset_warn_g']} G (PX4 warns)")
