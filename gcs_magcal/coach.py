@@ -4,7 +4,7 @@ Geometry. With R the attitude (body → NED, quaternion [w, x, y, z]) and f the 
 NED, the field seen in the body (fitting) frame is b = Rᵀ f. Coverage is kept on the directions
 of the corrected samples (:mod:`gcs_magcal.coverage`), so the pilot has to bring b onto the
 directions still missing. The coach picks a target direction u in the emptiest region (largest
-angle to every kept direction, within 30 % of the emptiest), the nearest one to the current b,
+angle to every kept direction, within 20 % of the emptiest), the nearest one to the current b,
 and the rotation nearest to the current attitude that brings the field there: R_t = R Δ with
 Δ the shortest body-frame rotation taking u onto b (then R_tᵀ f = Δᵀ b = u). ``remaining_deg``
 is the angle of Δ. The instruction describes R_t as the pilot sees it: where gravity falls in the
@@ -154,9 +154,9 @@ def describe_attitude(q: ArrayLike) -> str:
     horiz = math.degrees(math.atan2(g[1], g[0]))  # which body side is lowest
     sides = [(0, "nose"), (90, "right side"), (180, "tail"), (-90, "left side"), (-180, "tail")]
     side = min(sides, key=lambda s: abs(horiz - s[0]))[1]
-    if tilt > 110:
-        return f"upside down, {side} down {round(180 - tilt, -1):.0f}°"
-    if 70 <= tilt <= 110:
+    if tilt > 120:
+        return f"upside down, {side} down {round((180 - tilt) / 5) * 5:.0f}°"
+    if 70 <= tilt <= 120:
         return {"nose": "nose straight down", "tail": "nose straight up"}.get(side, f"roll onto the {side}")
     if side == "tail":
         return f"nose up {round(tilt / 5) * 5:.0f}°"
@@ -520,9 +520,9 @@ def _capital(s: str) -> str:
 
 
 def _choose(emptiness: NDArray[np.float64], travel_deg: NDArray[np.float64]) -> int:
-    """Index of the target: among candidates within 30 % of the emptiest, the nearest one at least
+    """Index of the target: among candidates within 20 % of the emptiest, the nearest one at least
     15° away (so that reaching it means turning), else the nearest."""
-    ok = emptiness >= 0.7 * emptiness.max()
+    ok = emptiness >= 0.8 * emptiness.max()
     far = ok & (travel_deg >= 15)
     pool = np.flatnonzero(far if far.any() else ok)
     return int(pool[np.argmin(travel_deg[pool])])
