@@ -250,9 +250,11 @@ class ParamClient:
         if ptype is None:  # never seen and not in the profile: learn the stored type first
             self.read([name], timeout_s=min(2.0, timeout_s / 3))
             ptype = self.param_type(name)
-            if ptype is None:
+        if ptype is None:
+            if self.bytewise:  # PX4 ignores a PARAM_SET of the wrong type: sending would prove nothing
                 return ParamResult(name, value, "unknown", None, 0,
                                    "the vehicle did not report this parameter; nothing was sent")
+            ptype = REAL32  # C-cast firmware (ArduPilot) stores by its own type whatever we say
         if ptype in _INT_CODES and value != int(value):
             return ParamResult(name, value, "refused", None, 0, "an integer parameter; nothing was sent")
         bits = encode_param_bits(value, ptype, self.bytewise)
