@@ -133,7 +133,8 @@ def _refuse_unmoved(x: NDArray[np.float64], field_strength: float | None) -> Non
         missing = missing_directions(np.atleast_2d(seen))
         raise InsufficientCoverageError(
             f"all {len(x)} samples point the same way (they vary by only {spread:.2g} µT): the vehicle was "
-            f"not rotated; missing directions: {describe(missing)}", _COVERAGE_HINT, missing)
+            f"not rotated; missing directions: {describe(missing)}",
+            "rotate the vehicle through every orientation (each side down in turn)", missing)
 
 
 def _estimate(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, method: str, model: ShapeModel,
