@@ -85,9 +85,8 @@ def _open_tlog(path: Path) -> Any:
 
     try:
         return open_link(str(path))
-    except GcsMagcalError as err:
-        raise InputError(f"{path} holds no usable MAVLink vehicle data: {err}",
-                         hint="check that it is a telemetry log (.tlog) with the vehicle's heartbeat") from None
+    except GcsMagcalError as err:  # a recording that is not a vehicle's: bad input, not a bad link
+        raise InputError(str(err), hint=err.hint or "check that it is a telemetry log (.tlog) of a vehicle") from None
 
 
 def scan_tlog_recording(path: Path) -> Recording:
@@ -265,7 +264,7 @@ def replay(path: str | Path, *, config: SessionConfig | None = None,
         raise InputError(f"{recording.path} has no readings of compass {', '.join(map(str, missing))} "
                          f"(it has {', '.join(map(str, sorted(recording.instances)))})",
                          hint="choose one of those with --compass, or --compass all")
-    config = dataclasses.replace(config, compasses=frozenset(wanted), live_fit=False)
+    config = dataclasses.replace(config, compasses=frozenset(wanted), live_fit=False, compasses_seen=True)
     session = CalibrationSession(recording.firmware, config=config)
     session.handle(ev.Connected(recording.autopilot, 0))
     # the final parameters, so the compass slots open as after a live parameter download

@@ -76,6 +76,8 @@ class SessionConfig:
     heavy: bool = False  # yaw-and-tilt only: fit offsets, keep the current soft-iron matrix
     max_collect_s: float | None = None  # give up collecting after this much vehicle time
     sensor_noise_ut: float | None = None  # σ from a still period, when known (gate's residual check)
+    compasses_seen: bool = False  # replay: ``compasses`` were seen streaming, so they exist whatever
+    #                               the parameters say (a log without COMPASS_DEV_ID, say)
 
 
 @dataclass
@@ -240,10 +242,11 @@ class CalibrationSession:
     def _open_tracks(self) -> None:
         from gcs_magcal.coverage import CoverageMap
 
-        slots = {slot.stream_index: slot for slot in self.firmware.compass_slots(self.params)}
+        slots = {slot.stream_index: slot for slot in self.firmware.compass_slots(self.params)
+                 if slot.present or self.config.compasses_seen}
         wanted = self.config.compasses
         if wanted is None:
-            indices = [i for i, s in slots.items() if getattr(s, "present", True)]
+            indices = list(slots)
         else:
             missing = sorted(set(wanted) - set(slots))
             if missing:

@@ -1,0 +1,70 @@
+"""``gcs-magcal replay FILE``: calibrate offline from a recording, with the same report.
+
+FILE is a tlog (this tool's sessions, Mission Planner, QGroundControl, MAVProxy) or an
+ArduPilot DataFlash ``.bin`` log. The calibration in force at each sample (PARAM_VALUE / PARM
+rows in the recording) is un-applied, the samples go through the session's own acceptance,
+coverage, fit and gate, and the report is the one ``calibrate`` prints. ``--upload URL`` then
+sends the result to a vehicle: its parameters are read, the gate and the plan are redone for
+it (a compass with another device id is refused), and the same verified write and check follow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from gcs_magcal.commands._session_cli import add_gate_arguments, emit, human_stream
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", metavar="FILE", type=Path, help="a .tlog or an ArduPilot DataFlash .bin log")
+    parser.add_argument("--json", action="store_true", help="print the JSON report on stdout (nothing else)")
+    add_gate_arguments(parser)
+    parser.add_argument("--upload", metavar="URL", help="write the accepted calibration to the vehicle at URL")
+    parser.add_argument("--baud", type=int, help="serial baud rate for --upload")
+    parser.add_argument("--yes", action="store_true", help="with --upload: write without asking")
+    parser.add_argument("--heavy", action="store_true",
+                        help="the recording is yaw and tilt only: fit the offsets, keep the soft-iron matrix")
+
+
+def run(args: argparse.Namespace) -> int:
+    from gcs_magcal.errors import ExitCode
+    from gcs_magcal.replay import replay
+    from gcs_magcal.report import build_report, format_report
+    from gcs_magcal.session.machine import SessionConfig, State
+    from gcs_magcal.session.runner import LiveOptions, SessionRunner
+
+    out = human_stream(args)
+    config = SessionConfig(compasses=args.compass, force=args.force, heavy=args.heavy)
+
+    def progress(n: int) -> None:
+        if n and out.isatty():
+            print(f"\rreading {args.file.name}: {n} events …", end="", file=out, flush=True)
+
+    session, recording = replay(args.file, config=config, progress=progress)
+    if out.isatty():
+        print("\r", end="", file=out)
+    extra = {"source": str(recording.path), "format": recording.kind}
+    if session.state is not State.REVIEW:
+        failure = session.failure
+        why = failure.reason if failure else "the recording could not be calibrated"
+        print(f"error: {why}", file=sys.stderr)
+        if failure is not None and failure.hint:
+            print(f"  try: {failure.hint}", file=sys.stderr)
+        return int(failure.exit_code) if failure and failure.exit_code else int(ExitCode.INPUT)
+    if args.upload is None:
+        report = build_report(recording.autopilot, session.outcomes, field_ned_ut=session.field_ned_ut, extra=extra)
+        emit(args, report, format_report(report))
+        return int(ExitCode.OK) if any(o.accepted for o in session.outcomes) else int(ExitCode.REFUSED)
+    print(format_report(build_report(recording.autopilot, session.outcomes, field_ned_ut=session.field_ned_ut)),
+          file=out)
+    print(f"uploading the result of {recording.path} to {args.upload}", file=out)
+    runner = SessionRunner(LiveOptions(url=args.upload, baud=args.baud, config=config, yes=args.yes), out=out)
+    result = runner.upload_reviewed(session)
+    result.report.update(extra)
+    emit(args, result.report)
+    if result.session.failure is not None:
+        failure = result.session.failure
+        print(f"error: {failure.reason}" + (f"\n  try: {failure.hint}" if failure.hint else ""), file=out)
+    return result.exit_code

@@ -1,0 +1,106 @@
+"""DataFlash replay: both MAG layouts, the calibration in force per sample, damaged files."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs_magcal.errors import InputError
+from gcs_magcal.replay import replay, scan
+
+RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
+
+
+def _maker():
+    spec = importlib.util.spec_from_file_location("make_dataflash", RECORDINGS / "make_dataflash.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _offsets(session):
+    return {o.instance: o.fit.calibration.offset for o in session.outcomes}
+
+
+def test_legacy_mag2_mag3_layout_gives_the_same_result(tmp_path):
+    path = tmp_path / "legacy.bin"
+    truth = _maker().write_log(path, legacy=True)
+    recording = scan(path)
+    assert recording.instances == {0, 1, 2}
+    session, _ = replay(path)
+    for c in truth["compasses"]:
+        np.testing.assert_allclose(_offsets(session)[c["instance"]], c["calibration"]["offset_ut"], atol=0.1)
+
+
+def test_each_sample_is_unapplied_with_the_calibration_then_in_force(tmp_path):
+    """Replaying with only the final PARM values would mix two ellipsoids: a large residual."""
+    session, recording = replay(RECORDINGS / "ardupilot_dataflash.bin")
+    assert all(o.fit.residual_rms < 0.5 for o in session.outcomes)
+    # the same samples un-applied with the final values only: visibly worse for the changed compasses
+    from gcs_magcal.replay import dataflash_events
+    from gcs_magcal.session import events as ev
+
+    streamed = [e.sample for e in dataflash_events(recording) if isinstance(e, ev.SampleEvent)
+                and e.sample.instance == 0]
+    wrong = recording.firmware.unapply(np.array([s.streamed_ut for s in streamed]), recording.params, 0)
+    from gcs_magcal.fit import fit
+
+    assert fit(wrong).residual_rms > 5 * session.outcomes[0].fit.residual_rms
+
+
+def test_selecting_one_compass(tmp_path):
+    from gcs_magcal.session.machine import SessionConfig
+
+    session, _ = replay(RECORDINGS / "ardupilot_dataflash.bin", config=SessionConfig(compasses=frozenset({1})))
+    assert [o.instance for o in session.outcomes] == [1]
+    with pytest.raises(InputError, match="no readings of compass 3"):
+        replay(RECORDINGS / "ardupilot_dataflash.bin", config=SessionConfig(compasses=frozenset({3})))
+
+
+def test_truncated_log_still_replays(tmp_path):
+    data = (RECORDINGS / "ardupilot_dataflash.bin").read_bytes()
+    path = tmp_path / "cut.bin"
+    path.write_bytes(data[: len(data) * 2 // 3 + 7])  # cut in the middle of a message
+    session, _ = replay(path)
+    truth = json.loads((RECORDINGS / "ardupilot_dataflash.json").read_text())
+    assert session.state.value == "review"
+    for c in truth["compasses"]:
+        np.testing.assert_allclose(_offsets(session)[c["instance"]], c["calibration"]["offset_ut"], atol=0.3)
+
+
+def test_garbage_in_the_middle_is_skipped(tmp_path):
+    data = bytearray((RECORDINGS / "ardupilot_dataflash.bin").read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 300] = bytes(range(256)) + bytes(44)
+    path = tmp_path / "damaged.bin"
+    path.write_bytes(bytes(data))
+    session, _ = replay(path)
+    assert session.state.value == "review" and all(o.accepted for o in session.outcomes)
+
+
+@pytest.mark.parametrize("content, match", [
+    (b"", "is empty"),
+    (b"\x00" * 4000, "not an ArduPilot DataFlash log"),
+    (b"\xa3\x95\x80" + b"\x00" * 200, "no magnetometer readings"),
+])
+def test_unusable_files_are_input_errors_naming_the_problem(tmp_path, content, match):
+    path = tmp_path / "bad.bin"
+    path.write_bytes(content)
+    with pytest.raises(InputError, match=match):
+        replay(path)
+
+
+def test_missing_file_and_folder(tmp_path):
+    with pytest.raises(InputError, match="does not exist"):
+        replay(tmp_path / "nothing.bin")
+    with pytest.raises(InputError, match="is a folder"):
+        replay(tmp_path)
+
+
+def test_corrupt_tlog_is_an_input_error(tmp_path):
+    path = tmp_path / "noise.tlog"
+    path.write_bytes(np.random.default_rng(3).integers(0, 256, 20_000, dtype=np.uint8).tobytes())
+    with pytest.raises(InputError):
+        replay(path)

@@ -1,0 +1,78 @@
+"""``replay`` on every recording in recordings/, checked against its JSON sidecar's truth.
+
+Each recording (tlog or DataFlash .bin) has a sidecar ``<name>.json``; its ``compasses`` list the
+true calibration per stream index (``calibration``: ``offset_ut``, ``matrix``) and ``expect`` says
+whether a calibration must come out ("ok", the default) or the file must be refused with an
+InputError ("error…"). Replay un-applies the calibration in force at each sample, so the
+recordings whose parameters change mid-way only pass if that is done per sample.
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs_magcal.errors import InputError
+from gcs_magcal.replay import replay
+
+RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
+FILES = sorted(p for p in RECORDINGS.iterdir() if p.suffix in (".tlog", ".bin") and p.with_suffix(".json").exists())
+
+
+def sidecar(path: Path) -> dict:
+    return json.loads(path.with_suffix(".json").read_text())
+
+
+def expectation(meta: dict) -> str:
+    expect = meta.get("expect", "ok")
+    return expect if isinstance(expect, str) else expect.get("result", "ok")
+
+
+def test_recordings_are_present():
+    assert any(p.suffix == ".bin" for p in FILES)
+    assert FILES
+
+
+@pytest.mark.parametrize("path", FILES, ids=[p.name for p in FILES])
+def test_replay_matches_the_sidecar_truth(path):
+    meta = sidecar(path)
+    if expectation(meta).startswith("error"):
+        with pytest.raises(InputError):
+            replay(path)
+        return
+    session, _ = replay(path)
+    assert session.state.value == "review", session.failure
+    truth = {int(c["instance"]): c["calibration"] for c in meta["compasses"]}
+    got = {o.instance: o for o in session.outcomes}
+    assert set(got) <= set(truth)
+    for index, outcome in got.items():
+        assert outcome.fit is not None, outcome.reasons
+        fit = outcome.fit
+        sigma = np.asarray(fit.offset_std)
+        err = np.abs(fit.calibration.offset - np.asarray(truth[index]["offset_ut"]))
+        # a recording that is cut short still fits; its own uncertainty says how well
+        assert np.all(err < np.maximum(0.5, 6 * sigma)), (path.name, index, err, sigma)
+        if outcome.accepted:
+            np.testing.assert_allclose(fit.calibration.matrix, truth[index]["matrix"], atol=0.02)
+            assert fit.residual_rms < 1.0
+
+
+def test_replay_cli_json_on_the_dataflash_log(capsys):
+    from gcs_magcal.cli import main
+
+    path = RECORDINGS / "ardupilot_dataflash.bin"
+    assert main(["replay", str(path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    truth = sidecar(path)
+    assert report["autopilot"] == "ardupilot" and report["format"] == "dataflash"
+    for entry, true in zip(report["compasses"], truth["compasses"], strict=True):
+        assert entry["instance"] == true["instance"] and entry["device_id"] == true["device_id"]
+        assert entry["accepted"] and entry["reasons"] == []
+        np.testing.assert_allclose(entry["offset_ut"], true["calibration"]["offset_ut"], atol=0.1)
+        # ArduPilot adds COMPASS_OFS (mG) where the model subtracts b (µT): OFS = −10 b
+        suffix = "" if entry["instance"] == 0 else str(entry["instance"] + 1)
+        ofs = [entry["params"][f"COMPASS_OFS{suffix}_{a}"] for a in "XYZ"]
+        np.testing.assert_allclose(ofs, -10 * np.asarray(true["calibration"]["offset_ut"]), atol=1.0)
+        assert set(entry) >= {"samples", "coverage", "model", "matrix", "field_strength_ut", "residual_rms_ut",
+                              "offset_std_ut", "heading_error_deg", "params"}
