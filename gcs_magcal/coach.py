@@ -322,7 +322,8 @@ class Coach:
                     at.clear()
                 if s[i] == ext[key]:
                     at.append(others)
-                    if len(at) >= 8 and np.ptp(np.array(at), axis=0).max() > 0.3 * radius_ut:
+                    swept = ext["hi"] - ext["lo"] > 1.2 * radius_ut  # an extreme only once the axis has swung
+                    if swept and len(at) >= 8 and np.ptp(np.array(at), axis=0).max() > 0.3 * radius_ut:
                         self._saturated.add(f"{name} axis flat-topped at {s[i]:.1f} µT: the sensor saturates")
                     del at[:-50]
 
