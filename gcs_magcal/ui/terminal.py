@@ -143,6 +143,7 @@ def build_screen(status: LiveStatus, width: int = 80, height: int = 24) -> Rende
         from gcs_magcal.coach import describe_attitude
 
         header.append(f"  now: {describe_attitude(status.attitude_q)}", style="dim")
+    banner_lines = 2 + (math.ceil(len(status.advice.instruction) / (width - 4)) if status.advice else 1)
     parts: list[RenderableType] = [header, _banner(status, width)]
     if status.compasses:
         row = Table.grid(padding=(0, 1))
@@ -150,7 +151,7 @@ def build_screen(status: LiveStatus, width: int = 80, height: int = 24) -> Rende
             row.add_column(width=col_w - 1, no_wrap=True)
         row.add_row(*[_compass_block(c, col_w - 1, rows) for c in status.compasses])
         parts.append(row)
-    used = 1 + 3 + (rows + 5 if status.compasses else 0)
+    used = 1 + banner_lines + (rows + 5 if status.compasses else 0)
     warns: list[str] = []
     for c in status.compasses:
         warns += [f"compass {c.instance}: {w}" for w in c.warnings]
