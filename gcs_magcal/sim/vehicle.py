@@ -40,7 +40,7 @@ from gcs_magcal.sim.truth import AP_SUFFIX, complete_truth, generate_truth, load
 
 BOOT_TIME_S = 2.0  # silence after a reboot before the first heartbeat
 PARAM_STREAM_RATE_HZ = 1000.0
-_MAX_CATCH_UP_S = 0.5  # a stream more than this behind skips ahead instead of bursting
+_MAX_CATCH_UP_S = 0.5  # wall seconds: a stream further behind skips ahead instead of bursting
 
 M = mavlink
 _COMMON_STREAMS = {M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_GPS_RAW_INT,
@@ -184,7 +184,7 @@ class SimVehicle:
         self._q = self._motion.attitude(0.0)
         self._q_time_s = 0.0
         self._rate = np.zeros(3)
-        self.stats = {"sent": 0, "received": 0, "max_lag_s": 0.0}
+        self.stats = {"sent": 0, "received": 0, "skipped": 0, "max_lag_s": 0.0}
 
     # ------------------------------------------------------------------ setup
     def _setup_firmware(self, specs: list[dict[str, Any]], param_file: str | Path | None) -> None:
@@ -441,7 +441,11 @@ class SimVehicle:
                     self._send(channel, msg)
                 interval = channel.intervals_s[msg_id]
                 nxt = due + interval
-                channel.next_due_s[msg_id] = nxt if now - nxt < _MAX_CATCH_UP_S else now + interval
+                if now - nxt < _MAX_CATCH_UP_S * self.speed:
+                    channel.next_due_s[msg_id] = nxt
+                else:  # far behind (the host stalled): skip ahead rather than burst
+                    channel.next_due_s[msg_id] = now + interval
+                    self.stats["skipped"] += 1
             self._pace_params(channel, now)
         while self._later_heap and self._later_heap[0][0] <= now:
             _, _, channel, msg = heapq.heappop(self._later_heap)
