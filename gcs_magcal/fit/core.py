@@ -161,40 +161,37 @@ def _fit_candidate(x_n: NDArray[np.float64], terms: NDArray[np.float64], method:
     if method == "ml" and n > _ML_SUBSAMPLE:
         work = np.sort(np.random.default_rng(0).choice(n, _ML_SUBSAMPLE, replace=False))
     xw = x_n[work]
-    estimate: Callable[[NDArray[np.float64], NDArray[np.float64] | None], Ellipsoid]
+    estimate: Callable[[NDArray[np.float64], NDArray[np.float64] | None, Ellipsoid | None], MLFit]
     if method == "ml":
         start = _estimate(x_n, terms, method, model, noise_var_n)
 
-        def estimate(xs: NDArray[np.float64], _: NDArray[np.float64] | None) -> Ellipsoid:
-            return refine(xs, start, model).ellipsoid
+        def estimate(xs: NDArray[np.float64], _: NDArray[np.float64] | None, prev: Ellipsoid | None) -> MLFit:
+            return refine(xs, prev or start, model)
     else:
-        def estimate(xs: NDArray[np.float64], t: NDArray[np.float64] | None) -> Ellipsoid:
-            return _estimate(xs, t, method, model, noise_var_n)
+        def estimate(xs: NDArray[np.float64], t: NDArray[np.float64] | None, _: Ellipsoid | None) -> MLFit:
+            return refine(xs, _estimate(xs, t, method, model, noise_var_n), model, 0)  # Jacobian only
 
     mask = np.ones(len(xw), dtype=bool)
-    e = estimate(xw, terms if len(xw) == n else None)
+    est = estimate(xw, terms if len(xw) == n else None, None)
     for _ in range(robust.MAX_ROUNDS if use_robust else 0):
-        new = robust.inlier_mask(distances(xw, e), mask)
+        new = robust.inlier_mask(distances(xw, est.ellipsoid), mask)
         if np.array_equal(new, mask):
             break
         mask = new
-        if method == "ml":
-            start = e
-        e = estimate(xw[mask], None)
-    full_mask = np.zeros(n, dtype=bool)
+        est = estimate(xw[mask], None, est.ellipsoid)
     if len(xw) < n:  # polish on every sample
-        d = distances(x_n, e)
-        full_mask = robust.inlier_mask(d, None) if use_robust else np.ones(n, dtype=bool)
-        e = refine(x_n[full_mask], e, model, _POLISH_ITER).ellipsoid
+        full_mask = (robust.inlier_mask(distances(x_n, est.ellipsoid), None) if use_robust
+                     else np.ones(n, dtype=bool))
+        est = refine(x_n[full_mask], est.ellipsoid, model, _POLISH_ITER)
     else:
+        full_mask = np.zeros(n, dtype=bool)
         full_mask[work[mask]] = True
-    final = refine(x_n[full_mask], e, model, 0)  # Jacobian and residuals at the estimate
     dof = max(int(full_mask.sum()) - model.n_params, 1)
-    noise_var = float(final.residuals @ final.residuals) / dof
-    _check_pd(final.ellipsoid.shape)
-    cov_n = covariance(final, noise_var)
-    return _Candidate(final, final.ellipsoid, full_mask, cov_n, noise_var,
-                      select.worst_relative_std(cov_n, final.ellipsoid))
+    noise_var = float(est.residuals @ est.residuals) / dof
+    _check_pd(est.ellipsoid.shape)
+    cov_n = covariance(est, noise_var)
+    return _Candidate(est, est.ellipsoid, full_mask, cov_n, noise_var,
+                      select.worst_relative_std(cov_n, est.ellipsoid))
 
 
 def _check_pd(w: NDArray[np.float64]) -> None:

@@ -62,38 +62,47 @@ def shape_matrix(w: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.array([[w[0], w[3], w[4]], [w[3], w[1], w[5]], [w[4], w[5], w[2]]])
 
 
-def _sym_products(a: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
-    """aᵀ E_jk c for the six symmetric unit matrices E_jk, row-wise: (N, 6)."""
-    return np.column_stack([a[:, 0] * c[:, 0], a[:, 1] * c[:, 1], a[:, 2] * c[:, 2],
-                            a[:, 0] * c[:, 1] + a[:, 1] * c[:, 0], a[:, 0] * c[:, 2] + a[:, 2] * c[:, 0],
-                            a[:, 1] * c[:, 2] + a[:, 2] * c[:, 1]])
+def _sym_products(a: tuple, c: tuple) -> list:
+    """aᵀ E_jk c for the six symmetric unit matrices E_jk, per sample (component rows in, six rows out)."""
+    return [a[0] * c[0], a[1] * c[1], a[2] * c[2],
+            a[0] * c[1] + a[1] * c[0], a[0] * c[2] + a[2] * c[0], a[1] * c[2] + a[2] * c[1]]
 
 
-def residuals_and_jacobian(x: NDArray[np.float64], b: NDArray[np.float64],
+def _mat_rows(m: NDArray[np.float64], v: tuple) -> tuple:
+    """M v per sample for a symmetric 3 × 3 M and component rows v."""
+    return tuple(m[i, 0] * v[0] + m[i, 1] * v[1] + m[i, 2] * v[2] for i in range(3))
+
+
+def residuals_and_jacobian(xt: NDArray[np.float64], b: NDArray[np.float64],
                            w: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Approximate orthogonal distances d = f/g (N,) and their exact derivatives ∂d/∂(b, w) (N, 9).
+    """Approximate orthogonal distances d = f/g (N,) and their exact derivatives ∂d/∂(b, w) (9, N).
 
+    ``xt`` is the samples transposed, (3, N) contiguous (component rows keep numpy on unit strides).
     v = x − b, y = Wv, ŷ = y/|y|, q = Wŷ, g = |q|, p = (I − ŷŷᵀ) W q̂ / |y|:
     ∂f = −qᵀdb + ŷᵀ dW v,  ∂g = −(Wp)ᵀdb + q̂ᵀ dW ŷ + pᵀ dW v,  ∂d = ∂f/g − f ∂g/g².
     Dropping ∂g would shift the fixed point by σ²/r (the mean residual would not be zero).
     """
     w_mat = shape_matrix(w)
-    v = x - b
-    y = v @ w_mat
-    ny = np.sqrt(np.einsum("ij,ij->i", y, y))
-    yh = y / ny[:, None]
-    q = yh @ w_mat
-    g = np.sqrt(np.einsum("ij,ij->i", q, q))
-    qh = q / g[:, None]
-    wq = qh @ w_mat
-    p = (wq - yh * np.einsum("ij,ij->i", yh, wq)[:, None]) / ny[:, None]
-    f = ny - 1.0
-    d = f / g
-    k = (f / g)[:, None]
-    jac = np.empty((len(x), 9))
-    jac[:, :3] = -q + k * (p @ w_mat)
-    jac[:, 3:] = _sym_products(yh, v) - k * (_sym_products(qh, yh) + _sym_products(p, v))
-    jac /= g[:, None]
+    v = (xt[0] - b[0], xt[1] - b[1], xt[2] - b[2])
+    y = _mat_rows(w_mat, v)
+    ny = np.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+    inv_ny = 1.0 / ny
+    yh = (y[0] * inv_ny, y[1] * inv_ny, y[2] * inv_ny)
+    q = _mat_rows(w_mat, yh)
+    g = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+    inv_g = 1.0 / g
+    qh = (q[0] * inv_g, q[1] * inv_g, q[2] * inv_g)
+    wq = _mat_rows(w_mat, qh)
+    dot = yh[0] * wq[0] + yh[1] * wq[1] + yh[2] * wq[2]
+    p = ((wq[0] - yh[0] * dot) * inv_ny, (wq[1] - yh[1] * dot) * inv_ny, (wq[2] - yh[2] * dot) * inv_ny)
+    d = (ny - 1.0) * inv_g
+    wp = _mat_rows(w_mat, p)
+    jac = np.empty((9, len(d)))
+    for i in range(3):
+        jac[i] = (d * wp[i] - q[i]) * inv_g
+    for i, (f1, f2, f3) in enumerate(zip(_sym_products(yh, v), _sym_products(qh, yh), _sym_products(p, v),
+                                         strict=True)):
+        jac[3 + i] = (f1 - d * (f2 + f3)) * inv_g
     return d, jac
 
 
@@ -109,7 +118,7 @@ def distances(x: NDArray[np.float64], e: Ellipsoid) -> NDArray[np.float64]:
 class MLFit:
     ellipsoid: Ellipsoid
     model: ShapeModel
-    jacobian: NDArray[np.float64]  # (N, n) ∂d/∂(b, φ) at the solution
+    jacobian: NDArray[np.float64]  # (n, N) ∂d/∂(b, φ) at the solution
     lift: NDArray[np.float64]  # (9, n) ∂(b, w)/∂(b, φ)
     residuals: NDArray[np.float64]  # (N,) d at the solution
     iterations: int
@@ -141,30 +150,31 @@ def _shape_and_lift(phi: NDArray[np.float64], model: ShapeModel) -> tuple[NDArra
     return c * w_hat, lift
 
 
-def _system(x: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel
+def _system(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel
             ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Residuals d, Jacobian in the model's parameters, the shape vector w, and the lift to (b, w)."""
+    """Residuals d, Jacobian (n, N) in the model's parameters, the shape vector w, and the lift to (b, w)."""
     w, lift = _shape_and_lift(phi, model)
-    d, jac = residuals_and_jacobian(x, b, w)
-    return d, jac @ lift, w, lift
+    d, jac = residuals_and_jacobian(xt, b, w)
+    return d, lift.T @ jac, w, lift
 
 
 def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter: int = _MAX_ITER) -> MLFit:
     """Levenberg–Marquardt on Σ d_i² from ``start`` (normalised samples)."""
+    xt = np.ascontiguousarray(x.T)
     b = start.offset.copy()
     phi = model.phi(shape_vector(start.shape))
-    d, j, w, lift = _system(x, b, phi, model)
+    d, j, w, lift = _system(xt, b, phi, model)
     cost = float(d @ d)
     lam = 1e-3
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007 - reported as MLFit.iterations
-        jtj = j.T @ j
-        jtd = j.T @ d
+        jtj = j @ j.T
+        jtd = j @ d
         improved = False
         while lam < 1e8:
             step = np.linalg.lstsq(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtd, rcond=None)[0]
             b_new, phi_new = b + step[:3], phi + step[3:]
-            new = _system(x, b_new, phi_new, model)
+            new = _system(xt, b_new, phi_new, model)
             cost_new = float(new[0] @ new[0])
             if np.isfinite(cost_new) and cost_new <= cost:
                 improved = True
@@ -183,4 +193,4 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
 
 def covariance(fit: MLFit, noise_var: float) -> NDArray[np.float64]:
     """σ² (JᵀJ)⁻¹ for (b, w) (9 × 9); entries of parameters the model does not fit are zero."""
-    return fit.lift @ (noise_var * np.linalg.pinv(fit.jacobian.T @ fit.jacobian)) @ fit.lift.T
+    return fit.lift @ (noise_var * np.linalg.pinv(fit.jacobian @ fit.jacobian.T)) @ fit.lift.T
