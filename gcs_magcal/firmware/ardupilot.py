@@ -77,8 +77,14 @@ class ArduPilotFirmware(FirmwareBase):
 
     # -- names -------------------------------------------------------------------------------
 
-    def names(self, params: Mapping[str, float], stream_index: int) -> dict[str, Any]:
-        """Role → parameter name(s) for compass ``stream_index`` as spelled on this vehicle."""
+    def names(
+        self, params: Mapping[str, float], stream_index: int, device_ids: Mapping[int, int] | None = None
+    ) -> dict[str, Any]:
+        """Role → parameter name(s) for compass ``stream_index`` as spelled on this vehicle.
+
+        ``device_ids`` (here and in the other methods) is accepted for symmetry with PX4 and
+        ignored: ArduPilot maps streams to parameter sets by priority index.
+        """
         inst = self._check_index(stream_index)
         canon, alt = inst["params"], inst.get("alt_params", {})
         return {role: self._resolve(params, canon[role], alt.get(role)) for role in canon}
@@ -102,7 +108,9 @@ class ArduPilotFirmware(FirmwareBase):
         """COMPASS_DEV_IDn split into bus type, bus, address, driver (ArduPilot names)."""
         return decode_device_id(device_id, self.profile.bus_types, self.profile.devtypes, **self._id_layout)
 
-    def compass_slots(self, params: Mapping[str, float]) -> list[CompassSlot]:
+    def compass_slots(
+        self, params: Mapping[str, float], device_ids: Mapping[int, int] | None = None
+    ) -> list[CompassSlot]:
         """One entry per stream (= priority) index. The parameter set index equals it after boot.
 
         Caveat: COMPASS_PRIOn_ID changes take effect at reboot, so a PRIOn_ID that differs from
@@ -217,7 +225,8 @@ class ArduPilotFirmware(FirmwareBase):
         raise CalibrationUnknownError(f"COMPASS_MOTCT = {motct} is not a compensation type gcs-magcal knows")
 
     def current_calibration(
-        self, params: Mapping[str, float], stream_index: int, *, field_strength_ut: float = float("nan")
+        self, params: Mapping[str, float], stream_index: int, *,
+        device_ids: Mapping[int, int] | None = None, field_strength_ut: float = float("nan"),
     ) -> Calibration:
         """The calibration in force as ``corrected = A (raw − b)`` in µT: A = s·M, b = −OFS/10.
 
@@ -229,7 +238,7 @@ class ArduPilotFirmware(FirmwareBase):
 
     def apply(
         self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int, *,
-        motor: MotorState | None = None, quantize: bool = False,
+        motor: MotorState | None = None, quantize: bool = False, device_ids: Mapping[int, int] | None = None,
     ) -> NDArray[np.float64]:
         """The firmware's forward model: raw body field (µT) → streamed field (µT).
 
@@ -247,14 +256,15 @@ class ArduPilotFirmware(FirmwareBase):
         return out[0] if single else out
 
     def correct(
-        self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int, *, motor: MotorState | None = None
+        self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int, *,
+        motor: MotorState | None = None, device_ids: Mapping[int, int] | None = None,
     ) -> NDArray[np.float64]:
         """The corrected field the firmware uses: on ArduPilot that is what it streams."""
         return self.apply(raw_ut, params, stream_index, motor=motor)
 
     def unapply(
         self, streamed_ut: ArrayLike, params: Mapping[str, float], stream_index: int, *,
-        motor: MotorState | None = None,
+        motor: MotorState | None = None, device_ids: Mapping[int, int] | None = None,
     ) -> NDArray[np.float64]:
         """Streamed (corrected) field → raw body field, µT: ``raw = M⁻¹(streamed − MOT)/s − OFS``."""
         rows, single = as_rows(streamed_ut)
@@ -268,7 +278,10 @@ class ArduPilotFirmware(FirmwareBase):
 
     # -- encoding ----------------------------------------------------------------------------
 
-    def encode(self, calibration: Calibration, params: Mapping[str, float], stream_index: int) -> dict[str, float]:
+    def encode(
+        self, calibration: Calibration, params: Mapping[str, float], stream_index: int, *,
+        device_ids: Mapping[int, int] | None = None,
+    ) -> dict[str, float]:
         """COMPASS_* values (float32-exact) for ``calibration``; order: DIA, ODI, SCALE, then OFS.
 
         That order is the safe write order (the shape first, offsets last). MOT, ORIENT and the
@@ -300,7 +313,10 @@ class ArduPilotFirmware(FirmwareBase):
             out[name] = value
         return out
 
-    def check(self, encoded: Mapping[str, float], params: Mapping[str, float], stream_index: int) -> list[str]:
+    def check(
+        self, encoded: Mapping[str, float], params: Mapping[str, float], stream_index: int, *,
+        device_ids: Mapping[int, int] | None = None,
+    ) -> list[str]:
         """Why the firmware would reject these values (empty when it would not).
 
         Mirrors CompassCalibrator ``fit_acceptable`` (|OFS_i| < COMPASS_OFFS_MAX, 0.2 < DIA_i < 5,

@@ -162,7 +162,12 @@ class Sample:
 
 @runtime_checkable
 class Firmware(Protocol):
-    """The firmware mapping (pinned interface, BRIEF §4)."""
+    """The firmware mapping (pinned interface, BRIEF §4).
+
+    Slot-aware methods take an optional ``device_ids`` (stream index → sensor device id): PX4
+    uses it to find the CAL_MAGk slot; ArduPilot ignores it. ``motor`` (a :class:`MotorState`)
+    feeds the motor-interference term where the firmware has one.
+    """
 
     name: str
     mag_messages: dict[str, int]
@@ -173,29 +178,39 @@ class Firmware(Protocol):
 
     def message_time_us(self, msg: Any) -> int: ...
 
-    def compass_slots(self, params: Mapping[str, float]) -> list[CompassSlot]: ...
+    def compass_slots(
+        self, params: Mapping[str, float], device_ids: Mapping[int, int] | None = None
+    ) -> list[CompassSlot]: ...
 
-    def names(self, params: Mapping[str, float], stream_index: int) -> dict[str, Any]: ...
+    def names(
+        self, params: Mapping[str, float], stream_index: int, device_ids: Mapping[int, int] | None = None
+    ) -> dict[str, Any]: ...
 
     def decode_device_id(self, device_id: int) -> DeviceId: ...
 
     def with_device_ids(self, device_ids: Mapping[int, int]) -> Firmware: ...
 
-    def current_calibration(self, params: Mapping[str, float], stream_index: int) -> Calibration: ...
+    def current_calibration(self, params: Mapping[str, float], stream_index: int, **kw: Any) -> Calibration: ...
 
     def unapply(
-        self, streamed_ut: ArrayLike, params: Mapping[str, float], stream_index: int
+        self, streamed_ut: ArrayLike, params: Mapping[str, float], stream_index: int, **kw: Any
     ) -> NDArray[np.float64]: ...
 
-    def apply(self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int) -> NDArray[np.float64]: ...
+    def apply(
+        self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int, **kw: Any
+    ) -> NDArray[np.float64]: ...
 
-    def correct(self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int) -> NDArray[np.float64]: ...
+    def correct(
+        self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int, **kw: Any
+    ) -> NDArray[np.float64]: ...
 
     def encode(
-        self, calibration: Calibration, params: Mapping[str, float], stream_index: int
+        self, calibration: Calibration, params: Mapping[str, float], stream_index: int, **kw: Any
     ) -> dict[str, float]: ...
 
-    def check(self, encoded: Mapping[str, float], params: Mapping[str, float], stream_index: int) -> list[str]: ...
+    def check(
+        self, encoded: Mapping[str, float], params: Mapping[str, float], stream_index: int, **kw: Any
+    ) -> list[str]: ...
 
     def param_type(self, name: str) -> int: ...
 
@@ -307,8 +322,8 @@ class FirmwareBase:
 
 
 def float32(value: float) -> float:
-    """The value as the firmware stores it (IEEE single), back as a Python float."""
-    return float(np.float32(value))
+    """The value as the firmware stores it (IEEE single), back as a Python float (no −0.0)."""
+    return float(np.float32(value)) + 0.0
 
 
 def symmetric_matrix(matrix: ArrayLike, what: str) -> NDArray[np.float64]:
