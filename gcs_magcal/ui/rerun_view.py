@@ -23,12 +23,14 @@ or data file is created).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import os
 import shutil
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +76,17 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _wait_for_port(port: int, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.05)
+    return False
+
+
 def _ellipsoid(cal) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centre, half-sizes and quaternion [x, y, z, w] of {x : |A (x − b)| = H}."""
     lam, V = np.linalg.eigh(cal.matrix)
@@ -94,10 +107,13 @@ class RerunView:
 
     ``save_path``: write there (``--rerun-save``). Otherwise (``--rerun``) spawn a viewer when one
     can be shown, else save to ``gcs_magcal-<UTC time>.rrd`` in the current directory;
-    ``message`` then says how to open it.
+    ``message`` then says how to open it. ``headless``: the spawned viewer opens no window (it
+    still serves gRPC on its port).
     """
 
-    def __init__(self, save_path: str | os.PathLike[str] | None = None, *, spawn: bool | None = None):
+    def __init__(
+        self, save_path: str | os.PathLike[str] | None = None, *, spawn: bool | None = None, headless: bool = False
+    ):
         import rerun as rr
 
         self._rr = rr
@@ -109,13 +125,15 @@ class RerunView:
         if exe is not None:
             port = _free_port()
             self.viewer = subprocess.Popen(
-                [exe, "--port", str(port), "--memory-limit", "75%", "--hide-welcome-screen"],
+                [exe, "--port", str(port), "--memory-limit", "75%", "--hide-welcome-screen"]
+                + (["--headless"] if headless else []),
                 env=analytics_off_env(),
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
                 start_new_session=True,
             )
+            _wait_for_port(port, timeout_s=15.0)  # as rr.spawn does: connect once it listens
             self.rec.connect_grpc(f"rerun+http://127.0.0.1:{port}/proxy")
             self.message = f"rerun viewer started (port {port})"
         else:
@@ -205,7 +223,8 @@ class RerunView:
 
     def close(self) -> None:
         """Flush and close the recording (the viewer, if spawned, stays open for the user)."""
-        self.rec.flush()
+        with contextlib.suppress(RuntimeError):  # the user closed the viewer: nothing to send to
+            self.rec.flush()
         self.rec.disconnect()
 
     def __enter__(self) -> RerunView:
