@@ -67,6 +67,10 @@ def test_calibrate_one_px4_compass_leaves_the_other_alone(capsys):
         entry = report["compasses"][0]
         true = next(c for c in sim.truth["compasses"] if c["instance"] == 1)
         assert np.linalg.norm(np.subtract(entry["offset_ut"], true["calibration"]["offset_ut"])) < 0.5
+        # the simulated PX4 keeps this sensor in another CAL_MAGk than its stream index: the plan
+        # must still name the slot whose CAL_MAGk_ID is this sensor's device id
+        assert entry["device_id"] == true["device_id"]
+        assert set(entry["params"]) == set(true["ideal_params"])
         # PX4 subtracts CAL_MAGn_xOFF in gauss: XOFF = b / 100 (a sign flip would double the error)
         slot = next(n for n in entry["params"] if n.endswith("_XOFF"))
         assert sim.params[slot] == pytest.approx(true["calibration"]["offset_ut"][0] / 100.0, abs=0.005)

@@ -132,6 +132,7 @@ class CalibrationSession:
         self.plan: Any = None  # gcs_magcal.upload.plan.UploadPlan of the accepted compasses
         self.fits: dict[int, Any] = {}  # final FitResult per compass
         self.fit_errors: dict[int, str] = {}
+        self.slot_warnings: dict[int, str] = {}  # compasses whose parameter slot is only assumed
         self.failure: ev.Failed | None = None
         self.upload_result: ev.UploadFinished | None = None
         self.verify_result: ev.VerifyFinished | None = None
@@ -373,9 +374,36 @@ class CalibrationSession:
     def current_calibration(self, instance: int) -> Calibration:
         return self.firmware.current_calibration(self.params, instance)
 
+    def _bind_slots(self) -> None:
+        """Tie each compass to its parameter slot by device id, learnt from the samples if need be.
+
+        PX4 keeps a sensor's calibration in the CAL_MAGk whose CAL_MAGk_ID is its device id, and
+        SCALED_IMU* carry no device id, so until bound the slot is only assumed from the stream
+        index. With every compass's samples in hand the firmware can tell which slot's calibration
+        in force makes which sensor's readings a sphere (``match_slots``); the bound mapping is then
+        used for the gate, the plan and the upload. Firmwares whose slots are known need nothing.
+        """
+        match = getattr(self.firmware, "match_slots", None)
+        slots = {s.stream_index: s for s in self.firmware.compass_slots(self.params)}
+        assumed = [i for i in self.tracks if i in slots and slots[i].slot_assumed]
+        if match is None or not assumed:
+            return
+        ids = match({i: np.asarray(t.raw).reshape(-1, 3) for i, t in self.tracks.items()}, self.params)
+        if ids:
+            self.firmware = self.firmware.with_device_ids(ids)
+            for index, device_id in ids.items():
+                if index in self.tracks:
+                    self.tracks[index].device_id = int(device_id)
+            self.slot_warnings = {}
+        else:
+            self.slot_warnings = {i: f"the parameter slot of compass {i} is assumed from its stream index: the "
+                                     f"vehicle does not say which sensor it is and the data could not tell"
+                                  for i in assumed}
+
     def _final_fit(self) -> None:
         from gcs_magcal.fit import FitError
 
+        self._bind_slots()
         self.fits, self.fit_errors = {}, {}
         for index, track in sorted(self.tracks.items()):
             try:
@@ -424,7 +452,8 @@ class CalibrationSession:
                                 force=self.config.force)
             outcome.accepted = decision.accepted
             outcome.reasons = list(decision.reasons)
-            outcome.warnings = list(decision.warnings)
+            outcome.warnings = list(decision.warnings) + ([self.slot_warnings[index]]
+                                                          if index in self.slot_warnings else [])
             target_id = None if device_ids is None else device_ids.get(index)
             if device_ids is not None and (target_id is None or (track.device_id and target_id != track.device_id)):
                 outcome.accepted = False

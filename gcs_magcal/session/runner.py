@@ -365,6 +365,8 @@ class SessionRunner:
         session = self.session
         assert session is not None
         self.say("writing parameters …")
+        # the session's mapping may since have been bound to this vehicle's device ids (PX4 slots)
+        self.link.firmware = session.firmware
         report = write_plan(self.link, session.plan, url=self.options.url, progress=self.say)
         self._write_report = report
         if report.interrupted:
