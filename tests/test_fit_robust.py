@@ -44,3 +44,10 @@ def test_clean_gaussian_data_loses_almost_nothing():
     _, x, _ = _clean(3, n=3000)
     res = fit(x)
     assert res.n_used >= 2990
+
+
+def test_noise_free_samples_are_all_inliers():
+    _, x, b = _clean(4, noise=0.0)
+    res = fit(x)
+    assert res.inliers.all()
+    assert np.allclose(res.calibration.offset, b, atol=1e-9)

@@ -42,6 +42,8 @@ _STILL_SPREAD = 0.05
 #: above this many samples ML iterates on a fixed subsample, then polishes on all of them
 _ML_SUBSAMPLE = 5_000
 _POLISH_ITER = 4
+#: residuals below this fraction of the radius are never outliers (noise-free data has MAD ≈ 0)
+_RESIDUAL_FLOOR = 1e-6
 _NATIVE_MODEL = {"minmax": "diagonal", "sphere": "offset", "ls": "full", "als": "full"}
 _COVERAGE_HINT = "rotate the vehicle so the field is seen from the missing directions, or give --field-strength"
 
@@ -174,14 +176,14 @@ def _fit_candidate(x_n: NDArray[np.float64], terms: NDArray[np.float64], method:
     mask = np.ones(len(xw), dtype=bool)
     est = estimate(xw, terms if len(xw) == n else None, None)
     for _ in range(robust.MAX_ROUNDS if use_robust else 0):
-        new = robust.inlier_mask(distances(xw, est.ellipsoid), mask)
+        new = robust.inlier_mask(distances(xw, est.ellipsoid), mask, _RESIDUAL_FLOOR * est.ellipsoid.radius)
         if np.array_equal(new, mask):
             break
         mask = new
         est = estimate(xw[mask], None, est.ellipsoid)
     if len(xw) < n:  # polish on every sample
-        full_mask = (robust.inlier_mask(distances(x_n, est.ellipsoid), None) if use_robust
-                     else np.ones(n, dtype=bool))
+        full_mask = (robust.inlier_mask(distances(x_n, est.ellipsoid), None, _RESIDUAL_FLOOR * est.ellipsoid.radius)
+                     if use_robust else np.ones(n, dtype=bool))
         est = refine(x_n[full_mask], est.ellipsoid, model, _POLISH_ITER)
     else:
         full_mask = np.zeros(n, dtype=bool)
