@@ -69,6 +69,10 @@ def test_current_compensation_needs_the_current():
     assert dec.decode(over_the_wire(sys_status)) is None
     s = dec.decode(raw_imu(2, wire_field(raw, p, mot_factor=15.0)))
     assert s.calibration_known and np.abs(s.raw_ut - raw).max() < 0.1
+    sys_status.current_battery = 3000  # 30 A now: the cached un-apply must follow
+    dec.decode(over_the_wire(sys_status))
+    s = dec.decode(raw_imu(3, wire_field(raw, p, mot_factor=30.0)))
+    assert np.abs(s.raw_ut - raw).max() < 0.1
 
 
 def test_px4_samples_are_raw_and_known():

@@ -276,6 +276,14 @@ class ArduPilotFirmware(FirmwareBase):
         out = raw_mg / _MG_PER_UT
         return out[0] if single else out
 
+    def unapply_affine(
+        self, params: Mapping[str, float], stream_index: int, *, motor: MotorState | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`unapply` as ``raw = L @ streamed + c`` (µT), for callers that cache it."""
+        L = self.unapply(np.eye(3), params, stream_index, motor=motor)
+        c = self.unapply(np.zeros(3), params, stream_index, motor=motor)
+        return (L - c).T, c
+
     # -- encoding ----------------------------------------------------------------------------
 
     def encode(

@@ -196,6 +196,10 @@ class Firmware(Protocol):
         self, streamed_ut: ArrayLike, params: Mapping[str, float], stream_index: int, **kw: Any
     ) -> NDArray[np.float64]: ...
 
+    def unapply_affine(
+        self, params: Mapping[str, float], stream_index: int, **kw: Any
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]: ...
+
     def apply(
         self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int, **kw: Any
     ) -> NDArray[np.float64]: ...

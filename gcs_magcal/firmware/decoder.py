@@ -40,12 +40,15 @@ class MagDecoder:
         self.motor = MotorState()
         self._pending: dict[str, set[int]] = {}  # parameter → stream indices waiting for its echo
         self._cal_reports: dict[int, Any] = {}  # PX4 MAG_CAL_REPORT per compass_id, for device ids
+        # Per stream index, the un-apply as raw = L @ streamed + c; dropped on any state change.
+        self._affine: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def update_param(self, name: str, value: float) -> None:
         """Record a parameter value in force (from PARAM_VALUE, or a fetch)."""
         name = _name(name)
         self.params[name] = float(value)
         self._pending.pop(name, None)
+        self._affine.clear()
 
     def expect_change(self, name: str) -> None:
         """A PARAM_SET of ``name`` went out: its compass is unknown until the echo."""
@@ -58,11 +61,14 @@ class MagDecoder:
                      armed: bool | None = None) -> None:
         """Set what is known of the motor state (None keeps the current value)."""
         m = self.motor
-        self.motor = MotorState(
+        new = MotorState(
             throttle=m.throttle if throttle is None else float(throttle),
             current_a=m.current_a if current_a is None else float(current_a),
             armed=m.armed if armed is None else bool(armed),
         )
+        if new != m:
+            self.motor = new
+            self._affine.clear()
 
     def _observe(self, msg: Any, kind: str) -> None:
         if kind == "PARAM_VALUE":
@@ -100,8 +106,12 @@ class MagDecoder:
         if waiting:
             return Sample(time_us, index, streamed.copy(), streamed, False,
                           f"waiting for the echo of {', '.join(sorted(waiting))}")
-        try:
-            raw = self.firmware.unapply(streamed, self.params, index, motor=self.motor)
-        except CalibrationUnknownError as err:
-            return Sample(time_us, index, streamed.copy(), streamed, False, str(err))
-        return Sample(time_us, index, np.asarray(raw, dtype=float), streamed, True)
+        affine = self._affine.get(index)
+        if affine is None:
+            try:
+                affine = self.firmware.unapply_affine(self.params, index, motor=self.motor)
+            except CalibrationUnknownError as err:
+                return Sample(time_us, index, streamed.copy(), streamed, False, str(err))
+            self._affine[index] = affine
+        L, c = affine
+        return Sample(time_us, index, L @ streamed + c, streamed, True)

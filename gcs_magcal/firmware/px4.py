@@ -250,6 +250,13 @@ class PX4Firmware(FirmwareBase):
         self._check_index(stream_index)
         return np.array(streamed_ut, dtype=float)
 
+    def unapply_affine(
+        self, params: Mapping[str, float], stream_index: int, **_: Any
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`unapply` as ``raw = L @ streamed + c``: L = I, c = 0."""
+        self._check_index(stream_index)
+        return np.eye(3), np.zeros(3)
+
     def apply(
         self, raw_ut: ArrayLike, params: Mapping[str, float], stream_index: int, *, quantize: bool = False, **_: Any
     ) -> NDArray[np.float64]:
