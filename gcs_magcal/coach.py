@@ -44,17 +44,17 @@ from gcs_magcal.fit import FitResult
 # only used to phrase instructions, never to fit.
 DEFAULT_FIELD_NED = np.array([math.cos(math.radians(60)), 0.0, math.sin(math.radians(60))])
 _COS_5DEG = math.cos(math.radians(5))
-# The six half-spheres of body-field directions, named by the attitude that shows them when the
-# field points mostly down (gravity and field roughly along the same body axis).
+# The six half-spheres of body-field directions, named by the attitude that shows them where the
+# field points mostly down (north of the magnetic equator); the other name applies south of it.
 _HALVES = [
-    (name, SECTION_CENTRES[:, axis] * sign > 0.3)
-    for name, axis, sign in [
-        ("level", 2, 1),
-        ("upside down", 2, -1),
-        ("nose down", 0, 1),
-        ("nose up", 0, -1),
-        ("right side down", 1, 1),
-        ("left side down", 1, -1),
+    (north, south, SECTION_CENTRES[:, axis] * sign > 0.3)
+    for north, south, axis, sign in [
+        ("level", "upside down", 2, 1),
+        ("upside down", "level", 2, -1),
+        ("nose down", "nose up", 0, 1),
+        ("nose up", "nose down", 0, -1),
+        ("right side down", "left side down", 1, 1),
+        ("left side down", "right side down", 1, -1),
     ]
 ]
 # int16 milligauss, the range of RAW_IMU / SCALED_IMU* (ArduPilot and PX4).
@@ -104,12 +104,22 @@ def q_from_axis_angle(axis: ArrayLike, angle_rad: float) -> NDArray[np.float64]:
     return np.r_[math.cos(angle_rad / 2), math.sin(angle_rad / 2) * a / n]
 
 
-def q_from_euler(roll: float, pitch: float, yaw: float) -> NDArray[np.float64]:
-    """ZYX Euler angles (radians, as MAVLink ATTITUDE) → quaternion body → NED."""
-    qz = q_from_axis_angle([0, 0, 1], yaw)
-    qy = q_from_axis_angle([0, 1, 0], pitch)
-    qx = q_from_axis_angle([1, 0, 0], roll)
-    return q_mul(q_mul(qz, qy), qx)
+def q_from_euler(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike) -> NDArray[np.float64]:
+    """ZYX Euler angles (radians, as MAVLink ATTITUDE) → quaternion body → NED, q = q_z ⊗ q_y ⊗ q_x.
+
+    Scalars give (4,); arrays broadcast and give (..., 4).
+    """
+    r, p, y = (np.asarray(a, dtype=float) / 2 for a in (roll, pitch, yaw))
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        axis=-1,
+    )
 
 
 def q_to_euler(q: ArrayLike) -> tuple[float, float, float]:
@@ -360,14 +370,8 @@ class Coach:
         key = np.round(f, 3).tobytes()
         if self._tilt_cand is None or self._tilt_cand[0] != key:
             t = math.radians(self.max_tilt_deg)
-            q = np.array(
-                [
-                    q_from_euler(r, p, y)
-                    for y in np.radians(np.arange(0, 360, 15))
-                    for r in (-t, -t / 2, 0, t / 2, t)
-                    for p in (-t, -t / 2, 0, t / 2, t)
-                ]
-            )
+            y, r, p = np.meshgrid(np.radians(np.arange(0, 360, 15)), np.linspace(-t, t, 5), np.linspace(-t, t, 5))
+            q = q_from_euler(r.ravel(), p.ravel(), y.ravel())
             self._tilt_cand = (key, q, np.einsum("nji,j->ni", q_to_matrices(q), f))
         return self._tilt_cand[1], self._tilt_cand[2]
 
@@ -379,14 +383,8 @@ class Coach:
         key = np.round(f, 3).tobytes()
         if self._tilt_reach is None or self._tilt_reach[0] != key:
             t = math.radians(self.max_tilt_deg)
-            u = np.array(
-                [
-                    q_to_matrix(q_from_euler(r, p, y)).T @ f
-                    for y in np.radians(np.arange(0, 360, 3))
-                    for r in np.linspace(-t, t, 9)
-                    for p in np.linspace(-t, t, 9)
-                ]
-            )
+            y, r, p = np.meshgrid(np.radians(np.arange(0, 360, 3)), np.linspace(-t, t, 9), np.linspace(-t, t, 9))
+            u = np.einsum("nji,j->ni", q_to_matrices(q_from_euler(r.ravel(), p.ravel(), y.ravel())), f)
             reach = np.zeros(NUM_SECTIONS, dtype=bool)
             reach[sections_of(u)] = True
             self._tilt_reach = (key, reach)
@@ -394,16 +392,23 @@ class Coach:
 
     # -- the decision ------------------------------------------------------------------------
     def _completion(
-        self, mask: NDArray[np.bool_], fit_result: FitResult | None, needed: int, lit: int, saturated: bool
+        self,
+        mask: NDArray[np.bool_],
+        fit_result: FitResult | None,
+        needed: int,
+        lit: int,
+        saturated: bool,
+        field_down: bool,
     ) -> tuple[bool, float, tuple[str, ...]]:
-        """(done, progress 0..1, reasons not done). ``saturated``: nothing reachable is left empty."""
+        """(done, progress 0..1, reasons not done). ``saturated``: nothing reachable is left empty;
+        ``field_down``: the field's vertical part points down (names the missing halves)."""
         reasons: list[str] = []
         if lit < needed and not saturated:
             reasons.append(f"{needed - lit} more sections to cover")
         if self.mode == "full" and not saturated:
-            for name, half in _HALVES:
+            for north, south, half in _HALVES:
                 if np.count_nonzero(mask & half) < self.min_half_fraction * np.count_nonzero(half):
-                    reasons.append(f"few samples with the vehicle {name}")
+                    reasons.append(f"few samples with the vehicle {north if field_down else south}")
         herr = None if fit_result is None else fit_result.heading_error_deg
         if fit_result is not None and id(fit_result) != self._last_fit_id:
             self._last_fit_id = id(fit_result)
@@ -447,7 +452,7 @@ class Coach:
             cand_q, cand = None, DISPLAY_CENTRES
         empt = _emptiness(cand, coverage.directions())
         saturated = coverage.n_kept > 0 and math.degrees(empt.max()) <= 2 * coverage.min_angle_deg
-        done, progress, reasons = self._completion(mask, fit_result, needed, lit, saturated)
+        done, progress, reasons = self._completion(mask, fit_result, needed, lit, saturated, f[2] >= 0)
         kept: tuple[str, ...] = ()
         if self.mode == "tilt":
             kept = (
