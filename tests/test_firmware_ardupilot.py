@@ -237,3 +237,11 @@ def test_old_builds_add_the_motor_term_before_the_matrix():
     motor = MotorState(current_a=10.0)
     assert np.allclose(AP.apply(raw_mg / 10, p, 0, motor=motor) * 10, streamed_mg)
     assert np.allclose(AP.unapply(streamed_mg / 10, p, 0, motor=motor), raw_mg / 10)
+
+
+def test_slot_description_for_the_pilot():
+    p = {**vehicle_params(1), "COMPASS_DEV_ID2": 131874, "COMPASS_USE2": 1, "COMPASS_EXTERN2": 0}
+    slots = AP.compass_slots(p)
+    assert slots[1].describe() == ("compass 1 (SCALED_IMU2): LSM303D on SPI bus 4 address 0x03 (id 131874), "
+                                   "internal, enabled, parameters set 1")
+    assert slots[2].describe() == "compass 2 (SCALED_IMU3): not present"

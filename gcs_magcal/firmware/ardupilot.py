@@ -51,10 +51,6 @@ _MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]  # 10
 # this nudge (0.01 µT) is far below the 1 mG stream quantum.
 _NONZERO_OFS_MG = 0.1
 
-_ROLES_PER_INSTANCE = (
-    "offset", "diagonal", "offdiagonal", "motor", "scale",
-    "device_id", "orientation", "use", "external", "priority_id",
-)
 _UNAPPLY_ROLES = {"offset", "diagonal", "offdiagonal", "motor", "scale"}
 
 

@@ -138,6 +138,21 @@ class CompassSlot:
     names: dict[str, Any] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
 
+    def describe(self) -> str:
+        """One line for a pilot, e.g. ``compass 1 (SCALED_IMU2): LSM303D on SPI bus 4 address 0x03
+        (id 131874), internal, enabled, parameters set 1``."""
+        if not self.present:
+            return f"compass {self.stream_index} ({self.message}): not present"
+        parts = [str(self.device) if self.device is not None else f"device id {self.device_id}"]
+        if self.external is not None:
+            parts.append("external" if self.external else "internal")
+        parts.append("enabled" if self.enabled else "disabled")
+        if self.param_slot is None:
+            parts.append("no calibration slot")
+        else:
+            parts.append(f"parameters set {self.param_slot}" + (" (assumed)" if self.slot_assumed else ""))
+        return f"compass {self.stream_index} ({self.message}): " + ", ".join(parts)
+
 
 @dataclass(frozen=True, eq=False)
 class Sample:
