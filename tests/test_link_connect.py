@@ -169,3 +169,26 @@ def test_bad_signing_key_file_is_an_input_error(tmp_path) -> None:
     short.write_bytes(b"too short")
     with pytest.raises(InputError, match="not a 32-byte MAVLink 2 key"):
         open_link("tcp:127.0.0.1:1", signing_key=short)
+
+
+def test_tcp_reconnects_and_requests_the_streams_again() -> None:
+    """The vehicle's TCP server goes away and comes back (a reboot): the link reopens the socket."""
+    first = SimVehicle("ardupilot", seed=2)
+    port = first.listen_tcp()
+    first.start()
+    link = open_link(f"tcp:127.0.0.1:{port}", heartbeat_timeout_s=5)
+    try:
+        assert link.set_message_rate(mavlink2.MAVLINK_MSG_ID_SCALED_IMU2, 20.0)
+        first.stop()
+        deadline = time.monotonic() + 5.0
+        while not link.lost and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert link.lost
+        with SimVehicle("ardupilot", seed=2) as second:
+            second.listen_tcp(port=port)
+            second.start()
+            with link.subscribe({"SCALED_IMU2"}) as sub:
+                assert sub.get(8.0) is not None  # a fresh vehicle streams nothing unless asked again
+            assert not link.lost and link.stats["reconnects"] >= 1
+    finally:
+        link.close()
