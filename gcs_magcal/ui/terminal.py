@@ -2,7 +2,8 @@
 
 Per compass: the coverage sphere as two hemispheres seen from above the vehicle (nose up the
 screen, right side to the right; the "belly" half holds field directions with body z > 0, the
-"top" half z < 0), lit cells of the display grid drawn solid, the coach's target marked ◆; a
+"top" half z < 0): cells of the display grid with samples solid (█), the rest of a lit geodesic
+section shaded (▒), empty ones dotted, the coach's target marked ◆; a
 progress bar; samples, sample rate, residual and heading uncertainty. Above them the instruction
 in a large bold banner; below, the warnings.
 
@@ -31,7 +32,7 @@ from rich.text import Text
 from gcs_magcal.coverage import display_cells_of
 from gcs_magcal.ui.status import CompassStatus, LiveStatus
 
-LIT, EMPTY, TARGET = "█", "·", "◆"
+LIT, SECTION, EMPTY, TARGET = "█", "▒", "·", "◆"
 
 
 @lru_cache(maxsize=16)
@@ -74,6 +75,8 @@ def _hemisphere(c: CompassStatus, rows: int, cols: int, sign: int) -> Text:
                 t.append(" ")
             elif c.display_mask[cell]:
                 t.append(LIT, style="green")
+            elif c.mask[cell // 4]:
+                t.append(SECTION, style="green")
             else:
                 t.append(EMPTY, style="dim")
         if r < rows - 1:
@@ -99,9 +102,7 @@ def _compass_block(c: CompassStatus, width: int, rows: int) -> RenderableType:
     grid.add_column(no_wrap=True)
     grid.add_row(_hemisphere(c, rows, cols, +1), _hemisphere(c, rows, cols, -1))
     grid.add_row(Text("belly".center(cols), style="dim"), Text("top".center(cols), style="dim"))
-    title = f"compass {c.instance}" + (f"  id {c.device_id}" if c.device_id else "")
-    if c.label:
-        title += f"  {c.label}"
+    title = (c.label or f"compass {c.instance}") + (f"  id {c.device_id}" if c.device_id else "")
     head = Text(title[:width], style="bold")
     done = "  done" if c.done else ""
     bar = _bar(c.progress, max(4, width - 6))
