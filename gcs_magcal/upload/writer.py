@@ -175,19 +175,13 @@ def set_confirmed(link: Any, name: str, value: float, param_type: int, deadline:
 
 
 def read_all(link: Any, names: Iterable[str], deadline: float, timing: WriteTiming) -> dict[str, float | None]:
-    """Read ``names`` from the vehicle, re-requesting the missing ones until ``deadline``."""
+    """Read ``names`` by name until all answered or ``deadline``: short rounds of the link's
+    ``read`` for the ones still missing, so a lossy link is not met with ever longer waits."""
     values: dict[str, float | None] = dict.fromkeys(names)
-    backoff = timing.backoff_s
-    while True:
-        missing = [n for n, v in values.items() if v is None]
-        remaining = deadline - time.monotonic()
-        if not missing or remaining <= 0:
-            return values
-        got = link.params.read(missing, timeout_s=max(0.05, min(timing.read_s * 2, remaining)))
-        values.update({n: v for n, v in got.items() if v is not None and n in values})
-        if any(values[n] is None for n in missing) and deadline - time.monotonic() > backoff:
-            time.sleep(backoff)
-            backoff = min(backoff * 2.0, timing.backoff_max_s)
+    while (missing := [n for n, v in values.items() if v is None]) and (left := deadline - time.monotonic()) > 0:
+        got = link.params.read(missing, timeout_s=min(timing.read_s, left))
+        values.update({n: v for n, v in got.items() if n in values and v is not None})
+    return values
 
 
 def write_plan(link: Any, plan: UploadPlan, *, backup_dir: Path | None = None, url: str | None = None,
@@ -224,7 +218,8 @@ def write_plan(link: Any, plan: UploadPlan, *, backup_dir: Path | None = None, u
         failure = _write_changes(link, plan.changes, states, journal, deadline, timing, say)
         if failure is None:
             report.commands = _run_commands(link, plan, timing, report.warnings) if run_commands else []
-            failure = _read_back(link, plan.changes, states, deadline + timing.read_s * 4, timing)
+            read_deadline = max(deadline, time.monotonic()) + timing.read_s * 4
+            failure = _read_back(link, plan.changes, states, read_deadline, timing)
     except KeyboardInterrupt:
         failure, report.interrupted = "interrupted by the user", True
     report.failure = failure
