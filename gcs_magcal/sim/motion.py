@@ -4,8 +4,9 @@ Every motion answers ``attitude(t_s) -> q`` (body → NED, [w, x, y, z]) for sim
 the scripted ones are closed-form in t so a recording is the same whatever the loop timing.
 
 * still: level, nose 30° east of north.
-* tumble: q = q_z(ψ) ⊗ q_y(θ) ⊗ q_x(φ) with ψ = 23 °/s · t, φ = 41 °/s · t and
-  θ = 80° · sin(2π t / 17 s): the body-frame field direction sweeps the whole sphere.
+* tumble: q = q_z(ψ) ⊗ q_y(θ) ⊗ q_x(φ) with φ = 60 °/s · t, θ = 85° · sin(2π t / 80 s),
+  ψ = 11 °/s · t: a spiral whose body-frame field direction covers the whole sphere (no point
+  farther than ~20° from a sample) within the first 60 s.
 * yaw: a heavy vehicle that can only be yawed: ψ = 20 °/s · t, roll/pitch within ±8°.
 * sides: PX4's six sides (level, upside down, nose down, nose up, left, right side down):
   2 s to turn onto a side, then 8 s turning about the vertical at 45 °/s.
@@ -51,8 +52,8 @@ class Still(Motion):
 
 class Tumble(Motion):
     def attitude(self, t_s: float) -> Quat:
-        return quat_from_euler(math.radians(41.0 * t_s), math.radians(80.0) * math.sin(2 * math.pi * t_s / 17.0),
-                               math.radians(23.0 * t_s))
+        return quat_from_euler(math.radians(60.0 * t_s), math.radians(85.0) * math.sin(2 * math.pi * t_s / 80.0),
+                               math.radians(11.0 * t_s))
 
 
 class YawOnly(Motion):
