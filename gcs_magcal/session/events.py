@@ -91,6 +91,7 @@ class VerifyFinished:
     ok: bool
     message: str = ""
     details: Any = None
+    hint: str | None = None  # what to do when it did not verify (restore the backup)
 
 
 @dataclass(frozen=True)

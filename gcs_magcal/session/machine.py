@@ -231,7 +231,7 @@ class CalibrationSession:
         if event.ok:
             self._go(State.DONE, event.message or "verified")
         else:
-            self.fail(event.message or "verification failed")
+            self.fail(event.message or "verification failed", event.hint, ExitCode.REFUSED)
 
     def feed(self, events: Iterable[Any]) -> None:
         for event in events:
@@ -449,7 +449,7 @@ class CalibrationSession:
                                 stream_index=index, coverage_fraction=outcome.coverage,
                                 expected_strength_ut=self.expected_strength_ut,
                                 sensor_noise_ut=self.config.sensor_noise_ut, current=outcome.current,
-                                force=self.config.force)
+                                policy=self._gate_policy(), force=self.config.force)
             outcome.accepted = decision.accepted
             outcome.reasons = list(decision.reasons)
             outcome.warnings = list(decision.warnings) + ([self.slot_warnings[index]]
@@ -466,6 +466,20 @@ class CalibrationSession:
                 accepted[index] = result.calibration
         self.outcomes = outcomes
         self.plan = make_plan(self.firmware, self.params, accepted) if accepted else None
+
+    def _gate_policy(self) -> Any:
+        """The gate's tolerances: the defaults, except that a yaw-and-tilt session can only ever
+        light the sections a tilted vehicle reaches, so its coverage minimum is scaled to those
+        (the coach's tilt mode asks for 75 % of them; a little margin for section edges)."""
+        from gcs_magcal.gate import GatePolicy
+
+        if not self.config.heavy:
+            return None
+        from gcs_magcal.coach import Coach
+        from gcs_magcal.coverage import NUM_SECTIONS
+
+        reachable = int(Coach("tilt").reachable_sections(self.field_ned_ut).sum())
+        return GatePolicy(coverage_min=0.7 * reachable / NUM_SECTIONS)
 
     def retarget(self, params: Mapping[str, float]) -> None:
         """In REVIEW: judge and plan the fits again for another vehicle's parameters (replay --upload)."""

@@ -398,8 +398,12 @@ class SessionRunner:
         for note in notices(session.plan, session.firmware):
             self.say(f"note: {note}")
         ok = bool(checks) and all(c.ok for c in checks)
-        session.handle(ev.VerifyFinished(ok, "the corrected field is steady at the expected strength" if ok
-                                         else "the corrected field did not verify (see above)", checks))
+        backup = self._write_report.backup_path
+        session.handle(ev.VerifyFinished(
+            ok, "the corrected field is steady at the expected strength" if ok else
+            "the new calibration is written but the corrected field did not verify (see above)", checks,
+            hint=f"turn the vehicle away from metal and check again, or put the old values back: "
+                 f"gcs-magcal restore {self.options.url} {backup}"))
 
     def _roll_back_after_write(self, why: str) -> None:
         """Put the backup back (Ctrl-C after a completed write: leave the vehicle as it was)."""
