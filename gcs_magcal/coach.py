@@ -223,6 +223,8 @@ class Coach:
 
     mode "full": every orientation is reachable; "tilt": yaw plus roll/pitch within
     ``max_tilt_deg`` only (a vehicle that cannot be turned over), fitting ``tilt_model``.
+    ``frame_to_body``: rotation from the fitting frame to the body (default identity, as for
+    ArduPilot; for a PX4 sensor mounted rotated, the matrix of its CAL_MAGn_ROT).
     """
 
     def __init__(
@@ -237,6 +239,7 @@ class Coach:
         max_rate_deg_s: float = 180.0,
         still_timeout_s: float = 3.0,
         silence_timeout_s: float = 2.0,
+        frame_to_body: ArrayLike | None = None,
     ):
         if mode not in ("full", "tilt"):
             raise ValueError(f"unknown coach mode {mode!r} (full or tilt)")
@@ -251,6 +254,9 @@ class Coach:
         self.max_rate_deg_s = max_rate_deg_s
         self.still_timeout_s = still_timeout_s
         self.silence_timeout_s = silence_timeout_s
+        # Rotation from the fitting frame (where samples and coverage live) to the body frame:
+        # identity for ArduPilot (it fits in body axes); a PX4 external sensor's CAL_MAGn_ROT.
+        self._R_fb = np.eye(3) if frame_to_body is None else np.asarray(frame_to_body, dtype=float).reshape(3, 3)
         self._residuals: deque[float] = deque(maxlen=4)
         self._last_fit_id: int | None = None
         self._last_sample_us: int | None = None
@@ -273,6 +279,12 @@ class Coach:
         self._anchor_q: NDArray[np.float64] | None = None
         self._tilt_reach: tuple[bytes, NDArray[np.bool_]] | None = None
         self._tilt_cand: tuple[bytes, NDArray[np.float64], NDArray[np.float64]] | None = None
+
+    def _to_fit(self, v_body: NDArray[np.float64]) -> NDArray[np.float64]:
+        return v_body @ self._R_fb  # rows: R_fbᵀ v
+
+    def _to_body(self, v_fit: NDArray[np.float64]) -> NDArray[np.float64]:
+        return v_fit @ self._R_fb.T
 
     # -- streams -----------------------------------------------------------------------------
     def observe_sample(
@@ -372,7 +384,7 @@ class Coach:
             t = math.radians(self.max_tilt_deg)
             y, r, p = np.meshgrid(np.radians(np.arange(0, 360, 15)), np.linspace(-t, t, 5), np.linspace(-t, t, 5))
             q = q_from_euler(r.ravel(), p.ravel(), y.ravel())
-            self._tilt_cand = (key, q, np.einsum("nji,j->ni", q_to_matrices(q), f))
+            self._tilt_cand = (key, q, self._to_fit(np.einsum("nji,j->ni", q_to_matrices(q), f)))
         return self._tilt_cand[1], self._tilt_cand[2]
 
     def reachable_sections(self, field_ned_ut: ArrayLike | None = None) -> NDArray[np.bool_]:
@@ -384,7 +396,7 @@ class Coach:
         if self._tilt_reach is None or self._tilt_reach[0] != key:
             t = math.radians(self.max_tilt_deg)
             y, r, p = np.meshgrid(np.radians(np.arange(0, 360, 3)), np.linspace(-t, t, 9), np.linspace(-t, t, 9))
-            u = np.einsum("nji,j->ni", q_to_matrices(q_from_euler(r.ravel(), p.ravel(), y.ravel())), f)
+            u = self._to_fit(np.einsum("nji,j->ni", q_to_matrices(q_from_euler(r.ravel(), p.ravel(), y.ravel())), f))
             reach = np.zeros(NUM_SECTIONS, dtype=bool)
             reach[sections_of(u)] = True
             self._tilt_reach = (key, reach)
@@ -477,7 +489,7 @@ class Coach:
         if coverage.calibration is not None and self._last_dir is not None:
             b = self._last_dir
         elif q_now is not None:
-            b = q_to_matrix(q_now).T @ f
+            b = self._to_fit(q_to_matrix(q_now).T @ f)
         else:
             b = self._last_dir
         if b is None:
@@ -486,12 +498,12 @@ class Coach:
                 None, "Turn the vehicle slowly in every direction", 180.0, False, target_direction=u, **common
             )
         u = cand[_choose(empt, np.degrees(np.arccos(np.clip(cand @ b, -1, 1))))]
-        dq = _rotation_between(u, b)
+        dq = _rotation_between(self._to_body(u), self._to_body(b))
         remaining = q_angle_deg(dq, [1, 0, 0, 0])
         if q_now is None:
             # No attitude: assume the field is mostly vertical, so direction u should face down
             # (north of the magnetic equator) or up.
-            g = u if f[2] >= 0 else -u
+            g = self._to_body(u) if f[2] >= 0 else -self._to_body(u)
             q_like = _rotation_between(g, np.array([0.0, 0, 1]))
             instr = f"{_capital(describe_attitude(q_like))} (approximate: no attitude stream)"
             return Advice(None, instr, remaining, False, target_direction=u, **common)
@@ -515,7 +527,7 @@ class Coach:
         text = _capital(describe_attitude(q_t)) + _yaw_phrase(q_now, q_t)
         # If a slow yaw at that tilt sweeps through several empty sections, say so.
         yaws = np.array([q_mul(q_from_axis_angle([0, 0, 1], a), q_t) for a in np.radians(np.arange(0, 360, 15))])
-        swept = set(sections_of(np.einsum("nji,j->ni", q_to_matrices(yaws), f)).tolist())
+        swept = set(sections_of(self._to_fit(np.einsum("nji,j->ni", q_to_matrices(yaws), f))).tolist())
         if sum(not mask[s] for s in swept if s >= 0) >= 4:
             text += ", then yaw slowly"
         return f"{text} ({remaining:.0f}° to go)"

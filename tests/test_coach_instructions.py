@@ -157,3 +157,25 @@ def test_south_of_the_magnetic_equator_the_halves_are_named_the_other_way():
     u_t = q_to_matrix(advice.target_q).T @ f_south / h
     assert np.allclose(u_t, advice.target_direction, atol=1e-9)
     assert u_t[2] > 0  # the missing directions: field into the belly, i.e. belly up
+
+
+def test_a_rotated_sensor_frame_is_turned_into_body_terms():
+    # A PX4 external compass mounted yaw 90° (CAL_MAGn_ROT = 2): body = R · sensor.
+    R = q_to_matrix(q_from_euler(0, 0, D(90)))
+    v = np.random.default_rng(0).normal(size=(6000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    u_gap_body = q_to_matrix(q_from_euler(0, D(-60), 0)).T @ F / H  # the field seen nose down 60°
+    u_gap = R.T @ u_gap_body  # ...in the sensor frame
+    cov = CoverageMap(CAL)
+    cov.extend(H * v[v @ u_gap < math.cos(D(40))])
+    coach = Coach(frame_to_body=R)
+    q = q_from_euler(0, 0, 0)
+    x = R.T @ (q_to_matrix(q).T @ F)
+    cov.add(x)
+    coach.observe_sample(0, x, cov)
+    advice = coach.advise(cov, None, q, F)
+    # At the target attitude the sensor sees the field along the target direction (sensor frame).
+    u_t = R.T @ (q_to_matrix(advice.target_q).T @ F) / H
+    assert np.allclose(u_t, advice.target_direction, atol=1e-9)
+    assert math.degrees(math.acos(u_t @ u_gap)) < 40
+    assert "nose down" in advice.instruction.lower()
