@@ -11,6 +11,7 @@ from gcs_magcal import fit
 from gcs_magcal.coverage import CoverageMap
 from gcs_magcal.ui import rerun_view
 from gcs_magcal.ui.rerun_view import RerunView, analytics_off_env, can_show_viewer
+from gcs_magcal.ui.status import LiveStatus, compass_status
 
 EXPECTED = {
     "/mag/compass0/raw",
@@ -25,6 +26,7 @@ EXPECTED = {
     "/vehicle/earth_field",
     "/plots/compass0/field_ut",
     "/plots/compass0/residual_ut",
+    "/plots/compass1/heading_error_deg",
 }
 
 
@@ -42,6 +44,7 @@ def test_rrd_written_and_read_back(tmp_path):
             for t in (0.5, 1.0):
                 view.log_compass(t, i, cov, fr)
                 view.log_field(t, i, 48.0)
+            view.log_status(LiveStatus("collect", (compass_status(i, cov, fr, field_ut=48.1),), elapsed_s=1.5))
         view.log_attitude(1.0, att[-1], att[0])
         view.log_field_arrow(1.0, FIELD_NED_UT)
     chunks = list(rr.chunk.RrdReader(path).stream())

@@ -10,7 +10,8 @@ Entities (time line ``vehicle_time``, seconds from the vehicle's own timestamps)
 - ``corrected/compass{i}/coverage``: the 80 geodesic sections as a mesh, lit ones coloured;
 - ``vehicle/attitude`` and ``vehicle/target``: the body as a box with a nose arrow in NED
   (front-right-down axes), the coach's target as a ghost;
-- ``plots/compass{i}/field_ut`` (|corrected field|) and ``plots/compass{i}/residual_ut``.
+- ``plots/compass{i}/field_ut`` (|corrected field|), ``plots/compass{i}/residual_ut`` and
+  ``plots/compass{i}/heading_error_deg``.
 
 Analytics. rerun 0.41 sends usage analytics from the *viewer* unless its config says
 ``analytics_enabled: false`` (``rerun analytics disable``) or the ``CI`` environment variable is
@@ -37,6 +38,7 @@ import numpy as np
 
 from gcs_magcal.coverage import NUM_SECTIONS, SECTION_TRIANGLES, CoverageMap
 from gcs_magcal.fit import FitResult
+from gcs_magcal.ui.status import LiveStatus
 
 COMPASS_COLOURS = [(230, 80, 60), (60, 140, 230), (90, 200, 90), (220, 180, 40)]
 _LIT = (60, 200, 90, 200)
@@ -200,6 +202,15 @@ class RerunView:
         """|B| of the latest sample (corrected with the current estimate), µT."""
         self._time(time_s)
         self.rec.log(f"plots/compass{instance}/field_ut", self._rr.Scalars(float(field_ut)))
+
+    def log_status(self, status: LiveStatus) -> None:
+        """|B| and heading uncertainty of every compass, at the snapshot's (vehicle) time."""
+        for c in status.compasses:
+            if c.field_ut is not None:
+                self.log_field(status.elapsed_s, c.instance, c.field_ut)
+            if c.heading_error_deg is not None:
+                self._time(status.elapsed_s)
+                self.rec.log(f"plots/compass{c.instance}/heading_error_deg", self._rr.Scalars(c.heading_error_deg))
 
     def log_attitude(self, time_s: float, attitude_q, target_q=None) -> None:
         """The vehicle (body → NED quaternion [w, x, y, z]) and the coach's target attitude."""
