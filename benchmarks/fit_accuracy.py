@@ -73,7 +73,7 @@ def held_crlb(bound: NDArray[np.float64], distortion: NDArray[np.float64]) -> ND
     inv = np.linalg.inv(distortion)
     c = np.r_[np.zeros(3), inv[0, 0], inv[1, 1], inv[2, 2], 2 * inv[0, 1], 2 * inv[0, 2], 2 * inv[1, 2]][None, :]
     k = bound @ c.T
-    return bound - k @ k.T / float(c @ k)
+    return bound - k @ k.T / float((c @ k)[0, 0])
 
 
 def ideal_calibration(rng: np.random.Generator, bound: NDArray[np.float64], distortion: NDArray[np.float64],
@@ -171,15 +171,16 @@ def run_scenario(sc: Scenario, trials: int, rng: np.random.Generator) -> tuple[d
                                                for m in METHODS}
     fails = dict.fromkeys(METHODS, 0)
     models: dict[str, int] = {}
-    bound_b, bound_d, times, ideal_heading = [], [], [], []
+    bound_b, bound_d, times, ideal_heading, bound_used = [], [], [], [], []
     for _ in range(trials):
         d, b = syn.random_distortion(rng, FIELD_UT)
         d *= FIELD_UT / np.linalg.det(d) ** (1 / 3)
         u = syn.body_directions(rng, sc.n, sc.tilt_max_deg, INCLINATION_DEG)
         x = syn.samples(rng, u, d, b, sc.noise_ut)
         c = crlb(d, u, sc.noise_ut)
-        ideal_heading.append(heading_errors_deg(
-            ideal_calibration(rng, held_crlb(c, d) if sc.field_given else c, d, b), d, b))
+        c_used = held_crlb(c, d) if sc.field_given else c
+        bound_used.append(np.trace(c_used[:3, :3]))
+        ideal_heading.append(heading_errors_deg(ideal_calibration(rng, c_used, d, b), d, b))
         bound_b.append(np.trace(c[:3, :3]))
         bound_d.append(np.trace(c[3:, 3:]))
         h = FIELD_UT if sc.field_given else None
@@ -224,7 +225,8 @@ def run_scenario(sc: Scenario, trials: int, rng: np.random.Generator) -> tuple[d
             "fails": fails[m],
         }
     info = {"crlb_offset": rb, "crlb_matrix": rd, "models": models, "ml_ms": 1e3 * float(np.median(times)),
-            "ideal_head_p95": float(np.percentile(ideal_heading, 95))}
+            "ideal_head_p95": float(np.percentile(ideal_heading, 95)),
+            "crlb_offset_held": float(np.sqrt(np.mean(bound_used)))}
     return table, info
 
 
@@ -275,6 +277,10 @@ def main() -> None:
                 continue
             md.append(f"| {m} | {r['offset_ratio']:.3f} | {r['matrix_ratio']:.3f} | {r['offset_rms']:.3g} | "
                       f"{r['offset_max']:.3g} | {r['head_p95']:.3g} | {r['head_max']:.3g} | {r['fails']} |")
+        if sc.field_given and table["ml"]:
+            md.append(f"\nWith det D known (the field strength given) the offset bound is "
+                      f"{info['crlb_offset_held']:.3g} µT; "
+                      f"`ml` offset RMS / that bound = {table['ml']['offset_rms'] / info['crlb_offset_held']:.3f}.")
         if table["ml"] and table["ml"]["pred_p95"] is not None:
             md.append(f"\n`ml` predicted heading_error_deg (p95 over trials): {table['ml']['pred_p95']:.3g}°.")
         md.append("\nTargets (default method): " + "; ".join(verdict(sc, table["ml"])) + "\n")

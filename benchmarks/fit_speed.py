@@ -68,7 +68,7 @@ def main() -> None:
               f"{t_yaw:.1f} ms.\n")
     md.append("Targets (default method `ml`): " + "; ".join(verdicts) + "\n")
     md.append("Above 5 000 samples `ml` iterates (and rejects outliers) on a fixed 5 000-sample subset, then "
-              "polishes on every sample with up to 4 Levenberg–Marquardt steps; ALS moments always use every "
+              "polishes on every sample with up to 2 Levenberg–Marquardt steps; ALS moments always use every "
               "sample. Growth is then ~linear in N.\n")
     Path(args.out).write_text("\n".join(md), encoding="utf-8")
     print("\n".join(md[-3:]))

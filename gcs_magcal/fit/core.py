@@ -41,7 +41,7 @@ DEFAULT_INCLINATION_DEG = 60.0
 _STILL_SPREAD = 0.05
 #: above this many samples ML iterates on a fixed subsample, then polishes on all of them
 _ML_SUBSAMPLE = 5_000
-_POLISH_ITER = 4
+_POLISH_ITER = 2
 #: residuals below this fraction of the radius are never outliers (noise-free data has MAD ≈ 0)
 _RESIDUAL_FLOOR = 1e-6
 _NATIVE_MODEL = {"minmax": "diagonal", "sphere": "offset", "ls": "full", "als": "full"}
@@ -89,7 +89,8 @@ def fit(samples_ut: ArrayLike, field_strength: float | None = None, model: str =
     x_n = norm.apply(x)
     held_n = None if field_strength is None else field_strength / norm.scale
     noise_var_n = None if noise_std is None else (noise_std / norm.scale) ** 2
-    terms = psi_terms(raw_moments(x_n))
+    # the quartic moments, shared by every candidate (ML on many samples starts from its subsample instead)
+    terms = psi_terms(raw_moments(x_n)) if method != "ml" or len(x_n) <= _ML_SUBSAMPLE else None
 
     if model == "auto":
         plan = select.candidates(field_strength is not None) if method == "ml" else [(_NATIVE_MODEL[method], False)]
@@ -156,7 +157,7 @@ def _estimate(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, metho
         return fit_sphere(x_n)  # ML can still start from a sphere when ALS is not an ellipsoid
 
 
-def _fit_candidate(x_n: NDArray[np.float64], terms: NDArray[np.float64], method: str, model: ShapeModel,
+def _fit_candidate(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, method: str, model: ShapeModel,
                    noise_var_n: float | None, use_robust: bool) -> _Candidate:
     n = len(x_n)
     work = np.arange(n)
@@ -165,7 +166,7 @@ def _fit_candidate(x_n: NDArray[np.float64], terms: NDArray[np.float64], method:
     xw = x_n[work]
     estimate: Callable[[NDArray[np.float64], NDArray[np.float64] | None, Ellipsoid | None], MLFit]
     if method == "ml":
-        start = _estimate(x_n, terms, method, model, noise_var_n)
+        start = _estimate(xw, terms if len(xw) == n else None, method, model, noise_var_n)
 
         def estimate(xs: NDArray[np.float64], _: NDArray[np.float64] | None, prev: Ellipsoid | None) -> MLFit:
             return refine(xs, prev or start, model)
@@ -235,9 +236,8 @@ def _result(c: _Candidate, x: NDArray[np.float64], x_all: NDArray[np.float64], f
     cov = c.cov_n * np.outer(scale, scale)
     inliers = np.zeros(len(x_all), dtype=bool)
     inliers[np.flatnonzero(finite)[c.mask]] = True
-    xi = x[c.mask]
-    mag = quality.magnitude_residuals(cal, xi)
-    y = cal.correct(xi)
+    y = cal.correct(x[c.mask])
+    mag = np.sqrt(np.einsum("ij,ij->i", y, y)) - h_ut
     return FitResult(
         calibration=cal,
         method=method,

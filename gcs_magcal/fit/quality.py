@@ -1,4 +1,4 @@
-"""How good a calibration is: residuals, parameter covariance, predicted heading error.
+"""How good a calibration is: the predicted heading error from the parameter covariance.
 
 Covariance order (9 × 9, µT units): (b_x, b_y, b_z, A_xx, A_yy, A_zz, A_xy, A_xz, A_yz) with
 A = H·W and H held fixed; rows of parameters the model does not fit are zero.
@@ -22,11 +22,6 @@ from gcs_magcal.calibration import Calibration
 _ENTRIES = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 _HEADING_STEPS = 72
 _Z95 = 1.96
-
-
-def magnitude_residuals(calibration: Calibration, raw_ut: NDArray[np.float64]) -> NDArray[np.float64]:
-    """|A (raw − b)| − H for each sample (µT)."""
-    return np.linalg.norm(calibration.correct(raw_ut), axis=1) - calibration.field_strength
 
 
 def heading_error_deg(calibration: Calibration, covariance: NDArray[np.float64], inclination_deg: float) -> float:
