@@ -24,5 +24,6 @@ def header(title: str, command: str) -> str:
     return (f"# {title}\n\n"
             f"- command: `{command}`\n"
             f"- machine: `{u.system} {u.release} {u.machine}`, {os.cpu_count()} CPUs, {_cpu_model()}\n"
-            f"- Python {sys.version.split()[0]}\n"
+            f"- Python {sys.version.split()[0]}; load average at start {os.getloadavg()[0]:.2f} "
+            "(the 2 cores are shared with other jobs)\n"
             f"- date: {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')}\n\n")
