@@ -81,6 +81,7 @@ class TlogWriter:
 # --- record walking (shared by the scanner and the replay link) --------------------------------
 _V1, _V2 = 0xFE, 0xFD
 _MIN_FRAME = 8  # a MAVLink 1 frame with an empty payload
+_MAX_FRAME = 10 + 255 + 2 + 13  # MAVLink 2, full payload, signed
 
 
 @dataclass
@@ -101,6 +102,34 @@ def _frame_geometry(buf: np.ndarray, cand: np.ndarray) -> np.ndarray:
     v2 = buf[cand] == _V2
     length = np.where(v2, plen + 12 + np.where(flags & 1, 13, 0), plen + 8)
     return np.where(v2 & (flags > 1), 0, length)  # MAVLink 2 defines incompat flag 0x01 only
+
+
+def _clean_chain(cand: np.ndarray, nxt: np.ndarray) -> np.ndarray | None:
+    """The record chain of an undamaged tlog, found without walking it; None if damaged.
+
+    True frame starts are linked (their successor is where their length says, or they end
+    the file) and, but for the first, are the successor of another true start. A 0xFD/0xFE
+    inside a payload can be linked to some other false start by chance, but the little
+    chains of false starts have no root: pruning the nodes whose predecessor was pruned
+    empties them in a few passes. If what remains is one consistent chain from offset 8 to
+    the end of the file, that is the answer; anything else takes the careful walk.
+    """
+    if not len(cand) or cand[0] != 8:
+        return None
+    keep = nxt != -1
+    keep[0] = True
+    for _ in range(64):
+        has_pred = np.zeros(len(cand), bool)
+        has_pred[nxt[keep & (nxt >= 0)]] = True
+        has_pred[0] = True
+        pruned = keep & has_pred
+        if np.array_equal(pruned, keep):
+            break
+        keep = pruned
+    chain = np.flatnonzero(keep)
+    if nxt[chain[-1]] != -2 or not np.array_equal(nxt[chain[:-1]], chain[1:]):
+        return None
+    return chain
 
 
 def walk_records(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, WalkStats]:
@@ -128,7 +157,12 @@ def walk_records(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, WalkStats]:
     jc = np.minimum(j, max(len(cand) - 1, 0))
     linked = valid & (j < len(cand)) & (cand[jc] == end + 8) & valid[jc]
     # −1: the chain breaks after this frame; −2: the frame ends exactly at the end of the file.
-    nxt = np.where(linked, j, np.where(valid & (end == n), -2, -1)).tolist()
+    nxt_a = np.where(linked, j, np.where(valid & (end == n), -2, -1))
+    clean = _clean_chain(cand, nxt_a)
+    if clean is not None:  # the common case, no Python loop at all
+        stats.records = len(clean)
+        return cand[clean], length[clean], stats
+    nxt = nxt_a.tolist()
     cand_l = cand.tolist()
     end_l = end.tolist()
     valid_l = valid.tolist()
@@ -191,7 +225,8 @@ def _read_buffer(path: str | Path) -> np.ndarray:
         raise InputError(f"Cannot read tlog {path} ({exc.strerror}).") from None
     if size == 0:
         return np.zeros(0, np.uint8)
-    return np.memmap(path, dtype=np.uint8, mode="r")
+    # A plain ndarray view: fancy indexing on the memmap subclass is several times slower.
+    return np.memmap(path, dtype=np.uint8, mode="r").view(np.ndarray)
 
 
 # --- fast scanner ------------------------------------------------------------------------------
@@ -221,19 +256,23 @@ def _payload_dtype(msg_class: Any) -> np.dtype:
 def _x25_crc(rows: np.ndarray, lengths: np.ndarray, crc_extra: int) -> np.ndarray:
     """MAVLink's CRC-16/MCRF4XX over the first ``lengths[i]`` bytes of each row, then crc_extra.
 
-    Vectorised across frames, sequential over byte positions (≤ 265 steps).
+    Vectorised across the frames of each length (usually one or two per message type),
+    sequential over byte positions (≤ 265 steps).
     """
-    crc = np.full(len(rows), 0xFFFF, np.uint32)
-
     def step(crc: np.ndarray, byte: np.ndarray) -> np.ndarray:
-        tmp = (byte ^ (crc & 0xFF)) & 0xFF
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+        tmp = (byte ^ crc) & 0xFF
+        tmp ^= (tmp << 4) & 0xFF
+        return (crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)
 
-    for k in range(rows.shape[1]):
-        active = k < lengths
-        crc = np.where(active, step(crc, rows[:, k].astype(np.uint32)), crc)
-    return step(crc, np.uint32(crc_extra))
+    out = np.empty(len(rows), np.uint16)
+    for length in np.unique(lengths).tolist():
+        group = np.flatnonzero(lengths == length)
+        block = rows[group, :length].astype(np.uint16)
+        crc = np.full(len(group), 0xFFFF, np.uint16)
+        for k in range(length):
+            crc = step(crc, block[:, k])
+        out[group] = step(crc, np.uint16(crc_extra))
+    return out
 
 
 @dataclass
@@ -281,6 +320,11 @@ def scan_tlog(path: str | Path, types: tuple[str, ...] = SCAN_TYPES) -> TlogScan
     hdr = np.where(v2, 10, 6)
     plen = buf[starts + 1].astype(np.int64)
     ids, id_counts = np.unique(msgid, return_counts=True)
+    # Row views into the file (no index matrices): window k starts at byte k. Padded so the
+    # windows of the last frames stay inside the array.
+    padded = np.zeros(n + _MAX_FRAME + 8, np.uint8)
+    padded[:n] = buf
+    windows = np.lib.stride_tricks.sliding_window_view(padded, _MAX_FRAME)
     messages: dict[str, dict[str, np.ndarray]] = {}
     bad_crc: dict[str, int] = {}
     for name in types:
@@ -290,23 +334,21 @@ def scan_tlog(path: str | Path, types: tuple[str, ...] = SCAN_TYPES) -> TlogScan
         s, h, p = starts[sel], hdr[sel], plen[sel]
         # CRC over bytes 1 … header+payload−1 of the frame, then crc_extra.
         crc_len = h - 1 + p
-        width = int(crc_len.max()) if len(sel) else 0
-        rows = buf[np.minimum(s[:, None] + 1 + np.arange(width)[None, :], n - 1)]
         crc_at = s + h + p
-        stored = buf[crc_at].astype(np.uint32) | (buf[np.minimum(crc_at + 1, n - 1)].astype(np.uint32) << 8)
-        good = _x25_crc(rows, crc_len, cls.crc_extra) == stored
+        stored = buf[crc_at].astype(np.uint16) | (buf[crc_at + 1].astype(np.uint16) << 8)
+        width = int(crc_len.max()) if len(s) else 0
+        good = _x25_crc(windows[s + 1, :width], crc_len, cls.crc_extra) == stored
         bad_crc[name] = int((~good).sum())
         s, h, p = s[good], h[good], p[good]
         dtype = _payload_dtype(cls)
         size = dtype.itemsize
-        cols_idx = np.arange(size)[None, :]
-        payload = buf[np.minimum(s[:, None] + h[:, None] + cols_idx, n - 1)]
-        payload = np.where(cols_idx < p[:, None], payload, 0).astype(np.uint8)  # trimmed zeros back
-        records = np.ascontiguousarray(payload).view(dtype).reshape(-1)
-        stamp = buf[np.minimum(s[:, None] - 8 + np.arange(8)[None, :], n - 1)]
-        cols = {"t_us": np.ascontiguousarray(stamp).view(">u8").reshape(-1).astype(np.uint64),
-                "sysid": buf[s + np.where(h == 10, 5, 3)].astype(np.uint8),
-                "compid": buf[s + np.where(h == 10, 6, 4)].astype(np.uint8)}
+        payload = np.ascontiguousarray(windows[s + h, :size])  # v1 and v2 headers differ: start per frame
+        payload[np.arange(size)[None, :] >= p[:, None]] = 0  # MAVLink 2 trimmed trailing zeros: put them back
+        records = payload.view(dtype).reshape(-1)
+        stamp = np.ascontiguousarray(windows[s - 8, :8])
+        cols = {"t_us": stamp.view(">u8").reshape(-1).astype(np.uint64),
+                "sysid": buf[s + np.where(h == 10, 5, 3)],
+                "compid": buf[s + np.where(h == 10, 6, 4)]}
         for field in dtype.names:
             cols[field] = records[field].copy()
         messages[name] = cols
