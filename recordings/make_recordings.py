@@ -1,0 +1,202 @@
+"""Regenerate the tlog recordings of the simulated vehicle (and their JSON sidecars).
+
+    python recordings/make_recordings.py            # all of them, ~1 minute
+    python recordings/make_recordings.py px4_2compass_tumble
+
+The ground-station side is plain pymavlink over TCP (not the tool's link code). Every frame the
+vehicle sends is written as a tlog record (8-byte big-endian µs timestamp, then the MAVLink 2
+frame). The vehicle runs faster than real time (``SPEED``); timestamps are written as
+``START_EPOCH + vehicle sim time at reception`` so the recording reads as a real-time session.
+A session: heartbeat, the full PARAM_VALUE list, SET_MESSAGE_INTERVAL for the magnetometer
+messages (+ ATTITUDE, GLOBAL_POSITION_INT, GPS_RAW_INT, SYS_STATUS), then the motion; scripted
+events (a PARAM_SET of a COMPASS_* parameter, a disturbance) happen at fixed sim times.
+The noise and truth are seeded; frame timing depends on the host, so a rerun is statistically,
+not bit-for-bit, the same.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import struct
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+
+from gcs_magcal.sim import SimVehicle
+from gcs_magcal.sim.truth import generate_truth
+
+HERE = Path(__file__).resolve().parent
+DATE = dt.date(2026, 12, 1)  # IGRF epoch of the truths: fixed so the sidecars do not drift
+START_EPOCH_US = int(dt.datetime(2026, 12, 1, 10, 0, tzinfo=dt.UTC).timestamp() * 1e6)
+SPEED = 8.0
+MAG_IDS = {"ardupilot": (27, 116, 129), "px4": (26, 116, 129)}
+OTHER_RATES_HZ = {30: 10.0, 33: 2.0, 24: 1.0, 1: 1.0}  # ATTITUDE, GLOBAL_POSITION_INT, GPS_RAW_INT, SYS_STATUS
+
+
+@dataclass
+class Event:
+    at_s: float
+    describe: str
+    run: Callable[[SimVehicle, Any], dict[str, Any]]
+
+
+@dataclass
+class Recording:
+    name: str
+    autopilot: str
+    motion: str
+    duration_s: float
+    seed: int
+    description: str
+    mag_rate_hz: float = 20.0
+    events: list[Event] = field(default_factory=list)
+    truncate: bool = False
+
+
+def _param_set(name: str, delta: float) -> Callable[[SimVehicle, Any], dict[str, Any]]:
+    def run(vehicle: SimVehicle, conn: Any) -> dict[str, Any]:
+        old = vehicle.params[name]
+        conn.mav.param_set_send(1, 1, name.encode(), old + delta, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        return {"kind": "param_set", "name": name, "old": old, "new": old + delta}
+    return run
+
+
+def _disturbance(field_ut: tuple[float, float, float], duration_s: float) -> Callable[[SimVehicle, Any], dict]:
+    def run(vehicle: SimVehicle, conn: Any) -> dict[str, Any]:
+        vehicle.inject("disturbance", field_ut=field_ut, duration_s=duration_s)
+        return {"kind": "disturbance", "field_body_ut": list(field_ut), "duration_s": duration_s}
+    return run
+
+
+RECORDINGS = [
+    Recording("ardupilot_3compass_tumble", "ardupilot", "tumble", 75.0, 0,
+              "ArduPilot copter, three compasses (I2C, SPI, DroneCAN) with a non-zero old calibration in force, "
+              "tumbled over the whole sphere; COMPASS_OFS_X is raised by 60 mG at 40 s, so replay must use the "
+              "calibration in force at each sample's time",
+              events=[Event(40.0, "PARAM_SET COMPASS_OFS_X +60 mG", _param_set("COMPASS_OFS_X", 60.0))]),
+    Recording("px4_2compass_tumble", "px4", "tumble", 75.0, 0,
+              "PX4 quad, two magnetometers (internal in slot 1, external in slot 0: slots found by CAL_MAGn_ID); "
+              "SCALED_IMU* are raw, so the CAL_MAG1_XOFF change at 40 s must not move the samples",
+              events=[Event(40.0, "PARAM_SET CAL_MAG1_XOFF +0.05 G", _param_set("CAL_MAG1_XOFF", 0.05))]),
+    Recording("ardupilot_yaw_heavy", "ardupilot", "yaw", 75.0, 1,
+              "ArduPilot heavy vehicle that can only be yawed (roll/pitch within ±8°): too little coverage for "
+              "a full ellipsoid; an offset-only or refused fit is the right answer"),
+    Recording("ardupilot_disturbance", "ardupilot", "tumble", 75.0, 2,
+              "ArduPilot, tumbled, with a magnetic disturbance of (25, −10, 15) µT in body axes from 30 s to 34 s "
+              "(a tool near the compass); those samples are outliers",
+              events=[Event(30.0, "disturbance (25, -10, 15) µT for 4 s", _disturbance((25.0, -10.0, 15.0), 4.0))]),
+    Recording("ardupilot_truncated", "ardupilot", "tumble", 20.0, 3,
+              "ArduPilot, 20 s of tumbling, the file cut in the middle of its last frame (a crashed logger)",
+              truncate=True),
+]
+
+
+def _record(rec: Recording) -> dict[str, Any]:
+    truth = generate_truth(rec.autopilot, rec.seed, date=DATE)
+    vehicle = SimVehicle(rec.autopilot, seed=rec.seed, truth=truth, motion=rec.motion, speed=SPEED)
+    port = vehicle.listen_tcp()
+    vehicle.start()
+    conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=255, source_component=190,
+                                      autoreconnect=False)
+    frames: list[bytes] = []
+    counts: Counter[str] = Counter()
+    done_events: list[dict[str, Any]] = []
+    try:
+        tlog = open(HERE / f"{rec.name}.tlog", "wb")  # noqa: SIM115 — closed below
+        last_boot_ms = 0
+
+        def pump(until: Callable[[], bool], wall_limit_s: float) -> None:
+            nonlocal last_boot_ms
+            deadline = time.monotonic() + wall_limit_s
+            while not until() and time.monotonic() < deadline:
+                msg = conn.recv_msg()
+                if msg is None:
+                    time.sleep(0.001)
+                    continue
+                if msg.get_type() == "BAD_DATA":
+                    continue
+                buf = msg.get_msgbuf()
+                stamp = START_EPOCH_US + int(vehicle.sim_time_s * 1e6)
+                tlog.write(struct.pack(">Q", stamp) + bytes(buf))
+                frames.append(bytes(buf))
+                counts[msg.get_type()] += 1
+                last_boot_ms = getattr(msg, "time_boot_ms", getattr(msg, "time_usec", last_boot_ms * 1000) // 1000)
+
+        pump(lambda: counts["HEARTBEAT"] > 0, 10.0)
+        conn.mav.param_request_list_send(1, 1)
+        n_params = len(vehicle.store.listed)
+        pump(lambda: counts["PARAM_VALUE"] >= n_params, 20.0)
+        for msg_id in MAG_IDS[rec.autopilot]:
+            conn.mav.command_long_send(1, 1, 511, 0, msg_id, 1e6 / rec.mag_rate_hz, 0, 0, 0, 0, 0)
+        for msg_id, rate in OTHER_RATES_HZ.items():
+            conn.mav.command_long_send(1, 1, 511, 0, msg_id, 1e6 / rate, 0, 0, 0, 0, 0)
+        for event in rec.events:
+            pump(lambda e=event: vehicle.sim_time_s >= e.at_s, 60.0)
+            info = event.run(vehicle, conn)
+            info.update(at_time_boot_ms=last_boot_ms, describe=event.describe)
+            done_events.append(info)
+        pump(lambda: vehicle.sim_time_s >= rec.duration_s, 60.0)
+        tlog.close()
+    finally:
+        conn.close()
+        vehicle.stop()
+    if rec.truncate:
+        path = HERE / f"{rec.name}.tlog"
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) - len(frames[-1]) // 2])
+    return {"truth": vehicle.truth, "counts": dict(counts), "events": done_events}
+
+
+def _sidecar(rec: Recording, result: dict[str, Any]) -> dict[str, Any]:
+    truth = result["truth"]
+    compasses = []
+    for c in truth["compasses"]:
+        compasses.append({
+            "instance": c["instance"], "device_id": c["device_id"], "slot": c["slot"], "name": c["name"],
+            "external": c["external"], "orientation": c["orientation"], "fitting_frame": c["fitting_frame"],
+            "true_distortion": {k: c[k] for k in ("scale", "nonorthogonality", "soft_iron", "hard_iron_ut",
+                                                  "sensor_offset_ut", "noise_std_ut")} | {"combined": c["distortion"]},
+            "calibration": c["calibration"], "residual_rotation_deg": c["residual_rotation_deg"],
+            "current_params": c["current_params"], "ideal_params": c["ideal_params"],
+        })
+    return {
+        "format": "tlog", "file": f"{rec.name}.tlog", "autopilot": rec.autopilot, "description": rec.description,
+        "expect": "truncated" if rec.truncate else ("coverage-limited" if rec.motion == "yaw" else "ok"),
+        "truncated_mid_frame": rec.truncate,
+        "position": truth["position"], "date": truth["date"], "field_ned_ut": truth["field_ned_ut"],
+        "field_strength_ut": truth["field_strength_ut"], "compasses": compasses, "events": result["events"],
+        "message_counts": result["counts"],
+        "made_by": {"script": "recordings/make_recordings.py", "vehicle": "gcs_magcal.sim.SimVehicle",
+                    "gcs": "plain pymavlink over TCP", "seed": rec.seed, "motion": rec.motion,
+                    "speed": SPEED, "duration_s": rec.duration_s, "mag_rate_hz": rec.mag_rate_hz,
+                    "other_rates_hz": {str(k): v for k, v in OTHER_RATES_HZ.items()},
+                    "start_epoch_us": START_EPOCH_US, "truth_date": DATE.isoformat()},
+        "truth": truth,
+    }
+
+
+def main(names: list[str]) -> int:
+    chosen = [r for r in RECORDINGS if not names or r.name in names]
+    if not chosen:
+        print(f"unknown recording; choose from {', '.join(r.name for r in RECORDINGS)}", file=sys.stderr)
+        return 2
+    for rec in chosen:
+        result = _record(rec)
+        sidecar = _sidecar(rec, result)
+        (HERE / f"{rec.name}.json").write_text(json.dumps(sidecar, indent=1) + "\n", encoding="utf-8")
+        size = (HERE / f"{rec.name}.tlog").stat().st_size
+        print(f"{rec.name}.tlog: {size / 1024:.0f} KiB, {sum(result['counts'].values())} frames")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
