@@ -177,20 +177,26 @@ def _recorded_tlogs() -> list[Path]:
 @pytest.mark.skipif(not _recorded_tlogs(), reason="no .tlog in recordings/ yet")
 @pytest.mark.parametrize("path", _recorded_tlogs(), ids=lambda p: p.name)
 def test_recordings_replay(path: Path) -> None:
-    """Each committed recording replays; with a truth sidecar, raw samples lie on its field sphere."""
+    """Each committed recording scans to its sidecar's message counts and replays.
+
+    With a truth calibration per compass, the replayed raw samples (un-applied with the
+    calibration in force at each sample — some recordings change COMPASS_OFS_X mid-way)
+    lie on the true field sphere; a wrong un-apply after the change would miss by µT.
+    """
     sidecar = path.with_suffix(".json")
     meta = json.loads(sidecar.read_text()) if sidecar.exists() else {}
+    scan = scan_tlog(path)
+    for name, expected in meta.get("message_counts", {}).items():
+        if name in scan.messages:
+            assert expected - 1 <= len(scan.messages[name]["t_us"]) <= expected, name
     link = open_link(str(path))
     if "autopilot" in meta:
         assert link.autopilot == meta["autopilot"]
+    if meta.get("truncated_mid_frame"):
+        assert scan.walk.truncated_bytes > 0 and link.stats["truncated_bytes"] > 0
     decoder = MagDecoder(link.firmware, link.params.fetch_all())
     samples = [s for s in stream_samples(link, decoder) if s.calibration_known]
     assert samples
-    scan = scan_tlog(path)
-    n_mag = sum(len(scan.messages[name]["t_us"]) for name in link.firmware.mag_messages if name in scan.messages)
-    assert n_mag >= len(samples)
-    if meta.get("expect", "ok") != "ok":
-        return
     for spec in meta.get("compasses", []):
         if "calibration" not in spec:
             continue
@@ -198,5 +204,5 @@ def test_recordings_replay(path: Path) -> None:
                           spec["calibration"].get("field_strength_ut", meta.get("field_strength_ut")))
         raw = np.array([s.raw_ut for s in samples if s.instance == spec["instance"]])
         assert len(raw), f"no samples of compass {spec['instance']}"
-        radius = np.linalg.norm(cal.correct(raw), axis=1)
-        assert np.median(np.abs(radius - cal.field_strength)) < 2.0
+        error = np.abs(np.linalg.norm(cal.correct(raw), axis=1) - cal.field_strength)
+        assert np.percentile(error, 90) < 2.0, spec["instance"]  # disturbance recordings: < 10 % outliers
