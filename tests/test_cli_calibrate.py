@@ -78,8 +78,9 @@ def test_calibrate_one_px4_compass_leaves_the_other_alone(capsys):
         assert untouched and all(sim.params[n] == before[n] for n in untouched)
 
 
-def test_no_vehicle_is_one_sentence_and_exit_code_3(capsys):
+def test_no_vehicle_is_one_sentence_and_exit_code_3(capsys, tmp_path):
     code = main(["calibrate", "tcp:127.0.0.1:9", "--yes"])
     err = capsys.readouterr().err
     assert code == 3
     assert err.startswith("error: ") and "Traceback" not in err and "try:" in err
+    assert not any((tmp_path / "sessions").glob("*/*"))  # no empty session folder left behind

@@ -112,8 +112,13 @@ class SessionRunner:
         self._warn_interrupted_uploads()
         try:
             self._connect()
-            session = self.session
-            assert session is not None
+        except (GcsMagcalError, KeyboardInterrupt):
+            self._close()
+            self._discard_empty_folder()
+            raise  # no vehicle, nothing done: the command line says so in one sentence
+        session = self.session
+        assert session is not None
+        try:
             self._read_params()
             if session.state is State.COLLECT:
                 self._collect()
@@ -126,12 +131,19 @@ class SessionRunner:
         except KeyboardInterrupt:
             self._on_interrupt()
         except GcsMagcalError as err:
-            if self.session is None:
-                raise
-            self.session.fail(str(err), err.hint, int(err.exit_code))
+            session.fail(str(err), err.hint, int(err.exit_code))
         finally:
             self._close()
         return self._result()
+
+    def _discard_empty_folder(self) -> None:
+        if self.folder is None:
+            return
+        for path in sorted(self.folder.iterdir()) if self.folder.exists() else []:
+            if path.stat().st_size:
+                return
+            path.unlink()
+        self.folder.rmdir()
 
     def upload_reviewed(self, session: CalibrationSession) -> SessionResult:
         """Send a session already in REVIEW (replay --upload) to the vehicle at ``options.url``:
