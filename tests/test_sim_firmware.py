@@ -188,15 +188,20 @@ def test_ideal_params_from_the_truth_put_every_compass_on_the_true_sphere():
 
 def test_ardupilot_set_sensor_offsets_and_calibration_76_save_device_ids():
     truth = generate_truth("ardupilot", seed=1)
+    # compasses 2 and 3 were replaced: their saved dev ids do not match (and are read-only by PARAM_SET)
+    truth["compasses"][1]["current_params"]["COMPASS_DEV_ID2"] = 0
+    truth["compasses"][2]["current_params"]["COMPASS_DEV_ID3"] = 0
     with connected("ardupilot", truth=truth) as (vehicle, conn):
-        _set_all(conn, {"COMPASS_DEV_ID2": 0}, mav.MAV_PARAM_TYPE_INT32)
+        param_set(conn, "COMPASS_DEV_ID2", 12345, mav.MAV_PARAM_TYPE_INT32)
+        assert recv(conn, "STATUSTEXT", cond=lambda m: "denied" in m.text) is not None
+        assert vehicle.params["COMPASS_DEV_ID2"] == 0
         conn.mav.command_long_send(1, 1, mav.MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS, 0, 5, -11.0, 22.0, -33.0, 0, 0, 0)
         ack = recv(conn, "COMMAND_ACK", cond=lambda m: m.command == mav.MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS)
         assert ack.result == mav.MAV_RESULT_ACCEPTED
         p = vehicle.params
         assert (p["COMPASS_OFS2_X"], p["COMPASS_OFS2_Y"], p["COMPASS_OFS2_Z"]) == (-11.0, 22.0, -33.0)
         assert p["COMPASS_DEV_ID2"] == truth["compasses"][1]["device_id"]
-        _set_all(conn, {"COMPASS_DEV_ID3": 0}, mav.MAV_PARAM_TYPE_INT32)
+        assert p["COMPASS_DEV_ID3"] == 0
         conn.mav.command_long_send(1, 1, mav.MAV_CMD_PREFLIGHT_CALIBRATION, 0, 0, 76, 0, 0, 0, 0, 0)
         ack = recv(conn, "COMMAND_ACK", cond=lambda m: m.command == mav.MAV_CMD_PREFLIGHT_CALIBRATION)
         assert ack.result == mav.MAV_RESULT_ACCEPTED

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import itertools
 import socket
+import subprocess
+import sys
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
@@ -15,8 +17,8 @@ IDEAL = {"autopilot": "ardupilot", "field_ned_ut": STILL_BODY_FIELD_NED_UT,
          "compasses": [{"device_id": 658953, "external": True, "range_ut": 1600.0}]}
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+def _free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
@@ -28,7 +30,7 @@ def _round_trip(conn) -> None:
 
 
 def test_udp_out_reaches_a_ground_station_port_and_hears_its_replies():
-    port = _free_udp_port()
+    port = _free_port()
     conn = gcs(f"udpin:127.0.0.1:{port}")
     with SimVehicle("ardupilot") as vehicle:
         vehicle.add_udp_out("127.0.0.1", port)
@@ -58,7 +60,7 @@ def test_pty_serial_link_with_a_baud_rate():
 
 def test_two_links_each_have_their_own_stream_rates():
     with connected("ardupilot", speed=4.0) as (vehicle, conn):
-        port = _free_udp_port()
+        port = _free_port()
         other = gcs(f"udpin:127.0.0.1:{port}")
         vehicle.add_udp_out("127.0.0.1", port)
         assert other.wait_heartbeat(timeout=5) is not None
@@ -142,3 +144,24 @@ def test_reboot_keeps_parameters_resets_rates_and_restarts_the_boot_clock():
         after = recv(conn, "SCALED_IMU")
         assert after.time_boot_ms < before.time_boot_ms + 2000
         assert vehicle.params["CAL_MAG0_XOFF"] == 0.25
+
+
+def test_sim_command_dumps_truth_serves_tcp_and_rejects_bad_endpoints(tmp_path):
+    port = _free_port(socket.SOCK_STREAM)
+    truth = tmp_path / "truth.json"
+    cmd = [sys.executable, "-m", "gcs_magcal.cli", "sim", "--autopilot", "px4", "--listen", f"tcp:127.0.0.1:{port}",
+           "--truth", str(truth), "--speed", "4", "--duration", "40"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    try:
+        assert "truth written" in proc.stdout.readline()
+        assert f"tcp:127.0.0.1:{port}" in proc.stdout.readline()
+        conn = gcs(f"tcp:127.0.0.1:{port}")
+        assert conn.wait_heartbeat(timeout=10).autopilot == mav.MAV_AUTOPILOT_PX4
+        conn.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    assert truth.exists() and '"autopilot": "px4"' in truth.read_text()
+    bad = subprocess.run([sys.executable, "-m", "gcs_magcal.cli", "sim", "--listen", "serial:/dev/x"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 4 and "cannot use endpoint" in bad.stderr and "Traceback" not in bad.stderr

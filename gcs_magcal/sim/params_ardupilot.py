@@ -6,7 +6,8 @@
   DOES_NOT_EXIST; NaN/Inf ignored; a write-protected name → "Param write denied" and an echo
   of the old value. The value is stored with C-cast semantics into the stored type (the
   PARAM_SET's param_type is not used), saved, and PARAM_VALUE is broadcast to all links with
-  param_index −1 (65535 on the wire) and the stored type. Setting one element of a vector
+  param_index −1 (65535 on the wire) and the stored type. COMPASS_DEV_IDn are read-only
+  (only the firmware saves them, §2.4). Setting one element of a vector
   parameter (…_X/_Y/_Z) echoes all three elements, as observed on SITL.
 """
 
@@ -24,6 +25,8 @@ from gcs_magcal.sim.outbox import Outbox
 from gcs_magcal.sim.params import INT8, INT16, INT32, REAL32, UINT8, ParamStore, c_cast, param_name
 
 INDEX_NONE = 65535  # param_index −1 as the uint16 on the wire
+READ_ONLY = frozenset(["COMPASS_DEV_ID", "COMPASS_DEV_ID2", "COMPASS_DEV_ID3",
+                       *(f"COMPASS_DEV_ID{n}" for n in range(4, 9))])
 MAV_PARAM_ERROR_DOES_NOT_EXIST = 1
 MAV_PARAM_ERROR_PERMISSION_DENIED = 5
 
@@ -154,7 +157,7 @@ class ArduPilotParamProtocol:
                  rng: random.Random | None = None, on_change: Callable[[str], None] | None = None) -> None:
         self.store = store
         self.lose_echo = lose_echo
-        self.refuse = frozenset(refuse)
+        self.refuse = frozenset(refuse) | READ_ONLY
         self.rng = rng or random.Random(0)
         self.on_change = on_change
 
@@ -189,7 +192,7 @@ class ArduPilotParamProtocol:
         if not math.isfinite(msg.param_value):
             return
         if name in self.refuse:
-            out.statustext(mavlink.MAV_SEVERITY_WARNING, "Param write denied")
+            out.statustext(mavlink.MAV_SEVERITY_WARNING, f"Param write denied ({name})")
             out.broadcast(param_value(self.store, name, INDEX_NONE))
             return
         self.store.store(name, c_cast(msg.param_value, self.store.types[name]))
