@@ -40,12 +40,13 @@ def _on_sphere(sim: SimVehicle, samples: dict[int, list]) -> None:
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_mavsdk_backend_streams_and_sets_parameters(autopilot: str) -> None:
+def test_mavsdk_backend_streams_and_sets_parameters(autopilot: str, tmp_path) -> None:
     with SimVehicle(autopilot, seed=12, motion="tumble") as sim:
         port = free_udp_port()
         sim.add_udp_out("127.0.0.1", port)
         sim.start()
-        with open_link(f"udpin://127.0.0.1:{port}", backend="mavsdk", heartbeat_timeout_s=5) as link:
+        with open_link(f"udpin://127.0.0.1:{port}", backend="mavsdk", heartbeat_timeout_s=5,
+                       tlog_path=tmp_path / "mavsdk.tlog") as link:
             assert link.autopilot == autopilot and link.target_system == 1
             assert any("SCALED_IMU2" in text for text in link.limitations)
             samples = _samples(link, 15)
@@ -61,6 +62,16 @@ def test_mavsdk_backend_streams_and_sets_parameters(autopilot: str) -> None:
             else:
                 result = link.params.set("COMPASS_OFS2_Y", 33.5)
                 assert result.state == "confirmed" and sim.params["COMPASS_OFS2_Y"] == pytest.approx(33.5)
+        # The session tlog of this backend replays like any other, calibration included.
+        replay = open_link(str(tmp_path / "mavsdk.tlog"))
+        assert replay.autopilot == autopilot
+        decoder = MagDecoder(replay.firmware, replay.params.fetch_all())
+        replayed: dict[int, list] = {}
+        for s in stream_samples(replay, decoder):
+            if s.calibration_known:
+                replayed.setdefault(s.instance, []).append(s)
+        assert {0, 1} <= set(replayed)
+        _on_sphere(sim, replayed)
 
 
 def test_mavsdk_timeout_names_the_url() -> None:

@@ -39,7 +39,7 @@ def open_link(url: str, baud: int | None = None, *, sysid: int | None = None,
 
         if signing_key is not None:
             raise InputError("The mavsdk backend cannot sign MAVLink here.", hint="use the default pymavlink backend")
-        return MavsdkLink(endpoint, sysid=sysid, heartbeat_timeout_s=heartbeat_timeout_s)
+        return MavsdkLink(endpoint, sysid=sysid, heartbeat_timeout_s=heartbeat_timeout_s, tlog_path=tlog_path)
     if backend != "pymavlink":
         raise InputError(f"Unknown link backend {backend!r}.", hint="use 'pymavlink' or 'mavsdk'")
     from gcs_magcal.link.mavlink import MavlinkLink

@@ -19,7 +19,10 @@ MagDecoder run unchanged:
   bytewise encoding and its own retries; every set is read back before it counts as confirmed.
 * commands (and SET_MESSAGE_INTERVAL for streams the telemetry plugin has no rate call for)
   through MavlinkDirect ``send_command``; ``send`` through its ``send_message``.
-* No MAVLink signing and no tlog from this backend.
+* The session tlog holds what MAVSDK delivered, re-encoded as MAVLink: a HEARTBEAT naming
+  the autopilot, the parameters as PARAM_VALUE, the synthesized sensor messages — so it
+  replays like any other (a raw capture of the wire is not possible through MAVSDK).
+* No MAVLink signing with this backend.
 """
 
 from __future__ import annotations
@@ -30,13 +33,15 @@ import math
 import threading
 import time
 from collections.abc import Iterable, Mapping
+from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from gcs_magcal.errors import InputError, LinkError
 from gcs_magcal.link.base import Link
-from gcs_magcal.link.params import ParamResult, values_match
+from gcs_magcal.link.params import ParamResult, param_value_frame, values_match
+from gcs_magcal.link.tlog import TlogWriter
 from gcs_magcal.link.url import Endpoint
 
 log = logging.getLogger("gcs_magcal.mavsdk")
@@ -54,7 +59,8 @@ _DIRECT_MESSAGES = ("SCALED_IMU2", "SCALED_IMU3")
 LIMITATIONS = (
     "MAVSDK's telemetry plugin streams only the first IMU message (SCALED_IMU / RAW_IMU): "
     "compasses 2 and 3 (SCALED_IMU2/SCALED_IMU3) come through MAVSDK's MavlinkDirect plugin",
-    "no MAVLink signing and no tlog recording with the mavsdk backend (use the default pymavlink backend)",
+    "no MAVLink signing with the mavsdk backend, and its tlog holds the messages MAVSDK delivered, "
+    "re-encoded (use the default pymavlink backend for a raw capture)",
 )
 _REFUSED_RESULTS = {"DOES_NOT_EXIST", "VALUE_OUT_OF_RANGE", "PERMISSION_DENIED", "READ_ONLY", "WRONG_TYPE",
                     "TYPE_UNSUPPORTED", "TYPE_MISMATCH", "PARAM_NAME_TOO_LONG", "PARAM_VALUE_TOO_LONG"}
@@ -80,7 +86,8 @@ def _route_mavsdk_log() -> None:
 
 def _message(cls: Any, src: tuple[int, int], *args: Any) -> Any:
     msg = cls(*args)
-    msg._header = mavlink2.MAVLink_header(msg.id, srcSystem=src[0], srcComponent=src[1])
+    # (not msg.id: RAW_IMU has a field called ``id`` that shadows the message id)
+    msg._header.srcSystem, msg._header.srcComponent = src
     return msg
 
 
@@ -108,7 +115,8 @@ class MavsdkLink(Link):
 
     limitations = LIMITATIONS
 
-    def __init__(self, endpoint: Endpoint, *, sysid: int | None = None, heartbeat_timeout_s: float = 10.0) -> None:
+    def __init__(self, endpoint: Endpoint, *, sysid: int | None = None, heartbeat_timeout_s: float = 10.0,
+                 tlog_path: str | Path | None = None) -> None:
         super().__init__(endpoint.url)
         from mavsdk import ComponentType, Configuration, Mavsdk
         from mavsdk.plugins.mavlink_direct.mavlink_direct import MavlinkDirect
@@ -139,12 +147,17 @@ class MavsdkLink(Link):
         self.target_system = self._system.get_system_id()
         self.target_component = mavlink2.MAV_COMP_ID_AUTOPILOT1
         self._src = (self.target_system, self.target_component)
+        self._lock = threading.Lock()
+        self.tlog = TlogWriter(tlog_path) if tlog_path is not None else None
+        self._recorder = mavlink2.MAVLink(None, srcSystem=self.target_system, srcComponent=self.target_component)
+        autopilot_id = mavlink2.MAV_AUTOPILOT_PX4 if self.autopilot == "px4" else mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+        self._record(self._recorder.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, autopilot_id, 0, 0,
+                                                     mavlink2.MAV_STATE_STANDBY))
         self._telemetry = Telemetry(self._system)
         self._direct = MavlinkDirect(self._system)
         self.params = MavsdkParams(self, Param(self._system))
         self.units: dict[str, str] = {}  # telemetry stream → "gauss" | "mG", decided on first reading
         self._changed_rates: set[int] = set()
-        self._lock = threading.Lock()
         self._subscribe_streams()
 
     def _wait_for_autopilot(self, sysid: int | None, timeout_s: float) -> Any:
@@ -163,6 +176,27 @@ class MavsdkLink(Link):
         heard = f"heard only system(s) {', '.join(map(str, others))}" if others else "heard nothing"
         raise LinkError(f"No autopilot heartbeat on {self.url} within {timeout_s:g} s (mavsdk backend): {heard}.",
                         hint="is the vehicle sending MAVLink to this address?")
+
+    # --- recording ------------------------------------------------------------------------------
+    def _record(self, msg: Any) -> None:
+        if self.tlog is not None:
+            with self._lock:
+                self.tlog.write(msg.pack(self._recorder))
+
+    def record_param(self, name: str, value: float, kind: str) -> None:
+        """Write a parameter MAVSDK reported into the tlog as PARAM_VALUE (so replay knows it)."""
+        if self.tlog is None:
+            return
+        try:
+            ptype = self.firmware.param_type(name)
+        except InputError:
+            ptype = mavlink2.MAV_PARAM_TYPE_REAL32 if kind == "float" else mavlink2.MAV_PARAM_TYPE_INT32
+        with self._lock:
+            self.tlog.write(param_value_frame(self._recorder, name, value, ptype, self.autopilot == "px4"))
+
+    def dispatch(self, msg: Any) -> None:
+        self._record(msg)
+        super().dispatch(msg)
 
     # --- receiving: plugin callbacks → pymavlink messages → subscriptions ------------------------
     def _unit(self, stream: str, vector: Any) -> str:
@@ -277,6 +311,8 @@ class MavsdkLink(Link):
         self._closed = True
         super().close()
         self._mavsdk.destroy()
+        if self.tlog is not None:
+            self.tlog.close()
 
 
 class MavsdkParams:
@@ -297,13 +333,17 @@ class MavsdkParams:
         """All parameters (MAVSDK's get_all_params; it applies its own timeout)."""
         everything = self._plugin.get_all_params()
         for p in everything.int_params:
-            self.cache[p.name], self.kinds[p.name] = float(p.value), "int"
+            self._learn(p.name, float(p.value), "int")
         for p in everything.float_params:
-            self.cache[p.name], self.kinds[p.name] = float(p.value), "float"
+            self._learn(p.name, float(p.value), "float")
         self.count = len(everything.int_params) + len(everything.float_params)
         if not self.count:
             raise LinkError(f"MAVSDK returned no parameters from {self._link.url}.", hint="check the link")
         return dict(self.cache)
+
+    def _learn(self, name: str, value: float, kind: str) -> None:
+        self.cache[name], self.kinds[name] = value, kind
+        self._link.record_param(name, value, kind)
 
     def _kind(self, name: str) -> str:
         if name in self.kinds:
@@ -325,7 +365,7 @@ class MavsdkParams:
                 if err.result.name == "WRONG_TYPE":
                     continue
                 return None, err.result.name
-            self.cache[name], self.kinds[name] = float(value), k
+            self._learn(name, float(value), k)
             return float(value), None
         return None, "WRONG_TYPE"
 

@@ -114,6 +114,15 @@ class _ParamSetRaw(mavlink2.MAVLink_param_set_message):
         return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
 
 
+def param_value_frame(mav: Any, name: str, value: float, param_type: int, bytewise: bool,
+                      count: int = 0, index: int = _NO_INDEX) -> bytes:
+    """A packed PARAM_VALUE frame (bytes exact, as :class:`_ParamSetRaw`) — for recording a tlog."""
+    payload = encode_param_bits(value, param_type, bytewise) + struct.pack(
+        "<HH16sB", count, index, name.encode("ascii"), param_type)
+    msg = mavlink2.MAVLink_param_value_message(name.encode("ascii"), 0.0, param_type, count, index)
+    return msg._pack(mav, msg.crc_extra, payload)
+
+
 def values_match(echo: float, requested: float, param_type: int) -> bool:
     """Equal as the vehicle stores them: integers exactly, REAL32 within a float32 rounding."""
     if param_type in _INT_CODES:
