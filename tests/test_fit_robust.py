@@ -1,8 +1,10 @@
 """Non-finite rows are dropped and counted; outliers are flagged and do not drag the fit."""
 
 import numpy as np
+import pytest
 
 from gcs_magcal import fit
+from gcs_magcal.fit import FitError
 from gcs_magcal.fit import synthetic as syn
 
 
@@ -51,3 +53,19 @@ def test_noise_free_samples_are_all_inliers():
     res = fit(x)
     assert res.inliers.all()
     assert np.allclose(res.calibration.offset, b, atol=1e-9)
+
+
+def test_a_quarter_of_gross_outliers_is_survived():
+    rng, x, b = _clean(5, n=600, noise=0.5)
+    bad = rng.random(len(x)) < 0.25
+    x[bad] = b + rng.normal(scale=80.0, size=(bad.sum(), 3))  # a cloud in and around the sphere
+    res = fit(x)
+    assert np.linalg.norm(res.calibration.offset - b) < 0.3
+    assert res.inliers[bad].sum() <= 3 and res.inliers[~bad].mean() > 0.99
+
+
+def test_samples_that_are_not_an_ellipsoid_are_refused():
+    rng = np.random.default_rng(6)
+    cloud = rng.normal(scale=40.0, size=(500, 3)) + np.array([10.0, 0.0, 0.0])
+    with pytest.raises(FitError):
+        fit(cloud)

@@ -44,6 +44,10 @@ _ML_SUBSAMPLE = 5_000
 _POLISH_ITER = 2
 #: residuals below this fraction of the radius are never outliers (noise-free data has MAD ≈ 0)
 _RESIDUAL_FLOOR = 1e-6
+#: in units of the samples' RMS spread (a yaw-only ring is ~2.5): beyond this the centre is a guess
+_MAX_EXTENT = 20.0
+#: residual scatter above this fraction of the radius is not sensor noise: interference or a fault
+_MAX_NOISE_RATIO = 0.3
 _NATIVE_MODEL = {"minmax": "diagonal", "sphere": "offset", "ls": "full", "als": "full"}
 _COVERAGE_HINT = "rotate the vehicle so the field is seen from the missing directions, or give --field-strength"
 
@@ -96,22 +100,25 @@ def fit(samples_ut: ArrayLike, field_strength: float | None = None, model: str =
         plan = select.candidates(field_strength is not None) if method == "ml" else [(_NATIVE_MODEL[method], False)]
     else:
         plan = [(model, model == "offset" and field_strength is not None)]
-    chosen, last = None, None
+    chosen, last, error = None, None, None
     for name, held in plan:
         if len(x) < MIN_SAMPLES[name]:
             continue
         try:
             cand = _fit_candidate(x_n, terms, method, ShapeModel.of(name, held_n if held else None),
                                   noise_var_n, robust)
-        except NotPositiveDefiniteError:
-            if model != "auto" and method != "ml":
+        except FitError as err:
+            if len(plan) == 1:  # nothing to fall back to
                 raise
+            error = err
             continue
         last = cand
         if model != "auto" or method != "ml" or cand.worst_rel <= select.REL_STD_MAX:
             chosen = cand
             break
     if chosen is None:
+        if last is None and error is not None and not isinstance(error, InsufficientCoverageError):
+            raise error
         _raise_coverage(x_n, last, len(x))
     return _result(chosen, x, x_all, finite, norm, field_strength, method, inclination_deg)
 
@@ -166,7 +173,7 @@ def _fit_candidate(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, 
     xw = x_n[work]
     estimate: Callable[[NDArray[np.float64], NDArray[np.float64] | None, Ellipsoid | None], MLFit]
     if method == "ml":
-        start = _estimate(xw, terms if len(xw) == n else None, method, model, noise_var_n)
+        start, start_mask = _robust_start(xw, terms if len(xw) == n else None, model, noise_var_n, use_robust)
 
         def estimate(xs: NDArray[np.float64], _: NDArray[np.float64] | None, prev: Ellipsoid | None) -> MLFit:
             return refine(xs, prev or start, model)
@@ -174,8 +181,8 @@ def _fit_candidate(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, 
         def estimate(xs: NDArray[np.float64], t: NDArray[np.float64] | None, _: Ellipsoid | None) -> MLFit:
             return refine(xs, _estimate(xs, t, method, model, noise_var_n), model, 0)  # Jacobian only
 
-    mask = np.ones(len(xw), dtype=bool)
-    est = estimate(xw, terms if len(xw) == n else None, None)
+    mask = start_mask if method == "ml" else np.ones(len(xw), dtype=bool)
+    est = estimate(xw[mask], terms if mask.all() and len(xw) == n else None, None)
     for _ in range(robust.MAX_ROUNDS if use_robust else 0):
         new = robust.inlier_mask(distances(xw, est.ellipsoid), mask, _RESIDUAL_FLOOR * est.ellipsoid.radius)
         if np.array_equal(new, mask):
@@ -189,12 +196,39 @@ def _fit_candidate(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, 
     else:
         full_mask = np.zeros(n, dtype=bool)
         full_mask[work[mask]] = True
+    _check_extent(est.ellipsoid)
     dof = max(int(full_mask.sum()) - model.n_params, 1)
     noise_var = float(est.residuals @ est.residuals) / dof
     _check_pd(est.ellipsoid.shape)
+    if np.sqrt(noise_var) > _MAX_NOISE_RATIO * est.ellipsoid.radius:
+        raise FitError(f"the samples do not lie on an ellipsoid: their scatter is "
+                       f"{100 * np.sqrt(noise_var) / est.ellipsoid.radius:.0f} % of its radius",
+                       "move away from steel and electronics, check the sensor, and collect again")
     cov_n = covariance(est, noise_var)
     return _Candidate(est, est.ellipsoid, full_mask, cov_n, noise_var,
                       select.worst_relative_std(cov_n, est.ellipsoid))
+
+
+def _robust_start(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, model: ShapeModel,
+                  noise_var_n: float | None, use_robust: bool) -> tuple[Ellipsoid, NDArray[np.bool_]]:
+    """ALS (else sphere) start and its inliers, re-estimated on the inliers of its own residuals
+    (cheap: it is linear). Without this, many gross outliers drag ML into a wrong minimum."""
+    e = _estimate(x_n, terms, "ml", model, noise_var_n)
+    mask = np.ones(len(x_n), dtype=bool)
+    for _ in range(robust.MAX_ROUNDS if use_robust else 0):
+        new = robust.inlier_mask(distances(x_n, e), mask, _RESIDUAL_FLOOR * e.radius)
+        if np.array_equal(new, mask) or new.sum() < MIN_SAMPLES[model.name]:
+            break
+        mask = new
+        e = _estimate(x_n[mask], None, "ml", model, noise_var_n)
+    return e, mask
+
+
+def _check_extent(e: Ellipsoid) -> None:
+    """A radius or offset many times the samples' own spread: they are too flat to place a centre."""
+    if not (e.radius <= _MAX_EXTENT and np.linalg.norm(e.offset) <= _MAX_EXTENT):
+        raise InsufficientCoverageError("the samples are too flat to locate the centre of the field sphere",
+                                        _COVERAGE_HINT)
 
 
 def _check_pd(w: NDArray[np.float64]) -> None:

@@ -31,8 +31,8 @@ class Ellipsoid:
 
     @property
     def radius(self) -> float:
-        """Geometric mean of the semi-axes, det(W)^(−1/3): the field strength the sensor saw."""
-        return float(np.linalg.det(self.shape) ** (-1.0 / 3.0))
+        """Geometric mean of the semi-axes, |det W|^(−1/3): the field strength the sensor saw."""
+        return float(abs(np.linalg.det(self.shape)) ** (-1.0 / 3.0))
 
 
 @dataclass(frozen=True)
