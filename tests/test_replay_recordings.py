@@ -1,10 +1,12 @@
 """``replay`` on every recording in recordings/, checked against its JSON sidecar's truth.
 
 Each recording (tlog or DataFlash .bin) has a sidecar ``<name>.json``; its ``compasses`` list the
-true calibration per stream index (``calibration``: ``offset_ut``, ``matrix``) and ``expect`` says
-whether a calibration must come out ("ok", the default) or the file must be refused with an
-InputError ("error…"). Replay un-applies the calibration in force at each sample, so the
-recordings whose parameters change mid-way only pass if that is done per sample.
+true calibration per stream index (``calibration``: ``offset_ut``, ``matrix``; ``ideal_params``)
+and ``expect`` says what must come out: "ok" (accepted, close to the truth, the right parameter
+slots), "truncated" (still replays; as good as its own uncertainty says), "coverage-limited"
+(the gate refuses a full ellipsoid) or "error…" (an InputError). Replay un-applies the
+calibration in force at each sample, so the recordings whose parameters change mid-way only
+pass if that is done per sample.
 """
 
 import json
@@ -37,25 +39,44 @@ def test_recordings_are_present():
 @pytest.mark.parametrize("path", FILES, ids=[p.name for p in FILES])
 def test_replay_matches_the_sidecar_truth(path):
     meta = sidecar(path)
-    if expectation(meta).startswith("error"):
+    expect = expectation(meta)
+    if expect.startswith("error"):
         with pytest.raises(InputError):
             replay(path)
         return
     session, _ = replay(path)
     assert session.state.value == "review", session.failure
-    truth = {int(c["instance"]): c["calibration"] for c in meta["compasses"]}
+    truth = {int(c["instance"]): c for c in meta["compasses"]}
     got = {o.instance: o for o in session.outcomes}
-    assert set(got) <= set(truth)
+    assert set(got) == set(truth)
     for index, outcome in got.items():
+        true = truth[index]
+        assert outcome.device_id == true["device_id"]
+        if expect == "coverage-limited":
+            # too few directions for an ellipsoid: the gate refuses it (an offset-only fit may pass)
+            assert not outcome.accepted or outcome.fit.model == "offset"
+            assert any("covered" in r for r in outcome.reasons) or outcome.accepted
+            continue
         assert outcome.fit is not None, outcome.reasons
         fit = outcome.fit
-        sigma = np.asarray(fit.offset_std)
-        err = np.abs(fit.calibration.offset - np.asarray(truth[index]["offset_ut"]))
-        # a recording that is cut short still fits; its own uncertainty says how well
-        assert np.all(err < np.maximum(0.5, 6 * sigma)), (path.name, index, err, sigma)
-        if outcome.accepted:
-            np.testing.assert_allclose(fit.calibration.matrix, truth[index]["matrix"], atol=0.02)
-            assert fit.residual_rms < 1.0
+        err = np.abs(fit.calibration.offset - np.asarray(true["calibration"]["offset_ut"]))
+        if expect == "truncated":
+            # cut short: it still replays, and the fit's own uncertainty says how good it is
+            assert np.all(err < 0.5 + 6 * np.asarray(fit.offset_std)), (index, err, fit.offset_std)
+            continue
+        assert outcome.accepted, outcome.reasons
+        assert np.all(err < 0.5), (path.name, index, err)
+        np.testing.assert_allclose(fit.calibration.matrix, true["calibration"]["matrix"], atol=0.02)
+        assert fit.residual_rms < 1.0
+        ideal = true.get("ideal_params")
+        if ideal:
+            # the right parameter slot (PX4 finds it by device id, not stream index) and the right signs
+            assert set(outcome.params) == set(ideal)
+            for name, value in outcome.params.items():
+                if "OFS" in name:  # ArduPilot, mG, added
+                    assert value == pytest.approx(ideal[name], abs=5.0), name
+                elif name.endswith("OFF"):  # PX4, gauss, subtracted
+                    assert value == pytest.approx(ideal[name], abs=0.005), name
 
 
 def test_replay_cli_json_on_the_dataflash_log(capsys):
