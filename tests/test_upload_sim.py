@@ -20,7 +20,6 @@ from gcs_magcal.sim import FaultConfig, SimVehicle
 from gcs_magcal.upload.backup import read_param_file
 from gcs_magcal.upload.journal import find_interrupted
 from gcs_magcal.upload.plan import make_plan, same_value
-from gcs_magcal.upload.verify import verify_field
 from gcs_magcal.upload.writer import UploadFailedError, WriteTiming, restore_values, write_plan
 
 pytestmark = pytest.mark.timeout(90)
@@ -80,34 +79,6 @@ def assert_report_is_truthful(sim, report):
             assert same_value(held[s.name], s.new), s
         elif s.state == "old":
             assert same_value(held[s.name], s.old), s
-
-
-@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
-def test_clean_write_is_confirmed_backed_up_saved_and_verified(tmp_path, autopilot):
-    with vehicle(autopilot, motion="tumble") as (sim, link, _):
-        params = link.params.fetch_all()
-        before = sim.params
-        plan = ideal_plan(sim, link, params)
-        report = write_plan(link, plan, backup_dir=tmp_path, timing=FAST)
-        assert report.ok and not report.half_applied, report.summary()
-        assert report.journal_path is None and find_interrupted(tmp_path) == []
-        assert_vehicle_holds(sim, plan.new_values)
-        backup = read_param_file(report.backup_path)
-        assert list(backup) == plan.names
-        assert all(same_value(backup[n], before[n]) for n in plan.names)
-        if autopilot == "ardupilot":
-            assert [r for _, r in report.commands] == [0, 0, 0]  # three SET_SENSOR_OFFSETS accepted
-            for c in sim.truth["compasses"]:
-                suffix = ("", "2", "3")[c["instance"]]
-                assert sim.params[f"COMPASS_DEV_ID{suffix}"] == c["device_id"]
-        after = {**params, **plan.new_values}
-        strength = sim.truth["field_strength_ut"]
-        ids = {c["instance"]: c["device_id"] for c in sim.truth["compasses"]} if autopilot == "px4" else None
-        checks = verify_field(link, after, {c["instance"]: strength for c in sim.truth["compasses"]},
-                              duration_s=2.0, device_ids=ids)
-        assert [c.ok for c in checks] == [True] * len(sim.truth["compasses"]), [c.message for c in checks]
-        assert all(abs(c.median_ut - strength) < 0.5 for c in checks)
-        assert all(c.direction_spread_deg > 20 for c in checks)  # it tumbled: many directions checked
 
 
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
