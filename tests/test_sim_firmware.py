@@ -82,6 +82,10 @@ def test_ardupilot_raw_imu_is_corrected_by_compass_params_worked_by_hand():
         assert set_interval(conn, mav.MAVLINK_MSG_ID_RAW_IMU, 20.0) == mav.MAV_RESULT_ACCEPTED
         m = _latest(conn, "RAW_IMU")
         assert (m.xmag, m.ymag, m.zmag) == (200, 0, 450)  # no calibration: the raw body field
+        assert set_interval(conn, mav.MAVLINK_MSG_ID_SCALED_IMU, 5.0) == mav.MAV_RESULT_ACCEPTED
+        m = _latest(conn, "SCALED_IMU")
+        assert (m.xmag, m.ymag, m.zmag) == (200, 0, 450)  # send_scaled_imu(0): the first compass again
+        set_interval(conn, mav.MAVLINK_MSG_ID_SCALED_IMU, 0)
         _set_all(conn, {"COMPASS_OFS_X": 100, "COMPASS_OFS_Y": 200, "COMPASS_OFS_Z": 300,
                         "COMPASS_DIA_X": 1.0, "COMPASS_DIA_Y": 1.1, "COMPASS_DIA_Z": 1.2,
                         "COMPASS_ODI_X": 0.004, "COMPASS_ODI_Y": 0.005, "COMPASS_ODI_Z": 0.005})

@@ -10,8 +10,8 @@ Per compass (priority index k, parameter suffix "", "2", "3"; AP_Compass_Backend
    mag = M · mag with M = [[DIA_X, ODI_X, ODI_Y], [ODI_X, DIA_Y, ODI_Z], [ODI_Y, ODI_Z, DIA_Z]]
    (DIA all zero → identity); mag += MOT · throttle (MOTCT = 1, 0 while disarmed) or
    MOT · current_A (MOTCT = 2);
-3. RAW_IMU = priority 0, SCALED_IMU2 = priority 1, SCALED_IMU3 = priority 2, the corrected
-   field cast to int16 mG (truncation toward zero).
+3. RAW_IMU (and SCALED_IMU) = priority 0, SCALED_IMU2 = priority 1, SCALED_IMU3 = priority 2,
+   the corrected field cast to int16 mG (truncation toward zero).
 
 Boot (``_reorder_compass_params``): the priority order comes from COMPASS_PRIOn_ID (empty
 slots filled with detected devices and saved) and each parameter set is swapped to sit at the
@@ -35,17 +35,18 @@ from gcs_magcal.sim.params import ParamStore
 from gcs_magcal.sim.params_ardupilot import INDEX_NONE, param_value
 
 SUFFIX = ("", "2", "3")
-_EXTERN = ("COMPASS_EXTERNAL", "COMPASS_EXTERN2", "COMPASS_EXTERN3")
+EXTERN_NAMES = ("COMPASS_EXTERNAL", "COMPASS_EXTERN2", "COMPASS_EXTERN3")
 MIN_SCALE, MAX_SCALE = 1.0 / 1.5, 1.5
 #: MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS param1 → priority index (2 mag1, 5 mag2, 6 mag3)
 OFFSET_SENSOR_TO_PRIORITY = {2: 0, 5: 1, 6: 2}
-MAG_MESSAGES = ("RAW_IMU", "SCALED_IMU2", "SCALED_IMU3")
+#: message → priority index; SCALED_IMU (send_scaled_imu(0)) repeats the first compass
+MAG_MESSAGES = {"RAW_IMU": 0, "SCALED_IMU": 0, "SCALED_IMU2": 1, "SCALED_IMU3": 2}
 
 
 def _set_names(k: int) -> list[str]:
     s = SUFFIX[k]
     names = [f"COMPASS_{p}{s}_{ax}" for p in ("OFS", "DIA", "ODI", "MOT") for ax in "XYZ"]
-    return [*names, f"COMPASS_SCALE{s}", f"COMPASS_ORIENT{s}", _EXTERN[k], f"COMPASS_USE{s}",
+    return [*names, f"COMPASS_SCALE{s}", f"COMPASS_ORIENT{s}", EXTERN_NAMES[k], f"COMPASS_USE{s}",
             f"COMPASS_DEV_ID{s}"]
 
 
@@ -91,7 +92,7 @@ class ArduPilotCompasses:
     def raw_body_mg(self, k: int, raw_sensor_ut: NDArray[np.float64]) -> NDArray[np.float64]:
         """Step 1, rotate_field: the sensor reading in body axes, mG."""
         v = self.store.values
-        if int(v[_EXTERN[k]]) != 0:
+        if int(v[EXTERN_NAMES[k]]) != 0:
             rot = sensor_rotation(int(v[f"COMPASS_ORIENT{SUFFIX[k]}"]))
         else:
             rot = sensor_rotation(int(v["AHRS_ORIENTATION"]))

@@ -40,6 +40,7 @@ class ParamStore:
         self.listed = [name for name in self.values if name not in self.hidden]
         self._index = {name: i for i, name in enumerate(self.listed)}
         self.path = Path(path) if path is not None else None
+        self._loaded: set[str] = set()  # names whose value came from the saved file
         if self.path is not None and self.path.exists():
             self._load()
 
@@ -73,8 +74,6 @@ class ParamStore:
         self._loaded = {name for name in data.get("params", {}) if name in self.values}
         for name in self._loaded:
             self.values[name] = float(data["params"][name])
-
-    _loaded: frozenset[str] | set[str] = frozenset()
 
     def _save(self) -> None:
         if self.path is None:

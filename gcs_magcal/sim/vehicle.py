@@ -46,7 +46,7 @@ M = mavlink
 _COMMON_STREAMS = {M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_GPS_RAW_INT,
                    M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
                    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_SCALED_IMU2, M.MAVLINK_MSG_ID_SCALED_IMU3}
-STREAMS = {"ardupilot": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_RAW_IMU},
+STREAMS = {"ardupilot": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_RAW_IMU, M.MAVLINK_MSG_ID_SCALED_IMU},
            "px4": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_SCALED_IMU, M.MAVLINK_MSG_ID_HIGHRES_IMU}}
 #: ArduPilot REQUEST_DATA_STREAM groups (GCS_Mavlink.cpp STREAM_*_msgs, the parts simulated)
 DATA_STREAM_GROUPS = {
@@ -196,7 +196,7 @@ class SimVehicle:
                 sfx = AP_SUFFIX[spec["slot"]]
                 boot[f"COMPASS_PRIO{spec['slot'] + 1}_ID"] = spec["device_id"]
                 boot[f"COMPASS_DEV_ID{sfx}"] = spec["device_id"]
-                boot[firmware_ardupilot._EXTERN[spec["slot"]]] = 1 if spec["external"] else 0
+                boot[firmware_ardupilot.EXTERN_NAMES[spec["slot"]]] = 1 if spec["external"] else 0
                 boot[f"COMPASS_ORIENT{sfx}"] = max(0, spec["orientation"])
                 boot.update(spec.get("current_params", {}))
             self.store.set_initial(boot)
@@ -323,10 +323,10 @@ class SimVehicle:
         elif kind == "saturate":
             mag = self._mag_by_instance(int(kw["instance"]))
             axis = int(kw["axis"])
+            if axis not in (0, 1, 2):
+                raise ValueError(f"axis must be 0, 1 or 2, not {axis}")
             duration = kw.get("duration_s")
-            mag.saturate(axis)
-            if duration is not None:
-                self._call(lambda: self._releases.append((self._now_s() + float(duration), mag)))
+            self._call(lambda: self._saturate(mag, axis, duration))
         else:
             raise ValueError(f"unknown fault {kind!r} (drop_link, reboot, disturbance, saturate)")
 
@@ -513,27 +513,25 @@ class SimVehicle:
             return M.MAVLink_system_time_message(int(time.time() * 1e6), s.time_boot_ms)
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return self._autopilot_version()
+        kind = M.mavlink_map[msg_id].msgname if msg_id in M.mavlink_map else ""
         if self.autopilot == "ardupilot":
-            kinds = firmware_ardupilot.MAG_MESSAGES
-            names = {M.MAVLINK_MSG_ID_RAW_IMU: 0, M.MAVLINK_MSG_ID_SCALED_IMU2: 1, M.MAVLINK_MSG_ID_SCALED_IMU3: 2}
-            k = names.get(msg_id)
+            k = firmware_ardupilot.MAG_MESSAGES.get(kind)
             if k is None or k >= len(self.compasses.by_priority):
                 return None
             raw = self.compasses.by_priority[k].read(self._field_body_ut())
             mag = self.compasses.streamed(k, raw, telemetry.BATTERY_CURRENT_A)
-            return telemetry.raw_imu(s, mag) if k == 0 else telemetry.scaled_imu(kinds[k], s, mag)
+            return telemetry.raw_imu(s, mag) if kind == "RAW_IMU" else telemetry.scaled_imu(kind, s, mag)
         if msg_id == M.MAVLINK_MSG_ID_HIGHRES_IMU:
             primary = self.compasses.primary()
             if primary is None:
                 return None
             raw = self._mags[primary].read(self._field_body_ut())
             return telemetry.highres_imu(s, self.compasses.corrected_g(primary, raw))
-        names = {M.MAVLINK_MSG_ID_SCALED_IMU: 0, M.MAVLINK_MSG_ID_SCALED_IMU2: 1, M.MAVLINK_MSG_ID_SCALED_IMU3: 2}
-        i = names.get(msg_id)
+        i = firmware_px4.MAG_MESSAGES.index(kind) if kind in firmware_px4.MAG_MESSAGES else None
         if i is None or i >= len(self._mags):
             return None
         raw = self._mags[i].read(self._field_body_ut())
-        return telemetry.scaled_imu(firmware_px4.MAG_MESSAGES[i], s, self.compasses.streamed(raw))
+        return telemetry.scaled_imu(kind, s, self.compasses.streamed(raw))
 
     def _autopilot_version(self) -> Any:
         uid = 0x5349_4D00_0000_0001 if self.autopilot == "ardupilot" else 0x5349_4D00_0000_0002
@@ -601,6 +599,11 @@ class SimVehicle:
             then()
 
     # ------------------------------------------------------------------ faults
+    def _saturate(self, mag: Magnetometer, axis: int, duration_s: float | None) -> None:
+        mag.saturate(axis)
+        if duration_s is not None:
+            self._releases.append((self._now_s() + float(duration_s), mag))
+
     def _drop_link(self, duration_s: float) -> None:
         until = self._now_s() + duration_s
         for channel in self._channels:
