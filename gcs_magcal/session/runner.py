@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import select
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -78,6 +79,28 @@ def ask_yes_no(question: str, stream_in: IO[str] | None = None, stream_out: IO[s
     print(f"{question} [y/N] ", end="", file=stream_out, flush=True)
     answer = stream_in.readline()
     return answer.strip().lower() in ("y", "yes")
+
+
+class Ticker:
+    """Says how a slow step is going, once a second, from a helper thread (the step itself keeps
+    the main thread, so Ctrl-C still reaches it). Silent for steps shorter than a second."""
+
+    def __init__(self, stream: IO[str], text: Callable[[], str], every_s: float = 1.0) -> None:
+        self._stream, self._text, self._every_s = stream, text, every_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="progress", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._every_s):
+            print(self._text(), file=self._stream, flush=True)
+
+    def __enter__(self) -> Ticker:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
 
 
 class SessionRunner:
@@ -200,7 +223,9 @@ class SessionRunner:
         assert self.session is not None
         self.say("reading parameters …")
         start = time.monotonic()
-        params = self.link.params.fetch_all(timeout_s=self.options.param_timeout_s)
+        cache = self.link.params.cache
+        with Ticker(self.out, lambda: f"reading parameters … {len(cache)} so far"):
+            params = self.link.params.fetch_all(timeout_s=self.options.param_timeout_s)
         self.say(f"read {len(params)} parameters in {time.monotonic() - start:.1f} s")
         self.session.handle(ev.ParamsRead(params))
         if self.options.resume is not None and self.session.state is State.COLLECT:
@@ -222,13 +247,17 @@ class SessionRunner:
                 raise LinkError(f"compass {index} of {tlog} had device id {then[index]}, this vehicle's has "
                                 f"{track.device_id}: the samples are from another compass",
                                 hint="resume only on the vehicle the tlog was recorded with")
-        n_before = sum(t.n_samples for t in session.tracks.values())
-        for event in recording_events(recording):
-            if isinstance(event, ev.SampleEvent | ev.AttitudeEvent | ev.PositionEvent):
-                session.handle(event)
-            if session.state is not State.COLLECT:
-                break
-        n = sum(t.n_samples for t in session.tracks.values()) - n_before
+        def count() -> int:
+            return sum(t.n_samples for t in session.tracks.values())
+
+        n_before = count()
+        with Ticker(self.out, lambda: f"re-reading {tlog.name} … {count() - n_before} samples"):
+            for event in recording_events(recording):
+                if isinstance(event, ev.SampleEvent | ev.AttitudeEvent | ev.PositionEvent):
+                    session.handle(event)
+                if session.state is not State.COLLECT:
+                    break
+        n = count() - n_before
         self.say(f"resumed {n} samples from {tlog}")
 
     # -- collect -----------------------------------------------------------------------------
