@@ -37,7 +37,6 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.upload.plan import slot_kwargs
 
 _MG_PER_UT = 10.0
 
@@ -139,13 +138,12 @@ def relative_spread(calibration: Calibration, raw_ut: ArrayLike) -> float:
 def evaluate(result: Any, raw_ut: ArrayLike, *, firmware: Any, params: Mapping[str, float], stream_index: int,
              coverage_fraction: float, expected_strength_ut: float | None = None,
              sensor_noise_ut: float | None = None, current: Calibration | None = None,
-             policy: GatePolicy | None = None, force: bool = False,
-             device_ids: Mapping[int, int] | None = None) -> GateDecision:
+             policy: GatePolicy | None = None, force: bool = False) -> GateDecision:
     """Run every check on ``result`` (a :class:`gcs_magcal.fit.FitResult`) for one compass.
 
     ``raw_ut`` are the samples the fit used (fitting frame, µT); ``current`` is the calibration in
-    force on the vehicle (default: ``firmware.current_calibration(params, stream_index)``);
-    ``device_ids`` (stream index → device id) pick PX4's calibration slot when known.
+    force on the vehicle (default: ``firmware.current_calibration(params, stream_index)``). On
+    PX4 pass a firmware bound to the vehicle's sensors (``with_device_ids``) so the right slot is judged.
     """
     policy = policy or GatePolicy()
     limits = firmware_limits(firmware, params, stream_index)
@@ -154,13 +152,13 @@ def evaluate(result: Any, raw_ut: ArrayLike, *, firmware: Any, params: Mapping[s
     inliers = np.asarray(getattr(result, "inliers", np.ones(len(raw), bool)), dtype=bool)
     used = raw[inliers] if inliers.shape == (len(raw),) else raw[np.all(np.isfinite(raw), axis=1)]
     if current is None:
-        current = _current_calibration(firmware, params, stream_index, device_ids)
+        current = _current_calibration(firmware, params, stream_index)
 
     checks = [
         _check_residual(result, limits, policy, sensor_noise_ut),
         _check_coverage(coverage_fraction, policy),
         *_check_strength(result, limits, policy, expected_strength_ut),
-        *_check_firmware_window(cal, firmware, params, stream_index, device_ids),
+        *_check_firmware_window(cal, firmware, params, stream_index),
         _check_not_worse(cal, current, used, policy),
     ]
     checks = [c for c in checks if c is not None]
@@ -173,13 +171,12 @@ def evaluate(result: Any, raw_ut: ArrayLike, *, firmware: Any, params: Mapping[s
     return GateDecision(stream_index, accepted, bool(reasons) and force, tuple(checks), reasons, warnings)
 
 
-def _current_calibration(firmware: Any, params: Mapping[str, float], stream_index: int,
-                         device_ids: Mapping[int, int] | None) -> Calibration | None:
+def _current_calibration(firmware: Any, params: Mapping[str, float], stream_index: int) -> Calibration | None:
     """The calibration in force, or None when the parameters do not tell (the comparison is then skipped)."""
     from gcs_magcal.firmware import FirmwareError
 
     try:
-        return firmware.current_calibration(params, stream_index, **slot_kwargs(device_ids))
+        return firmware.current_calibration(params, stream_index)
     except FirmwareError:
         return None
 
@@ -236,21 +233,20 @@ def _check_strength(result: Any, limits: FirmwareLimits, policy: GatePolicy,
     return checks
 
 
-def _check_firmware_window(cal: Calibration, firmware: Any, params: Mapping[str, float], stream_index: int,
-                           device_ids: Mapping[int, int] | None) -> list[Check]:
+def _check_firmware_window(cal: Calibration, firmware: Any, params: Mapping[str, float],
+                           stream_index: int) -> list[Check]:
     """The encoded parameters against the firmware's own acceptance rules (``Firmware.check``:
     COMPASS_OFFS_MAX, 0.2 < DIA < 5, |ODI| < 1; PX4 SCALE 0.1–3, positive definite) and its soft
     findings (``Firmware.notes``: PX4's 1.3 G offset warning) as warnings."""
     from gcs_magcal.firmware import FirmwareError
 
-    extra = slot_kwargs(device_ids)
     try:
-        encoded = firmware.encode(cal, params, stream_index, **extra)
+        encoded = firmware.encode(cal, params, stream_index)
     except FirmwareError as err:
         return [Check("firmware_window", False, f"the calibration cannot be stored on this vehicle: {err}"
                       + (f" ({err.hint})" if err.hint else ""))]
     checks = []
-    problems = firmware.check(encoded, params, stream_index, **extra)
+    problems = firmware.check(encoded, params, stream_index)
     offset_mg = float(np.linalg.norm(cal.offset)) * _MG_PER_UT
     if problems:
         checks.append(Check("firmware_window", False,
@@ -262,7 +258,7 @@ def _check_firmware_window(cal: Calibration, firmware: Any, params: Mapping[str,
     notes = getattr(firmware, "notes", None)
     if notes is not None:
         checks += [Check("firmware_note", False, note, warning=True)
-                   for note in notes(encoded, params, stream_index, **extra)]
+                   for note in notes(encoded, params, stream_index)]
     return checks
 
 

@@ -75,17 +75,20 @@ def test_fit_upload_verify_round_trip(tmp_path, autopilot):
         raws = collect(sim, link, params)
         assert set(raws) == set(specs)
 
-        cals, ids = {}, ({i: c["device_id"] for i, c in specs.items()} if autopilot == "px4" else None)
+        if autopilot == "px4":  # bind the slots by device id, as the session does (Firmware.match_slots)
+            link.firmware = link.firmware.with_device_ids(link.firmware.match_slots(raws, params))
+            assert link.firmware.device_ids == {i: c["device_id"] for i, c in specs.items()}
+        cals = {}
         for index, raw in raws.items():
             result = fit(raw, field_strength=strength)
             coverage = CoverageMap(result.calibration)
             coverage.extend(raw)
             decision = evaluate(result, raw, firmware=link.firmware, params=params, stream_index=index,
                                 coverage_fraction=coverage.fraction, expected_strength_ut=strength,
-                                sensor_noise_ut=specs[index]["noise_std_ut"], device_ids=ids)
+                                sensor_noise_ut=specs[index]["noise_std_ut"])
             assert decision.accepted, decision.reasons
             cals[index] = result.calibration
-        plan = make_plan(link.firmware, params, cals, device_ids=ids)
+        plan = make_plan(link.firmware, params, cals)
         report = write_plan(link, plan, backup_dir=tmp_path, timing=FAST)
         assert report.ok, report.summary() + "\n" + report.state_table()
         assert report.journal_path is None and find_interrupted(tmp_path) == []
@@ -119,7 +122,7 @@ def test_fit_upload_verify_round_trip(tmp_path, autopilot):
             assert np.all(np.abs(magnitude / truth["field_strength_ut"] - 1.0) < 0.01)
 
         checks = verify_field(link, {**params, **plan.new_values}, {i: strength for i in specs},
-                              duration_s=4.0, device_ids=ids)
+                              duration_s=4.0)
         assert all(c.ok for c in checks), [c.message for c in checks]
         told = " ".join(notices(plan, link.firmware))
         assert ("requires reboot" in told) if autopilot == "ardupilot" else ("no reboot is needed" in told)

@@ -61,8 +61,9 @@ def ideal_plan(sim, link, params, instances=None):
     """The plan that writes the simulator's true calibration of every compass (or of ``instances``)."""
     truth = [c for c in sim.truth["compasses"] if instances is None or c["instance"] in instances]
     cals = {c["instance"]: Calibration.from_dict(c["calibration"]) for c in truth}
-    ids = {c["instance"]: c["device_id"] for c in truth} if sim.autopilot == "px4" else None
-    return make_plan(link.firmware, params, cals, device_ids=ids)
+    if sim.autopilot == "px4":  # what the session learns with Firmware.match_slots
+        link.firmware = link.firmware.with_device_ids({c["instance"]: c["device_id"] for c in truth})
+    return make_plan(link.firmware, params, cals)
 
 
 def assert_vehicle_holds(sim, values):

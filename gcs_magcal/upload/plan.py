@@ -137,18 +137,12 @@ def _fmt(value: float, param_type: int) -> str:
     return f"{round(value)}" if param_type in _INT_TYPES else f"{value:.6g}"
 
 
-def slot_kwargs(device_ids: Mapping[int, int] | None) -> dict[str, Mapping[int, int]]:
-    """Extra arguments for the firmware's slot-aware methods: PX4 picks the CAL_MAGk slot by
-    device id (px4-gcs-peers.md §2.3), which the stream does not carry; None = the firmware's
-    default convention (CAL_MAGi ↔ stream i on PX4; ArduPilot takes no ids)."""
-    return {} if device_ids is None else {"device_ids": device_ids}
+def make_plan(firmware, params: Mapping[str, float], calibrations: Mapping[int, Calibration]) -> UploadPlan:
+    """The plan for writing ``calibrations`` (stream index → Calibration) with ``firmware``.
 
-
-def make_plan(firmware, params: Mapping[str, float], calibrations: Mapping[int, Calibration], *,
-              device_ids: Mapping[int, int] | None = None) -> UploadPlan:
-    """The plan for writing ``calibrations`` (stream index → Calibration) with ``firmware``;
-    ``device_ids`` (stream index → device id) when known (see :func:`slot_kwargs`)."""
-    extra = slot_kwargs(device_ids)
+    On PX4 pass a firmware bound to the vehicle's sensors (``with_device_ids``): the slot a
+    calibration goes to is the CAL_MAGk whose CAL_MAGk_ID is the sensor's device id.
+    """
     changes: list[ParamChange] = []
     notes: list[str] = []
     firmware_notes = getattr(firmware, "notes", None)  # PX4: large offsets, changes applied only after reboot
@@ -156,13 +150,13 @@ def make_plan(firmware, params: Mapping[str, float], calibrations: Mapping[int, 
     ardupilot = firmware.name == "ardupilot"
     for index in sorted(calibrations):
         encoded = {name: stored_value(value, firmware.param_type(name))
-                   for name, value in firmware.encode(calibrations[index], params, index, **extra).items()}
+                   for name, value in firmware.encode(calibrations[index], params, index).items()}
         offsets = sorted(n for n in encoded if param_role(n) == "offset")
         if ardupilot and offsets and all(encoded[n] == 0.0 for n in offsets):
             raise FirmwareError(f"compass {index + 1}'s offsets encode as exactly zero, which ArduPilot "
                                 f"reads as 'not calibrated'; refusing to write them")
         if firmware_notes is not None:
-            notes += [f"compass {index + 1}: {note}" for note in firmware_notes(encoded, params, index, **extra)]
+            notes += [f"compass {index + 1}: {note}" for note in firmware_notes(encoded, params, index)]
         for name, value in encoded.items():
             changes.append(ParamChange(name, params.get(name), value, firmware.param_type(name), index,
                                        param_role(name)))

@@ -24,8 +24,6 @@ from typing import Any
 
 import numpy as np
 
-from gcs_magcal.upload.plan import slot_kwargs
-
 
 @dataclass(frozen=True)
 class FieldCheck:
@@ -79,24 +77,21 @@ def judge_field(stream_index: int, corrected_ut: np.ndarray, expected_ut: float,
                       f"(expected {expected_ut:.1f}), steady within {spread:.1%}{moved}")
 
 
-def corrected_field(firmware: Any, sample: Any, params: Mapping[str, float],
-                    device_ids: Mapping[int, int] | None = None) -> np.ndarray:
+def corrected_field(firmware: Any, sample: Any, params: Mapping[str, float]) -> np.ndarray:
     """The field after the firmware's correction with ``params``, for one :class:`Sample`."""
     if firmware.profile.data.get("streamed") == "corrected":
         return np.asarray(sample.streamed_ut, dtype=float)
-    return np.asarray(firmware.correct(sample.raw_ut, params, sample.instance, **slot_kwargs(device_ids)),
-                      dtype=float).reshape(3)
+    return np.asarray(firmware.correct(sample.raw_ut, params, sample.instance), dtype=float).reshape(3)
 
 
 def verify_field(link: Any, params: Mapping[str, float], expected_ut: Mapping[int, float], *,
                  duration_s: float = 3.0, rate_hz: float = 50.0, timeout_s: float = 15.0,
-                 tolerance: float = 0.05, steadiness: float = 0.03,
-                 device_ids: Mapping[int, int] | None = None) -> list[FieldCheck]:
+                 tolerance: float = 0.05, steadiness: float = 0.03) -> list[FieldCheck]:
     """Stream every compass in ``expected_ut`` (stream index → µT) for ``duration_s`` of vehicle
     time (bounded by ``timeout_s`` of wall time) and judge the corrected field of each.
 
     ``params`` are the vehicle's parameters after the upload (they un-apply ArduPilot's stream
-    and give PX4's correction); ``device_ids`` pick PX4's slots as in the plan.
+    and give PX4's correction, with ``link.firmware`` bound to the sensors as for the plan).
     """
     from gcs_magcal.errors import LinkError
     from gcs_magcal.firmware import MagDecoder
@@ -115,7 +110,7 @@ def verify_field(link: Any, params: Mapping[str, float], expected_ut: Mapping[in
                 if sample.instance in fields and sample.calibration_known:
                     first_us.setdefault(sample.instance, sample.time_us)
                     last_us[sample.instance] = sample.time_us
-                    fields[sample.instance].append(corrected_field(firmware, sample, params, device_ids))
+                    fields[sample.instance].append(corrected_field(firmware, sample, params))
                 done = all(last_us.get(i, 0) - first_us.get(i, 0) >= span_us for i in fields)
                 if done or time.monotonic() > wall_end:
                     break
