@@ -22,6 +22,10 @@ roll and pitch within ``max_tilt_deg``; only the sections those attitudes can re
 fit then keeps the soft-iron matrix from the current calibration (model "offset", or
 "diagonal" when asked) with the field strength known from IGRF.
 
+When everything reachable is covered at the thinning spacing but the heading uncertainty is
+still too high (a noisy sensor), ``advise`` refines the coverage's thinning (``CoverageMap.refine``,
+half the area per sample, down to 1°) so that turning on keeps adding samples.
+
 Warnings come from the sample and attitude streams (vehicle timestamps only): turning too fast
 for the sample rate, not turning, a field-strength jump (a magnetic disturbance), an axis
 saturating (int16 limits of the stream, or flat-topped values), a compass that stops sending.
@@ -278,6 +282,7 @@ class Coach:
         self._anchor_dir: NDArray[np.float64] | None = None
         self._anchor_q: NDArray[np.float64] | None = None
         self._tilt_reach: tuple[bytes, NDArray[np.bool_]] | None = None
+        self._refined_at_n = 0
         self._tilt_cand: tuple[bytes, NDArray[np.float64], NDArray[np.float64]] | None = None
 
     def _to_fit(self, v_body: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -465,6 +470,19 @@ class Coach:
         empt = _emptiness(cand, coverage.directions())
         saturated = coverage.n_kept > 0 and math.degrees(empt.max()) <= 2 * coverage.min_angle_deg
         done, progress, reasons = self._completion(mask, fit_result, needed, lit, saturated, f[2] >= 0)
+        # Everything reachable is covered at this spacing but the fit is still too uncertain (a
+        # noisy sensor): thin more finely so that turning on adds samples (again only once the
+        # finer spacing has filled up: half as many samples more).
+        if (
+            saturated
+            and not done
+            and all(r.startswith(("heading", "residual")) for r in reasons)
+            and coverage.n_kept >= 1.5 * self._refined_at_n
+            and coverage.refine()
+        ):
+            self._refined_at_n = coverage.n_kept
+        if self._refined_at_n:
+            reasons = (*reasons, f"noisy sensor: collecting more samples ({coverage.min_angle_deg:.1f}° apart)")
         kept: tuple[str, ...] = ()
         if self.mode == "tilt":
             kept = (

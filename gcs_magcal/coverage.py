@@ -191,6 +191,17 @@ class CoverageMap:
         self._calibration = calibration
         self._dirty = True
 
+    def refine(self, factor: float = math.sqrt(2), min_angle_floor_deg: float = 1.0) -> bool:
+        """Shrink the thinning angle (default: half the area per kept sample) so that a covered
+        sphere keeps collecting, for a noisy sensor whose fit needs more samples than the
+        onboard spacing allows. Kept samples stay; returns False once at the floor."""
+        new = max(min_angle_floor_deg, self.min_angle_deg / factor)
+        if new >= self.min_angle_deg:
+            return False
+        self.min_angle_deg = new
+        self._chord = 2 * math.sin(math.radians(new) / 2)
+        return True
+
     # -- samples -----------------------------------------------------------------------------
     def add(self, raw_ut: ArrayLike) -> bool:
         """Offer one raw sample (3,) µT; True if it was kept (far enough from every kept one)."""

@@ -21,14 +21,22 @@ RATE_HZ = 50
 DT_US = 1_000_000 // RATE_HZ
 
 
-def fly(coach: Coach, truth: Calibration, *, model: str = "auto", limit_s: float = 90.0, seed: int = 0):
+def fly(
+    coach: Coach,
+    truth: Calibration,
+    *,
+    model: str = "auto",
+    limit_s: float = 90.0,
+    seed: int = 0,
+    noise_ut: float = 0.1,
+):
     """Run the loop; returns (done_at_s | None, last fit, targets asked for)."""
     rng = np.random.default_rng(seed)
     cov, fr, advice, targets = CoverageMap(), None, None, []
     q = q_from_euler(0.0, 0.0, 0.4)
     for k in range(int(limit_s * RATE_HZ)):
         t_us = k * DT_US
-        raw = distort(q[None, :], rng, 0.1, truth)[0]
+        raw = distort(q[None, :], rng, noise_ut, truth)[0]
         cov.add(raw)
         coach.observe_sample(t_us, raw, cov)
         coach.observe_attitude(t_us, q)

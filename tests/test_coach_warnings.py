@@ -101,3 +101,25 @@ def test_warnings_reach_the_advice():
     end = feed(coach, cov, 0.0, 5.0)
     advice = coach.advise(cov, None, q_from_euler(0, 0, 0), F, now_us=end)
     assert any("Not turning" in w for w in advice.warnings)
+
+
+def test_a_noisy_sensor_on_a_covered_sphere_gets_finer_thinning():
+    from gcs_magcal import fit
+
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(20000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    raw = CAL.uncorrect(H * v) + rng.normal(0.0, 4.0, v.shape)  # a 4 µT-noise sensor
+    cov, coach = CoverageMap(CAL), Coach()
+    cov.extend(raw)
+    fr = fit(cov.kept_ut, field_strength=H)
+    cov.recentre(fr.calibration)
+    before = cov.min_angle_deg
+    for _ in range(3):  # three fits agree: steady residual; only the heading is short
+        advice = coach.advise(cov, fit(cov.kept_ut, field_strength=H), q_from_euler(0, 0, 0), F)
+    assert fr.heading_error_deg > 0.5 and not advice.done
+    assert cov.min_angle_deg < before
+    assert any("noisy sensor" in r for r in advice.reasons_not_done)
+    n = cov.n_kept
+    cov.extend(raw)  # the same stream again now adds samples between the kept ones
+    assert cov.n_kept > n

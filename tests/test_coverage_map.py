@@ -85,3 +85,12 @@ def test_non_finite_samples_are_refused_and_counted():
     assert cov.n_seen == 2 and cov.n_rejected_nonfinite == 2 and cov.n_kept == 0
     with pytest.raises(ValueError):
         CoverageMap(min_angle_deg=120)
+
+
+def test_refine_shrinks_the_spacing_down_to_a_floor():
+    cov = CoverageMap()
+    assert cov.refine()
+    assert cov.min_angle_deg == pytest.approx(DEFAULT_MIN_ANGLE_DEG / math.sqrt(2))
+    while cov.refine():
+        pass
+    assert cov.min_angle_deg == 1.0
