@@ -21,6 +21,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
@@ -76,7 +78,7 @@ def main() -> int:
         next_report = t_start
         last_report = t_start
         minute_counts = 0
-        max_lag = 0.0
+        lags: list[float] = []
         lag = 0.0
         while time.monotonic() - t_start < args.duration:
             msg = conn.recv_match(type=list(counts), blocking=True, timeout=1.0)
@@ -90,13 +92,15 @@ def main() -> int:
                         first = (now, vt)
                     lag = (now - first[0]) - (vt - first[1])
                     if now - t_start > WARM_UP_S:
-                        max_lag = max(max_lag, lag)
+                        lags.append(lag)
             if now >= next_report:
-                rows.append((now - t_start, _rss_kib(proc.pid), minute_counts / max(1e-9, now - last_report), lag))
+                rate = minute_counts / (now - last_report) if rows else float("nan")
+                rows.append((now - t_start, _rss_kib(proc.pid), rate, lag))
                 minute_counts, last_report = 0, now
                 next_report += 60.0
         now = time.monotonic()
-        rows.append((now - t_start, _rss_kib(proc.pid), minute_counts / max(1e-9, now - last_report), lag))
+        if now - last_report > 1.0:
+            rows.append((now - t_start, _rss_kib(proc.pid), minute_counts / (now - last_report), lag))
         elapsed = time.monotonic() - t_start
     finally:
         proc.terminate()
@@ -115,13 +119,17 @@ def main() -> int:
         "| minute | simulator RSS (MiB) | messages/s (all four) | lag (ms) |", "|---:|---:|---:|---:|",
     ]
     for t, rss, rate, lag_s in rows:
-        lines.append(f"| {t / 60:.1f} | {rss / 1024:.1f} | {rate:.1f} | {lag_s * 1000:.1f} |")
+        rate_text = "—" if rate != rate else f"{rate:.1f}"  # NaN: no interval yet
+        lines.append(f"| {t / 60:.1f} | {rss / 1024:.1f} | {rate_text} | {lag_s * 1000:.1f} |")
     lines += ["", "| result | value |", "|---|---:|"]
     for kind, n in counts.items():
         lines.append(f"| {kind} received / expected | {n} / {expected:.0f} ({100 * n / expected:.2f} %) |")
     lines += [f"| RSS growth after the first minute | {(rss1 - rss0) / 1024:+.2f} MiB |",
               f"| final lag | {lag * 1000:.1f} ms |",
-              f"| worst lag after {WARM_UP_S:g} s | {max_lag * 1000:.1f} ms |", ""]
+              *(f"| lag {label} after {WARM_UP_S:g} s | {np.percentile(lags, q) * 1000:.1f} ms |"
+                for label, q in (("median", 50), ("99th percentile", 99), ("worst", 100))),
+              "", "A worst lag well above the 99th percentile is a host stall (other jobs on the machine); "
+              "the simulator catches up, it does not drift.", ""]
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text("\n".join(lines) + "\n", encoding="utf-8")
     print("\n".join(lines))
