@@ -54,6 +54,9 @@ SCENARIOS = (
     Scenario("yaw, tilt ≤ 45°, 600, σ=0.5", 600, 0.5, tilt_max_deg=45, offset_ratio=1.25, heading_p95_deg=0.5),
     Scenario("yaw, tilt ≤ 20°, 600, σ=0.5, H given", 600, 0.5, tilt_max_deg=20, field_given=True,
              heading_p95_deg=2.0, offset_max_ut=5.0),
+    # supplementary (no targets): the two bound-limited heading cases with twice the samples
+    Scenario("supplementary: yaw, tilt ≤ 45°, 1200, σ=0.5", 1200, 0.5, tilt_max_deg=45),
+    Scenario("supplementary: yaw, tilt ≤ 20°, 1200, σ=0.5, H given", 1200, 0.5, tilt_max_deg=20, field_given=True),
 )
 
 
@@ -283,7 +286,9 @@ def main() -> None:
                       f"`ml` offset RMS / that bound = {table['ml']['offset_rms'] / info['crlb_offset_held']:.3f}.")
         if table["ml"] and table["ml"]["pred_p95"] is not None:
             md.append(f"\n`ml` predicted heading_error_deg (p95 over trials): {table['ml']['pred_p95']:.3g}°.")
-        md.append("\nTargets (default method): " + "; ".join(verdict(sc, table["ml"])) + "\n")
+        checks = verdict(sc, table["ml"])
+        if checks:
+            md.append("\nTargets (default method): " + "; ".join(checks) + "\n")
         print("\n".join(md[-(len(METHODS) + 6):]), flush=True)
     md.append(f"\nTotal run time {time.time() - t0:.0f} s.\n")
     Path(args.out).write_text("\n".join(md), encoding="utf-8")

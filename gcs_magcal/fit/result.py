@@ -15,9 +15,9 @@ from gcs_magcal.calibration import Calibration
 class FitResult:
     """Outcome of :func:`gcs_magcal.fit.fit`.
 
-    ``covariance`` is 9 × 9 in the order (b_x, b_y, b_z, A_xx, A_yy, A_zz, A_xy, A_xz, A_yz), µT
-    for b and µT-per-µT·H for A (A = H·W with H held fixed); parameters the model does not fit
-    have zero rows. ``residual_rms`` is of |corrected| − H over the inliers; ``noise_std`` the
+    ``covariance`` is 9 × 9 in the order (b_x, b_y, b_z, A_xx, A_yy, A_zz, A_xy, A_xz, A_yz), µT²
+    for b and dimensionless for A (A = H·W with H held fixed); parameters the model does not fit
+    (and the scale direction when the radius is held) have zero variance. ``residual_rms`` is of |corrected| − H over the inliers; ``noise_std`` the
     RMS orthogonal distance (σ̂, µT); ``fitted_radius`` the raw ellipsoid's mean radius
     det(W)^(−1/3) before anchoring to H.
     """
