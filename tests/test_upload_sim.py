@@ -20,7 +20,7 @@ from gcs_magcal.sim import FaultConfig, SimVehicle
 from gcs_magcal.upload.backup import read_param_file
 from gcs_magcal.upload.journal import find_interrupted
 from gcs_magcal.upload.plan import make_plan, same_value
-from gcs_magcal.upload.writer import UploadFailedError, WriteTiming, restore_values, write_plan
+from gcs_magcal.upload.writer import UploadFailedError, WriteTiming, read_all, restore_values, write_plan
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -51,7 +51,7 @@ def compass_params(link, sim, instance):
         group = {**fw.slot_names(slot), "others": [fw.slot_names(k)["device_id"] for k in range(4)]}
     names = [n for v in group.values() for n in (v if isinstance(v, list) else [v])]
     names += list(fw.profile.globals.values())
-    got = link.params.read(names, timeout_s=20.0)
+    got = read_all(link, names, time.monotonic() + 20.0, FAST)
     missing = [n for n, v in got.items() if v is None]
     assert not missing, missing
     return got
@@ -169,9 +169,9 @@ def test_restore_writes_a_backup_back_and_reports_failures_with_exit_codes(tmp_p
     with vehicle("ardupilot", faults=faults) as (sim, link, url):
         before = sim.params
         backup = tmp_path / "b.param"
-        backup.write_text("# test backup\nCOMPASS_OFS_X,-123.5\nCOMPASS_OFS_Y,77\n")
+        backup.write_text("# test backup\nCOMPASS_OFS_X,-123.5\nCOMPASS_OFS_Y,77\nAHRS_TRIM_X,0.01\n")
         assert main(["restore", url, str(backup), "--yes", "--backup-dir", str(tmp_path)]) == ExitCode.OK
-        assert_vehicle_holds(sim, {"COMPASS_OFS_X": -123.5, "COMPASS_OFS_Y": 77.0})
+        assert_vehicle_holds(sim, {"COMPASS_OFS_X": -123.5, "COMPASS_OFS_Y": 77.0, "AHRS_TRIM_X": 0.01})
         # The restore backed up what it replaced, in its own file.
         saved = [p for p in tmp_path.glob("gcs-magcal-backup-*.param")]
         assert len(saved) == 1 and same_value(read_param_file(saved[0])["COMPASS_OFS_X"], before["COMPASS_OFS_X"])

@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         current = link.params.read(list(values), timeout_s=10.0)
         plan = plan_from_values(link.autopilot, values, current,
-                                {n: link.params.param_type(n) or 9 for n in values})
+                                {n: link.params.param_type(n) or 9 for n in values})  # 9: REAL32
         say(f"restore {args.backup} to the {link.autopilot} vehicle (system {link.target_system}):")
         say(plan.format_table())
         missing = [n for n, v in current.items() if v is None]

@@ -36,6 +36,7 @@ from gcs_magcal.upload.journal import Journal
 from gcs_magcal.upload.plan import ParamChange, UploadPlan, plan_from_values, same_value
 
 MAV_RESULT_ACCEPTED = 0
+MAV_PARAM_TYPE_REAL32 = 9  # how ArduPilot carries every value; the default for a name never seen
 
 
 @dataclass(frozen=True)
@@ -323,15 +324,8 @@ def restore_values(link: Any, targets: Mapping[str, float], *, backup_dir: Path 
                    progress: Callable[[str], None] | None = None) -> WriteReport:
     """Write ``targets`` (e.g. a backup file's values) with the same verified protocol, after
     backing up what the vehicle holds now."""
-    types = {name: _param_type(link, name) for name in targets}
+    types = {name: link.params.param_type(name) or MAV_PARAM_TYPE_REAL32 for name in targets}
     plan = plan_from_values(link.autopilot, targets, {}, types)
     return write_plan(link, plan, backup_dir=backup_dir, url=url, timing=timing, run_commands=False,
                       progress=progress)
 
-
-def _param_type(link: Any, name: str) -> int:
-    """MAV_PARAM_TYPE of ``name``: the firmware profile's, else REAL32 (how ArduPilot carries every value)."""
-    try:
-        return int(link.firmware.param_type(name))
-    except (KeyError, ValueError, LookupError):
-        return 9
