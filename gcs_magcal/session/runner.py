@@ -127,6 +127,7 @@ class SessionRunner:
         self._verify_checks: list[Any] = []
         self._last_advice: Any = None
         self._interrupted = False
+        self._link_silent = False  # the vehicle went quiet: nothing more is sent on close
 
     # -- the whole run -----------------------------------------------------------------------
     def run(self) -> SessionResult:
@@ -305,6 +306,7 @@ class SessionRunner:
                 for event in source.events(msg):
                     session.handle(event)
             elif now - last_message > self.options.link_lost_timeout_s:
+                self._link_silent = True
                 session.handle(ev.LinkLostEvent(f"nothing heard for {self.options.link_lost_timeout_s:g} s"))
                 break
             if now - last_status >= 0.1:
@@ -476,7 +478,10 @@ class SessionRunner:
     def _close(self) -> None:
         if self.link is not None:
             try:
-                if not getattr(self.link, "lost", False):
+                if getattr(self.link, "lost", False) or self._link_silent:
+                    self.say("the vehicle went silent, so the message rates asked for may stay raised "
+                             "until it reboots")
+                else:
                     self.link.restore_rates()
             except (GcsMagcalError, OSError):
                 pass  # a vehicle we cannot reach keeps whatever rates it has; nothing else changed
