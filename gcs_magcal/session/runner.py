@@ -128,6 +128,8 @@ class SessionRunner:
         self._last_advice: Any = None
         self._interrupted = False
         self._link_silent = False  # the vehicle went quiet: nothing more is sent on close
+        self._hint = ""  # the screen's key help (terminal only)
+        self._message = ""  # the screen's status line
 
     # -- the whole run -----------------------------------------------------------------------
     def run(self) -> SessionResult:
@@ -284,6 +286,7 @@ class SessionRunner:
         with self.link.subscribe(message_types(session.firmware), maxsize=50_000) as sub:
             self._request_streams()
             if self._stdin_is_tty():
+                self._hint = "Enter: stop and fit now · Ctrl-C: abort (nothing is written)"
                 self.say("turn the vehicle as the screen says; press Enter to stop early, Ctrl-C to abort")
             for view in self.views:
                 view.start()
@@ -311,6 +314,9 @@ class SessionRunner:
                 break
             if now - last_status >= 0.1:
                 last_status = now
+                quiet_s = now - last_message
+                self._message = (f"no data from the vehicle for {quiet_s:.0f} s — check the link"
+                                 if quiet_s > 2.0 else self._hint)
                 self._publish()
                 if self._enter_pressed():
                     session.handle(ev.StopCollect("the pilot pressed Enter"))
@@ -354,7 +360,7 @@ class SessionRunner:
         elapsed = 0.0 if not start or session.last_time_us is None else (session.last_time_us - start) * 1e-6
         q = None if session.attitude_q is None else tuple(float(v) for v in session.attitude_q)
         return LiveStatus(state=session.state.value, compasses=tuple(compasses), advice=session.lead_advice(),
-                          attitude_q=q, elapsed_s=elapsed, autopilot=session.firmware.name)
+                          attitude_q=q, elapsed_s=elapsed, autopilot=session.firmware.name, message=self._message)
 
     def _publish(self) -> None:
         session = self.session
