@@ -48,7 +48,6 @@ class Recording:
     firmware: Any
     params: dict[str, float]  # the values in force at the end
     instances: set[int] = field(default_factory=set)  # magnetometer stream indices seen
-    n_messages: int = 0
 
     @property
     def autopilot(self) -> str:
@@ -99,9 +98,7 @@ def scan_tlog_recording(path: Path) -> Recording:
         instances: set[int] = set()
         probe = MessageEvents(firmware, _NullDecoder())
         with link.subscribe(message_types(firmware), maxsize=100_000) as sub:
-            n = 0
             while (msg := sub.get(timeout_s=5.0)) is not None:
-                n += 1
                 for event in probe.events(msg):
                     if isinstance(event, ev.ParamEvent):
                         params[event.name] = event.value
@@ -110,7 +107,7 @@ def scan_tlog_recording(path: Path) -> Recording:
                     instances.add(decoded[0])
     finally:
         link.close()
-    return Recording(path, "tlog", firmware, params, instances, n)
+    return Recording(path, "tlog", firmware, params, instances)
 
 
 class _NullDecoder:
@@ -179,9 +176,7 @@ def scan_dataflash(path: Path) -> Recording:
 
     params: dict[str, float] = {}
     instances: set[int] = set()
-    n = 0
     for msg in _dataflash_messages(path):
-        n += 1
         kind = msg.get_type()
         if kind == "PARM":
             params[str(msg.Name)] = float(msg.Value)
@@ -189,7 +184,7 @@ def scan_dataflash(path: Path) -> Recording:
             instance = _mag_instance(msg)
             if instance is not None:
                 instances.add(instance)
-    return Recording(path, "dataflash", get_firmware("ardupilot"), params, instances, n)
+    return Recording(path, "dataflash", get_firmware("ardupilot"), params, instances)
 
 
 def dataflash_events(recording: Recording) -> Iterator[Any]:

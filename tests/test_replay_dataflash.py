@@ -34,20 +34,21 @@ def test_legacy_mag2_mag3_layout_gives_the_same_result(tmp_path):
         np.testing.assert_allclose(_offsets(session)[c["instance"]], c["calibration"]["offset_ut"], atol=0.1)
 
 
-def test_each_sample_is_unapplied_with_the_calibration_then_in_force(tmp_path):
-    """Replaying with only the final PARM values would mix two ellipsoids: a large residual."""
-    session, recording = replay(RECORDINGS / "ardupilot_dataflash.bin")
-    assert all(o.fit.residual_rms < 0.5 for o in session.outcomes)
-    # the same samples un-applied with the final values only: visibly worse for the changed compasses
+def test_each_sample_is_unapplied_with_the_calibration_then_in_force():
+    """Un-applying every sample with the final PARM values only would mix two ellipsoids."""
+    from gcs_magcal.fit import fit
     from gcs_magcal.replay import dataflash_events
     from gcs_magcal.session import events as ev
 
-    streamed = [e.sample for e in dataflash_events(recording) if isinstance(e, ev.SampleEvent)
-                and e.sample.instance == 0]
-    wrong = recording.firmware.unapply(np.array([s.streamed_ut for s in streamed]), recording.params, 0)
-    from gcs_magcal.fit import fit
-
-    assert fit(wrong).residual_rms > 5 * session.outcomes[0].fit.residual_rms
+    session, recording = replay(RECORDINGS / "ardupilot_dataflash.bin")
+    truth = json.loads((RECORDINGS / "ardupilot_dataflash.json").read_text())
+    events = [e.sample for e in dataflash_events(recording) if isinstance(e, ev.SampleEvent)]
+    for c in truth["compasses"][:2]:  # the two compasses whose calibration changes mid-log
+        index, true_offset = c["instance"], np.asarray(c["calibration"]["offset_ut"])
+        assert np.linalg.norm(_offsets(session)[index] - true_offset) < 0.1
+        streamed = np.array([s.streamed_ut for s in events if s.instance == index])
+        wrong = fit(recording.firmware.unapply(streamed, recording.params, index))
+        assert np.linalg.norm(wrong.calibration.offset - true_offset) > 2.0
 
 
 def test_selecting_one_compass(tmp_path):

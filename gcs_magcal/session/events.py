@@ -10,7 +10,7 @@ the runner adds the results of the slow actions it performs (:class:`ParamsRead`
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -110,4 +110,3 @@ class Transition:
     old: str
     new: str
     reason: str
-    extra: dict[str, Any] = field(default_factory=dict)

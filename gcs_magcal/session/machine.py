@@ -141,12 +141,12 @@ class CalibrationSession:
         self._collect_start_us: int | None = None
 
     # -- transitions (the one place) ---------------------------------------------------------
-    def _go(self, new: State, reason: str, **extra: Any) -> None:
+    def _go(self, new: State, reason: str) -> None:
         if new is not State.FAILED and new not in TRANSITIONS[self.state]:
             raise RuntimeError(f"session cannot go from {self.state.value} to {new.value}")
         if self.state in TERMINAL:
             raise RuntimeError(f"session already ended ({self.state.value})")
-        transition = ev.Transition(self.state.value, new.value, reason, dict(extra))
+        transition = ev.Transition(self.state.value, new.value, reason)
         self.state = new
         self.transitions.append(transition)
         for observer in list(self.observers):
@@ -172,6 +172,66 @@ class CalibrationSession:
         handler = self._HANDLERS.get(type(event))
         if handler is not None:
             handler(self, event)
+
+    def _on_failed(self, event: ev.Failed) -> None:
+        self.fail(event.reason, event.hint, event.exit_code)
+
+    def _on_connected(self, event: ev.Connected) -> None:
+        if self.state is State.CONNECT:
+            self._go(State.READ_PARAMS, f"heard {event.autopilot} system {event.target_system}")
+
+    def _on_params_read(self, event: ev.ParamsRead) -> None:
+        if self.state is State.READ_PARAMS:
+            self.params = dict(event.params)
+            self._open_tracks()
+
+    def _on_param(self, event: ev.ParamEvent) -> None:
+        self.params[event.name] = float(event.value)
+
+    def _on_sample_event(self, event: ev.SampleEvent) -> None:
+        if self.state is State.COLLECT:
+            self._on_sample(event.sample)
+
+    def _on_attitude(self, event: ev.AttitudeEvent) -> None:
+        self.attitude_q = np.asarray(event.q_wxyz, dtype=float)
+        for track in self.tracks.values():
+            if track.coach is not None:
+                track.coach.observe_attitude(event.time_us, self.attitude_q)
+
+    def _on_stop(self, event: ev.StopCollect) -> None:
+        if self.state is State.COLLECT:
+            self._go(State.FIT, event.reason)
+
+    def _on_link_lost(self, event: ev.LinkLostEvent) -> None:
+        if self.state is State.COLLECT:
+            self.fail(f"the link to the vehicle was lost during collection ({event.reason})",
+                      exit_code=ExitCode.LINK)
+
+    def _on_review(self, event: ev.ReviewDecision) -> None:
+        if self.state is not State.REVIEW:
+            return
+        if event.upload and self.plan is not None:
+            self._go(State.UPLOAD, "the pilot said yes")
+        else:
+            self._go(State.DONE, "nothing to upload" if event.upload else "the pilot said no")
+
+    def _on_upload(self, event: ev.UploadFinished) -> None:
+        if self.state is not State.UPLOAD:
+            return
+        self.upload_result = event
+        if event.ok:
+            self._go(State.VERIFY, event.message or "parameters written and confirmed")
+        else:
+            self.fail(event.message or "the upload did not complete")
+
+    def _on_verify(self, event: ev.VerifyFinished) -> None:
+        if self.state is not State.VERIFY:
+            return
+        self.verify_result = event
+        if event.ok:
+            self._go(State.DONE, event.message or "verified")
+        else:
+            self.fail(event.message or "verification failed", event.hint, ExitCode.REFUSED)
 
     def _on_failed(self, event: ev.Failed) -> None:
         self.fail(event.reason, event.hint, event.exit_code)
@@ -496,10 +556,6 @@ class CalibrationSession:
 
         advices = [t.advice for t in self.tracks.values() if t.advice is not None]
         return most_needed(advices) if advices else None
-
-    def summary(self) -> Mapping[str, Any]:
-        return {"state": self.state.value, "compasses": {i: t.n_samples for i, t in self.tracks.items()},
-                "rejected": dict(self.rejected)}
 
     _HANDLERS: ClassVar[dict[type, Callable[[CalibrationSession, Any], None]]] = {
         ev.Failed: _on_failed, ev.Connected: _on_connected, ev.ParamsRead: _on_params_read,
