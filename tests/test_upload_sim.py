@@ -209,3 +209,16 @@ def test_verify_flags_a_field_that_is_not_steady():
     assert not off.ok and "below the expected" in off.message
     few = judge_field(2, 50.0 * u[:3], 50.0)
     assert not few.ok and "only 3 readings" in few.message
+
+
+def test_no_backup_means_nothing_is_written(tmp_path):
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("")
+    with vehicle("ardupilot") as (sim, link, _):
+        params = link.params.fetch_all()
+        before = sim.params
+        plan = ideal_plan(sim, link, params, instances={0})
+        with pytest.raises(UploadError) as err:
+            write_plan(link, plan, backup_dir=not_a_folder, timing=FAST)
+        assert "nothing was written" in str(err.value) and err.value.hint
+        assert_vehicle_holds(sim, {n: before[n] for n in plan.names})

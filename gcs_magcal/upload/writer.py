@@ -205,12 +205,16 @@ def write_plan(link: Any, plan: UploadPlan, *, backup_dir: Path | None = None, u
                           f"nothing was written", hint="check the link (and that the parameter exists) and try again")
     plan = plan.with_old(current)
     types = {c.name: c.param_type for c in plan.changes}
-    backup = write_backup({n: float(v) for n, v in current.items() if v is not None}, autopilot=link.autopilot,
-                          target_system=link.target_system, url=url or getattr(link, "url", None),
-                          directory=backup_dir, param_types=types)
+    try:
+        backup = write_backup({n: float(v) for n, v in current.items() if v is not None},
+                              autopilot=link.autopilot, target_system=link.target_system,
+                              url=url or getattr(link, "url", None), directory=backup_dir, param_types=types)
+        journal = Journal(backup, url=url or getattr(link, "url", None), autopilot=link.autopilot,
+                          target_system=link.target_system, old=plan.old_values, new=plan.new_values)
+    except OSError as err:
+        raise UploadError(f"could not save the parameter backup ({err}); nothing was written",
+                          hint="free some disk space or set GCS_MAGCAL_BACKUP_DIR to a writable folder") from err
     say(f"backup of the current values saved to {backup}")
-    journal = Journal(backup, url=url or getattr(link, "url", None), autopilot=link.autopilot,
-                      target_system=link.target_system, old=plan.old_values, new=plan.new_values)
     states = {c.name: ParamState(c.name, c.old, c.new, classify(c.old, c.old, c.new, c.param_type), c.old)
               for c in plan.changes}
     report = WriteReport(False, False, [], backup, journal.path)
@@ -308,11 +312,12 @@ def _roll_back(link: Any, changes: Iterable[ParamChange], states: dict[str, Para
         states[change.name] = ParamState(change.name, change.old, change.new, state, seen)
         journal.update({change.name: state})
         say(f"{change.name} back to {change.old:.6g}" if state == "old" else f"{change.name}: rollback not confirmed")
-    # One last look at everything not confirmed old, so the report says what the vehicle holds now.
-    unsure = [c for c in touched if states[c.name].state != "old"]
-    if unsure:
-        values = read_all(link, [c.name for c in unsure], time.monotonic() + timing.read_s * 3, timing)
-        for change in unsure:
+    # One last look at everything touched, after a pause: a delayed copy of an earlier PARAM_SET
+    # still in flight could land after its rollback. The report then says what the vehicle holds.
+    if touched:
+        time.sleep(timing.echo_s)
+        values = read_all(link, [c.name for c in touched], time.monotonic() + timing.read_s * 3, timing)
+        for change in touched:
             value = values[change.name]
             if value is not None:
                 states[change.name] = ParamState(change.name, change.old, change.new,
