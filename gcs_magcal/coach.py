@@ -63,6 +63,7 @@ _HALVES = [
 ]
 # int16 milligauss, the range of RAW_IMU / SCALED_IMU* (ArduPilot and PX4).
 INT16_LIMIT_UT = 32767 * 0.1
+_FLAT_TOL_UT = 0.05
 
 
 # ---------------------------------------------------------------------------- quaternions
@@ -265,7 +266,6 @@ class Coach:
         self._last_fit_id: int | None = None
         self._last_sample_us: int | None = None
         self._last_dir: NDArray[np.float64] | None = None
-        self._last_raw: NDArray[np.float64] | None = None
         self._spacing_deg: deque[float] = deque(maxlen=25)
         self._sample_dt_s: deque[float] = deque(maxlen=25)
         self._last_att: tuple[int, NDArray[np.float64]] | None = None
@@ -313,7 +313,7 @@ class Coach:
             self._anchor_dir, self._moved_us = d, time_us
         if self._last_dir is not None:
             self._spacing_deg.append(math.degrees(math.acos(max(-1.0, min(1.0, float(d @ self._last_dir))))))
-        self._last_dir, self._last_raw = d, x
+        self._last_dir = d
         cal = coverage.calibration
         if cal is not None:
             self._field_ratio = float(np.linalg.norm(cal.correct(x))) / cal.field_strength
@@ -338,20 +338,21 @@ class Coach:
         for i, name in enumerate("XYZ"):
             if abs(s[i]) >= INT16_LIMIT_UT - 0.1:
                 self._saturated.add(f"{name} axis at the int16 limit ({s[i]:.0f} µT): the sensor saturates")
-            # Flat top: many samples exactly at an axis extreme while the other axes move a lot,
-            # impossible for a real peak (there the field is along the axis and the others still).
+            # Flat top: many samples at an axis extreme (within half a milligauss step) while the
+            # other axes move a lot, impossible for a real peak (there the field lies along the
+            # axis and the others are still); judged only once the axis has swung.
             ext = self._extreme[i]
             others = np.delete(s, i)
-            for key, better in (("hi", s[i] > ext["hi"]), ("lo", s[i] < ext["lo"])):
+            for key, sign in (("hi", 1.0), ("lo", -1.0)):
                 at = ext["at_" + key]
-                if better:
+                if sign * (s[i] - ext[key]) > _FLAT_TOL_UT:
                     ext[key] = s[i]
                     at.clear()
-                if s[i] == ext[key]:
+                if abs(s[i] - ext[key]) <= _FLAT_TOL_UT:
                     at.append(others)
-                    swept = ext["hi"] - ext["lo"] > 1.2 * radius_ut  # an extreme only once the axis has swung
+                    swept = ext["hi"] - ext["lo"] > 1.2 * radius_ut
                     if swept and len(at) >= 8 and np.ptp(np.array(at), axis=0).max() > 0.3 * radius_ut:
-                        self._saturated.add(f"{name} axis flat-topped at {s[i]:.1f} µT: the sensor saturates")
+                        self._saturated.add(f"{name} axis flat-topped at {ext[key]:.1f} µT: the sensor saturates")
                     del at[:-50]
 
     # -- warnings ----------------------------------------------------------------------------
