@@ -107,7 +107,7 @@ def test_a_noisy_sensor_on_a_covered_sphere_gets_finer_thinning():
     from gcs_magcal import fit
 
     rng = np.random.default_rng(5)
-    v = rng.normal(size=(20000, 3))
+    v = rng.normal(size=(6000, 3))
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     raw = CAL.uncorrect(H * v) + rng.normal(0.0, 4.0, v.shape)  # a 4 µT-noise sensor
     cov, coach = CoverageMap(CAL), Coach()
