@@ -66,7 +66,7 @@ def generate(path: Path, size_bytes: int, seconds: int = 600) -> int:
         stamp_at.append(len(block))
         block += b"\0" * 8 + frame
     per_block = len(frames)
-    repeats = max(1, size_bytes // len(block))
+    repeats = max(1, -(-size_bytes // len(block)))  # at least size_bytes
     data = np.frombuffer(bytes(block) * repeats, np.uint8).copy()
     offsets = (np.arange(repeats)[:, None] * len(block) + np.array(stamp_at)[None, :]).reshape(-1)
     stamps = (T0_US + np.arange(len(offsets), dtype=np.uint64) * 5000).astype(">u8")

@@ -51,7 +51,7 @@ def _assert_on_true_sphere(sim: SimVehicle, by_instance: dict[int, list]) -> Non
 
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 def test_tcp_connects_and_decodes_every_compass(autopilot: str, tmp_path) -> None:
-    with SimVehicle(autopilot, seed=11, motion="tumble") as sim:
+    with SimVehicle(autopilot, seed=11, motion="tumble", speed=4.0) as sim:
         port = sim.listen_tcp()
         sim.start()
         with open_link(f"tcp:127.0.0.1:{port}", tlog_path=tmp_path / "s.tlog", heartbeat_timeout_s=5) as link:
@@ -70,7 +70,7 @@ def test_tcp_connects_and_decodes_every_compass(autopilot: str, tmp_path) -> Non
 
 
 def test_udp_in_and_out() -> None:
-    with SimVehicle("ardupilot", seed=2) as sim:
+    with SimVehicle("ardupilot", seed=2, speed=4.0) as sim:
         reply_port = sim.listen_udp()
         gcs_port = free_udp_port()
         sim.add_udp_out("127.0.0.1", gcs_port)
@@ -88,7 +88,7 @@ def test_udp_in_and_out() -> None:
 
 
 def test_serial_pty_with_baud() -> None:
-    with SimVehicle("px4", seed=4) as sim:
+    with SimVehicle("px4", seed=4, speed=4.0) as sim:
         device = sim.open_pty()
         sim.start()
         with open_link(device, 57600, heartbeat_timeout_s=5) as link:
@@ -118,11 +118,11 @@ def test_timeout_says_only_a_ground_station_was_heard() -> None:
 
 
 def test_sysid_picks_the_vehicle_and_a_wrong_one_times_out() -> None:
-    with SimVehicle("ardupilot", seed=2) as sim:
+    with SimVehicle("ardupilot", seed=2, speed=4.0) as sim:
         port = sim.listen_tcp()
         sim.start()
         with pytest.raises(LinkError, match="heard autopilot system 1 but not system 7"):
-            open_link(f"tcp:127.0.0.1:{port}", sysid=7, heartbeat_timeout_s=2.0)
+            open_link(f"tcp:127.0.0.1:{port}", sysid=7, heartbeat_timeout_s=1.0)
         with open_link(f"tcp://127.0.0.1:{port}", sysid=1, heartbeat_timeout_s=5) as link:
             assert link.target_system == 1
 
@@ -192,3 +192,23 @@ def test_tcp_reconnects_and_requests_the_streams_again() -> None:
             assert not link.lost and link.stats["reconnects"] >= 1
     finally:
         link.close()
+
+
+def test_streams_are_requested_again_after_a_reboot() -> None:
+    with SimVehicle("px4", seed=2) as sim:
+        port = sim.listen_tcp()
+        sim.start()
+        with open_link(f"tcp:127.0.0.1:{port}", heartbeat_timeout_s=5) as link:
+            assert link.set_message_rate(mavlink2.MAVLINK_MSG_ID_SCALED_IMU, 20.0)
+            with link.subscribe({"SCALED_IMU"}) as sub:
+                before = sub.get(3.0)
+                assert before is not None
+                sim.inject("reboot")
+                deadline = time.monotonic() + 8.0
+                after = None
+                while time.monotonic() < deadline:
+                    msg = sub.get(0.5)
+                    if msg is not None and msg.time_boot_ms < before.time_boot_ms:
+                        after = msg  # time since boot restarted: streaming again after the reboot
+                        break
+                assert after is not None

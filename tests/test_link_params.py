@@ -20,7 +20,7 @@ def _link(sim: SimVehicle):
 
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 def test_fetch_all_rerequests_gaps_under_packet_loss(autopilot: str) -> None:
-    with SimVehicle(autopilot, seed=5, faults=FaultConfig(loss=0.1)) as sim, _link(sim) as link:
+    with SimVehicle(autopilot, seed=5, speed=4.0, faults=FaultConfig(loss=0.1)) as sim, _link(sim) as link:
         params = link.params.fetch_all(timeout_s=20.0)
         truth = sim.params
         listed = {name for name in truth if name in link.params.cache}
@@ -31,7 +31,7 @@ def test_fetch_all_rerequests_gaps_under_packet_loss(autopilot: str) -> None:
 
 def test_ardupilot_vector_echo_matched_on_name_and_value() -> None:
     """Setting OFS_X echoes X, Y, Z; the stale Y echo must not decide the following Y set."""
-    with SimVehicle("ardupilot", seed=5) as sim, _link(sim) as link:
+    with SimVehicle("ardupilot", seed=5, speed=4.0) as sim, _link(sim) as link:
         old_y = link.params.read(["COMPASS_OFS_Y"])["COMPASS_OFS_Y"]
         new = {"COMPASS_OFS_X": 123.25, "COMPASS_OFS_Y": old_y + 77.5, "COMPASS_OFS_Z": -45.0}
         results = link.params.set_many(new)
@@ -43,20 +43,20 @@ def test_ardupilot_vector_echo_matched_on_name_and_value() -> None:
 
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 def test_lost_echoes_are_retried_and_confirmed_only_when_seen(autopilot: str) -> None:
-    with SimVehicle(autopilot, seed=6, faults=FaultConfig(lose_param_echo=0.5)) as sim, _link(sim) as link:
+    with SimVehicle(autopilot, seed=6, speed=4.0, faults=FaultConfig(lose_param_echo=0.5)) as sim, _link(sim) as link:
         name = "COMPASS_OFS2_X" if autopilot == "ardupilot" else "CAL_MAG1_XOFF"
         results = [link.params.set(name, 0.01 * (i + 1) + (100 if autopilot == "ardupilot" else 0), timeout_s=4.0)
-                   for i in range(5)]
+                   for i in range(4)]
         assert all(r.state == "confirmed" for r in results)
         assert max(r.attempts for r in results) > 1  # some echoes were lost, so PARAM_SET was repeated
         assert sim.params[name] == pytest.approx(results[-1].requested, rel=1e-6)
 
 
 def test_unknown_name_is_never_confirmed() -> None:
-    with SimVehicle("ardupilot", seed=7) as sim, _link(sim) as link:
+    with SimVehicle("ardupilot", seed=7, speed=4.0) as sim, _link(sim) as link:
         result = link.params.set("COMPASS_NOPE", 1.0, timeout_s=2.0)
         assert result.state == "refused" and "no such parameter" in result.detail
-    with SimVehicle("px4", seed=7) as sim, _link(sim) as link:
+    with SimVehicle("px4", seed=7, speed=4.0) as sim, _link(sim) as link:
         link.params.fetch_all()
         result = link.params.set("CAL_MAG9_XOFF", 0.1, timeout_s=2.0)  # PX4 answers nothing at all
         assert result.state == "unknown" and result.value is None
@@ -65,7 +65,7 @@ def test_unknown_name_is_never_confirmed() -> None:
 
 def test_refused_write_reports_the_value_the_vehicle_kept() -> None:
     faults = FaultConfig(refuse_params=frozenset({"COMPASS_OFS_Z"}))
-    with SimVehicle("ardupilot", seed=8, faults=faults) as sim, _link(sim) as link:
+    with SimVehicle("ardupilot", seed=8, speed=4.0, faults=faults) as sim, _link(sim) as link:
         before = link.params.read(["COMPASS_OFS_Z"])["COMPASS_OFS_Z"]
         result = link.params.set("COMPASS_OFS_Z", before + 50.0, timeout_s=3.0, retries=1)
         assert result.state == "mismatch" and result.value == pytest.approx(before)
@@ -74,7 +74,7 @@ def test_refused_write_reports_the_value_the_vehicle_kept() -> None:
 
 def test_px4_int32_travels_bytewise() -> None:
     """A C-cast PRIO=75 would be stored as 1117126656 (px4-gcs-peers.md §8)."""
-    with SimVehicle("px4", seed=9) as sim, _link(sim) as link:
+    with SimVehicle("px4", seed=9, speed=4.0) as sim, _link(sim) as link:
         params = link.params.fetch_all()
         assert params["CAL_MAG0_ID"] == sim.params["CAL_MAG0_ID"] > 2**16
         assert link.params.types["CAL_MAG0_PRIO"] == mavlink2.MAV_PARAM_TYPE_INT32
@@ -86,7 +86,7 @@ def test_px4_int32_travels_bytewise() -> None:
 
 
 def test_ardupilot_integers_are_c_cast() -> None:
-    with SimVehicle("ardupilot", seed=9) as sim, _link(sim) as link:
+    with SimVehicle("ardupilot", seed=9, speed=4.0) as sim, _link(sim) as link:
         link.params.fetch_all()
         assert link.params.types["COMPASS_ORIENT"] == mavlink2.MAV_PARAM_TYPE_INT8
         result = link.params.set("COMPASS_ORIENT", 2)

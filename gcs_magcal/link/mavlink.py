@@ -9,7 +9,8 @@ Connection: waits for an autopilot HEARTBEAT (a GCS, companion computer or perip
 heartbeat is not one), takes the first autopilot or the requested ``sysid`` as target, and
 names the firmware from it. ``lost`` is True after 3 s of wall time without the target's
 heartbeat; TCP clients and serial ports are reopened in the background, and the requested
-stream rates are sent again when the heartbeat returns (a rebooted vehicle forgets them).
+stream rates are sent again when the heartbeat returns after a reconnect or a gap of two
+missed heartbeats (a rebooted vehicle forgets them).
 
 Signing (MAVLink 2): with a 32-byte key every outgoing frame is signed and every incoming
 frame without a valid signature is dropped (counted in ``stats["rejected"]``).
@@ -34,6 +35,7 @@ from gcs_magcal.link.transport import TransportClosedError, open_transport
 from gcs_magcal.link.url import Endpoint
 
 LOST_AFTER_S = 3.0
+REAPPLY_AFTER_GAP_S = 1.8  # two missed 1 Hz heartbeats: the vehicle may have rebooted
 HEARTBEAT_PERIOD_S = 1.0
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink 2 signing timestamps count 10 µs from here
 
@@ -91,6 +93,7 @@ class MavlinkLink(Link):
         self._last_heartbeat: float | None = None
         self._closing = threading.Event()
         self._connected = True
+        self._interrupted = False  # set when the transport dropped; cleared by the next heartbeat
         self.autopilot = ""
         self.firmware = None
         self.rates = RateController(self)
@@ -183,6 +186,7 @@ class MavlinkLink(Link):
 
     def _reconnect(self) -> None:
         self._connected = False
+        self._interrupted = True
         while not self._closing.wait(0.5):
             if self._transport.reconnect():
                 self.mav.buf = bytearray()
@@ -205,7 +209,14 @@ class MavlinkLink(Link):
             src = (msg.get_srcSystem(), msg.get_srcComponent())
             self._heard[src] = msg
             if src == (self.target_system, self.target_component):
-                self._last_heartbeat = time.monotonic()
+                now = time.monotonic()
+                gap = now - self._last_heartbeat if self._last_heartbeat is not None else 0.0
+                self._last_heartbeat = now
+                if self._interrupted or gap > REAPPLY_AFTER_GAP_S:
+                    # Back after a drop, a reconnect or a reboot's silence: the vehicle may have
+                    # forgotten our stream rates. Re-sending the same intervals is harmless.
+                    self._interrupted = False
+                    self.rates.reapply()
         self.dispatch(msg)
 
     # --- sending ----------------------------------------------------------------------------
@@ -224,14 +235,9 @@ class MavlinkLink(Link):
             self.dispatch(msg)  # any_system subscribers see the tool's own writes, as a replay of the tlog does
 
     def _heartbeat_loop(self) -> None:
-        was_lost = False
         while not self._closing.is_set():
             self.send(self.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
                                                 mavlink2.MAV_STATE_ACTIVE))
-            lost = self.lost
-            if was_lost and not lost:
-                self.rates.reapply()
-            was_lost = lost and self._last_heartbeat is not None
             self._closing.wait(HEARTBEAT_PERIOD_S)
 
     # --- capabilities -----------------------------------------------------------------------

@@ -104,6 +104,37 @@ def _frame_geometry(buf: np.ndarray, cand: np.ndarray) -> np.ndarray:
     return np.where(v2 & (flags > 1), 0, length)  # MAVLink 2 defines incompat flag 0x01 only
 
 
+def _magic_positions(buf: np.ndarray, chunk: int = 1 << 21) -> np.ndarray:
+    """Offsets ≥ 8 of every 0xFD/0xFE byte, in cache-sized chunks ((b − 0xFD) mod 256 ≤ 1)."""
+    parts = []
+    for start in range(8, len(buf), chunk):
+        block = buf[start:start + chunk]
+        parts.append(np.flatnonzero((block - np.uint8(_V2)) <= 1).astype(np.int64) + start)
+    return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+
+def _contiguous_chain(buf: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Fastest path for an undamaged tlog: (starts, lengths), or None to take the general one.
+
+    Records' timestamps share their top three bytes (they change every 2⁴⁰ µs ≈ 12.7 days),
+    so keeping only the candidates whose bytes 8, 7 and 6 before match the first record's
+    drops nearly every false 0xFD/0xFE. If the survivors tile the file exactly — each frame ends
+    8 bytes before the next one starts, the first at offset 8, the last at the end — they
+    are the parse (tiling is a proof, not a guess); otherwise the careful path decides.
+    """
+    n = len(buf)
+    if not len(cand) or cand[0] != 8:
+        return None
+    starts = cand[(buf[cand - 8] == buf[0]) & (buf[cand - 7] == buf[1]) & (buf[cand - 6] == buf[2])]
+    if len(starts) == 0 or starts[-1] + 2 >= n:
+        return None
+    length = _frame_geometry(buf, starts)
+    end = starts + length
+    if end[-1] != n or not np.array_equal(end[:-1] + 8, starts[1:]) or not (length > 0).all():
+        return None
+    return starts, length
+
+
 def _clean_chain(cand: np.ndarray, nxt: np.ndarray) -> np.ndarray | None:
     """The record chain of an undamaged tlog, found without walking it; None if damaged.
 
@@ -148,8 +179,11 @@ def walk_records(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, WalkStats]:
     if n < 8 + _MIN_FRAME:
         stats.truncated_bytes = n
         return empty, empty, stats
-    body = buf[8:]
-    cand = np.flatnonzero((body == _V2) | (body == _V1)).astype(np.int64) + 8
+    cand = _magic_positions(buf)
+    quick = _contiguous_chain(buf, cand)
+    if quick is not None:
+        stats.records = len(quick[0])
+        return quick[0], quick[1], stats
     length = _frame_geometry(buf, cand)
     end = cand + length
     valid = (length > 0) & (end <= n)
@@ -253,24 +287,25 @@ def _payload_dtype(msg_class: Any) -> np.dtype:
     return dtype
 
 
-def _x25_crc(rows: np.ndarray, lengths: np.ndarray, crc_extra: int) -> np.ndarray:
-    """MAVLink's CRC-16/MCRF4XX over the first ``lengths[i]`` bytes of each row, then crc_extra.
+def _x25_crc(windows: np.ndarray, offsets: np.ndarray, lengths: np.ndarray, crc_extra: int) -> np.ndarray:
+    """MAVLink's CRC-16/MCRF4XX of ``lengths[i]`` bytes at ``offsets[i]``, then crc_extra.
 
     Vectorised across the frames of each length (usually one or two per message type),
-    sequential over byte positions (≤ 265 steps).
+    sequential over byte positions (≤ 265 steps); ``windows`` is a sliding-window view.
     """
     def step(crc: np.ndarray, byte: np.ndarray) -> np.ndarray:
         tmp = (byte ^ crc) & 0xFF
         tmp ^= (tmp << 4) & 0xFF
         return (crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)
 
-    out = np.empty(len(rows), np.uint16)
+    out = np.empty(len(offsets), np.uint16)
     for length in np.unique(lengths).tolist():
         group = np.flatnonzero(lengths == length)
-        block = rows[group, :length].astype(np.uint16)
+        # byte k of every frame in one contiguous row
+        block = np.ascontiguousarray(windows[offsets[group], :length].T, dtype=np.uint16)
         crc = np.full(len(group), 0xFFFF, np.uint16)
         for k in range(length):
-            crc = step(crc, block[:, k])
+            crc = step(crc, block[k])
         out[group] = step(crc, np.uint16(crc_extra))
     return out
 
@@ -319,7 +354,9 @@ def scan_tlog(path: str | Path, types: tuple[str, ...] = SCAN_TYPES) -> TlogScan
     v2, msgid = _message_ids(buf, starts)
     hdr = np.where(v2, 10, 6)
     plen = buf[starts + 1].astype(np.int64)
-    ids, id_counts = np.unique(msgid, return_counts=True)
+    id_counts = np.bincount(msgid) if len(msgid) else np.zeros(0, np.int64)
+    ids = np.flatnonzero(id_counts)
+    id_counts = id_counts[ids]
     # Row views into the file (no index matrices): window k starts at byte k. Padded so the
     # windows of the last frames stay inside the array.
     padded = np.zeros(n + _MAX_FRAME + 8, np.uint8)
@@ -336,14 +373,14 @@ def scan_tlog(path: str | Path, types: tuple[str, ...] = SCAN_TYPES) -> TlogScan
         crc_len = h - 1 + p
         crc_at = s + h + p
         stored = buf[crc_at].astype(np.uint16) | (buf[crc_at + 1].astype(np.uint16) << 8)
-        width = int(crc_len.max()) if len(s) else 0
-        good = _x25_crc(windows[s + 1, :width], crc_len, cls.crc_extra) == stored
+        good = _x25_crc(windows, s + 1, crc_len, cls.crc_extra) == stored
         bad_crc[name] = int((~good).sum())
         s, h, p = s[good], h[good], p[good]
         dtype = _payload_dtype(cls)
         size = dtype.itemsize
-        payload = np.ascontiguousarray(windows[s + h, :size])  # v1 and v2 headers differ: start per frame
-        payload[np.arange(size)[None, :] >= p[:, None]] = 0  # MAVLink 2 trimmed trailing zeros: put them back
+        payload = windows[s + h, :size]  # a copy (fancy index); v1 and v2 headers differ: start per frame
+        for short in np.unique(p[p < size]).tolist():
+            payload[p == short, short:] = 0  # MAVLink 2 trimmed trailing zeros: put them back
         records = payload.view(dtype).reshape(-1)
         stamp = np.ascontiguousarray(windows[s - 8, :8])
         cols = {"t_us": stamp.view(">u8").reshape(-1).astype(np.uint64),
