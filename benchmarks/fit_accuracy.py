@@ -225,12 +225,19 @@ def run_scenario(sc: Scenario, trials: int, rng: np.random.Generator) -> tuple[d
             "head_p95": float(np.percentile(e["head"], 95)),
             "head_max": max(e["head"]),
             "pred_p95": float(np.percentile(e["pred"], 95)) if e["pred"] else None,
+            "head_p95_se": bootstrap_p95_se(np.array(e["head"]), rng),
             "fails": fails[m],
         }
     info = {"crlb_offset": rb, "crlb_matrix": rd, "models": models, "ml_ms": 1e3 * float(np.median(times)),
             "ideal_head_p95": float(np.percentile(ideal_heading, 95)),
             "crlb_offset_held": float(np.sqrt(np.mean(bound_used)))}
     return table, info
+
+
+def bootstrap_p95_se(values: NDArray[np.float64], rng: np.random.Generator, resamples: int = 400) -> float:
+    """Standard error of the 95th percentile, by bootstrap (how far the p95 column is from exact)."""
+    idx = rng.integers(0, len(values), size=(resamples, len(values)))
+    return float(np.std(np.percentile(values[idx], 95, axis=1)))
 
 
 def verdict(sc: Scenario, row: dict | None) -> list[str]:
@@ -284,6 +291,9 @@ def main() -> None:
             md.append(f"\nWith det D known (the field strength given) the offset bound is "
                       f"{info['crlb_offset_held']:.3g} µT; "
                       f"`ml` offset RMS / that bound = {table['ml']['offset_rms'] / info['crlb_offset_held']:.3f}.")
+        if table["ml"]:
+            md.append(f"\n`ml` heading p95 {table['ml']['head_p95']:.3g}° ± {table['ml']['head_p95_se']:.2g}° "
+                      "(bootstrap standard error).")
         if table["ml"] and table["ml"]["pred_p95"] is not None:
             md.append(f"\n`ml` predicted heading_error_deg (p95 over trials): {table['ml']['pred_p95']:.3g}°.")
         checks = verdict(sc, table["ml"])
