@@ -54,3 +54,17 @@ def test_corrected_vectors_not_just_magnitudes_match_the_truth():
     wrong_inverse = (raw - cal.offset) @ np.linalg.inv(cal.matrix).T * H**2
     for wrong in (wrong_sign, wrong_inverse):
         assert np.max(np.linalg.norm(wrong - H * h_unit, axis=1)) > 5
+
+
+def test_correct_applies_the_matrix_untransposed():
+    """With a non-symmetric matrix a transposition in correct() shows (fits are symmetric, so it hides there)."""
+    from gcs_magcal import Calibration
+
+    m = np.array([[1.0, 0.2, 0.0], [-0.1, 0.9, 0.3], [0.05, 0.0, 1.1]])
+    b = np.array([10.0, -20.0, 5.0])
+    raw = np.array([[30.0, 4.0, -7.0], [-12.0, 40.0, 22.0]])
+    cal = Calibration(b, m, 50.0)
+    expected = np.array([m @ (r - b) for r in raw])
+    assert np.allclose(cal.correct(raw), expected)
+    assert not np.allclose(cal.correct(raw), (raw - b) @ m)
+    assert np.allclose(cal.uncorrect(expected), raw)
