@@ -48,22 +48,23 @@ from gcs_magcal.fit import FitResult
 # only used to phrase instructions, never to fit.
 DEFAULT_FIELD_NED = np.array([math.cos(math.radians(60)), 0.0, math.sin(math.radians(60))])
 _COS_5DEG = math.cos(math.radians(5))
-# The six half-spheres of body-field directions, named by the attitude that shows them where the
-# field points mostly down (north of the magnetic equator); the other name applies south of it.
+# The six half-spheres of body-field directions, named by the side of the vehicle the field
+# enters through (as the terminal's maps are labelled).
 _HALVES = [
-    (north, south, SECTION_CENTRES[:, axis] * sign > 0.3)
-    for north, south, axis, sign in [
-        ("level", "upside down", 2, 1),
-        ("upside down", "level", 2, -1),
-        ("nose down", "nose up", 0, 1),
-        ("nose up", "nose down", 0, -1),
-        ("right side down", "left side down", 1, 1),
-        ("left side down", "right side down", 1, -1),
+    (name, SECTION_CENTRES[:, axis] * sign > 0.3)
+    for name, axis, sign in [
+        ("belly", 2, 1),
+        ("top", 2, -1),
+        ("nose", 0, 1),
+        ("tail", 0, -1),
+        ("right", 1, 1),
+        ("left", 1, -1),
     ]
 ]
 # int16 milligauss, the range of RAW_IMU / SCALED_IMU* (ArduPilot and PX4).
 INT16_LIMIT_UT = 32767 * 0.1
 _FLAT_TOL_UT = 0.05
+_MIN_SECTIONS_FOR_FIELD_CHECK = 24
 
 
 # ---------------------------------------------------------------------------- quaternions
@@ -315,7 +316,9 @@ class Coach:
             self._spacing_deg.append(math.degrees(math.acos(max(-1.0, min(1.0, float(d @ self._last_dir))))))
         self._last_dir = d
         cal = coverage.calibration
-        if cal is not None:
+        # The field strength is judged only once the estimate rests on a fair part of the sphere:
+        # an early fit on a few sections is itself off by tens of per cent in places.
+        if cal is not None and coverage.n_lit >= _MIN_SECTIONS_FOR_FIELD_CHECK:
             self._field_ratio = float(np.linalg.norm(cal.correct(x))) / cal.field_strength
             self._bad_field_run = self._bad_field_run + 1 if abs(self._field_ratio - 1) > 0.15 else 0
         s = x if streamed_ut is None else np.asarray(streamed_ut, dtype=float).reshape(3)
@@ -416,17 +419,15 @@ class Coach:
         needed: int,
         lit: int,
         saturated: bool,
-        field_down: bool,
     ) -> tuple[bool, float, tuple[str, ...]]:
-        """(done, progress 0..1, reasons not done). ``saturated``: nothing reachable is left empty;
-        ``field_down``: the field's vertical part points down (names the missing halves)."""
+        """(done, progress 0..1, reasons not done). ``saturated``: nothing reachable is left empty."""
         reasons: list[str] = []
         if lit < needed and not saturated:
             reasons.append(f"{needed - lit} more sections to cover")
         if self.mode == "full" and not saturated:
-            for north, south, half in _HALVES:
+            for name, half in _HALVES:
                 if np.count_nonzero(mask & half) < self.min_half_fraction * np.count_nonzero(half):
-                    reasons.append(f"few samples with the vehicle {north if field_down else south}")
+                    reasons.append(f"the {name} half of the sphere is thin")
         herr = None if fit_result is None else fit_result.heading_error_deg
         if fit_result is not None and id(fit_result) != self._last_fit_id:
             self._last_fit_id = id(fit_result)
@@ -470,7 +471,7 @@ class Coach:
             cand_q, cand = None, DISPLAY_CENTRES
         empt = _emptiness(cand, coverage.directions())
         saturated = coverage.n_kept > 0 and math.degrees(empt.max()) <= 2 * coverage.min_angle_deg
-        done, progress, reasons = self._completion(mask, fit_result, needed, lit, saturated, f[2] >= 0)
+        done, progress, reasons = self._completion(mask, fit_result, needed, lit, saturated)
         # Everything reachable is covered at this spacing but the fit is still too uncertain (a
         # noisy sensor): thin more finely so that turning on adds samples (again only once the
         # finer spacing has filled up: half as many samples more).

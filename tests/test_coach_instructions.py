@@ -143,7 +143,7 @@ def test_bad_modes_are_refused():
         Coach("tilt", tilt_model="full")
 
 
-def test_south_of_the_magnetic_equator_the_halves_are_named_the_other_way():
+def test_south_of_the_magnetic_equator_level_flight_lights_the_top_half():
     # Canberra: the field points up (negative down component).
     f_south = np.array([23.0, 5.2, -53.1])
     h = float(np.linalg.norm(f_south))
@@ -152,8 +152,8 @@ def test_south_of_the_magnetic_equator_the_halves_are_named_the_other_way():
         for tilt in (-30, 0, 30):
             cov.add(q_to_matrix(q_from_euler(D(tilt), D(tilt / 2), D(yaw))).T @ f_south)
     advice = Coach().advise(cov, None, q_from_euler(0, 0, 0), f_south)
-    assert "few samples with the vehicle upside down" in advice.reasons_not_done
-    assert "few samples with the vehicle level" not in advice.reasons_not_done
+    assert "the belly half of the sphere is thin" in advice.reasons_not_done
+    assert "the top half of the sphere is thin" not in advice.reasons_not_done
     u_t = q_to_matrix(advice.target_q).T @ f_south / h
     assert np.allclose(u_t, advice.target_direction, atol=1e-9)
     assert u_t[2] > 0  # the missing directions: field into the belly, i.e. belly up

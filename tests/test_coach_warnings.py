@@ -58,10 +58,17 @@ def test_not_turning():
 def test_field_strength_jump_is_a_disturbance():
     coach, cov = Coach(), CoverageMap(CAL)
     t = feed(coach, cov, 60.0, 2.0)
+    jump = CAL.uncorrect(F) + np.array([25.0, 0.0, 0.0])  # a steel tool next to the compass
+    for k in range(5):
+        coach.observe_sample(t + k * DT_US, jump, cov)
+    # Few sections seen: the estimate is not trusted to judge the field strength yet.
+    assert cov.n_lit < 24 and not any("disturbance" in w for w in coach.warnings(t + 5 * DT_US))
+    v = np.random.default_rng(1).normal(size=(3000, 3))
+    cov.extend(CAL.uncorrect(H * v / np.linalg.norm(v, axis=1, keepdims=True)))
+    t = feed(coach, cov, 60.0, 2.0, t0_us=t + 5 * DT_US)
     assert not any("disturbance" in w for w in coach.warnings(t))
-    for k in range(5):  # a steel tool next to the compass: +25 µT along x
-        raw = CAL.uncorrect(F) + np.array([25.0, 0.0, 0.0])
-        coach.observe_sample(t + k * DT_US, raw, cov)
+    for k in range(5):
+        coach.observe_sample(t + k * DT_US, jump, cov)
     assert any("magnetic disturbance" in w for w in coach.warnings(t + 5 * DT_US))
 
 

@@ -118,7 +118,7 @@ def test_one_sided_tumble_is_refused_for_balance():
     coach = Coach()
     _cov, _fr, advice = run_coverage(distort(att, rng), coach=coach, attitudes=att)
     assert not advice.done
-    assert any("left side down" in r for r in advice.reasons_not_done), advice.reasons_not_done
+    assert "the left half of the sphere is thin" in advice.reasons_not_done, advice.reasons_not_done
     # And the coach asks for the other side.
     assert "left" in advice.instruction.lower() or "upside" in advice.instruction.lower()
 
