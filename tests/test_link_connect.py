@@ -112,9 +112,8 @@ def test_timeout_says_only_a_ground_station_was_heard() -> None:
     companion = HeartbeatSender(port, sysid=1, compid=191, mav_type=mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
     with HeartbeatSender(port), companion, pytest.raises(LinkError) as err:
         open_link(f"udpin:127.0.0.1:{port}", heartbeat_timeout_s=1.0)
-    text = str(err.value)
-    assert "heard only a ground station (system 255, component 190)" in text
-    assert "companion computer (system 1, component 191)" in text
+    assert str(err.value).endswith("heard only a companion computer (system 1, component 191) "
+                                   "and a ground station (system 255, component 190).")
 
 
 def test_sysid_picks_the_vehicle_and_a_wrong_one_times_out() -> None:

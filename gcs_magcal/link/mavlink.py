@@ -132,7 +132,7 @@ class MavlinkLink(Link):
                         hint=self._timeout_hint())
 
     def _heard_summary(self, sysid: int | None) -> str:
-        heard = list(self._heard.values())
+        heard = [self._heard[src] for src in sorted(self._heard)]  # by system, component: a stable message
         autopilots = [m for m in heard if is_autopilot_heartbeat(m)]
         others = [describe_heartbeat_source(m) for m in heard if not is_autopilot_heartbeat(m)]
         parts = []
