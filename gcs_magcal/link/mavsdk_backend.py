@@ -345,6 +345,17 @@ class MavsdkParams:
         self.cache[name], self.kinds[name] = value, kind
         self._link.record_param(name, value, kind)
 
+    def param_type(self, name: str) -> int | None:
+        """MAV_PARAM_TYPE: the firmware profile's, else REAL32/INT32 from what MAVSDK reported."""
+        try:
+            return int(self._link.firmware.param_type(name))
+        except InputError:
+            pass
+        kind = self.kinds.get(name)
+        if kind is None:
+            return None
+        return mavlink2.MAV_PARAM_TYPE_REAL32 if kind == "float" else mavlink2.MAV_PARAM_TYPE_INT32
+
     def _kind(self, name: str) -> str:
         if name in self.kinds:
             return self.kinds[name]
