@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import numpy as np
@@ -14,7 +15,7 @@ from gcs_magcal.errors import InputError, LinkError
 from gcs_magcal.firmware import MagDecoder
 from gcs_magcal.link import open_link
 from gcs_magcal.link.samples import stream_samples
-from gcs_magcal.sim import SimVehicle
+from gcs_magcal.sim import FaultConfig, SimVehicle
 
 KEY = bytes(range(32))
 
@@ -211,3 +212,18 @@ def test_streams_are_requested_again_after_a_reboot() -> None:
                         after = msg  # time since boot restarted: streaming again after the reboot
                         break
                 assert after is not None
+
+
+def test_duplicate_and_reordered_frames_are_dropped_and_counted() -> None:
+    faults = FaultConfig(duplicate=0.2, reorder=0.2)
+    with SimVehicle("ardupilot", seed=13, motion="tumble", speed=4.0, faults=faults) as sim:
+        port = sim.listen_tcp()
+        sim.start()
+        with open_link(f"tcp:127.0.0.1:{port}", heartbeat_timeout_s=5) as link:
+            stream, by_instance = _collect(link, 60, 3)
+    counts = stream.counts
+    assert sum(counts.duplicates.values()) > 0  # (stale frames: see test_link_tlog, adjacent swaps mix types)
+    for instance, samples in by_instance.items():
+        times = [s.time_us for s in samples]
+        assert all(b > a for a, b in itertools.pairwise(times)), instance
+        assert counts.accepted[instance] == len(samples)

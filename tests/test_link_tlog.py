@@ -206,3 +206,20 @@ def test_recordings_replay(path: Path) -> None:
         assert len(raw), f"no samples of compass {spec['instance']}"
         error = np.abs(np.linalg.norm(cal.correct(raw), axis=1) - cal.field_strength)
         assert np.percentile(error, 90) < 2.0, spec["instance"]  # disturbance recordings: < 10 % outliers
+
+
+def test_stale_duplicate_and_reboot_times_per_compass(tmp_path) -> None:
+    """Per compass: an equal time_boot_ms is a duplicate, an older one stale, a jump back > 2 s a reboot."""
+    mav = mavlink2.MAVLink(None, 1, 1)
+    frames = [mav.heartbeat_encode(2, 12, 0, 0, 3).pack(mav)]
+    for t_ms, instance in [(5000, 0), (5020, 0), (5010, 0), (5020, 0), (5000, 1), (5040, 0), (100, 0), (120, 0)]:
+        cls = mav.scaled_imu_encode if instance == 0 else mav.scaled_imu2_encode
+        frames.append(cls(t_ms, 0, 0, 0, 0, 0, 0, 200, 10, -400, 0).pack(mav))
+    with TlogWriter(tmp_path / "t.tlog") as writer:
+        for k, frame in enumerate(frames):
+            writer.write(frame, T0_US + k)
+    link = open_link(str(tmp_path / "t.tlog"))
+    stream = stream_samples(link, MagDecoder(link.firmware, {}))
+    got = [(s.instance, s.time_us // 1000) for s in stream]
+    assert got == [(0, 5000), (0, 5020), (1, 5000), (0, 5040), (0, 100), (0, 120)]
+    assert stream.counts.stale == {0: 1} and stream.counts.duplicates == {0: 1} and stream.counts.reboots == 1
