@@ -51,6 +51,7 @@ def test_rrd_written_and_read_back(tmp_path):
     paths = {c.entity_path for c in chunks}
     assert paths >= EXPECTED, EXPECTED - paths
     assert any("vehicle_time" in c.timeline_names for c in chunks if c.entity_path == "/mag/compass0/raw")
+    assert rr.chunk.RrdReader(path).blueprints()  # the layout travels with the file
 
 
 def test_the_fitted_ellipsoid_is_the_calibrations():

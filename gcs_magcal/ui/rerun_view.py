@@ -78,6 +78,23 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _blueprint():
+    """Raw cloud and fit | unit sphere and coverage | vehicle over the time series."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/mag", name="raw samples and fitted ellipsoid (µT)"),
+            rrb.Spatial3DView(origin="/corrected", name="corrected, on the unit sphere"),
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="/vehicle", name="attitude and target (NED)"),
+                rrb.TimeSeriesView(origin="/plots", name="|B|, residual, heading ±"),
+            ),
+        ),
+        collapse_panels=True,
+    )
+
+
 def _wait_for_port(port: int, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -145,6 +162,7 @@ class RerunView:
             self.path = Path(save_path)
             self.rec.save(str(self.path))
             self.message = f"rerun recording saved to {self.path}; open it with: rerun {self.path}"
+        self.rec.send_blueprint(_blueprint())
         self._log_static()
 
     def _log_static(self) -> None:
