@@ -90,3 +90,11 @@ def test_live_screen_on_a_terminal():
     with view:
         view.update(status)
     assert flat(status.advice.instruction) in flat(out.getvalue())
+
+
+def test_yaw_and_tilt_mode_says_what_it_keeps():
+    s = snapshot()
+    tilt = Coach("tilt").advise(CoverageMap(), None, q_from_euler(0, 0, 0), FIELD_NED_UT)
+    text = render_text(LiveStatus(s.state, s.compasses, tilt, s.attitude_q, 5.0, "ArduPilot", "press Enter to stop"))
+    assert "yaw-and-tilt: fitting offset only, keeping soft-iron" in flat(text)
+    assert "press Enter to stop" in text and len(text.splitlines()) <= 24

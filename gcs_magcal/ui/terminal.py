@@ -158,11 +158,17 @@ def build_screen(status: LiveStatus, width: int = 80, height: int = 24) -> Rende
         warns += [f"compass {c.instance}: {w}" for w in c.warnings]
     if status.advice is not None:
         warns += [w for w in status.advice.warnings if not any(w in x for x in warns)]
-    room = max(0, height - used - (1 if status.message and status.advice is not None else 0))
+    notes: list[str] = []
+    adv = status.advice
+    if adv is not None and adv.kept_parameters:
+        notes.append(f"yaw-and-tilt: fitting {adv.fit_model} only, keeping {', '.join(adv.kept_parameters)}")
+    if status.message and adv is not None:
+        notes.append(status.message)
+    room = max(0, height - used - len(notes))
     for w in warns[:room]:
         parts.append(Text(f"⚠ {w}", style="bold yellow", no_wrap=True, overflow="ellipsis"))
-    if status.message and status.advice is not None and used + min(room, len(warns)) < height:
-        parts.append(Text(status.message, style="dim", no_wrap=True, overflow="ellipsis"))
+    for note in notes[: max(0, height - used - min(room, len(warns)))]:
+        parts.append(Text(note, style="dim", no_wrap=True, overflow="ellipsis"))
     return Group(*parts)
 
 
