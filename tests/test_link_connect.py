@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import socket
+import threading
 import time
 
 import numpy as np
@@ -227,3 +230,33 @@ def test_duplicate_and_reordered_frames_are_dropped_and_counted() -> None:
         times = [s.time_us for s in samples]
         assert all(b > a for a, b in itertools.pairwise(times)), instance
         assert counts.accepted[instance] == len(samples)
+
+
+def test_tcpin_accepts_a_vehicle_that_connects() -> None:
+    port = free_udp_port()  # a free TCP port in practice on loopback
+    stop = threading.Event()
+
+    def vehicle() -> None:
+        deadline = time.monotonic() + 5.0
+        while not stop.is_set() and time.monotonic() < deadline:
+            try:
+                sock = socket.create_connection(("127.0.0.1", port), timeout=0.5)
+            except OSError:
+                time.sleep(0.05)
+                continue
+            mav = mavlink2.MAVLink(None, 1, 1)
+            with sock:
+                while not stop.is_set():
+                    with contextlib.suppress(OSError):
+                        sock.sendall(mav.heartbeat_encode(2, mavlink2.MAV_AUTOPILOT_PX4, 0, 0, 3).pack(mav))
+                    time.sleep(0.1)
+            return
+
+    thread = threading.Thread(target=vehicle, daemon=True)
+    thread.start()
+    try:
+        with open_link(f"tcpin://127.0.0.1:{port}", heartbeat_timeout_s=5) as link:
+            assert link.autopilot == "px4" and link.target_system == 1
+    finally:
+        stop.set()
+        thread.join(2.0)

@@ -223,3 +223,21 @@ def test_stale_duplicate_and_reboot_times_per_compass(tmp_path) -> None:
     got = [(s.instance, s.time_us // 1000) for s in stream]
     assert got == [(0, 5000), (0, 5020), (1, 5000), (0, 5040), (0, 100), (0, 120)]
     assert stream.counts.stale == {0: 1} and stream.counts.duplicates == {0: 1} and stream.counts.reboots == 1
+
+
+def test_realtime_replay_keeps_the_recorded_pace(tmp_path) -> None:
+    frames = _frames(30)
+    with TlogWriter(tmp_path / "r.tlog") as writer:
+        for k, (frame, _) in enumerate(frames):
+            writer.write(frame, T0_US + 10_000 * k)  # 10 ms apart
+    span_s = 0.01 * (len(frames) - 1)
+    link = open_link(str(tmp_path / "r.tlog"), realtime=True)
+    sub = link.subscribe()
+    start = time.monotonic()
+    n = 0
+    while sub.get(5.0) is not None:
+        n += 1
+    assert n == len(frames)
+    assert time.monotonic() - start >= span_s * 0.95  # never ahead of the recording
+    fast = open_link(str(tmp_path / "r.tlog")).subscribe()
+    assert fast.get(0.0) is not None  # as fast as possible: available at once
