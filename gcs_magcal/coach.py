@@ -11,24 +11,26 @@ is the angle of Δ. The instruction describes R_t as the pilot sees it: where gr
 target body frame (g = R_tᵀ [0, 0, 1]: "nose down 45°", "roll onto the left side", "upside
 down"), plus the change of heading.
 
-Completion is decided by what the fit needs, not a sample count (all three):
-enough sections lit (default 48 of 80) with every half of the sphere at least half lit (so
-the fit is not one-sided), the fit's
-predicted heading uncertainty ``FitResult.heading_error_deg`` below a threshold (default 0.5°),
-and the residual steady (the last fits' RMS residuals agree within 15 % + 0.05 µT).
+Completion is decided by what the fit needs, not a sample count (all three): enough sections
+lit (default 48 of 80, each of the six half-spheres at least half lit so the fit is not
+one-sided; or nothing reachable left empty at the thinning spacing), the fit's predicted
+heading uncertainty ``FitResult.heading_error_deg`` below a threshold (default 0.5°), and the
+residual steady (the last fits' RMS residuals agree within 15 % + 0.05 µT).
 
 Yaw-and-tilt mode, for a vehicle that cannot be turned over: the candidates are attitudes with
-roll and pitch within ``max_tilt_deg``; only the sections those attitudes can reach count; the
-fit then keeps the soft-iron matrix from the current calibration (model "offset", or
-"diagonal" when asked) with the field strength known from IGRF.
+roll and pitch within ``max_tilt_deg``; only the sections those attitudes can reach count (75 %
+of them needed); the advice says the fit keeps the soft-iron matrix from the current calibration
+(model "offset", or "diagonal" when asked) with the field strength known from IGRF — the session
+does the keeping.
 
 When everything reachable is covered at the thinning spacing but the heading uncertainty is
 still too high (a noisy sensor), ``advise`` refines the coverage's thinning (``CoverageMap.refine``,
 half the area per sample, down to 1°) so that turning on keeps adding samples.
 
 Warnings come from the sample and attitude streams (vehicle timestamps only): turning too fast
-for the sample rate, not turning, a field-strength jump (a magnetic disturbance), an axis
-saturating (int16 limits of the stream, or flat-topped values), a compass that stops sending.
+(attitude rate, or more than 12° between samples), not turning for 3 s, a field-strength jump of
+more than 15 % (a magnetic disturbance; judged once 24 sections are lit), an axis saturating
+(int16 limits of the stream, or flat-topped values), a compass silent for 2 s.
 """
 
 from __future__ import annotations
