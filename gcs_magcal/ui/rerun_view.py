@@ -162,6 +162,7 @@ class RerunView:
             self.path = Path(save_path)
             self.rec.save(str(self.path))
             self.message = f"rerun recording saved to {self.path}; open it with: rerun {self.path}"
+        self._logged: dict[int, tuple[int, object, object]] = {}
         self.rec.send_blueprint(_blueprint())
         self._log_static()
 
@@ -183,11 +184,16 @@ class RerunView:
     def log_compass(
         self, time_s: float, instance: int, coverage: CoverageMap, fit_result: FitResult | None = None
     ) -> None:
-        """The kept cloud, its correction and coverage, and the fit of one compass."""
+        """The kept cloud, its correction and coverage, and the fit of one compass (only what
+        changed since the last call: the session calls this at its screen rate)."""
         rr, rec = self._rr, self.rec
         self._time(time_s)
         colour = COMPASS_COLOURS[instance % len(COMPASS_COLOURS)]
         base = f"compass{instance}"
+        last = self._logged.get(instance)
+        if last is not None and last[0] == coverage.n_kept and last[1] is coverage.calibration and last[2] is fit_result:
+            return
+        self._logged[instance] = (coverage.n_kept, coverage.calibration, fit_result)
         kept = coverage.kept_ut
         rec.log(f"mag/{base}/raw", rr.Points3D(kept, colors=colour, radii=0.4))
         cal = coverage.calibration
