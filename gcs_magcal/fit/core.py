@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.fit import quality, robust, select
+from gcs_magcal.fit import quality, select
 from gcs_magcal.fit.algebraic import fit_ls, psi_terms, raw_moments
 from gcs_magcal.fit.als import fit_als
 from gcs_magcal.fit.directions import describe, missing_directions
@@ -30,6 +30,7 @@ from gcs_magcal.fit.minmax import fit_minmax
 from gcs_magcal.fit.ml import MLFit, ShapeModel, covariance, distances, refine
 from gcs_magcal.fit.quadric import Ellipsoid, Normalisation, symmetric_sqrt
 from gcs_magcal.fit.result import FitResult
+from gcs_magcal.fit.robust import MAX_ROUNDS, inlier_mask
 from gcs_magcal.fit.sphere import fit_sphere
 
 METHODS = ("minmax", "sphere", "ls", "als", "ml")
@@ -55,7 +56,6 @@ _COVERAGE_HINT = "rotate the vehicle so the field is seen from the missing direc
 @dataclass
 class _Candidate:
     fit: MLFit
-    ellipsoid_n: Ellipsoid
     mask: NDArray[np.bool_]
     cov_n: NDArray[np.float64]
     noise_var_n: float
@@ -183,14 +183,14 @@ def _fit_candidate(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, 
 
     mask = start_mask if method == "ml" else np.ones(len(xw), dtype=bool)
     est = estimate(xw[mask], terms if mask.all() and len(xw) == n else None, None)
-    for _ in range(robust.MAX_ROUNDS if use_robust else 0):
-        new = robust.inlier_mask(distances(xw, est.ellipsoid), mask, _RESIDUAL_FLOOR * est.ellipsoid.radius)
+    for _ in range(MAX_ROUNDS if use_robust else 0):
+        new = inlier_mask(distances(xw, est.ellipsoid), mask, _RESIDUAL_FLOOR * est.ellipsoid.radius)
         if np.array_equal(new, mask):
             break
         mask = new
         est = estimate(xw[mask], None, est.ellipsoid)
     if len(xw) < n:  # polish on every sample
-        full_mask = (robust.inlier_mask(distances(x_n, est.ellipsoid), None, _RESIDUAL_FLOOR * est.ellipsoid.radius)
+        full_mask = (inlier_mask(distances(x_n, est.ellipsoid), None, _RESIDUAL_FLOOR * est.ellipsoid.radius)
                      if use_robust else np.ones(n, dtype=bool))
         est = refine(x_n[full_mask], est.ellipsoid, model, _POLISH_ITER)
     else:
@@ -205,7 +205,7 @@ def _fit_candidate(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, 
                        f"{100 * np.sqrt(noise_var) / est.ellipsoid.radius:.0f} % of its radius",
                        "move away from steel and electronics, check the sensor, and collect again")
     cov_n = covariance(est, noise_var)
-    return _Candidate(est, est.ellipsoid, full_mask, cov_n, noise_var,
+    return _Candidate(est, full_mask, cov_n, noise_var,
                       select.worst_relative_std(cov_n, est.ellipsoid))
 
 
@@ -215,8 +215,8 @@ def _robust_start(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, m
     (cheap: it is linear). Without this, many gross outliers drag ML into a wrong minimum."""
     e = _estimate(x_n, terms, "ml", model, noise_var_n)
     mask = np.ones(len(x_n), dtype=bool)
-    for _ in range(robust.MAX_ROUNDS if use_robust else 0):
-        new = robust.inlier_mask(distances(x_n, e), mask, _RESIDUAL_FLOOR * e.radius)
+    for _ in range(MAX_ROUNDS if use_robust else 0):
+        new = inlier_mask(distances(x_n, e), mask, _RESIDUAL_FLOOR * e.radius)
         if np.array_equal(new, mask) or new.sum() < MIN_SAMPLES[model.name]:
             break
         mask = new
@@ -239,7 +239,7 @@ def _check_pd(w: NDArray[np.float64]) -> None:
 
 
 def _raise_coverage(x_n: NDArray[np.float64], last: _Candidate | None, n: int) -> None:
-    e = last.ellipsoid_n if last is not None else None
+    e = last.fit.ellipsoid if last is not None else None
     if e is None:
         try:
             e = fit_sphere(x_n)
@@ -255,7 +255,7 @@ def _raise_coverage(x_n: NDArray[np.float64], last: _Candidate | None, n: int) -
 
 def _result(c: _Candidate, x: NDArray[np.float64], x_all: NDArray[np.float64], finite: NDArray[np.bool_],
             norm: Normalisation, field_strength: float | None, method: str, inclination_deg: float) -> FitResult:
-    e_n = c.ellipsoid_n
+    e_n = c.fit.ellipsoid
     if method == "ml" and c.fit.model.held_radius is None:
         # first-order curvature bias of orthogonal-distance fits: E|r u + e| ≈ r + σ²/r
         semi = np.linalg.inv(e_n.shape)

@@ -17,9 +17,9 @@ class FitResult:
 
     ``covariance`` is 9 × 9 in the order (b_x, b_y, b_z, A_xx, A_yy, A_zz, A_xy, A_xz, A_yz), µT²
     for b and dimensionless for A (A = H·W with H held fixed); parameters the model does not fit
-    (and the scale direction when the radius is held) have zero variance. ``residual_rms`` is of |corrected| − H over the inliers; ``noise_std`` the
-    RMS orthogonal distance (σ̂, µT); ``fitted_radius`` the raw ellipsoid's mean radius
-    det(W)^(−1/3) before anchoring to H.
+    (and the scale direction when the radius is held) have zero variance. ``residual_rms`` is of
+    |corrected| − H over the inliers; ``noise_std`` the RMS orthogonal distance (σ̂, µT);
+    ``fitted_radius`` the raw ellipsoid's mean radius det(W)^(−1/3) before anchoring to H.
     """
 
     calibration: Calibration
