@@ -191,7 +191,8 @@ class RerunView:
         colour = COMPASS_COLOURS[instance % len(COMPASS_COLOURS)]
         base = f"compass{instance}"
         last = self._logged.get(instance)
-        if last is not None and last[0] == coverage.n_kept and last[1] is coverage.calibration and last[2] is fit_result:
+        unchanged = last is not None and last[0] == coverage.n_kept
+        if unchanged and last[1] is coverage.calibration and last[2] is fit_result:
             return
         self._logged[instance] = (coverage.n_kept, coverage.calibration, fit_result)
         kept = coverage.kept_ut
