@@ -68,9 +68,10 @@ def main() -> None:
               f"{t_yaw:.1f} ms.\n")
     md.append("Targets (default method `ml`): " + "; ".join(verdicts) + "\n")
     md.append("Above 5 000 samples `ml` iterates (and rejects outliers) on a fixed 5 000-sample subset, then "
-              "polishes on every sample with up to 2 Levenberg–Marquardt steps (its ALS start uses the "
-              "subsample too); the result equals a full ML fit to ~1e-8 µT. The other methods' robust loop "
-              "refits on every sample each round.\n")
+              "polishes on every sample with Levenberg–Marquardt until converged (3 steps on a full sphere, up to "
+              "10 when coverage is thin; its ALS start uses the subsample too); the result equals a full ML "
+              "fit to well below its own uncertainty (1e-10 µT on a full sphere, 3e-5 µT at tilt ≤ 30°). "
+              "The other methods' robust loop refits on every sample each round.\n")
     Path(args.out).write_text("\n".join(md), encoding="utf-8")
     print("\n".join(md[-3:]))
     print(f"wrote {args.out}")

@@ -42,7 +42,7 @@ DEFAULT_INCLINATION_DEG = 60.0
 _STILL_SPREAD = 0.05
 #: above this many samples ML iterates on a fixed subsample, then polishes on all of them
 _ML_SUBSAMPLE = 5_000
-_POLISH_ITER = 2
+_POLISH_ITER = 10  # stops earlier once converged: 2 steps on a full sphere
 #: residuals below this fraction of the radius are never outliers (noise-free data has MAD ≈ 0)
 _RESIDUAL_FLOOR = 1e-6
 #: in units of the samples' RMS spread (a yaw-only ring is ~2.5): beyond this the centre is a guess
