@@ -95,3 +95,14 @@ def test_offset_std_matches_monte_carlo_spread():
         stds.append(res.offset_std)
     ratio = np.std(errs, axis=0) / np.mean(stds, axis=0)
     assert np.all((ratio > 0.7) & (ratio < 1.4))
+
+
+def test_fast_path_converges_on_thin_coverage_too(monkeypatch):
+    from gcs_magcal.fit import core
+
+    x, _, _ = _dataset(7, n=20000, noise=1.0, tilt=30)
+    fast = fit(x)
+    monkeypatch.setattr(core, "_ML_SUBSAMPLE", 10**9)
+    full = fit(x)
+    assert fast.model == full.model
+    assert np.allclose(fast.calibration.offset, full.calibration.offset, atol=0.05 * full.offset_std.max())
