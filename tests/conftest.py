@@ -2,5 +2,7 @@
 
 import os
 
-# rerun's viewer and SDK have usage analytics on by default: keep them off in every test.
-os.environ.setdefault("RERUN_ANALYTICS", "false")
+# rerun's viewer sends usage analytics unless its config disables them or ``CI`` is set
+# (rerun 0.41 reads no RERUN_ANALYTICS variable). The tool already starts its viewer with CI=1;
+# setting it here covers any rerun process a test might start.
+os.environ.setdefault("CI", "1")
