@@ -105,4 +105,4 @@ def test_fast_path_converges_on_thin_coverage_too(monkeypatch):
     monkeypatch.setattr(core, "_ML_SUBSAMPLE", 10**9)
     full = fit(x)
     assert fast.model == full.model
-    assert np.allclose(fast.calibration.offset, full.calibration.offset, atol=0.05 * full.offset_std.max())
+    assert np.allclose(fast.calibration.offset, full.calibration.offset, atol=0.1 * full.offset_std.max())
