@@ -129,6 +129,7 @@ class SessionRunner:
         self._interrupted = False
         self._link_silent = False  # the vehicle went quiet: nothing more is sent on close
         self._hint = ""  # the screen's key help (terminal only)
+        self._live_start_us: int | None = None  # vehicle time of the first live sample
         self._message = ""  # the screen's status line
 
     # -- the whole run -----------------------------------------------------------------------
@@ -307,6 +308,8 @@ class SessionRunner:
             if msg is not None:
                 last_message = now
                 for event in source.events(msg):
+                    if self._live_start_us is None and isinstance(event, ev.SampleEvent):
+                        self._live_start_us = int(event.sample.time_us)
                     session.handle(event)
             elif now - last_message > self.options.link_lost_timeout_s:
                 self._link_silent = True
@@ -355,9 +358,8 @@ class SessionRunner:
             status = compass_status(index, track.coverage, track.fit, track.advice, device_id=track.device_id,
                                     label=f"compass {index}", rate_hz=track.rate_hz(), field_ut=field_ut)
             compasses.append(status)
-        start = session.tracks and min((t.first_time_us for t in session.tracks.values()
-                                        if t.first_time_us is not None), default=None)
-        elapsed = 0.0 if not start or session.last_time_us is None else (session.last_time_us - start) * 1e-6
+        start, now = self._live_start_us, session.last_time_us
+        elapsed = 0.0 if start is None or now is None else max(0.0, (now - start) * 1e-6)  # vehicle time
         q = None if session.attitude_q is None else tuple(float(v) for v in session.attitude_q)
         return LiveStatus(state=session.state.value, compasses=tuple(compasses), advice=session.lead_advice(),
                           attitude_q=q, elapsed_s=elapsed, autopilot=session.firmware.name, message=self._message)
