@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs_magcal.errors import InputError
+from gcs_magcal.errors import ExitCode
 from gcs_magcal.replay import replay
 
 RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
@@ -37,42 +37,46 @@ def test_recordings_are_present():
 
 
 @pytest.mark.parametrize("path", FILES, ids=[p.name for p in FILES])
-def test_replay_matches_the_sidecar_truth(path):
+def test_replay_json_matches_the_sidecar_truth(path, capsys):
+    """``gcs-magcal replay FILE --json`` on every recording, judged against its sidecar."""
+    from gcs_magcal.cli import main
+
     meta = sidecar(path)
     expect = expectation(meta)
+    code = main(["replay", str(path), "--json"])
+    captured = capsys.readouterr()
     if expect.startswith("error"):
-        with pytest.raises(InputError):
-            replay(path)
+        assert code == ExitCode.INPUT and captured.out == "" and captured.err.startswith("error: ")
         return
-    session, _ = replay(path)
-    assert session.state.value == "review", session.failure
+    assert code in (ExitCode.OK, ExitCode.REFUSED), captured.err
+    report = json.loads(captured.out)
+    assert report["autopilot"] == meta["autopilot"]
     truth = {int(c["instance"]): c for c in meta["compasses"]}
-    got = {o.instance: o for o in session.outcomes}
+    got = {c["instance"]: c for c in report["compasses"]}
     assert set(got) == set(truth)
-    for index, outcome in got.items():
+    for index, entry in got.items():
         true = truth[index]
-        assert outcome.device_id == true["device_id"]
+        assert entry["device_id"] == true["device_id"]
         if expect == "coverage-limited":
             # too few directions for an ellipsoid: the gate refuses it (an offset-only fit may pass)
-            assert not outcome.accepted or outcome.fit.model == "offset"
-            assert any("covered" in r for r in outcome.reasons) or outcome.accepted
+            assert not entry["accepted"] or entry["model"] == "offset"
+            assert entry["accepted"] or any("covered" in r for r in entry["reasons"])
             continue
-        assert outcome.fit is not None, outcome.reasons
-        fit = outcome.fit
-        err = np.abs(fit.calibration.offset - np.asarray(true["calibration"]["offset_ut"]))
+        assert entry["offset_ut"] is not None, entry["reasons"]
+        err = np.abs(np.subtract(entry["offset_ut"], true["calibration"]["offset_ut"]))
         if expect == "truncated":
             # cut short: it still replays, and the fit's own uncertainty says how good it is
-            assert np.all(err < 0.5 + 6 * np.asarray(fit.offset_std)), (index, err, fit.offset_std)
+            assert np.all(err < 0.5 + 6 * np.asarray(entry["offset_std_ut"])), (index, err)
             continue
-        assert outcome.accepted, outcome.reasons
+        assert entry["accepted"], entry["reasons"]
         assert np.all(err < 0.5), (path.name, index, err)
-        np.testing.assert_allclose(fit.calibration.matrix, true["calibration"]["matrix"], atol=0.02)
-        assert fit.residual_rms < 1.0
+        np.testing.assert_allclose(entry["matrix"], true["calibration"]["matrix"], atol=0.02)
+        assert entry["residual_rms_ut"] < 1.0
         ideal = true.get("ideal_params")
         if ideal:
             # the right parameter slot (PX4 finds it by device id, not stream index) and the right signs
-            assert set(outcome.params) == set(ideal)
-            for name, value in outcome.params.items():
+            assert set(entry["params"]) == set(ideal)
+            for name, value in entry["params"].items():
                 if "OFS" in name:  # ArduPilot, mG, added
                     assert value == pytest.approx(ideal[name], abs=5.0), name
                 elif name.endswith("OFF"):  # PX4, gauss, subtracted
