@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 from gcs_magcal.errors import ExitCode
-from gcs_magcal.replay import replay
 
 RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
 FILES = sorted(p for p in RECORDINGS.iterdir() if p.suffix in (".tlog", ".bin") and p.with_suffix(".json").exists())
