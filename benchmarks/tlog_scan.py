@@ -24,7 +24,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import header
 
-from gcs_magcal.link.tlog import SCAN_TYPES, TlogLink, scan_tlog
+from gcs_magcal.link.tlog import SCAN_TYPES, TlogLink, scan_tlog, walk_records
 
 T0_US = 1_765_000_000_000_000
 RESULTS = Path(__file__).resolve().parent / "results" / "tlog_scan.md"
@@ -106,6 +106,26 @@ def main() -> None:
     wanted_n = sum(scan_counts.values())
     print(f"scan_tlog: {scan_s:.2f} s", flush=True)
 
+    # A damaged copy takes the careful resynchronising walk: 20 random bytes overwritten,
+    # 10 frames' length bytes changed and 5 bursts of 7 junk bytes inserted.
+    damaged = path.with_name("tlog_scan_damaged.tlog")
+    data = np.fromfile(path, np.uint8)
+    rng = np.random.default_rng(1)
+    data[rng.integers(0, len(data), 20)] = rng.integers(0, 256, 20)
+    starts, _, _ = walk_records(data)
+    data[rng.choice(starts, 10, replace=False) + 1] ^= 0x40
+    cuts = np.sort(rng.choice(starts[1:] - 8, 5, replace=False))
+    data = np.insert(data, np.repeat(cuts, 7), rng.integers(0, 256, 35).astype(np.uint8))
+    data.tofile(damaged)
+    damaged_times = []
+    for _ in range(2):
+        t = time.perf_counter()
+        damaged_scan = scan_tlog(damaged)
+        damaged_times.append(time.perf_counter() - t)
+    damaged_s = min(damaged_times)
+    damaged_n = sum(len(v["t_us"]) for v in damaged_scan.messages.values())
+    print(f"scan_tlog damaged: {damaged_s:.2f} s", flush=True)
+
     t = time.perf_counter()
     replay = TlogLink(path)
     sub = replay.subscribe(set(SCAN_TYPES), maxsize=1_000_000)
@@ -126,6 +146,8 @@ def main() -> None:
     mb = size / 1e6
     rows = [
         ("scan_tlog (numpy)", scan_s, mb / scan_s, records / scan_s, wanted_n / scan_s),
+        ("scan_tlog, damaged copy (careful walk)", damaged_s, mb / damaged_s, records / damaged_s,
+         damaged_n / damaged_s),
         ("pymavlink recv_match loop", pm_s, mb / pm_s, records / pm_s, sum(pm_counts.values()) / pm_s),
     ]
     text = header("tlog scan throughput", f"python benchmarks/tlog_scan.py --size-mb {args.size_mb:g}")
@@ -136,7 +158,10 @@ def main() -> None:
     for name, sec, mbs, rps, wps in rows:
         text += f"| {name} | {sec:.2f} | {mbs:,.1f} | {rps:,.0f} | {wps:,.0f} |\n"
     text += (f"\n**Speed-up: {pm_s / scan_s:.0f}×** (target ≥ 20×). Per-type counts of both readers "
-             f"{'agree' if agree else 'DIFFER: ' + repr((scan_counts, pm_counts))}.\n\n"
+             f"{'agree' if agree else 'DIFFER: ' + repr((scan_counts, pm_counts))}. On the damaged copy "
+             f"the scanner kept {damaged_n:,} wanted messages, skipped {damaged_scan.walk.skipped_bytes} bytes "
+             f"in {damaged_scan.walk.resyncs} resynchronisations and rejected "
+             f"{sum(damaged_scan.bad_crc.values())} frames by CRC.\n\n"
              f"For reference, the replay link (`TlogLink`, full pymavlink decode of each frame, dispatch to "
              f"a subscription) delivered {replay_n:,} wanted messages from {replayed_records:,} records in "
              f"{replay_s:.2f} s = {replayed_records / replay_s:,.0f} records/s.\n")

@@ -149,7 +149,7 @@ def _clean_chain(cand: np.ndarray, nxt: np.ndarray) -> np.ndarray | None:
         return None
     keep = nxt != -1
     keep[0] = True
-    for _ in range(64):
+    for _ in range(8):  # false chains are short; a damaged file would need many passes: walk it instead
         has_pred = np.zeros(len(cand), bool)
         has_pred[nxt[keep & (nxt >= 0)]] = True
         has_pred[0] = True
