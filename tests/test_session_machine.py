@@ -154,3 +154,39 @@ def test_coach_completion_ends_collect_on_its_own():
     assert session.state is State.REVIEW
     assert session.transitions[2].reason == "the coach says every compass is covered"
     assert session.outcomes[0].accepted  # "done" on the screen means the gate accepts the coverage
+
+
+def px4_params(slot_of_stream0: int) -> dict:
+    """Two PX4 slots; the sensor streamed first (device 589834) sits in CAL_MAG<slot_of_stream0>."""
+    params = {}
+    ids = {slot_of_stream0: 589834, 1 - slot_of_stream0: 396809}
+    for k in (0, 1):
+        near_truth = ids[k] == 589834  # its calibration in force is close to this sensor's truth
+        params[f"CAL_MAG{k}_ID"] = float(ids[k])
+        params[f"CAL_MAG{k}_PRIO"] = 50.0
+        params[f"CAL_MAG{k}_ROT"] = -1.0
+        for i, a in enumerate("XYZ"):
+            params[f"CAL_MAG{k}_{a}OFF"] = TRUE.offset[i] / 100.0 + 0.01 if near_truth else 0.0
+            params[f"CAL_MAG{k}_{a}SCALE"] = TRUE.matrix[i, i] if near_truth else 1.0
+        for a, (r, c) in zip("XYZ", [(0, 1), (0, 2), (1, 2)], strict=True):
+            params[f"CAL_MAG{k}_{a}ODIAG"] = TRUE.matrix[r, c] if near_truth else 0.0
+    return params
+
+
+@pytest.mark.parametrize("told", [True, False])
+def test_px4_compass_is_written_to_the_slot_holding_its_device_id(told):
+    """SCALED_IMU carries no device id; writing CAL_MAG0 for stream 0 here would corrupt two compasses."""
+    session = CalibrationSession(get_firmware("px4"), config=SessionConfig(live_fit=False, compasses=frozenset({0})),
+                                 field_ned_ut=FIELD_NED_UT)
+    session.handle(ev.Connected("px4", 1))
+    session.handle(ev.ParamsRead(px4_params(slot_of_stream0=1)))
+    if told:  # the vehicle's MAG_CAL_REPORT said so
+        session.handle(ev.DeviceIdsEvent({0: 589834}))
+    for k, raw in enumerate(raw_samples(1500)):
+        session.handle(ev.SampleEvent(Sample(20_000 * (k + 1), 0, raw, raw, True)))
+    session.handle(ev.StopCollect("enough"))
+    (outcome,) = session.outcomes
+    assert outcome.device_id == 589834
+    assert sorted(outcome.params) == sorted(f"CAL_MAG1_{a}{r}" for a in "XYZ" for r in ("OFF", "SCALE", "ODIAG"))
+    # PX4 subtracts the offset, in gauss: XOFF = b / 100
+    assert outcome.params["CAL_MAG1_XOFF"] == pytest.approx(TRUE.offset[0] / 100.0, abs=0.002)

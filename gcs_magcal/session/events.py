@@ -61,6 +61,13 @@ class ParamEvent:
 
 
 @dataclass(frozen=True)
+class DeviceIdsEvent:
+    """The vehicle said which sensor is which stream (PX4's MAG_CAL_REPORT): stream index → device id."""
+
+    device_ids: Mapping[int, int]
+
+
+@dataclass(frozen=True)
 class LinkLostEvent:
     reason: str = "no message from the vehicle"
 

@@ -133,6 +133,7 @@ class CalibrationSession:
         self.fits: dict[int, Any] = {}  # final FitResult per compass
         self.fit_errors: dict[int, str] = {}
         self.slot_warnings: dict[int, str] = {}  # compasses whose parameter slot is only assumed
+        self.reported_device_ids: dict[int, int] = {}  # stream index → device id, as the vehicle said
         self.failure: ev.Failed | None = None
         self.upload_result: ev.UploadFinished | None = None
         self.verify_result: ev.VerifyFinished | None = None
@@ -198,6 +199,9 @@ class CalibrationSession:
             if track.coach is not None:
                 track.coach.observe_attitude(event.time_us, self.attitude_q)
 
+    def _on_device_ids(self, event: ev.DeviceIdsEvent) -> None:
+        self.reported_device_ids.update({int(k): int(v) for k, v in event.device_ids.items()})
+
     def _on_stop(self, event: ev.StopCollect) -> None:
         if self.state is State.COLLECT:
             self._go(State.FIT, event.reason)
@@ -257,6 +261,9 @@ class CalibrationSession:
         for track in self.tracks.values():
             if track.coach is not None:
                 track.coach.observe_attitude(event.time_us, self.attitude_q)
+
+    def _on_device_ids(self, event: ev.DeviceIdsEvent) -> None:
+        self.reported_device_ids.update({int(k): int(v) for k, v in event.device_ids.items()})
 
     def _on_stop(self, event: ev.StopCollect) -> None:
         if self.state is State.COLLECT:
@@ -439,16 +446,20 @@ class CalibrationSession:
 
         PX4 keeps a sensor's calibration in the CAL_MAGk whose CAL_MAGk_ID is its device id, and
         SCALED_IMU* carry no device id, so until bound the slot is only assumed from the stream
-        index. With every compass's samples in hand the firmware can tell which slot's calibration
-        in force makes which sensor's readings a sphere (``match_slots``); the bound mapping is then
-        used for the gate, the plan and the upload. Firmwares whose slots are known need nothing.
+        index. The vehicle may have said (MAG_CAL_REPORT, :class:`~.events.DeviceIdsEvent`);
+        otherwise, with every compass's samples in hand, the firmware can tell which slot's
+        calibration in force makes which sensor's readings a sphere (``match_slots``). The bound
+        mapping is then used for the gate, the plan and the upload. Firmwares whose slots are known
+        need nothing.
         """
         match = getattr(self.firmware, "match_slots", None)
         slots = {s.stream_index: s for s in self.firmware.compass_slots(self.params)}
         assumed = [i for i in self.tracks if i in slots and slots[i].slot_assumed]
         if match is None or not assumed:
             return
-        ids = match({i: np.asarray(t.raw).reshape(-1, 3) for i, t in self.tracks.items()}, self.params)
+        ids = {i: d for i, d in self.reported_device_ids.items() if i in self.tracks}
+        if not set(assumed) <= set(ids):
+            ids = match({i: np.asarray(t.raw).reshape(-1, 3) for i, t in self.tracks.items()}, self.params) | ids
         if ids:
             self.firmware = self.firmware.with_device_ids(ids)
             for index, device_id in ids.items():
@@ -562,5 +573,5 @@ class CalibrationSession:
         ev.ParamEvent: _on_param, ev.SampleEvent: _on_sample_event, ev.AttitudeEvent: _on_attitude,
         ev.PositionEvent: _on_position, ev.StopCollect: _on_stop,
         ev.LinkLostEvent: _on_link_lost, ev.ReviewDecision: _on_review, ev.UploadFinished: _on_upload,
-        ev.VerifyFinished: _on_verify,
+        ev.VerifyFinished: _on_verify, ev.DeviceIdsEvent: _on_device_ids,
     }

@@ -270,6 +270,8 @@ class SessionRunner:
         rates = {msg_id: self.options.rate_hz for msg_id in firmware.mag_message_ids.values()}
         rates[AUX_MESSAGE_IDS["ATTITUDE_QUATERNION"]] = 10.0
         rates[AUX_MESSAGE_IDS["GLOBAL_POSITION_INT"]] = 1.0
+        if firmware.name == "px4":
+            rates[AUX_MESSAGE_IDS["MAG_CAL_REPORT"]] = 1.0  # says which sensor sits in which CAL_MAG slot
         for msg_id, rate in rates.items():
             self.link.set_message_rate(msg_id, rate)
 

@@ -20,9 +20,9 @@ from gcs_magcal.session import events as ev
 ATTITUDE_TYPES = frozenset({"ATTITUDE_QUATERNION", "ATTITUDE"})
 POSITION_TYPES = frozenset({"GLOBAL_POSITION_INT", "GPS_RAW_INT"})
 #: what MagDecoder follows besides the magnetometers (parameters, arming, current, throttle)
-DECODER_TYPES = frozenset({"PARAM_VALUE", "PARAM_SET", "HEARTBEAT", "SYS_STATUS", "VFR_HUD"})
+DECODER_TYPES = frozenset({"PARAM_VALUE", "PARAM_SET", "HEARTBEAT", "SYS_STATUS", "VFR_HUD", "MAG_CAL_REPORT"})
 #: MAVLink message ids the runner asks the vehicle to stream besides the magnetometers
-AUX_MESSAGE_IDS = {"ATTITUDE_QUATERNION": 31, "ATTITUDE": 30, "GLOBAL_POSITION_INT": 33}
+AUX_MESSAGE_IDS = {"ATTITUDE_QUATERNION": 31, "ATTITUDE": 30, "GLOBAL_POSITION_INT": 33, "MAG_CAL_REPORT": 192}
 
 
 def message_types(firmware: Any) -> set[str]:
@@ -53,6 +53,7 @@ class MessageEvents:
         self.firmware = firmware
         self.decoder = decoder
         self._have_quaternion = False
+        self._device_ids: dict[int, int] = {}
         self.counts: dict[str, int] = {}
 
     def events(self, msg: Any) -> Iterator[Any]:
@@ -65,6 +66,11 @@ class MessageEvents:
         elif kind == "PARAM_VALUE":
             yield ev.ParamEvent(_param_name(msg), self.firmware.param_from_wire(float(msg.param_value),
                                                                                 int(msg.param_type)))
+        elif kind == "MAG_CAL_REPORT":
+            ids = dict(self.decoder.device_ids)  # PX4: the report names the slot, so the sensor
+            if ids and ids != self._device_ids:
+                self._device_ids = ids
+                yield ev.DeviceIdsEvent(ids)
         elif kind == "ATTITUDE_QUATERNION":
             self._have_quaternion = True
             q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
