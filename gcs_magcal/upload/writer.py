@@ -117,7 +117,8 @@ class UploadFailedError(UploadError):
 class WriteTiming:
     """Time budget of a write (wall-clock seconds)."""
 
-    total_s: float = 60.0  # all writes of the plan
+    total_s: float | None = None  # all writes of the plan; None: 30 s + per_param_s for each parameter
+    per_param_s: float = 3.0  # a 30 %-loss link needs ~1.6 s per parameter (benchmarks/upload_faults.py)
     rollback_s: float = 30.0  # all rollback writes
     echo_s: float = 1.5  # one PARAM_SET → PARAM_VALUE wait
     read_s: float = 1.0  # one PARAM_REQUEST_READ wait
@@ -198,7 +199,8 @@ def write_plan(link: Any, plan: UploadPlan, *, backup_dir: Path | None = None, u
     say = progress or (lambda _text: None)
     names = plan.names
     start = time.monotonic()
-    current = read_all(link, names, start + min(timing.total_s, 10.0 + timing.read_s * len(names)), timing)
+    total_s = timing.total_s if timing.total_s is not None else 30.0 + timing.per_param_s * len(names)
+    current = read_all(link, names, start + min(total_s, 10.0 + timing.read_s * len(names)), timing)
     missing = [n for n, v in current.items() if v is None]
     if missing:
         raise UploadError(f"could not read {', '.join(missing)} from the vehicle, so no backup could be made; "
@@ -218,7 +220,7 @@ def write_plan(link: Any, plan: UploadPlan, *, backup_dir: Path | None = None, u
     states = {c.name: ParamState(c.name, c.old, c.new, classify(c.old, c.old, c.new, c.param_type), c.old)
               for c in plan.changes}
     report = WriteReport(False, False, [], backup, journal.path)
-    deadline = start + timing.total_s
+    deadline = start + total_s
     try:
         failure = _write_changes(link, plan.changes, states, journal, deadline, timing, say)
         if failure is None:
