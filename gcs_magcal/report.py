@@ -40,6 +40,7 @@ class CompassOutcome:
     device_id: int | None
     raw_ut: NDArray[np.float64]  # (N, 3) samples in the fitting frame the fit used
     coverage: float  # fraction of the 80 geodesic sections lit
+    received: int = 0  # samples accepted from the stream (``raw_ut`` is their thinned subset)
     fit: Any | None = None  # gcs_magcal.fit.FitResult, None when the fit failed
     fit_error: str | None = None  # the fit's refusal, one sentence
     current: Calibration | None = None  # calibration in force on the vehicle
@@ -114,6 +115,7 @@ def compass_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None
             "offset_std_ut": _floats(fit.offset_std),
             "heading_error_deg": _finite(fit.heading_error_deg),
         })
+    entry["samples_received"] = int(outcome.received)
     entry["old_params"] = {k: float(v) for k, v in outcome.old_params.items()}
     entry["before"] = _before(outcome, field_ned_ut)
     entry["warnings"] = list(outcome.warnings)
@@ -153,7 +155,8 @@ def format_report(report: Mapping[str, Any]) -> str:
         dev = f" (device {c['device_id']})" if c.get("device_id") is not None else ""
         verdict = "ACCEPTED" if c["accepted"] else "REFUSED"
         lines.append("")
-        lines.append(f"Compass {c['instance']}{dev}: {verdict} — {c['samples']} samples, "
+        lines.append(f"Compass {c['instance']}{dev}: {verdict}")
+        lines.append(f"  samples        {c['samples']} fitted (of {c.get('samples_received', c['samples'])} received), "
                      f"{c['coverage']:.0%} of directions covered")
         before = c.get("before") or {}
         if c["model"] is not None:

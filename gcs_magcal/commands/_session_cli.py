@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Mapping
 from typing import IO, Any
@@ -62,9 +63,13 @@ def terminal_views(args: argparse.Namespace) -> list[Any]:
 
 
 def emit(args: argparse.Namespace, report: Mapping[str, Any], human: str | None = None) -> None:
-    if args.json:
-        json.dump(report, sys.stdout, indent=2)
-        sys.stdout.write("\n")
-        sys.stdout.flush()
-    elif human:
-        print(human, flush=True)
+    """The report on stdout: JSON with ``--json``, else the human text (a closed pipe is not an error)."""
+    try:
+        if args.json:
+            json.dump(report, sys.stdout, indent=2)
+            sys.stdout.write("\n")
+            sys.stdout.flush()
+        elif human:
+            print(human, flush=True)
+    except BrokenPipeError:  # `… | head`: the reader has gone; nothing left to say
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - replaces the closed stdout for the exit flush

@@ -504,7 +504,8 @@ class CalibrationSession:
         outcomes = []
         accepted: dict[int, Calibration] = {}
         for index, track in sorted(self.tracks.items()):
-            outcome = CompassOutcome(index, track.device_id, track.coverage.kept_ut, track.coverage.fraction)
+            outcome = CompassOutcome(index, track.device_id, track.coverage.kept_ut, track.coverage.fraction,
+                                     received=track.n_samples)
             outcomes.append(outcome)
             try:
                 outcome.current = self.current_calibration(index)
