@@ -4,6 +4,8 @@
   over UDP to a port, to check what ``open_link`` says when no autopilot is there.
 * :class:`SignedAutopilot` — a TCP server speaking MAVLink 2 with signing (key or none), a
   heartbeat at 5 Hz and PARAM_REQUEST_READ answers, to test signing acceptance/rejection.
+  It behaves like an old ArduPilot: no COMMAND_LONG at all (no ACK), streams only through
+  REQUEST_DATA_STREAM (RAW_SENSORS → RAW_IMU), to test the rate fallback.
 """
 
 from __future__ import annotations
@@ -91,16 +93,23 @@ class SignedAutopilot:
                 continue
         if conn is None:
             return
-        conn.settimeout(0.2)
+        conn.settimeout(0.02)
         mav = self._mav(conn)
         next_hb = 0.0
+        raw_period_s = None
+        next_raw = 0.0
         with conn:
             while not self._stop.is_set():
-                if time.monotonic() >= next_hb:
+                now = time.monotonic()
+                if now >= next_hb:
                     with contextlib.suppress(OSError):
                         mav.heartbeat_send(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
                                            mavlink2.MAV_STATE_STANDBY)
-                    next_hb = time.monotonic() + 0.2
+                    next_hb = now + 0.2
+                if raw_period_s is not None and now >= next_raw:
+                    with contextlib.suppress(OSError):
+                        mav.raw_imu_send(int(now * 1e6), 0, 0, 0, 0, 0, 0, 100, 200, 300)
+                    next_raw = now + raw_period_s
                 try:
                     data = conn.recv(4096)
                 except TimeoutError:
@@ -110,6 +119,10 @@ class SignedAutopilot:
                 if not data:
                     return
                 for msg in mav.parse_buffer(data) or []:
+                    if msg.get_type() == "REQUEST_DATA_STREAM" and msg.req_stream_id in (
+                            mavlink2.MAV_DATA_STREAM_RAW_SENSORS, mavlink2.MAV_DATA_STREAM_ALL):
+                        on = msg.start_stop and msg.req_message_rate > 0
+                        raw_period_s = 1.0 / msg.req_message_rate if on else None
                     if msg.get_type() == "PARAM_REQUEST_READ" and msg.param_id in self.params:
                         self.param_reads += 1
                         mav.param_value_send(msg.param_id.encode(), self.params[msg.param_id],

@@ -260,3 +260,30 @@ def test_tcpin_accepts_a_vehicle_that_connects() -> None:
     finally:
         stop.set()
         thread.join(2.0)
+
+
+def test_rates_restored_after_use() -> None:
+    with SimVehicle("ardupilot", seed=2, speed=4.0) as sim:
+        port = sim.listen_tcp()
+        sim.start()
+        link = open_link(f"tcp:127.0.0.1:{port}", heartbeat_timeout_s=5)
+        with link, link.subscribe({"SCALED_IMU3"}) as sub:
+            assert link.set_message_rate(mavlink2.MAVLINK_MSG_ID_SCALED_IMU3, 20.0)
+            assert sub.get(2.0) is not None
+            link.restore_rates()
+            while sub.get(0.3) is not None:  # drain what was already in flight
+                pass
+            assert sub.get(1.0) is None  # the vehicle's default for this fresh link: off
+
+
+def test_old_ardupilot_falls_back_to_request_data_stream() -> None:
+    """No COMMAND_ACK for SET_MESSAGE_INTERVAL: REQUEST_DATA_STREAM, trusted only once data flows."""
+    with SignedAutopilot(None) as peer:
+        link = open_link(f"tcp:127.0.0.1:{peer.port}", heartbeat_timeout_s=3)
+        with link, link.subscribe({"RAW_IMU"}) as sub:
+            assert link.set_message_rate(mavlink2.MAVLINK_MSG_ID_RAW_IMU, 20.0)
+            assert sub.get(2.0) is not None
+            link.restore_rates()
+            while sub.get(0.3) is not None:
+                pass
+            assert sub.get(0.5) is None
