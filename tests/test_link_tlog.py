@@ -241,3 +241,22 @@ def test_realtime_replay_keeps_the_recorded_pace(tmp_path) -> None:
     assert time.monotonic() - start >= span_s * 0.95  # never ahead of the recording
     fast = open_link(str(tmp_path / "r.tlog")).subscribe()
     assert fast.get(0.0) is not None  # as fast as possible: available at once
+
+
+def test_telemetry_attitude_from_euler_and_quaternion_agree() -> None:
+    """ATTITUDE (ZYX Euler) and ATTITUDE_QUATERNION give the same body→NED quaternion."""
+    from gcs_magcal.link.samples import Telemetry, euler_to_quaternion
+
+    mav = mavlink2.MAVLink(None, 1, 1)
+    roll, pitch, yaw = 0.3, -0.4, 2.5
+    q = euler_to_quaternion(roll, pitch, yaw)
+    # Hamilton, body→NED: a pure yaw of +90° maps body x (forward) to NED east.
+    qz = euler_to_quaternion(0.0, 0.0, np.pi / 2)
+    w, v = qz[0], qz[1:]
+    east = (w * w - v @ v) * np.array([1.0, 0, 0]) + 2 * (v @ [1.0, 0, 0]) * v + 2 * w * np.cross(v, [1.0, 0, 0])
+    assert east == pytest.approx([0.0, 1.0, 0.0], abs=1e-12)
+    from_euler = Telemetry().with_message(mav.attitude_encode(5, roll, pitch, yaw, 0, 0, 0))
+    from_quat = Telemetry().with_message(mav.attitude_quaternion_encode(5, *q.tolist(), 0, 0, 0))
+    assert from_euler.attitude_q == pytest.approx(q)
+    assert from_quat.attitude_q == pytest.approx(q, abs=1e-6)
+    assert (from_quat.roll_rad, from_quat.pitch_rad, from_quat.yaw_rad) == pytest.approx((roll, pitch, yaw), abs=1e-6)

@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 REBOOT_JUMP_S = 2.0
 # Messages the decoder follows besides the magnetometers: calibration changes, motor state.
 _STATE_TYPES = ("PARAM_VALUE", "PARAM_SET", "HEARTBEAT", "SYS_STATUS", "VFR_HUD")
-_TELEMETRY_TYPES = ("ATTITUDE", "GLOBAL_POSITION_INT", "GPS_RAW_INT")
+_TELEMETRY_TYPES = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT")
 
 
 def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -45,7 +45,8 @@ def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> np.ndarray:
 class Telemetry:
     """Latest attitude and position from the vehicle (None until first heard).
 
-    ``attitude_q`` [w, x, y, z] body→NED from ATTITUDE (rad, ZYX); position from
+    ``attitude_q`` [w, x, y, z] body→NED from ATTITUDE (rad, ZYX) or ATTITUDE_QUATERNION
+    (whichever the vehicle sends; only ATTITUDE is requested); position from
     GLOBAL_POSITION_INT, else GPS_RAW_INT with at least a 2-D fix. Times are the vehicle's.
     """
 
@@ -64,6 +65,13 @@ class Telemetry:
         if kind == "ATTITUDE":
             return Telemetry(msg.time_boot_ms * 1000, msg.roll, msg.pitch, msg.yaw,
                              euler_to_quaternion(msg.roll, msg.pitch, msg.yaw),
+                             self.lat_deg, self.lon_deg, self.alt_m, self.position_source)
+        if kind == "ATTITUDE_QUATERNION":  # q1..q4 = w, x, y, z body→NED; Euler from it (ZYX)
+            w, x, y, z = msg.q1, msg.q2, msg.q3, msg.q4
+            roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+            pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+            yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            return Telemetry(msg.time_boot_ms * 1000, roll, pitch, yaw, np.array([w, x, y, z]),
                              self.lat_deg, self.lon_deg, self.alt_m, self.position_source)
         if kind == "GLOBAL_POSITION_INT" and (msg.lat or msg.lon):
             return self._at(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, kind)
