@@ -113,20 +113,28 @@ def _magic_positions(buf: np.ndarray, chunk: int = 1 << 21) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
-def _contiguous_chain(buf: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def _same_epoch(buf: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """Candidates whose timestamp's top three bytes are the log's usual ones (a bool mask).
+
+    Records' timestamps share their top three bytes for 2⁴⁰ µs ≈ 12.7 days, so this drops
+    nearly every false 0xFD/0xFE (a payload byte) while keeping the true frame starts. The
+    usual value is the most common one among a sample of candidates.
+    """
+    key = (buf[cand - 8].astype(np.int32) << 16) | (buf[cand - 7].astype(np.int32) << 8) | buf[cand - 6]
+    values, counts = np.unique(key[:: max(1, len(key) // 4096)], return_counts=True)
+    return key == values[np.argmax(counts)]
+
+
+def _contiguous_chain(buf: np.ndarray, cand: np.ndarray, epoch: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """Fastest path for an undamaged tlog: (starts, lengths), or None to take the general one.
 
-    Records' timestamps share their top three bytes (they change every 2⁴⁰ µs ≈ 12.7 days),
-    so keeping only the candidates whose bytes 8, 7 and 6 before match the first record's
-    drops nearly every false 0xFD/0xFE. If the survivors tile the file exactly — each frame ends
-    8 bytes before the next one starts, the first at offset 8, the last at the end — they
-    are the parse (tiling is a proof, not a guess); otherwise the careful path decides.
+    If the same-epoch candidates tile the file exactly — each frame ends 8 bytes before the
+    next one starts, the first at offset 8, the last at the end — they are the parse (tiling
+    is a proof, not a guess); otherwise the careful path decides.
     """
     n = len(buf)
-    if not len(cand) or cand[0] != 8:
-        return None
-    starts = cand[(buf[cand - 8] == buf[0]) & (buf[cand - 7] == buf[1]) & (buf[cand - 6] == buf[2])]
-    if len(starts) == 0 or starts[-1] + 2 >= n:
+    starts = cand[epoch]
+    if len(starts) == 0 or starts[0] != 8 or starts[-1] + 2 >= n:
         return None
     length = _frame_geometry(buf, starts)
     end = starts + length
@@ -168,10 +176,10 @@ def walk_records(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, WalkStats]:
 
     A record is 8 timestamp bytes then a frame whose length its header gives, so records
     chain: the next frame's magic sits 8 bytes after this frame's end. All candidate magic
-    bytes are found at once (numpy); the chain is followed through a precomputed next-index
-    list. Where it breaks (a corrupt byte) the walk resynchronises at the next candidate
-    whose chain continues for two more records — a random 0xFD/0xFE in a payload passes
-    that with probability ≈ (3/256)². Frames are not CRC-checked here (the consumers do).
+    bytes are found at once (numpy); an undamaged file is proven by tiling
+    (:func:`_contiguous_chain`, :func:`_clean_chain`), a damaged one walked through its
+    precomputed next-index array (:func:`_careful_walk`). Frames are not CRC-checked here
+    (the consumers do).
     """
     stats = WalkStats()
     n = len(buf)
@@ -180,7 +188,11 @@ def walk_records(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, WalkStats]:
         stats.truncated_bytes = n
         return empty, empty, stats
     cand = _magic_positions(buf)
-    quick = _contiguous_chain(buf, cand)
+    if len(cand) == 0:
+        stats.skipped_bytes = n
+        return empty, empty, stats
+    epoch = _same_epoch(buf, cand)
+    quick = _contiguous_chain(buf, cand, epoch)
     if quick is not None:
         stats.records = len(quick[0])
         return quick[0], quick[1], stats
@@ -188,48 +200,16 @@ def walk_records(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, WalkStats]:
     end = cand + length
     valid = (length > 0) & (end <= n)
     j = np.searchsorted(cand, end + 8)
-    jc = np.minimum(j, max(len(cand) - 1, 0))
+    jc = np.minimum(j, len(cand) - 1)
     linked = valid & (j < len(cand)) & (cand[jc] == end + 8) & valid[jc]
     # −1: the chain breaks after this frame; −2: the frame ends exactly at the end of the file.
-    nxt_a = np.where(linked, j, np.where(valid & (end == n), -2, -1))
-    clean = _clean_chain(cand, nxt_a)
-    if clean is not None:  # the common case, no Python loop at all
+    nxt = np.where(linked, j, np.where(valid & (end == n), -2, -1))
+    clean = _clean_chain(cand, nxt)
+    if clean is not None:  # undamaged, but the timestamps are not all of one epoch
         stats.records = len(clean)
         return cand[clean], length[clean], stats
-    nxt = nxt_a.tolist()
-    cand_l = cand.tolist()
-    end_l = end.tolist()
-    valid_l = valid.tolist()
-
-    def plausible(i: int) -> bool:
-        k = nxt[i]
-        return valid_l[i] and (k == -2 or (k >= 0 and nxt[k] != -1))
-
-    chain: list[int] = []
-    i = int(np.searchsorted(cand, 8))
-    search_from = 8
-    covered_to = 0  # end of the last accepted record
-    while i < len(cand_l):
-        if cand_l[i] < search_from or not plausible(i):
-            i += 1  # resynchronising: try the next candidate
-            continue
-        if cand_l[i] - 8 != covered_to:
-            stats.skipped_bytes += max(0, cand_l[i] - 8 - covered_to)
-            stats.resyncs += 1
-        while True:
-            chain.append(i)
-            k = nxt[i]
-            if k < 0:
-                break
-            i = k
-        covered_to = end_l[i]
-        if k == -2:
-            break
-        # The record after frame i is not where frame i's length says: either that record is
-        # damaged or frame i's own length byte is. Search again from just after frame i's magic.
-        search_from = cand_l[i] + 1
-        i += 1
-    stats.records = len(chain)
+    pieces = _careful_walk(cand, nxt, end, valid, epoch, stats)
+    covered_to = int(end[pieces[-1][-1]]) if pieces else 0
     tail = n - covered_to
     if tail > 0:
         magic_at = covered_to + 8
@@ -238,9 +218,69 @@ def walk_records(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, WalkStats]:
             stats.truncated_bytes = tail  # the recording stopped mid-record (a crash, a copy in progress)
         else:
             stats.skipped_bytes += tail
-    if not chain:
+    if not pieces:
         return empty, empty, stats
+    chain = np.concatenate(pieces)
+    stats.records = len(chain)
     return cand[chain], length[chain], stats
+
+
+def _careful_walk(cand: np.ndarray, nxt: np.ndarray, end: np.ndarray, valid: np.ndarray, epoch: np.ndarray,
+                  stats: WalkStats) -> list[np.ndarray]:
+    """Follow the record chain through damage; pieces of candidate indices, in file order.
+
+    Where the chain breaks (a corrupt byte) the walk resynchronises at the next candidate
+    whose chain continues for two more records — a random 0xFD/0xFE in a payload passes that
+    with probability ≈ (3/256)². Stretches where consecutive same-epoch candidates tile are
+    taken whole (they are the chain there), so only the damaged spots are walked one by one.
+    """
+    same = np.flatnonzero(epoch)  # candidate indices
+    tiles = nxt[same[:-1]] == same[1:]
+    # run_last[p]: the last same-epoch candidate reached from same[p] by tiling steps
+    breaks = np.append(np.flatnonzero(~tiles), len(same) - 1)
+    run_last = breaks[np.searchsorted(breaks, np.arange(len(same)))]
+    position = np.full(len(cand), -1, np.int64)
+    position[same] = np.arange(len(same))
+
+    def plausible(i: int) -> bool:
+        k = int(nxt[i])
+        return bool(valid[i]) and (k == -2 or (k >= 0 and nxt[k] != -1))
+
+    pieces: list[np.ndarray] = []
+    singles: list[int] = []
+    i = 0
+    search_from = 8
+    covered_to = 0  # end of the last accepted record
+    while i < len(cand):
+        if cand[i] < search_from or not plausible(i):
+            i += 1  # resynchronising: try the next candidate
+            continue
+        if cand[i] - 8 != covered_to:
+            stats.skipped_bytes += max(0, int(cand[i]) - 8 - covered_to)
+            stats.resyncs += 1
+        while True:
+            p = position[i]
+            if p >= 0 and run_last[p] > p:  # a tiling stretch: take it whole
+                if singles:
+                    pieces.append(np.array(singles, np.int64))
+                    singles.clear()
+                pieces.append(same[p:run_last[p]])
+                i = int(same[run_last[p]])
+            singles.append(i)
+            k = int(nxt[i])
+            if k < 0:
+                break
+            i = k
+        covered_to = int(end[i])
+        if k == -2:
+            break
+        # The record after frame i is not where frame i's length says: either that record is
+        # damaged or frame i's own length byte is. Search again from just after frame i's magic.
+        search_from = int(cand[i]) + 1
+        i += 1
+    if singles:
+        pieces.append(np.array(singles, np.int64))
+    return pieces
 
 
 def _message_ids(buf: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
