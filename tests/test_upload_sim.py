@@ -222,3 +222,22 @@ def test_no_backup_means_nothing_is_written(tmp_path):
             write_plan(link, plan, backup_dir=not_a_folder, timing=FAST)
         assert "nothing was written" in str(err.value) and err.value.hint
         assert_vehicle_holds(sim, {n: before[n] for n in plan.names})
+
+
+def test_ctrl_c_mid_write_rolls_back(tmp_path):
+    with vehicle("ardupilot") as (sim, link, _):
+        params = link.params.fetch_all()
+        before = sim.params
+        plan = ideal_plan(sim, link, params, instances={0, 1})
+        confirmed = []
+
+        def pilot_presses_ctrl_c(text):
+            if text.endswith(" confirmed"):
+                confirmed.append(text)
+                if len(confirmed) == 4:
+                    raise KeyboardInterrupt
+
+        report = write_plan(link, plan, backup_dir=tmp_path, timing=FAST, progress=pilot_presses_ctrl_c)
+        assert report.interrupted and report.rolled_back and report.failure == "interrupted by the user"
+        assert_vehicle_holds(sim, {n: before[n] for n in plan.names})
+        assert find_interrupted(tmp_path) == []
