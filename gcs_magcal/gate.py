@@ -37,8 +37,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gcs_magcal.calibration import Calibration
+from gcs_magcal.firmware.base import UT_PER_UNIT
 
-_MG_PER_UT = 10.0
+_MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]
 
 
 @dataclass(frozen=True)
@@ -93,14 +94,14 @@ class FirmwareLimits:
     fit_rms_max_ut: float | None
 
 
-_UNIT_TO_UT = (("_ut", 1.0), ("_mg", 0.1), ("_g", 100.0))
+_UNIT_SUFFIXES = (("_ut", "uT"), ("_mg", "mG"), ("_g", "G"))
 
 
 def _limit_ut(limits: Mapping[str, float], base: str) -> float | None:
     """``limits[base + "_ut" | "_mg" | "_g"]`` in µT (the profile states the unit in the key)."""
-    for suffix, factor in _UNIT_TO_UT:
+    for suffix, unit in _UNIT_SUFFIXES:
         if base + suffix in limits:
-            return float(limits[base + suffix]) * factor
+            return float(limits[base + suffix]) * UT_PER_UNIT[unit]
     return None
 
 
@@ -112,7 +113,7 @@ def firmware_limits(firmware: Any, params: Mapping[str, float], stream_index: in
     fit_rms_max = None
     cal_fit = firmware.profile.globals.get("cal_fit")
     if cal_fit in params:
-        fit_rms_max = float(params[cal_fit]) * 0.1  # mG → µT
+        fit_rms_max = float(params[cal_fit]) * UT_PER_UNIT["mG"]
         external = firmware.names(params, stream_index).get("external")
         if stream_index > 0 or (external in params and params[external] == 0):
             fit_rms_max *= 2.0
@@ -271,7 +272,7 @@ def _check_not_worse(cal: Calibration, current: Calibration | None, raw: np.ndar
     bound = max(old * policy.worse_margin, old + policy.worse_floor)
     if new <= bound:
         return Check("not_worse", True,
-                     f"the field spread improves from {old:.1%} with the current calibration to {new:.1%}")
+                     f"the field strength varies by {new:.1%} with the new calibration, {old:.1%} with the current one")
     return Check("not_worse", False,
                  f"the new calibration is worse than the one already on the vehicle: the field strength varies "
                  f"by {new:.1%} with it but only {old:.1%} with the current one — keep the current calibration")
