@@ -180,6 +180,10 @@ def test_restore_writes_a_backup_back_and_reports_failures_with_exit_codes(tmp_p
         bad.write_text("COMPASS_OFS_X,5\nCOMPASS_DIA_Z,1.5\n")
         assert main(["restore", url, str(bad), "--yes", "--backup-dir", str(tmp_path)]) == ExitCode.UPLOAD
         assert_vehicle_holds(sim, {"COMPASS_OFS_X": -123.5, "COMPASS_DIA_Z": before["COMPASS_DIA_Z"]})
+        unknown = tmp_path / "other.param"
+        unknown.write_text("COMPASS_OFS_X,6\nNO_SUCH_PARAM,1\n")
+        assert main(["restore", url, str(unknown), "--yes", "--backup-dir", str(tmp_path)]) == ExitCode.INPUT
+        assert "NO_SUCH_PARAM" in capsys.readouterr().err and same_value(sim.params["COMPASS_OFS_X"], -123.5)
         report = restore_values(link, {"COMPASS_OFS_X": 1.0}, backup_dir=tmp_path, timing=FAST)
         assert report.ok and same_value(sim.params["COMPASS_OFS_X"], 1.0)
     assert main(["restore", "tcp:127.0.0.1:9", str(tmp_path / "missing.param"), "--yes"]) == ExitCode.INPUT

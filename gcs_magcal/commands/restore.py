@@ -4,7 +4,8 @@ Uses the upload's verified protocol (:mod:`gcs_magcal.upload.writer`): the vehic
 values are backed up first, every write is confirmed by its echo and read back, and a failed
 restore is rolled back with an exact per-parameter state. A successful restore clears the
 "interrupted upload" journal of that backup. Exit codes: 0 restored (or nothing to do),
-1 declined, 2 no confirmation possible, 3 link, 4 unreadable file, 5 write failed.
+1 declined, 2 no confirmation possible, 3 link, 4 unreadable file or a parameter the vehicle
+does not have, 5 write failed.
 """
 
 from __future__ import annotations
@@ -12,15 +13,20 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
-from gcs_magcal.errors import ExitCode, GcsMagcalError
+from gcs_magcal.errors import ExitCode, GcsMagcalError, InputError
 
 
 class ConfirmationError(GcsMagcalError):
     """No one can answer the yes/no question."""
 
     exit_code = ExitCode.USAGE
+
+
+class UnknownParameterError(InputError):
+    """The backup names parameters the vehicle does not report."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,20 +44,23 @@ def run(args: argparse.Namespace) -> int:
     from gcs_magcal.upload.backup import read_param_file
     from gcs_magcal.upload.journal import clear_for_backup
     from gcs_magcal.upload.plan import plan_from_values
-    from gcs_magcal.upload.writer import restore_values
+    from gcs_magcal.upload.writer import WriteTiming, read_all, restore_values
 
     values = read_param_file(args.backup)
     say = (lambda text: print(text, file=sys.stderr)) if args.json else print
     link = open_link(args.url, args.baud)
     try:
-        current = link.params.read(list(values), timeout_s=10.0)
+        current = read_all(link, values, time.monotonic() + 5.0, WriteTiming())
         plan = plan_from_values(link.autopilot, values, current,
                                 {n: link.params.param_type(n) or 9 for n in values})  # 9: REAL32
-        say(f"restore {args.backup} to the {link.autopilot} vehicle (system {link.target_system}):")
-        say(plan.format_table())
         missing = [n for n, v in current.items() if v is None]
         if missing:
-            say(f"note: the vehicle did not report {', '.join(missing)}; they are written anyway")
+            raise UnknownParameterError(
+                f"the vehicle did not report {', '.join(missing)}, so {args.backup} cannot be restored as a "
+                f"whole; nothing was written",
+                hint="check that the backup is for this vehicle and firmware, or remove those lines")
+        say(f"restore {args.backup} to the {link.autopilot} vehicle (system {link.target_system}):")
+        say(plan.format_table())
         if not any(c.changed for c in plan.changes):
             say("the vehicle already holds every value of the backup; nothing to write")
             clear_for_backup(args.backup)
