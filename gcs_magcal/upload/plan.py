@@ -22,6 +22,7 @@ import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -137,7 +138,7 @@ def _fmt(value: float, param_type: int) -> str:
     return f"{round(value)}" if param_type in _INT_TYPES else f"{value:.6g}"
 
 
-def make_plan(firmware, params: Mapping[str, float], calibrations: Mapping[int, Calibration]) -> UploadPlan:
+def make_plan(firmware: Any, params: Mapping[str, float], calibrations: Mapping[int, Calibration]) -> UploadPlan:
     """The plan for writing ``calibrations`` (stream index → Calibration) with ``firmware``.
 
     On PX4 pass a firmware bound to the vehicle's sensors (``with_device_ids``): the slot a
