@@ -1,17 +1,17 @@
 """The ``gcs-magcal`` command line: argument wiring only.
 
 Each command lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``;
-this file only maps names to modules (which keep heavy imports inside ``run``) and turns
-:class:`~gcs_magcal.errors.GcsMagcalError` into one sentence and an exit code.
+this file only maps names to modules (imported only for the command being run; they keep heavy
+imports inside ``run``) and turns :class:`~gcs_magcal.errors.GcsMagcalError` into one sentence
+and an exit code.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 from gcs_magcal import __version__
 from gcs_magcal.errors import ExitCode, GcsMagcalError
@@ -27,20 +27,26 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def _available_commands() -> dict[str, tuple[str, str]]:
-    """Commands whose module is importable (lets the tool grow one command at a time)."""
-    found = {}
-    for name, (module, help_text) in COMMANDS.items():
-        try:
-            present = importlib.util.find_spec(module) is not None
-        except ModuleNotFoundError:
-            present = False
-        if present:
-            found[name] = (module, help_text)
-    return found
+def command_in(argv: Sequence[str]) -> str | None:
+    """The command named on the command line (the first word that is not an option), if any.
+
+    Top-level options take no value, so the first non-option word is the command.
+    """
+    for word in argv:
+        if word == "--":
+            return None
+        if not word.startswith("-"):
+            return word if word in COMMANDS else None
+    return None
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(commands: Iterable[str] | None = None) -> argparse.ArgumentParser:
+    """The argument parser; only the modules of ``commands`` (None: every one) are imported.
+
+    ``gcs-magcal --help`` and ``--version`` need no command module at all, and ``gcs-magcal
+    demo …`` imports only the demo's: a command module's import can pull in numpy, pymavlink
+    or the simulator, which would make every invocation slow to start.
+    """
     parser = argparse.ArgumentParser(
         prog="gcs-magcal",
         description="Calibrate a drone's magnetometers over MAVLink (ArduPilot and PX4).",
@@ -48,17 +54,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"gcs-magcal {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module, help_text) in _available_commands().items():
+    wanted = set(COMMANDS) if commands is None else set(commands)
+    for name, (module, help_text) in COMMANDS.items():
         cmd = sub.add_parser(name, help=help_text, description=help_text)
         cmd.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                          help="show tracebacks on errors")
         cmd.set_defaults(_module=module)
-        importlib.import_module(module).add_arguments(cmd)
+        if name in wanted:
+            importlib.import_module(module).add_arguments(cmd)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = command_in(argv)
+    parser = build_parser([command] if command else [])
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

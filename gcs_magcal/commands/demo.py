@@ -16,8 +16,6 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from gcs_magcal.commands._session_cli import (
     add_output_arguments,
     emit,
@@ -51,6 +49,8 @@ def truth_by_instance(truth: dict[str, Any]) -> dict[int, dict[str, Any]]:
 
 def beside_truth(report: dict[str, Any]) -> str:
     """The closing table: the tool's result next to the simulator's truth."""
+    import numpy as np
+
     lines = ["", "Result beside the simulator's truth:",
              f"{'compass':<8}{'offset found (µT)':<28}{'true offset (µT)':<28}{'error':>8}  matrix err"]
     for c in report["compasses"]:

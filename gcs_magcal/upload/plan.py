@@ -154,17 +154,17 @@ def make_plan(firmware: Any, params: Mapping[str, float], calibrations: Mapping[
                    for name, value in firmware.encode(calibrations[index], params, index).items()}
         offsets = sorted(n for n in encoded if param_role(n) == "offset")
         if ardupilot and offsets and all(encoded[n] == 0.0 for n in offsets):
-            raise FirmwareError(f"compass {index + 1}'s offsets encode as exactly zero, which ArduPilot "
+            raise FirmwareError(f"compass {index}'s offsets encode as exactly zero, which ArduPilot "
                                 f"reads as 'not calibrated'; refusing to write them")
         if firmware_notes is not None:
-            notes += [f"compass {index + 1}: {note}" for note in firmware_notes(encoded, params, index)]
+            notes += [f"compass {index}: {note}" for note in firmware_notes(encoded, params, index)]
         for name, value in encoded.items():
             changes.append(ParamChange(name, params.get(name), value, firmware.param_type(name), index,
                                        param_role(name)))
         if ardupilot and offsets and index in _AP_MAG_SENSOR:
             ofs = [encoded[n] for n in offsets]  # sorted names: _X, _Y, _Z
             commands.append(CommandStep(
-                f"save compass {index + 1}'s device id (MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS)",
+                f"save compass {index}'s device id (MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS)",
                 MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS, (float(_AP_MAG_SENSOR[index]), *ofs, 0.0, 0.0, 0.0),
                 fallback=CommandStep("save all compass device ids (MAV_CMD_PREFLIGHT_CALIBRATION p2=76)",
                                      MAV_CMD_PREFLIGHT_CALIBRATION, (0.0, 76.0, 0.0, 0.0, 0.0, 0.0, 0.0))))

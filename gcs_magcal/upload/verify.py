@@ -51,7 +51,7 @@ def judge_field(stream_index: int, corrected_ut: np.ndarray, expected_ut: float,
     n = len(field)
     if n < min_samples:
         return FieldCheck(stream_index, n, float("nan"), float("nan"), expected_ut, 0.0, False,
-                          f"compass {stream_index + 1}: only {n} readings arrived after the upload "
+                          f"compass {stream_index}: only {n} readings arrived after the upload "
                           f"({min_samples} needed), so the new calibration could not be checked")
     magnitude = np.linalg.norm(field, axis=1)
     median = float(np.median(magnitude))
@@ -70,10 +70,10 @@ def judge_field(stream_index: int, corrected_ut: np.ndarray, expected_ut: float,
     moved = "" if direction_spread > 20.0 else " (the vehicle hardly moved, so only one direction was checked)"
     if problems:
         return FieldCheck(stream_index, n, median, spread, expected_ut, direction_spread, False,
-                          f"compass {stream_index + 1}: NOT verified — " + "; ".join(problems)
+                          f"compass {stream_index}: NOT verified — " + "; ".join(problems)
                           + ". Something magnetic may be near the vehicle; if it persists, restore the backup")
     return FieldCheck(stream_index, n, median, spread, expected_ut, direction_spread, True,
-                      f"compass {stream_index + 1}: verified — corrected field {median:.1f} µT "
+                      f"compass {stream_index}: verified — corrected field {median:.1f} µT "
                       f"(expected {expected_ut:.1f}), steady within {spread:.1%}{moved}")
 
 
