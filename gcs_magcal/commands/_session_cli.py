@@ -11,6 +11,7 @@ import json
 import os
 import sys
 from collections.abc import Mapping
+from pathlib import Path
 from typing import IO, Any
 
 
@@ -48,6 +49,41 @@ def add_gate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="which compasses to calibrate (default: all)")
     parser.add_argument("--force", action="store_true",
                         help="accept fits the safety gate refuses (warnings are still shown)")
+
+
+def add_signing_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--signing-key", type=Path, metavar="FILE",
+                        help="sign MAVLink 2 with this key (32 raw bytes or 64 hex digits, the vehicle's key); "
+                             "unsigned frames from the vehicle are then ignored")
+
+
+def signing_key(args: argparse.Namespace) -> bytes | None:
+    """The ``--signing-key`` file's key, read and checked before anything else is done."""
+    if getattr(args, "signing_key", None) is None:
+        return None
+    from gcs_magcal.errors import InputError
+    from gcs_magcal.link.mavlink import load_signing_key
+
+    if getattr(args, "backend", "pymavlink") == "mavsdk":
+        raise InputError("--signing-key works only with the pymavlink backend",
+                         hint="drop --backend mavsdk to sign the link")
+    return load_signing_key(args.signing_key)
+
+
+def add_export_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--export-param", type=Path, metavar="FILE.param",
+                        help="also write the accepted calibration as a Mission Planner / MAVProxy .param file")
+    parser.add_argument("--export-qgc", type=Path, metavar="FILE.params",
+                        help="also write the accepted calibration as a QGroundControl .params file")
+
+
+def export_paths(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
+    """``(--export-param, --export-qgc)``, each checked to be writable before the session starts."""
+    from gcs_magcal.session.store import check_export_path
+
+    param = None if args.export_param is None else check_export_path(args.export_param)
+    qgc = None if args.export_qgc is None else check_export_path(args.export_qgc)
+    return param, qgc
 
 
 def human_stream(args: argparse.Namespace) -> IO[str]:

@@ -13,10 +13,14 @@ import argparse
 from pathlib import Path
 
 from gcs_magcal.commands._session_cli import (
+    add_export_arguments,
     add_gate_arguments,
     add_output_arguments,
+    add_signing_argument,
     emit,
+    export_paths,
     human_stream,
+    signing_key,
     terminal_views,
 )
 
@@ -27,11 +31,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "serial:///dev/ttyUSB0:57600 …")
     parser.add_argument("--baud", type=int, help="serial baud rate (default 115200 for USB, radios need 57600)")
     parser.add_argument("--sysid", type=int, help="the vehicle's MAVLink system id when several are heard")
+    add_signing_argument(parser)
     add_gate_arguments(parser)
     parser.add_argument("--yes", action="store_true", help="upload without asking (unattended use)")
     add_output_arguments(parser)
+    add_export_arguments(parser)
     parser.add_argument("--resume", metavar="TLOG", type=Path,
-                        help="continue a session: re-read the samples of its tlog, then keep collecting")
+                        help="continue a session: re-read the samples of its tlog (and of every session it "
+                             "continued), then keep collecting")
     parser.add_argument("--heavy", action="store_true",
                         help="vehicle cannot be turned over: yaw and tilt only, fit the offsets and keep the "
                              "current soft-iron matrix")
@@ -45,10 +52,13 @@ def run(args: argparse.Namespace) -> int:
     from gcs_magcal.session.machine import SessionConfig
     from gcs_magcal.session.runner import LiveOptions, SessionRunner
 
+    key = signing_key(args)
+    export_param, export_qgc = export_paths(args)
     config = SessionConfig(compasses=args.compass, force=args.force, heavy=args.heavy)
     options = LiveOptions(url=args.url, baud=args.baud, sysid=args.sysid, config=config, yes=args.yes,
                           resume=args.resume, sessions_dir=args.sessions_dir, rerun=args.rerun,
-                          rerun_save=Path(args.rerun_save) if args.rerun_save else None, backend=args.backend)
+                          rerun_save=Path(args.rerun_save) if args.rerun_save else None, backend=args.backend,
+                          signing_key=key, export_param=export_param, export_qgc=export_qgc)
     runner = SessionRunner(options, out=human_stream(args), views=terminal_views(args))
     result = runner.run()
     closing = f"session saved in {result.folder}"

@@ -17,8 +17,10 @@ from pathlib import Path
 from typing import Any
 
 from gcs_magcal.commands._session_cli import (
+    add_export_arguments,
     add_output_arguments,
     emit,
+    export_paths,
     human_stream,
     positive_float,
     terminal_views,
@@ -29,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
                         help="firmware the simulated vehicle runs (default ardupilot, three compasses)")
     add_output_arguments(parser)
+    add_export_arguments(parser)
     parser.add_argument("--speed", type=positive_float, default=4.0,
                         help="simulated time runs this many times faster than real time (default 4)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated vehicle's compass errors")
@@ -73,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     from gcs_magcal.sim import SimVehicle
 
     out = human_stream(args)
+    export_param, export_qgc = export_paths(args)
     sim = SimVehicle(args.autopilot, seed=args.seed, motion="follow", speed=args.speed)
     port = sim.listen_tcp("127.0.0.1", 0)
     with sim:
@@ -86,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
 
         options = LiveOptions(url=f"tcp:127.0.0.1:{port}", config=SessionConfig(), yes=True,
                               sessions_dir=args.sessions_dir, rerun=args.rerun,
-                              rerun_save=Path(args.rerun_save) if args.rerun_save else None)
+                              rerun_save=Path(args.rerun_save) if args.rerun_save else None,
+                              export_param=export_param, export_qgc=export_qgc)
         runner = SessionRunner(options, out=out, views=terminal_views(args), advice_observers=[pilot],
                                truth=lambda _session: truth_by_instance(sim.truth))
         result = runner.run()

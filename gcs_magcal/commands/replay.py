@@ -6,6 +6,8 @@ rows in the recording) is un-applied, the samples go through the session's own a
 coverage, fit and gate, and the report is the one ``calibrate`` prints. ``--upload URL`` then
 sends the result to a vehicle: its parameters are read, the gate and the plan are redone for
 it (a compass with another device id is refused), and the same verified write and check follow.
+``--export-param`` / ``--export-qgc`` write the accepted plan as Mission Planner / QGroundControl
+parameter files: the recording's plan, or with ``--upload`` the plan made for that vehicle.
 """
 
 from __future__ import annotations
@@ -14,7 +16,15 @@ import argparse
 import sys
 from pathlib import Path
 
-from gcs_magcal.commands._session_cli import add_gate_arguments, emit, human_stream
+from gcs_magcal.commands._session_cli import (
+    add_export_arguments,
+    add_gate_arguments,
+    add_signing_argument,
+    emit,
+    export_paths,
+    human_stream,
+    signing_key,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,9 +33,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_gate_arguments(parser)
     parser.add_argument("--upload", metavar="URL", help="write the accepted calibration to the vehicle at URL")
     parser.add_argument("--baud", type=int, help="serial baud rate for --upload")
+    add_signing_argument(parser)
     parser.add_argument("--yes", action="store_true", help="with --upload: write without asking")
     parser.add_argument("--heavy", action="store_true",
                         help="the recording is yaw and tilt only: fit the offsets, keep the soft-iron matrix")
+    add_export_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,9 +45,12 @@ def run(args: argparse.Namespace) -> int:
     from gcs_magcal.replay import replay
     from gcs_magcal.report import build_report, format_report
     from gcs_magcal.session.machine import SessionConfig, State
-    from gcs_magcal.session.runner import LiveOptions, SessionRunner
+    from gcs_magcal.session.runner import LiveOptions, SessionRunner, say_exported
+    from gcs_magcal.session.store import export_plan
 
     out = human_stream(args)
+    key = signing_key(args) if args.upload is not None else None
+    export_param, export_qgc = export_paths(args)
     config = SessionConfig(compasses=args.compass, force=args.force, heavy=args.heavy)
 
     def progress(n: int) -> None:
@@ -54,13 +69,20 @@ def run(args: argparse.Namespace) -> int:
             print(f"  try: {failure.hint}", file=sys.stderr)
         return int(failure.exit_code) if failure and failure.exit_code else int(ExitCode.INPUT)
     if args.upload is None:
+        if export_param is not None or export_qgc is not None:
+            if session.plan is None:
+                print("nothing exported: no compass passed the gate", file=out)
+            else:
+                extra["exported"] = export_plan(session.plan, param_path=export_param, qgc_path=export_qgc)
+                say_exported(lambda text: print(text, file=out), extra["exported"])
         report = build_report(recording.autopilot, session.outcomes, field_ned_ut=session.field_ned_ut, extra=extra)
         emit(args, report, format_report(report))
         return int(ExitCode.OK) if any(o.accepted for o in session.outcomes) else int(ExitCode.REFUSED)
     print(format_report(build_report(recording.autopilot, session.outcomes, field_ned_ut=session.field_ned_ut)),
           file=out)
     print(f"uploading the result of {recording.path} to {args.upload}", file=out)
-    runner = SessionRunner(LiveOptions(url=args.upload, baud=args.baud, config=config, yes=args.yes), out=out)
+    runner = SessionRunner(LiveOptions(url=args.upload, baud=args.baud, config=config, yes=args.yes, signing_key=key,
+                                       export_param=export_param, export_qgc=export_qgc), out=out)
     result = runner.upload_reviewed(session)
     result.report.update(extra)
     emit(args, result.report)

@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+from gcs_magcal.commands._session_cli import add_signing_argument, signing_key
 from gcs_magcal.errors import ExitCode, GcsMagcalError, InputError
 
 
@@ -33,6 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("url", help="vehicle connection, e.g. tcp:127.0.0.1:5760, udpin:0.0.0.0:14550, /dev/ttyACM0")
     parser.add_argument("backup", type=Path, help="a .param backup written by gcs-magcal (or any .param/.params)")
     parser.add_argument("--baud", type=int, default=None, help="serial baud rate")
+    add_signing_argument(parser)
     parser.add_argument("--yes", action="store_true", help="write without asking")
     parser.add_argument("--backup-dir", type=Path, default=None,
                         help="where to save the values the restore replaces (default: the backup directory)")
@@ -46,9 +48,10 @@ def run(args: argparse.Namespace) -> int:
     from gcs_magcal.upload.plan import plan_from_values
     from gcs_magcal.upload.writer import WriteTiming, read_all, restore_values
 
+    key = signing_key(args)
     values = read_param_file(args.backup)
     say = (lambda text: print(text, file=sys.stderr)) if args.json else print
-    link = open_link(args.url, args.baud)
+    link = open_link(args.url, args.baud, signing_key=key)
     try:
         current = read_all(link, values, time.monotonic() + 5.0, WriteTiming())
         plan = plan_from_values(link.autopilot, values, current,

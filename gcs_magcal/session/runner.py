@@ -30,7 +30,15 @@ from gcs_magcal.report import build_report, format_report
 from gcs_magcal.session import events as ev
 from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
 from gcs_magcal.session.sources import AUX_MESSAGE_IDS, MessageEvents, message_types
-from gcs_magcal.session.store import TLOG_NAME, new_session_dir, write_report
+from gcs_magcal.session.store import (
+    TLOG_NAME,
+    ExportError,
+    export_plan,
+    new_session_dir,
+    resume_chain,
+    write_chain,
+    write_report,
+)
 
 
 @dataclass
@@ -53,6 +61,9 @@ class LiveOptions:
     verify_s: float = 3.0  # vehicle time of streaming after the upload
     backend: str = "pymavlink"
     coach: bool = True
+    signing_key: bytes | Path | None = None  # MAVLink 2 signing (32 bytes, or a key file)
+    export_param: Path | None = None  # write the accepted plan as a Mission Planner .param file
+    export_qgc: Path | None = None  # … and/or as a QGroundControl .params file
 
 
 @dataclass
@@ -131,9 +142,14 @@ class SessionRunner:
         self._hint = ""  # the screen's key help (terminal only)
         self._live_start_us: int | None = None  # vehicle time of the first live sample
         self._message = ""  # the screen's status line
+        self._chain: list[Path] = []  # --resume: every earlier session's tlog, oldest first
+        self._resumed: list[Path] = []  # those of them re-read (all, unless the coach was satisfied early)
+        self._exported: dict[str, str] = {}  # export kind → file written
 
     # -- the whole run -----------------------------------------------------------------------
     def run(self) -> SessionResult:
+        # a broken resume chain is found before anything else happens (InputError, nothing done)
+        self._chain = resume_chain(self.options.resume) if self.options.resume is not None else []
         self.folder = new_session_dir(self.options.sessions_dir)
         self.tlog = self.folder / TLOG_NAME
         self._warn_interrupted_uploads()
@@ -186,8 +202,8 @@ class SessionRunner:
         self._warn_interrupted_uploads()
         try:
             self.say(f"connecting to {o.url} …")
-            self.link = open_link(o.url, o.baud, sysid=o.sysid, heartbeat_timeout_s=o.heartbeat_timeout_s,
-                                  tlog_path=self.tlog, backend=o.backend)
+            self.link = open_link(o.url, o.baud, sysid=o.sysid, signing_key=o.signing_key,
+                                  heartbeat_timeout_s=o.heartbeat_timeout_s, tlog_path=self.tlog, backend=o.backend)
             if self.link.autopilot != session.firmware.name:
                 raise LinkError(f"the vehicle at {o.url} runs {self.link.autopilot}, but the recording is from "
                                 f"{session.firmware.name}", hint="upload to the vehicle the recording was made on")
@@ -212,8 +228,8 @@ class SessionRunner:
 
         o = self.options
         self.say(f"connecting to {o.url} …")
-        self.link = open_link(o.url, o.baud, sysid=o.sysid, heartbeat_timeout_s=o.heartbeat_timeout_s,
-                              tlog_path=self.tlog, backend=o.backend)
+        self.link = open_link(o.url, o.baud, sysid=o.sysid, signing_key=o.signing_key,
+                              heartbeat_timeout_s=o.heartbeat_timeout_s, tlog_path=self.tlog, backend=o.backend)
         firmware = self.link.firmware
         coach_factory = None
         if o.coach:
@@ -232,11 +248,32 @@ class SessionRunner:
             params = self.link.params.fetch_all(timeout_s=self.options.param_timeout_s)
         self.say(f"read {len(params)} parameters in {time.monotonic() - start:.1f} s")
         self.session.handle(ev.ParamsRead(params))
-        if self.options.resume is not None and self.session.state is State.COLLECT:
-            self._resume(self.options.resume)
+        if self._chain and self.session.state is State.COLLECT:
+            self._resume()
 
-    def _resume(self, tlog: Path) -> None:
-        """Re-read a previous session's samples (un-applied with the calibration in force then)."""
+    def _resume(self) -> None:
+        """Re-read the samples of every earlier session of the chain, oldest first, and record the
+        chain in this session's folder (so resuming this session later re-reads them all)."""
+        session = self.session
+        assert session is not None and self.folder is not None
+        write_chain(self.folder, self._chain)
+
+        def count() -> int:
+            return sum(t.n_samples for t in session.tracks.values())
+
+        n_before = count()
+        for tlog in self._chain:
+            if session.state is not State.COLLECT:
+                break  # the coach is satisfied already: the fit follows
+            self._resume_one(tlog, count)
+            self._resumed.append(tlog)
+        names = ", ".join(str(t) for t in self._resumed)
+        of = f" of {len(self._chain)}" if len(self._resumed) < len(self._chain) else ""
+        self.say(f"resumed {count() - n_before} samples from {len(self._resumed)}{of} "
+                 f"tlog{'s' if len(self._chain) != 1 else ''}: {names}")
+
+    def _resume_one(self, tlog: Path, count: Callable[[], int]) -> None:
+        """Re-read one earlier tlog's samples (un-applied with the calibration in force then)."""
         from gcs_magcal.replay import recording_events, scan
 
         session = self.session
@@ -251,18 +288,13 @@ class SessionRunner:
                 raise LinkError(f"compass {index} of {tlog} had device id {then[index]}, this vehicle's has "
                                 f"{track.device_id}: the samples are from another compass",
                                 hint="resume only on the vehicle the tlog was recorded with")
-        def count() -> int:
-            return sum(t.n_samples for t in session.tracks.values())
-
         n_before = count()
-        with Ticker(self.out, lambda: f"re-reading {tlog.name} … {count() - n_before} samples"):
+        with Ticker(self.out, lambda: f"re-reading {tlog} … {count() - n_before} samples"):
             for event in recording_events(recording):
                 if isinstance(event, ev.SampleEvent | ev.AttitudeEvent | ev.PositionEvent):
                     session.handle(event)
                 if session.state is not State.COLLECT:
                     break
-        n = count() - n_before
-        self.say(f"resumed {n} samples from {tlog}")
 
     # -- collect -----------------------------------------------------------------------------
     def _request_streams(self) -> None:
@@ -398,6 +430,7 @@ class SessionRunner:
         session = self.session
         assert session is not None
         print(format_report(self._report(final=False)), file=self.out, flush=True)
+        self._export()
         if session.plan is None:
             self.say("no compass passed the gate: nothing will be written to the vehicle "
                      "(--force overrides the gate, at your own risk)")
@@ -411,6 +444,26 @@ class SessionRunner:
             self.say("not asking: no terminal. Re-run with --yes to upload unattended; nothing was written.")
             answer = False
         session.handle(ev.ReviewDecision(bool(answer)))
+
+    def _export(self) -> None:
+        """Write the accepted plan to the export files asked for (before the yes/no, so declining
+        the upload still leaves the files); a file that cannot be written is said, not fatal."""
+        o = self.options
+        if o.export_param is None and o.export_qgc is None:
+            return
+        session = self.session
+        assert session is not None
+        if session.plan is None:
+            self.say("nothing exported: no compass passed the gate")
+            return
+        try:
+            self._exported = export_plan(session.plan, param_path=o.export_param, qgc_path=o.export_qgc,
+                                         target_system=self.link.target_system,
+                                         target_component=self.link.target_component)
+        except ExportError as err:
+            self.say(f"WARNING: {err}; the session goes on without it")
+            return
+        say_exported(self.say, self._exported)
 
     def _upload(self) -> None:
         from gcs_magcal.upload.writer import write_plan
@@ -511,6 +564,9 @@ class SessionRunner:
                                  "session_dir": str(self.folder), "tlog": str(self.tlog)}
         if self.options.resume is not None:
             extra["resumed_from"] = str(self.options.resume)
+            extra["resumed_chain"] = [str(t) for t in self._chain]
+        if self._exported:
+            extra["exported"] = dict(self._exported)
         if self._write_report is not None:
             extra["upload"] = self._write_report.to_dict()
             extra["backup"] = str(self._write_report.backup_path)
@@ -537,6 +593,13 @@ class SessionRunner:
 
         for upload in find_interrupted():
             self.say(f"WARNING: {upload.message}")
+
+
+def say_exported(say: Callable[[str], None], exported: dict[str, str]) -> None:
+    """Tell where the export files went."""
+    kinds = {"param": "Mission Planner / MAVProxy .param", "qgc": "QGroundControl .params"}
+    for kind, path in exported.items():
+        say(f"exported the calibration as a {kinds[kind]} file: {path}")
 
 
 def coach_factory_for(config: SessionConfig) -> Callable[[], Any]:
