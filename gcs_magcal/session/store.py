@@ -87,7 +87,7 @@ def resume_chain(tlog: Path) -> list[Path]:
                           hint=f"repair {chain_file}, or delete it to resume from {tlog} alone") from None
     chain = []
     for absolute, relative in earlier:
-        found = next((p for p in (tlog.parent / relative, absolute) if p.is_file()), None)
+        found = next((p for p in (Path(os.path.normpath(tlog.parent / relative)), absolute) if p.is_file()), None)
         if found is None:
             raise ResumeError(f"{tlog} continues the session in {absolute}, which is missing: resuming without "
                               f"it would lose its samples",
