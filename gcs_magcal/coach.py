@@ -12,16 +12,19 @@ target body frame (g = R_tᵀ [0, 0, 1]: "nose down 45°", "roll onto the left s
 down"), plus the change of heading.
 
 Completion is decided by what the fit needs, not a sample count (all three): enough sections
-lit (default 48 of 80, each of the six half-spheres at least half lit so the fit is not
+lit (the :class:`~gcs_magcal.coverage_need.CoverageNeed` the gate also judges by — 60 of 80 —
+plus a margin of two, each of the six half-spheres at least half lit so the fit is not
 one-sided; or nothing reachable left empty at the thinning spacing), the fit's predicted
 heading uncertainty ``FitResult.heading_error_deg`` below a threshold (default 0.5°), and the
 residual steady (the last fits' RMS residuals agree within 15 % + 0.05 µT).
 
-Yaw-and-tilt mode, for a vehicle that cannot be turned over: the candidates are attitudes with
-roll and pitch within ``max_tilt_deg``; only the sections those attitudes can reach count (75 %
-of them needed); the advice says the fit keeps the soft-iron matrix from the current calibration
-(model "offset", or "diagonal" when asked) with the field strength known from IGRF — the session
-does the keeping.
+Yaw-and-tilt mode, for a vehicle that cannot be turned over: the candidates are attitudes
+tilted at most ``max_tilt_deg`` from level (any direction, any heading); only the sections those
+attitudes can reach count (``coverage_need.yaw_and_tilt``). Which parameters the data then
+determine is the fit's own model selection (the session fits relative to the current
+calibration, :func:`gcs_magcal.fit.fit_from_current`); the advice repeats the fit's model and
+the parameters it keeps (``FitResult.kept_parameters``), and completion follows the same
+heading uncertainty of that fit.
 
 When everything reachable is covered at the thinning spacing but the heading uncertainty is
 still too high (a noisy sensor), ``advise`` refines the coverage's thinning (``CoverageMap.refine``,
@@ -44,11 +47,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gcs_magcal.coverage import DISPLAY_CENTRES, NUM_SECTIONS, SECTION_CENTRES, CoverageMap, sections_of
+from gcs_magcal.coverage_need import (
+    DEFAULT_FIELD_NED,
+    CoverageNeed,
+    body_field_directions,
+    full_sphere,
+    tilted_attitudes,
+    yaw_and_tilt,
+)
 from gcs_magcal.fit import FitResult
 
-# Where the field points when the session does not know (mid-northern latitudes, 60° down):
-# only used to phrase instructions, never to fit.
-DEFAULT_FIELD_NED = np.array([math.cos(math.radians(60)), 0.0, math.sin(math.radians(60))])
 _COS_5DEG = math.cos(math.radians(5))
 # The six half-spheres of body-field directions, named by the side of the vehicle the field
 # enters through (as the terminal's maps are labelled).
@@ -201,7 +209,8 @@ class Advice:
     ``target_q``: attitude to reach (body → NED), None without an attitude stream;
     ``remaining_deg``: rotation still to go; ``progress`` 0..1 toward ``done``;
     ``target_direction``: unit field direction wanted in the body frame; ``fit_model`` and
-    ``kept_parameters``: in yaw-and-tilt mode, what the fit keeps from the current calibration.
+    ``kept_parameters``: in yaw-and-tilt mode, the live fit's model and what it keeps from the
+    current calibration ("auto" and nothing before the first fit).
     """
 
     target_q: NDArray[np.float64] | None
@@ -229,8 +238,9 @@ def most_needed(advices: Sequence[Advice]) -> Advice:
 class Coach:
     """Coaches one compass. Feed it samples and attitudes (vehicle timestamps), then ``advise``.
 
-    mode "full": every orientation is reachable; "tilt": yaw plus roll/pitch within
-    ``max_tilt_deg`` only (a vehicle that cannot be turned over), fitting ``tilt_model``.
+    mode "full": every orientation is reachable; "tilt": yaw plus a tilt of at most
+    ``max_tilt_deg`` from level (a vehicle that cannot be turned over). ``margin_sections``: lit
+    sections asked for beyond the coverage the gate needs.
     ``frame_to_body``: rotation from the fitting frame to the body (default identity, as for
     ArduPilot; for a PX4 sensor mounted rotated, the matrix of its CAL_MAGn_ROT).
     """
@@ -240,10 +250,9 @@ class Coach:
         mode: str = "full",
         *,
         heading_threshold_deg: float = 0.5,
-        min_sections: int = 48,
+        margin_sections: int = 2,
         min_half_fraction: float = 0.5,
         max_tilt_deg: float = 30.0,
-        tilt_model: str = "offset",
         max_rate_deg_s: float = 180.0,
         still_timeout_s: float = 3.0,
         silence_timeout_s: float = 2.0,
@@ -251,14 +260,13 @@ class Coach:
     ):
         if mode not in ("full", "tilt"):
             raise ValueError(f"unknown coach mode {mode!r} (full or tilt)")
-        if tilt_model not in ("offset", "diagonal"):
-            raise ValueError("tilt_model must be 'offset' or 'diagonal'")
+        if not 0 < max_tilt_deg < 90:
+            raise ValueError(f"max_tilt_deg must be between 0 and 90°, not {max_tilt_deg!r}")
         self.mode = mode
         self.heading_threshold_deg = heading_threshold_deg
-        self.min_sections = min_sections
+        self.margin_sections = margin_sections
         self.min_half_fraction = min_half_fraction
         self.max_tilt_deg = max_tilt_deg
-        self.tilt_model = tilt_model
         self.max_rate_deg_s = max_rate_deg_s
         self.still_timeout_s = still_timeout_s
         self.silence_timeout_s = silence_timeout_s
@@ -284,7 +292,7 @@ class Coach:
         self._moved_us: int | None = None
         self._anchor_dir: NDArray[np.float64] | None = None
         self._anchor_q: NDArray[np.float64] | None = None
-        self._tilt_reach: tuple[bytes, NDArray[np.bool_]] | None = None
+        self._need: tuple[bytes, CoverageNeed] | None = None
         self._refined_at_n = 0
         self._tilt_cand: tuple[bytes, NDArray[np.float64], NDArray[np.float64]] | None = None
 
@@ -389,29 +397,28 @@ class Coach:
 
     # -- reachability (tilt mode) ------------------------------------------------------------
     def _tilt_candidates(self, f: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Attitudes with |roll|, |pitch| ≤ max tilt (grid) and the body field direction of each."""
+        """Attitudes tilted at most ``max_tilt_deg`` (every 15° of heading; level, half and full
+        tilt toward 8 sides) and the body field direction of each."""
         key = np.round(f, 3).tobytes()
         if self._tilt_cand is None or self._tilt_cand[0] != key:
-            t = math.radians(self.max_tilt_deg)
-            y, r, p = np.meshgrid(np.radians(np.arange(0, 360, 15)), np.linspace(-t, t, 5), np.linspace(-t, t, 5))
-            q = q_from_euler(r.ravel(), p.ravel(), y.ravel())
-            self._tilt_cand = (key, q, self._to_fit(np.einsum("nji,j->ni", q_to_matrices(q), f)))
+            q = tilted_attitudes(self.max_tilt_deg, yaw_step_deg=15.0, n_tilts=3, n_azimuths=8)
+            self._tilt_cand = (key, q, self._to_fit(body_field_directions(q, f)))
         return self._tilt_cand[1], self._tilt_cand[2]
+
+    def coverage_need(self, field_ned_ut: ArrayLike | None = None) -> CoverageNeed:
+        """The coverage this mode must reach — the same the gate judges by (all 80 sections in full
+        mode; in tilt mode those reachable in the field ``field_ned_ut``, None: a default field)."""
+        if self.mode == "full":
+            return full_sphere()
+        f = _unit(DEFAULT_FIELD_NED if field_ned_ut is None else field_ned_ut)
+        key = np.round(f, 3).tobytes()
+        if self._need is None or self._need[0] != key:
+            self._need = (key, yaw_and_tilt(f, self.max_tilt_deg, frame_to_body=self._R_fb))
+        return self._need[1]
 
     def reachable_sections(self, field_ned_ut: ArrayLike | None = None) -> NDArray[np.bool_]:
         """80 bools: sections the mode can reach (all in full mode)."""
-        if self.mode == "full":
-            return np.ones(NUM_SECTIONS, dtype=bool)
-        f = _unit(DEFAULT_FIELD_NED if field_ned_ut is None else field_ned_ut)
-        key = np.round(f, 3).tobytes()
-        if self._tilt_reach is None or self._tilt_reach[0] != key:
-            t = math.radians(self.max_tilt_deg)
-            y, r, p = np.meshgrid(np.radians(np.arange(0, 360, 3)), np.linspace(-t, t, 9), np.linspace(-t, t, 9))
-            u = self._to_fit(np.einsum("nji,j->ni", q_to_matrices(q_from_euler(r.ravel(), p.ravel(), y.ravel())), f))
-            reach = np.zeros(NUM_SECTIONS, dtype=bool)
-            reach[sections_of(u)] = True
-            self._tilt_reach = (key, reach)
-        return self._tilt_reach[1]
+        return self.coverage_need(field_ned_ut).reachable
 
     # -- the decision ------------------------------------------------------------------------
     def _completion(
@@ -463,9 +470,9 @@ class Coach:
         f = _unit(DEFAULT_FIELD_NED if field_ned_ut is None else field_ned_ut)
         q_now = None if attitude_q is None else _unit(attitude_q)
         mask = coverage.mask
-        reach = self.reachable_sections(field_ned_ut)
-        needed = self.min_sections if self.mode == "full" else math.ceil(0.75 * int(reach.sum()))
-        lit = int(np.count_nonzero(mask & reach))
+        need = self.coverage_need(field_ned_ut)
+        needed = min(need.n_reachable, need.n_needed + self.margin_sections)
+        lit = need.n_lit(mask)
         # Candidate targets: body-field directions (and, in tilt mode, the attitudes giving them).
         if self.mode == "tilt":
             cand_q, cand = self._tilt_candidates(f)
@@ -487,18 +494,14 @@ class Coach:
             self._refined_at_n = coverage.n_kept
         if self._refined_at_n:
             reasons = (*reasons, f"noisy sensor: collecting more samples ({coverage.min_angle_deg:.1f}° apart)")
-        kept: tuple[str, ...] = ()
-        if self.mode == "tilt":
-            kept = (
-                ("soft-iron scales and off-diagonals",) if self.tilt_model == "offset" else ("soft-iron off-diagonals",)
-            )
+        tilt_fit = fit_result if self.mode == "tilt" else None
         common = dict(
             warnings=self.warnings(now_us),
             progress=1.0 if done else progress,
             sections_lit=lit,
             sections_needed=needed,
-            fit_model=self.tilt_model if self.mode == "tilt" else "auto",
-            kept_parameters=kept,
+            fit_model="auto" if tilt_fit is None else tilt_fit.model,
+            kept_parameters=() if tilt_fit is None else tuple(tilt_fit.kept_parameters),
             reasons_not_done=reasons,
         )
         if done:

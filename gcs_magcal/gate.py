@@ -8,7 +8,10 @@ Pure logic (no I/O). A fit is accepted only when every check passes:
    doubled for secondary/internal compasses — ardupilot.md §1.4). A residual far above the noise
    means the ellipsoid model does not describe the data (something magnetic moved, or a field
    disturbance during collection).
-2. **Coverage** — the fraction of the 80 geodesic sections lit must reach the policy minimum.
+2. **Coverage** — enough of the 80 geodesic sections lit: the policy's fraction of all of them,
+   or, when the session passes a :class:`~gcs_magcal.coverage_need.CoverageNeed` and the mask,
+   that need (a heavy vehicle: 75 % of the sections it can reach yawed and tilted — the same
+   rule the coach follows).
 3. **Field strength** — the fitted radius (before anchoring) must lie inside the firmware's
    radius window (ArduPilot 150–950 mG, PX4 0.2–0.7 G) and, when the vehicle's position is known,
    within a relative tolerance of the IGRF total intensity there.
@@ -37,6 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gcs_magcal.calibration import Calibration
+from gcs_magcal.coverage_need import COVERAGE_FRACTION, CoverageNeed
 from gcs_magcal.firmware.base import UT_PER_UNIT
 
 _MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]
@@ -48,7 +52,7 @@ class GatePolicy:
 
     residual_noise_factor: float = 3.0  # residual RMS may be at most this many σ
     residual_floor_ut: float = 0.3  # ... but never less than this (int16-mG quantisation, ~0.03 µT σ)
-    coverage_min: float = 0.75  # fraction of the 80 sections lit
+    coverage_min: float = COVERAGE_FRACTION  # fraction of the 80 sections lit (no CoverageNeed given)
     strength_tolerance: float = 0.25  # |fitted radius / IGRF − 1|
     worse_margin: float = 1.10  # new spread may exceed the current one by 10 % (noise)
     worse_floor: float = 0.002  # ... or by 0.2 % of H, whichever is larger
@@ -139,12 +143,15 @@ def relative_spread(calibration: Calibration, raw_ut: ArrayLike) -> float:
 def evaluate(result: Any, raw_ut: ArrayLike, *, firmware: Any, params: Mapping[str, float], stream_index: int,
              coverage_fraction: float, expected_strength_ut: float | None = None,
              sensor_noise_ut: float | None = None, current: Calibration | None = None,
-             policy: GatePolicy | None = None, force: bool = False) -> GateDecision:
+             policy: GatePolicy | None = None, force: bool = False,
+             coverage_need: CoverageNeed | None = None, coverage_mask: ArrayLike | None = None) -> GateDecision:
     """Run every check on ``result`` (a :class:`gcs_magcal.fit.FitResult`) for one compass.
 
     ``raw_ut`` are the samples the fit used (fitting frame, µT); ``current`` is the calibration in
     force on the vehicle (default: ``firmware.current_calibration(params, stream_index)``). On
     PX4 pass a firmware bound to the vehicle's sensors (``with_device_ids``) so the right slot is judged.
+    ``coverage_need`` with ``coverage_mask`` (80 bools, the sections lit) judges coverage by that
+    need instead of ``coverage_fraction`` against ``policy.coverage_min``.
     """
     policy = policy or GatePolicy()
     limits = firmware_limits(firmware, params, stream_index)
@@ -157,7 +164,8 @@ def evaluate(result: Any, raw_ut: ArrayLike, *, firmware: Any, params: Mapping[s
 
     checks = [
         _check_residual(result, limits, policy, sensor_noise_ut),
-        _check_coverage(coverage_fraction, policy),
+        _check_coverage(coverage_fraction, policy) if coverage_need is None
+        else _check_coverage_need(coverage_need, coverage_mask),
         *_check_strength(result, limits, policy, expected_strength_ut),
         *_check_firmware_window(cal, firmware, params, stream_index),
         _check_not_worse(cal, current, used, policy),
@@ -207,6 +215,22 @@ def _check_coverage(fraction: float, policy: GatePolicy) -> Check:
     return Check("coverage", False,
                  f"only {fraction:.0%} of all directions were covered ({policy.coverage_min:.0%} needed): "
                  f"keep rotating the vehicle through every orientation, including upside down and on each side")
+
+
+def _check_coverage_need(need: CoverageNeed, mask: ArrayLike | None) -> Check:
+    if mask is None:
+        raise ValueError("a coverage need is judged on the mask of sections lit: pass coverage_mask")
+    lit, needed, reachable = need.n_lit(mask), need.n_needed, need.n_reachable
+    if need.max_tilt_deg is None:
+        where = f"of all {reachable} sections"
+        advice = "keep rotating the vehicle through every orientation, including upside down and on each side"
+    else:
+        where = f"of the {reachable} sections a vehicle can reach by {need.describe()}"
+        advice = (f"yaw it slowly through full turns, level and tilted up to {need.max_tilt_deg:.0f}° "
+                  f"nose down, nose up and to each side")
+    if lit >= needed:
+        return Check("coverage", True, f"{lit} {where} covered ({needed} needed)")
+    return Check("coverage", False, f"only {lit} {where} were covered ({needed} needed): {advice}")
 
 
 def _check_strength(result: Any, limits: FirmwareLimits, policy: GatePolicy,

@@ -132,15 +132,16 @@ def test_tilt_mode_asks_only_for_small_tilts_and_says_what_it_keeps():
     roll, pitch, _ = q_to_euler(advice.target_q)
     assert abs(math.degrees(roll)) <= 30.5 and abs(math.degrees(pitch)) <= 30.5
     assert "upside" not in advice.instruction.lower()
-    assert advice.fit_model == "offset" and advice.kept_parameters
+    # before any fit nothing is decided; the live fit then says what it keeps (fit_from_current)
+    assert advice.fit_model == "auto" and advice.kept_parameters == ()
     assert advice.sections_needed <= reach.sum()
 
 
 def test_bad_modes_are_refused():
     with pytest.raises(ValueError, match="mode"):
         Coach("sideways")
-    with pytest.raises(ValueError, match="tilt_model"):
-        Coach("tilt", tilt_model="full")
+    with pytest.raises(ValueError, match="max_tilt_deg"):
+        Coach("tilt", max_tilt_deg=120)
 
 
 def test_south_of_the_magnetic_equator_level_flight_lights_the_top_half():

@@ -9,8 +9,10 @@ from rich.console import Console
 from test_coverage_tumbles import FIELD_NED_UT, TRUTH, distort, tumble
 
 from gcs_magcal import fit
+from gcs_magcal.calibration import Calibration
 from gcs_magcal.coach import Coach, q_from_euler
 from gcs_magcal.coverage import CoverageMap
+from gcs_magcal.fit import fit_from_current
 from gcs_magcal.ui.status import CompassStatus, LiveStatus, compass_status
 from gcs_magcal.ui.terminal import LIT, TARGET, TerminalView, plain_line, render_text
 
@@ -94,7 +96,11 @@ def test_live_screen_on_a_terminal():
 
 def test_yaw_and_tilt_mode_says_what_it_keeps():
     s = snapshot()
-    tilt = Coach("tilt").advise(CoverageMap(), None, q_from_euler(0, 0, 0), FIELD_NED_UT)
+    # the live fit says what it keeps (here a fit told to keep the whole current matrix)
+    raw = distort(tumble("full", seconds=8.0), np.random.default_rng(0))
+    fr = fit_from_current(raw, Calibration(np.zeros(3), np.eye(3), TRUTH.field_strength), TRUTH.field_strength,
+                          model="offset")
+    tilt = Coach("tilt").advise(CoverageMap(), fr, q_from_euler(0, 0, 0), FIELD_NED_UT)
     text = render_text(LiveStatus(s.state, s.compasses, tilt, s.attitude_q, 5.0, "ArduPilot", "press Enter to stop"))
     assert "yaw-and-tilt: fitting offset only, keeping soft-iron" in flat(text)
     assert "press Enter to stop" in text and len(text.splitlines()) <= 24

@@ -2,11 +2,14 @@
 
 One algorithm per module: :mod:`minmax`, :mod:`sphere`, :mod:`algebraic` (LS, seed eq. 3.14),
 :mod:`als` (adjusted LS), :mod:`ml` (orthogonal-distance ML), :mod:`quadric` (quadric → b, A),
-:mod:`robust` (outliers), :mod:`select` (model="auto"), :mod:`quality` (covariance, heading).
+:mod:`robust` (outliers), :mod:`select` (model="auto"), :mod:`quality` (covariance, heading),
+:mod:`relative` (``fit_from_current``: fit relative to the calibration in force, keeping what the
+samples cannot determine).
 """
 
 from gcs_magcal.fit.core import DEFAULT_INCLINATION_DEG, METHODS, fit
 from gcs_magcal.fit.errors import FitError, InsufficientCoverageError, NotPositiveDefiniteError, TooFewSamplesError
+from gcs_magcal.fit.relative import fit_from_current
 from gcs_magcal.fit.result import FitResult
 
 __all__ = [
@@ -18,4 +21,5 @@ __all__ = [
     "NotPositiveDefiniteError",
     "TooFewSamplesError",
     "fit",
+    "fit_from_current",
 ]

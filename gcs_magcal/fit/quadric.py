@@ -31,8 +31,15 @@ class Ellipsoid:
 
     @property
     def radius(self) -> float:
-        """Geometric mean of the semi-axes, |det W|^(−1/3): the field strength the sensor saw."""
-        return float(abs(np.linalg.det(self.shape)) ** (-1.0 / 3.0))
+        """Geometric mean of the semi-axes, |det W|^(−1/3): the field strength the sensor saw.
+
+        Raises NotPositiveDefiniteError for a degenerate shape (det 0 or not finite, as an early
+        live fit on a few samples can give) instead of returning inf/nan with a warning.
+        """
+        det = abs(float(np.linalg.det(self.shape)))
+        if not (np.isfinite(det) and det > 0):
+            raise NotPositiveDefiniteError("the fitted surface is degenerate (its matrix is singular)", _NOT_PD_HINT)
+        return det ** (-1.0 / 3.0)
 
 
 @dataclass(frozen=True)

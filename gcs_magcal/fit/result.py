@@ -37,6 +37,7 @@ class FitResult:
     worst_relative_std: float = 0.0  # the figure model selection compares with its limit
     missing_directions: tuple[str, ...] = field(default_factory=tuple)
     iterations: int = 0
+    kept_parameters: tuple[str, ...] = ()  # taken from a prior calibration (fit_from_current), in words
 
     @property
     def n_used(self) -> int:

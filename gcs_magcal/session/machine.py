@@ -18,7 +18,6 @@ are then computed on entering FIT.
 
 from __future__ import annotations
 
-import dataclasses
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -73,7 +72,8 @@ class SessionConfig:
     min_fit_samples: int = 40  # before this many kept samples a live fit is not tried
     live_fit: bool = True  # False for offline replay: fit once at the end
     force: bool = False  # gate refusals become warnings
-    heavy: bool = False  # yaw-and-tilt only: fit offsets, keep the current soft-iron matrix
+    heavy: bool = False  # yaw and tilt only: fit relative to the current calibration (fit_from_current)
+    max_tilt_deg: float = 30.0  # heavy: the most the vehicle can be tilted from level
     max_collect_s: float | None = None  # give up collecting after this much vehicle time
     sensor_noise_ut: float | None = None  # σ from a still period, when known (gate's residual check)
     compasses_seen: bool = False  # replay: ``compasses`` were seen streaming, so they exist whatever
@@ -346,6 +346,26 @@ class CalibrationSession:
     def expected_strength_ut(self) -> float | None:
         return None if self.field_ned_ut is None else float(np.linalg.norm(self.field_ned_ut))
 
+    @property
+    def inclination_deg(self) -> float:
+        """Dip of the field below the horizon (IGRF at the vehicle; the fit's default when unknown)."""
+        from gcs_magcal.fit import DEFAULT_INCLINATION_DEG
+
+        if self.field_ned_ut is None:
+            return DEFAULT_INCLINATION_DEG
+        f = np.asarray(self.field_ned_ut, dtype=float)
+        return float(np.degrees(np.arctan2(f[2], np.hypot(f[0], f[1]))))
+
+    def coverage_need(self) -> Any:
+        """The coverage the gate asks for (gcs_magcal.coverage_need): every orientation, or in
+        heavy mode the sections a vehicle tilted at most ``max_tilt_deg`` can reach here — the
+        same rule the coach's tilt mode follows."""
+        from gcs_magcal.coverage_need import full_sphere, yaw_and_tilt
+
+        if not self.config.heavy:
+            return full_sphere()
+        return yaw_and_tilt(self.field_ned_ut, self.config.max_tilt_deg)
+
     # -- samples (the one place that decides) ------------------------------------------------
     def accept_sample(self, sample: Any) -> bool:
         """Decide whether ``sample`` enters the session; count the reason when it does not.
@@ -404,23 +424,24 @@ class CalibrationSession:
 
     # -- fitting -----------------------------------------------------------------------------
     def _fit(self, track: CompassTrack) -> Any:
-        """Fit one compass on its coverage-thinned samples (raises the fit's FitError)."""
-        from gcs_magcal.fit import fit
+        """Fit one compass on its coverage-thinned samples (raises the fit's FitError).
+
+        Heavy (yaw and tilt): the fit's own model selection decides what the samples determine,
+        relative to the calibration in force, which keeps the rest (``fit_from_current``); the
+        field strength and inclination are IGRF's at the vehicle when its position is known.
+        """
+        from gcs_magcal.firmware import FirmwareError
+        from gcs_magcal.fit import fit, fit_from_current
 
         samples = track.coverage.kept_ut
         if not self.config.heavy:
             return fit(samples, field_strength=self.expected_strength_ut, model="auto")
-        # Yaw-and-tilt: the data cannot pin a soft-iron matrix, so keep the vehicle's current one
-        # A₀ and fit only a sphere to y = A₀ x: A₀ (x − b) = y − A₀ b, so b = A₀⁻¹ c and A = s A₀.
-        current = self.current_calibration(track.instance)
-        a0 = current.matrix / np.cbrt(max(np.linalg.det(current.matrix), 1e-12))
-        result = fit(samples @ a0.T, field_strength=self.expected_strength_ut, model="offset")
-        inner = result.calibration
-        cal = Calibration(np.linalg.solve(a0, inner.offset), inner.matrix @ a0, inner.field_strength)
-        a0_inv = np.linalg.inv(a0)
-        cov = np.asarray(getattr(result, "covariance", np.diag(np.square(result.offset_std))))[:3, :3]
-        std = np.sqrt(np.clip(np.diag(a0_inv @ cov @ a0_inv.T), 0.0, None))
-        return dataclasses.replace(result, calibration=cal, offset_std=std)
+        try:
+            current = self.current_calibration(track.instance)
+        except (KeyError, ValueError, FirmwareError):  # nothing known in force: keep the identity
+            current = Calibration(np.zeros(3), np.eye(3), self.expected_strength_ut or 1.0)
+        return fit_from_current(samples, current, self.expected_strength_ut, model="auto",
+                                inclination_deg=self.inclination_deg)
 
     def _live_fit(self, track: CompassTrack) -> None:
         from gcs_magcal.fit import FitError
@@ -503,6 +524,7 @@ class CalibrationSession:
 
         outcomes = []
         accepted: dict[int, Calibration] = {}
+        need = self.coverage_need()
         for index, track in sorted(self.tracks.items()):
             outcome = CompassOutcome(index, track.device_id, track.coverage.kept_ut, track.coverage.fraction,
                                      received=track.n_samples)
@@ -519,13 +541,16 @@ class CalibrationSession:
             outcome.fit = result
             decision = evaluate(result, outcome.raw_ut, firmware=self.firmware, params=self.params,
                                 stream_index=index, coverage_fraction=outcome.coverage,
+                                coverage_need=need, coverage_mask=track.coverage.mask,
                                 expected_strength_ut=self.expected_strength_ut,
                                 sensor_noise_ut=self.config.sensor_noise_ut, current=outcome.current,
-                                policy=self._gate_policy(), force=self.config.force)
+                                force=self.config.force)
             outcome.accepted = decision.accepted
             outcome.reasons = list(decision.reasons)
             outcome.warnings = list(decision.warnings) + ([self.slot_warnings[index]]
                                                           if index in self.slot_warnings else [])
+            if self.config.heavy:
+                outcome.warnings.append(_kept_note(result))
             target_id = None if device_ids is None else device_ids.get(index)
             if device_ids is not None and (target_id is None or (track.device_id and target_id != track.device_id)):
                 outcome.accepted = False
@@ -538,20 +563,6 @@ class CalibrationSession:
                 accepted[index] = result.calibration
         self.outcomes = outcomes
         self.plan = make_plan(self.firmware, self.params, accepted) if accepted else None
-
-    def _gate_policy(self) -> Any:
-        """The gate's tolerances: the defaults, except that a yaw-and-tilt session can only ever
-        light the sections a tilted vehicle reaches, so its coverage minimum is scaled to those
-        (the coach's tilt mode asks for 75 % of them; a little margin for section edges)."""
-        from gcs_magcal.gate import GatePolicy
-
-        if not self.config.heavy:
-            return None
-        from gcs_magcal.coach import Coach
-        from gcs_magcal.coverage import NUM_SECTIONS
-
-        reachable = int(Coach("tilt").reachable_sections(self.field_ned_ut).sum())
-        return GatePolicy(coverage_min=0.7 * reachable / NUM_SECTIONS)
 
     def retarget(self, params: Mapping[str, float]) -> None:
         """In REVIEW: judge and plan the fits again for another vehicle's parameters (replay --upload)."""
@@ -576,3 +587,13 @@ class CalibrationSession:
         ev.LinkLostEvent: _on_link_lost, ev.ReviewDecision: _on_review, ev.UploadFinished: _on_upload,
         ev.VerifyFinished: _on_verify, ev.DeviceIdsEvent: _on_device_ids,
     }
+
+
+def _kept_note(result: Any) -> str:
+    """Heavy mode: which parameters the samples determined and which the current calibration keeps."""
+    kept = tuple(getattr(result, "kept_parameters", ()))
+    held = " with the field strength held at IGRF's" if getattr(result, "radius_held", False) else ""
+    if not kept:
+        return f"yaw-and-tilt: the samples determined every parameter (model {result.model}{held}); nothing kept"
+    return (f"yaw-and-tilt: the samples determined model {result.model}{held}; kept from the current "
+            f"calibration: {', '.join(kept)}")

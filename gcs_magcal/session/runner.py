@@ -603,22 +603,12 @@ def say_exported(say: Callable[[str], None], exported: dict[str, str]) -> None:
 
 
 def coach_factory_for(config: SessionConfig) -> Callable[[], Any]:
-    """One Coach per compass, never done before the gate's coverage is reached.
-
-    The coach's own "done" asks for fewer sections than the gate accepts (and the final fit can
-    move a sample across a section edge), so a full-mode coach is given the gate's minimum plus
-    a margin of two sections: "done" on the screen then means the gate will not refuse coverage.
-    """
-    import math
-
+    """One Coach per compass; it asks for the coverage the gate needs (gcs_magcal.coverage_need)."""
     from gcs_magcal.coach import Coach
-    from gcs_magcal.coverage import NUM_SECTIONS
-    from gcs_magcal.gate import GatePolicy
 
     if config.heavy:
-        return lambda: Coach("tilt")
-    needed = min(NUM_SECTIONS, math.ceil(GatePolicy().coverage_min * NUM_SECTIONS) + 2)
-    return lambda: Coach("full", min_sections=needed)
+        return lambda: Coach("tilt", max_tilt_deg=config.max_tilt_deg)
+    return lambda: Coach("full")
 
 
 def exit_code_for(session: CalibrationSession, report: dict[str, Any]) -> int:

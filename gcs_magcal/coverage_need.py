@@ -1,0 +1,107 @@
+"""How much of the sphere a calibration must cover: the one rule the coach and the gate share.
+
+Coverage is counted on ArduPilot's 80-section grid of body-field directions
+(:mod:`gcs_magcal.coverage`). A vehicle turned freely reaches all 80 sections. One that can only
+be yawed and tipped (a heavy vehicle) reaches only the directions the earth field f takes in the
+body under those attitudes: with R = R_z(ψ) · R_k(θ) (yaw ψ, then a tilt θ ≤ θ_max about a
+horizontal axis k), the body field is Rᵀ f; θ is the angle between the body's down axis and the
+vertical, so "30°" means 30° whichever way the vehicle leans.
+
+A calibration needs :data:`COVERAGE_FRACTION` (75 %) of the *reachable* sections lit. The gate
+refuses less; the coach asks for a small margin more, because the final fit moves the centre a
+little and a sample near a section edge may cross it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gcs_magcal.coverage import NUM_SECTIONS, sections_of
+
+#: fraction of the reachable sections a calibration must light
+COVERAGE_FRACTION = 0.75
+# Where the field points when the session does not know (mid-northern latitudes, 60° down).
+DEFAULT_FIELD_NED = np.array([math.cos(math.radians(60)), 0.0, math.sin(math.radians(60))])
+
+
+@dataclass(frozen=True, eq=False)
+class CoverageNeed:
+    """``reachable`` (80 bools): the sections the vehicle can reach; ``fraction`` of them needed.
+
+    ``max_tilt_deg`` is None for a vehicle that can be turned every way.
+    """
+
+    reachable: NDArray[np.bool_]
+    fraction: float = COVERAGE_FRACTION
+    max_tilt_deg: float | None = None
+
+    @property
+    def n_reachable(self) -> int:
+        return int(np.count_nonzero(self.reachable))
+
+    @property
+    def n_needed(self) -> int:
+        """Sections to light: ⌈fraction · reachable⌉ (60 of 80 for a full sphere)."""
+        return math.ceil(self.fraction * self.n_reachable - 1e-9)
+
+    def n_lit(self, mask: ArrayLike) -> int:
+        """Reachable sections lit in ``mask`` (80 bools)."""
+        return int(np.count_nonzero(np.asarray(mask, dtype=bool) & self.reachable))
+
+    def met(self, mask: ArrayLike) -> bool:
+        return self.n_lit(mask) >= self.n_needed
+
+    def describe(self) -> str:
+        """The vehicle's freedom in the pilot's words."""
+        if self.max_tilt_deg is None:
+            return "every orientation"
+        return f"yaw with tilts up to {self.max_tilt_deg:.0f}°"
+
+
+def full_sphere(fraction: float = COVERAGE_FRACTION) -> CoverageNeed:
+    """A vehicle turned every way: all 80 sections reachable."""
+    return CoverageNeed(np.ones(NUM_SECTIONS, dtype=bool), fraction)
+
+
+def tilted_attitudes(max_tilt_deg: float, *, yaw_step_deg: float = 3.0, n_tilts: int = 7,
+                     n_azimuths: int = 16) -> NDArray[np.float64]:
+    """Attitudes q = q_z(ψ) ⊗ q_k(θ) (body → NED, [w, x, y, z]) on a grid: ψ every ``yaw_step_deg``,
+    θ in ``n_tilts`` steps from 0 to ``max_tilt_deg``, the tilt axis k = (cos a, sin a, 0) at
+    ``n_azimuths`` azimuths a. (N, 4)."""
+    yaw = np.radians(np.arange(0.0, 360.0, yaw_step_deg))
+    tilt = np.radians(np.linspace(0.0, max_tilt_deg, n_tilts))
+    az = np.linspace(0.0, 2 * np.pi, n_azimuths, endpoint=False)
+    y, t, a = (g.ravel() for g in np.meshgrid(yaw, tilt, az, indexing="ij"))
+    cy, sy, ct, st = np.cos(y / 2), np.sin(y / 2), np.cos(t / 2), np.sin(t / 2)
+    kx, ky = np.cos(a), np.sin(a)
+    # Hamilton product (cy, 0, 0, sy) ⊗ (ct, st·kx, st·ky, 0)
+    return np.column_stack([cy * ct, st * (cy * kx - sy * ky), st * (cy * ky + sy * kx), sy * ct])
+
+
+def body_field_directions(q_wxyz: ArrayLike, field_ned: ArrayLike) -> NDArray[np.float64]:
+    """Unit body-frame field Rᵀ f̂ for each attitude (N, 4) → (N, 3)."""
+    q = np.asarray(q_wxyz, dtype=float).reshape(-1, 4)
+    f = np.asarray(field_ned, dtype=float)
+    f = f / np.linalg.norm(f)
+    w, v = q[:, :1], q[:, 1:]
+    # Rᵀ f is f rotated by the conjugate (w, −v): f − 2w (v × f) + 2 v × (v × f)
+    vxf = np.cross(v, f)
+    return f - 2 * w * vxf + 2 * np.cross(v, vxf)
+
+
+def yaw_and_tilt(field_ned_ut: ArrayLike | None, max_tilt_deg: float, *, frame_to_body: ArrayLike | None = None,
+                 fraction: float = COVERAGE_FRACTION) -> CoverageNeed:
+    """The need of a vehicle yawed freely and tilted at most ``max_tilt_deg`` in a field
+    ``field_ned_ut`` (None: :data:`DEFAULT_FIELD_NED`). ``frame_to_body``: rotation from the
+    fitting frame (where coverage is counted) to the body, identity by default."""
+    f = DEFAULT_FIELD_NED if field_ned_ut is None else np.asarray(field_ned_ut, dtype=float)
+    u_body = body_field_directions(tilted_attitudes(max_tilt_deg), f)
+    u_fit = u_body if frame_to_body is None else u_body @ np.asarray(frame_to_body, dtype=float).reshape(3, 3)
+    reachable = np.zeros(NUM_SECTIONS, dtype=bool)
+    sections = sections_of(u_fit)
+    reachable[sections[sections >= 0]] = True
+    return CoverageNeed(reachable, fraction, float(max_tilt_deg))
