@@ -10,6 +10,7 @@ vehicle is untouched, and ``restore`` of the exported file then puts exactly the
 """
 
 import json
+import os
 import re
 from pathlib import Path
 
@@ -98,13 +99,19 @@ def test_calibrate_without_yes_still_exports_and_restore_applies_it(tmp_path, ca
         assert after[name] == pytest.approx(value, rel=1e-6, abs=1e-9), name
 
 
-def test_demo_exports_both_files(tmp_path, capsys):
+def test_demo_exports_both_files(tmp_path, capsys, monkeypatch):
+    home = tmp_path / "home"  # nothing may land in the user's home: sessions and backups follow the variables
+    home.mkdir()
+    monkeypatch.setenv("HOME", str(home))
     param, qgc = tmp_path / "demo.param", tmp_path / "demo.params"
     code = main(["demo", "--json", "--speed", "8", "--export-param", str(param), "--export-qgc", str(qgc)])
     captured = capsys.readouterr()
     assert code == 0, captured.err[-3000:]
     report = json.loads(captured.out)
     assert report["uploaded"] is True and report["exported"] == {"param": str(param), "qgc": str(qgc)}
+    assert list(home.iterdir()) == []
+    assert Path(report["session_dir"]).is_relative_to(os.environ["GCS_MAGCAL_SESSIONS_DIR"])
+    assert Path(report["backup"]).is_relative_to(os.environ["GCS_MAGCAL_BACKUP_DIR"])
     plan = plan_of(report)
     assert_file_holds(param, plan)
     assert_file_holds(qgc, plan)
