@@ -36,7 +36,7 @@ class Ellipsoid:
         Raises NotPositiveDefiniteError for a degenerate shape (det 0 or not finite, as an early
         live fit on a few samples can give) instead of returning inf/nan with a warning.
         """
-        det = abs(float(np.linalg.det(self.shape)))
+        det = abs(float(np.linalg.det(self.shape))) if np.all(np.isfinite(self.shape)) else 0.0
         if not (np.isfinite(det) and det > 0):
             raise NotPositiveDefiniteError("the fitted surface is degenerate (its matrix is singular)", _NOT_PD_HINT)
         return det ** (-1.0 / 3.0)
