@@ -51,10 +51,10 @@ def add_gate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="accept fits the safety gate refuses (warnings are still shown)")
 
 
-def add_signing_argument(parser: argparse.ArgumentParser) -> None:
+def add_signing_argument(parser: argparse.ArgumentParser, when: str = "") -> None:
     parser.add_argument("--signing-key", type=Path, metavar="FILE",
-                        help="sign MAVLink 2 with this key (32 raw bytes or 64 hex digits, the vehicle's key); "
-                             "unsigned frames from the vehicle are then ignored")
+                        help=f"{when}sign MAVLink 2 with this key (32 raw bytes or 64 hex digits, the vehicle's "
+                             f"key); unsigned frames from the vehicle are then ignored")
 
 
 def signing_key(args: argparse.Namespace) -> bytes | None:

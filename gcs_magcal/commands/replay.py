@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_gate_arguments(parser)
     parser.add_argument("--upload", metavar="URL", help="write the accepted calibration to the vehicle at URL")
     parser.add_argument("--baud", type=int, help="serial baud rate for --upload")
-    add_signing_argument(parser)
+    add_signing_argument(parser, "with --upload: ")
     parser.add_argument("--yes", action="store_true", help="with --upload: write without asking")
     parser.add_argument("--heavy", action="store_true",
                         help="the recording is yaw and tilt only: fit the offsets, keep the soft-iron matrix")
