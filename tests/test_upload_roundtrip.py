@@ -101,7 +101,7 @@ def test_fit_upload_verify_round_trip(tmp_path, autopilot):
             ideal = spec["ideal_params"]
             if autopilot == "ardupilot":
                 sfx = ("", "2", "3")[index]
-                assert next(r for d, r in report.commands if f"compass {index + 1}" in d) == 0
+                assert next(r for d, r in report.commands if f"compass {index}'s" in d) == 0
                 assert held[f"COMPASS_DEV_ID{sfx}"] == spec["device_id"]  # saved by SET_SENSOR_OFFSETS
                 for ax in "XYZ":  # OFS in mG, added: a sign or unit slip is hundreds of mG off
                     assert held[f"COMPASS_OFS{sfx}_{ax}"] == pytest.approx(ideal[f"COMPASS_OFS{sfx}_{ax}"], abs=5.0)
