@@ -195,3 +195,26 @@ def test_signing_key_refused_with_the_mavsdk_backend(tmp_path, capsys):
     code = main(["calibrate", "tcp:127.0.0.1:9", "--backend", "mavsdk", "--signing-key", str(key_file)])
     err = capsys.readouterr().err
     assert code == 4 and "pymavlink backend" in err
+
+
+def test_replay_upload_through_a_signing_vehicle_exports_what_it_wrote(tmp_path, capsys):
+    recording = Path(__file__).resolve().parents[1] / "recordings" / "ardupilot_3compass_tumble.tlog"
+    key_file = tmp_path / "vehicle.key"
+    key_file.write_bytes(KEY)
+    exported = tmp_path / "uploaded.params"
+    # seed 0 is the vehicle the recording was made on (same device ids)
+    with SimVehicle("ardupilot", seed=0, motion="still", speed=8.0) as sim, \
+            SigningBridge(sim.listen_tcp(), KEY) as bridge:
+        code = main(["replay", str(recording), "--upload", f"tcp:127.0.0.1:{bridge.port}", "--signing-key",
+                     str(key_file), "--yes", "--json", "--export-qgc", str(exported)])
+        captured = capsys.readouterr()
+        after = sim.params
+    assert code == 0, captured.err[-3000:]
+    assert bridge.dropped == 0 and bridge.signed_in > 20
+    report = json.loads(captured.out)
+    assert report["uploaded"] and report["verified"] and report["exported"] == {"qgc": str(exported)}
+    from_file = read_param_file(exported)
+    written = {k: v for c in report["compasses"] for k, v in c["params"].items()}
+    assert set(from_file) == set(written) and len(written) == 30
+    for name, value in from_file.items():  # the file holds what the vehicle now holds
+        assert after[name] == pytest.approx(value, rel=1e-6, abs=1e-9), name
