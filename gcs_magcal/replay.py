@@ -189,8 +189,8 @@ def scan_dataflash(path: Path) -> Recording:
 
 def dataflash_events(recording: Recording) -> Iterator[Any]:
     """Events of a DataFlash log: PARM → ParamEvent, MAG* → SampleEvent, GPS → position, ATT → attitude."""
+    from gcs_magcal.attitude import q_from_euler
     from gcs_magcal.firmware.base import FirmwareError, MotorState, Sample
-    from gcs_magcal.session.sources import euler_to_q
 
     firmware = recording.firmware
     params: dict[str, float] = {}
@@ -205,7 +205,7 @@ def dataflash_events(recording: Recording) -> Iterator[Any]:
                 yield ev.PositionEvent(float(msg.Lat), float(msg.Lng), float(msg.Alt))
         elif kind == "ATT":
             yield ev.AttitudeEvent(int(msg.TimeUS),
-                                   euler_to_q(*(math.radians(getattr(msg, a)) for a in ("Roll", "Pitch", "Yaw"))))
+                                   q_from_euler(*(math.radians(getattr(msg, a)) for a in ("Roll", "Pitch", "Yaw"))))
         else:
             instance = _mag_instance(msg)
             if instance is None:

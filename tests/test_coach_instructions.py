@@ -9,8 +9,9 @@ import math
 import numpy as np
 import pytest
 
+from gcs_magcal.attitude import q_angle_deg, q_from_euler, q_to_euler, q_to_matrix
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coach import Coach, describe_attitude, q_angle_deg, q_from_euler, q_to_euler, q_to_matrix
+from gcs_magcal.coach import Coach, describe_attitude
 from gcs_magcal.coverage import SECTION_CENTRES, CoverageMap
 
 F = np.array([21.5, 1.5, 43.0])

@@ -4,8 +4,9 @@ import math
 
 import numpy as np
 
+from gcs_magcal.attitude import q_from_euler, q_to_matrix
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coach import Coach, q_from_euler, q_to_matrix
+from gcs_magcal.coach import Coach
 from gcs_magcal.coverage import CoverageMap
 
 F = np.array([21.5, 1.5, 43.0])

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from gcs_magcal import fit
+from gcs_magcal.attitude import q_from_euler, q_to_matrices
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coach import Coach, q_from_euler, q_to_matrices
+from gcs_magcal.coach import Coach
 from gcs_magcal.coverage import SECTION_CENTRES, CoverageMap
 from gcs_magcal.fit import FitError
 

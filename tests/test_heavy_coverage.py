@@ -11,8 +11,9 @@ import math
 import numpy as np
 import pytest
 
+from gcs_magcal.attitude import q_from_euler, q_to_matrix
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coach import Coach, q_from_euler, q_to_matrix
+from gcs_magcal.coach import Coach
 from gcs_magcal.coverage import NUM_SECTIONS, SECTION_CENTRES, CoverageMap
 from gcs_magcal.coverage_need import full_sphere, tilted_attitudes, yaw_and_tilt
 from gcs_magcal.firmware import get_firmware

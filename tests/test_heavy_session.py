@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gcs_magcal.attitude import q_to_matrix
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coach import q_to_matrix
 from gcs_magcal.errors import ExitCode
 from gcs_magcal.report import level_heading_error_deg
 from gcs_magcal.session.machine import SessionConfig, State

@@ -245,7 +245,8 @@ def test_realtime_replay_keeps_the_recorded_pace(tmp_path) -> None:
 
 def test_telemetry_attitude_from_euler_and_quaternion_agree() -> None:
     """ATTITUDE (ZYX Euler) and ATTITUDE_QUATERNION give the same body→NED quaternion."""
-    from gcs_magcal.link.samples import Telemetry, euler_to_quaternion
+    from gcs_magcal.attitude import q_from_euler as euler_to_quaternion
+    from gcs_magcal.link.samples import Telemetry
 
     mav = mavlink2.MAVLink(None, 1, 1)
     roll, pitch, yaw = 0.3, -0.4, 2.5

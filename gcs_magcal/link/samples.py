@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from gcs_magcal.attitude import q_from_euler
 from gcs_magcal.errors import LinkError
 
 if TYPE_CHECKING:
@@ -30,15 +31,6 @@ REBOOT_JUMP_S = 2.0
 # Messages the decoder follows besides the magnetometers: calibration changes, motor state.
 _STATE_TYPES = ("PARAM_VALUE", "PARAM_SET", "HEARTBEAT", "SYS_STATUS", "VFR_HUD")
 _TELEMETRY_TYPES = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT")
-
-
-def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """[w, x, y, z] body→NED for ZYX Euler angles (MAVLink ATTITUDE): q = q_z(ψ) ⊗ q_y(θ) ⊗ q_x(φ)."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
 
 
 @dataclass(frozen=True)
@@ -64,7 +56,7 @@ class Telemetry:
         kind = msg.get_type()
         if kind == "ATTITUDE":
             return Telemetry(msg.time_boot_ms * 1000, msg.roll, msg.pitch, msg.yaw,
-                             euler_to_quaternion(msg.roll, msg.pitch, msg.yaw),
+                             q_from_euler(msg.roll, msg.pitch, msg.yaw),
                              self.lat_deg, self.lon_deg, self.alt_m, self.position_source)
         if kind == "ATTITUDE_QUATERNION":  # q1..q4 = w, x, y, z body→NED; Euler from it (ZYX)
             w, x, y, z = msg.q1, msg.q2, msg.q3, msg.q4

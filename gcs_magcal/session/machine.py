@@ -237,69 +237,6 @@ class CalibrationSession:
         else:
             self.fail(event.message or "verification failed", event.hint, ExitCode.REFUSED)
 
-    def _on_failed(self, event: ev.Failed) -> None:
-        self.fail(event.reason, event.hint, event.exit_code)
-
-    def _on_connected(self, event: ev.Connected) -> None:
-        if self.state is State.CONNECT:
-            self._go(State.READ_PARAMS, f"heard {event.autopilot} system {event.target_system}")
-
-    def _on_params_read(self, event: ev.ParamsRead) -> None:
-        if self.state is State.READ_PARAMS:
-            self.params = dict(event.params)
-            self._open_tracks()
-
-    def _on_param(self, event: ev.ParamEvent) -> None:
-        self.params[event.name] = float(event.value)
-
-    def _on_sample_event(self, event: ev.SampleEvent) -> None:
-        if self.state is State.COLLECT:
-            self._on_sample(event.sample)
-
-    def _on_attitude(self, event: ev.AttitudeEvent) -> None:
-        self.attitude_q = np.asarray(event.q_wxyz, dtype=float)
-        for track in self.tracks.values():
-            if track.coach is not None:
-                track.coach.observe_attitude(event.time_us, self.attitude_q)
-
-    def _on_device_ids(self, event: ev.DeviceIdsEvent) -> None:
-        self.reported_device_ids.update({int(k): int(v) for k, v in event.device_ids.items()})
-
-    def _on_stop(self, event: ev.StopCollect) -> None:
-        if self.state is State.COLLECT:
-            self._go(State.FIT, event.reason)
-
-    def _on_link_lost(self, event: ev.LinkLostEvent) -> None:
-        if self.state is State.COLLECT:
-            self.fail(f"the link to the vehicle was lost during collection ({event.reason})",
-                      exit_code=ExitCode.LINK)
-
-    def _on_review(self, event: ev.ReviewDecision) -> None:
-        if self.state is not State.REVIEW:
-            return
-        if event.upload and self.plan is not None:
-            self._go(State.UPLOAD, "the pilot said yes")
-        else:
-            self._go(State.DONE, "nothing to upload" if event.upload else "the pilot said no")
-
-    def _on_upload(self, event: ev.UploadFinished) -> None:
-        if self.state is not State.UPLOAD:
-            return
-        self.upload_result = event
-        if event.ok:
-            self._go(State.VERIFY, event.message or "parameters written and confirmed")
-        else:
-            self.fail(event.message or "the upload did not complete")
-
-    def _on_verify(self, event: ev.VerifyFinished) -> None:
-        if self.state is not State.VERIFY:
-            return
-        self.verify_result = event
-        if event.ok:
-            self._go(State.DONE, event.message or "verified")
-        else:
-            self.fail(event.message or "verification failed", event.hint, ExitCode.REFUSED)
-
     def feed(self, events: Iterable[Any]) -> None:
         for event in events:
             self.handle(event)
@@ -426,16 +363,19 @@ class CalibrationSession:
     def _fit(self, track: CompassTrack) -> Any:
         """Fit one compass on its coverage-thinned samples (raises the fit's FitError).
 
+        The field strength and inclination are IGRF's at the vehicle when its position is known
+        (the inclination sets the predicted heading error the coach's completion waits on).
+
         Heavy (yaw and tilt): the fit's own model selection decides what the samples determine,
-        relative to the calibration in force, which keeps the rest (``fit_from_current``); the
-        field strength and inclination are IGRF's at the vehicle when its position is known.
+        relative to the calibration in force, which keeps the rest (``fit_from_current``).
         """
         from gcs_magcal.firmware import FirmwareError
         from gcs_magcal.fit import fit, fit_from_current
 
         samples = track.coverage.kept_ut
         if not self.config.heavy:
-            return fit(samples, field_strength=self.expected_strength_ut, model="auto")
+            return fit(samples, field_strength=self.expected_strength_ut, model="auto",
+                       inclination_deg=self.inclination_deg)
         try:
             current = self.current_calibration(track.instance)
         except (KeyError, ValueError, FirmwareError):  # nothing known in force: keep the identity

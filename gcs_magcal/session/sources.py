@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from gcs_magcal.attitude import q_from_euler
 from gcs_magcal.session import events as ev
 
 ATTITUDE_TYPES = frozenset({"ATTITUDE_QUATERNION", "ATTITUDE"})
@@ -35,15 +36,6 @@ def _param_name(msg: Any) -> str:
     if isinstance(name, bytes):
         name = name.decode("ascii", "replace")
     return name.rstrip("\x00")
-
-
-def euler_to_q(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """ZYX Euler angles (MAVLink ATTITUDE) to a [w, x, y, z] quaternion, body → NED."""
-    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
-    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
-    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
-    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
 
 
 class MessageEvents:
@@ -79,7 +71,7 @@ class MessageEvents:
         elif kind == "ATTITUDE" and not self._have_quaternion:
             angles = (msg.roll, msg.pitch, msg.yaw)
             if np.all(np.isfinite(angles)):
-                yield ev.AttitudeEvent(int(msg.time_boot_ms) * 1000, euler_to_q(*angles))
+                yield ev.AttitudeEvent(int(msg.time_boot_ms) * 1000, q_from_euler(*angles))
         elif kind == "GLOBAL_POSITION_INT":
             if msg.lat != 0 or msg.lon != 0:
                 yield ev.PositionEvent(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
