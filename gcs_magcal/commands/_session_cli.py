@@ -51,6 +51,22 @@ def add_gate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="accept fits the safety gate refuses (warnings are still shown)")
 
 
+def add_heavy_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--heavy", action="store_true",
+                        help="a vehicle that cannot be turned over: yaw and tilt only; the fit decides what "
+                             "the samples determine and keeps the rest from the current calibration")
+    parser.add_argument("--max-tilt", type=positive_float, default=30.0, metavar="DEG",
+                        help="with --heavy: the most the vehicle can be tilted from level (default 30°)")
+
+
+def session_config(args: argparse.Namespace) -> Any:
+    """The session settings the command line chose (compasses, --force, --heavy/--max-tilt)."""
+    from gcs_magcal.session.machine import SessionConfig
+
+    return SessionConfig(compasses=getattr(args, "compass", None), force=getattr(args, "force", False),
+                         heavy=args.heavy, max_tilt_deg=args.max_tilt)
+
+
 def add_signing_argument(parser: argparse.ArgumentParser, when: str = "") -> None:
     parser.add_argument("--signing-key", type=Path, metavar="FILE",
                         help=f"{when}sign MAVLink 2 with this key (32 raw bytes or 64 hex digits, the vehicle's "

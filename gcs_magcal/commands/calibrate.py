@@ -15,11 +15,13 @@ from pathlib import Path
 from gcs_magcal.commands._session_cli import (
     add_export_arguments,
     add_gate_arguments,
+    add_heavy_arguments,
     add_output_arguments,
     add_signing_argument,
     emit,
     export_paths,
     human_stream,
+    session_config,
     signing_key,
     terminal_views,
 )
@@ -39,9 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", metavar="TLOG", type=Path,
                         help="continue a session: re-read the samples of its tlog (and of every session it "
                              "continued), then keep collecting")
-    parser.add_argument("--heavy", action="store_true",
-                        help="vehicle cannot be turned over: yaw and tilt only, fit the offsets and keep the "
-                             "current soft-iron matrix")
+    add_heavy_arguments(parser)
     parser.add_argument("--sessions-dir", type=Path, metavar="DIR",
                         help="where session folders (tlog, report) go (default ~/.local/share/gcs-magcal/sessions)")
     parser.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
@@ -49,12 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gcs_magcal.session.machine import SessionConfig
     from gcs_magcal.session.runner import LiveOptions, SessionRunner
 
     key = signing_key(args)
     export_param, export_qgc = export_paths(args)
-    config = SessionConfig(compasses=args.compass, force=args.force, heavy=args.heavy)
+    config = session_config(args)
     options = LiveOptions(url=args.url, baud=args.baud, sysid=args.sysid, config=config, yes=args.yes,
                           resume=args.resume, sessions_dir=args.sessions_dir, rerun=args.rerun,
                           rerun_save=Path(args.rerun_save) if args.rerun_save else None, backend=args.backend,

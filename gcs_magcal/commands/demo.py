@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_export_arguments(parser)
     parser.add_argument("--speed", type=positive_float, default=4.0,
                         help="simulated time runs this many times faster than real time (default 4)")
+    parser.add_argument("--heavy", action="store_true",
+                        help="a heavy vehicle: the simulated pilot cannot tilt it past 30°; the coach's "
+                             "yaw-and-tilt mode and the heavy fit are used")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated vehicle's compass errors")
     parser.add_argument("--sessions-dir", type=Path, metavar="DIR",
                         help="where the session folder (tlog, report) goes")
@@ -74,10 +77,11 @@ def run(args: argparse.Namespace) -> int:
     from gcs_magcal.session.machine import SessionConfig
     from gcs_magcal.session.runner import LiveOptions, SessionRunner
     from gcs_magcal.sim import SimVehicle
+    from gcs_magcal.sim.motion import HEAVY_MAX_TILT_DEG
 
     out = human_stream(args)
     export_param, export_qgc = export_paths(args)
-    sim = SimVehicle(args.autopilot, seed=args.seed, motion="follow", speed=args.speed)
+    sim = SimVehicle(args.autopilot, seed=args.seed, motion="heavy" if args.heavy else "follow", speed=args.speed)
     port = sim.listen_tcp("127.0.0.1", 0)
     with sim:
         print(f"simulated {args.autopilot} vehicle on tcp:127.0.0.1:{port} (×{args.speed:g} speed, "
@@ -88,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
             if advice.target_q is not None:
                 sim.set_target_attitude(advice.target_q)
 
-        options = LiveOptions(url=f"tcp:127.0.0.1:{port}", config=SessionConfig(), yes=True,
+        config = SessionConfig(heavy=args.heavy, max_tilt_deg=HEAVY_MAX_TILT_DEG)
+        options = LiveOptions(url=f"tcp:127.0.0.1:{port}", config=config, yes=True,
                               sessions_dir=args.sessions_dir, rerun=args.rerun,
                               rerun_save=Path(args.rerun_save) if args.rerun_save else None,
                               export_param=export_param, export_qgc=export_qgc)

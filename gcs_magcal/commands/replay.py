@@ -19,10 +19,12 @@ from pathlib import Path
 from gcs_magcal.commands._session_cli import (
     add_export_arguments,
     add_gate_arguments,
+    add_heavy_arguments,
     add_signing_argument,
     emit,
     export_paths,
     human_stream,
+    session_config,
     signing_key,
 )
 
@@ -35,8 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baud", type=int, help="serial baud rate for --upload")
     add_signing_argument(parser, "with --upload: ")
     parser.add_argument("--yes", action="store_true", help="with --upload: write without asking")
-    parser.add_argument("--heavy", action="store_true",
-                        help="the recording is yaw and tilt only: fit the offsets, keep the soft-iron matrix")
+    add_heavy_arguments(parser)
     add_export_arguments(parser)
 
 
@@ -44,14 +45,14 @@ def run(args: argparse.Namespace) -> int:
     from gcs_magcal.errors import ExitCode
     from gcs_magcal.replay import replay
     from gcs_magcal.report import build_report, format_report
-    from gcs_magcal.session.machine import SessionConfig, State
+    from gcs_magcal.session.machine import State
     from gcs_magcal.session.runner import LiveOptions, SessionRunner, say_exported
     from gcs_magcal.session.store import export_plan
 
     out = human_stream(args)
     key = signing_key(args) if args.upload is not None else None
     export_param, export_qgc = export_paths(args)
-    config = SessionConfig(compasses=args.compass, force=args.force, heavy=args.heavy)
+    config = session_config(args)
 
     def progress(n: int) -> None:
         if n and out.isatty():

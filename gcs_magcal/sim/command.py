@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from gcs_magcal.errors import ExitCode, InputError, LinkError
+from gcs_magcal.sim.motion import MOTIONS
 
 DEFAULT_LISTEN = "tcp:127.0.0.1:5760"
 
@@ -30,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--serial", action="store_true", help="open a pseudo-terminal and print its device path")
     parser.add_argument("--truth", type=Path, metavar="FILE.json",
                         help="load the vehicle's true compass errors from FILE, or write them there if it is missing")
-    parser.add_argument("--motion", choices=("still", "tumble", "yaw", "sides", "follow"), default="still")
+    parser.add_argument("--motion", choices=MOTIONS, default="still")
     parser.add_argument("--speed", type=float, default=1.0, help="sim-time multiplier (4 = four times real time)")
     parser.add_argument("--params", type=Path, metavar="FILE", help="persist parameters here across restarts")
     parser.add_argument("--seed", type=int, default=0, help="seed of the generated truth and the noise")
