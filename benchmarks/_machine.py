@@ -21,9 +21,10 @@ def _cpu_model() -> str:
 
 def header(title: str, command: str) -> str:
     u = platform.uname()
+    load = os.getloadavg()[0]
+    busy = " (other jobs were running: figures are pessimistic)" if load > 0.7 else " (machine otherwise idle)"
     return (f"# {title}\n\n"
             f"- command: `{command}`\n"
             f"- machine: `{u.system} {u.release} {u.machine}`, {os.cpu_count()} CPUs, {_cpu_model()}\n"
-            f"- Python {sys.version.split()[0]}; load average at start {os.getloadavg()[0]:.2f} "
-            "(the 2 cores are shared with other jobs)\n"
+            f"- Python {sys.version.split()[0]}; load average at start {load:.2f}{busy}\n"
             f"- date: {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')}\n\n")

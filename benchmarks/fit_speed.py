@@ -47,7 +47,7 @@ def main() -> None:
     data = {n: syn.samples(rng, syn.body_directions(rng, n), d, b, 0.5) for n in SIZES}
     md = [header("Fit speed", f"python benchmarks/fit_speed.py --repeats {args.repeats}")]
     md.append(f"Median of {args.repeats} runs (fewer for 100 000: {max(3, args.repeats // 4)}) after a warm-up; "
-              "full sphere, σ = 0.5 µT. Times in ms. Other engineers' jobs shared the 2 cores.\n")
+              "full sphere, σ = 0.5 µT. Times in ms.\n")
     md.append("| method | " + " | ".join(f"N = {n:,}" for n in SIZES) + " | growth 10k→100k |")
     md.append("|---|" + "---:|" * (len(SIZES) + 1))
     verdicts = []
