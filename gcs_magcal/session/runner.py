@@ -161,16 +161,19 @@ class SessionRunner:
             raise  # no vehicle, nothing done: the command line says so in one sentence
         session = self.session
         assert session is not None
+        return self._run_stages(session, self._read_params)
+
+    def _run_stages(self, session: CalibrationSession, start: Callable[[], None]) -> SessionResult:
+        """``start``, then every stage from the session's state on (collect → review → upload →
+        verify). Ctrl-C leaves the vehicle as it was (``_on_interrupt``), an error fails the
+        session with its sentence, and the link is always closed."""
+        stages = ((State.COLLECT, self._collect), (State.REVIEW, self._review),
+                  (State.UPLOAD, self._upload), (State.VERIFY, self._verify))
         try:
-            self._read_params()
-            if session.state is State.COLLECT:
-                self._collect()
-            if session.state is State.REVIEW:
-                self._review()
-            if session.state is State.UPLOAD:
-                self._upload()
-            if session.state is State.VERIFY:
-                self._verify()
+            start()
+            for state, stage in stages:
+                if session.state is state:
+                    stage()
         except KeyboardInterrupt:
             self._on_interrupt()
         except GcsMagcalError as err:
@@ -200,7 +203,8 @@ class SessionRunner:
         self.session = session
         session.observers.append(self._on_transition)
         self._warn_interrupted_uploads()
-        try:
+
+        def connect_and_retarget() -> None:
             self.say(f"connecting to {o.url} …")
             self.link = open_link(o.url, o.baud, sysid=o.sysid, signing_key=o.signing_key,
                                   heartbeat_timeout_s=o.heartbeat_timeout_s, tlog_path=self.tlog, backend=o.backend)
@@ -209,18 +213,8 @@ class SessionRunner:
                                 f"{session.firmware.name}", hint="upload to the vehicle the recording was made on")
             self.say("reading parameters …")
             session.retarget(self.link.params.fetch_all(timeout_s=o.param_timeout_s))
-            self._review()
-            if session.state is State.UPLOAD:
-                self._upload()
-            if session.state is State.VERIFY:
-                self._verify()
-        except KeyboardInterrupt:
-            self._on_interrupt()
-        except GcsMagcalError as err:
-            session.fail(str(err), err.hint, int(err.exit_code))
-        finally:
-            self._close()
-        return self._result()
+
+        return self._run_stages(session, connect_and_retarget)
 
     # -- connect and parameters --------------------------------------------------------------
     def _connect(self) -> None:
