@@ -198,6 +198,18 @@ class MavsdkLink(Link):
         self._record(msg)
         super().dispatch(msg)
 
+    def announce_param_set(self, name: str, value: float, param_type: int) -> None:
+        """Our own PARAM_SET, recorded and shown to subscribers as the pymavlink backend does.
+
+        MAVSDK sends the real frame itself, so without this neither the tlog nor a live
+        MagDecoder would know a calibration change is on its way: samples the vehicle already
+        corrects with the new value would be un-applied with the old one until the read-back.
+        """
+        from gcs_magcal.link.params import param_set_message
+
+        self.dispatch(param_set_message(self.target_system, self.target_component, name, value, param_type,
+                                        self.autopilot == "px4"))
+
     # --- receiving: plugin callbacks → pymavlink messages → subscriptions ------------------------
     def _unit(self, stream: str, vector: Any) -> str:
         unit = self.units.get(stream)
@@ -392,6 +404,8 @@ class MavsdkParams:
         kind = self._kind(name)
         if kind == "int" and value != int(value):
             return ParamResult(name, value, "refused", None, 0, "an integer parameter; nothing was sent")
+        ptype = mavlink2.MAV_PARAM_TYPE_REAL32 if kind == "float" else mavlink2.MAV_PARAM_TYPE_INT32
+        self._link.announce_param_set(name, value, ptype)
         try:
             if kind == "int":
                 self._plugin.set_param_int(name, int(value))
@@ -403,7 +417,6 @@ class MavsdkParams:
         now, why = self._get(name)
         if now is None:
             return ParamResult(name, value, "unknown", None, 1, f"set acknowledged, read-back failed ({why})")
-        ptype = mavlink2.MAV_PARAM_TYPE_REAL32 if kind == "float" else mavlink2.MAV_PARAM_TYPE_INT32
         if values_match(now, value, ptype):
             return ParamResult(name, value, "confirmed", now, 1, "confirmed by read-back")
         return ParamResult(name, value, "mismatch", now, 1, f"the vehicle reports {now:g}")

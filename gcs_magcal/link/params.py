@@ -114,6 +114,13 @@ class _ParamSetRaw(mavlink2.MAVLink_param_set_message):
         return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
 
 
+def param_set_message(target_system: int, target_component: int, name: str, value: float, param_type: int,
+                      bytewise: bool) -> Any:
+    """PARAM_SET of ``value`` as the firmware expects it on the wire (PX4: integers bytewise)."""
+    return _ParamSetRaw(target_system, target_component, name, encode_param_bits(value, param_type, bytewise),
+                        param_type)
+
+
 def param_value_frame(mav: Any, name: str, value: float, param_type: int, bytewise: bool,
                       count: int = 0, index: int = _NO_INDEX) -> bytes:
     """A packed PARAM_VALUE frame (bytes exact, as :class:`_ParamSetRaw`) — for recording a tlog."""
