@@ -42,6 +42,7 @@ from gcs_magcal.firmware.base import (
     decode_device_id,
     float32,
     param_values,
+    quantize_int16_mg,
     symmetric_matrix,
 )
 from gcs_magcal.firmware.profile import load_profile
@@ -247,7 +248,7 @@ class ArduPilotFirmware(FirmwareBase):
         else:
             out_mg = (s * (rows * _MG_PER_UT + ofs_mg)) @ M.T + mot_mg
         if quantize:
-            out_mg = np.clip(np.trunc(out_mg), -32768, 32767)
+            out_mg = quantize_int16_mg(out_mg)
         out = out_mg / _MG_PER_UT
         return out[0] if single else out
 

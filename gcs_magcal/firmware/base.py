@@ -356,6 +356,12 @@ def symmetric_matrix(matrix: ArrayLike, what: str) -> NDArray[np.float64]:
     return (m + m.T) / 2.0
 
 
+def quantize_int16_mg(field_mg: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A field (mG) as both firmwares put it on the wire: int16 milligauss, truncated toward zero
+    (RAW_IMU/SCALED_IMU* xmag..zmag)."""
+    return np.clip(np.trunc(field_mg), -32768, 32767)
+
+
 def as_rows(values: ArrayLike) -> tuple[NDArray[np.float64], bool]:
     """(N, 3) float rows and whether the input was a single (3,) vector."""
     arr = np.asarray(values, dtype=float)

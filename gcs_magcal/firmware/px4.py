@@ -41,11 +41,13 @@ from gcs_magcal.firmware.base import (
     decode_device_id,
     float32,
     param_values,
+    quantize_int16_mg,
     symmetric_matrix,
 )
 from gcs_magcal.firmware.profile import load_profile
 
 _UT_PER_G = UT_PER_UNIT["G"]  # 100
+_MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]  # 10
 
 
 class PX4Firmware(FirmwareBase):
@@ -264,7 +266,7 @@ class PX4Firmware(FirmwareBase):
         self._check_index(stream_index)
         out = np.array(raw_ut, dtype=float)
         if quantize:
-            out = np.clip(np.trunc(out * 10.0), -32768, 32767) / 10.0
+            out = quantize_int16_mg(out * _MG_PER_UT) / _MG_PER_UT
         return out
 
     def correct(
