@@ -27,9 +27,15 @@ class Connected:
 
 @dataclass(frozen=True)
 class ParamsRead:
-    """The vehicle's parameters (every name the session may need)."""
+    """The vehicle's parameters (every name the session may need).
+
+    ``complete``: the vehicle's whole parameter list was received (``param_count`` known and
+    every index 0 … count−1 seen). Only then may a calibration parameter that is missing be
+    taken as absent from this firmware (its identity default), rather than unknown.
+    """
 
     params: Mapping[str, float]
+    complete: bool = False
 
 
 @dataclass(frozen=True)
@@ -65,6 +71,35 @@ class DeviceIdsEvent:
     """The vehicle said which sensor is which stream (PX4's MAG_CAL_REPORT): stream index → device id."""
 
     device_ids: Mapping[int, int]
+
+
+@dataclass(frozen=True)
+class FirmwareVersionEvent:
+    """What the vehicle said of its firmware (AUTOPILOT_VERSION, or the version STATUSTEXT such
+    as ``ArduCopter V4.1.1 BETA5 (66c674c1)``): a name and a version string, either may be empty."""
+
+    name: str
+    version: str
+
+
+@dataclass(frozen=True)
+class OnboardEvent:
+    """Traffic of the autopilot's own calibrator, as seen on the link (live or replayed).
+
+    ``kind``: ``"started"`` / ``"accepted"`` / ``"cancelled"`` (a command we or another GCS
+    sent, or the firmware's own announcement), ``"progress"`` (ArduPilot MAG_CAL_PROGRESS;
+    PX4 ``[cal] … progress <n>``), ``"report"`` (a real result: ArduPilot MAG_CAL_REPORT; PX4
+    placeholder reports never become one), ``"status"`` (a PX4 ``[cal]`` STATUSTEXT line) and
+    ``"failed"``. ``compass_id`` is the firmware's compass number (None: every compass / not
+    said). ``data`` holds the fields of the message as plain Python values (µT for fields,
+    firmware units otherwise, named in the key: ``offset_ut``, ``fitness_mg`` …).
+    """
+
+    time_us: int | None
+    kind: str
+    compass_id: int | None = None
+    text: str = ""
+    data: Mapping[str, Any] | None = None
 
 
 @dataclass(frozen=True)
