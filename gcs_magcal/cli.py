@@ -78,9 +78,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except GcsMagcalError as err:
         if args.debug:
             raise
-        print(f"error: {err}", file=sys.stderr)
-        if err.hint:
-            print(f"  try: {err.hint}", file=sys.stderr)
+        from gcs_magcal.report import fit_width
+
+        print(fit_width(f"error: {err}" + (f"\n  try: {err.hint}" if err.hint else "")), file=sys.stderr)
         return int(err.exit_code)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

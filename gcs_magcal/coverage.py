@@ -210,22 +210,63 @@ class CoverageMap:
         if not np.all(np.isfinite(x)):
             self.n_rejected_nonfinite += 1
             return False
-        if self._n:
-            d = self._kept[: self._n] - x
-            if self._calibration is not None:
-                d = d @ self._calibration.matrix.T
-            if np.min(np.einsum("ij,ij->i", d, d)) < (self._chord * self.radius_ut) ** 2:
-                return False
+        if self._n and self._closer_than(x, (self._chord * self.radius_ut) ** 2, self._n):
+            return False
+        self._keep(x)
+        return True
+
+    def extend(self, raw_ut: ArrayLike) -> int:
+        """Offer many samples (N, 3) in order; returns how many were kept: the decisions of
+        :meth:`add` on each in turn, in bulk.
+
+        A sample is dropped when it is closer than the chord to *any* kept sample, and the kept set
+        only grows, so the samples near one kept before this call are dropped at once: a k-d tree
+        of the kept samples in the metric's frame (A·x; the chord test is |A(x − y)| < chord·R)
+        finds them. Distances within 1e-9 of the limit are decided by :meth:`add`'s own
+        arithmetic. The few others are then offered one by one against the samples kept since.
+        """
+        x = np.asarray(raw_ut, dtype=float).reshape(-1, 3)
+        finite = np.isfinite(x).all(axis=1)
+        self.n_seen += int((~finite).sum())
+        self.n_rejected_nonfinite += int((~finite).sum())
+        x = x[finite]
+        limit = (self._chord * self.radius_ut) ** 2
+        kept_before = self._n
+        if kept_before and len(x):
+            from scipy.spatial import cKDTree
+
+            matrix = self._calibration.matrix if self._calibration is not None else np.eye(3)
+            tree = cKDTree(self._kept[:kept_before] @ matrix.T)
+            distance, _ = tree.query(x @ matrix.T, k=1, distance_upper_bound=1.01 * np.sqrt(limit))
+            d2 = distance ** 2
+            near = d2 < limit * (1 - 1e-9)
+            border = np.flatnonzero(~near & (d2 <= limit * (1 + 1e-9)))
+            if len(border):
+                near[border] = [self._closer_than(row, limit, kept_before) for row in x[border]]
+            self.n_seen += int(near.sum())
+            x = x[~near]
+        n_kept = 0
+        for row in x:  # far from every sample kept before: judged against those kept since
+            self.n_seen += 1
+            if self._n > kept_before and self._closer_than(row, limit, self._n, start=kept_before):
+                continue
+            self._keep(row)
+            n_kept += 1
+        return n_kept
+
+    def _closer_than(self, x: NDArray[np.float64], limit: float, stop: int, start: int = 0) -> bool:
+        """Whether ``x`` lies within the chord of a kept sample ``start … stop − 1`` (add's test)."""
+        d = self._kept[start:stop] - x
+        if self._calibration is not None:
+            d = d @ self._calibration.matrix.T
+        return bool(np.min(np.einsum("ij,ij->i", d, d)) < limit)
+
+    def _keep(self, x: NDArray[np.float64]) -> None:
         if self._n == len(self._kept):
             self._kept = np.concatenate([self._kept, np.empty_like(self._kept)])
         self._kept[self._n] = x
         self._n += 1
         self._dirty = True
-        return True
-
-    def extend(self, raw_ut: ArrayLike) -> int:
-        """Offer many samples (N, 3) in order; returns how many were kept."""
-        return sum(self.add(row) for row in np.atleast_2d(np.asarray(raw_ut, dtype=float)))
 
     @property
     def kept_ut(self) -> NDArray[np.float64]:

@@ -300,3 +300,50 @@ def _check_not_worse(cal: Calibration, current: Calibration | None, raw: np.ndar
     return Check("not_worse", False,
                  f"the new calibration is worse than the one already on the vehicle: the field strength varies "
                  f"by {new:.1%} with it but only {old:.1%} with the current one — keep the current calibration")
+
+
+@dataclass(frozen=True)
+class RotationDecision:
+    """What the mount-rotation check means for the upload (:func:`judge_rotation`).
+
+    ``target``: the rotation to write (None: leave the one in force); ``calibration_frame``:
+    the mount whose body frame the written offsets and matrix must be in (ArduPilot; PX4
+    applies its rotation after them, so nothing moves)."""
+
+    reasons: tuple[str, ...]
+    warnings: tuple[str, ...]
+    target: Any = None  # gcs_magcal.firmware.rotations.Rotation
+
+
+def judge_rotation(check: Any, mount: Any, *, force: bool = False) -> RotationDecision:
+    """Turn a :class:`~gcs_magcal.rotation_check.RotationCheck` into refusals, warnings and the
+    rotation to write.
+
+    * not checked: a warning says so (a CSV fit, no attitude, no position, a custom rotation);
+    * found, external compass: write the rotation found (COMPASS_ORIENTn / CAL_MAGn_ROT);
+    * found, internal compass: refused — its rotation is the board's (AHRS_ORIENTATION /
+      SENS_BOARD_ROT), which also turns the accelerometers; it is reported, not "fixed" here;
+    * no rotation fits, or the one in force does not fit and several others do: refused.
+
+    ``force`` turns the refusals into warnings but never writes a rotation the check does not
+    support: a forced upload keeps the rotation in force.
+    """
+    if not check.checked:
+        return RotationDecision((), (f"mount rotation not checked: {check.reason}",))
+    if check.status == "confirmed":
+        return RotationDecision((), ())
+    if check.status == "ambiguous" and not check.contradicts_in_force:
+        return RotationDecision((), (f"mount rotation: {check.reason}",))
+    target = None
+    if check.status == "found" and mount.external and mount.param:
+        return RotationDecision((), (f"mount rotation: {mount.param} changes from {check.in_force.describe()} to "
+                                     f"{check.found.describe()}: {check.reason}",), check.found)
+    if check.status == "found":
+        reason = (f"internal compass mounted differently from the board: {check.reason}; its rotation is the "
+                  f"board's ({mount.board_param}), so it is not changed here: check the board orientation and "
+                  f"the compass driver")
+    else:
+        reason = f"mount rotation: {check.reason}"
+    if force:
+        return RotationDecision((), (reason + " (forced: the rotation in force is kept)",), target)
+    return RotationDecision((reason,), (), target)

@@ -19,6 +19,7 @@ before → after, the residual before → after, the offset uncertainty, and the
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -50,6 +51,11 @@ class CompassOutcome:
     reasons: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     truth: Mapping[str, Any] | None = None  # demo only: the simulator's calibration + ideal params
+    onboard: Mapping[str, Any] | None = None  # the autopilot's own result (OnboardLog.summary)
+    rotation: Any = None  # gcs_magcal.rotation_check.RotationCheck (None: no attitude was looked at)
+    rotation_target: Any = None  # the rotation the plan writes (firmware.rotations.Rotation), if it changes
+    rotation_calibration: Calibration | None = None  # the fit in the body frame of rotation_target
+    silent: bool = False  # the parameters list it, but it sent no reading: left out, never planned
 
 
 def level_heading_error_deg(reference: Calibration, other: Calibration,
@@ -90,6 +96,63 @@ def _floats(array: Any) -> list:
     return np.asarray(array, dtype=float).tolist()
 
 
+def onboard_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None) -> dict[str, Any] | None:
+    """The ``onboard`` object of a compass: the autopilot's own result beside ours.
+
+    ``offset_ut`` / ``matrix`` in our convention (corrected = A (raw − b)); ``fitness`` in mG as
+    the firmware reports it; ``heading_error_deg`` = :func:`level_heading_error_deg` with our fit
+    as the reference; ``difference_ut`` = |b_onboard − b_ours|; ``residual_rms_ut`` = the onboard
+    calibration's spread of |corrected| on our samples (inliers), scaled to our field strength.
+    """
+    from gcs_magcal.gate import relative_spread
+
+    onboard = outcome.onboard
+    if onboard is None:
+        return None
+    cal: Calibration | None = onboard.get("calibration")
+    entry: dict[str, Any] = {
+        "status": onboard.get("status"), "fitness": _finite_or_none(onboard.get("fitness_mg")),
+        "offset_ut": None if cal is None else _floats(cal.offset),
+        "matrix": None if cal is None else _floats(cal.matrix),
+        "params": {k: float(v) for k, v in (onboard.get("params") or {}).items()},
+        "orientation": onboard.get("orientation"), "heading_error_deg": None, "difference_ut": None,
+        "residual_rms_ut": None, "accepted": bool(onboard.get("accepted")), "reason": onboard.get("reason"),
+        "completion_pct": onboard.get("completion_pct"), "attempts": list(onboard.get("attempts") or []),
+    }
+    fit = outcome.fit
+    if cal is not None and fit is not None:
+        ours = fit.calibration
+        entry["heading_error_deg"] = _finite(level_heading_error_deg(ours, cal, field_ned_ut))
+        entry["difference_ut"] = _finite(np.linalg.norm(cal.offset - ours.offset))
+        raw = outcome.raw_ut
+        if len(fit.inliers) == len(raw):
+            raw = raw[np.asarray(fit.inliers, bool)]
+        if len(raw):
+            entry["residual_rms_ut"] = _finite(relative_spread(cal, raw) * ours.field_strength)
+    return entry
+
+
+def _finite_or_none(value: Any) -> float | None:
+    return None if value is None else _finite(value)
+
+
+def rotation_entry(outcome: CompassOutcome) -> dict[str, Any]:
+    """The ``rotation`` object of a compass: ``in_force``, ``found``, ``changed``, ``checked`` (enum
+    values with words, see rotation_check.to_json); when the plan changes the rotation, the
+    offsets and matrix as written (``offset_ut`` / ``matrix``, in the new body frame)."""
+    from gcs_magcal.rotation_check import to_json
+
+    if outcome.rotation is None:
+        return {"checked": False, "status": "not_checked", "in_force": None, "found": None, "changed": False,
+                "reason": "no fit, so the mount rotation was not checked"}
+    entry = to_json(outcome.rotation)
+    entry["changed"] = outcome.rotation_target is not None and bool(outcome.params)
+    if outcome.rotation_calibration is not None:
+        entry["offset_ut"] = _floats(outcome.rotation_calibration.offset)
+        entry["matrix"] = _floats(outcome.rotation_calibration.matrix)
+    return entry
+
+
 def compass_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None) -> dict[str, Any]:
     """One element of the report's ``compasses`` list (DESIGN.md keys first, then extras)."""
     fit = outcome.fit
@@ -103,6 +166,7 @@ def compass_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None
         "params": {k: float(v) for k, v in outcome.params.items()},
         "accepted": bool(outcome.accepted),
         "reasons": list(outcome.reasons) or ([outcome.fit_error] if outcome.fit_error else []),
+        "silent": bool(outcome.silent),
     }
     if fit is not None:
         cal = fit.calibration
@@ -119,6 +183,9 @@ def compass_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None
     entry["old_params"] = {k: float(v) for k, v in outcome.old_params.items()}
     entry["before"] = _before(outcome, field_ned_ut)
     entry["warnings"] = list(outcome.warnings)
+    if outcome.onboard is not None:
+        entry["onboard"] = onboard_entry(outcome, field_ned_ut)
+    entry["rotation"] = rotation_entry(outcome)
     if outcome.truth is not None:
         truth = dict(outcome.truth)
         entry["truth"] = truth
@@ -130,10 +197,13 @@ def compass_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None
 
 def build_report(autopilot: str, outcomes: Sequence[CompassOutcome], *, field_ned_ut: ArrayLike | None = None,
                  uploaded: bool | None = None, verified: bool | None = None,
-                 extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The JSON report: ``{"autopilot", "compasses": [...]}`` plus ``uploaded``/``verified`` when known."""
+                 extra: Mapping[str, Any] | None = None, firmware: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON report: ``{"autopilot", "compasses": [...]}`` plus ``uploaded``/``verified`` when known
+    and ``firmware`` (``{"name", "version", "complete_param_list"}``, the session's ``firmware_info()``)."""
     report: dict[str, Any] = {"autopilot": autopilot,
                               "compasses": [compass_entry(o, field_ned_ut) for o in outcomes]}
+    if firmware is not None:
+        report["firmware"] = dict(firmware)
     if uploaded is not None:
         report["uploaded"] = bool(uploaded)
     if verified is not None:
@@ -144,6 +214,32 @@ def build_report(autopilot: str, outcomes: Sequence[CompassOutcome], *, field_ne
     return report
 
 
+#: the terminal width every human line fits (an 80×24 terminal, the coach screen's size)
+WIDTH = 80
+
+
+def wrap(text: str, indent: str = "", subsequent: str | None = None, width: int = WIDTH) -> list[str]:
+    """``text`` as lines of at most ``width`` columns, the first starting with ``indent``, the
+    rest with ``subsequent`` (default: ``indent`` and two spaces). Words are never split, so a
+    file path longer than the width stays whole, alone on its line, ready to copy."""
+    rest = indent + "  " if subsequent is None else subsequent
+    return textwrap.wrap(text, width, initial_indent=indent, subsequent_indent=rest, break_long_words=False,
+                         break_on_hyphens=False) or [indent.rstrip()]
+
+
+def fit_width(text: str, width: int = WIDTH) -> str:
+    """``text`` with every line longer than ``width`` wrapped under its own indentation (lines
+    that fit are kept exactly, so tables stay aligned): the net under every message printed."""
+    out: list[str] = []
+    for line in text.split("\n"):
+        if len(line) <= width:
+            out.append(line)
+            continue
+        lead = line[: len(line) - len(line.lstrip())]
+        out += wrap(line.strip(), lead, lead + "  ", width)
+    return "\n".join(out)
+
+
 def _num(value: float | None, fmt: str = ".2f", unit: str = "") -> str:
     return "n/a" if value is None else f"{value:{fmt}}{unit}"
 
@@ -151,30 +247,44 @@ def _num(value: float | None, fmt: str = ".2f", unit: str = "") -> str:
 def format_report(report: Mapping[str, Any]) -> str:
     """The human report of a :func:`build_report` document (plain text, fits 80 columns)."""
     lines = [f"Compass calibration report ({report['autopilot']})"]
+    summaries: dict[tuple[str, ...], int] = {}  # a compass's result lines → the first compass with them
     for c in report["compasses"]:
         dev = f" (device {c['device_id']})" if c.get("device_id") is not None else ""
-        verdict = "ACCEPTED" if c["accepted"] else "REFUSED"
+        verdict = "SILENT" if c.get("silent") else "ACCEPTED" if c["accepted"] else "REFUSED"
         lines.append("")
         lines.append(f"Compass {c['instance']}{dev}: {verdict}")
-        lines.append(f"  samples        {c['samples']} fitted (of {c.get('samples_received', c['samples'])} received), "
-                     f"{c['coverage']:.0%} of directions covered")
+        if not c.get("silent"):
+            lines.append(f"  samples        {c['samples']} fitted (of {c.get('samples_received', c['samples'])} "
+                         f"received), {c['coverage']:.0%} of directions covered")
         before = c.get("before") or {}
         if c["model"] is not None:
-            lines.append(f"  heading error  {_num(before.get('heading_error_deg'), '.1f', '°')} now → "
-                         f"{_num(c['heading_error_deg'], '.2f', '°')} predicted after")
-            lines.append(f"  residual       {_num(before.get('residual_rms_ut'), '.2f', ' µT')} now → "
-                         f"{_num(c['residual_rms_ut'], '.2f', ' µT')} after")
             std = c["offset_std_ut"]
-            lines.append("  offset         " + ", ".join(f"{o:+.2f}" for o in c["offset_ut"])
-                         + " µT  ± " + ", ".join(f"{s:.2f}" for s in std) + " µT (1σ)")
-            lines.append(f"  field          {c['field_strength_ut']:.1f} µT, model {c['model']}")
+            summary = (
+                f"  heading error  {_num(before.get('heading_error_deg'), '.1f', '°')} now → "
+                f"{_num(c['heading_error_deg'], '.2f', '°')} predicted after",
+                f"  residual       {_num(before.get('residual_rms_ut'), '.2f', ' µT')} now → "
+                f"{_num(c['residual_rms_ut'], '.2f', ' µT')} after",
+                "  offset         " + ", ".join(f"{o:+.2f}" for o in c["offset_ut"])
+                + " µT  ± " + ", ".join(f"{s:.2f}" for s in std) + " µT (1σ)",
+                f"  field          {c['field_strength_ut']:.1f} µT, model {c['model']}",
+            )
+            if summary in summaries:
+                # two streams with the very same readings (SITL's identical compasses 2 and 3,
+                # or one sensor reported twice): say so once instead of repeating the block
+                lines.append(f"  fit            the same as compass {summaries[summary]}'s "
+                             "(identical readings)")
+            else:
+                summaries[summary] = c["instance"]
+                lines.extend(summary)
         if "truth" in c and c.get("offset_error_ut") is not None:
             lines.append("  truth offset   " + ", ".join(f"{o:+.2f}" for o in c["truth"]["offset_ut"])
                          + f" µT  (error {c['offset_error_ut']:.2f} µT)")
+        if c.get("onboard"):
+            lines.extend(_onboard_lines(c, c["onboard"]))
         for reason in c["reasons"]:
-            lines.append(f"  ✗ {reason}")
+            lines += wrap(f"✗ {reason}", "  ", "    ")
         for warning in c.get("warnings", []):
-            lines.append(f"  ! {warning}")
+            lines += wrap(f"! {warning}", "  ", "    ")
         if c["params"]:
             lines.append("  parameter plan (old → new):")
             old = c.get("old_params", {})
@@ -185,4 +295,41 @@ def format_report(report: Mapping[str, Any]) -> str:
         lines.append("")
         lines.append(f"uploaded: {'yes' if report['uploaded'] else 'no'}"
                      + (f", verified: {'yes' if report.get('verified') else 'no'}" if "verified" in report else ""))
-    return "\n".join(lines)
+    return fit_width("\n".join(lines))
+
+
+def _onboard_lines(c: Mapping[str, Any], o: Mapping[str, Any]) -> list[str]:
+    """The onboard result beside ours, and which is better and why (each line ≤ 78 columns)."""
+    status = str(o.get("status") or "unknown").replace("_", " ")
+    fitness = "" if o.get("fitness") is None else f", fitness {o['fitness']:.2f} mG"
+    saved = ", accepted" if o.get("accepted") else ""
+    lines = [f"  onboard        {status}{fitness}{saved}"]
+    for n, attempt in enumerate(o.get("attempts") or [], 1):
+        why = f": {attempt['reason']}" if attempt.get("reason") else ""
+        lines.append(f"  attempt {n:<6} {attempt['outcome']}{why}"[:78])
+    if o.get("offset_ut") is None:
+        return [*lines, "  verdict        no onboard result to compare with ours"]
+    lines.append("  onboard offset " + ", ".join(f"{v:+.2f}" for v in o["offset_ut"])
+                 + f" µT (ours {_num(o.get('difference_ut'), '.2f', ' µT')} away)")
+    ours = c.get("heading_error_deg")
+    theirs = o.get("heading_error_deg")
+    lines.append(f"  heading        ours ±{_num(ours, '.2f', '°')} predicted; "
+                 f"onboard {_num(theirs, '.2f', '°')} from ours")
+    if o.get("residual_rms_ut") is not None and c.get("residual_rms_ut") is not None:
+        lines.append(f"  residual       ours {c['residual_rms_ut']:.2f} µT; "
+                     f"onboard {o['residual_rms_ut']:.2f} µT (same samples)")
+    lines.append("  verdict        " + _onboard_verdict(c, o))
+    return lines
+
+
+def _onboard_verdict(c: Mapping[str, Any], o: Mapping[str, Any]) -> str:
+    if o.get("status") != "success":
+        return "the onboard run did not succeed: use ours"
+    ours, theirs = c.get("heading_error_deg"), o.get("heading_error_deg")
+    if ours is None or theirs is None:
+        return "no fit of ours to compare with"
+    if theirs <= max(ours, 0.1):
+        return f"they agree within our uncertainty (±{max(ours, 0.1):.2f}°)"
+    worse = (o.get("residual_rms_ut") or 0.0) > 1.05 * (c.get("residual_rms_ut") or 0.0)
+    why = "; it fits our samples worse" if worse else ""
+    return f"onboard is {theirs:.2f}° off ours, beyond our ±{ours:.2f}°{why}"

@@ -69,6 +69,14 @@ def set_interval(conn: Any, msg_id: int, rate_hz: float) -> int | None:
     return None if ack is None else ack.result
 
 
+def command(conn: Any, cmd: int, *params: float, timeout_s: float = 3.0) -> int | None:
+    """COMMAND_LONG (params 1..7, missing ones 0); returns the first COMMAND_ACK's result."""
+    p = [*params, *[0.0] * (7 - len(params))]
+    conn.mav.command_long_send(1, 1, cmd, 0, *p)
+    ack = recv(conn, "COMMAND_ACK", timeout_s, cond=lambda m: m.command == cmd)
+    return None if ack is None else ack.result
+
+
 def param_set(conn: Any, name: str, value: float, ptype: int = mavutil.mavlink.MAV_PARAM_TYPE_REAL32) -> None:
     conn.mav.param_set_send(1, 1, name.encode(), value, ptype)
 

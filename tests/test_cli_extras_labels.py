@@ -26,7 +26,7 @@ LABEL = re.compile(r"\b[Cc]ompass (\d+)\b")
 def test_demo_uses_one_compass_numbering(capsys):
     assert main(["demo", "--speed", "8"]) == 0
     out = capsys.readouterr().out
-    report = json.loads((Path(re.search(r"session saved in (\S+)", out).group(1)) / "report.json").read_text())
+    report = json.loads((Path(re.search(r"session saved in\s+(\S+)", out).group(1)) / "report.json").read_text())
     instances = {c["instance"] for c in report["compasses"]}
     assert instances == {0, 1, 2}
     headers = {int(n): int(d) for n, d in re.findall(r"^Compass (\d+) \(device (\d+)\): ", out, re.MULTILINE)}

@@ -135,7 +135,7 @@ def test_calibrate_through_a_signing_vehicle(tmp_path, capsys):
         after = sim.params
     assert code == 0, out[-3000:]
     assert bridge.dropped == 0 and bridge.signed_in > 50  # every frame the tool sent was signed
-    folder = Path(re.search(r"session saved in (\S+)", out).group(1))
+    folder = Path(re.search(r"session saved in\s+(\S+)", out).group(1))
     report = json.loads((folder / "report.json").read_text())
     assert report["uploaded"] and report["verified"]
     written = {k: v for c in report["compasses"] for k, v in c["params"].items()}

@@ -59,7 +59,7 @@ def test_replay_json_matches_the_sidecar_truth(path, capsys):
         if expect == "coverage-limited":
             # too few directions for an ellipsoid: the gate refuses it (an offset-only fit may pass)
             assert not entry["accepted"] or entry["model"] == "offset"
-            assert entry["accepted"] or any("covered" in r for r in entry["reasons"])
+            assert entry["accepted"] or any("cover" in r for r in entry["reasons"])
             continue
         assert entry["offset_ut"] is not None, entry["reasons"]
         err = np.abs(np.subtract(entry["offset_ut"], true["calibration"]["offset_ut"]))

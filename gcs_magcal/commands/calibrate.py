@@ -49,6 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from gcs_magcal.report import fit_width
     from gcs_magcal.session.runner import LiveOptions, SessionRunner
 
     key = signing_key(args)
@@ -65,5 +66,5 @@ def run(args: argparse.Namespace) -> int:
         failure = result.session.failure
         closing = f"error: {failure.reason}" + (f"\n  try: {failure.hint}" if failure.hint else "") + "\n" + closing
     emit(args, result.report)
-    print(closing, file=human_stream(args), flush=True)
+    print(fit_width(closing), file=human_stream(args), flush=True)
     return result.exit_code

@@ -57,23 +57,26 @@ def beside_truth(report: dict[str, Any]) -> str:
     """The closing table: the tool's result next to the simulator's truth."""
     import numpy as np
 
+    from gcs_magcal.report import wrap
+
     lines = ["", "Result beside the simulator's truth:",
-             f"{'compass':<8}{'offset found (µT)':<28}{'true offset (µT)':<28}{'error':>8}  matrix err"]
+             f"{'#':<3}{'offset found (µT)':<26}{'true offset (µT)':<26}{'error':>8}  matrix err"]
     for c in report["compasses"]:
         truth = c.get("truth")
         if truth is None or c["offset_ut"] is None:
-            lines.append(f"{c['instance']:<8}no fit: {'; '.join(c['reasons'])}")
+            lines += wrap(f"{c['instance']:<3}no fit: {'; '.join(c['reasons'])}", "", "   ")
             continue
         found = ", ".join(f"{v:+.2f}" for v in c["offset_ut"])
         true = ", ".join(f"{v:+.2f}" for v in truth["offset_ut"])
         matrix_error = float(np.max(np.abs(np.asarray(c["matrix"]) - np.asarray(truth["matrix"]))))
-        lines.append(f"{c['instance']:<8}{found:<28}{true:<28}{c['offset_error_ut']:>6.2f}µT  {matrix_error:.4f}")
+        lines.append(f"{c['instance']:<3}{found:<26}{true:<26}{c['offset_error_ut']:>6.2f}µT  {matrix_error:.4f}")
     lines.append(f"uploaded: {'yes' if report.get('uploaded') else 'no'}, "
                  f"verified: {'yes' if report.get('verified') else 'no'}")
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
+    from gcs_magcal.report import fit_width
     from gcs_magcal.session.machine import SessionConfig
     from gcs_magcal.session.runner import LiveOptions, SessionRunner
     from gcs_magcal.sim import SimVehicle
@@ -85,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     port = sim.listen_tcp("127.0.0.1", 0)
     with sim:
         print(f"simulated {args.autopilot} vehicle on tcp:127.0.0.1:{port} (×{args.speed:g} speed, "
-              f"{len(sim.truth['compasses'])} compasses); the simulated pilot follows the coach", file=out)
+              f"{len(sim.truth['compasses'])} compasses);\n  the simulated pilot follows the coach", file=out)
 
         def pilot(advice: Any) -> None:
             # the pilot's hands: turn toward what the screen shows (nothing when there is no target)
@@ -105,6 +108,6 @@ def run(args: argparse.Namespace) -> int:
         print(beside_truth(result.report), file=out)
     failure = result.session.failure
     if failure is not None:
-        print(f"error: {failure.reason}" + (f"\n  try: {failure.hint}" if failure.hint else ""), file=out)
-    print(f"session saved in {result.folder}", file=out)
+        print(fit_width(f"error: {failure.reason}" + (f"\n  try: {failure.hint}" if failure.hint else "")), file=out)
+    print(fit_width(f"session saved in {result.folder}"), file=out)
     return result.exit_code

@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from gcs_magcal.errors import ExitCode
     from gcs_magcal.replay import replay
-    from gcs_magcal.report import build_report, format_report
+    from gcs_magcal.report import build_report, fit_width, format_report
     from gcs_magcal.session.machine import State
     from gcs_magcal.session.runner import LiveOptions, SessionRunner, say_exported
     from gcs_magcal.session.store import export_plan
@@ -65,9 +65,9 @@ def run(args: argparse.Namespace) -> int:
     if session.state is not State.REVIEW:
         failure = session.failure
         why = failure.reason if failure else "the recording could not be calibrated"
-        print(f"error: {why}", file=sys.stderr)
+        print(fit_width(f"error: {why}"), file=sys.stderr)
         if failure is not None and failure.hint:
-            print(f"  try: {failure.hint}", file=sys.stderr)
+            print(fit_width(f"  try: {failure.hint}"), file=sys.stderr)
         return int(failure.exit_code) if failure and failure.exit_code else int(ExitCode.INPUT)
     if args.upload is None:
         if export_param is not None or export_qgc is not None:
@@ -75,13 +75,14 @@ def run(args: argparse.Namespace) -> int:
                 print("nothing exported: no compass passed the gate", file=out)
             else:
                 extra["exported"] = export_plan(session.plan, param_path=export_param, qgc_path=export_qgc)
-                say_exported(lambda text: print(text, file=out), extra["exported"])
-        report = build_report(recording.autopilot, session.outcomes, field_ned_ut=session.field_ned_ut, extra=extra)
+                say_exported(lambda text: print(fit_width(text), file=out), extra["exported"])
+        report = build_report(recording.autopilot, session.outcomes, field_ned_ut=session.field_ned_ut, extra=extra,
+                              firmware=session.firmware_info())
         emit(args, report, format_report(report))
         return int(ExitCode.OK) if any(o.accepted for o in session.outcomes) else int(ExitCode.REFUSED)
     print(format_report(build_report(recording.autopilot, session.outcomes, field_ned_ut=session.field_ned_ut)),
           file=out)
-    print(f"uploading the result of {recording.path} to {args.upload}", file=out)
+    print(fit_width(f"uploading the result of {recording.path} to {args.upload}"), file=out)
     runner = SessionRunner(LiveOptions(url=args.upload, baud=args.baud, config=config, yes=args.yes, signing_key=key,
                                        export_param=export_param, export_qgc=export_qgc), out=out)
     result = runner.upload_reviewed(session)
@@ -89,5 +90,5 @@ def run(args: argparse.Namespace) -> int:
     emit(args, result.report)
     if result.session.failure is not None:
         failure = result.session.failure
-        print(f"error: {failure.reason}" + (f"\n  try: {failure.hint}" if failure.hint else ""), file=out)
+        print(fit_width(f"error: {failure.reason}" + (f"\n  try: {failure.hint}" if failure.hint else "")), file=out)
     return result.exit_code

@@ -43,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from gcs_magcal.link import open_link
+    from gcs_magcal.report import fit_width
     from gcs_magcal.upload.backup import read_param_file
     from gcs_magcal.upload.journal import clear_for_backup
     from gcs_magcal.upload.plan import plan_from_values
@@ -50,7 +51,11 @@ def run(args: argparse.Namespace) -> int:
 
     key = signing_key(args)
     values = read_param_file(args.backup)
-    say = (lambda text: print(text, file=sys.stderr)) if args.json else print
+    stream = sys.stderr if args.json else sys.stdout
+
+    def say(text: str) -> None:
+        print(fit_width(text), file=stream)
+
     link = open_link(args.url, args.baud, signing_key=key)
     try:
         current = read_all(link, values, time.monotonic() + 5.0, WriteTiming())
@@ -76,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
         report = restore_values(link, values, backup_dir=args.backup_dir, url=args.url, progress=say)
     finally:
         link.close()
+    say(report.summary())
     if report.ok:
         clear_for_backup(args.backup)
     else:

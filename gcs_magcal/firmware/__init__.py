@@ -21,7 +21,7 @@ from gcs_magcal.firmware.base import (
     SlotError,
     decode_device_id,
 )
-from gcs_magcal.firmware.decoder import MagDecoder
+from gcs_magcal.firmware.decoder import MagDecoder, mag_columns
 from gcs_magcal.firmware.px4 import PX4Firmware
 
 _FIRMWARES = {"ardupilot": ArduPilotFirmware, "px4": PX4Firmware}
@@ -66,4 +66,5 @@ __all__ = [
     "decode_device_id",
     "firmware_from_heartbeat",
     "get_firmware",
+    "mag_columns",
 ]

@@ -14,6 +14,12 @@ RAW_IMU / SCALED_IMU2 / SCALED_IMU3 carry ``streamed`` of the priority-1/2/3 com
 
 (Builds without COMPASS_SCALE, before 4.0, added MOT_term before M: ``M · (raw + OFS + MOT_term)``.)
 
+Generations (bound with ``for_vehicle(names, complete=True)``): a complete list without
+COMPASS_DIA*/ODI* (before soft iron) holds offsets only, M = I; without COMPASS_SCALE, s = 1 and
+the motor term comes before M; without COMPASS_MOT* or COMPASS_MOTCT, no motor term; without
+COMPASS_DEV_IDn a parameter set exists when its COMPASS_OFSn are listed (whether a sensor is
+behind it only its stream can tell).
+
 Encoding a fit ``corrected = A (raw − b)`` (µT; ×10 for mG) needs ``M·s = A`` and ``OFS = −10 b``.
 The scale is split the way ArduPilot's own calibrator stores it (CompassCalibrator ``fix_radius``:
 DIA/ODI describe the ellipsoid's shape, COMPASS_SCALE the ratio of expected to measured field):
@@ -41,7 +47,6 @@ from gcs_magcal.firmware.base import (
     as_rows,
     decode_device_id,
     float32,
-    param_values,
     quantize_int16_mg,
     symmetric_matrix,
 )
@@ -52,7 +57,11 @@ _MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]  # 10
 # this nudge (0.01 µT) is far below the 1 mG stream quantum.
 _NONZERO_OFS_MG = 0.1
 
-_UNAPPLY_ROLES = {"offset", "diagonal", "offdiagonal", "motor", "scale"}
+# ORIENT / EXTERNAL set the body frame the raw field is in (rotate_field), so a write of one
+# leaves the samples until its echo in an unknown frame, as a write of the calibration does
+_UNAPPLY_ROLES = {"offset", "diagonal", "offdiagonal", "motor", "scale", "orientation", "external"}
+#: what a parameter the firmware does not have stands for (correct_field's identity)
+_IDENTITY = {"offset": 0.0, "diagonal": 1.0, "offdiagonal": 0.0, "motor": 0.0}
 
 
 class ArduPilotFirmware(FirmwareBase):
@@ -84,7 +93,8 @@ class ArduPilotFirmware(FirmwareBase):
         """
         inst = self._check_index(stream_index)
         canon, alt = inst["params"], inst.get("alt_params", {})
-        return {role: self._resolve(params, canon[role], alt.get(role)) for role in canon}
+        listed = self._listed(params)
+        return {role: self._resolve(listed, canon[role], alt.get(role)) for role in canon}
 
     def with_device_ids(self, device_ids: Mapping[int, int]) -> ArduPilotFirmware:
         """ArduPilot maps streams to parameter sets by priority index, not by id: unchanged."""
@@ -118,6 +128,8 @@ class ArduPilotFirmware(FirmwareBase):
         for i, inst in self._instances.items():
             n = self.names(params, i)
             dev = int(params.get(n["device_id"]) or 0)
+            # no COMPASS_DEV_IDn on this firmware: the set exists when its offsets do
+            exists = dev != 0 or (self.absent(n["device_id"]) and not any(map(self.absent, n["offset"])))
             use = params.get(n["use"])
             ext = params.get(n["external"])
             orient = params.get(n["orientation"])
@@ -135,13 +147,14 @@ class ArduPilotFirmware(FirmwareBase):
                     param_slot=i,
                     device_id=dev,
                     device=self.decode_device_id(dev) if dev else None,
-                    present=dev != 0,
-                    enabled=dev != 0 and (use is None or use != 0) and (enable is None or enable != 0),
+                    present=exists,
+                    enabled=exists and (use is None or use != 0) and (enable is None or enable != 0),
                     external=None if ext is None else ext != 0,
                     orientation=None if orient is None else int(orient),
                     priority=i,
                     names=n,
                     notes=tuple(notes),
+                    source=inst["message"],
                 )
             )
         return slots
@@ -153,9 +166,9 @@ class ArduPilotFirmware(FirmwareBase):
     ) -> tuple[NDArray[np.float64], float, NDArray[np.float64], NDArray[np.float64]]:
         """(M, s, OFS mG, MOT_term mG) in force; raises CalibrationUnknownError when not knowable."""
         n = self.names(params, stream_index)
-        ofs = param_values(params, n["offset"])
-        dia = param_values(params, n["diagonal"])
-        odi = param_values(params, n["offdiagonal"])
+        ofs = self._values(params, n["offset"], _IDENTITY["offset"])
+        dia = self._values(params, n["diagonal"], _IDENTITY["diagonal"])
+        odi = self._values(params, n["offdiagonal"], _IDENTITY["offdiagonal"])
         missing = [name for name, v in zip(n["offset"] + n["diagonal"] + n["offdiagonal"], ofs + dia + odi,
                                            strict=True) if v is None]
         if missing:
@@ -173,8 +186,13 @@ class ArduPilotFirmware(FirmwareBase):
         return M, s, np.array(ofs, dtype=float), self._motor_term_mg(params, stream_index, n, motor)
 
     def _motor_before_matrix(self, params: Mapping[str, float], stream_index: int) -> bool:
-        """Builds without COMPASS_SCALE (before ArduPilot 4.0) added MOT·thr before M, not after."""
-        return bool(params) and self.names(params, stream_index)["scale"] not in params
+        """Builds without COMPASS_SCALE (before ArduPilot 4.0) added MOT·thr before M, not after.
+
+        Known from a complete list; otherwise guessed from the values read (SCALE not among them)."""
+        scale = self.names(params, stream_index)["scale"]
+        if self.params_complete:
+            return self.absent(scale)
+        return bool(params) and scale not in params
 
     def scale_honoured(self, scale: float) -> bool:
         """ArduPilot ``have_scale_factor``: SCALE is used only inside [1/1.5, 1.5]."""
@@ -193,7 +211,7 @@ class ArduPilotFirmware(FirmwareBase):
         motct = int(params.get(g["motor_comp_type"]) or 0)
         if motct == 0:
             return np.zeros(3)
-        mot = param_values(params, n["motor"])
+        mot = self._values(params, n["motor"], _IDENTITY["motor"])
         if any(v is None for v in mot):
             raise CalibrationUnknownError(
                 f"COMPASS_MOTCT = {motct} but the motor compensation of compass {stream_index} was not read",
@@ -290,15 +308,20 @@ class ArduPilotFirmware(FirmwareBase):
         """COMPASS_* values (float32-exact) for ``calibration``; order: DIA, ODI, SCALE, then OFS.
 
         That order is the safe write order (the shape first, offsets last). MOT, ORIENT and the
-        device id are left alone: the fit is in the body frame after ORIENT, before MOT.
+        device id are left alone: the fit is in the body frame after ORIENT, before MOT. Only
+        parameters this firmware has are written (:meth:`model_capacity`); a matrix it cannot
+        hold is refused (FirmwareError), never silently dropped.
         """
         n = self.names(params, stream_index)
         A = symmetric_matrix(calibration.matrix, "soft-iron")
         det = float(np.linalg.det(A))
         if det <= 0:
             raise CalibrationUnknownError("the soft-iron matrix is not positive definite; it cannot be encoded")
+        capacity = self.model_capacity(params, stream_index)
+        self._representable(A, capacity, stream_index)
         s = float32(det ** (1.0 / 3.0))
-        has_scale = n["scale"] in params or not params  # old builds have no COMPASS_SCALE
+        # builds before 4.0 have no COMPASS_SCALE (a complete list shows it; else guessed from the values)
+        has_scale = not self.absent(n["scale"]) if self.params_complete else n["scale"] in params or not params
         if has_scale and self.scale_honoured(s):
             s_param, s_eff = s, s
         else:
@@ -308,10 +331,13 @@ class ArduPilotFirmware(FirmwareBase):
         if not any(ofs):
             ofs[0] = _NONZERO_OFS_MG
         out: dict[str, float] = {}
-        for name, value in zip(n["diagonal"], np.diag(M), strict=True):
-            out[name] = float32(value)
-        for name, value in zip(n["offdiagonal"], (M[0, 1], M[0, 2], M[1, 2]), strict=True):
-            out[name] = float32(value)
+        # only what this firmware has: no DIA/ODI before soft iron (M = I is then implied)
+        if capacity != "offset":
+            for name, value in zip(n["diagonal"], np.diag(M), strict=True):
+                out[name] = float32(value)
+        if capacity == "full":
+            for name, value in zip(n["offdiagonal"], (M[0, 1], M[0, 2], M[1, 2]), strict=True):
+                out[name] = float32(value)
         if has_scale:
             out[n["scale"]] = s_param
         for name, value in zip(n["offset"], ofs, strict=True):

@@ -9,14 +9,22 @@ Device ids (``COMPASS_DEV_IDn``, ``CAL_MAGn_ID``) use the same bit layout on bot
 (ArduPilot ``AP_HAL::Device::DeviceStructure``, PX4 ``device::Device::DeviceStructure``), least
 significant bits first: ``bus_type:3 | bus:5 | address:8 | devtype:8`` — 24 bits, so the id
 travels exactly in a float. Only the names of the bus types and devtypes differ (profiles).
+
+Firmware generations: older builds lack some calibration parameters altogether (ArduPilot
+before soft iron has no COMPASS_DIA/ODI, before 4.0 no COMPASS_SCALE; PX4 before 1.12 no
+CAL_MAGn_xODIAG). :meth:`FirmwareBase.for_vehicle` binds a mapping to the vehicle's whole
+parameter list: a name the profile maps but the complete list lacks is *absent* and takes the
+firmware's identity default (offset 0, scale 1, off-diagonal 0, no motor term), and the mapping
+never encodes it. Without a complete list a missing value stays *unknown*.
 """
 
 from __future__ import annotations
 
+import copy
 import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, Self, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -30,6 +38,9 @@ _INT_PARAM_TYPES = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}  # byt
 
 # Field units the profiles may name, as µT per unit.
 UT_PER_UNIT = {"uT": 1.0, "mG": 0.1, "G": 100.0}
+
+#: the calibration models a firmware can hold, from least to most (the fit's model names)
+MODELS_BY_SIZE = ("offset", "diagonal", "full")
 
 
 class FirmwareError(InputError):
@@ -137,6 +148,12 @@ class CompassSlot:
     slot_assumed: bool = False
     names: dict[str, Any] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
+    source: str = ""  # where the pilot finds it: PX4 its slot "CAL_MAG1", ArduPilot its message
+
+    def label(self) -> str:
+        """``compass 1 (CAL_MAG1, id 197644)``: the compass, where it lives, its device id."""
+        where = [part for part in (self.source, f"id {self.device_id}" if self.device_id else "") if part]
+        return f"compass {self.stream_index}" + (f" ({', '.join(where)})" if where else "")
 
     def describe(self) -> str:
         """One line for a pilot, e.g. ``compass 1 (SCALED_IMU2): LSM303D on SPI bus 4 address 0x03
@@ -203,6 +220,16 @@ class Firmware(Protocol):
 
     def decode_device_id(self, device_id: int) -> DeviceId: ...
 
+    def for_vehicle(self, param_names: Iterable[str], *, complete: bool) -> Firmware: ...
+
+    def model_capacity(
+        self, params: Mapping[str, float], stream_index: int, device_ids: Mapping[int, int] | None = None
+    ) -> str: ...
+
+    def capacity_note(
+        self, params: Mapping[str, float], stream_index: int, device_ids: Mapping[int, int] | None = None
+    ) -> str | None: ...
+
     def with_device_ids(self, device_ids: Mapping[int, int]) -> Firmware: ...
 
     def current_calibration(self, params: Mapping[str, float], stream_index: int, **kw: Any) -> Calibration: ...
@@ -256,6 +283,86 @@ class FirmwareBase:
         self._bytewise = profile.data.get("param_encoding", "c_cast") == "bytewise"
         self._types: dict[str, int] = {}
         self._roles: dict[str, tuple[str, int | None]] = {}  # name → (role, stream index or None)
+        #: the vehicle's whole parameter list (names), when it is known to be complete; else None
+        self.vehicle_params: frozenset[str] | None = None
+
+    # -- the vehicle's parameter list ------------------------------------------------------------
+
+    def for_vehicle(self, param_names: Iterable[str], *, complete: bool) -> Self:
+        """A copy bound to this vehicle's parameter list (the shared instance is never changed).
+
+        ``complete``: the list is the vehicle's whole list (param_count known, every index seen).
+        Only then is a mapped parameter missing from it *absent* from this firmware generation
+        (:meth:`absent`); with ``complete=False`` the copy behaves like the unbound mapping.
+        """
+        bound = copy.copy(self)
+        bound.vehicle_params = frozenset(param_names) if complete else None
+        return bound
+
+    @property
+    def params_complete(self) -> bool:
+        """True when bound to a complete parameter list (:meth:`for_vehicle`)."""
+        return self.vehicle_params is not None
+
+    def absent(self, name: str) -> bool:
+        """The vehicle's complete parameter list lacks ``name``: this firmware has no such parameter."""
+        return self.vehicle_params is not None and name not in self.vehicle_params
+
+    def _value(self, params: Mapping[str, float], name: str, default: float) -> float | None:
+        """``params[name]``; the identity ``default`` when the firmware has no such parameter;
+        None (unknown) when it has one that was not read."""
+        value = params.get(name)
+        if value is not None:
+            return float(value)
+        return default if self.absent(name) else None
+
+    def _values(self, params: Mapping[str, float], names: Iterable[str], default: float) -> list[float | None]:
+        return [self._value(params, name, default) for name in names]
+
+    #: the role holding the matrix diagonal in this firmware's slot names (ArduPilot DIA, PX4 SCALE)
+    _DIAGONAL_ROLE = "diagonal"
+
+    def model_capacity(
+        self, params: Mapping[str, float], stream_index: int, device_ids: Mapping[int, int] | None = None
+    ) -> str:
+        """The largest calibration model the vehicle's parameters can hold for this compass:
+        ``"full"`` (diagonal and off-diagonal soft iron), ``"diagonal"`` (no off-diagonal
+        parameters) or ``"offset"`` (no soft-iron parameters at all) — the fit's model names.
+        Only a complete parameter list (:meth:`for_vehicle`) can show a parameter absent."""
+        n = self.names(params, stream_index, device_ids)  # type: ignore[attr-defined]
+        if any(self.absent(name) for name in n.get(self._DIAGONAL_ROLE, ())):
+            return "offset"
+        if any(self.absent(name) for name in n.get("offdiagonal", ())):
+            return "diagonal"
+        return "full"
+
+    def capacity_note(
+        self, params: Mapping[str, float], stream_index: int, device_ids: Mapping[int, int] | None = None
+    ) -> str | None:
+        """One line for the report when the firmware cannot hold a full soft-iron matrix."""
+        capacity = self.model_capacity(params, stream_index, device_ids)
+        n = self.names(params, stream_index, device_ids)  # type: ignore[attr-defined]
+        if capacity == "offset":
+            return f"this firmware holds offsets only (no {n[self._DIAGONAL_ROLE][0]}): fitted offsets only"
+        if capacity == "diagonal":
+            return f"firmware holds offsets and scales only (no {n['offdiagonal'][0]}): fitted only those"
+        return None
+
+    def _representable(self, matrix: NDArray[np.float64], capacity: str, stream_index: int) -> None:
+        """Refuse to encode a matrix the firmware cannot hold (its parameters would be dropped)."""
+        tol = 1e-6 * max(1.0, float(np.abs(matrix).max()))
+        off = matrix - np.diag(np.diag(matrix))
+        if capacity == "offset" and np.abs(matrix - np.mean(np.diag(matrix)) * np.eye(3)).max() > tol:
+            raise FirmwareError(f"compass {stream_index}: this firmware holds offsets only, but the "
+                                f"calibration has a soft-iron matrix", hint="fit with model='offset'")
+        if capacity == "diagonal" and np.abs(off).max() > tol:
+            raise FirmwareError(f"compass {stream_index}: this firmware holds no off-diagonal soft iron, but "
+                                f"the calibration has some", hint="fit with model='diagonal'")
+
+    def _listed(self, params: Mapping[str, float]) -> Any:
+        """What name resolution looks in: the values read, plus the vehicle's list when known
+        (so a spelling is recognised before its PARAM_VALUE arrives, e.g. in a replay)."""
+        return params if self.vehicle_params is None else _Either(params, self.vehicle_params)
 
     # -- names and types ---------------------------------------------------------------------
 
@@ -340,6 +447,18 @@ class FirmwareBase:
             ) from None
 
 
+class _Either:
+    """``in`` over two containers (a parameter dict and the vehicle's list of names)."""
+
+    __slots__ = ("_a", "_b")
+
+    def __init__(self, a: Any, b: Any) -> None:
+        self._a, self._b = a, b
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._a or name in self._b
+
+
 def float32(value: float) -> float:
     """The value as the firmware stores it (IEEE single), back as a Python float (no −0.0)."""
     return float(np.float32(value)) + 0.0
@@ -368,8 +487,3 @@ def as_rows(values: ArrayLike) -> tuple[NDArray[np.float64], bool]:
     single = arr.ndim == 1
     rows = arr.reshape(-1, 3)
     return rows, single
-
-
-def param_values(params: Mapping[str, float], names: Iterable[str]) -> list[float | None]:
-    """Values of ``names`` in ``params`` (None where absent)."""
-    return [None if params.get(n) is None else float(params[n]) for n in names]

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from gcs_magcal.firmware.base import CalibrationUnknownError, Firmware, MotorState, Sample
+from gcs_magcal.firmware.base import UT_PER_UNIT, CalibrationUnknownError, Firmware, MotorState, Sample
 
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 _MAV_AUTOPILOT_INVALID = 8
@@ -29,6 +29,25 @@ def _name(param_id: Any) -> str:
     if isinstance(param_id, bytes):
         param_id = param_id.decode("ascii", "replace")
     return str(param_id).rstrip("\0")
+
+
+def mag_columns(firmware: Firmware, message: str,
+                columns: Mapping[str, np.ndarray]) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """The bulk form of ``firmware.decode`` and ``message_time_us`` for columns of one
+    magnetometer message type (a fast tlog reader's numpy records): (stream index, vehicle time
+    µs (N,), field µT as streamed (N, 3), has-a-reading mask (N,)).
+
+    As ``FirmwareBase.decode``: no reading in an all-zero triple (an absent compass) nor in a
+    RAW_IMU from an IMU other than the first (its ``id`` extension field).
+    """
+    inst = next(i for i in firmware.profile.instances if i["message"] == message)
+    counts = np.stack([columns[f].astype(float) for f in inst["fields"]], axis=1)
+    present = counts.any(axis=1)
+    if message == "RAW_IMU" and "id" in columns:
+        present &= columns["id"] == 0
+    stamp = columns[inst["time_field"]].astype(np.int64)
+    time_us = stamp if inst["time_field"] == "time_usec" else stamp * 1000
+    return int(inst["stream_index"]), time_us, counts * UT_PER_UNIT[firmware.profile.data["stream_unit"]], present
 
 
 class MagDecoder:
@@ -42,6 +61,7 @@ class MagDecoder:
         self._cal_reports: dict[int, Any] = {}  # PX4 MAG_CAL_REPORT per compass_id, for device ids
         # Per stream index, the un-apply as raw = L @ streamed + c; dropped on any state change.
         self._affine: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._motor_free: dict[int, bool] = {}  # stream index → its un-apply ignores the motor state
 
     def update_param(self, name: str, value: float) -> None:
         """Record a parameter value in force (from PARAM_VALUE, or a fetch)."""
@@ -49,6 +69,7 @@ class MagDecoder:
         self.params[name] = float(value)
         self._pending.pop(name, None)
         self._affine.clear()
+        self._motor_free.clear()
 
     def expect_change(self, name: str) -> None:
         """A PARAM_SET of ``name`` went out: its compass is unknown until the echo."""
@@ -56,6 +77,7 @@ class MagDecoder:
         indices = self.firmware.affects_unapply(name)
         if indices:
             self._pending[name] = set(indices)
+            self._motor_free.clear()
 
     def update_motor(self, *, throttle: float | None = None, current_a: float | None = None,
                      armed: bool | None = None) -> None:
@@ -102,16 +124,48 @@ class MagDecoder:
             return None
         index, streamed = decoded
         time_us = self.firmware.message_time_us(msg)
+        raw, known, reason = self.unapply_rows(index, streamed.reshape(1, 3))
+        return Sample(time_us, index, raw[0], streamed, known, reason)
+
+    def unapply_rows(self, index: int, streamed_ut: np.ndarray) -> tuple[np.ndarray, bool, str | None]:
+        """The bulk form of :meth:`decode` for rows (N, 3) of stream ``index`` streamed while the
+        current state (parameters, pending writes, motor) was in force: (raw (N, 3), known, reason).
+
+        ``raw = L·streamed + c`` is evaluated column by column (elementwise operations only), so a
+        row gives the same bits whether it is un-applied alone or among many.
+        """
         waiting = [name for name, indices in self._pending.items() if index in indices]
         if waiting:
-            return Sample(time_us, index, streamed.copy(), streamed, False,
-                          f"waiting for the echo of {', '.join(sorted(waiting))}")
+            return streamed_ut.copy(), False, f"waiting for the echo of {', '.join(sorted(waiting))}"
         affine = self._affine.get(index)
         if affine is None:
             try:
                 affine = self.firmware.unapply_affine(self.params, index, motor=self.motor)
             except CalibrationUnknownError as err:
-                return Sample(time_us, index, streamed.copy(), streamed, False, str(err))
+                return streamed_ut.copy(), False, str(err)
             self._affine[index] = affine
         L, c = affine
-        return Sample(time_us, index, L @ streamed + c, streamed, True)
+        s = streamed_ut
+        return s[:, 0:1] * L[:, 0] + s[:, 1:2] * L[:, 1] + s[:, 2:3] * L[:, 2] + c, True, None
+
+    def motor_matters(self, index: int) -> bool:
+        """Whether stream ``index``'s un-apply depends on the motor state under the parameters in
+        force (False lets a bulk reader skip following every throttle and current change).
+
+        Both firmware models add the motor term linearly (MOT × throttle or × current) and
+        otherwise only refuse some states (armed with per-motor compensation, an unknown
+        throttle or current): so the un-apply ignores the motor state exactly when it is the same
+        at the current state, at zero and at full throttle and current, armed or not, and at an
+        unknown state, and none of them is refused.
+        """
+        free = self._motor_free.get(index)
+        if free is None:
+            probes = (self.motor, MotorState(0.0, 0.0, False), MotorState(1.0, 100.0, True), MotorState())
+            try:
+                maps = [self.firmware.unapply_affine(self.params, index, motor=m) for m in probes]
+            except CalibrationUnknownError:
+                free = False
+            else:
+                free = all(np.array_equal(L, maps[0][0]) and np.array_equal(c, maps[0][1]) for L, c in maps)
+            self._motor_free[index] = free
+        return not free

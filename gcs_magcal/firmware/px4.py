@@ -16,6 +16,12 @@ Slots: PX4 uses the CAL_MAGk whose CAL_MAGk_ID equals the sensor's device id, no
 index. SCALED_IMU* do not carry device ids, so pass ``device_ids`` (stream index → id) when you
 know them; without it the convention PX4's own onboard calibration enforces (CAL_MAGi ↔ uORB
 instance i) is assumed and the slot is marked ``slot_assumed``.
+
+Generations (bound with ``for_vehicle(names, complete=True)``): a complete list without
+CAL_MAGn_xODIAG (PX4 before 1.12) holds offsets and scales only, S diagonal; without
+CAL_MAGn_PRIO every sensor with a slot is enabled; without CAL_MAGn_xCOMP or CAL_MAG_COMP_TYP
+no power compensation. A parameter of an unused slot (PX4 hides CAL_MAG2/3 other than ID and
+ROT) is never needed: a slot whose ID is 0 holds no sensor.
 """
 
 from __future__ import annotations
@@ -40,7 +46,6 @@ from gcs_magcal.firmware.base import (
     as_rows,
     decode_device_id,
     float32,
-    param_values,
     quantize_int16_mg,
     symmetric_matrix,
 )
@@ -48,10 +53,14 @@ from gcs_magcal.firmware.profile import load_profile
 
 _UT_PER_G = UT_PER_UNIT["G"]  # 100
 _MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]  # 10
+#: what a parameter the firmware does not have stands for (Magnetometer::Correct's identity)
+_IDENTITY = {"offset": 0.0, "scale": 1.0, "offdiagonal": 0.0, "power_comp": 0.0}
 
 
 class PX4Firmware(FirmwareBase):
     """The PX4 profile (``mavlink_defs/px4.toml``)."""
+
+    _DIAGONAL_ROLE = "scale"
 
     def __init__(self) -> None:
         super().__init__(load_profile("px4"))
@@ -92,8 +101,7 @@ class PX4Firmware(FirmwareBase):
         for i in streams:
             raw_g = np.asarray(raw_by_stream[i], dtype=float).reshape(-1, 3) / _UT_PER_G
             for k in slots:
-                n = self._slots[k]
-                values = [params.get(name) for name in n["offset"] + n["scale"] + n["offdiagonal"]]
+                values = self._slot_values(params, k)
                 if None in values:
                     return {}
                 off, d, o = np.array(values[:3]), values[3:6], values[6:]
@@ -134,9 +142,8 @@ class PX4Firmware(FirmwareBase):
             got = np.array([rep.ofs_x, rep.ofs_y, rep.ofs_z, rep.diag_x, rep.diag_y, rep.diag_z,
                             rep.offdiag_x, rep.offdiag_y, rep.offdiag_z], dtype=float)
             matches = []
-            for n in self._slots.values():
-                names = n["offset"] + n["scale"] + n["offdiagonal"]
-                values = [params.get(name) for name in names]
+            for k, n in self._slots.items():
+                values = self._slot_values(params, k)
                 dev = int(params.get(n["device_id"]) or 0)
                 if dev and None not in values and np.allclose(got, np.array(values, dtype=float),
                                                               rtol=1e-6, atol=1e-7):
@@ -144,6 +151,13 @@ class PX4Firmware(FirmwareBase):
             if len(matches) == 1:
                 out[int(stream_index)] = matches[0]
         return out
+
+    def _slot_values(self, params: Mapping[str, float], slot: int) -> list[float | None]:
+        """OFF (3), SCALE (3), ODIAG (3) of a slot; identity where the firmware lacks them, None
+        where they are unknown."""
+        n = self._slots[slot]
+        return [value for role in ("offset", "scale", "offdiagonal")
+                for value in self._values(params, n[role], _IDENTITY[role])]
 
     def slot_names(self, slot: int) -> dict[str, Any]:
         """Role → parameter name(s) of calibration slot CAL_MAG<slot>."""
@@ -209,6 +223,7 @@ class PX4Firmware(FirmwareBase):
                     slot_assumed=assumed,
                     names=names,
                     notes=tuple(notes),
+                    source=inst["message"] if k is None else f"CAL_MAG{k}",
                 )
             )
         return out
@@ -223,17 +238,15 @@ class PX4Firmware(FirmwareBase):
         if k is None or dev == 0:
             return np.eye(3), np.zeros(3), None
         n = self._slots[k]
-        off = param_values(params, n["offset"])
-        diag = param_values(params, n["scale"])
-        odi = param_values(params, n["offdiagonal"])
-        missing = [name for name, v in zip(n["offset"] + n["scale"] + n["offdiagonal"], off + diag + odi,
-                                           strict=True) if v is None]
+        values = self._slot_values(params, k)
+        missing = [name for name, v in zip(n["offset"] + n["scale"] + n["offdiagonal"], values, strict=True)
+                   if v is None]
         if missing:
             raise CalibrationUnknownError(
                 f"the calibration in force for compass {stream_index} is unknown: {', '.join(missing)} not read",
                 hint="read the CAL_MAG* parameters first",
             )
-        xo, yo, zo = odi
+        off, diag, (xo, yo, zo) = values[:3], values[3:6], values[6:]
         S = np.array([[diag[0], xo, yo], [xo, diag[1], zo], [yo, zo, diag[2]]], dtype=float)
         return S, np.array(off, dtype=float), n
 
@@ -287,7 +300,7 @@ class PX4Firmware(FirmwareBase):
         comp_type = int(params.get(self.profile.globals["power_comp_type"]) or 0)
         if n is None or comp_type == 0:
             return np.zeros(3)
-        comp = np.array([params.get(name) or 0.0 for name in n["power_comp"]], dtype=float)
+        comp = np.array([params.get(name) or 0.0 for name in n["power_comp"]], dtype=float)  # absent: 0
         if not np.any(comp):
             return np.zeros(3)
         if comp_type == 1:
@@ -306,7 +319,9 @@ class PX4Firmware(FirmwareBase):
     ) -> dict[str, float]:
         """CAL_MAGk_* values (float32-exact): SCALE and ODIAG first, then OFF.
 
-        CAL_MAGk_ID, PRIO and ROT are left alone (the fit is in the frame before ROT).
+        CAL_MAGk_ID, PRIO and ROT are left alone (the fit is in the frame before ROT). Only
+        parameters this firmware has are written: no ODIAG before PX4 1.12 (a matrix with
+        off-diagonals is then refused, FirmwareError, never silently cut).
         """
         k, dev, _ = self.slot_for(params, stream_index, device_ids)
         if k is None:
@@ -321,11 +336,15 @@ class PX4Firmware(FirmwareBase):
             )
         n = self._slots[k]
         S = symmetric_matrix(calibration.matrix, "soft-iron")
+        capacity = self.model_capacity(params, stream_index, device_ids)
+        self._representable(S, capacity, stream_index)
         out: dict[str, float] = {}
-        for name, value in zip(n["scale"], np.diag(S), strict=True):
-            out[name] = float32(value)
-        for name, value in zip(n["offdiagonal"], (S[0, 1], S[0, 2], S[1, 2]), strict=True):
-            out[name] = float32(value)
+        if capacity != "offset":
+            for name, value in zip(n["scale"], np.diag(S), strict=True):
+                out[name] = float32(value)
+        if capacity == "full":
+            for name, value in zip(n["offdiagonal"], (S[0, 1], S[0, 2], S[1, 2]), strict=True):
+                out[name] = float32(value)
         for name, value in zip(n["offset"], calibration.offset / _UT_PER_G, strict=True):
             out[name] = float32(value)
         return out

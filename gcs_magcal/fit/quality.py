@@ -9,6 +9,8 @@ Its heading ψ̂ = atan2(−c_y, c_x) with c = A(m − b) moves by dψ = (c_y dc
 when the parameters move, dc = −A db + dA (m − b). With the gradient g(ψ) the variance is
 gᵀ C g; the reported figure is 1.96 σ at the worst heading (about a 95 % bound), in degrees.
 It covers the estimation noise only, not an unmodelled distortion a reduced model leaves out.
+A 12 × 12 covariance adds the motor vector k (raw frame, :mod:`~gcs_magcal.fit.aided`): at
+motor input t, dc = −A t dk, so its gradient is t times that of b.
 """
 
 from __future__ import annotations
@@ -24,19 +26,24 @@ _HEADING_STEPS = 72
 _Z95 = 1.96
 
 
-def heading_error_deg(calibration: Calibration, covariance: NDArray[np.float64], inclination_deg: float) -> float:
-    """Predicted 95 % heading error (degrees) of a level vehicle at its worst heading."""
+def heading_error_deg(calibration: Calibration, covariance: NDArray[np.float64], inclination_deg: float,
+                      motor_input: float = 0.0) -> float:
+    """Predicted 95 % heading error (degrees) of a level vehicle at its worst heading.
+
+    ``covariance`` 9 × 9, or 12 × 12 with the motor vector last (then at ``motor_input``)."""
     a, h_ut = calibration.matrix, calibration.field_strength
     psi = np.linspace(0, 2 * np.pi, _HEADING_STEPS, endpoint=False)
     inc = np.radians(inclination_deg)
     c = h_ut * np.column_stack([np.cos(inc) * np.cos(psi), -np.cos(inc) * np.sin(psi), np.full(len(psi), np.sin(inc))])
     m_minus_b = np.linalg.solve(a, c.T).T
     dpsi_dc = np.column_stack([c[:, 1], -c[:, 0], np.zeros(len(psi))]) / (c[:, 0] ** 2 + c[:, 1] ** 2)[:, None]
-    grad = np.empty((len(psi), 9))
+    grad = np.zeros((len(psi), len(covariance)))
     grad[:, :3] = -dpsi_dc @ a
     for n, (j, k) in enumerate(_ENTRIES):
         # dc = E_jk (m − b): row j gains (m − b)_k, and row k gains (m − b)_j when j ≠ k
         dc_j = dpsi_dc[:, j] * m_minus_b[:, k]
         grad[:, 3 + n] = dc_j if j == k else dc_j + dpsi_dc[:, k] * m_minus_b[:, j]
+    if len(covariance) == 12:
+        grad[:, 9:] = motor_input * grad[:, :3]
     var = np.einsum("ij,jk,ik->i", grad, covariance, grad)
     return float(np.degrees(_Z95 * np.sqrt(max(float(var.max()), 0.0))))

@@ -340,6 +340,9 @@ class MavsdkParams:
         self.cache: dict[str, float] = {}
         self.kinds: dict[str, str] = {}  # name → "int" | "float"
         self.count: int | None = None
+        # get_all_params reports neither param_count nor indices, so a whole list cannot be
+        # proven: a calibration parameter missing from it stays unknown, never "absent"
+        self.complete = False
 
     def fetch_all(self, timeout_s: float = 30.0, **_: Any) -> dict[str, float]:
         """All parameters (MAVSDK's get_all_params; it applies its own timeout)."""

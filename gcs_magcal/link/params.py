@@ -2,7 +2,9 @@
 
 * ``fetch_all``: PARAM_REQUEST_LIST, then PARAM_REQUEST_READ by index for every gap once the
   stream goes quiet (lossy radios drop some of hundreds of PARAM_VALUEs); keyed on names,
-  since counts and indices change between boots (px4-gcs-peers.md §8).
+  since counts and indices change between boots (px4-gcs-peers.md §8). ``complete`` then says
+  whether every index 0 … param_count−1 arrived: only a complete list shows that a parameter
+  is absent from the firmware (``Firmware.for_vehicle``), not merely unread.
 * ``read``: PARAM_REQUEST_READ by name, re-requested with back-off.
 * ``set``: PARAM_SET, then wait for a PARAM_VALUE whose name **and** value match — ArduPilot
   answers a set of COMPASS_OFS_X with all three OFS elements, two still old (ardupilot.md §9),
@@ -154,6 +156,7 @@ class ParamClient:
         self.cache: dict[str, float] = {}
         self.types: dict[str, int] = {}
         self.count: int | None = None
+        self.complete = False  # the last fetch_all saw every index of the list
         self._lock = threading.Lock()
         link.add_listener(self._on_message)
 
@@ -207,6 +210,7 @@ class ParamClient:
                     for index in missing:
                         self._request_read(index=index)
                 last_rx = time.monotonic()
+        self.complete = count is not None and 0 < count <= len(got)
         if count is None or len(got) < count:
             have = len(got)
             if not allow_partial:

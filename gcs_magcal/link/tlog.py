@@ -380,56 +380,127 @@ class TlogScan:
                         cols["param_type"].tolist(), strict=True))
 
 
+def decode_frames(buf: np.ndarray, windows: np.ndarray, starts: np.ndarray, msg_class: Any,
+                  base: int = 0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Bulk-decode frames of one message type: (CRC-good mask, columns of the good frames).
+
+    ``starts`` are frame offsets in ``buf`` (complete frames of ``msg_class``'s id, from
+    :func:`walk_records`); ``windows`` a sliding-window view of ``buf`` padded by ``_MAX_FRAME``
+    bytes, and ``base`` the file offset of ``buf[0]``. Checks each frame's CRC (with the id's
+    crc_extra), pads short payloads with zeros and cuts long ones as pymavlink's parser does
+    (MAVLink 2 trims trailing zeros), then views the payloads as a packed numpy record.
+    Columns: ``t_us`` (tlog µs), ``sysid``, ``compid``, ``offset`` (file offset of the frame)
+    and the message's fields.
+    """
+    v2 = buf[starts] == _V2
+    h = np.where(v2, 10, 6)
+    p = buf[starts + 1].astype(np.int64)
+    dtype = _payload_dtype(msg_class)
+    size = dtype.itemsize
+    # CRC over bytes 1 … header+payload−1 of the frame, then crc_extra.
+    crc_at = starts + h + p
+    stored = buf[crc_at].astype(np.uint16) | (buf[crc_at + 1].astype(np.uint16) << 8)
+    good = _x25_crc(windows, starts + 1, h - 1 + p, msg_class.crc_extra) == stored
+    s, h, p = starts[good], h[good], p[good]
+    payload = windows[s + h, :size]  # a copy (fancy index); v1 and v2 headers differ: start per frame
+    for short in np.unique(p[p < size]).tolist():
+        payload[p == short, short:] = 0  # MAVLink 2 trimmed trailing zeros: put them back
+    records = payload.view(dtype).reshape(-1)
+    stamp = np.ascontiguousarray(windows[s - 8, :8])
+    cols = {"t_us": stamp.view(">u8").reshape(-1).astype(np.uint64),
+            "sysid": buf[s + np.where(h == 10, 5, 3)],
+            "compid": buf[s + np.where(h == 10, 6, 4)],
+            "offset": s + base}
+    for field in dtype.names:
+        cols[field] = records[field].copy()
+    return good, cols
+
+
+def padded_windows(buf: np.ndarray) -> np.ndarray:
+    """A sliding-window view (one row per byte offset) over a padded copy of ``buf``, so the
+    windows of the last frames stay inside the array (see :func:`decode_frames`)."""
+    padded = np.zeros(len(buf) + _MAX_FRAME + 8, np.uint8)
+    padded[:len(buf)] = buf
+    return np.lib.stride_tricks.sliding_window_view(padded, _MAX_FRAME)
+
+
 def scan_tlog(path: str | Path, types: tuple[str, ...] = SCAN_TYPES) -> TlogScan:
     """Pull the ``types`` messages out of a tlog without decoding anything else.
 
     Walks the records with :func:`walk_records`, then per wanted message id gathers the
-    frames at once: checks their CRC (with the id's crc_extra), zero-pads MAVLink 2 payloads
-    whose trailing zeros were trimmed, and views them as a packed numpy record. Corrupt and
-    truncated bytes are skipped and counted, never raised.
+    frames at once (:func:`decode_frames`). Corrupt and truncated bytes are skipped and
+    counted, never raised.
     """
     buf = _read_buffer(path)
     starts, _, walk = walk_records(buf)
     n = len(buf)
-    v2, msgid = _message_ids(buf, starts)
-    hdr = np.where(v2, 10, 6)
-    plen = buf[starts + 1].astype(np.int64)
+    _, msgid = _message_ids(buf, starts)
     id_counts = np.bincount(msgid) if len(msgid) else np.zeros(0, np.int64)
     ids = np.flatnonzero(id_counts)
     id_counts = id_counts[ids]
-    # Row views into the file (no index matrices): window k starts at byte k. Padded so the
-    # windows of the last frames stay inside the array.
-    padded = np.zeros(n + _MAX_FRAME + 8, np.uint8)
-    padded[:n] = buf
-    windows = np.lib.stride_tricks.sliding_window_view(padded, _MAX_FRAME)
+    windows = padded_windows(buf)
     messages: dict[str, dict[str, np.ndarray]] = {}
     bad_crc: dict[str, int] = {}
     for name in types:
         msg_id = getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")
-        cls = mavlink2.mavlink_map[msg_id]
-        sel = np.flatnonzero(msgid == msg_id)
-        s, h, p = starts[sel], hdr[sel], plen[sel]
-        # CRC over bytes 1 … header+payload−1 of the frame, then crc_extra.
-        crc_len = h - 1 + p
-        crc_at = s + h + p
-        stored = buf[crc_at].astype(np.uint16) | (buf[crc_at + 1].astype(np.uint16) << 8)
-        good = _x25_crc(windows, s + 1, crc_len, cls.crc_extra) == stored
+        good, cols = decode_frames(buf, windows, starts[msgid == msg_id], mavlink2.mavlink_map[msg_id])
         bad_crc[name] = int((~good).sum())
-        s, h, p = s[good], h[good], p[good]
-        dtype = _payload_dtype(cls)
-        size = dtype.itemsize
-        payload = windows[s + h, :size]  # a copy (fancy index); v1 and v2 headers differ: start per frame
-        for short in np.unique(p[p < size]).tolist():
-            payload[p == short, short:] = 0  # MAVLink 2 trimmed trailing zeros: put them back
-        records = payload.view(dtype).reshape(-1)
-        stamp = np.ascontiguousarray(windows[s - 8, :8])
-        cols = {"t_us": stamp.view(">u8").reshape(-1).astype(np.uint64),
-                "sysid": buf[s + np.where(h == 10, 5, 3)],
-                "compid": buf[s + np.where(h == 10, 6, 4)]}
-        for field in dtype.names:
-            cols[field] = records[field].copy()
+        del cols["offset"]
         messages[name] = cols
     return TlogScan(messages, dict(zip(ids.tolist(), id_counts.tolist(), strict=True)), bad_crc, walk, n)
+
+
+@dataclass
+class RecordWindow:
+    """One stretch of a tlog from :func:`walk_windows`: its bytes and the records in it."""
+
+    buf: np.ndarray  # the bytes of the stretch (a view of the file)
+    base: int  # file offset of buf[0]
+    starts: np.ndarray  # frame offsets within buf
+    lengths: np.ndarray
+    msgid: np.ndarray
+    sysid: np.ndarray
+
+    @property
+    def end(self) -> int:
+        """File offset just after the stretch's last complete record."""
+        return self.base + (int(self.starts[-1] + self.lengths[-1]) if len(self.starts) else 0)
+
+
+def walk_windows(buf: np.ndarray, stats: WalkStats, window_bytes: int = 1 << 24) -> Iterable[RecordWindow]:
+    """:func:`walk_records` over consecutive stretches of ``buf``, so memory stays bounded.
+
+    Each stretch starts where the previous one's last complete record ended (a record cut by
+    the stretch's end is read again, whole, in the next one). ``stats`` accumulates what the
+    walks skipped, as for the whole file.
+    """
+    n = len(buf)
+    pos = 0
+    while pos < n:
+        end = min(n, pos + window_bytes)
+        part = buf[pos:end]
+        starts, lengths, walk = walk_records(part)
+        last = end == n
+        if not last and not len(starts):  # a stretch of garbage: move on, keeping a frame's overlap
+            step = max(1, len(part) - _MAX_FRAME - 8)
+            stats.skipped_bytes += step
+            stats.resyncs += 1
+            pos += step
+            continue
+        covered = int(starts[-1] + lengths[-1]) if len(starts) else len(part)
+        stats.records += len(starts)
+        stats.resyncs += walk.resyncs
+        if last:
+            stats.skipped_bytes += walk.skipped_bytes
+            stats.truncated_bytes += walk.truncated_bytes
+        else:  # the tail after the last whole record is read again next time
+            stats.skipped_bytes += walk.skipped_bytes - (0 if walk.truncated_bytes else len(part) - covered)
+        v2, msgid = _message_ids(part, starts)
+        sysid = part[starts + np.where(v2, 5, 3)] if len(starts) else np.zeros(0, np.uint8)
+        yield RecordWindow(part, pos, starts, lengths, msgid, sysid)
+        if last:
+            return
+        pos += covered
 
 
 # --- replay link -------------------------------------------------------------------------------

@@ -9,9 +9,9 @@ the runner adds the results of the slow actions it performs (:class:`ParamsRead`
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,6 +43,55 @@ class SampleEvent:
     """One magnetometer reading decoded by ``gcs_magcal.firmware.MagDecoder`` (a ``Sample``)."""
 
     sample: Any  # Sample(time_us, instance, raw_ut, streamed_ut, calibration_known)
+
+
+@dataclass(frozen=True, eq=False)
+class SampleBatch:
+    """A stretch of a recording in bulk, in arrival order: the bulk form of consecutive
+    :class:`SampleEvent`, :class:`AttitudeEvent` and :class:`PositionEvent` (replay speed).
+
+    ``order`` holds one code per event in arrival order (0 sample, 1 attitude, 2 position).
+    Samples (N): ``time_us``, ``instance``, ``raw_ut`` (N, 3), ``streamed_ut`` (N, 3), ``known``
+    and ``reasons`` (None when every sample is known, else one str | None each), as in a
+    ``Sample``. Attitudes (M): ``attitude_time_us``, ``attitude_q`` (M, 4, [w, x, y, z]).
+    Positions (P): ``position`` (P, 3) latitude °, longitude °, altitude m. :meth:`events`
+    gives the same events one by one, for consumers that take them singly.
+    """
+
+    order: NDArray[np.int8]
+    time_us: NDArray[np.int64]
+    instance: NDArray[np.int64]
+    raw_ut: NDArray[np.float64]
+    streamed_ut: NDArray[np.float64]
+    known: NDArray[np.bool_]
+    reasons: tuple[str | None, ...] | None
+    attitude_time_us: NDArray[np.int64]
+    attitude_q: NDArray[np.float64]
+    position: NDArray[np.float64]
+
+    SAMPLE: ClassVar[int] = 0
+    ATTITUDE: ClassVar[int] = 1
+    POSITION: ClassVar[int] = 2
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+    def events(self) -> Iterator[Any]:
+        from gcs_magcal.firmware.base import Sample
+
+        n = {self.SAMPLE: 0, self.ATTITUDE: 0, self.POSITION: 0}
+        for code in self.order.tolist():
+            k = n[code]
+            n[code] = k + 1
+            if code == self.SAMPLE:
+                yield SampleEvent(Sample(int(self.time_us[k]), int(self.instance[k]), self.raw_ut[k],
+                                         self.streamed_ut[k], bool(self.known[k]),
+                                         None if self.reasons is None else self.reasons[k]))
+            elif code == self.ATTITUDE:
+                yield AttitudeEvent(int(self.attitude_time_us[k]), self.attitude_q[k])
+            else:
+                lat, lon, alt = self.position[k].tolist()
+                yield PositionEvent(lat, lon, alt)
 
 
 @dataclass(frozen=True)
@@ -116,9 +165,11 @@ class StopCollect:
 
 @dataclass(frozen=True)
 class ReviewDecision:
-    """The pilot's yes/no on the parameter plan (``--yes`` answers yes)."""
+    """The pilot's yes/no on the parameter plan (``--yes`` answers yes); ``reason`` says why
+    nothing is uploaded when the pilot chose otherwise (the onboard result, say)."""
 
     upload: bool
+    reason: str = ""
 
 
 @dataclass(frozen=True)

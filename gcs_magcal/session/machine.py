@@ -76,8 +76,49 @@ class SessionConfig:
     max_tilt_deg: float = 30.0  # heavy: the most the vehicle can be tilted from level
     max_collect_s: float | None = None  # give up collecting after this much vehicle time
     sensor_noise_ut: float | None = None  # σ from a still period, when known (gate's residual check)
+    onboard: bool = False  # calibrate --onboard: collecting also waits for the autopilot's calibrator
     compasses_seen: bool = False  # replay: ``compasses`` were seen streaming, so they exist whatever
     #                               the parameters say (a log without COMPASS_DEV_ID, say)
+    silent_after_s: float = 5.0  # vehicle time with readings from others before a compass that sent
+    #                              none is called silent (left out, never holds the session open)
+
+
+class SampleStore:
+    """Accepted raw samples (µT) in one growing (N, 3) array: 24 bytes a sample, so a long
+    recording's samples stay small. Reads like a list of (3,) rows; ``np.asarray`` gives (N, 3)."""
+
+    def __init__(self) -> None:
+        self._rows = np.empty((1024, 3))
+        self._n = 0
+
+    def _reserve(self, extra: int) -> None:
+        if self._n + extra > len(self._rows):
+            grown = np.empty((max(2 * len(self._rows), self._n + extra), 3))
+            grown[:self._n] = self._rows[:self._n]
+            self._rows = grown
+
+    def append(self, row: NDArray[np.float64]) -> None:
+        self._reserve(1)
+        self._rows[self._n] = row
+        self._n += 1
+
+    def extend(self, rows: NDArray[np.float64]) -> None:
+        rows = np.asarray(rows, dtype=float).reshape(-1, 3)
+        self._reserve(len(rows))
+        self._rows[self._n:self._n + len(rows)] = rows
+        self._n += len(rows)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, index: Any) -> NDArray[np.float64]:
+        return self._rows[:self._n][index]
+
+    def __iter__(self) -> Any:
+        return iter(self._rows[:self._n])
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> NDArray[np.float64]:
+        return self._rows[:self._n].astype(dtype or float, copy=True)
 
 
 @dataclass
@@ -87,7 +128,7 @@ class CompassTrack:
     instance: int
     device_id: int | None
     coverage: Any  # gcs_magcal.coverage.CoverageMap
-    raw: list[NDArray[np.float64]] = field(default_factory=list)  # every accepted raw sample
+    raw: SampleStore = field(default_factory=lambda: SampleStore())  # every accepted raw sample
     first_time_us: int | None = None
     last_time_us: int | None = None
     last_fit_time_us: int | None = None
@@ -96,10 +137,19 @@ class CompassTrack:
     coach: Any = None  # gcs_magcal.coach.Coach of this compass (None: not coached)
     advice: Any = None  # latest coach Advice
     rejected: Counter = field(default_factory=Counter)
+    times_us: list[int] = field(default_factory=list)  # vehicle time of each accepted sample (pairs the attitude)
+    frame_rotation: NDArray[np.float64] | None = None  # sensor → the frame ``raw`` is in (the mount in force)
+    silent: bool = False  # listed by the parameters, but no reading arrived (see SessionConfig)
+    label: str = ""  # "compass 1 (CAL_MAG1, id 197644)", for what is said about it
 
     @property
     def n_samples(self) -> int:
         return len(self.raw)
+
+    @property
+    def n_readings(self) -> int:
+        """Every reading of this compass that reached the session, accepted or not."""
+        return len(self.raw) + sum(self.rejected.values())
 
     @property
     def done(self) -> bool:
@@ -126,6 +176,8 @@ class CalibrationSession:
         self.transitions: list[ev.Transition] = []
         self.observers: list[Callable[[ev.Transition], None]] = []
         self.attitude_q: NDArray[np.float64] | None = None
+        self.attitude_log: list[tuple[int, NDArray[np.float64]]] = []  # (vehicle µs, q) for the rotation check
+        self.rotation_checks: dict[int, Any] = {}  # gcs_magcal.rotation_check.RotationCheck per compass
         self.position: tuple[float, float, float] | None = None
         self.field_ned_ut = field_ned_ut
         self.outcomes: list[CompassOutcome] = []
@@ -134,12 +186,20 @@ class CalibrationSession:
         self.fit_errors: dict[int, str] = {}
         self.slot_warnings: dict[int, str] = {}  # compasses whose parameter slot is only assumed
         self.reported_device_ids: dict[int, int] = {}  # stream index → device id, as the vehicle said
+        self.params_complete = False  # the vehicle's whole parameter list was received (ParamsRead)
+        self.firmware_version = {"name": "", "version": ""}  # as the vehicle said (FirmwareVersionEvent)
+        from gcs_magcal.firmware.onboard import OnboardLog  # (firmware.onboard makes session events)
+
+        self.onboard = OnboardLog()  # the autopilot's own calibrator, as seen on the link
+        self.covered_at_us: int | None = None  # --onboard: when the coach was satisfied, still waiting
         self.failure: ev.Failed | None = None
         self.upload_result: ev.UploadFinished | None = None
         self.verify_result: ev.VerifyFinished | None = None
         self.rejected: Counter = Counter()  # samples refused before reaching a track
         self.last_time_us: int | None = None
         self._collect_start_us: int | None = None
+        self._first_reading_us: int | None = None  # vehicle time of the first reading of any compass
+        self._silence_decided = False
 
     # -- transitions (the one place) ---------------------------------------------------------
     def _go(self, new: State, reason: str) -> None:
@@ -184,10 +244,36 @@ class CalibrationSession:
     def _on_params_read(self, event: ev.ParamsRead) -> None:
         if self.state is State.READ_PARAMS:
             self.params = dict(event.params)
+            self.params_complete = bool(event.complete)
+            # a complete list tells which calibration parameters this firmware generation has:
+            # one it lacks takes its identity default (for the decoder too, which gets this firmware)
+            self.firmware = self.firmware.for_vehicle(self.params, complete=self.params_complete)
             self._open_tracks()
+            self._follow_mounts()
 
     def _on_param(self, event: ev.ParamEvent) -> None:
         self.params[event.name] = float(event.value)
+        if self.tracks and ("ORIENT" in event.name or event.name.endswith("_ROT") or "EXTERN" in event.name):
+            self._follow_mounts()
+
+    def _follow_mounts(self) -> None:
+        """Keep every track's samples in the frame of the mount in force: an onboard calibrator
+        (COMPASS_AUTO_ROT) or another GCS may change COMPASS_ORIENTn mid-session, and ArduPilot's
+        samples after it are in the new body frame. The kept ones are moved there too,
+        raw' = R_new R_old⁻¹ raw (rotation_check.reexpress's P), and the coverage rebuilt."""
+        from gcs_magcal.coverage import CoverageMap
+        from gcs_magcal.rotation_check import mount_in_force
+
+        for index, track in self.tracks.items():
+            frame = mount_in_force(self.firmware, self.params, index).frame_rotation
+            if track.frame_rotation is not None and not np.allclose(frame, track.frame_rotation) and track.raw:
+                p = frame @ np.linalg.inv(track.frame_rotation)
+                track.raw = [p @ r for r in track.raw]
+                track.coverage = CoverageMap()
+                for r in track.raw:
+                    track.coverage.add(r)
+                track.fit = None
+            track.frame_rotation = frame
 
     def _on_sample_event(self, event: ev.SampleEvent) -> None:
         if self.state is State.COLLECT:
@@ -195,12 +281,34 @@ class CalibrationSession:
 
     def _on_attitude(self, event: ev.AttitudeEvent) -> None:
         self.attitude_q = np.asarray(event.q_wxyz, dtype=float)
+        self.attitude_log.append((int(event.time_us), self.attitude_q))
         for track in self.tracks.values():
             if track.coach is not None:
                 track.coach.observe_attitude(event.time_us, self.attitude_q)
 
     def _on_device_ids(self, event: ev.DeviceIdsEvent) -> None:
         self.reported_device_ids.update({int(k): int(v) for k, v in event.device_ids.items()})
+
+    def _on_firmware_version(self, event: ev.FirmwareVersionEvent) -> None:
+        for key in ("name", "version"):
+            if getattr(event, key):
+                self.firmware_version[key] = getattr(event, key)
+
+    def _on_onboard(self, event: ev.OnboardEvent) -> None:
+        self.onboard.handle(event)
+        if self.state is State.COLLECT and self.covered_at_us is not None and not self._onboard_pending():
+            self._go(State.FIT, "every compass is covered and the onboard calibrator has finished")
+
+    def _onboard_pending(self) -> bool:
+        """``--onboard``: the autopilot's own calibrator is still running for a selected compass."""
+        speaking = [i for i, t in self.tracks.items() if not t.silent]
+        return self.config.onboard and not self.onboard.finished(self.firmware.name, speaking)
+
+    def firmware_info(self) -> dict[str, Any]:
+        """The report's top-level ``firmware``: the name and version the vehicle said (the
+        autopilot family when it said none) and whether its whole parameter list was read."""
+        return {"name": self.firmware_version["name"] or self.firmware.name,
+                "version": self.firmware_version["version"] or None, "complete_param_list": self.params_complete}
 
     def _on_stop(self, event: ev.StopCollect) -> None:
         if self.state is State.COLLECT:
@@ -217,7 +325,7 @@ class CalibrationSession:
         if event.upload and self.plan is not None:
             self._go(State.UPLOAD, "the pilot said yes")
         else:
-            self._go(State.DONE, "nothing to upload" if event.upload else "the pilot said no")
+            self._go(State.DONE, event.reason or ("nothing to upload" if event.upload else "the pilot said no"))
 
     def _on_upload(self, event: ev.UploadFinished) -> None:
         if self.state is not State.UPLOAD:
@@ -267,7 +375,9 @@ class CalibrationSession:
         for index in sorted(indices):
             slot = slots.get(index)
             coach = self.coach_factory() if self.coach_factory is not None else None
-            self.tracks[index] = CompassTrack(index, getattr(slot, "device_id", None), CoverageMap(), coach=coach)
+            label = slot.label() if slot is not None else f"compass {index}"
+            self.tracks[index] = CompassTrack(index, getattr(slot, "device_id", None), CoverageMap(), coach=coach,
+                                              label=label)
         self._go(State.COLLECT, f"calibrating compass {', '.join(map(str, sorted(self.tracks)))}")
 
     def _on_position(self, event: ev.PositionEvent) -> None:
@@ -316,6 +426,7 @@ class CalibrationSession:
         if track is None:
             self.rejected["not selected"] += 1
             return False
+        track.silent = False  # it speaks after all (a late start)
         raw = np.asarray(sample.raw_ut, dtype=float).reshape(3)
         reason = None
         if not sample.calibration_known:
@@ -330,6 +441,7 @@ class CalibrationSession:
             track.rejected[reason] += 1
             return False
         track.raw.append(raw)
+        track.times_us.append(int(sample.time_us))
         if track.first_time_us is None:
             track.first_time_us = int(sample.time_us)
         track.last_time_us = int(sample.time_us)
@@ -338,7 +450,26 @@ class CalibrationSession:
             track.coach.observe_sample(int(sample.time_us), raw, track.coverage, streamed_ut=sample.streamed_ut)
         return True
 
+    def _watch_silence(self, time_us: int) -> None:
+        """Call a compass silent once the others have streamed ``silent_after_s`` of vehicle time
+        and it has sent nothing (PX4 SITL: CAL_MAG1 holds an id, but SIH has one magnetometer).
+        Decided once; a compass that speaks later is taken back (:meth:`accept_sample`)."""
+        if self._silence_decided:
+            return
+        if self._first_reading_us is None or time_us < self._first_reading_us:  # first, or the clock restarted
+            self._first_reading_us = time_us
+        elif time_us - self._first_reading_us >= self.config.silent_after_s * 1e6:
+            self._silence_decided = True
+            for track in self.tracks.values():
+                track.silent = track.n_readings == 0
+
+    def silent_compasses(self) -> list[CompassTrack]:
+        """The compasses called silent so far (no reading arrived), in stream order."""
+        return [t for _, t in sorted(self.tracks.items()) if t.silent]
+
     def _on_sample(self, sample: Any) -> None:
+        if not self._silence_decided and int(sample.instance) in self.tracks:
+            self._watch_silence(int(sample.time_us))
         if not self.accept_sample(sample):
             return
         now = int(sample.time_us)
@@ -352,12 +483,97 @@ class CalibrationSession:
                                      or since_fit_us >= self.config.refit_interval_s * 1e6):
             track.last_fit_time_us = now
             self._live_fit(track)
-            if self.coach_factory is not None and all(t.done for t in self.tracks.values()):
-                self._go(State.FIT, "the coach says every compass is covered")
-                return
+            speaking = [t for t in self.tracks.values() if not t.silent]
+            if self.coach_factory is not None and speaking and all(t.done for t in speaking):
+                if self._onboard_pending():
+                    self.covered_at_us = self.covered_at_us or now  # wait for the autopilot's own result
+                else:
+                    self._go(State.FIT, "the coach says every compass is covered")
+                    return
         limit = self.config.max_collect_s
         if limit is not None and now - self._collect_start_us > limit * 1e6:
             self._go(State.FIT, f"collection time limit of {limit:g} s reached")
+
+    def _on_batch(self, batch: ev.SampleBatch) -> None:
+        """A recording's stretch in bulk (:class:`~.events.SampleBatch`): the same as its events
+        one by one. Offline (no live fit, no coach, no time limit) the samples are judged in bulk
+        by :meth:`accept_samples`; otherwise they go one by one through :meth:`_on_sample`."""
+        if (self.state is not State.COLLECT or self.config.live_fit or self.config.max_collect_s is not None
+                or any(t.coach is not None for t in self.tracks.values())):
+            for event in batch.events():
+                self.handle(event)
+            return
+        done = done_attitudes = 0  # samples and attitudes already handled one by one
+        if not self._silence_decided:  # the first seconds only: one by one until silence is decided
+            for event in batch.events():
+                self.handle(event)
+                done += isinstance(event, ev.SampleEvent)
+                done_attitudes += isinstance(event, ev.AttitudeEvent)
+                if self._silence_decided or self.state is not State.COLLECT:
+                    break
+            if self.state is not State.COLLECT:
+                return
+        self.accept_samples(batch, np.arange(done, len(batch.time_us)))
+        if len(batch.attitude_q) > done_attitudes:
+            self.attitude_log.extend(zip(batch.attitude_time_us[done_attitudes:].tolist(),
+                                         batch.attitude_q[done_attitudes:], strict=True))
+            self.attitude_q = np.asarray(batch.attitude_q[-1], dtype=float)
+        for lat, lon, alt in batch.position.tolist():
+            if self.position is not None:
+                break
+            self._on_position(ev.PositionEvent(lat, lon, alt))
+
+    def accept_samples(self, batch: ev.SampleBatch, rows: NDArray[np.int64]) -> int:
+        """:meth:`accept_sample` for the samples ``rows`` of a batch at once: the same rules, in
+        the same order, the same counts. A duplicate is a repeat of the previous candidate's
+        timestamp: within a run of equal stamps the first is accepted and becomes the track's
+        last time, so the rule of one-by-one acceptance reduces to comparing neighbours."""
+        n_accepted = 0
+        first = last = None  # batch rows of the first and last sample accepted
+        instance = batch.instance[rows]
+        for index in np.unique(instance).tolist():
+            sel = rows[instance == index]
+            track = self.tracks.get(int(index))
+            if track is None:
+                self.rejected["not selected"] += len(sel)
+                continue
+            track.silent = False  # it speaks after all (a late start)
+            raw = batch.raw_ut[sel]
+            known = batch.known[sel]
+            finite = np.isfinite(raw).all(axis=1)
+            saturated = (np.abs(batch.streamed_ut[sel]) >= _SATURATION_UT).any(axis=1)
+            ok = known & finite & ~saturated
+            times = batch.time_us[sel][ok]
+            previous = np.empty_like(times)
+            if len(times):
+                previous[0] = times[0] - 1 if track.last_time_us is None else track.last_time_us
+                previous[1:] = times[:-1]
+            duplicate = times == previous
+            for reason, count in (("calibration in force unknown", int((~known).sum())),
+                                  ("not finite", int((known & ~finite).sum())),
+                                  ("saturated", int((known & finite & saturated).sum())),
+                                  ("duplicate", int(duplicate.sum()))):
+                if count:
+                    track.rejected[reason] += count
+            accepted = raw[ok][~duplicate]
+            if not len(accepted):
+                continue
+            stamps = times[~duplicate]
+            track.raw.extend(accepted)
+            track.times_us.extend(stamps.tolist())
+            if track.first_time_us is None:
+                track.first_time_us = int(stamps[0])
+            track.last_time_us = int(stamps[-1])
+            track.coverage.extend(accepted)
+            n_accepted += len(accepted)
+            taken = sel[ok][~duplicate]
+            first, last = (int(taken[0]), int(taken[-1])) if first is None else (min(first, int(taken[0])),
+                                                                                    max(last, int(taken[-1])))
+        if first is not None:  # as _on_sample: the session's clock follows the accepted samples
+            self.last_time_us = int(batch.time_us[last])
+            if self._collect_start_us is None:
+                self._collect_start_us = int(batch.time_us[first])
+        return n_accepted
 
     # -- fitting -----------------------------------------------------------------------------
     def _fit(self, track: CompassTrack) -> Any:
@@ -373,14 +589,17 @@ class CalibrationSession:
         from gcs_magcal.fit import fit, fit_from_current
 
         samples = track.coverage.kept_ut
+        # what the vehicle's parameters can hold (no DIA/ODI: offsets only; no ODIAG: a diagonal)
+        capacity = self.firmware.model_capacity(self.params, track.instance)
+        model = "auto" if capacity == "full" else capacity
         if not self.config.heavy:
-            return fit(samples, field_strength=self.expected_strength_ut, model="auto",
+            return fit(samples, field_strength=self.expected_strength_ut, model=model,
                        inclination_deg=self.inclination_deg)
         try:
             current = self.current_calibration(track.instance)
         except (KeyError, ValueError, FirmwareError):  # nothing known in force: keep the identity
             current = Calibration(np.zeros(3), np.eye(3), self.expected_strength_ut or 1.0)
-        return fit_from_current(samples, current, self.expected_strength_ut, model="auto",
+        return fit_from_current(samples, current, self.expected_strength_ut, model=model,
                                 inclination_deg=self.inclination_deg)
 
     def _live_fit(self, track: CompassTrack) -> None:
@@ -415,7 +634,7 @@ class CalibrationSession:
         """
         match = getattr(self.firmware, "match_slots", None)
         slots = {s.stream_index: s for s in self.firmware.compass_slots(self.params)}
-        assumed = [i for i in self.tracks if i in slots and slots[i].slot_assumed]
+        assumed = [i for i, t in self.tracks.items() if i in slots and slots[i].slot_assumed and not t.silent]
         if match is None or not assumed:
             return
         ids = {i: d for i, d in self.reported_device_ids.items() if i in self.tracks}
@@ -435,9 +654,14 @@ class CalibrationSession:
     def _final_fit(self) -> None:
         from gcs_magcal.fit import FitError
 
+        for track in self.tracks.values():
+            if track.n_readings == 0:  # the collection ended before silent_after_s: silent all the same
+                track.silent = True
         self._bind_slots()
         self.fits, self.fit_errors = {}, {}
         for index, track in sorted(self.tracks.items()):
+            if track.silent:
+                continue
             try:
                 result = self._fit(track)
             except FitError as err:
@@ -449,9 +673,41 @@ class CalibrationSession:
             track.fit = result
             track.coverage.recentre(result.calibration)  # coverage is judged on the corrected sphere
             self.fits[index] = result
+        self._check_rotations()
         self._judge()
         n_ok = sum(o.accepted for o in self.outcomes)
         self._go(State.REVIEW, f"{n_ok} of {len(self.outcomes)} compasses passed the gate")
+
+    def _check_rotations(self) -> None:
+        """Check every fitted compass's mount rotation against the attitude (rotation_check).
+
+        Each accepted sample is corrected with the final fit and paired with the attitude at its
+        vehicle time (interpolated, at most 100 ms away, after the streams' skew is taken out:
+        rotation_check.check_rotation_timed; the others are counted as stale)."""
+        from gcs_magcal.firmware.rotations import lookup
+        from gcs_magcal.rotation_check import check_rotation_timed, mount_in_force, not_checked
+
+        self.rotation_checks = {}
+        log = self.attitude_log
+        for index, result in self.fits.items():
+            track = self.tracks[index]
+            mount = mount_in_force(self.firmware, self.params, index)
+            if self.field_ned_ut is None:
+                self.rotation_checks[index] = not_checked(mount.rotation, "the vehicle's position is not known, so "
+                                                          "the field direction to compare with is not either")
+                continue
+            if not log:
+                self.rotation_checks[index] = not_checked(mount.rotation, "the session has no attitude")
+                continue
+            times = np.asarray(track.times_us, dtype=float)
+            raw = np.asarray(track.raw, dtype=float).reshape(-1, 3)
+            keep = slice(None, None, max(1, len(times) // 3000))  # bounded work on a long session
+            in_force = mount.rotation if mount.rotation is not None else lookup(self.firmware.name, 0)
+            self.rotation_checks[index] = check_rotation_timed(
+                times[keep], result.calibration.correct(raw[keep]), [t for t, _ in log],
+                np.asarray([q for _, q in log]), self.field_ned_ut, firmware=self.firmware.name,
+                in_force=in_force, frame_rotation=mount.frame_rotation,
+                field_strength_ut=result.calibration.field_strength)
 
     def _judge(self, device_ids: Mapping[int, int | None] | None = None) -> None:
         """Gate every fit against ``self.params`` and make the plan of the accepted ones.
@@ -459,20 +715,27 @@ class CalibrationSession:
         ``device_ids`` (stream index → id) are the compasses of the vehicle the plan is for, when
         it is not the one the samples came from (replay --upload): a different id refuses.
         """
+        from gcs_magcal.firmware import FirmwareError
         from gcs_magcal.gate import evaluate
         from gcs_magcal.upload.plan import make_plan
 
         outcomes = []
         accepted: dict[int, Calibration] = {}
+        rotation_writes: dict[int, tuple[str, int]] = {}
         need = self.coverage_need()
         for index, track in sorted(self.tracks.items()):
             outcome = CompassOutcome(index, track.device_id, track.coverage.kept_ut, track.coverage.fraction,
                                      received=track.n_samples)
             outcomes.append(outcome)
+            if track.silent:  # in the report as silent; never fitted, judged or planned
+                outcome.silent = True
+                outcome.reasons = [f"{track.label} sends no readings: left out"]
+                continue
             try:
                 outcome.current = self.current_calibration(index)
             except (KeyError, ValueError):
                 outcome.current = None
+            outcome.onboard = self.onboard.summary(self.firmware, self.params, index)
             result = self.fits.get(index)
             if result is None:
                 outcome.fit_error = self.fit_errors.get(index, "no fit")
@@ -489,6 +752,9 @@ class CalibrationSession:
             outcome.reasons = list(decision.reasons)
             outcome.warnings = list(decision.warnings) + ([self.slot_warnings[index]]
                                                           if index in self.slot_warnings else [])
+            capacity_note = self.firmware.capacity_note(self.params, index)
+            if capacity_note is not None:
+                outcome.warnings.append(capacity_note)
             if self.config.heavy:
                 outcome.warnings.append(_kept_note(result))
             target_id = None if device_ids is None else device_ids.get(index)
@@ -496,19 +762,54 @@ class CalibrationSession:
                 outcome.accepted = False
                 outcome.reasons.append(f"the vehicle's compass {index} is device {target_id}, but the samples are "
                                        f"from device {track.device_id}: this calibration belongs to another compass")
-            single = make_plan(self.firmware, self.params, {index: result.calibration})
+            calibration, rotation_write = self._apply_rotation_check(index, outcome, result.calibration)
+            try:
+                single = make_plan(self.firmware, self.params, {index: calibration}, rotations=rotation_write)
+            except FirmwareError as err:  # cannot be stored on this vehicle (not even with --force)
+                outcome.accepted = False
+                if not any(str(err) in r for r in outcome.reasons):
+                    outcome.reasons.append(str(err))
+                continue
             outcome.params = dict(single.new_values)
             outcome.old_params = {k: v for k, v in single.old_values.items() if v is not None}
             if outcome.accepted:
-                accepted[index] = result.calibration
+                accepted[index] = calibration
+                rotation_writes.update(rotation_write)
         self.outcomes = outcomes
-        self.plan = make_plan(self.firmware, self.params, accepted) if accepted else None
+        self.plan = make_plan(self.firmware, self.params, accepted, rotations=rotation_writes) if accepted else None
 
-    def retarget(self, params: Mapping[str, float]) -> None:
-        """In REVIEW: judge and plan the fits again for another vehicle's parameters (replay --upload)."""
+    def _apply_rotation_check(self, index: int, outcome: CompassOutcome,
+                              calibration: Calibration) -> tuple[Calibration, dict[int, tuple[str, int]]]:
+        """Gate the mount rotation (gate.judge_rotation) and return the calibration to write, in the
+        frame the firmware applies it, with the rotation change to write (if any)."""
+        from gcs_magcal.gate import judge_rotation
+        from gcs_magcal.rotation_check import mount_in_force, reexpress
+
+        check = self.rotation_checks.get(index)
+        outcome.rotation = check
+        if check is None:
+            return calibration, {}
+        mount = mount_in_force(self.firmware, self.params, index)
+        verdict = judge_rotation(check, mount, force=self.config.force)
+        outcome.reasons += list(verdict.reasons)
+        outcome.warnings += list(verdict.warnings)
+        outcome.accepted = outcome.accepted and not verdict.reasons
+        if verdict.target is None:
+            return calibration, {}
+        outcome.rotation_target = verdict.target
+        if self.firmware.name == "ardupilot":  # OFS/DIA/ODI are in the body frame after ORIENT
+            calibration = reexpress(calibration, mount.frame_rotation, verdict.target.matrix)
+        outcome.rotation_calibration = calibration
+        return calibration, {index: (mount.param, verdict.target.value)}
+
+    def retarget(self, params: Mapping[str, float], complete: bool = False) -> None:
+        """In REVIEW: judge and plan the fits again for another vehicle's parameters (replay --upload);
+        ``complete`` as in :class:`~.events.ParamsRead` (that vehicle's whole list was read)."""
         if self.state is not State.REVIEW:
             raise RuntimeError("only a reviewed session can be retargeted")
         self.params = dict(params)
+        self.params_complete = bool(complete)
+        self.firmware = self.firmware.for_vehicle(self.params, complete=self.params_complete)
         ids = {slot.stream_index: slot.device_id for slot in self.firmware.compass_slots(self.params)}
         self._judge(device_ids=ids)
 
@@ -526,6 +827,8 @@ class CalibrationSession:
         ev.PositionEvent: _on_position, ev.StopCollect: _on_stop,
         ev.LinkLostEvent: _on_link_lost, ev.ReviewDecision: _on_review, ev.UploadFinished: _on_upload,
         ev.VerifyFinished: _on_verify, ev.DeviceIdsEvent: _on_device_ids,
+        ev.FirmwareVersionEvent: _on_firmware_version, ev.OnboardEvent: _on_onboard,
+        ev.SampleBatch: _on_batch,
     }
 
 

@@ -26,7 +26,7 @@ from typing import IO, Any
 import numpy as np
 
 from gcs_magcal.errors import ExitCode, GcsMagcalError, LinkError
-from gcs_magcal.report import build_report, format_report
+from gcs_magcal.report import build_report, fit_width, format_report
 from gcs_magcal.session import events as ev
 from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
 from gcs_magcal.session.sources import AUX_MESSAGE_IDS, MessageEvents, message_types
@@ -77,7 +77,7 @@ class SessionResult:
 
 def _say_to(stream: IO[str]) -> Callable[[str], None]:
     def say(text: str) -> None:
-        print(text, file=stream, flush=True)
+        print(fit_width(text), file=stream, flush=True)
     return say
 
 
@@ -212,7 +212,8 @@ class SessionRunner:
                 raise LinkError(f"the vehicle at {o.url} runs {self.link.autopilot}, but the recording is from "
                                 f"{session.firmware.name}", hint="upload to the vehicle the recording was made on")
             self.say("reading parameters …")
-            session.retarget(self.link.params.fetch_all(timeout_s=o.param_timeout_s))
+            params = self.link.params.fetch_all(timeout_s=o.param_timeout_s)
+            session.retarget(params, complete=bool(getattr(self.link.params, "complete", False)))
 
         return self._run_stages(session, connect_and_retarget)
 
@@ -241,7 +242,8 @@ class SessionRunner:
         with Ticker(self.out, lambda: f"reading parameters … {len(cache)} so far"):
             params = self.link.params.fetch_all(timeout_s=self.options.param_timeout_s)
         self.say(f"read {len(params)} parameters in {time.monotonic() - start:.1f} s")
-        self.session.handle(ev.ParamsRead(params))
+        # fetch_all raises unless every index arrived; MAVSDK cannot tell (its ``complete`` is False)
+        self.session.handle(ev.ParamsRead(params, complete=bool(getattr(self.link.params, "complete", False))))
         if self._chain and self.session.state is State.COLLECT:
             self._resume()
 
@@ -311,8 +313,9 @@ class SessionRunner:
 
             self.rerun = RerunView(self.options.rerun_save)
             self.say(self.rerun.message)
-        source = MessageEvents(session.firmware, MagDecoder(session.firmware, session.params))
-        with self.link.subscribe(message_types(session.firmware), maxsize=50_000) as sub:
+        source = MessageEvents(session.firmware, MagDecoder(session.firmware, session.params),
+                               target_system=self.link.target_system)
+        with self.link.subscribe(message_types(session.firmware), maxsize=50_000, any_system=True) as sub:
             self._request_streams()
             if self._stdin_is_tty():
                 self._hint = "Enter: stop and fit now · Ctrl-C: abort (nothing is written)"
@@ -384,7 +387,8 @@ class SessionRunner:
             if track.raw and track.fit is not None:
                 field_ut = float(np.linalg.norm(track.fit.calibration.correct(track.raw[-1])))
             status = compass_status(index, track.coverage, track.fit, track.advice, device_id=track.device_id,
-                                    label=f"compass {index}", rate_hz=track.rate_hz(), field_ut=field_ut)
+                                    label=f"compass {index}", rate_hz=track.rate_hz(), field_ut=field_ut,
+                                    silent=track.silent)
             compasses.append(status)
         start, now = self._live_start_us, session.last_time_us
         elapsed = 0.0 if start is None or now is None else max(0.0, (now - start) * 1e-6)  # vehicle time
@@ -417,7 +421,9 @@ class SessionRunner:
             self.rerun.log_attitude(t, session.attitude_q, target)
 
     def _on_transition(self, transition: ev.Transition) -> None:
-        self.say(f"[{transition.old} → {transition.new}] {transition.reason}")
+        # a failure's reason is the "error:" line the command ends with: said there, once
+        reason = "" if transition.new == State.FAILED.value else f" {transition.reason}"
+        self.say(f"[{transition.old} → {transition.new}]{reason}")
 
     # -- review, upload, verify ----------------------------------------------------------------
     def _review(self) -> None:
@@ -479,7 +485,7 @@ class SessionRunner:
         session.handle(ev.UploadFinished(True, report.summary(), report))
 
     def _verify(self) -> None:
-        from gcs_magcal.upload.verify import notices, verify_field
+        from gcs_magcal.upload.verify import notices, still_note, verify_field
 
         session = self.session
         assert session is not None
@@ -495,6 +501,8 @@ class SessionRunner:
         self._verify_checks = checks
         for check in checks:
             self.say(check.message)
+        if (still := still_note(checks)) is not None:
+            self.say(still)
         for note in notices(session.plan, session.firmware):
             self.say(f"note: {note}")
         ok = bool(checks) and all(c.ok for c in checks)
@@ -573,7 +581,7 @@ class SessionRunner:
         verified = session.verify_result is not None and session.verify_result.ok
         return build_report(session.firmware.name, session.outcomes, field_ned_ut=session.field_ned_ut,
                             uploaded=uploaded if final else None, verified=verified if final else None,
-                            extra=extra)
+                            extra=extra, firmware=session.firmware_info())
 
     def _result(self) -> SessionResult:
         session = self.session

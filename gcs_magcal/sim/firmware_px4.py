@@ -113,11 +113,11 @@ class PX4Magnetometers:
         rot = -1 if slot is None else int(self.store.values[f"CAL_MAG{slot}_ROT"])
         v = self.store.values
         if rot == -1:
-            return sensor_rotation(int(v["SENS_BOARD_ROT"]))
+            return sensor_rotation(int(v["SENS_BOARD_ROT"]), "px4")
         if rot == 100:
             angles = np.radians([v[f"CAL_MAG{slot}_{a}"] for a in ("ROLL", "PITCH", "YAW")])
             return quat_to_dcm(quat_from_euler(*angles))
-        return sensor_rotation(rot)
+        return sensor_rotation(rot, "px4")
 
     def _param_vectors(self, slot: int) -> tuple[NDArray[np.float64], ...]:
         v = self.store.values

@@ -120,23 +120,44 @@ def _rot_z(deg: float) -> NDArray[np.float64]:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-#: MAVLink MAV_SENSOR_ORIENTATION / ArduPilot Rotation: value → (roll, pitch, yaw) degrees,
-#: applied as R = Rz(yaw) · Ry(pitch) · Rx(roll) (AP_Math rotate(): roll first, then yaw).
+#: ArduPilot Rotation (libraries/AP_Math/rotations.h, COMPASS_ORIENTn / AHRS_ORIENTATION): value →
+#: (roll, pitch, yaw) degrees, applied as R = Rz(yaw) · Ry(pitch) · Rx(roll) (Vector3::rotate:
+#: roll first, then pitch, then yaw). 38 is a literal matrix there (below).
 SENSOR_ROTATIONS_DEG: dict[int, tuple[float, float, float]] = {
     0: (0, 0, 0), 1: (0, 0, 45), 2: (0, 0, 90), 3: (0, 0, 135), 4: (0, 0, 180), 5: (0, 0, 225),
     6: (0, 0, 270), 7: (0, 0, 315), 8: (180, 0, 0), 9: (180, 0, 45), 10: (180, 0, 90),
     11: (180, 0, 135), 12: (0, 180, 0), 13: (180, 0, 225), 14: (180, 0, 270), 15: (180, 0, 315),
     16: (90, 0, 0), 17: (90, 0, 45), 18: (90, 0, 90), 19: (90, 0, 135), 20: (270, 0, 0),
     21: (270, 0, 45), 22: (270, 0, 90), 23: (270, 0, 135), 24: (0, 90, 0), 25: (0, 270, 0),
+    26: (0, 180, 90), 27: (0, 180, 270), 28: (90, 90, 0), 29: (180, 90, 0), 30: (270, 90, 0),
+    31: (90, 180, 0), 32: (270, 180, 0), 33: (90, 270, 0), 34: (180, 270, 0), 35: (270, 270, 0),
+    36: (90, 180, 90), 37: (90, 0, 270), 39: (0, 315, 0), 40: (90, 315, 0), 41: (0, 7, 0),
+    42: (45, 0, 0), 43: (315, 0, 0),
+}
+#: ArduPilot ROTATION_ROLL_90_PITCH_68_YAW_293, as rotate() writes it out
+_AP_ROLL_90_PITCH_68_YAW_293 = np.array([
+    [0.143038972312237, 0.368776486503204, -0.918446381343087],
+    [-0.332132777796647, -0.856289421466419, -0.395545502562965],
+    [-0.932323801215512, 0.361624570082092, 0.0],
+])
+#: PX4 rot_lookup (src/lib/conversion/rotation.h, CAL_MAGn_ROT / SENS_BOARD_ROT): 0..40 as
+#: ArduPilot (38 with the integer angles 90/68/293), then PX4's own; applied as Dcm(Euler).
+PX4_ROTATIONS_DEG: dict[int, tuple[float, float, float]] = {
+    **{k: v for k, v in SENSOR_ROTATIONS_DEG.items() if k <= 40}, 38: (90, 68, 293),
+    41: (270, 0, 180), 42: (270, 0, 270), 43: (0, 90, 180), 44: (0, 9, 180), 45: (0, 45, 0),
+    46: (270, 0, 225), 47: (270, 0, 315),
 }
 
 
-def sensor_rotation(value: int) -> NDArray[np.float64]:
-    """R_mount for a Rotation enum value; −1 (PX4 "internal") is the identity board rotation."""
+def sensor_rotation(value: int, autopilot: str = "ardupilot") -> NDArray[np.float64]:
+    """R_mount for a rotation enum value of ``autopilot``; −1 (PX4 "internal") is the identity."""
     if value == -1:
         return np.eye(3)
+    if autopilot == "ardupilot" and int(value) == 38:
+        return _AP_ROLL_90_PITCH_68_YAW_293.copy()
+    table = SENSOR_ROTATIONS_DEG if autopilot == "ardupilot" else PX4_ROTATIONS_DEG
     try:
-        roll, pitch, yaw = SENSOR_ROTATIONS_DEG[int(value)]
+        roll, pitch, yaw = table[int(value)]
     except KeyError:
-        raise ValueError(f"sensor rotation {value} is not simulated (0..25 and -1 are)") from None
+        raise ValueError(f"sensor rotation {value} is not in {autopilot}'s enum") from None
     return _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll)

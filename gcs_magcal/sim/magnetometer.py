@@ -30,7 +30,10 @@ class Magnetometer:
     def __init__(self, spec: Mapping[str, Any], rng: np.random.Generator) -> None:
         self.device_id = int(spec["device_id"])
         self.orientation = int(spec.get("orientation", 0))
-        self.r_mount = sensor_rotation(self.orientation)
+        # the physical mounting (truth ``mount_matrix``, set by complete_truth from the autopilot's
+        # enum); what the firmware is told (COMPASS_ORIENTn / CAL_MAGn_ROT) may differ
+        mount = spec.get("mount_matrix")
+        self.r_mount = sensor_rotation(self.orientation) if mount is None else np.asarray(mount, dtype=float)
         self.scale = np.asarray(spec["scale"], dtype=float).reshape(3)
         self.nonorthogonality = np.asarray(spec["nonorthogonality"], dtype=float).reshape(3, 3)
         self.soft_iron = np.asarray(spec["soft_iron"], dtype=float).reshape(3, 3)

@@ -13,6 +13,9 @@ class Outbox(Protocol):
     def broadcast(self, msg: Any) -> None:
         """Send to every active link (ArduPilot's PARAM_VALUE after a save)."""
 
+    def broadcast_later(self, msg: Any, delay_s: float) -> None:
+        """Send to every link after delay_s of sim time (ArduPilot's save thread, after the ACK)."""
+
     def reply_later(self, msg: Any, delay_s: float) -> None:
         """Send to the requesting link after delay_s of sim time (PX4's duplicate echo)."""
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from gcs_magcal.geomag import earth_field
+from gcs_magcal.sim.frames import sensor_rotation
 from gcs_magcal.sim.magnetometer import Magnetometer
 
 TRUTH_VERSION = 1
@@ -190,6 +191,9 @@ def complete_truth(truth: Mapping[str, Any]) -> dict[str, Any]:
         spec.setdefault("noise_std_ut", 0.0)
         spec.setdefault("range_ut", 1600.0)
         spec.setdefault("current_params", {})
+        # ``orientation`` is how the chip is really mounted; ``orientation_param`` what the firmware
+        # is told at boot (COMPASS_ORIENTn / CAL_MAGn_ROT; default: the truth, i.e. set right)
+        spec["mount_matrix"] = sensor_rotation(int(spec["orientation"]), autopilot).tolist()
         mag = Magnetometer(spec, np.random.default_rng(0))
         spec["distortion"] = {"frame": "sensor", "matrix": mag.distortion.tolist(), "offset_ut": mag.bias_ut.tolist()}
         spec["fitting_frame"] = frame

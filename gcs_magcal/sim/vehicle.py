@@ -32,21 +32,26 @@ from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs_magcal.sim import firmware_ardupilot, firmware_px4, params_ardupilot, params_px4, telemetry
-from gcs_magcal.sim.frames import body_rate, quat_to_dcm
+from gcs_magcal.sim.frames import body_rate, quat_to_dcm, quat_to_euler
 from gcs_magcal.sim.magnetometer import Magnetometer
 from gcs_magcal.sim.motion import Follow, make_motion
+from gcs_magcal.sim.onboard_ardupilot import OnboardCalibration
 from gcs_magcal.sim.transport import FaultConfig, FaultyWire, PtyEndpoint, TcpListener, UdpEndpoint
 from gcs_magcal.sim.truth import AP_SUFFIX, complete_truth, generate_truth, load_truth
 
 BOOT_TIME_S = 2.0  # silence after a reboot before the first heartbeat
 PARAM_STREAM_RATE_HZ = 1000.0
 _MAX_CATCH_UP_S = 0.5  # wall seconds: a stream further behind skips ahead instead of bursting
+CAL_SAMPLE_RATE_HZ = 50.0  # raw compass samples offered to the onboard calibrator (sim time)
+PREARM_REPORT_PERIOD_S = 30.0  # ArduPilot repeats a failing pre-arm check this often while disarmed
+AUTOREBOOT_DELAY_S = 1.0  # cal_update waits 1 s before an onboard calibration's autoreboot
 
 M = mavlink
 _COMMON_STREAMS = {M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_GPS_RAW_INT,
                    M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
                    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_SCALED_IMU2, M.MAVLINK_MSG_ID_SCALED_IMU3}
-STREAMS = {"ardupilot": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_RAW_IMU, M.MAVLINK_MSG_ID_SCALED_IMU},
+STREAMS = {"ardupilot": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_RAW_IMU, M.MAVLINK_MSG_ID_SCALED_IMU,
+                                           M.MAVLINK_MSG_ID_MAG_CAL_PROGRESS, M.MAVLINK_MSG_ID_MAG_CAL_REPORT},
            "px4": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_SCALED_IMU, M.MAVLINK_MSG_ID_HIGHRES_IMU}}
 #: ArduPilot REQUEST_DATA_STREAM groups (GCS_Mavlink.cpp STREAM_*_msgs, the parts simulated)
 DATA_STREAM_GROUPS = {
@@ -55,7 +60,8 @@ DATA_STREAM_GROUPS = {
     M.MAV_DATA_STREAM_EXTENDED_STATUS: (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT),
     M.MAV_DATA_STREAM_POSITION: (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,),
     M.MAV_DATA_STREAM_EXTRA1: (M.MAVLINK_MSG_ID_ATTITUDE,),
-    M.MAV_DATA_STREAM_EXTRA3: (M.MAVLINK_MSG_ID_SYSTEM_TIME,),
+    M.MAV_DATA_STREAM_EXTRA3: (M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_MAG_CAL_PROGRESS,
+                               M.MAVLINK_MSG_ID_MAG_CAL_REPORT),
 }
 FIRMWARE_VERSION = {"ardupilot": (4 << 24) | (7 << 16) | (0 << 8) | 0, "px4": (1 << 24) | (16 << 16) | (0 << 8) | 255}
 CAPABILITIES = {
@@ -119,6 +125,9 @@ class _Reply:
     def reply_later(self, msg: Any, delay_s: float) -> None:
         self.vehicle._later(self.vehicle._now_s() + delay_s, self.channel, msg)
 
+    def broadcast_later(self, msg: Any, delay_s: float) -> None:
+        self.vehicle._later(self.vehicle._now_s() + delay_s, None, msg)
+
     def reply_stream(self, msgs: Iterable[Any]) -> None:
         self.channel.param_queue.clear()
         self.channel.param_queue.extend(msgs)
@@ -134,7 +143,7 @@ class SimVehicle:
                  truth: Mapping[str, Any] | str | Path | None = None, motion: str = "still", speed: float = 1.0,
                  param_file: str | Path | None = None,
                  faults: FaultConfig | None = None, lat_deg: float = 47.397742, lon_deg: float = 8.545594,
-                 alt_m: float = 488.0) -> None:
+                 alt_m: float = 488.0, mag_noise_mg: float | None = None) -> None:
         if autopilot not in ("ardupilot", "px4"):
             raise ValueError(f"autopilot must be 'ardupilot' or 'px4', not {autopilot!r}")
         if not speed > 0.0:
@@ -147,6 +156,11 @@ class SimVehicle:
             truth = complete_truth(truth)
         if truth["autopilot"] != autopilot:
             raise ValueError(f"truth is for {truth['autopilot']}, the vehicle is {autopilot}")
+        if mag_noise_mg is not None:  # one sensor-noise σ for every compass (issue 13: ±3 / ±10 mG parts)
+            if not mag_noise_mg >= 0.0:
+                raise ValueError(f"mag_noise_mg must be ≥ 0, not {mag_noise_mg}")
+            for spec in truth["compasses"]:
+                spec["noise_std_ut"] = float(mag_noise_mg) / 10.0
         self.autopilot = autopilot
         self.speed = float(speed)
         self.faults = faults or FaultConfig()
@@ -161,6 +175,7 @@ class SimVehicle:
         specs = sorted(truth["compasses"], key=lambda c: c["instance"])
         self._mags = [Magnetometer(spec, noise_rng) for spec in specs]
         self._motion = make_motion(motion, seed)
+        self.onboard: OnboardCalibration | None = None  # ArduPilot's onboard calibrator
         self._setup_firmware(specs, param_file)
 
         self._selector = selectors.DefaultSelector()
@@ -184,6 +199,10 @@ class SimVehicle:
         self._q = self._motion.attitude(0.0)
         self._q_time_s = 0.0
         self._rate = np.zeros(3)
+        self.armed = False
+        self._next_cal_sample_s = 0.0
+        self._next_prearm_s = PREARM_REPORT_PERIOD_S
+        self._reboot_at_s: float | None = None
         self.stats = {"sent": 0, "received": 0, "skipped": 0, "max_lag_s": 0.0}
 
     # ------------------------------------------------------------------ setup
@@ -197,7 +216,7 @@ class SimVehicle:
                 boot[f"COMPASS_PRIO{spec['slot'] + 1}_ID"] = spec["device_id"]
                 boot[f"COMPASS_DEV_ID{sfx}"] = spec["device_id"]
                 boot[firmware_ardupilot.EXTERN_NAMES[spec["slot"]]] = 1 if spec["external"] else 0
-                boot[f"COMPASS_ORIENT{sfx}"] = max(0, spec["orientation"])
+                boot[f"COMPASS_ORIENT{sfx}"] = spec.get("orientation_param", max(0, spec["orientation"]))
                 boot.update(spec.get("current_params", {}))
             self.store.set_initial(boot)
             self.compasses = firmware_ardupilot.ArduPilotCompasses(self.store, self._mags)
@@ -210,7 +229,7 @@ class SimVehicle:
                 p = f"CAL_MAG{spec['slot']}_"
                 boot[p + "ID"] = spec["device_id"]
                 boot[p + "PRIO"] = 75 if spec["external"] else 50
-                boot[p + "ROT"] = spec["orientation"] if spec["external"] else -1
+                boot[p + "ROT"] = spec.get("orientation_param", spec["orientation"] if spec["external"] else -1)
                 boot.update(spec.get("current_params", {}))
             self.store.set_initial(boot)
             self.compasses = firmware_px4.PX4Magnetometers(self.store, self._mags)
@@ -219,6 +238,15 @@ class SimVehicle:
                 on_change=lambda _name: self.compasses.parameters_update())
         self.store.save_all()
         self.compasses.boot()
+        self._new_onboard()
+
+    def _new_onboard(self) -> None:
+        """ArduPilot's calibrator state lives in RAM: a boot starts without it (no reboot required)."""
+        if self.autopilot == "ardupilot":
+            self.onboard = OnboardCalibration(
+                self.store, len(self.compasses.by_priority), suffixes=firmware_ardupilot.SUFFIX,
+                extern_names=firmware_ardupilot.EXTERN_NAMES,
+                field_strength_mg=float(np.linalg.norm(self.field_ned_ut)) * 10.0)
 
     # ------------------------------------------------------------------ public API
     def listen_tcp(self, host: str = "127.0.0.1", port: int = 0) -> int:
@@ -387,6 +415,10 @@ class SimVehicle:
                 times.append(now + 0.002)
         if self._later_heap:
             times.append(self._later_heap[0][0])
+        if self.onboard is not None and self.onboard.running():
+            times.append(self._next_cal_sample_s)
+        if self._reboot_at_s is not None:
+            times.append(self._reboot_at_s)
         return min(times)
 
     def _on_readable(self, data: Any) -> None:
@@ -429,6 +461,7 @@ class SimVehicle:
             for channel in self._channels:
                 self._send(channel, self._heartbeat())
             self._next_heartbeat_s = max(self._next_heartbeat_s + 1.0, now + 0.5)
+        self._onboard_tick(now)
         state = self._state(now)
         for channel in self._channels:
             for msg_id in list(channel.next_due_s):
@@ -437,8 +470,8 @@ class SimVehicle:
                     continue
                 self.stats["max_lag_s"] = max(self.stats["max_lag_s"], now - due)
                 msg = self._build(msg_id, state)
-                if msg is not None:
-                    self._send(channel, msg)
+                for one in msg if isinstance(msg, list) else [] if msg is None else [msg]:
+                    self._send(channel, one)
                 interval = channel.intervals_s[msg_id]
                 nxt = due + interval
                 if now - nxt < _MAX_CATCH_UP_S * self.speed:
@@ -453,6 +486,41 @@ class SimVehicle:
                 if target in self._channels:
                     self._send(target, msg)
         self._flush(now)
+
+    def _onboard_tick(self, now: float) -> None:
+        """Feed the onboard calibrator raw samples, autosave / autoreboot, repeat a failing pre-arm check."""
+        out = _Reply(self, None)
+        if self.onboard is not None:
+            if self.onboard.running() and now >= self._next_cal_sample_s:
+                self._next_cal_sample_s = now + 1.0 / CAL_SAMPLE_RATE_HZ
+                field = self._field_body_ut()
+                euler = quat_to_euler(self._q)
+                for k, mag in enumerate(self.compasses.by_priority):
+                    raw_body = self.compasses.raw_body_mg(k, mag.read(field))
+                    self.onboard.feed(k, raw_body, euler, now)
+            if self.onboard.update(out, [m.device_id for m in self.compasses.by_priority]):
+                self._reboot_at_s = now + AUTOREBOOT_DELAY_S
+        if self._reboot_at_s is not None and now >= self._reboot_at_s:
+            self._reboot_at_s = None
+            self._reboot()
+            return
+        if now - self._boot_s >= self._next_prearm_s:
+            self._next_prearm_s += PREARM_REPORT_PERIOD_S
+            failure = None if self.armed else self.prearm_failure()
+            if failure is not None:
+                out.statustext(M.MAV_SEVERITY_CRITICAL, f"PreArm: {failure}")
+
+    def prearm_failure(self) -> str | None:
+        """The first failing compass pre-arm check (AP_Arming compass_checks order), None if all pass."""
+        if self.autopilot != "ardupilot":
+            return None
+        if self.onboard is not None and self.onboard.running():
+            return "Compass calibration running"
+        if self.onboard is not None and self.onboard.requires_reboot:
+            return "Compass calibrated requires reboot"
+        if not self._mag_healthy():
+            return "Compass not calibrated"
+        return None
 
     def _flush(self, now: float) -> None:
         for channel in self._channels:
@@ -492,9 +560,11 @@ class SimVehicle:
 
     # ------------------------------------------------------------------ messages
     def _heartbeat(self) -> Any:
+        armed_flag = M.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0
+        state = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
         if self.autopilot == "ardupilot":
-            return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 81, 0,
-                                               M.MAV_STATE_STANDBY, 3)
+            return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 81 | armed_flag, 0,
+                                               state, 3)
         return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 81, 1 << 16,
                                            M.MAV_STATE_STANDBY, 3)
 
@@ -513,6 +583,10 @@ class SimVehicle:
             return M.MAVLink_system_time_message(int(time.time() * 1e6), s.time_boot_ms)
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return self._autopilot_version()
+        if msg_id == M.MAVLINK_MSG_ID_MAG_CAL_PROGRESS:
+            return self.onboard.progress_messages() if self.onboard is not None else None
+        if msg_id == M.MAVLINK_MSG_ID_MAG_CAL_REPORT:
+            return self.onboard.report_messages() if self.onboard is not None else None
         kind = M.mavlink_map[msg_id].msgname if msg_id in M.mavlink_map else ""
         if self.autopilot == "ardupilot":
             k = firmware_ardupilot.MAG_MESSAGES.get(kind)
@@ -588,15 +662,38 @@ class SimVehicle:
             if reply is not None:
                 then = lambda: out.reply(reply)  # noqa: E731
         elif cmd == M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN and int(msg.param1) == 1:
-            result, then = M.MAV_RESULT_ACCEPTED, self._reboot
+            if self.armed:  # both firmwares refuse to reboot an armed vehicle
+                result = M.MAV_RESULT_FAILED
+            else:
+                result, then = M.MAV_RESULT_ACCEPTED, self._reboot
+        elif cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            result = self._arm_disarm(msg, out)
         elif self.autopilot == "ardupilot":
-            fw = self.compasses.handle_command(msg, out)
+            fw = None
+            if self.onboard is not None:
+                healthy = [True] * len(self.compasses.by_priority)
+                fw = self.onboard.handle_command(msg, out, now_s=self._now_s(), armed=self.armed, healthy=healthy,
+                                                 device_ids=[m.device_id for m in self.compasses.by_priority])
+            if fw is None:
+                fw = self.compasses.handle_command(msg, out)
             result = M.MAV_RESULT_UNSUPPORTED if fw is None else fw
         else:
             result = M.MAV_RESULT_DENIED if cmd == M.MAV_CMD_PREFLIGHT_CALIBRATION else M.MAV_RESULT_UNSUPPORTED
         out.reply(M.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
         if then is not None:
             then()
+
+    def _arm_disarm(self, msg: Any, out: _Reply) -> int:
+        """MAV_CMD_COMPONENT_ARM_DISARM: arming runs the pre-arm checks (ArduPilot's "PreArm: …")."""
+        if msg.param1 == 0:
+            self.armed = False
+            return M.MAV_RESULT_ACCEPTED
+        failure = self.prearm_failure()
+        if failure is not None:
+            out.statustext(M.MAV_SEVERITY_CRITICAL, f"PreArm: {failure}")
+            return M.MAV_RESULT_FAILED
+        self.armed = True
+        return M.MAV_RESULT_ACCEPTED
 
     # ------------------------------------------------------------------ faults
     def _saturate(self, mag: Magnetometer, axis: int, duration_s: float | None) -> None:
@@ -610,6 +707,7 @@ class SimVehicle:
             channel.wire.down_until_s = until
 
     def _reboot(self) -> None:
+        self.armed = False
         self._booting_until_s = self._now_s() + BOOT_TIME_S
         for channel in self._channels:
             channel.reset_rates()
@@ -622,5 +720,7 @@ class SimVehicle:
         for channel in self._channels:
             channel.reset_rates()
         self.compasses.boot()
+        self._new_onboard()
+        self._next_prearm_s = PREARM_REPORT_PERIOD_S
         for text in BOOT_BANNER[self.autopilot]:
             self._later(now, None, telemetry.statustext(M.MAV_SEVERITY_INFO, text))

@@ -34,6 +34,7 @@ class CompassStatus:
     done: bool = False
     warnings: tuple[str, ...] = ()
     target_direction: tuple[float, float, float] | None = None
+    silent: bool = False  # listed by the parameters, but no reading came: left out of the session
 
     @property
     def sections_lit(self) -> int:
@@ -63,6 +64,7 @@ def compass_status(
     label: str = "",
     rate_hz: float = 0.0,
     field_ut: float | None = None,
+    silent: bool = False,
 ) -> CompassStatus:
     """Build a :class:`CompassStatus` from the live objects of one compass."""
     heading = None if fit_result is None else fit_result.heading_error_deg
@@ -86,4 +88,5 @@ def compass_status(
         done=bool(advice.done) if advice is not None else False,
         warnings=tuple(advice.warnings) if advice is not None else (),
         target_direction=target,
+        silent=bool(silent),
     )

@@ -30,6 +30,7 @@ from rich.table import Table
 from rich.text import Text
 
 from gcs_magcal.coverage import display_cells_of
+from gcs_magcal.report import wrap
 from gcs_magcal.ui.status import CompassStatus, LiveStatus
 
 LIT, SECTION, EMPTY, TARGET = "█", "▒", "·", "◆"
@@ -108,6 +109,8 @@ def _compass_block(c: CompassStatus, width: int, rows: int) -> RenderableType:
     bar = _bar(c.progress, max(4, width - 6))
     bar.append(f" {c.progress * 100:3.0f}%" + done, style="bold green" if c.done else "")
     stats1 = Text(f"{c.sections_lit}/80 sect {c.kept} kept {c.rate_hz:.0f} Hz"[:width])
+    if c.silent:
+        stats1 = Text("sends no readings: left out"[:width], style="bold yellow")
     stats2 = Text(
         f"res {_fmt(c.residual_ut, '.2f', ' µT')}  hdg ±{_fmt(c.heading_error_deg, '.2f', '°')}"
         f"  |B| {_fmt(c.field_ut, '.1f', '')}"[:width]
@@ -183,19 +186,29 @@ def render_text(status: LiveStatus, width: int = 80, height: int = 24) -> str:
 
 
 def plain_line(status: LiveStatus) -> str:
-    """One line of progress for a non-terminal."""
+    """One line of progress for a non-terminal (≤ 80 columns for up to four compasses):
+    elapsed time, state, and per compass its progress and predicted heading uncertainty."""
     m, s = divmod(int(status.elapsed_s), 60)
     bits = [f"[{m:02d}:{s:02d}] {status.state}"]
     for c in status.compasses:
-        bits.append(
-            f"compass {c.instance}: {c.sections_lit}/80 {c.progress * 100:.0f}% {c.rate_hz:.0f} Hz"
-            f" res {_fmt(c.residual_ut, '.2f', 'µT')} hdg {_fmt(c.heading_error_deg, '.2f', '°')}"
-            + (" done" if c.done else "")
-        )
+        if c.silent:
+            bits.append(f"c{c.instance} silent")
+            continue
+        progress = "done" if c.done else f"{c.progress * 100:.0f}%"
+        bits.append(f"c{c.instance} {progress} ±{_fmt(c.heading_error_deg, '.2f', '°')}")
+    return "  ".join(bits)
+
+
+def plain_advice(status: LiveStatus) -> list[str]:
+    """The coach's instruction and warnings for a non-terminal, one indented line each."""
+    lines: list[str] = []
+    for c in status.compasses:
+        if c.silent:
+            lines.append(f"  compass {c.instance} sends no readings: left out")
     if status.advice is not None:
-        bits.append(status.advice.instruction)
-        bits += [f"warning: {w}" for w in status.advice.warnings]
-    return " | ".join(bits)
+        lines.append(f"  → {status.advice.instruction}")
+        lines += [f"  warning: {w}" for w in status.advice.warnings]
+    return [short for line in lines for short in wrap(line.strip(), "  ", "    ")]
 
 
 class TerminalView:
@@ -211,6 +224,7 @@ class TerminalView:
         self._lock = threading.Lock()
         self._live: Live | None = None
         self._last_line = -math.inf
+        self._printed: tuple[str, list[str]] = ("", [])  # the last plain line and advice printed
 
     @property
     def is_live(self) -> bool:
@@ -245,14 +259,26 @@ class TerminalView:
             now = time.monotonic()
             if now - self._last_line >= 1.0:
                 self._last_line = now
-                self.console.print(plain_line(status), markup=False, highlight=False, soft_wrap=True)
+                self._print_plain(status)
+
+    def _print_plain(self, status: LiveStatus) -> None:
+        """The progress line, then the instruction and warnings when they changed (a pipe gets
+        each once, not every second); nothing when it would repeat the line before."""
+        line, advice = plain_line(status), plain_advice(status)
+        last_line, last_advice = self._printed
+        new_advice = [a for a in advice if a not in last_advice]
+        if line.partition("] ")[2] == last_line.partition("] ")[2] and not new_advice:
+            return  # nothing but the clock moved
+        self._printed = (line, advice)
+        for text in (line, *new_advice):
+            self.console.print(text, markup=False, highlight=False, soft_wrap=True)
 
     def stop(self) -> None:
         if self._live is not None:
             self._live.stop()
             self._live = None
         elif self._status is not None and not self.is_live:
-            self.console.print(plain_line(self._status), markup=False, highlight=False, soft_wrap=True)
+            self._print_plain(self._status)
 
     def __enter__(self) -> TerminalView:
         return self.start()

@@ -28,6 +28,7 @@ import numpy as np
 
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.firmware import FirmwareError
+from gcs_magcal.report import fit_width
 
 MAV_CMD_PREFLIGHT_CALIBRATION = 241
 MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS = 242
@@ -41,7 +42,7 @@ _ROLE_PATTERNS = (
     ("offdiag", re.compile(r"^(COMPASS\d?_ODI\d?_[XYZ]|CAL_MAG\d_[XYZ]ODIAG)$")),
     ("scale", re.compile(r"^COMPASS\d?_SCALE\d?$")),
 )
-_ROLE_ORDER = {"diag": 0, "offdiag": 0, "scale": 0, "offset": 1}
+_ROLE_ORDER = {"orientation": -1, "diag": 0, "offdiag": 0, "scale": 0, "offset": 1}
 
 
 def param_role(name: str) -> str:
@@ -122,7 +123,7 @@ class UploadPlan:
         return UploadPlan(self.autopilot, changes, self.commands, self.notes)
 
     def format_table(self) -> str:
-        """The old → new table shown before the pilot says yes."""
+        """The old → new table shown before the pilot says yes (80 columns)."""
         width = max([len(c.name) for c in self.changes] + [9])
         lines = [f"{'parameter':<{width}}  {'now':>14}    {'new':>14}"]
         for c in self.changes:
@@ -131,18 +132,26 @@ class UploadPlan:
             lines.append(f"{c.name:<{width}}  {old:>14} -> {_fmt(c.new, c.param_type):>14}{mark}")
         lines += [f"then: {step.description}" for step in self.commands]
         lines += [f"note: {note}" for note in self.notes]
-        return "\n".join(lines)
+        return fit_width("\n".join(lines))
 
 
 def _fmt(value: float, param_type: int) -> str:
     return f"{round(value)}" if param_type in _INT_TYPES else f"{value:.6g}"
 
 
-def make_plan(firmware: Any, params: Mapping[str, float], calibrations: Mapping[int, Calibration]) -> UploadPlan:
+def make_plan(firmware: Any, params: Mapping[str, float], calibrations: Mapping[int, Calibration],
+              rotations: Mapping[int, tuple[str, int]] | None = None) -> UploadPlan:
     """The plan for writing ``calibrations`` (stream index → Calibration) with ``firmware``.
 
+    ``rotations`` (stream index → (parameter, enum value)): a mount rotation the check found
+    (COMPASS_ORIENTn / CAL_MAGn_ROT), written first, so that the offsets and matrix — given in
+    the frame the firmware applies them with that rotation — land in the frame they are for.
+
     On PX4 pass a firmware bound to the vehicle's sensors (``with_device_ids``): the slot a
-    calibration goes to is the CAL_MAGk whose CAL_MAGk_ID is the sensor's device id.
+    calibration goes to is the CAL_MAGk whose CAL_MAGk_ID is the sensor's device id. A firmware
+    bound to the vehicle's complete parameter list (``for_vehicle``) encodes only what the
+    vehicle has; a name the list lacks is refused here all the same (FirmwareError): a
+    PARAM_SET of a parameter the firmware does not have is never sent.
     """
     changes: list[ParamChange] = []
     notes: list[str] = []
@@ -152,6 +161,10 @@ def make_plan(firmware: Any, params: Mapping[str, float], calibrations: Mapping[
     for index in sorted(calibrations):
         encoded = {name: stored_value(value, firmware.param_type(name))
                    for name, value in firmware.encode(calibrations[index], params, index).items()}
+        lacking = [name for name in encoded if firmware.absent(name)]
+        if lacking:
+            raise FirmwareError(f"compass {index}: the vehicle has no {', '.join(lacking)}; "
+                                f"refusing to write parameters it does not have")
         offsets = sorted(n for n in encoded if param_role(n) == "offset")
         if ardupilot and offsets and all(encoded[n] == 0.0 for n in offsets):
             raise FirmwareError(f"compass {index}'s offsets encode as exactly zero, which ArduPilot "
@@ -161,6 +174,10 @@ def make_plan(firmware: Any, params: Mapping[str, float], calibrations: Mapping[
         for name, value in encoded.items():
             changes.append(ParamChange(name, params.get(name), value, firmware.param_type(name), index,
                                        param_role(name)))
+        if rotations and index in rotations:
+            name, value = rotations[index]
+            changes.append(ParamChange(name, params.get(name), float(value), firmware.param_type(name), index,
+                                       "orientation"))
         if ardupilot and offsets and index in _AP_MAG_SENSOR:
             ofs = [encoded[n] for n in offsets]  # sorted names: _X, _Y, _Z
             commands.append(CommandStep(

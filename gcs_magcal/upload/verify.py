@@ -67,14 +67,28 @@ def judge_field(stream_index: int, corrected_ut: np.ndarray, expected_ut: float,
                         f"{'above' if off > 0 else 'below'} the expected {expected_ut:.1f} µT")
     if spread > steadiness:
         problems.append(f"its strength varies by {spread:.1%} (at most {steadiness:.0%} expected)")
-    moved = "" if direction_spread > 20.0 else " (the vehicle hardly moved, so only one direction was checked)"
     if problems:
         return FieldCheck(stream_index, n, median, spread, expected_ut, direction_spread, False,
                           f"compass {stream_index}: NOT verified — " + "; ".join(problems)
                           + ". Something magnetic may be near the vehicle; if it persists, restore the backup")
     return FieldCheck(stream_index, n, median, spread, expected_ut, direction_spread, True,
-                      f"compass {stream_index}: verified — corrected field {median:.1f} µT "
-                      f"(expected {expected_ut:.1f}), steady within {spread:.1%}{moved}")
+                      f"compass {stream_index}: verified, {median:.1f} µT (expected {expected_ut:.1f}), "
+                      f"steady within {spread:.1%}")
+
+
+#: below this angular spread of the readings, a field check has seen only one direction
+STILL_SPREAD_DEG = 20.0
+
+
+def still_note(checks: list[FieldCheck]) -> str | None:
+    """Said once after the field checks when the vehicle hardly moved while they ran: a steady
+    field seen from one direction does not prove the calibration for the others."""
+    still = [c.stream_index for c in checks  # (NaN median: too few readings to judge at all)
+             if np.isfinite(c.median_ut) and c.direction_spread_deg <= STILL_SPREAD_DEG]
+    if not still:
+        return None
+    which = "the vehicle" if len(still) == len(checks) else "compass " + ", ".join(map(str, still))
+    return f"{which} hardly moved during the check, so only one direction was tested"
 
 
 def corrected_field(firmware: Any, sample: Any, params: Mapping[str, float]) -> np.ndarray:
@@ -123,9 +137,9 @@ def verify_field(link: Any, params: Mapping[str, float], expected_ut: Mapping[in
 def notices(plan: Any, firmware: Any) -> list[str]:
     """What the pilot must know after an upload (reboots, arming blocks, PX4's own later edits)."""
     if firmware.name == "ardupilot":
-        return ["ArduPilot uses the new compass values at once; no reboot is needed. But if an onboard "
-                "compass calibration was started since the vehicle was powered on (even one that was "
-                "cancelled), it refuses to arm with 'Compass calibrated requires reboot' until you reboot it."]
+        return ["ArduPilot uses the new values at once, no reboot needed. But after any onboard "
+                "compass calibration since power-on (even a cancelled one) it refuses to arm with "
+                "'Compass calibrated requires reboot' until you reboot it."]
     if firmware.name == "px4":
         later = [note for note in plan.notes if "after a reboot" in note]
         applied = "PX4 applies CAL_MAG changes at once while disarmed; no reboot is needed"

@@ -81,8 +81,8 @@ class WriteReport:
 
     def summary(self) -> str:
         """The sentence the pilot must read."""
-        if self.ok:
-            return f"all {len(self.states)} parameters written and read back; backup: {self.backup_path}"
+        if self.ok:  # the backup's path was said when it was saved
+            return f"all {len(self.states)} parameters written and read back"
         if self.rolled_back:
             return (f"upload failed ({self.failure}); every parameter was put back to its previous value "
                     f"and read back — the vehicle is exactly as before; backup: {self.backup_path}")
@@ -193,7 +193,8 @@ def write_plan(link: Any, plan: UploadPlan, *, backup_dir: Path | None = None, u
 
     Raises :class:`~gcs_magcal.errors.UploadError` only before anything was written (the current
     values could not be read, so no backup could be made); every later outcome is a
-    :class:`WriteReport` — call ``raise_for_failure()`` to turn a failure into an error.
+    :class:`WriteReport` — call ``raise_for_failure()`` to turn a failure into an error, and
+    say its ``summary()`` (``progress`` hears each step, not the outcome).
     """
     timing = timing or WriteTiming()
     say = progress or (lambda _text: None)
@@ -216,7 +217,7 @@ def write_plan(link: Any, plan: UploadPlan, *, backup_dir: Path | None = None, u
     except OSError as err:
         raise UploadError(f"could not save the parameter backup ({err}); nothing was written",
                           hint="free some disk space or set GCS_MAGCAL_BACKUP_DIR to a writable folder") from err
-    say(f"backup of the current values saved to {backup}")
+    say(f"backup of the current values: {backup}")
     states = {c.name: ParamState(c.name, c.old, c.new, classify(c.old, c.old, c.new, c.param_type), c.old)
               for c in plan.changes}
     report = WriteReport(False, False, [], backup, journal.path)
@@ -243,7 +244,6 @@ def write_plan(link: Any, plan: UploadPlan, *, backup_dir: Path | None = None, u
         report.journal_path = None
     else:
         journal.update({n: s.state for n, s in states.items()}, phase="rollback incomplete")
-    say(report.summary())
     return report
 
 

@@ -1,0 +1,519 @@
+"""Calibrating from a flight: the gravity-referenced fit against a MAGFit-style baseline.
+
+    python benchmarks/flight_fit.py [--trials 100] [--seed 1] [--skip-speed]
+
+(a) Monte-Carlo flights with known truth (``synthetic.flight_history``: box legs, banked
+    circles both ways, climb and descent, current following thrust), σ = 0.3 µT per axis,
+    roll/pitch noise 0.2°, a soft iron up to 5 %, offsets up to 30 µT and a motor term up to
+    2 µT/A. The yaw the baseline gets is the EKF's: it is the true yaw plus the heading error
+    of the calibration in force, which is 30° wrong at hover current (plus 0.5° noise).
+(b) The two ArduPilot SITL flights (`flight_box_A/B`, .tlog and .bin), read with pymavlink;
+    errors against the ideal parameters of their JSON. SIMSTATE / SIM (true attitude) is read
+    only to evaluate the heading after calibration.
+(c) Heavy mode with attitude: yaw + tilt ≤ 20°, 600 samples, σ 0.5 µT, H given
+    (benchmarks/fit_accuracy.py's scenario; the attitude-free fit reaches 1.49° there).
+(d) Speed: 360 000 samples (2 h at 50 Hz) through fit_aided.
+
+The baseline re-implements the equation-error linear least squares of MAGFit / pymavlink
+``magfit_WMM.py``: expected body field Rᵀ(roll, pitch, EKF yaw) · B_IGRF = A raw + d + m t,
+solved for symmetric A, d and m (12 unknowns, 3 equations per sample); OFS = A⁻¹ d.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import header
+
+from gcs_magcal import Calibration
+from gcs_magcal.attitude import q_from_euler, q_to_matrices
+from gcs_magcal.fit import fit
+from gcs_magcal.fit import synthetic as syn
+from gcs_magcal.fit.aided import down_in_body, fit_aided, flight_mask
+from gcs_magcal.fit.pairing import Series, angle_at, fit_with_lag
+from gcs_magcal.geomag import earth_field
+
+DATA = Path("/work/shared/datasets/ardupilot-sitl")
+MG = 0.1  # µT per mG
+TARGETS = {"offset_ut": 0.5, "motor_rel": 0.05, "heading_p95_deg": 1.0, "baseline_ratio": 0.5}
+
+
+# ---------------------------------------------------------------------------------------------
+# Baseline: MAGFit-style equation error with the EKF's yaw
+
+
+def _sym_design(raw: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rows of (A raw) per component for the 6 symmetric entries (xx, yy, zz, xy, xz, yz)."""
+    n = len(raw)
+    x, y, z = raw.T
+    zero = np.zeros(n)
+    return np.stack([np.column_stack([x, zero, zero, y, z, zero]),
+                     np.column_stack([zero, y, zero, x, zero, z]),
+                     np.column_stack([zero, zero, z, zero, x, y])], axis=1)  # (N, 3, 6)
+
+
+def baseline_fit(raw: NDArray, roll: NDArray, pitch: NDArray, yaw: NDArray, ned_ut: NDArray,
+                 current: NDArray | None) -> tuple[Calibration, NDArray[np.float64]]:
+    """(calibration b, A; ArduPilot-style compensation m, µT per unit, added after A(raw − b))."""
+    rot = q_to_matrices(q_from_euler(roll, pitch, yaw))
+    expected = np.einsum("nji,j->ni", rot, ned_ut)
+    n = len(raw)
+    cols = [_sym_design(raw), np.broadcast_to(np.eye(3), (n, 3, 3))]
+    if current is not None:
+        cols.append(np.eye(3)[None] * current[:, None, None])
+    m = np.concatenate(cols, axis=2).reshape(3 * n, -1)
+    sol = np.linalg.lstsq(m, expected.reshape(-1), rcond=None)[0]
+    w = sol[:6]
+    a = np.array([[w[0], w[3], w[4]], [w[3], w[1], w[5]], [w[4], w[5], w[2]]])
+    d = sol[6:9]
+    mot = sol[9:12] if current is not None else np.zeros(3)
+    return Calibration(-np.linalg.solve(a, d), a, float(np.linalg.norm(ned_ut))), mot
+
+
+# ---------------------------------------------------------------------------------------------
+# (a) Monte-Carlo
+
+
+def level_heading_errors(true_cal: Calibration, true_comp: NDArray, cal: Calibration, comp: NDArray,
+                         current: float, ned: NDArray, step_deg: float = 2.0) -> NDArray[np.float64]:
+    """Heading error (deg) of a level vehicle over a turn, calibrated by (cal, comp) at ``current``
+    when (true_cal, true_comp) is the truth (compensations added after the correction)."""
+    psi = np.radians(np.arange(0.0, 360.0, step_deg))
+    c, s = np.cos(psi), np.sin(psi)
+    body = np.stack([c * ned[0] + s * ned[1], -s * ned[0] + c * ned[1], np.full_like(psi, ned[2])], axis=1)
+    raw = true_cal.uncorrect(body - true_comp * current)
+    seen = cal.correct(raw) + comp * current
+    err = np.arctan2(-seen[:, 1], seen[:, 0]) - np.arctan2(-body[:, 1], body[:, 0])
+    return np.degrees((err + np.pi) % (2 * np.pi) - np.pi)
+
+
+@dataclass
+class Trial:
+    offset_err: dict[str, float]
+    matrix_err: dict[str, float]
+    motor_rel: dict[str, float]
+    heading: dict[str, NDArray[np.float64]]
+    before_deg: float
+
+
+def _wrong_yaw_offset(true_cal: Calibration, comp: NDArray, ned: NDArray, current: float) -> Calibration:
+    """A calibration in force whose worst level heading error is 30°: the true one (motor
+    compensation included) with an extra horizontal offset (found by bisection on its size)."""
+    lo, hi = 0.0, 2.0 * float(np.linalg.norm(ned))
+    direction = np.array([1.0, 0.6, 0.0]) / np.linalg.norm([1.0, 0.6, 0.0])
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        cal = Calibration(true_cal.offset + direction * mid, true_cal.matrix, true_cal.field_strength)
+        worst = np.max(np.abs(level_heading_errors(true_cal, comp, cal, comp, current, ned)))
+        lo, hi = (mid, hi) if worst < 30.0 else (lo, mid)
+    return Calibration(true_cal.offset + direction * lo, true_cal.matrix, true_cal.field_strength)
+
+
+def simulated_trial(rng: np.random.Generator, ned: NDArray, noise_ut: float = 0.3) -> Trial:
+    f = syn.flight_history(rng, 180.0, 10.0)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    e_true = (q * (1 + rng.uniform(-0.05, 0.05, 3))) @ q.T  # raw = E⁻¹ h + ...  (A = E)
+    a_true = e_true
+    b_true = rng.uniform(-30, 30, 3)
+    interference = rng.normal(size=3)
+    interference *= rng.uniform(0.5, 2.0) / np.linalg.norm(interference)  # µT/A in the corrected frame
+    k_true = np.linalg.solve(a_true, interference)  # raw-frame motor vector
+    comp_true = -interference
+    true_cal = Calibration(b_true, a_true, float(np.linalg.norm(ned)))
+    rot = q_to_matrices(q_from_euler(f["roll"], f["pitch"], f["yaw"]))
+    h = np.einsum("nji,j->ni", rot, ned)
+    t = f["current_a"]
+    raw = true_cal.uncorrect(h) + np.outer(t, k_true) + rng.normal(scale=noise_ut, size=h.shape)
+    roll_m = f["roll"] + np.radians(0.2) * rng.standard_normal(len(t))
+    pitch_m = f["pitch"] + np.radians(0.2) * rng.standard_normal(len(t))
+    # the EKF's yaw follows the calibration in force (30° off at its worst heading)
+    hover = 28.0
+    in_force = _wrong_yaw_offset(true_cal, comp_true, ned, hover)
+    seen = in_force.correct(raw) + np.outer(t, comp_true)
+    down = down_in_body(roll_m, pitch_m)
+    yaw_err = _tilt_compensated_yaw(seen, roll_m, pitch_m) - _tilt_compensated_yaw(h, f["roll"], f["pitch"])
+    yaw_ekf = f["yaw"] + yaw_err + np.radians(0.5) * rng.standard_normal(len(t))
+    ours = fit_aided(raw, down, ned, t)
+    base_cal, base_comp = baseline_fit(raw, roll_m, pitch_m, yaw_ekf, ned, t)
+    ours_comp = ours.compensation if ours.compensation is not None else np.zeros(3)
+    fits = {"ours": (ours.calibration, ours_comp), "baseline": (base_cal, base_comp)}
+    out = Trial({}, {}, {}, {}, float(np.max(np.abs(level_heading_errors(true_cal, comp_true, in_force,
+                                                                          comp_true, hover, ned)))))
+    currents = np.linspace(13.0, 46.0, 12)
+    for name, (cal, comp) in fits.items():
+        out.offset_err[name] = float(np.linalg.norm(cal.offset - b_true))
+        out.matrix_err[name] = float(np.max(np.abs(cal.matrix - a_true)))
+        out.motor_rel[name] = float(np.linalg.norm(comp - comp_true) / np.linalg.norm(comp_true))
+        out.heading[name] = np.concatenate([np.abs(level_heading_errors(true_cal, comp_true, cal, comp, c, ned))
+                                            for c in currents])
+    return out
+
+
+def _tilt_compensated_yaw(body: NDArray, roll: NDArray, pitch: NDArray) -> NDArray[np.float64]:
+    """Magnetic heading from a body field and roll/pitch (ArduPilot calculate_heading)."""
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    hx = body[:, 0] * cp + body[:, 1] * sr * sp + body[:, 2] * cr * sp
+    hy = body[:, 1] * cr - body[:, 2] * sr
+    return np.arctan2(-hy, hx)
+
+
+def monte_carlo(trials: int, seed: int, ned: NDArray) -> list[str]:
+    rng = np.random.default_rng(seed)
+    res = [simulated_trial(rng, ned) for _ in range(trials)]
+    md = [f"## (a) Simulated flights: {trials} Monte-Carlo trials\n",
+          "180 s at 10 Hz (1 800 samples), σ 0.3 µT/axis, roll/pitch noise 0.2°, soft iron ±5 %, offsets "
+          "±30 µT, motor term 0.5–2 µT/A, current 13–46 A. Calibration in force: 30° of heading wrong at "
+          f"hover current (median worst level error {np.median([r.before_deg for r in res]):.1f}°); the "
+          "baseline's yaw is the EKF yaw that calibration produces. Heading errors: level vehicle, 360°, "
+          "at 12 currents 13–46 A.\n",
+          "| fit | offset error p95 (µT) | matrix error p95 | motor error p95 (%) | heading p95 (°) | heading max (°) |",
+          "|---|---:|---:|---:|---:|---:|"]
+    summary = {}
+    for name in ("ours", "baseline"):
+        off = np.percentile([r.offset_err[name] for r in res], 95)
+        mat = np.percentile([r.matrix_err[name] for r in res], 95)
+        mot = 100 * np.percentile([r.motor_rel[name] for r in res], 95)
+        hd = np.concatenate([r.heading[name] for r in res])
+        summary[name] = (off, mot, float(np.percentile(hd, 95)))
+        md.append(f"| {name} | {off:.3f} | {mat:.4f} | {mot:.2f} | {np.percentile(hd, 95):.3f} | {hd.max():.2f} |")
+    o, b = summary["ours"], summary["baseline"]
+    md.append("")
+    md.append(f"- offset p95 {o[0]:.3f} µT ≤ 0.5 µT: **{_met(o[0] <= TARGETS['offset_ut'])}**")
+    md.append(f"- motor term p95 {o[1]:.2f} % ≤ 5 %: **{_met(o[1] <= 100 * TARGETS['motor_rel'])}**")
+    md.append(f"- heading p95 {o[2]:.3f}° ≤ 1°: **{_met(o[2] <= TARGETS['heading_p95_deg'])}**")
+    md.append(f"- heading p95 ours / baseline = {o[2] / b[2]:.3f} ≤ 0.5: "
+              f"**{_met(o[2] <= TARGETS['baseline_ratio'] * b[2])}**\n")
+    return md
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "NOT met"
+
+
+# ---------------------------------------------------------------------------------------------
+# (b) SITL flights
+
+
+@dataclass
+class FlightLog:
+    """Arrays from one log, boot time in seconds. mag in mG as streamed (calibration in force)."""
+
+    mag_t: NDArray
+    mag_mg: NDArray
+    att_t: NDArray
+    att: NDArray  # roll, pitch, yaw (rad)
+    rate_t: NDArray
+    rate_dps: NDArray  # |ω|
+    cur_t: NDArray
+    current_a: NDArray
+    pos_t: NDArray
+    rel_alt_m: NDArray
+    gps_t: NDArray
+    gps_ok: NDArray
+    lat: float
+    lon: float
+    alt_m: float
+    date: dt.date
+    params: dict[str, float]
+    true_t: NDArray
+    true_att: NDArray  # evaluation only
+
+
+def read_tlog(path: Path) -> FlightLog:
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+    mag, att, cur, pos, gps, sim, rate = [], [], [], [], [], [], []
+    params: dict[str, float] = {}
+    unix0 = None
+    while True:
+        msg = conn.recv_match(type=["RAW_IMU", "ATTITUDE", "BATTERY_STATUS", "GLOBAL_POSITION_INT",
+                                    "GPS_RAW_INT", "SIMSTATE", "PARAM_VALUE", "SYSTEM_TIME"])
+        if msg is None:
+            break
+        if msg.get_srcSystem() != 1:
+            continue
+        kind = msg.get_type()
+        if kind == "RAW_IMU":
+            mag.append((msg.time_usec * 1e-6, msg.xmag, msg.ymag, msg.zmag))
+        elif kind == "ATTITUDE":
+            t = msg.time_boot_ms * 1e-3
+            att.append((t, msg.roll, msg.pitch, msg.yaw))
+            rate.append((t, math.degrees(math.sqrt(msg.rollspeed**2 + msg.pitchspeed**2 + msg.yawspeed**2))))
+        elif kind == "BATTERY_STATUS":
+            cur.append((conn.timestamp, msg.current_battery * 0.01))
+        elif kind == "GLOBAL_POSITION_INT":
+            pos.append((msg.time_boot_ms * 1e-3, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3,
+                        msg.relative_alt * 1e-3))
+        elif kind == "GPS_RAW_INT":
+            gps.append((conn.timestamp, msg.fix_type >= 3))
+        elif kind == "SIMSTATE":
+            sim.append((conn.timestamp, msg.roll, msg.pitch, msg.yaw))
+        elif kind == "PARAM_VALUE" and msg.param_id.startswith(("COMPASS_", "BATT_")):
+            params[msg.param_id] = float(msg.param_value)
+        elif kind == "SYSTEM_TIME" and unix0 is None and msg.time_unix_usec:
+            unix0 = msg.time_unix_usec * 1e-6
+    # BATTERY_STATUS, GPS_RAW_INT and SIMSTATE carry no boot time: map the tlog clock to boot time
+    ref = json.loads(path.with_suffix(".json").read_text())["tlog_clock_reference"]
+    to_boot = ref["boot_us"] * 1e-6 - ref["tlog_unix_us"] * 1e-6
+    cur_a = np.array(cur)
+    gps_a = np.array(gps, dtype=float)
+    sim_a = np.array(sim)
+    m = np.array(mag)
+    keep = np.r_[True, np.any(np.diff(m[:, 1:], axis=0) != 0, axis=1)] & np.any(m[:, 1:] != 0, axis=1)
+    m = m[keep]
+    p = np.array(pos)
+    first = p[p[:, 1] != 0][0]
+    date = dt.datetime.fromtimestamp(unix0 or ref["tlog_unix_us"] * 1e-6, dt.UTC).date()
+    a = np.array(att)
+    r = np.array(rate)
+    return FlightLog(m[:, 0] - 0.05, m[:, 1:], a[:, 0], a[:, 1:], r[:, 0], r[:, 1], cur_a[:, 0] + to_boot,
+                     cur_a[:, 1], p[:, 0], p[:, 4], gps_a[:, 0] + to_boot, gps_a[:, 1], float(first[1]),
+                     float(first[2]), float(first[3]), date, params, sim_a[:, 0] + to_boot, sim_a[:, 1:])
+
+
+def read_bin(path: Path) -> FlightLog:
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(str(path))
+    mag, att, cur, pos, gps, sim, rate = [], [], [], [], [], [], []
+    params: dict[str, float] = {}
+    date = None
+    while True:
+        msg = conn.recv_match(type=["MAG", "ATT", "BAT", "POS", "GPS", "SIM", "IMU", "PARM"])
+        if msg is None:
+            break
+        kind = msg.get_type()
+        t = msg.TimeUS * 1e-6 if hasattr(msg, "TimeUS") else None
+        if kind == "MAG" and msg.I == 0:
+            mag.append((t - 0.05, msg.MagX - msg.MOX, msg.MagY - msg.MOY, msg.MagZ - msg.MOZ))
+        elif kind == "ATT":
+            att.append((t, *(math.radians(v) for v in (msg.Roll, msg.Pitch, msg.Yaw))))
+        elif kind == "IMU" and msg.I == 0:
+            rate.append((t, math.degrees(math.sqrt(msg.GyrX**2 + msg.GyrY**2 + msg.GyrZ**2))))
+        elif kind == "BAT":
+            cur.append((t, msg.Curr))
+        elif kind == "POS":
+            pos.append((t, msg.Lat, msg.Lng, msg.Alt, msg.RelHomeAlt))
+        elif kind == "GPS" and msg.I == 0:
+            gps.append((t, msg.Status >= 3))
+            if date is None and msg.GWk:
+                date = (dt.datetime(1980, 1, 6) + dt.timedelta(weeks=msg.GWk, milliseconds=msg.GMS)).date()
+        elif kind == "SIM":
+            sim.append((t, *(math.radians(v) for v in (msg.Roll, msg.Pitch, msg.Yaw))))
+        elif kind == "PARM" and msg.Name.startswith(("COMPASS_", "BATT_")):
+            params[msg.Name] = float(msg.Value)
+    m, a, r, c, p, g, s = (np.array(v, dtype=float) for v in (mag, att, rate, cur, pos, gps, sim))
+    m = m[np.any(m[:, 1:] != 0, axis=1)]
+    return FlightLog(m[:, 0], m[:, 1:], a[:, 0], a[:, 1:], r[:, 0], r[:, 1], c[:, 0], c[:, 1], p[:, 0], p[:, 4],
+                     g[:, 0], g[:, 1], float(p[0, 1]), float(p[0, 2]), float(p[0, 3]), date or dt.date.today(),
+                     params, s[:, 0], s[:, 1:])
+
+
+def prepare(log: FlightLog) -> dict:
+    """Raw µT (the calibration in force un-applied), gravity, current series and the pre-filter."""
+    from gcs_magcal.firmware import get_firmware
+    from gcs_magcal.firmware.base import MotorState
+
+    fw = get_firmware("ardupilot")
+    t = log.mag_t
+    current = Series.of(log.cur_t, log.current_a)
+    cur = current.at(t)
+    raw = np.array([fw.unapply(m * MG, log.params, 0, motor=MotorState(current_a=float(c)))
+                    for m, c in zip(log.mag_mg, cur, strict=True)])
+    att = Series.of(log.att_t, log.att)
+    roll_pitch = att.at(t)
+    yaw = angle_at(Series.of(log.att_t, log.att[:, 2]), t)
+    rate = Series.of(log.rate_t, log.rate_dps).at(t)
+    height = Series.of(log.pos_t, log.rel_alt_m).at(t)
+    gps = Series.of(log.gps_t, log.gps_ok).at(t) > 0.5
+    mask, counts = flight_mask(len(t), rate_dps=rate, height_m=height, gps_ok=gps & current.covers(t),
+                               attitude_age_s=att.age(t))
+    field = earth_field(log.lat, log.lon, log.alt_m, log.date)
+    true_yaw = angle_at(Series.of(log.true_t, log.true_att[:, 2]), t)
+    return {"raw": raw, "roll": roll_pitch[:, 0], "pitch": roll_pitch[:, 1], "yaw": yaw, "current": cur,
+            "current_series": current, "mask": mask, "counts": counts, "field": field, "true_yaw": true_yaw,
+            "t": t}
+
+
+def fit_ours(d: dict):
+    """fit_aided on the pre-filtered samples, the current's delay chosen by fit_with_lag."""
+    m = d["mask"]
+    raw, down, ned = d["raw"][m], down_in_body(d["roll"][m], d["pitch"][m]), d["field"].ned_ut
+
+    def fit_at(idx, current):
+        res = fit_aided(raw[idx], down[idx], ned, current, excluded=d["counts"])
+        return res.noise_std, res
+
+    lag, res = fit_with_lag(d["t"][m], d["current_series"], fit_at)
+    d["current"] = d["current"].copy()
+    d["current"][m] = d["current_series"].at(d["t"][m] - lag)
+    return lag, res
+
+
+def ideal(js: dict) -> dict:
+    tr = js["truth"]
+    k = tr["SIM_MAG1_SCALING"]
+    e = np.array([[tr["SIM_MAG1_DIA_X"], tr["SIM_MAG1_ODI_X"], tr["SIM_MAG1_ODI_Y"]],
+                  [tr["SIM_MAG1_ODI_X"], tr["SIM_MAG1_DIA_Y"], tr["SIM_MAG1_ODI_Z"]],
+                  [tr["SIM_MAG1_ODI_Y"], tr["SIM_MAG1_ODI_Z"], tr["SIM_MAG1_DIA_Z"]]])
+    return {"ofs_mg": k * np.array([tr[f"SIM_MAG1_OFS_{a}"] for a in "XYZ"]), "matrix": e / k,
+            "mot_mg": -np.array([tr[f"SIM_MAG_MOT_{a}"] for a in "XYZ"])}
+
+
+def sitl_rows(name: str) -> tuple[list[str], dict]:
+    js = json.loads((DATA / f"{name}.json").read_text())
+    want = ideal(js)
+    rows, figures = [], {}
+    for ext, reader in ((".tlog", read_tlog), (".bin", read_bin)):
+        t0 = time.perf_counter()
+        d = prepare(reader(DATA / f"{name}{ext}"))
+        read_s = time.perf_counter() - t0
+        m = d["mask"]
+        ned = d["field"].ned_ut
+        t1 = time.perf_counter()
+        lag, ours = fit_ours(d)
+        fit_s = time.perf_counter() - t1
+        ned = d["field"].ned_ut
+        base_cal, base_comp = baseline_fit(d["raw"][m], d["roll"][m], d["pitch"][m], d["yaw"][m], ned,
+                                           d["current"][m])
+        for label, cal, comp in (("ours", ours.calibration, ours.compensation), ("baseline", base_cal, base_comp)):
+            comp = np.zeros(3) if comp is None else comp
+            ofs_err = float(np.linalg.norm(-cal.offset / MG - want["ofs_mg"]))
+            mot_rel = float(np.linalg.norm(comp / MG - want["mot_mg"]) / np.linalg.norm(want["mot_mg"]))
+            mat_err = float(np.max(np.abs(cal.matrix - want["matrix"])))
+            head = _heading_p95(d, cal, comp)
+            figures[(ext, label)] = (ofs_err, mot_rel, mat_err)
+            rows.append(f"| {name}{ext} | {label} | {ofs_err:.1f} | {100 * mot_rel:.1f} | {mat_err:.4f} | "
+                        f"{head:.2f} | " + (f"{ours.model}, {ours.n_used}/{len(m)} used, left out "
+                        f"{_counts(d['counts'])}; I {ours.inclination_deg:.2f}±{ours.inclination_std_deg:.2f}° "
+                        f"(IGRF {ours.inclination_prior_deg:.2f}°), raw radius {ours.fitted_radius / MG:.1f} mG "
+                        f"(IGRF {d['field'].strength_ut / MG:.1f}); current lag {1e3 * lag:.0f} ms; read {read_s:.2f} s, fit {1e3 * fit_s:.0f} ms"
+                        if label == "ours" else "EKF yaw") + " |")
+    return rows, figures
+
+
+def _counts(c: dict[str, int]) -> str:
+    return ", ".join(f"{v} {k}" for k, v in c.items() if v) or "none"
+
+
+def _heading_p95(d: dict, cal: Calibration, comp: NDArray) -> float:
+    """p95 of |tilt-compensated heading − true heading − its median| over the used samples
+    (the median removes the declination)."""
+    m = d["mask"]
+    c = cal.correct(d["raw"][m]) + np.outer(d["current"][m], comp)
+    err = _tilt_compensated_yaw(c, d["roll"][m], d["pitch"][m]) - d["true_yaw"][m]
+    err = np.angle(np.exp(1j * err))
+    err = np.angle(np.exp(1j * (err - np.angle(np.mean(np.exp(1j * err))))))
+    return float(np.degrees(np.percentile(np.abs(err), 95)))
+
+
+def sitl_section() -> list[str]:
+    md = ["## (b) ArduPilot SITL flights\n",
+          "Errors against the JSON's ideal parameters: |COMPASS_OFS error| (mG), |COMPASS_MOT error| / "
+          "|ideal| (%), max |matrix entry error|, and the heading p95 of the corrected field against the "
+          "simulator's true yaw (after removing the mean declination) over the used samples.\n",
+          "| log | fit | OFS err (mG) | MOT err (%) | matrix err | heading p95 (°) | notes |",
+          "|---|---|---:|---:|---:|---:|---|"]
+    verdict = []
+    for name, ofs_target in (("flight_box_A", 5.0), ("flight_box_B", 5.0)):
+        rows, fig = sitl_rows(name)
+        md.extend(rows)
+        for ext in (".tlog", ".bin"):
+            o, mo, ma = fig[(ext, "ours")]
+            verdict.append(f"- {name}{ext}: OFS {o:.1f} mG ≤ {ofs_target:g}: **{_met(o <= ofs_target)}**; "
+                           f"MOT {100 * mo:.1f} % ≤ 5 %: **{_met(mo <= 0.05)}**; matrix {ma:.4f} ≤ 0.02: "
+                           f"**{_met(ma <= 0.02)}**")
+    md.append("")
+    md.extend(verdict)
+    md.append("")
+    return md
+
+
+# ---------------------------------------------------------------------------------------------
+# (c) heavy mode with attitude, (d) speed
+
+
+def heavy_section(trials: int, seed: int) -> list[str]:
+    rng = np.random.default_rng(seed)
+    inc = 64.0
+    ned = 50.0 * syn.field_direction_ned(inc)
+    head_aided, head_free = [], []
+    for _ in range(trials):
+        d, b = syn.random_distortion(rng)
+        d = d * 50.0 / np.linalg.det(d) ** (1 / 3)
+        n = 600
+        yaw = rng.uniform(0, 2 * np.pi, n)
+        tilt = np.arccos(rng.uniform(np.cos(np.radians(20)), 1.0, n))
+        az = rng.uniform(0, 2 * np.pi, n)
+        roll, pitch = tilt * np.cos(az), tilt * np.sin(az)
+        rot = q_to_matrices(q_from_euler(roll, pitch, yaw))
+        u = np.einsum("nji,j->ni", rot, ned) / 50.0
+        raw = syn.samples(rng, u, d, b, 0.5)
+        truth = Calibration(b, 50.0 * np.linalg.inv(d), 50.0)
+        turn = syn.level_turn_directions(syn.level_turn_headings(), inc) * 50.0
+        raw_turn = truth.uncorrect(turn)
+        for out, res in ((head_aided, fit_aided(raw, down_in_body(roll, pitch), ned).calibration),
+                         (head_free, fit(raw, field_strength=50.0, inclination_deg=inc).calibration)):
+            err = syn.heading_rad(res.correct(raw_turn)) - syn.heading_rad(turn)
+            out.append(np.degrees(np.abs(np.angle(np.exp(1j * err)))))
+    pa, pf = np.percentile(np.concatenate(head_aided), 95), np.percentile(np.concatenate(head_free), 95)
+    return ["## (c) Heavy mode with attitude\n",
+            f"{trials} trials, yaw + tilt ≤ 20°, 600 samples, σ 0.5 µT, H = 50 µT given, inclination 64°, "
+            "roll/pitch exact. Heading p95 of a level vehicle over 360°.\n",
+            "| fit | heading p95 (°) |", "|---|---:|",
+            f"| aided (gravity-referenced) | {pa:.3f} |", f"| attitude-free `fit(..., field_strength=H)` | {pf:.3f} |",
+            "", f"- aided heading p95 {pa:.3f}° ≤ 0.5°: **{_met(pa <= 0.5)}**\n"]
+
+
+def speed_section() -> list[str]:
+    rng = np.random.default_rng(3)
+    f = syn.flight_history(rng, 7200.0, 50.0)
+    ned = np.array([23.2, 5.3, -52.8])
+    cal = Calibration(np.array([-9.0, 14, -6]), np.diag([0.97, 1.03, 1.0]), float(np.linalg.norm(ned)))
+    h = np.einsum("nji,j->ni", q_to_matrices(q_from_euler(f["roll"], f["pitch"], f["yaw"])), ned)
+    raw = cal.uncorrect(h) + np.outer(f["current_a"], [0.6, -1.0, 0.4]) + rng.normal(scale=0.3, size=h.shape)
+    g = down_in_body(f["roll"], f["pitch"])
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        fit_aided(raw, g, ned, f["current_a"])
+        times.append(time.perf_counter() - t0)
+    med = float(np.median(times))
+    return ["## (d) Speed\n",
+            f"`fit_aided` on {len(raw):,} samples (2 h at 50 Hz, current fitted): median of 3 runs "
+            f"{med:.2f} s ≤ 2 s: **{_met(med <= 2.0)}**\n"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--skip-speed", action="store_true")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "flight_fit.md"))
+    args = ap.parse_args()
+    md = [header("Calibrating from a flight", f"python benchmarks/flight_fit.py --trials {args.trials} "
+                 f"--seed {args.seed}" + (" --skip-speed" if args.skip_speed else ""))]
+    ned = earth_field(-35.36326, 149.16524, 584.0, dt.date(2026, 12, 16)).ned_ut
+    for section in (lambda: monte_carlo(args.trials, args.seed, ned), sitl_section,
+                    lambda: heavy_section(args.trials, args.seed)) + (() if args.skip_speed else (speed_section,)):
+        part = section()
+        print("\n".join(part), flush=True)
+        md.extend(part)
+    Path(args.out).write_text("\n".join(md), encoding="utf-8")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

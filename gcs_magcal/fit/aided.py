@@ -1,0 +1,522 @@
+"""Attitude-aided (gravity-referenced) fit with motor interference, for flights and heavy vehicles.
+
+Measurement model (body frame the firmware calibrates in, µT)::
+
+    raw_i = A⁻¹ Rᵢᵀ B_ned + b + k tᵢ + εᵢ,     εᵢ ~ N(0, σ² I)
+
+with A symmetric (the firmware's soft-iron slot), b the hard-iron offset, k the motor
+interference per unit of tᵢ (battery current in A, ArduPilot COMPASS_MOTCT 2, or throttle
+0..1, MOTCT 1) and Rᵢ the attitude. The yaw in Rᵢ is not used: on a vehicle with a bad
+calibration it comes from the very compass being fitted. Only gravity is trusted: with
+ĝᵢ = Rᵢᵀ e_down, the body-frame down direction from roll and pitch, the corrected field
+cᵢ = A (rawᵢ − b − k tᵢ) must satisfy two yaw-free equations,
+
+    r_v,i = cᵢ · ĝᵢ − B_d = 0                    (vertical component, B_d = H sin I)
+    r_h,i = |cᵢ − (cᵢ·ĝᵢ) ĝᵢ| − B_h = 0          (horizontal magnitude, B_h = H cos I)
+
+(together equivalent to |cᵢ| = H and cᵢ·ĝᵢ = B_d). The parameters θ = (b, A's free entries, k,
+I) minimise Σ (r_v² + r_h²)/σ² + ((I − I₀)/σ_I)² by Levenberg–Marquardt, with the analytic
+Jacobian (u = ĝ or the horizontal unit vector ĉ_h, v = raw − b − k t):
+
+    ∂r/∂b = −A u,   ∂r/∂k = −t A u,   ∂r/∂A_jk = uᵀ E_jk v,
+    ∂r_v/∂I = −H cos I,   ∂r_h/∂I = H sin I.
+
+H is held at the prior field strength (IGRF): an overall gain common to A and the field is
+not observable from a magnetometer, and ArduPilot's own calibrator anchors it the same way.
+The inclination I is estimated, with the IGRF value I₀ as a prior of σ_I (local fields and a
+simulator's model differ from IGRF by a few %): tilt in the data determines it, a level flight
+leaves it at the prior. The raw radius H / det(A)^(1/3) is the field strength the sensor saw.
+Cov(θ) = (JᵀJ)⁻¹ of the whitened system at the solution (σ re-estimated from the inliers).
+
+The model (full / diagonal / offset = A a multiple of I) is chosen as in
+:mod:`~gcs_magcal.fit.select`: the richest whose every parameter has a predicted 1-σ within
+REL_STD_MAX. k is fitted only when the current varies enough to separate it from b
+(σ_k · rms(t) ≤ REL_STD_MAX · H); otherwise it is reported undetermined and b absorbs k·t̄.
+
+ArduPilot's compensation is added after the correction (``corrected = A (raw − b) + MOT·t``),
+so the firmware's COMPASS_MOT is ``compensation = −A k``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gcs_magcal.calibration import Calibration
+from gcs_magcal.fit import quality, select
+from gcs_magcal.fit.errors import FitError, InsufficientCoverageError, NotPositiveDefiniteError, TooFewSamplesError
+from gcs_magcal.fit.ml import shape_matrix
+from gcs_magcal.fit.result import FitResult
+from gcs_magcal.fit.robust import MAX_ROUNDS, inlier_mask
+
+MOTOR_KINDS = ("current", "throttle")
+#: prior 1-σ of the inclination around IGRF, degrees (about 2 % of the field's direction)
+INCLINATION_PRIOR_STD_DEG = 1.0
+#: the inclination counts as measured when the data shrink its prior σ by at least this factor
+_MEASURED_RATIO = 0.5
+#: Levenberg–Marquardt iterates on at most this many samples, then polishes on every one
+_SUBSAMPLE = 20_000
+_MAX_ITER = 50
+_POLISH_ITER = 4
+_TOL = 1e-10
+#: reweighting rounds at least (σ per sample depends on θ through A's gain)
+_MIN_ROUNDS = 3
+_MIN_SAMPLES = {"offset": 10, "diagonal": 16, "full": 24}
+_BASES = {"full": np.eye(6), "diagonal": np.eye(6)[:, :3], "offset": np.array([[1.0, 1, 1, 0, 0, 0]]).T}
+#: consecutive samples over which the vertical equation's scatter is estimated (a few seconds)
+_ATTITUDE_WINDOW = 40
+_COVERAGE_HINT = "fly a full circle, bank both ways and climb at high throttle"
+
+
+@dataclass(frozen=True, eq=False)
+class AidedFitResult(FitResult):
+    """A :class:`FitResult` plus the motor term and the field the data determined.
+
+    ``motor_vector`` k (µT per A or per unit throttle, raw frame) and ``motor_std`` its 1-σ,
+    None when not fitted (``motor_note`` says why); ``compensation`` = −A k, what ArduPilot adds
+    after the correction (COMPASS_MOT in µT per unit). ``covariance_motor`` 3 × 3 of k.
+    ``inclination_deg`` ± ``inclination_std_deg`` fitted, ``inclination_prior_deg`` the IGRF
+    value, ``field_measured`` whether the data (not the prior) determined it.
+    ``excluded`` counts samples left out before the fit, by reason; ``mean_motor_input`` t̄.
+    """
+
+    motor_kind: str | None = None
+    motor_vector: NDArray[np.float64] | None = None
+    motor_std: NDArray[np.float64] | None = None
+    covariance_motor: NDArray[np.float64] | None = None
+    compensation: NDArray[np.float64] | None = None
+    compensation_std: NDArray[np.float64] | None = None
+    motor_note: str = ""
+    mean_motor_input: float = 0.0
+    inclination_deg: float = float("nan")
+    inclination_std_deg: float = float("nan")
+    inclination_prior_deg: float = float("nan")
+    field_measured: bool = False
+    excluded: dict[str, int] = field(default_factory=dict)
+
+    def effective_calibration(self, motor_input: float | None = None) -> Calibration:
+        """The plain calibration at a fixed current/throttle: b absorbs k·t (t̄ by default)."""
+        t = self.mean_motor_input if motor_input is None else motor_input
+        k = np.zeros(3) if self.motor_vector is None else self.motor_vector
+        c = self.calibration
+        return Calibration(c.offset + k * t, c.matrix, c.field_strength)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = super().to_dict()
+        out["motor"] = {
+            "type": self.motor_kind,
+            "vector": None if self.motor_vector is None else self.motor_vector.tolist(),
+            "std": None if self.motor_std is None else self.motor_std.tolist(),
+            "compensation": None if self.compensation is None else self.compensation.tolist(),
+            "note": self.motor_note,
+        }
+        out["field"] = {
+            "inclination_deg": self.inclination_deg,
+            "inclination_std_deg": self.inclination_std_deg,
+            "inclination_igrf_deg": self.inclination_prior_deg,
+            "raw_radius_ut": self.fitted_radius,
+            "measured": self.field_measured,
+        }
+        out["excluded"] = dict(self.excluded)
+        return out
+
+
+def down_in_body(roll_rad: ArrayLike, pitch_rad: ArrayLike) -> NDArray[np.float64]:
+    """ĝ = Rᵀ e_down for ZYX Euler angles (yaw drops out): (−sin θ, sin φ cos θ, cos φ cos θ)."""
+    r, p = np.asarray(roll_rad, dtype=float), np.asarray(pitch_rad, dtype=float)
+    return np.stack([-np.sin(p), np.sin(r) * np.cos(p), np.cos(r) * np.cos(p)], axis=-1)
+
+
+def flight_mask(n: int, *, rate_dps: ArrayLike | None = None, height_m: ArrayLike | None = None,
+                gps_ok: ArrayLike | None = None, attitude_age_s: ArrayLike | None = None,
+                max_rate_dps: float = 30.0, min_height_m: float = 3.0,
+                max_attitude_age_s: float = 0.15) -> tuple[NDArray[np.bool_], dict[str, int]]:
+    """Samples fit to use and the count left out per reason (a sample counts under its first).
+
+    High angular rate (the compass averages over its read interval and the attitude lags),
+    near the ground (take-off and landing pads are magnetic anomalies), GPS not usable (no
+    position for the field, and EKF attitude degrades), stale attitude.
+    """
+    keep = np.ones(n, dtype=bool)
+    counts: dict[str, int] = {}
+    tests = (
+        ("angular rate", rate_dps, lambda v: np.abs(v) <= max_rate_dps),
+        ("near the ground", height_m, lambda v: v >= min_height_m),
+        ("GPS glitch", gps_ok, lambda v: v.astype(bool)),
+        ("stale attitude", attitude_age_s, lambda v: np.abs(v) <= max_attitude_age_s),
+    )
+    for reason, values, ok in tests:
+        if values is None:
+            continue
+        v = np.asarray(values)
+        good = ok(v) & (~np.isnan(v) if v.dtype.kind == "f" else True)
+        counts[reason] = int((keep & ~good).sum())
+        keep &= good
+    return keep, counts
+
+
+@dataclass
+class _Problem:
+    """Whitened residuals and Jacobian of the two yaw-free equations for one model."""
+
+    model: str
+    fit_motor: bool
+    h_ut: float
+    inc0: float  # rad
+    inc_std: float  # rad
+
+    @property
+    def basis(self) -> NDArray[np.float64]:
+        return _BASES[self.model]
+
+    @property
+    def n_params(self) -> int:
+        return 3 + self.basis.shape[1] + (3 if self.fit_motor else 0) + 1
+
+    def unpack(self, theta: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray, float]:
+        ns = self.basis.shape[1]
+        b = theta[:3]
+        a = shape_matrix(self.basis @ theta[3:3 + ns])
+        k = theta[3 + ns:6 + ns] if self.fit_motor else np.zeros(3)
+        return b, a, k, float(theta[-1])
+
+    def system(self, theta: NDArray[np.float64], xt: NDArray[np.float64], gt: NDArray[np.float64],
+               t: NDArray[np.float64], sigma: tuple[float, Any], jacobian: bool = True
+               ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        """Residuals (2N + 1,) [r_n/σ_n, r_v/σ_v, prior] and, if asked, their Jacobian (p, 2N + 1).
+
+        σ (two arrays of N) is held: reweighting is the caller's (:func:`_sigma`)."""
+        b, a, k, inc = self.unpack(theta)
+        v = xt - b[:, None] - k[:, None] * t
+        c = a @ v
+        nc = np.sqrt(np.einsum("in,in->n", c, c))
+        s = np.einsum("in,in->n", c, gt)
+        n = xt.shape[1]
+        sn, sv = sigma  # per sample
+        r = np.empty(2 * n + 1)
+        r[:n] = (nc - self.h_ut) / sn
+        r[n:2 * n] = (s - self.h_ut * math.sin(inc)) / sv
+        r[-1] = (inc - self.inc0) / self.inc_std
+        if not jacobian:
+            return r, None
+        jac = np.zeros((self.n_params, 2 * n + 1))
+        ns = self.basis.shape[1]
+        for rows, u, sd in ((slice(0, n), c / nc, sn), (slice(n, 2 * n), gt, sv)):
+            au = a @ u  # A symmetric: ∂(uᵀ A v)/∂b = −A u
+            jac[:3, rows] = -au / sd
+            sym = np.stack([u[0] * v[0], u[1] * v[1], u[2] * v[2], u[0] * v[1] + u[1] * v[0],
+                            u[0] * v[2] + u[2] * v[0], u[1] * v[2] + u[2] * v[1]])
+            jac[3:3 + ns, rows] = self.basis.T @ sym / sd
+            if self.fit_motor:
+                jac[3 + ns:6 + ns, rows] = -au * t / sd
+        jac[-1, n:2 * n] = -self.h_ut * math.cos(inc) / sv
+        jac[-1, -1] = 1.0 / self.inc_std
+        return r, jac
+
+
+def _solve(p: _Problem, theta: NDArray[np.float64], xt: NDArray, gt: NDArray, t: NDArray, sigma: tuple[float, Any],
+           max_iter: int) -> tuple[NDArray[np.float64], int]:
+    """Levenberg–Marquardt with the σ held; returns θ and the iterations."""
+    r, j = p.system(theta, xt, gt, t, sigma)
+    cost = float(r @ r)
+    lam = 1e-4
+    it = 0
+    for it in range(1, max_iter + 1):  # noqa: B007 - reported
+        info = j @ j.T
+        grad = j @ r
+        improved = False
+        while lam < 1e8:
+            step = np.linalg.lstsq(info + lam * np.diag(np.diag(info) + 1e-12), -grad, rcond=None)[0]
+            new = theta + step
+            r_new, _ = p.system(new, xt, gt, t, sigma, jacobian=False)
+            cost_new = float(r_new @ r_new)
+            if np.isfinite(cost_new) and cost_new <= cost:
+                improved = True
+                break
+            lam *= 10.0
+        if not improved:
+            break
+        converged = cost - cost_new <= _TOL * cost
+        theta, cost = new, cost_new
+        r, j = p.system(theta, xt, gt, t, sigma)
+        lam = max(lam / 10.0, 1e-12)
+        if converged:
+            break
+    return theta, it
+
+
+def _linear_start(x: NDArray, g: NDArray, t: NDArray | None, h_ut: float, b_down: float) -> NDArray[np.float64]:
+    """(b, k) with A = I from two linear systems stacked (µT rows):
+    g·x = g·b + t g·k + B_d, and |x|² − H² = 2x·b + 2t x·k − c₀ − t c₁ − t² c₂ (c free)."""
+    n = len(x)
+    cols_v = [g] + ([g * t[:, None]] if t is not None else [])
+    cols_s = [2 * x] + ([2 * x * t[:, None]] if t is not None else [])
+    extra = [-np.ones(n)] + ([-t, -t * t] if t is not None else [])
+    n_bk = 3 * len(cols_v)
+    m = np.zeros((2 * n, n_bk + len(extra)))
+    m[:n, :n_bk] = np.hstack(cols_v)
+    m[n:, :n_bk] = np.hstack(cols_s) / (2 * h_ut)
+    m[n:, n_bk:] = np.column_stack(extra) / (2 * h_ut)
+    rhs = np.r_[np.einsum("ij,ij->i", g, x) - b_down, (np.einsum("ij,ij->i", x, x) - h_ut**2) / (2 * h_ut)]
+    sol = np.linalg.lstsq(m, rhs, rcond=None)[0]
+    return sol[:n_bk]
+
+
+def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLike,
+              motor_input: ArrayLike | None = None, *, motor_kind: str = "current", model: str = "auto",
+              noise_std: float | None = None, robust: bool = True,
+              inclination_prior_std_deg: float = INCLINATION_PRIOR_STD_DEG,
+              excluded: dict[str, int] | None = None) -> AidedFitResult:
+    """Fit b, A, k and the inclination from raw samples paired with the gravity direction.
+
+    ``samples_ut`` (N, 3) raw readings (calibration in force un-applied, motor term included);
+    ``down_body`` (N, 3) unit down vector in the body frame per sample (:func:`down_in_body`);
+    ``earth_ned_ut`` the IGRF field (prior: its strength anchors A, its inclination is a prior);
+    ``motor_input`` (N,) battery current (A) or throttle (0..1) per sample, or None;
+    ``excluded`` the caller's pre-filter counts (:func:`flight_mask`), carried into the result.
+    """
+    if motor_kind not in MOTOR_KINDS:
+        raise FitError(f"unknown motor input {motor_kind!r}", f"use one of {', '.join(MOTOR_KINDS)}")
+    if model != "auto" and model not in select.MODELS:
+        raise FitError(f"unknown model {model!r}", f"use auto or one of {', '.join(select.MODELS)}")
+    x = np.asarray(samples_ut, dtype=float)
+    g = np.asarray(down_body, dtype=float)
+    if x.ndim != 2 or x.shape[1] != 3 or g.shape != x.shape:
+        raise FitError(f"samples {x.shape} and down vectors {g.shape} must both have shape (N, 3)")
+    ned = np.asarray(earth_ned_ut, dtype=float).reshape(3)
+    h_ut = float(np.linalg.norm(ned))
+    if not (np.isfinite(h_ut) and h_ut > 0):
+        raise FitError("the expected earth field must be a finite, non-zero vector",
+                       "give the vehicle's position so the IGRF field is known")
+    t_all = None if motor_input is None else np.asarray(motor_input, dtype=float).reshape(-1)
+    if t_all is not None and len(t_all) != len(x):
+        raise FitError(f"{len(t_all)} motor inputs for {len(x)} samples")
+    finite = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(g), axis=1)
+    if t_all is not None:
+        finite &= np.isfinite(t_all)
+    idx = np.flatnonzero(finite)
+    gn = g[idx] / np.linalg.norm(g[idx], axis=1, keepdims=True)
+    xs, ts = x[idx], (None if t_all is None else t_all[idx])
+    needed = _MIN_SAMPLES["offset" if model == "auto" else model]
+    if len(xs) < needed:
+        raise TooFewSamplesError(f"only {len(xs)} usable samples; the aided fit needs at least {needed}",
+                                 "collect more samples in flight")
+    inc0 = math.atan2(ned[2], math.hypot(ned[0], ned[1]))
+    inc_std = math.radians(inclination_prior_std_deg)
+
+    fit_motor, note = _motor_plan(ts, motor_kind)
+    models = select.MODELS if model == "auto" else (model,)
+    chosen = last = None
+    for fm in ((True, False) if fit_motor else (False,)):
+        for name in models:
+            if len(xs) < _MIN_SAMPLES[name]:
+                continue
+            p = _Problem(name, fm, h_ut, inc0, inc_std)
+            try:
+                cand = _fit_model(p, xs, gn, ts, noise_std, robust)
+            except NotPositiveDefiniteError:
+                continue
+            last = cand
+            if model != "auto" or cand.worst_rel <= select.REL_STD_MAX:
+                chosen = cand
+                break
+        if chosen is not None and fm and not _motor_determined(chosen, ts, h_ut):
+            std = chosen.cov_motor_std
+            note = (f"the current varied too little to separate the motor term from the offset "
+                    f"(k uncertain by {np.max(std):.2g} µT/{_UNIT[motor_kind]}); it is left out and the "
+                    f"offset holds it at the mean {motor_kind}")
+            chosen = None
+            continue
+        if chosen is not None:
+            break
+    if chosen is None:
+        detail = "" if last is None else f" (best model still uncertain by {100 * last.worst_rel:.0f} %)"
+        raise InsufficientCoverageError(f"the {len(xs)} flight samples do not determine a calibration{detail}",
+                                        _COVERAGE_HINT)
+    return _result(chosen, x, idx, ts, motor_kind, note, h_ut, inc0, inc_std, excluded or {})
+
+
+_UNIT = {"current": "A", "throttle": "unit throttle"}
+
+
+def _motor_plan(t: NDArray | None, kind: str) -> tuple[bool, str]:
+    if t is None:
+        return False, f"no {kind} was logged: the motor term is not fitted"
+    if float(np.ptp(t)) == 0.0:
+        return False, f"the {kind} never varied ({t[0]:.3g}): the motor term is undetermined"
+    return True, ""
+
+
+@dataclass
+class _Cand:
+    problem: _Problem
+    theta: NDArray[np.float64]
+    cov: NDArray[np.float64]
+    mask: NDArray[np.bool_]  # over the finite samples
+    sigma: float  # the sensor's noise (raw units, µT)
+    worst_rel: float
+    iterations: int
+
+    @property
+    def cov_motor_std(self) -> NDArray[np.float64]:
+        ns = self.problem.basis.shape[1]
+        return np.sqrt(np.maximum(np.diag(self.cov)[3 + ns:6 + ns], 0.0))
+
+
+def _motor_determined(c: _Cand, t: NDArray, h_ut: float) -> bool:
+    rms_t = float(np.sqrt(np.mean(t[c.mask] ** 2)))
+    return float(np.max(c.cov_motor_std)) * rms_t <= select.REL_STD_MAX * h_ut
+
+
+def _fit_model(p: _Problem, x: NDArray, g: NDArray, t: NDArray | None, noise_std: float | None,
+               robust: bool) -> _Cand:
+    n = len(x)
+    tt = np.zeros(n) if t is None else t
+    ns = p.basis.shape[1]
+    bk = _linear_start(x, g, t if p.fit_motor else None, p.h_ut, p.h_ut * math.sin(p.inc0))
+    theta = np.r_[bk[:3], np.linalg.lstsq(p.basis, np.r_[1.0, 1, 1, 0, 0, 0], rcond=None)[0],
+                  bk[3:6] if p.fit_motor else [], p.inc0]
+    work = np.arange(n) if n <= _SUBSAMPLE else np.sort(np.random.default_rng(0).choice(n, _SUBSAMPLE, False))
+    xt, gt, tw = np.ascontiguousarray(x[work].T), np.ascontiguousarray(g[work].T), tt[work]
+    mask = np.ones(len(work), dtype=bool)
+    it_total = 0
+    for rnd in range(_MIN_ROUNDS + (MAX_ROUNDS if robust else 0)):
+        sigma = _sigma(p, theta, xt, gt, tw, noise_std)
+        theta, it = _solve(p, theta, xt[:, mask], gt[:, mask], tw[mask], _masked(sigma, mask), _MAX_ITER)
+        it_total += it
+        new = _inliers(_raw_residuals(p, theta, xt, gt, tw)) if robust else mask
+        if rnd + 1 >= _MIN_ROUNDS and np.array_equal(new, mask):
+            break
+        mask = new
+    xt, gt = np.ascontiguousarray(x.T), np.ascontiguousarray(g.T)
+    if len(work) < n:  # polish on every sample
+        mask = _inliers(_raw_residuals(p, theta, xt, gt, tt)) if robust else np.ones(n, dtype=bool)
+        sigma = _sigma(p, theta, xt, gt, tt, noise_std)
+        theta, it = _solve(p, theta, xt[:, mask], gt[:, mask], tt[mask], _masked(sigma, mask), _POLISH_ITER)
+        it_total += it
+    else:
+        full = np.zeros(n, dtype=bool)
+        full[work[mask]] = True
+        mask = full
+    sigma = _sigma(p, theta, xt, gt, tt, noise_std)
+    _r, j = p.system(theta, xt[:, mask], gt[:, mask], tt[mask], _masked(sigma, mask))
+    cov = np.linalg.pinv(j @ j.T)
+    _b, a, _k, _inc = p.unpack(theta)
+    if np.linalg.eigvalsh(a)[0] <= 0:
+        raise NotPositiveDefiniteError("the fitted matrix is not positive definite", _COVERAGE_HINT)
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    worst = max(float(std[:3].max()) / p.h_ut, float(std[3:3 + ns].max()))
+    sn_raw = float(np.sqrt(np.mean(_raw_residuals(p, theta, xt[:, mask], gt[:, mask], tt[mask])[0] ** 2)))
+    return _Cand(p, theta, cov, mask, sn_raw if noise_std is None else noise_std, worst, it_total)
+
+
+def _masked(sigma: tuple[NDArray, NDArray], mask: NDArray[np.bool_]) -> tuple[NDArray, NDArray]:
+    return sigma[0][mask], sigma[1][mask]
+
+
+def _raw_residuals(p: _Problem, theta: NDArray, xt: NDArray, gt: NDArray, t: NDArray
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Both equations' residuals in raw-sensor units: r / |∇_raw r| (Sampson), i.e. divided by
+    |A ĉ| for the norm and |A ĝ| for the vertical. Measured in corrected units a smaller A would
+    shrink the noise and bias the fit towards it."""
+    n = xt.shape[1]
+    ones = np.ones(n)
+    r, _ = p.system(theta, xt, gt, t, (ones, ones), jacobian=False)
+    gain_n, gain_v = _gains(p, theta, xt, gt, t)
+    return r[:n] / gain_n, r[n:2 * n] / gain_v
+
+
+def _gains(p: _Problem, theta: NDArray, xt: NDArray, gt: NDArray, t: NDArray
+           ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    b, a, k, _inc = p.unpack(theta)
+    c = a @ (xt - b[:, None] - k[:, None] * t)
+    u = c / np.sqrt(np.einsum("in,in->n", c, c))
+    au, ag = a @ u, a @ gt
+    return np.sqrt(np.einsum("in,in->n", au, au)), np.sqrt(np.einsum("in,in->n", ag, ag))
+
+
+def _sigma(p: _Problem, theta: NDArray, xt: NDArray, gt: NDArray, t: NDArray, noise_std: float | None
+           ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-sample σ of each equation (corrected units) at θ: the raw noise times the gain.
+
+    The norm's raw σ is the sensor's noise (one value, or ``noise_std``). The vertical's is
+    estimated per window of :data:`_ATTITUDE_WINDOW` consecutive samples, never below the
+    norm's: it also carries the attitude's error (B_h per radian of tilt), and an EKF's tilt
+    error comes in stretches (after a wrong heading, during accelerations), so a window that
+    disagrees weighs less."""
+    rn, rv = _raw_residuals(p, theta, xt, gt, t)
+    n = len(rn)
+    sn = noise_std if noise_std is not None else max(float(np.sqrt(np.mean(rn**2))), 1e-6)
+    starts = np.arange(0, n, _ATTITUDE_WINDOW)
+    sizes = np.diff(np.r_[starts, n])
+    sv = np.repeat(np.sqrt(np.add.reduceat(rv**2, starts) / sizes), sizes)
+    gain_n, gain_v = _gains(p, theta, xt, gt, t)
+    return sn * gain_n, np.maximum(sv, sn) * gain_v
+
+
+def _inliers(r: tuple[NDArray[np.float64], NDArray[np.float64]]) -> NDArray[np.bool_]:
+    """A sample is an inlier when both its equations are (median/MAD, :mod:`~gcs_magcal.fit.robust`)."""
+    return inlier_mask(r[0], None, 1e-6) & inlier_mask(r[1], None, 1e-6)
+
+
+def _result(c: _Cand, x_all: NDArray, idx: NDArray, t: NDArray | None, motor_kind: str, note: str,
+            h_ut: float, inc0: float, inc_std: float, excluded: dict[str, int]) -> AidedFitResult:
+    p = c.problem
+    b, a, k, inc = p.unpack(c.theta)
+    ns = p.basis.shape[1]
+    # FitResult's 9 × 9 order (b, A_xx, A_yy, A_zz, A_xy, A_xz, A_yz), then k: lift φ → A entries
+    lift = np.zeros((12, p.n_params))
+    lift[:3, :3] = np.eye(3)
+    lift[3:9, 3:3 + ns] = p.basis
+    if p.fit_motor:
+        lift[9:, 3 + ns:6 + ns] = np.eye(3)
+    cov12 = lift @ c.cov @ lift.T
+    cal = Calibration(b, a, h_ut)
+    mask_all = np.zeros(len(x_all), dtype=bool)
+    mask_all[idx[c.mask]] = True
+    t_used = np.zeros(int(c.mask.sum())) if t is None else t[c.mask]
+    t_mean = float(np.mean(t_used)) if len(t_used) else 0.0
+    y = (x_all[mask_all] - b - np.outer(t_used, k)) @ a.T
+    mag = np.linalg.norm(y, axis=1) - h_ut
+    inc_deg = math.degrees(inc)
+    heading = quality.heading_error_deg(cal, cov12, inc_deg, motor_input=t_mean)
+    comp = comp_std = k_out = k_std = cov_k = None
+    if p.fit_motor:
+        k_out, cov_k = k, cov12[9:, 9:]
+        k_std = np.sqrt(np.maximum(np.diag(cov_k), 0.0))
+        comp = -a @ k
+        comp_std = np.sqrt(np.maximum(np.diag(a @ cov_k @ a.T), 0.0))
+    inc_sd = math.degrees(math.sqrt(max(float(c.cov[-1, -1]), 0.0)))
+    return AidedFitResult(
+        calibration=cal,
+        method="aided",
+        model=p.model,
+        residual_rms=float(np.sqrt(np.mean(mag**2))),
+        offset_std=np.sqrt(np.maximum(np.diag(cov12)[:3], 0.0)),
+        covariance=cov12[:9, :9],
+        heading_error_deg=heading,
+        inliers=mask_all,
+        n_nonfinite=int(len(x_all) - len(idx)),
+        noise_std=c.sigma,
+        fitted_radius=h_ut / float(np.linalg.det(a)) ** (1.0 / 3.0),
+        radius_held=True,
+        worst_relative_std=c.worst_rel,
+        iterations=c.iterations,
+        motor_kind=motor_kind if p.fit_motor else None,
+        motor_vector=k_out,
+        motor_std=k_std,
+        covariance_motor=cov_k,
+        compensation=comp,
+        compensation_std=comp_std,
+        motor_note=note,
+        mean_motor_input=t_mean,
+        inclination_deg=inc_deg,
+        inclination_std_deg=inc_sd,
+        inclination_prior_deg=math.degrees(inc0),
+        field_measured=inc_sd <= _MEASURED_RATIO * math.degrees(inc_std),
+        excluded=dict(excluded),
+    )

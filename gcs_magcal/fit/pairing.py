@@ -1,0 +1,79 @@
+"""Pair each compass sample with the attitude and motor input at its own time (flights).
+
+The streams of a flight log are not sampled together: a compass value is the mean of the
+driver's readings over its read interval (ArduPilot: 10 Hz, so centred ~50 ms before it is
+logged), the battery current is read in its own task and streamed at its own rate, and a tlog
+only has the ground station's receive time for messages without a boot time. Attitude (roll,
+pitch) is linearly interpolated to the sample time; yaw on the circle. The motor input's
+delay relative to the compass is not known a priori, and 0.1 s of it at 30 A/s already costs
+a few mG: :func:`fit_with_lag` tries a grid of delays and keeps the one whose fit leaves the
+smallest field-norm scatter (the norm equation does not depend on the attitude).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gcs_magcal.fit.errors import FitError
+
+#: motor-input delays tried, seconds (input time = sample time − lag)
+LAGS_S = tuple(np.round(np.arange(-0.2, 0.2001, 0.025), 3))
+#: the lag search fits on at most this many samples (every k-th)
+_LAG_SAMPLES = 3_000
+
+
+@dataclass(frozen=True)
+class Series:
+    """A time series: times (s, increasing) and values (N,) or (N, k)."""
+
+    time_s: NDArray[np.float64]
+    values: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, time_s: ArrayLike, values: ArrayLike) -> Series:
+        t = np.asarray(time_s, dtype=float)
+        v = np.asarray(values, dtype=float)
+        order = np.argsort(t, kind="stable")
+        return cls(t[order], v[order])
+
+    def at(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Linear interpolation (held at the ends)."""
+        if self.values.ndim == 1:
+            return np.interp(t, self.time_s, self.values)
+        return np.column_stack([np.interp(t, self.time_s, col) for col in self.values.T])
+
+    def age(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Distance (s) from each t to the nearest sample of the series."""
+        i = np.clip(np.searchsorted(self.time_s, t), 1, max(len(self.time_s) - 1, 1))
+        return np.minimum(np.abs(t - self.time_s[i - 1]), np.abs(self.time_s[np.minimum(i, len(self.time_s) - 1)] - t))
+
+    def covers(self, t: NDArray[np.float64]) -> NDArray[np.bool_]:
+        return (t >= self.time_s[0]) & (t <= self.time_s[-1])
+
+
+def angle_at(series: Series, t: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Interpolate an angle (rad) on the circle."""
+    c = np.interp(t, series.time_s, np.cos(series.values))
+    s = np.interp(t, series.time_s, np.sin(series.values))
+    return np.arctan2(s, c)
+
+
+def fit_with_lag(time_s: NDArray[np.float64], motor: Series, fit_at: Callable[[NDArray, NDArray], tuple[float, object]],
+                 lags_s: tuple[float, ...] = LAGS_S) -> tuple[float, object]:
+    """(best lag, its fit): ``fit_at(indices, motor_input)`` returns (norm scatter, fit) for the
+    samples ``indices`` with the motor input interpolated at their time minus the lag."""
+    step = max(1, len(time_s) // _LAG_SAMPLES)
+    sub = np.arange(0, len(time_s), step)
+    scores = []
+    for lag in lags_s:
+        try:
+            scores.append(fit_at(sub, motor.at(time_s[sub] - lag))[0])
+        except FitError:  # refused at this lag
+            scores.append(np.inf)
+    best = float(lags_s[int(np.argmin(scores))])
+    full = np.arange(len(time_s))
+    return best, fit_at(full, motor.at(time_s - best))[1]

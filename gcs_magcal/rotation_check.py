@@ -1,0 +1,369 @@
+"""Mount rotation check: which of the firmware's rotations makes the corrected field point the
+way the attitude and the IGRF field say it must.
+
+An ellipsoid fit only sees the magnitude |A (raw − b)|, so it is blind to how the sensor is
+mounted; the attitude is not. Let ``c_i`` be the corrected field of sample i (after our fit) in
+the fitting frame, ``T`` the rotation that took the sensor's axes into that frame (ArduPilot:
+the COMPASS_ORIENTn in force; PX4: none, the fit is in the sensor frame), ``Q_i`` the attitude
+(body → NED) paired with the sample, ``f`` the IGRF field (NED) and ``R`` a candidate mount
+rotation (sensor → body). The candidate predicts the body field ``R T⁻¹ c_i``, so
+
+* inclination residual (needs only roll and pitch, which the accelerometers reference):
+  ``δ_i(R) = asin(g_i · R T⁻¹ c_i / |R T⁻¹ c_i|) − I``, with ``g_i = Q_iᵀ (0, 0, 1)`` the
+  down direction in body axes and ``I`` the IGRF inclination;
+* with a heading reference (attitude quaternions ``H_i`` whose yaw does not come from this
+  compass: GPS yaw, another compass, the simulator's truth), the full residual
+  ``δ_i(R) = ∠(H_i R T⁻¹ c_i, f)``, which also sees the declination.
+
+Each candidate's score is the RMS of ``δ_i`` (degrees) over its 90 % smallest (a burst of
+disturbed samples cannot decide; a wrong rotation is wrong on every sample). Decision (one rule):
+
+* σ is the robust spread (1.4826 · MAD) of the best candidate's residuals; the candidates
+  *fitting* are those with ``RMS² ≤ RMS_best² + (k σ)²``, k = 3, with σ floored at
+  ``min_sigma_deg`` (attitude error of a real AHRS, ~0.5°). A wrong rotation by ≥ 7° (the
+  smallest step in the enum, ArduPilot's PITCH_7) leaves a systematic residual of that size
+  on a tumble, well above 3σ of noise.
+* ``no_fit``: even the best RMS exceeds ``max_rms_deg`` (5°; the residual of a correct
+  rotation is attitude error plus field noise, ~1°) — disturbance, a bad AHRS or a custom
+  mounting: refuse, never pick one.
+* ``confirmed``: the in-force rotation is the only one fitting (duplicates of it aside).
+* ``ambiguous``: several fit (roll/pitch-only data from a level-ish vehicle cannot tell
+  rotations that differ by a yaw about the vertical; a heading reference would): keep the
+  in-force one if it is among them, else refuse with the set.
+* ``found``: exactly one rotation fits and it is not the one in force.
+
+A rotation change R_old → R_new of an ArduPilot compass re-expresses the calibration in the
+new body frame (:func:`reexpress`): with ``P = R_new R_old⁻¹``, raw'_body = P raw_body, and
+``A (raw − b) = P⁻¹ A' (P raw − P b)`` gives ``b' = P b``, ``A' = P A Pᵀ`` (P orthogonal).
+PX4 applies CAL_MAGn_ROT after its offsets and scales, so its calibration stays as it is.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gcs_magcal.attitude import q_to_matrices
+from gcs_magcal.calibration import Calibration
+from gcs_magcal.firmware.rotations import Rotation, candidates, canonical, same_rotation
+
+K_SIGMA = 3.0
+MAX_RMS_DEG = 5.0
+MIN_SIGMA_DEG = 0.5
+MIN_SAMPLES = 30
+MAX_ATTITUDE_GAP_US = 100_000
+TRIM_FRACTION = 0.1  # the largest 10 % of residuals are left out of each score (trimmed_rms)
+MAX_LAG_US = 300_000  # the widest timestamp skew between the magnetometer and attitude streams searched
+MAX_MAGNITUDE_ERROR = 0.05  # |corrected| off the fitted sphere by more: the fit's outliers (a disturbance)
+
+
+@dataclass(frozen=True)
+class CandidateScore:
+    rotation: Rotation
+    rms_deg: float
+    mean_deg: float
+
+
+@dataclass
+class RotationCheck:
+    """The outcome for one compass (see the module docstring for the rule)."""
+
+    status: str  # confirmed | found | ambiguous | no_fit | not_checked
+    in_force: Rotation | None
+    found: Rotation | None = None  # the one rotation that fits (None: none or several)
+    fitting: list[Rotation] = field(default_factory=list)
+    scores: list[CandidateScore] = field(default_factory=list)  # best first
+    sigma_deg: float | None = None
+    threshold_rms_deg: float | None = None
+    samples: int = 0
+    stale_attitude: int = 0  # samples without an attitude within the freshness bound
+    off_sphere: int = 0  # samples left out because |corrected| is off the fitted sphere (disturbed)
+    attitude_lag_ms: float = 0.0  # samples paired with the attitude this much later (check_rotation_timed)
+    heading_reference: bool = False
+    reason: str = ""
+
+    @property
+    def checked(self) -> bool:
+        return self.status != "not_checked"
+
+    @property
+    def changes(self) -> bool:
+        """The check found a different rotation (a change to write, or a mismatch to report)."""
+        return self.status == "found"
+
+    @property
+    def contradicts_in_force(self) -> bool:
+        """The attitude says the rotation in force is wrong (found another, ambiguous without it, or none fits)."""
+        if self.status in ("found", "no_fit"):
+            return True
+        return self.status == "ambiguous" and not any(same_rotation(r, self.in_force) for r in self.fitting
+                                                      if self.in_force is not None)
+
+    def allows(self, rotation: Rotation) -> bool:
+        """Whether writing ``rotation`` is consistent with what the check saw."""
+        if not self.checked:
+            return True
+        return any(same_rotation(rotation, r) for r in self.fitting) and self.status != "no_fit"
+
+    def best_rms_deg(self) -> float | None:
+        return self.scores[0].rms_deg if self.scores else None
+
+    def score_of(self, rotation: Rotation) -> float | None:
+        for s in self.scores:
+            if same_rotation(s.rotation, rotation):
+                return s.rms_deg
+        return None
+
+
+def not_checked(in_force: Rotation | None, reason: str, *, stale: int = 0, samples: int = 0) -> RotationCheck:
+    return RotationCheck("not_checked", in_force, reason=reason, stale_attitude=stale, samples=samples)
+
+
+def pair_attitudes(sample_time_us: ArrayLike, attitude_time_us: ArrayLike, attitude_q: ArrayLike,
+                   max_gap_us: int = MAX_ATTITUDE_GAP_US) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Attitude at each sample time: interpolated (normalised lerp, the short way) between the
+    two attitudes around it when both are within ``max_gap_us``, else the nearest one within
+    it; ``ok`` is False where none is (a stale attitude)."""
+    t = np.asarray(sample_time_us, dtype=float).reshape(-1)
+    ta = np.asarray(attitude_time_us, dtype=float).reshape(-1)
+    qa = np.asarray(attitude_q, dtype=float).reshape(-1, 4)
+    q = np.zeros((len(t), 4))
+    ok = np.zeros(len(t), dtype=bool)
+    if len(ta) == 0 or len(t) == 0:
+        return q, ok
+    order = np.argsort(ta, kind="stable")
+    ta, qa = ta[order], qa[order]
+    hi = np.clip(np.searchsorted(ta, t), 1, max(1, len(ta) - 1))
+    lo = hi - 1
+    if len(ta) == 1:
+        lo = hi = np.zeros(len(t), dtype=int)
+    d_lo, d_hi = np.abs(t - ta[lo]), np.abs(ta[hi] - t)
+    both = (d_lo <= max_gap_us) & (d_hi <= max_gap_us) & (ta[hi] > ta[lo]) & (t >= ta[lo]) & (t <= ta[hi])
+    span = np.where(ta[hi] > ta[lo], ta[hi] - ta[lo], 1.0)
+    frac = np.clip((t - ta[lo]) / span, 0.0, 1.0)[:, None]
+    q_hi = qa[hi] * np.sign(np.sum(qa[lo] * qa[hi], axis=1, keepdims=True) + 1e-300)
+    q_interp = (1 - frac) * qa[lo] + frac * q_hi
+    nearest = np.where(d_lo <= d_hi, lo, hi)
+    q = np.where(both[:, None], q_interp, qa[nearest])
+    ok = both | (np.minimum(d_lo, d_hi) <= max_gap_us)
+    norm = np.linalg.norm(q, axis=1, keepdims=True)
+    q = np.where(norm > 0, q / np.where(norm > 0, norm, 1.0), q)
+    return q, ok
+
+
+def residuals_deg(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: ArrayLike,
+                  rotations: Sequence[NDArray[np.float64]], frame_rotation: ArrayLike | None = None,
+                  heading_q_wxyz: ArrayLike | None = None) -> NDArray[np.float64]:
+    """δ_i(R) of the module docstring for every candidate: array (K, N), degrees."""
+    c = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
+    t = np.eye(3) if frame_rotation is None else np.asarray(frame_rotation, dtype=float)
+    sensor = c @ np.linalg.inv(t).T  # T⁻¹ c_i
+    f = np.asarray(field_ned_ut, dtype=float).reshape(3)
+    rs = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
+    body = np.einsum("kij,nj->kni", rs, sensor)
+    body /= np.linalg.norm(body, axis=2, keepdims=True)
+    if heading_q_wxyz is not None:
+        h = q_to_matrices(np.asarray(heading_q_wxyz, dtype=float).reshape(-1, 4))
+        earth = np.einsum("nij,knj->kni", h, body)
+        cosang = np.clip(earth @ (f / np.linalg.norm(f)), -1.0, 1.0)
+        return np.degrees(np.arccos(cosang))
+    down_body = q_to_matrices(np.asarray(q_wxyz, dtype=float).reshape(-1, 4))[:, 2, :]  # Q_iᵀ ẑ
+    dip = np.degrees(np.arcsin(np.clip(np.einsum("ni,kni->kn", down_body, body), -1.0, 1.0)))
+    inclination = np.degrees(np.arctan2(f[2], np.hypot(f[0], f[1])))
+    return dip - inclination
+
+
+def check_rotation(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: ArrayLike, *,
+                   firmware: str, in_force: Rotation | None, frame_rotation: ArrayLike | None = None,
+                   heading_q_wxyz: ArrayLike | None = None, stale_attitude: int = 0,
+                   field_strength_ut: float | None = None, k_sigma: float = K_SIGMA, max_rms_deg: float = MAX_RMS_DEG,
+                   min_sigma_deg: float = MIN_SIGMA_DEG) -> RotationCheck:
+    """Score every rotation of ``firmware``'s enum on samples in body or sensor frame (see the
+    module docstring): ``corrected_ut`` (N, 3) after the fit, in the frame ``frame_rotation``
+    (sensor → that frame; None = the in-force rotation's, i.e. the body frame, or the sensor
+    frame when nothing is in force), ``q_wxyz`` (N, 4) the attitude per sample, ``field_ned_ut``
+    IGRF at the vehicle, ``heading_q_wxyz`` an independent full attitude per sample, if any.
+    With ``field_strength_ut`` (the fit's H), samples whose |corrected| is more than 5 % off it
+    are left out first: a disturbance the fit treated as outliers must not decide the mount.
+
+    Works alike for tumbles and flights (the caller pairs samples and attitudes).
+    """
+    c = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
+    q = np.asarray(q_wxyz, dtype=float).reshape(-1, 4)
+    off_sphere = 0
+    if field_strength_ut:
+        on = np.abs(np.linalg.norm(c, axis=1) / field_strength_ut - 1.0) <= MAX_MAGNITUDE_ERROR
+        off_sphere = int(np.count_nonzero(~on))
+        c, q = c[on], q[on]
+        if heading_q_wxyz is not None:
+            heading_q_wxyz = np.asarray(heading_q_wxyz, dtype=float).reshape(-1, 4)[on]
+    if in_force is not None and in_force.matrix is None:
+        return not_checked(in_force, in_force.reason or "the rotation in force is not a fixed one",
+                           stale=stale_attitude, samples=len(c))
+    if len(c) < MIN_SAMPLES:
+        return not_checked(in_force, f"only {len(c)} samples with a fresh attitude (at least {MIN_SAMPLES} needed)",
+                           stale=stale_attitude, samples=len(c))
+    if frame_rotation is None:
+        frame_rotation = np.eye(3) if in_force is None else in_force.matrix
+    cands = candidates(firmware)
+    res = residuals_deg(c, q, field_ned_ut, [r.matrix for r in cands], frame_rotation, heading_q_wxyz)
+    rms = trimmed_rms(res)
+    order = np.argsort(rms, kind="stable")
+    scores = [CandidateScore(cands[i], float(rms[i]), float(np.mean(res[i]))) for i in order]
+    best = order[0]
+    spread = 1.4826 * float(np.median(np.abs(res[best] - np.median(res[best]))))
+    sigma = max(spread, min_sigma_deg)
+    threshold = float(np.sqrt(rms[best] ** 2 + (k_sigma * sigma) ** 2))
+    fitting = [cands[i] for i in order if rms[i] <= threshold]
+    out = RotationCheck("confirmed", in_force, fitting=fitting, scores=scores, sigma_deg=sigma,
+                        threshold_rms_deg=threshold, samples=len(c), stale_attitude=stale_attitude,
+                        off_sphere=off_sphere, heading_reference=heading_q_wxyz is not None)
+    what = "field direction" if heading_q_wxyz is not None else "inclination"
+    if rms[best] > max_rms_deg:
+        out.status, out.fitting = "no_fit", []
+        out.reason = (f"no rotation makes the field's {what} agree with the attitude and IGRF (best "
+                      f"{cands[best].describe()}: {rms[best]:.1f}° RMS, more than {max_rms_deg:g}°): a magnetic "
+                      f"disturbance, a bad attitude, or a mounting the enum does not have")
+        return out
+    in_set = in_force is not None and any(same_rotation(r, in_force) for r in fitting)
+    if len(fitting) == 1:
+        found = canonical(fitting[0])
+        if in_set:
+            out.reason = f"the rotation in force {in_force.describe()} fits ({rms[best]:.1f}° RMS {what} residual)"
+            return out
+        out.status, out.found = "found", found
+        in_force_rms = out.score_of(in_force) if in_force is not None else None
+        out.reason = (f"the field's {what} fits rotation {found.describe()} ({rms[best]:.1f}° RMS)"
+                      + (f", not {in_force.describe()} in force ({in_force_rms:.1f}° RMS)"
+                         if in_force_rms is not None else ""))
+        return out
+    out.status = "ambiguous"
+    names = ", ".join(r.describe() for r in fitting[:6]) + (" …" if len(fitting) > 6 else "")
+    if in_set:
+        out.reason = (f"{len(fitting)} rotations fit the {what} equally ({names}); the one in force is among "
+                      f"them and is kept (a heading reference would tell them apart)")
+    else:
+        out.reason = (f"the rotation in force {in_force.describe() if in_force else '(none)'} does not fit, and "
+                      f"{len(fitting)} rotations fit the {what} equally ({names}): tilt the vehicle more, or "
+                      f"give a heading reference")
+    return out
+
+
+def trimmed_rms(residuals: ArrayLike, trim: float = TRIM_FRACTION) -> NDArray[np.float64]:
+    """RMS per row over the ``1 − trim`` smallest |residuals|: a burst of disturbed samples (a
+    tool near the compass for a few seconds) cannot decide the mount, while a wrong rotation,
+    whose residual is systematic over the whole session, keeps its size."""
+    r = np.sort(np.abs(np.asarray(residuals, dtype=float)), axis=-1)
+    n = max(1, round(r.shape[-1] * (1.0 - trim)))
+    return np.sqrt(np.mean(r[..., :n] ** 2, axis=-1))
+
+
+def check_rotation_timed(sample_time_us: ArrayLike, corrected_ut: ArrayLike, attitude_time_us: ArrayLike,
+                         attitude_q: ArrayLike, field_ned_ut: ArrayLike, *, max_lag_us: int = MAX_LAG_US,
+                         step_us: int = 20_000, **kw: Any) -> RotationCheck:
+    """:func:`check_rotation` on samples and an attitude stream with their own timestamps.
+
+    The two streams' clocks may be skewed (ArduPilot SITL's RAW_IMU trails ATTITUDE by 50–100
+    ms: 6° at 60°/s, more than the tolerance), so each sample at time t is paired with the
+    attitude at t + τ, τ in ±``max_lag_us``, and τ is the one giving the smallest score of any
+    candidate: a free time shift cannot make a wrong mount fit a tumble, whose residual is
+    systematic, but it removes the skew from the right one. Samples with no attitude within
+    100 ms of t + τ are counted as stale.
+    """
+    t = np.asarray(sample_time_us, dtype=float).reshape(-1)
+    c = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
+    ta, qa = np.asarray(attitude_time_us, dtype=float), np.asarray(attitude_q, dtype=float)
+    firmware, in_force = kw["firmware"], kw.get("in_force")
+    frame = kw.get("frame_rotation")
+    if frame is None:
+        frame = np.eye(3) if in_force is None or in_force.matrix is None else in_force.matrix
+    mats = [r.matrix for r in candidates(firmware)]
+    best_lag, best_score = 0, np.inf
+    if in_force is None or in_force.matrix is not None:
+        for lag in range(-max_lag_us, max_lag_us + 1, step_us):
+            q, ok = pair_attitudes(t + lag, ta, qa)
+            if np.count_nonzero(ok) < MIN_SAMPLES:
+                continue
+            score = float(trimmed_rms(residuals_deg(c[ok], q[ok], field_ned_ut, mats, frame)).min())
+            if score < best_score - 1e-9 or (abs(score - best_score) <= 1e-9 and abs(lag) < abs(best_lag)):
+                best_lag, best_score = lag, score
+    q, ok = pair_attitudes(t + best_lag, ta, qa)
+    check = check_rotation(c[ok], q[ok], field_ned_ut, stale_attitude=int(np.count_nonzero(~ok)), **kw)
+    check.attitude_lag_ms = best_lag / 1000.0
+    return check
+
+
+def reexpress(calibration: Calibration, old: ArrayLike, new: ArrayLike) -> Calibration:
+    """The calibration ``A (raw − b)`` fitted in the body frame of mount ``old`` (sensor → body),
+    in the body frame of mount ``new``: ``P = new · old⁻¹``, ``b' = P b``, ``A' = P A P⁻¹``
+    (= P A Pᵀ for an orthogonal P), so that ``A' (P raw − b') = P A (raw − b)``."""
+    p = np.asarray(new, dtype=float) @ np.linalg.inv(np.asarray(old, dtype=float))
+    a = p @ calibration.matrix @ np.linalg.inv(p)
+    return Calibration(p @ calibration.offset, 0.5 * (a + a.T), calibration.field_strength)
+
+
+def to_json(check: RotationCheck | None) -> dict[str, Any] | None:
+    """The report's ``"rotation"`` entry (enum numbers plus words)."""
+    if check is None:
+        return None
+
+    def ent(r: Rotation | None) -> dict[str, Any] | None:
+        return None if r is None else {"value": r.value, "name": r.name, "words": r.words}
+
+    return {"checked": check.checked, "status": check.status, "in_force": ent(check.in_force),
+            "found": ent(check.found), "changed": False, "fitting": [ent(r) for r in check.fitting[:12]],
+            "best_rms_deg": check.best_rms_deg(), "threshold_rms_deg": check.threshold_rms_deg,
+            "sigma_deg": check.sigma_deg, "samples": check.samples,
+            "stale_attitude": check.stale_attitude, "off_sphere": check.off_sphere,
+            "attitude_lag_ms": check.attitude_lag_ms,
+            "heading_reference": check.heading_reference, "reason": check.reason}
+
+
+@dataclass(frozen=True)
+class Mount:
+    """How the firmware rotates one compass into the body frame, from its parameters.
+
+    ``rotation``: the rotation applied (external: the compass's own parameter; internal: the
+    board's); ``param``: the parameter that sets it for this compass alone (COMPASS_ORIENTn /
+    CAL_MAGn_ROT; None for an internal compass, whose rotation is the board's ``board_param``);
+    ``frame_rotation``: sensor → the frame the fit works in (ArduPilot: the rotation; PX4: none).
+    """
+
+    firmware: str
+    rotation: Rotation | None
+    external: bool
+    param: str | None
+    board_param: str | None
+    frame_rotation: NDArray[np.float64]
+
+
+_BOARD_PARAM = {"ardupilot": "AHRS_ORIENTATION", "px4": "SENS_BOARD_ROT"}
+
+
+def mount_in_force(firmware: Any, params: Any, stream_index: int) -> Mount:
+    """The :class:`Mount` of compass ``stream_index`` as ``params`` say (ardupilot.md §2.1:
+    external → COMPASS_ORIENTn, internal → AHRS_ORIENTATION, then OFS in the body frame;
+    px4-gcs-peers.md §2.1: CAL_MAGn_ROT after the offsets and scales, −1 = internal → the board
+    rotation SENS_BOARD_ROT). A missing parameter reads as its default, 0 (none)."""
+    from gcs_magcal.firmware.rotations import PX4_INTERNAL, lookup
+
+    name = firmware.name
+    slot = next((s for s in firmware.compass_slots(params) if s.stream_index == stream_index), None)
+    names = getattr(slot, "names", {}) or {}
+    board = _BOARD_PARAM[name]
+    board_rot = lookup(name, int(params.get(board, 0) or 0))
+    if name == "ardupilot":
+        external = bool(slot is not None and slot.external)
+        param = names.get("orientation") if external else None
+        rotation = lookup(name, int(params.get(param, 0) or 0)) if param else board_rot
+        frame = rotation.matrix if rotation.matrix is not None else np.eye(3)
+        return Mount(name, rotation, external, param, board, frame)
+    param = names.get("rotation")
+    value = params.get(param) if param else None
+    external = value is not None and int(value) != PX4_INTERNAL
+    rotation = lookup(name, int(value)) if external else board_rot
+    return Mount(name, rotation, external, param if external else None, board, np.eye(3))

@@ -1,0 +1,200 @@
+"""ArduPilot DataFlash logs (``.bin``), every generation → session events.
+
+Read with pymavlink's DFReader (the log's own FMT rows define every other row, so old and new
+layouts read alike). What the rows carry, by generation (AP_Logger LogStructure.h):
+
+* **time**: ``TimeUS`` (µs since boot, ArduPilot ≥ 3.3) or ``TimeMS`` (ms, older logs);
+* **magnetometer**: ``MAG`` with an instance column ``I`` (≥ 4.0), or ``MAG`` / ``MAG2`` /
+  ``MAG3`` for compasses 0 / 1 / 2 (older). ``MagX..Z`` is the *corrected* field in mG, as the
+  firmware uses it; ``MOX..Z`` (≥ 4.0) or ``MOfsX..Z`` (older) the motor term it added;
+* **parameters**: ``PARM`` rows (``Name``, ``Value``, and ``Default`` since 4.1: ignored). The
+  firmware writes its whole parameter table when a log starts and a row on every change, so the
+  rows before the first reading are the vehicle's whole list unless that part is damaged;
+* **motor state**, for rows without a motor column: battery current ``BAT.Curr`` (A) and the
+  throttle ``CTUN.ThO`` (0…1);
+* **position** ``GPS`` (Status ≥ 3, Lat/Lng/Alt) and **attitude** ``ATT`` (Roll/Pitch/Yaw °).
+
+Each reading is un-applied with the PARM values in force at its own time, after removing the
+motor term the row itself records (the exact offset the firmware added).
+
+DFReader prints its complaints about damaged bytes ("bad header", "Skipped N bad bytes" …) on
+stdout and stderr; here they are caught and only counted (``Recording.damaged``: damaged
+stretches skipped), and an exception inside DFReader skips ahead instead of ending the read.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gcs_magcal.errors import InputError
+from gcs_magcal.session import events as ev
+from gcs_magcal.session.recording import Recording
+
+_MG_TO_UT = 0.1
+_MOTOR_COLUMNS = (("MOX", "MOY", "MOZ"), ("MOfsX", "MOfsY", "MOfsZ"))
+_MAX_SKIPS = 10_000  # exceptions inside DFReader skipped over before the rest of the file is given up
+
+
+class _Complaints(io.StringIO):
+    """What DFReader prints, kept from the screen and counted as damaged stretches: one per
+    "Skipped N bad bytes" / failed parse while reading (the indexing pass's per-byte "bad header"
+    lines describe the same stretches; counted only if nothing else is)."""
+
+    def stretches(self) -> int:
+        lines = [line for line in self.getvalue().splitlines() if line.strip() and "dfindexer" not in line
+                 and "pip install" not in line]
+        reading = sum(1 for line in lines if line.startswith(("Skipped", "Failed to parse", "bad msg")))
+        return reading or (1 if lines else 0)
+
+
+class DataFlashMessages:
+    """The rows of a DataFlash log, in order; ``complaints`` what the reader said of damage."""
+
+    def __init__(self, path: Path) -> None:
+        from pymavlink import DFReader
+
+        self.path = path
+        self.complaints = _Complaints()
+        self.skips = 0
+        with contextlib.redirect_stdout(self.complaints), contextlib.redirect_stderr(self.complaints):
+            try:
+                self.reader = DFReader.DFReader_binary(str(path))
+            except Exception as err:  # DFReader raises bare Exceptions on malformed FMT records
+                raise InputError(f"{path} is not a readable DataFlash log ({err})",
+                                 hint="download the log again from the vehicle") from None
+
+    @property
+    def damaged(self) -> int:
+        return self.complaints.stretches() + self.skips
+
+    @property
+    def fraction(self) -> float:
+        size = getattr(self.reader, "data_len", 0) or 1
+        return min(1.0, getattr(self.reader, "offset", 0) / size)
+
+    def __iter__(self) -> Iterator[Any]:
+        reader = self.reader
+        while True:
+            with contextlib.redirect_stdout(self.complaints), contextlib.redirect_stderr(self.complaints):
+                try:
+                    msg = reader.recv_msg()
+                except Exception:  # a damaged row DFReader cannot take apart: skip a byte, resynchronise
+                    self.skips += 1
+                    offset = int(getattr(reader, "offset", 0)) + 1
+                    if self.skips > _MAX_SKIPS or offset >= reader.data_len:
+                        return
+                    reader.offset, reader.remaining = offset, reader.data_len - offset
+                    continue
+            if msg is None:
+                return
+            yield msg
+
+
+def _time_us(msg: Any) -> int | None:
+    stamp = getattr(msg, "TimeUS", None)
+    if stamp is not None:
+        return int(stamp)
+    stamp = getattr(msg, "TimeMS", None)
+    return None if stamp is None else int(stamp) * 1000
+
+
+def _mag_instance(msg: Any) -> int | None:
+    kind = msg.get_type()
+    if kind == "MAG":
+        return int(getattr(msg, "I", 0) or 0)
+    if kind in ("MAG2", "MAG3"):
+        return int(kind[-1]) - 1
+    return None
+
+
+def _motor_term_mg(msg: Any) -> np.ndarray | None:
+    for names in _MOTOR_COLUMNS:
+        values = [getattr(msg, n, None) for n in names]
+        if all(v is not None for v in values):
+            return np.array(values, dtype=float)
+    return None
+
+
+def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
+    """First pass: final parameters, whether the whole list is there, compasses."""
+    from gcs_magcal.firmware import get_firmware
+
+    params = dict(initial_params)
+    in_log: set[str] = set()
+    instances: set[int] = set()
+    messages = DataFlashMessages(path)
+    damaged_before_first_reading = None
+    for msg in messages:
+        kind = msg.get_type()
+        if kind == "PARM":
+            params[str(msg.Name)] = float(msg.Value)
+            in_log.add(str(msg.Name))
+        else:
+            instance = _mag_instance(msg)
+            if instance is not None:
+                instances.add(instance)
+                if damaged_before_first_reading is None:
+                    damaged_before_first_reading = messages.damaged
+    complete = bool(in_log) and not damaged_before_first_reading
+    return Recording(path, "dataflash", get_firmware("ardupilot"), params, instances, params_complete=complete,
+                     params_in_log=len(in_log), initial_params=dict(initial_params), damaged=messages.damaged)
+
+
+def events(recording: Recording, *, progress: Callable[[float], None] | None = None) -> Iterator[Any]:
+    """Events of a DataFlash log: PARM → ParamEvent, MAG* → SampleEvent, GPS → position, ATT → attitude."""
+    from gcs_magcal.attitude import q_from_euler
+    from gcs_magcal.firmware.base import FirmwareError, MotorState, Sample
+
+    firmware = recording.decoder_firmware()
+    params: dict[str, float] = dict(recording.initial_params)
+    still_motor = MotorState(throttle=0.0, current_a=0.0)  # the logged motor term already is the motor term
+    throttle: float | None = None
+    current_a: float | None = None
+    messages = DataFlashMessages(recording.path)
+    for n, msg in enumerate(messages):
+        if progress is not None and n % 20_000 == 0:
+            progress(messages.fraction)
+        kind = msg.get_type()
+        if kind == "PARM":
+            params[str(msg.Name)] = float(msg.Value)
+            yield ev.ParamEvent(str(msg.Name), float(msg.Value))
+        elif kind == "GPS":
+            if int(getattr(msg, "Status", 0)) >= 3 and (msg.Lat, msg.Lng) != (0, 0):
+                yield ev.PositionEvent(float(msg.Lat), float(msg.Lng), float(msg.Alt))
+        elif kind == "ATT":
+            angles = [math.radians(float(getattr(msg, a))) for a in ("Roll", "Pitch", "Yaw")]
+            time_us = _time_us(msg)
+            if time_us is not None and all(map(math.isfinite, angles)):
+                yield ev.AttitudeEvent(time_us, q_from_euler(*angles))
+        elif kind == "BAT" and getattr(msg, "Curr", None) is not None:
+            current_a = float(msg.Curr)
+        elif kind == "CTUN" and getattr(msg, "ThO", None) is not None:
+            throttle = float(msg.ThO)
+        else:
+            instance = _mag_instance(msg)
+            time_us = _time_us(msg)
+            if instance is None or time_us is None:
+                continue
+            streamed = np.array([msg.MagX, msg.MagY, msg.MagZ], dtype=float) * _MG_TO_UT
+            if not np.any(streamed):
+                continue  # an absent compass logs zeros
+            motor_mg = _motor_term_mg(msg)
+            if motor_mg is None:  # no motor column: the firmware's own term from current / throttle
+                field, motor = streamed, MotorState(throttle=throttle, current_a=current_a)
+            else:
+                field, motor = streamed - motor_mg * _MG_TO_UT, still_motor
+            try:
+                raw = firmware.unapply(field, params, instance, motor=motor)
+                known, reason = True, None
+            except (FirmwareError, ValueError, np.linalg.LinAlgError) as err:
+                raw, known, reason = streamed, False, str(err)
+            yield ev.SampleEvent(Sample(time_us, instance, np.asarray(raw, dtype=float), streamed, known, reason))
+    if progress is not None:
+        progress(1.0)

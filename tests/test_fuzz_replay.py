@@ -1,0 +1,56 @@
+"""Damaged copies of every recording in ``recordings/`` replay to a report or one clear error.
+
+A fixed-seed subset of the fuzz benchmark (``benchmarks/fuzz_replay.py``, 10 000 cases over
+these files and ``../shared/datasets``). To stay fast, each case damages a 16 KB window of a
+recording: the start (headers, parameter download, the first samples) or the middle (no FMT, no
+parameters, a cut frame), so the readers' recovery is exercised, not the fit's speed. A case is
+run in-process through ``gcs_magcal.cli.main``; a case still running after 20 s is a hang
+(SIGALRM; pytest-timeout catches one stuck in C code). A failure names its reproducer,
+``python benchmarks/fuzz_replay.py --case SOURCE:MUTATION:SEED``.
+"""
+
+from __future__ import annotations
+
+import pytest
+from fuzz_support import ROOT, cases, recording_sources, reproducer, run_case, source
+
+WINDOW_BYTES = 16_384
+N_CASES = 220
+SEED = 10
+
+
+def _windowed_sources():
+    out = []
+    for src in recording_sources(ROOT / "recordings", "recordings"):
+        size = src.path.stat().st_size
+        out.append(source(f"{src.name}@0+{WINDOW_BYTES}"))
+        if size > 2 * WINDOW_BYTES:
+            out.append(source(f"{src.name}@{size // 2}+{WINDOW_BYTES}"))
+    return out
+
+
+@pytest.fixture(scope="module")
+def outcomes(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("fuzz")
+    return [run_case(case, workdir, timeout_s=20.0) for case in cases(_windowed_sources(), N_CASES, seed=SEED)]
+
+
+def _listing(bad) -> str:
+    return "\n".join(f"{o.verdict}: {reproducer(o.case)}\n    {o.detail} {o.where}" for o in bad[:20])
+
+
+def test_every_kind_of_recording_is_damaged():
+    kinds = {src.path.suffix for src in _windowed_sources()}
+    assert {".tlog", ".bin"} <= kinds  # the readers of both formats are under test
+
+
+@pytest.mark.timeout(600)
+def test_no_damaged_recording_crashes_or_hangs(outcomes):
+    bad = [o for o in outcomes if o.verdict in ("crash", "hang")]
+    assert not bad, f"{len(bad)} of {len(outcomes)} cases crashed or hung:\n{_listing(bad)}"
+
+
+def test_every_damaged_recording_ends_in_a_report_or_one_clear_error(outcomes):
+    bad = [o for o in outcomes if o.verdict not in ("report", "error")]
+    assert not bad, f"{len(bad)} of {len(outcomes)} cases ended otherwise:\n{_listing(bad)}"
+    assert {o.verdict for o in outcomes} == {"report", "error"}  # both ends are reached
