@@ -80,7 +80,7 @@ def worker_main() -> None:
         except MemoryError:
             outcome = Outcome(case, "crash", None, "MemoryError (over the worker's memory limit)", "?")
         outcome.traceback = outcome.traceback[-4000:]
-        outcome.output = outcome.output[:500]
+        outcome.output, outcome.report = outcome.output[:500], None
         reply.write(json.dumps(outcome.to_dict()) + "\n")
 
 
@@ -204,6 +204,7 @@ def reproduce(case: str, out_dir: Path) -> int:
 def _normalise(text: str) -> str:
     """Group messages that differ only in numbers or the damaged file's name."""
     text = re.sub(r"/\S*fuzz\S*", "FILE", text)
+    text = re.sub(r"0x[0-9a-fA-F]+", "0xN", text)
     return re.sub(r"-?\d+(\.\d+)?", "N", text)[:150]
 
 

@@ -12,19 +12,57 @@ import argparse
 import importlib
 import sys
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 
 from gcs_magcal import __version__
 from gcs_magcal.errors import ExitCode, GcsMagcalError
 
-#: command name -> (module implementing it, one-line help)
-COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("gcs_magcal.commands.demo", "calibrate a simulated vehicle end to end, unattended"),
-    "calibrate": ("gcs_magcal.commands.calibrate", "calibrate a connected vehicle's compasses"),
-    "replay": ("gcs_magcal.commands.replay", "calibrate offline from a tlog or DataFlash log"),
-    "sim": ("gcs_magcal.sim.command", "run the simulated vehicle (ArduPilot or PX4)"),
-    "restore": ("gcs_magcal.commands.restore", "write a parameter backup back to a vehicle"),
-    "fit": ("gcs_magcal.commands.fit", "fit a CSV of raw magnetometer samples (µT)"),
+
+@dataclass(frozen=True)
+class Command:
+    """A command: the module implementing it, what it does (one line), and typical invocations
+    (the first is the example of ``gcs-magcal --help``; all end the command's own ``--help``)."""
+
+    module: str
+    summary: str
+    examples: tuple[tuple[str, str], ...]  # (command line, what it is for)
+
+
+COMMANDS: dict[str, Command] = {
+    "demo": Command("gcs_magcal.commands.demo", "a whole simulated session", (
+        ("gcs-magcal demo", "ArduPilot, three compasses, unattended"),
+        ("gcs-magcal demo --autopilot px4 --seed 3", "PX4, another vehicle"),
+        ("gcs-magcal demo --heavy", "a vehicle that cannot be turned over"))),
+    "calibrate": Command("gcs_magcal.commands.calibrate", "calibrate a vehicle", (
+        ("gcs-magcal calibrate /dev/ttyACM0", "USB cable"),
+        ("gcs-magcal calibrate /dev/ttyUSB0 --baud 57600", "telemetry radio"),
+        ("gcs-magcal calibrate udpin:0.0.0.0:14550 --heavy", "UDP; yaw and tilt only"))),
+    "replay": Command("gcs_magcal.commands.replay", "calibrate from a log file", (
+        ("gcs-magcal replay flight.tlog", "judge a recorded session"),
+        ("gcs-magcal replay 00000042.BIN --export-param cal.param", "a DataFlash log, to a file"),
+        ("gcs-magcal replay flight.tlog --upload /dev/ttyACM0", "apply the result"))),
+    "restore": Command("gcs_magcal.commands.restore", "write a backup back", (
+        ("gcs-magcal restore URL BACKUP.param", "shows the change, asks"),
+        ("gcs-magcal restore /dev/ttyACM0 cal.params --yes", "any .param / .params file"))),
+    "sim": Command("gcs_magcal.sim.command", "run the simulated vehicle", (
+        ("gcs-magcal sim --autopilot px4", "listens on tcp:127.0.0.1:5760"),
+        ("gcs-magcal sim --out udp:127.0.0.1:14550 --motion tumble", "sends to a GCS, like SITL"),
+        ("gcs-magcal sim --serial", "a /dev/pts serial port"))),
+    "fit": Command("gcs_magcal.commands.fit", "fit a CSV of raw samples", (
+        ("gcs-magcal fit samples.csv", "unit from the header (x_gauss …)"),
+        ("gcs-magcal fit raw.csv --lsb-per-gauss 1090", "raw sensor counts"),
+        ("gcs-magcal fit log.csv --columns mx,my,mz --unit mG", "name the columns and unit"))),
 }
+
+
+def command_list() -> str:
+    """The commands of ``gcs-magcal --help``, one line each with an example (≤ 80 columns)."""
+    return "\n".join(f"    {name:<10} {c.summary:<26} {c.examples[0][0]}" for name, c in COMMANDS.items())
+
+
+def examples_epilog(command: Command) -> str:
+    """The typical invocations that end a command's ``--help``, each under what it is for."""
+    return "examples:\n" + "\n".join(f"  # {why}\n  {line}" for line, why in command.examples)
 
 
 def command_in(argv: Sequence[str]) -> str | None:
@@ -49,19 +87,25 @@ def build_parser(commands: Iterable[str] | None = None) -> argparse.ArgumentPars
     """
     parser = argparse.ArgumentParser(
         prog="gcs-magcal",
-        description="Calibrate a drone's magnetometers over MAVLink (ArduPilot and PX4).",
+        usage="gcs-magcal [--version] [--debug] COMMAND [options]",
+        description="Calibrate a drone's magnetometers over MAVLink (ArduPilot and PX4).\n\n"
+                    "commands (each takes --help, and --json for a machine-readable report):\n"
+                    + command_list(),
+        epilog="The user guide: README.md, and one page per topic in docs/.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"gcs-magcal {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", help=argparse.SUPPRESS, prog="gcs-magcal")
     wanted = set(COMMANDS) if commands is None else set(commands)
-    for name, (module, help_text) in COMMANDS.items():
-        cmd = sub.add_parser(name, help=help_text, description=help_text)
+    for name, command in COMMANDS.items():
+        cmd = sub.add_parser(name, description=command.summary, epilog=examples_epilog(command),
+                             formatter_class=argparse.RawDescriptionHelpFormatter)
         cmd.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                          help="show tracebacks on errors")
-        cmd.set_defaults(_module=module)
+        cmd.set_defaults(_module=command.module)
         if name in wanted:
-            importlib.import_module(module).add_arguments(cmd)
+            importlib.import_module(command.module).add_arguments(cmd)
     return parser
 
 

@@ -31,6 +31,7 @@ so that early thinning errs on the side of keeping).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -46,6 +47,7 @@ _F = 2 * 300 - 4
 _A = 4 * math.pi / (3 * _F) + math.pi / 3
 DEFAULT_MIN_ANGLE_DEG = math.degrees(0.5 * math.acos(math.cos(_A) / (1 - math.cos(_A))))
 INITIAL_RADIUS_UT = 20.0
+_BLOCK = 256  # samples offered at once by extend
 
 _G = (1 + math.sqrt(5)) / 2
 _FIRST_HALF = np.array(
@@ -175,6 +177,9 @@ class CoverageMap:
         self._sections = np.empty(0, dtype=np.int64)
         self._cells = np.empty(0, dtype=np.int64)
         self._dirty = True
+        self._tree: Any = None  # scipy k-d tree of the first _tree_n kept samples (extend)
+        self._tree_matrix = np.eye(3)
+        self._tree_n = 0
 
     # -- the estimate ------------------------------------------------------------------------
     @property
@@ -220,39 +225,58 @@ class CoverageMap:
         :meth:`add` on each in turn, in bulk.
 
         A sample is dropped when it is closer than the chord to *any* kept sample, and the kept set
-        only grows, so the samples near one kept before this call are dropped at once: a k-d tree
-        of the kept samples in the metric's frame (A·x; the chord test is |A(x − y)| < chord·R)
-        finds them. Distances within 1e-9 of the limit are decided by :meth:`add`'s own
-        arithmetic. The few others are then offered one by one against the samples kept since.
+        only grows, so the samples near one already kept are dropped at once: a k-d tree of the
+        kept samples in the metric's frame (A·x; the chord test is |A(x − y)| < chord·R) finds
+        them. Distances within 1e-9 of the limit are decided by :meth:`add`'s own arithmetic. The
+        few others are then offered one by one against the samples kept since the tree was built
+        (it is rebuilt as the kept set grows).
         """
         x = np.asarray(raw_ut, dtype=float).reshape(-1, 3)
         finite = np.isfinite(x).all(axis=1)
         self.n_seen += int((~finite).sum())
         self.n_rejected_nonfinite += int((~finite).sum())
         x = x[finite]
-        limit = (self._chord * self.radius_ut) ** 2
-        kept_before = self._n
-        if kept_before and len(x):
-            from scipy.spatial import cKDTree
+        n_kept, start, block = 0, 0, _BLOCK
+        while start < len(x):
+            kept = self._extend_block(x[start:start + block])
+            n_kept += kept
+            start += block
+            # few new samples kept: the tree knows the sphere, so take bigger blocks
+            block = _BLOCK if kept * 16 > block else min(64 * _BLOCK, 2 * block)
+        return n_kept
 
-            matrix = self._calibration.matrix if self._calibration is not None else np.eye(3)
-            tree = cKDTree(self._kept[:kept_before] @ matrix.T)
-            distance, _ = tree.query(x @ matrix.T, k=1, distance_upper_bound=1.01 * np.sqrt(limit))
+    def _extend_block(self, x: NDArray[np.float64]) -> int:
+        limit = (self._chord * self.radius_ut) ** 2
+        tree_n = self._tree_size()
+        if tree_n:
+            distance, _ = self._tree.query(x @ self._tree_matrix.T, k=1, distance_upper_bound=1.01 * math.sqrt(limit))
             d2 = distance ** 2
             near = d2 < limit * (1 - 1e-9)
             border = np.flatnonzero(~near & (d2 <= limit * (1 + 1e-9)))
             if len(border):
-                near[border] = [self._closer_than(row, limit, kept_before) for row in x[border]]
+                near[border] = [self._closer_than(row, limit, tree_n) for row in x[border]]
             self.n_seen += int(near.sum())
             x = x[~near]
         n_kept = 0
-        for row in x:  # far from every sample kept before: judged against those kept since
+        for row in x:  # far from every sample in the tree: judged against those kept since
             self.n_seen += 1
-            if self._n > kept_before and self._closer_than(row, limit, self._n, start=kept_before):
+            if self._n > tree_n and self._closer_than(row, limit, self._n, start=tree_n):
                 continue
             self._keep(row)
             n_kept += 1
         return n_kept
+
+    def _tree_size(self) -> int:
+        """How many kept samples the k-d tree holds, rebuilt when the estimate changed or the kept
+        set grew by an eighth since."""
+        matrix = self._calibration.matrix if self._calibration is not None else np.eye(3)
+        stale = self._tree is None or not np.array_equal(matrix, self._tree_matrix)
+        if self._n and (stale or self._n - self._tree_n > max(32, self._tree_n // 8)):
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self._kept[:self._n] @ matrix.T)
+            self._tree_matrix, self._tree_n = np.array(matrix), self._n
+        return self._tree_n if self._tree is not None and not stale else 0
 
     def _closer_than(self, x: NDArray[np.float64], limit: float, stop: int, start: int = 0) -> bool:
         """Whether ``x`` lies within the chord of a kept sample ``start … stop − 1`` (add's test)."""

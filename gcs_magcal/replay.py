@@ -17,9 +17,7 @@ from gcs_magcal.session import events as ev
 from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
 from gcs_magcal.session.recording import Recording, detect_kind, events, scan
 
-__all__ = ["Recording", "detect_kind", "recording_events", "replay", "scan"]
-
-recording_events = events  # the name earlier callers use
+__all__ = ["Recording", "detect_kind", "replay", "scan"]
 
 
 def replay(path: str | Path, *, config: SessionConfig | None = None,
@@ -33,12 +31,19 @@ def replay(path: str | Path, *, config: SessionConfig | None = None,
     """
     recording = scan(path, params_file=params_file)
     config = config or SessionConfig()
-    wanted = config.compasses if config.compasses is not None else frozenset(recording.instances)
-    missing = sorted(set(wanted) - recording.instances)
-    if missing:
-        raise InputError(f"{recording.path} has no readings of compass {', '.join(map(str, missing))} "
-                         f"(it has {', '.join(map(str, sorted(recording.instances)))})",
-                         hint="choose one of those with --compass, or --compass all")
+    if config.compasses is None:
+        # every compass seen, and every one the parameters list: one that never streams is
+        # reported silent (the session's rule), never silently dropped
+        listed = {slot.stream_index for slot in recording.decoder_firmware().compass_slots(recording.params)
+                  if slot.present}
+        wanted = frozenset(recording.instances | listed)
+    else:
+        wanted = config.compasses
+        missing = sorted(set(wanted) - recording.instances)
+        if missing:
+            raise InputError(f"{recording.path} has no readings of compass {', '.join(map(str, missing))} "
+                             f"(it has {', '.join(map(str, sorted(recording.instances)))})",
+                             hint="choose one of those with --compass, or --compass all")
     config = dataclasses.replace(config, compasses=frozenset(wanted), live_fit=False, compasses_seen=True)
     session = CalibrationSession(recording.firmware, config=config)
     session.handle(ev.Connected(recording.autopilot, 0))
@@ -55,20 +60,23 @@ def replay(path: str | Path, *, config: SessionConfig | None = None,
 
 
 def _refuse_without_parameters(session: CalibrationSession, recording: Recording) -> None:
-    """A recording with no parameter download and no ``--params``: nothing can be un-applied.
+    """A recording without the vehicle's parameter list and no ``--params``: nothing un-applies.
 
     QGroundControl keeps the parameters in a cache and often records no download, so a tlog
-    can hold every reading and not the calibration they were corrected with. Said as such,
-    with the fix, rather than as a missing COMPASS_* value.
+    can hold every reading and not the calibration they were corrected with (only the values
+    changed during the session, if any). Said as such, with the fix, rather than as a missing
+    COMPASS_* value.
     """
-    if recording.has_param_download or recording.params_file is not None:
+    if recording.params_complete or recording.params_file is not None:
         return
     tracks = [t for t in session.tracks.values() if t.n_readings]
     refused = sum(t.rejected.get("calibration in force unknown", 0) for t in tracks)
     if tracks and refused and not any(t.n_samples for t in tracks):
+        has = (f"only {recording.params_in_log} parameter{'s' if recording.params_in_log != 1 else ''} and no "
+               "download of the vehicle's list" if recording.params_in_log else "no parameter download")
         raise InputError(
-            f"{recording.path} holds no parameter download, so the calibration in force while it was "
-            f"recorded is unknown and none of its {refused} readings can be un-applied (QGroundControl keeps "
-            f"the parameters in a cache and often records none)",
+            f"{recording.path} holds {has}, so the calibration in force while it was recorded is unknown and "
+            f"none of its {refused} readings can be un-applied (QGroundControl keeps the parameters in a cache "
+            f"and often records none)",
             hint="give the vehicle's parameters with --params FILE: a .param (Mission Planner, MAVProxy) or "
                  ".params (QGroundControl) file saved from this vehicle with the calibration then in force")

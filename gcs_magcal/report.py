@@ -19,6 +19,7 @@ before → after, the residual before → after, the offset uncertainty, and the
 from __future__ import annotations
 
 import math
+import re
 import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -82,7 +83,10 @@ def _before(outcome: CompassOutcome, field_ned_ut: ArrayLike | None) -> dict[str
     raw = outcome.raw_ut[np.asarray(fit.inliers, bool)] if len(fit.inliers) == len(outcome.raw_ut) else outcome.raw_ut
     strength = fit.calibration.field_strength
     return {
-        "heading_error_deg": _finite(level_heading_error_deg(fit.calibration, outcome.current, field_ned_ut)),
+        # a flight fit's truth at its mean current (its offset holds k·t̄); the in-force MOT is not counted
+        "heading_error_deg": _finite(level_heading_error_deg(
+            fit.effective_calibration() if hasattr(fit, "effective_calibration") else fit.calibration,
+            outcome.current, field_ned_ut)),
         "residual_rms_ut": _finite(relative_spread(outcome.current, raw) * strength),
     }
 
@@ -144,13 +148,54 @@ def rotation_entry(outcome: CompassOutcome) -> dict[str, Any]:
 
     if outcome.rotation is None:
         return {"checked": False, "status": "not_checked", "in_force": None, "found": None, "changed": False,
-                "reason": "no fit, so the mount rotation was not checked"}
+                "reason": "no fit" if outcome.fit is None else "no attitude with these samples"}
     entry = to_json(outcome.rotation)
     entry["changed"] = outcome.rotation_target is not None and bool(outcome.params)
     if outcome.rotation_calibration is not None:
         entry["offset_ut"] = _floats(outcome.rotation_calibration.offset)
         entry["matrix"] = _floats(outcome.rotation_calibration.matrix)
     return entry
+
+
+def rotation_line(rotation: Mapping[str, Any]) -> str:
+    """``rotation       0 (none) in force → 6 (yaw 270°) found by the attitude: changed``."""
+    def named(r: Mapping[str, Any] | None) -> str:
+        return "?" if r is None else f"{r['value']} ({r['words']})"
+
+    head = "rotation       "
+    if not rotation.get("checked"):
+        return head + f"not checked: {rotation.get('reason') or 'no attitude'}"
+    status = rotation.get("status")
+    if status == "found":
+        tail = "changed" if rotation.get("changed") else "not changed"
+        return head + f"{named(rotation['in_force'])} in force → {named(rotation['found'])} found: {tail}"
+    if status == "confirmed":
+        return head + f"{named(rotation['in_force'])} confirmed by the attitude ({rotation['best_rms_deg']:.1f}° RMS)"
+    if status == "ambiguous":
+        return head + f"{named(rotation['in_force'])} in force; {len(rotation['fitting'])} fit the attitude alike"
+    return head + f"{named(rotation['in_force'])} in force; none fits the attitude"
+
+
+_MOTOR_PARAM = re.compile(r"^(COMPASS\d?_MOT\d?_[XYZ]|COMPASS_MOTCT|CAL_MAG\d_[XYZ]COMP|CAL_MAG_COMP_TYP)$")
+
+
+def motor_entry(outcome: CompassOutcome) -> dict[str, Any]:
+    """The ``motor`` entry of a flight fit: ``type`` (current | throttle | None when not fitted),
+    ``vector`` k (µT per A or per unit throttle, fitting frame: raw = A⁻¹h + b + k t), ``std``
+    its 1σ, ``compensation_ut`` = −A k (what ArduPilot adds after its correction), ``params``
+    the plan's motor parameters, ``note`` why it was not fitted."""
+    fit = outcome.fit
+    return {
+        "type": fit.motor_kind,
+        "vector": None if fit.motor_vector is None else _floats(fit.motor_vector),
+        "std": None if fit.motor_std is None else _floats(fit.motor_std),
+        "compensation_ut": None if fit.compensation is None else _floats(fit.compensation),
+        "params": {k: float(v) for k, v in outcome.params.items() if _MOTOR_PARAM.match(k)},
+        "note": fit.motor_note or None,
+        "inclination_deg": _finite(fit.inclination_deg),
+        "inclination_igrf_deg": _finite(fit.inclination_prior_deg),
+        "excluded": dict(fit.excluded),
+    }
 
 
 def compass_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None) -> dict[str, Any]:
@@ -186,6 +231,8 @@ def compass_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None
     if outcome.onboard is not None:
         entry["onboard"] = onboard_entry(outcome, field_ned_ut)
     entry["rotation"] = rotation_entry(outcome)
+    if fit is not None and hasattr(fit, "motor_vector"):  # a flight fit (gcs_magcal.fit.aided)
+        entry["motor"] = motor_entry(outcome)
     if outcome.truth is not None:
         truth = dict(outcome.truth)
         entry["truth"] = truth
@@ -276,11 +323,15 @@ def format_report(report: Mapping[str, Any]) -> str:
             else:
                 summaries[summary] = c["instance"]
                 lines.extend(summary)
+        if c.get("motor"):
+            lines += wrap(motor_line(c["motor"]), "  ", " " * 17)
         if "truth" in c and c.get("offset_error_ut") is not None:
             lines.append("  truth offset   " + ", ".join(f"{o:+.2f}" for o in c["truth"]["offset_ut"])
                          + f" µT  (error {c['offset_error_ut']:.2f} µT)")
         if c.get("onboard"):
             lines.extend(_onboard_lines(c, c["onboard"]))
+        if c.get("rotation") and not c.get("silent"):
+            lines += wrap(rotation_line(c["rotation"]), "  ", " " * 17)
         for reason in c["reasons"]:
             lines += wrap(f"✗ {reason}", "  ", "    ")
         for warning in c.get("warnings", []):
@@ -296,6 +347,21 @@ def format_report(report: Mapping[str, Any]) -> str:
         lines.append(f"uploaded: {'yes' if report['uploaded'] else 'no'}"
                      + (f", verified: {'yes' if report.get('verified') else 'no'}" if "verified" in report else ""))
     return fit_width("\n".join(lines))
+
+
+def motor_line(m: Mapping[str, Any]) -> str:
+    """One line on a flight fit's motor term and field (wrapped by the caller)."""
+    unit = "A" if m.get("type") == "current" else "full throttle"
+    if m.get("compensation_ut") is None:
+        head = f"motor          not fitted: {m.get('note') or 'no motor input'}"
+    else:
+        comp = ", ".join(f"{10 * v:+.2f}" for v in m["compensation_ut"])
+        head = f"motor          compensation {comp} mG per {unit} (from the {m['type']})"
+    inc, igrf = m.get("inclination_deg"), m.get("inclination_igrf_deg")
+    if inc is not None and igrf is not None:
+        head += f"; inclination {inc:.2f}° (IGRF {igrf:.2f}°)"
+    left = ", ".join(f"{v} {k}" for k, v in (m.get("excluded") or {}).items() if v)
+    return head + (f"; left out: {left}" if left else "")
 
 
 def _onboard_lines(c: Mapping[str, Any], o: Mapping[str, Any]) -> list[str]:

@@ -47,6 +47,8 @@ class Event:
     at_s: float
     describe: str
     run: Callable[[SimVehicle, Any], dict[str, Any]]
+    #: also wait for this (after at_s), e.g. the onboard calibrator to finish
+    ready: Callable[[SimVehicle], bool] | None = None
 
 
 @dataclass
@@ -60,6 +62,14 @@ class Recording:
     mag_rate_hz: float = 20.0
     events: list[Event] = field(default_factory=list)
     truncate: bool = False
+    #: compass index → (how it is really mounted, the COMPASS_ORIENTn / CAL_MAGn_ROT at boot)
+    mounts: dict[int, tuple[int, int]] = field(default_factory=dict)
+    #: more streams: message id → Hz (MAG_CAL_PROGRESS / MAG_CAL_REPORT for the onboard calibrator)
+    extra_rates_hz: dict[int, float] = field(default_factory=dict)
+    #: write the ground station's own frames into the tlog too, as Mission Planner and QGC do
+    log_sent: bool = False
+    #: sim seconds recorded after the last event (the recording ends at max(duration_s, that))
+    tail_s: float = 0.0
 
 
 def _param_set(name: str, delta: float) -> Callable[[SimVehicle, Any], dict[str, Any]]:
@@ -68,6 +78,44 @@ def _param_set(name: str, delta: float) -> Callable[[SimVehicle, Any], dict[str,
         conn.mav.param_set_send(1, 1, name.encode(), old + delta, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
         return {"kind": "param_set", "name": name, "old": old, "new": old + delta}
     return run
+
+
+def _param_set_to(name: str, value: float) -> Callable[[SimVehicle, Any], dict[str, Any]]:
+    def run(vehicle: SimVehicle, conn: Any) -> dict[str, Any]:
+        old = vehicle.params[name]
+        conn.mav.param_set_send(1, 1, name.encode(), value, mavutil.mavlink.MAV_PARAM_TYPE_INT8)
+        return {"kind": "param_set", "name": name, "old": old, "new": value}
+    return run
+
+
+def _command(cmd: int, *params: float, what: Callable[[SimVehicle], dict[str, Any]] | None = None
+             ) -> Callable[[SimVehicle, Any], dict[str, Any]]:
+    """COMMAND_LONG; ``what`` adds the vehicle's state at that moment to the sidecar's event."""
+    def run(vehicle: SimVehicle, conn: Any) -> dict[str, Any]:
+        info: dict[str, Any] = {"kind": "command", "command": cmd, "params": list(params)}
+        if what is not None:
+            info.update(what(vehicle))
+        conn.mav.command_long_send(1, 1, cmd, 0, *params, *[0.0] * (7 - len(params)))
+        return info
+    return run
+
+
+def _onboard_finished(vehicle: SimVehicle) -> bool:
+    cals = vehicle.onboard.calibrators if vehicle.onboard is not None else []
+    return bool(cals) and all(c is not None and c.report is not None for c in cals)
+
+
+def _onboard_reports(vehicle: SimVehicle) -> dict[str, Any]:
+    """The onboard calibrator's result per compass (what its MAG_CAL_REPORTs carry)."""
+    out = []
+    for k, cal in enumerate(vehicle.onboard.calibrators if vehicle.onboard is not None else []):
+        r = cal.report if cal is not None else None
+        if r is not None:
+            out.append({"compass_id": k, "cal_status": r.status, "fitness_mg": r.fitness_mg,
+                        "ofs_mg": r.offset_mg.tolist(), "diag": r.diag.tolist(), "offdiag": r.offdiag.tolist(),
+                        "scale_factor": r.scale_factor, "orientation_confidence": r.orientation_confidence,
+                        "old_orientation": r.old_orientation, "new_orientation": r.new_orientation})
+    return {"onboard_reports": out}
 
 
 def _disturbance(field_ut: tuple[float, float, float], duration_s: float) -> Callable[[SimVehicle, Any], dict]:
@@ -94,14 +142,48 @@ RECORDINGS = [
               "ArduPilot, tumbled, with a magnetic disturbance of (25, −10, 15) µT in body axes from 30 s to 34 s "
               "(a tool near the compass); those samples are outliers",
               events=[Event(30.0, "disturbance (25, -10, 15) µT for 4 s", _disturbance((25.0, -10.0, 15.0), 4.0))]),
+    Recording("ardupilot_rotation_wrong", "ardupilot", "tumble", 60.0, 4,
+              "ArduPilot, tumbled, compass 0 (external) mounted at yaw 270° with COMPASS_ORIENT 0 in force, "
+              "compass 2 (external) mounted at roll 180°, yaw 270° with COMPASS_ORIENT3 = 14 (right): the "
+              "check must change the first to 6, with its offsets in the new body frame, and keep the second",
+              mounts={0: (6, 0), 2: (14, 14)}),
+    Recording("ardupilot_rotation_midlog", "ardupilot", "tumble", 60.0, 5,
+              "ArduPilot, tumbled, compass 0 mounted at yaw 270° with COMPASS_ORIENT 0 until another GCS sets it "
+              "to 6 at 30 s (as COMPASS_AUTO_ROT would): samples before and after are in different body "
+              "frames, so replay must keep track to fit one ellipsoid",
+              mounts={0: (6, 0)},
+              events=[Event(30.0, "PARAM_SET COMPASS_ORIENT 6", _param_set_to("COMPASS_ORIENT", 6.0))]),
+    Recording("ardupilot_onboard_accept", "ardupilot", "tumble", 60.0, 6,
+              "ArduPilot, three compasses, tumbled; the autopilot's onboard calibrator is started at 10 s "
+              "(DO_START_MAG_CAL, all compasses, no autosave), streams MAG_CAL_PROGRESS (5 Hz) and repeats "
+              "MAG_CAL_REPORT (1 Hz) until the ground station accepts it (DO_ACCEPT_MAG_CAL) 3 s after the last "
+              "compass finished; the vehicle then saves and sends every changed COMPASS_*, so samples after "
+              "the accept are corrected with the onboard result. The ground station's own frames are in the "
+              "tlog, as in Mission Planner's and QGC's",
+              extra_rates_hz={191: 5.0, 192: 1.0}, log_sent=True, tail_s=8.0,
+              events=[Event(10.0, "DO_START_MAG_CAL mask 0 (all), no retry/autosave/reboot",
+                            _command(42424, 0, 0, 0, 0, 0)),
+                      Event(13.0, "DO_ACCEPT_MAG_CAL mask 0, 3 s after every compass reported",
+                            _command(42425, 0, what=_onboard_reports),
+                            ready=lambda v: _onboard_finished(v) and v.sim_time_s >= _finished_at(v) + 3.0)]),
     Recording("ardupilot_truncated", "ardupilot", "tumble", 20.0, 3,
               "ArduPilot, 20 s of tumbling, the file cut in the middle of its last frame (a crashed logger)",
               truncate=True),
 ]
 
 
+_FINISHED_AT: dict[int, float] = {}
+
+
+def _finished_at(vehicle: SimVehicle) -> float:
+    """Sim time the onboard calibrator was first seen finished (for "3 s after")."""
+    return _FINISHED_AT.setdefault(id(vehicle), vehicle.sim_time_s)
+
+
 def _record(rec: Recording) -> dict[str, Any]:
     truth = generate_truth(rec.autopilot, rec.seed, date=DATE)
+    for index, (mounted, in_force) in rec.mounts.items():
+        truth["compasses"][index].update(orientation=mounted, orientation_param=in_force)
     vehicle = SimVehicle(rec.autopilot, seed=rec.seed, truth=truth, motion=rec.motion, speed=SPEED)
     port = vehicle.listen_tcp()
     vehicle.start()
@@ -113,6 +195,9 @@ def _record(rec: Recording) -> dict[str, Any]:
     try:
         tlog = open(HERE / f"{rec.name}.tlog", "wb")  # noqa: SIM115 — closed below
         last_boot_ms = 0
+        if rec.log_sent:
+            conn.mav.set_send_callback(lambda msg: tlog.write(
+                struct.pack(">Q", START_EPOCH_US + int(vehicle.sim_time_s * 1e6)) + bytes(msg.get_msgbuf())))
 
         def pump(until: Callable[[], bool], wall_limit_s: float) -> None:
             nonlocal last_boot_ms
@@ -137,14 +222,15 @@ def _record(rec: Recording) -> dict[str, Any]:
         pump(lambda: counts["PARAM_VALUE"] >= n_params, 20.0)
         for msg_id in MAG_IDS[rec.autopilot]:
             conn.mav.command_long_send(1, 1, 511, 0, msg_id, 1e6 / rec.mag_rate_hz, 0, 0, 0, 0, 0)
-        for msg_id, rate in OTHER_RATES_HZ.items():
+        for msg_id, rate in {**OTHER_RATES_HZ, **rec.extra_rates_hz}.items():
             conn.mav.command_long_send(1, 1, 511, 0, msg_id, 1e6 / rate, 0, 0, 0, 0, 0)
         for event in rec.events:
-            pump(lambda e=event: vehicle.sim_time_s >= e.at_s, 60.0)
+            pump(lambda e=event: vehicle.sim_time_s >= e.at_s and (e.ready is None or e.ready(vehicle)), 120.0)
             info = event.run(vehicle, conn)
-            info.update(at_time_boot_ms=last_boot_ms, describe=event.describe)
+            info.update(at_time_boot_ms=last_boot_ms, at_sim_s=round(vehicle.sim_time_s, 3), describe=event.describe)
             done_events.append(info)
-        pump(lambda: vehicle.sim_time_s >= rec.duration_s, 60.0)
+        end_s = max(rec.duration_s, vehicle.sim_time_s + rec.tail_s)
+        pump(lambda: vehicle.sim_time_s >= end_s, 60.0)
         tlog.close()
     finally:
         conn.close()
@@ -160,13 +246,21 @@ def _sidecar(rec: Recording, result: dict[str, Any]) -> dict[str, Any]:
     truth = result["truth"]
     compasses = []
     for c in truth["compasses"]:
+        ideal = dict(c["ideal_params"])
+        mount_param = ("COMPASS_ORIENT" + ("", "2", "3")[c["slot"]] if rec.autopilot == "ardupilot"
+                       else f"CAL_MAG{c['slot']}_ROT")
+        changes = [e for e in result["events"] if e.get("name") == mount_param]
+        in_force = changes[-1]["new"] if changes else c.get("orientation_param", c["orientation"])
+        if in_force != c["orientation"]:  # the ideal parameters include the right mount rotation
+            ideal[mount_param] = float(c["orientation"])
         compasses.append({
+            "orientation_in_force": in_force,
             "instance": c["instance"], "device_id": c["device_id"], "slot": c["slot"], "name": c["name"],
             "external": c["external"], "orientation": c["orientation"], "fitting_frame": c["fitting_frame"],
             "true_distortion": {k: c[k] for k in ("scale", "nonorthogonality", "soft_iron", "hard_iron_ut",
                                                   "sensor_offset_ut", "noise_std_ut")} | {"combined": c["distortion"]},
             "calibration": c["calibration"], "residual_rotation_deg": c["residual_rotation_deg"],
-            "current_params": c["current_params"], "ideal_params": c["ideal_params"],
+            "current_params": c["current_params"], "ideal_params": ideal,
         })
     return {
         "format": "tlog", "file": f"{rec.name}.tlog", "autopilot": rec.autopilot, "description": rec.description,
@@ -175,10 +269,11 @@ def _sidecar(rec: Recording, result: dict[str, Any]) -> dict[str, Any]:
         "position": truth["position"], "date": truth["date"], "field_ned_ut": truth["field_ned_ut"],
         "field_strength_ut": truth["field_strength_ut"], "compasses": compasses, "events": result["events"],
         "message_counts": result["counts"],
+        "ground_frames_logged": rec.log_sent,
         "made_by": {"script": "recordings/make_recordings.py", "vehicle": "gcs_magcal.sim.SimVehicle",
                     "gcs": "plain pymavlink over TCP", "seed": rec.seed, "motion": rec.motion,
                     "speed": SPEED, "duration_s": rec.duration_s, "mag_rate_hz": rec.mag_rate_hz,
-                    "other_rates_hz": {str(k): v for k, v in OTHER_RATES_HZ.items()},
+                    "other_rates_hz": {str(k): v for k, v in {**OTHER_RATES_HZ, **rec.extra_rates_hz}.items()},
                     "start_epoch_us": START_EPOCH_US, "truth_date": DATE.isoformat()},
         "truth": truth,
     }

@@ -246,6 +246,7 @@ class Outcome:
     seconds: float = 0.0
     traceback: str = ""
     output: str = ""  # unclear: the start of what reached stderr
+    report: dict | None = None  # report: the JSON document
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -337,11 +338,17 @@ def run_case(case: str, workdir: Path, timeout_s: float | None = 20.0) -> Outcom
     inside C code that never returns to the interpreter needs an outside watchdog (the
     benchmark's worker pool has one).
     """
-    from gcs_magcal.cli import main
-
     src, mutation, seed = parse_case(case)
     path = workdir / f"fuzz{src.path.suffix}"
     path.write_bytes(damaged(src, mutation, seed))
+    return run_argv(src.argv(path), case, timeout_s, shown_as={str(path): "FILE"})
+
+
+def run_argv(argv: list[str], label: str, timeout_s: float | None = 20.0,
+             shown_as: dict[str, str] | None = None) -> Outcome:
+    """Run ``gcs_magcal.cli.main(argv)`` in this process and judge the outcome (see the module)."""
+    from gcs_magcal.cli import main
+
     out, err = io.StringIO(), io.StringIO()
     start = time.perf_counter()
     code: int | None = None
@@ -357,7 +364,7 @@ def run_case(case: str, workdir: Path, timeout_s: float | None = 20.0) -> Outcom
         if timeout_s:
             signal.setitimer(signal.ITIMER_REAL, timeout_s)
         with _captured_fds() as raw, contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            code = main(src.argv(path))
+            code = main(argv)
     except CaseTimeout:
         hang = True
     except SystemExit as exc:  # argparse, or a sys.exit deep inside: the exit code counts
@@ -370,15 +377,18 @@ def run_case(case: str, workdir: Path, timeout_s: float | None = 20.0) -> Outcom
             signal.signal(signal.SIGALRM, previous)
     seconds = time.perf_counter() - start
     if hang:
-        return Outcome(case, "hang", None, f"still running after {timeout_s:.0f} s", seconds=seconds)
+        return Outcome(label, "hang", None, f"still running after {timeout_s:.0f} s", seconds=seconds)
     if crash is not None:
         last = traceback.format_exception_only(type(crash), crash)[-1].strip()
-        return Outcome(case, "crash", None, last[:300], _crash_site(crash), seconds,
+        return Outcome(label, "crash", None, last[:300], _crash_site(crash), seconds,
                        "".join(traceback.format_exception(crash)))
     stderr = err.getvalue() + "".join(raw)
     verdict, detail = judge(int(code), out.getvalue(), stderr)
     shown = stderr[:2000] if verdict == "unclear" else ""
-    return Outcome(case, verdict, int(code), detail.replace(str(path), "FILE"), seconds=seconds, output=shown)
+    for name, shown_name in (shown_as or {}).items():
+        detail = detail.replace(name, shown_name)
+    report = json.loads(out.getvalue()) if verdict == "report" else None
+    return Outcome(label, verdict, int(code), detail, seconds=seconds, output=shown, report=report)
 
 
 def reproducer(case: str) -> str:

@@ -130,7 +130,7 @@ def test_unwritable_export_path_is_refused_first(tmp_path, capsys):
     code = main(["calibrate", "tcp:127.0.0.1:9", "--export-param", str(blocker / "cal.param")])
     err = capsys.readouterr().err
     assert code == 4
-    assert err.startswith(f"error: cannot write the export file {blocker / 'cal.param'}"), err
+    assert " ".join(err.split()).startswith(f"error: cannot write the export file {blocker / 'cal.param'}"), err
     assert "connect" not in err and "Traceback" not in err
     code = main(["replay", str(RECORDINGS / "px4_2compass_tumble.tlog"), "--export-qgc", str(tmp_path)])
     captured = capsys.readouterr()

@@ -6,6 +6,7 @@ pymavlink or the geomagnetic model's pandas just to print the help.
 """
 
 import json
+import os
 import subprocess
 import sys
 
@@ -68,3 +69,32 @@ def test_each_command_help_shows_its_own_options():
         proc = cli(name, "--help")
         assert proc.returncode == 0, proc.stderr
         assert option in proc.stdout, (name, proc.stdout)
+
+
+def test_help_gives_one_line_per_command_with_an_example():
+    from gcs_magcal.cli import COMMANDS
+
+    proc = cli("--help")
+    lines = {line.split()[0]: line for line in proc.stdout.splitlines() if line.startswith("    ") and line.split()}
+    assert set(lines) == set(COMMANDS)
+    for name, line in lines.items():
+        assert f"gcs-magcal {name}" in line and len(line) <= 80, line
+
+
+@pytest.mark.parametrize("name", ["demo", "calibrate", "replay", "restore", "sim", "fit"])
+def test_each_command_help_ends_with_typical_invocations_that_parse(name):
+    import shlex
+
+    from gcs_magcal.cli import COMMANDS, build_parser
+
+    proc = subprocess.run([sys.executable, "-m", "gcs_magcal.cli", name, "--help"], capture_output=True,
+                          text=True, timeout=60, env={**os.environ, "COLUMNS": "80"})
+    assert proc.returncode == 0, proc.stderr
+    tail = proc.stdout.rsplit("examples:\n", 1)[1].splitlines()
+    invocations = [line.strip() for line in tail if line.strip().startswith("gcs-magcal ")]
+    assert 2 <= len(invocations) <= 3 and len(tail) == 2 * len(invocations), proc.stdout
+    assert all(len(line) <= 80 for line in proc.stdout.splitlines()), proc.stdout
+    for line in invocations:  # each example is a valid command line of that command
+        args = build_parser([name]).parse_args(shlex.split(line)[1:])
+        assert args.command == name
+    assert [line for line, _ in COMMANDS[name].examples] == invocations

@@ -178,10 +178,11 @@ def test_bad_signing_key_file_is_one_sentence_before_anything_happens(argv, tmp_
     code = main([*argv, "--signing-key", str(short)])
     err = capsys.readouterr().err
     assert code == 4
-    lines = err.strip().splitlines()
-    assert lines[0].startswith("error: ") and "not a 32-byte MAVLink 2 key" in lines[0], err
-    assert str(short) in lines[0]  # names the file, not the recording/backup that does not exist either
-    assert lines[1].startswith("  try: ") and len(lines) == 2
+    message, _, hint = err.partition("\n  try: ")  # the message may wrap at 80 columns
+    message = " ".join(message.split())
+    assert message.startswith("error: ") and "not a 32-byte MAVLink 2 key" in message, err
+    assert str(short) in message  # names the file, not the recording/backup that does not exist either
+    assert hint and "try:" not in hint
     assert "Traceback" not in err
     missing = tmp_path / "missing.key"
     code = main([*argv, "--signing-key", str(missing)])

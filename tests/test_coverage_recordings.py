@@ -12,8 +12,8 @@ from gcs_magcal import fit
 from gcs_magcal.coach import Coach
 from gcs_magcal.coverage import CoverageMap
 from gcs_magcal.fit import FitError
-from gcs_magcal.replay import recording_events, scan
 from gcs_magcal.session import events as ev
+from gcs_magcal.session.recording import scan, single_events
 
 RECORDINGS = Path(__file__).resolve().parent.parent / "recordings"
 
@@ -26,7 +26,7 @@ def replay_compass(name: str, instance: int, coach: Coach):
     sidecar = json.loads((RECORDINGS / f"{name}.json").read_text())
     field_ned, strength = np.array(sidecar["field_ned_ut"]), sidecar["field_strength_ut"]
     cov, fr, q, n, trace = CoverageMap(), None, None, 0, []
-    for event in recording_events(recording):
+    for event in single_events(recording):
         if isinstance(event, ev.AttitudeEvent):
             q = event.q_wxyz
             coach.observe_attitude(event.time_us, q)

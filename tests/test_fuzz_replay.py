@@ -47,10 +47,12 @@ def test_every_kind_of_recording_is_damaged():
 @pytest.mark.timeout(600)
 def test_no_damaged_recording_crashes_or_hangs(outcomes):
     bad = [o for o in outcomes if o.verdict in ("crash", "hang")]
-    assert not bad, f"{len(bad)} of {len(outcomes)} cases crashed or hung:\n{_listing(bad)}"
+    if bad:
+        pytest.fail(f"{len(bad)} of {len(outcomes)} cases crashed or hung:\n{_listing(bad)}", pytrace=False)
 
 
 def test_every_damaged_recording_ends_in_a_report_or_one_clear_error(outcomes):
     bad = [o for o in outcomes if o.verdict not in ("report", "error")]
-    assert not bad, f"{len(bad)} of {len(outcomes)} cases ended otherwise:\n{_listing(bad)}"
+    if bad:
+        pytest.fail(f"{len(bad)} of {len(outcomes)} cases ended otherwise:\n{_listing(bad)}", pytrace=False)
     assert {o.verdict for o in outcomes} == {"report", "error"}  # both ends are reached

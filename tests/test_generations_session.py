@@ -147,6 +147,21 @@ def test_ardupilot_recording_without_soft_iron_parameters_calibrates_offsets(tmp
     assert "holds offsets only" in format_report(report)
 
 
+@pytest.mark.parametrize("force", [[], ["--force"]])
+def test_replay_command_on_a_recording_without_soft_iron_parameters(tmp_path, capsys, force):
+    """The issue's case end to end: exit 4 ("COMPASS_DIA_X … not read") before; now a report."""
+    from gcs_magcal.cli import main
+
+    tlog = tmp_path / "ardupilot_3_2.tlog"
+    listed = strip_params(RECORDINGS / "ardupilot_3compass_tumble.tlog", tlog, AP_SOFT_IRON)
+    assert main(["replay", str(tlog), "--json", *force]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["firmware"]["complete_param_list"] is True
+    assert [c["model"] for c in report["compasses"]] == ["offset"] * 3
+    for c in report["compasses"]:
+        assert set(c["params"]) <= listed
+
+
 def test_px4_recording_without_offdiagonals_fits_a_diagonal(tmp_path):
     tlog = tmp_path / "px4_1_10.tlog"
     listed = strip_params(RECORDINGS / "px4_2compass_tumble.tlog", tlog, PX4_OFFDIAG)
@@ -197,6 +212,10 @@ def test_a_silent_slot_does_not_hold_a_live_session_open(tmp_path, monkeypatch):
     assert set(replayed.tracks) == {0, 1} and replayed.tracks[1].silent
     assert replayed.outcomes[1].silent and replayed.outcomes[0].fit is not None
     assert "SILENT" in format_report(build_report("px4", replayed.outcomes))
+    from gcs_magcal.replay import replay
+
+    by_command, _ = replay(tmp_path / "sih.tlog")  # the command lists every compass the parameters name
+    assert [o.silent for o in by_command.outcomes] == [False, True] and by_command.plan is not None
 
 
 def test_silence_is_decided_after_five_seconds_of_vehicle_time():

@@ -86,12 +86,12 @@ def test_our_offsets_match_the_truth_across_the_accept(accept_report):
 def test_samples_after_the_accept_are_unapplied_with_the_new_calibration(accept_report):
     """After DO_ACCEPT_MAG_CAL the stream carries the onboard correction; un-applied with it, those
     samples sit on the same sphere as the rest (with the old one they would be ~2 µT off)."""
-    from gcs_magcal.replay import recording_events, scan
+    from gcs_magcal.session.recording import scan, single_events
 
     session, _ = accept_report
     ours = session.fits[0].calibration
     after, accepted_at = [], None
-    for event in recording_events(scan(ACCEPT)):
+    for event in single_events(scan(ACCEPT)):
         if isinstance(event, ev.OnboardEvent) and event.kind == "accepted":
             accepted_at = event.time_us
         elif accepted_at is not None and isinstance(event, ev.SampleEvent) and event.sample.instance == 0:

@@ -114,9 +114,9 @@ def test_demo_every_stage(autopilot, homes, capsys):
                   "written and read back", "verified", "note:", "beside the simulator's truth"):
         assert stage in text, stage
     check(text)
-    if autopilot == "ardupilot":  # then put the backup the demo made back on a fresh vehicle
+    if autopilot == "ardupilot":  # then put the backup the demo made on another vehicle
         backup = next((homes / "backups").glob("*.param"))
-        with SimVehicle("ardupilot") as vehicle:
+        with SimVehicle("ardupilot", seed=1) as vehicle:
             port = vehicle.listen_tcp()
             code, text = run(capsys, "restore", f"tcp:127.0.0.1:{port}", str(backup), "--yes")
         assert code == 0, text

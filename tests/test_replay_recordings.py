@@ -51,8 +51,10 @@ def test_replay_json_matches_the_sidecar_truth(path, capsys):
     report = json.loads(captured.out)
     assert report["autopilot"] == meta["autopilot"]
     truth = {int(c["instance"]): c for c in meta["compasses"]}
-    got = {c["instance"]: c for c in report["compasses"]}
-    assert set(got) == set(truth)
+    # a slot the parameters list but that never streams is reported silent (PX4 SITL's CAL_MAG1)
+    silent = {c["instance"] for c in report["compasses"] if c.get("silent")}
+    got = {c["instance"]: c for c in report["compasses"] if c["instance"] not in silent}
+    assert set(got) == set(truth) and not silent & set(truth)
     for index, entry in got.items():
         true = truth[index]
         assert entry["device_id"] == true["device_id"]
@@ -62,14 +64,23 @@ def test_replay_json_matches_the_sidecar_truth(path, capsys):
             assert entry["accepted"] or any("cover" in r for r in entry["reasons"])
             continue
         assert entry["offset_ut"] is not None, entry["reasons"]
-        err = np.abs(np.subtract(entry["offset_ut"], true["calibration"]["offset_ut"]))
+        offset_ut, matrix = entry["offset_ut"], entry["matrix"]
+        if true.get("orientation_in_force", true["orientation"]) != true["orientation"]:
+            # mounted otherwise than the firmware is told: the rotation check must find the mount,
+            # and the calibration written is the fit moved into that body frame
+            rotation = entry["rotation"]
+            assert rotation["found"]["value"] == true["orientation"] and rotation["changed"], rotation
+            offset_ut, matrix = rotation["offset_ut"], rotation["matrix"]
+        elif "orientation_in_force" in true:
+            assert entry["rotation"]["status"] == "confirmed", entry["rotation"]
+        err = np.abs(np.subtract(offset_ut, true["calibration"]["offset_ut"]))
         if expect == "truncated":
             # cut short: it still replays, and the fit's own uncertainty says how good it is
             assert np.all(err < 0.5 + 6 * np.asarray(entry["offset_std_ut"])), (index, err)
             continue
         assert entry["accepted"], entry["reasons"]
         assert np.all(err < 0.5), (path.name, index, err)
-        np.testing.assert_allclose(entry["matrix"], true["calibration"]["matrix"], atol=0.02)
+        np.testing.assert_allclose(matrix, true["calibration"]["matrix"], atol=0.02)
         assert entry["residual_rms_ut"] < 1.0
         ideal = true.get("ideal_params")
         if ideal:

@@ -22,7 +22,7 @@ from gcs_magcal.sim.onboard_ardupilot import FAILED, SUCCESS, CompassCalibrator
 M = mavutil.mavlink
 START, ACCEPT, CANCEL = M.MAV_CMD_DO_START_MAG_CAL, M.MAV_CMD_DO_ACCEPT_MAG_CAL, M.MAV_CMD_DO_CANCEL_MAG_CAL
 ARM, REBOOT = M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
-SPEED = 25.0
+SPEED = 12.0
 KINDS = ["MAG_CAL_PROGRESS", "MAG_CAL_REPORT", "STATUSTEXT", "PARAM_VALUE"]
 
 
@@ -71,7 +71,7 @@ def test_success_report_matches_truth_and_accept_saves_it_then_arming_needs_a_re
         assert wait_param(conn, "COMPASS_LEARN") is not None  # set_and_save(0), sent even though unchanged
         t0 = vehicle.sim_time_s
         msgs = _until(conn, lambda ms: len(_reports(ms)) == 3)
-        assert vehicle.sim_time_s - t0 < 150.0  # the real one needed 75 s of tumbling
+        assert vehicle.sim_time_s - t0 < 200.0  # the real one needed 75 s of tumbling (this one ~70 s, unloaded)
         reports = _reports(msgs)
         assert sorted(reports) == [0, 1, 2]
         progress = [m for m in msgs if m.get_type() == "MAG_CAL_PROGRESS" and m.compass_id == 0]
@@ -92,9 +92,9 @@ def test_success_report_matches_truth_and_accept_saves_it_then_arming_needs_a_re
             assert f"Mag({k}) good orientation: 0 {report.orientation_confidence:.1f}" in _texts(msgs)
         # repeated until accepted, not sent again after
         assert len([m for m in msgs if m.get_type() == "MAG_CAL_REPORT" and m.compass_id == 0]) >= 1
-        assert len(_reports(_until(conn, lambda ms: False, wall_s=2.5 / SPEED * 25))) == 3
+        assert len(_reports(_until(conn, lambda ms: False, wall_s=3.0 / SPEED + 0.2))) == 3
         assert command(conn, ACCEPT, 0) == M.MAV_RESULT_ACCEPTED
-        saved = collect(conn, ["PARAM_VALUE", "MAG_CAL_REPORT"], 3.0 * 25 / SPEED)
+        saved = collect(conn, ["PARAM_VALUE", "MAG_CAL_REPORT"], 3.0 / SPEED + 0.3)
         names = [m.param_id for m in saved if m.get_type() == "PARAM_VALUE"]
         assert names[:11] == ["COMPASS_OFS_X", "COMPASS_OFS_Y", "COMPASS_OFS_Z", "COMPASS_DEV_ID", "COMPASS_DIA_X",
                               "COMPASS_DIA_Y", "COMPASS_DIA_Z", "COMPASS_ODI_X", "COMPASS_ODI_Y", "COMPASS_ODI_Z",
@@ -174,7 +174,8 @@ def test_geodesic_sections_agree_with_ardupilots_own_test_vectors():
     vectors = [(.25 * g, -.25 * (13 * g + 1), -1.25), (-.2667, .1667 * g, 2.2667 * g + .1667),
                (-.875, 6.125 * g, -1.125 * g - 6.125)]
     assert list(geodesic.sections(vectors)) == [17, 55, 34]
-    assert geodesic.completion_mask([(0.5, 0.0, -0.85)]) == [0, 0, 0, 0, 2, 0, 0, 0, 0, 0]  # section 33, level CMAC
+    # level at CMAC with SITL's default offsets: section 33, the first mask of the SITL tlog onboard_accept_tumble
+    assert geodesic.completion_mask([(240.0 - 5, 55.0 - 13, -530.0 + 18)]) == [0, 0, 0, 0, 2, 0, 0, 0, 0, 0]
 
 
 def test_calibrator_recovers_a_known_ellipsoid_from_well_spread_samples():

@@ -80,7 +80,7 @@ def test_plain_lines_on_a_pipe():
     with view:
         view.update(status)
     text = out.getvalue()
-    assert "c0 " in text and status.advice.instruction in text
+    assert "c0 " in text and flat(status.advice.instruction) in flat(text)  # wrapped at 80 columns
     assert "\x1b[" not in text  # no escape codes in a pipe
     assert plain_line(status).splitlines() == [plain_line(status)]
 

@@ -3,13 +3,16 @@
 Connect, read the parameters, stream every compass while the coach says how to turn the
 vehicle, fit, show the report (per compass: heading error before → after, residual, offset
 uncertainty, the parameter plan old → new), ask yes/no on the terminal (``--yes`` for unattended
-use), write with echo checks and rollback, verify. Every session is a tlog under the sessions
-folder (``$GCS_MAGCAL_SESSIONS_DIR``, default ``~/.local/share/gcs-magcal/sessions``).
+use), write with echo checks and rollback, verify. ``--onboard`` also runs the autopilot's own
+calibrator on the same motion (``session.onboard_driver``) and lets the pilot keep either result.
+Every session is a tlog under the sessions folder (``$GCS_MAGCAL_SESSIONS_DIR``, default
+``~/.local/share/gcs-magcal/sessions``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 from gcs_magcal.commands._session_cli import (
@@ -42,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="continue a session: re-read the samples of its tlog (and of every session it "
                              "continued), then keep collecting")
     add_heavy_arguments(parser)
+    parser.add_argument("--onboard", action="store_true",
+                        help="also run the autopilot's own calibrator on the same motion and show both results; "
+                             "then keep the onboard one, upload ours, or neither (docs/onboard.md)")
     parser.add_argument("--sessions-dir", type=Path, metavar="DIR",
                         help="where session folders (tlog, report) go (default ~/.local/share/gcs-magcal/sessions)")
     parser.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
@@ -55,10 +61,12 @@ def run(args: argparse.Namespace) -> int:
     key = signing_key(args)
     export_param, export_qgc = export_paths(args)
     config = session_config(args)
+    if args.onboard:
+        config = dataclasses.replace(config, onboard=True)
     options = LiveOptions(url=args.url, baud=args.baud, sysid=args.sysid, config=config, yes=args.yes,
                           resume=args.resume, sessions_dir=args.sessions_dir, rerun=args.rerun,
                           rerun_save=Path(args.rerun_save) if args.rerun_save else None, backend=args.backend,
-                          signing_key=key, export_param=export_param, export_qgc=export_qgc)
+                          signing_key=key, export_param=export_param, export_qgc=export_qgc, onboard=args.onboard)
     runner = SessionRunner(options, out=human_stream(args), views=terminal_views(args))
     result = runner.run()
     closing = f"session saved in {result.folder}"

@@ -225,6 +225,7 @@ def _report(result, path: Path, unit: Unit, warning: str | None) -> str:
     ]
     if result.missing_directions:
         lines += wrap("directions not seen:  " + ", ".join(result.missing_directions), "", " " * 22)
+    lines.append("mount rotation:       not checked (a file of samples has no attitude)")
     if warning is not None:
         lines += wrap(f"warning: {warning}")
     return fit_width("\n".join(lines))
@@ -241,7 +242,9 @@ def run(args: argparse.Namespace) -> int:
     warning = field_warning(result.fitted_radius, unit)
     if args.json:
         report = {"file": str(path), "unit": unit.name, "scale_to_ut": unit.scale_to_ut, **result.to_dict(),
-                  "warnings": [] if warning is None else [warning]}
+                  "warnings": [] if warning is None else [warning],
+                  "rotation": {"checked": False, "status": "not_checked", "in_force": None, "found": None,
+                               "changed": False, "reason": "a file of samples has no attitude"}}
         json.dump(report, sys.stdout, indent=2)
         sys.stdout.write("\n")
         if warning is not None:

@@ -13,7 +13,9 @@ parameter files: the recording's plan, or with ``--upload`` the plan made for th
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from gcs_magcal.commands._session_cli import (
@@ -32,12 +34,18 @@ from gcs_magcal.commands._session_cli import (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", metavar="FILE", type=Path, help="a .tlog or an ArduPilot DataFlash .bin log")
     parser.add_argument("--json", action="store_true", help="print the JSON report on stdout (nothing else)")
+    parser.add_argument("--params", metavar="FILE", type=Path,
+                        help="the vehicle's parameters (.param or QGC .params) in force from the start of "
+                             "the recording, for logs without a parameter download")
     add_gate_arguments(parser)
     parser.add_argument("--upload", metavar="URL", help="write the accepted calibration to the vehicle at URL")
     parser.add_argument("--baud", type=int, help="serial baud rate for --upload")
     add_signing_argument(parser, "with --upload: ")
     parser.add_argument("--yes", action="store_true", help="with --upload: write without asking")
     add_heavy_arguments(parser)
+    parser.add_argument("--flight", action="store_true",
+                        help="calibrate from a flight log: roll, pitch, GPS position (IGRF field) and "
+                             "battery current give the offsets, matrix and motor compensation")
     add_export_arguments(parser)
 
 
@@ -54,14 +62,12 @@ def run(args: argparse.Namespace) -> int:
     export_param, export_qgc = export_paths(args)
     config = session_config(args)
 
-    def progress(n: int) -> None:
-        if n and out.isatty():
-            print(f"\rreading {args.file.name}: {n} events …", end="", file=out, flush=True)
-
-    session, recording = replay(args.file, config=config, progress=progress)
-    if out.isatty():
-        print("\r", end="", file=out)
-    extra = {"source": str(recording.path), "format": recording.kind}
+    with reading_progress(args.file) as progress:
+        session, recording = replay(args.file, config=config, progress=progress, params_file=args.params)
+    extra = {"source": str(recording.path), "format": recording.kind, "recording": recording.describe()}
+    if recording.damaged:
+        print(f"{args.file.name}: {recording.damaged} damaged stretch{'es' if recording.damaged != 1 else ''} "
+              "skipped", file=sys.stderr)
     if session.state is not State.REVIEW:
         failure = session.failure
         why = failure.reason if failure else "the recording could not be calibrated"
@@ -69,6 +75,17 @@ def run(args: argparse.Namespace) -> int:
         if failure is not None and failure.hint:
             print(fit_width(f"  try: {failure.hint}"), file=sys.stderr)
         return int(failure.exit_code) if failure and failure.exit_code else int(ExitCode.INPUT)
+    if args.flight:
+        from gcs_magcal.session.flight import calibrate_flight
+
+        if args.upload is not None:  # the writer does not yet wait for disarm (issue 12)
+            print(fit_width("error: --flight does not upload yet; use --export-param and write the file "
+                            "with the vehicle disarmed"), file=sys.stderr)
+            return int(ExitCode.USAGE)
+        extra["flight"] = calibrate_flight(session, recording)
+    elif _is_flight_log(session):
+        extra["flight_log"] = True
+        print(fit_width("note: this is a flight log; --flight calibrates from it"), file=out)
     if args.upload is None:
         if export_param is not None or export_qgc is not None:
             if session.plan is None:
@@ -92,3 +109,27 @@ def run(args: argparse.Namespace) -> int:
         failure = result.session.failure
         print(fit_width(f"error: {failure.reason}" + (f"\n  try: {failure.hint}" if failure.hint else "")), file=out)
     return result.exit_code
+
+
+def _is_flight_log(session: object) -> bool:
+    """The positions climbed: a flight (:data:`gcs_magcal.session.flight.FLIGHT_CLIMB_M`)."""
+    from gcs_magcal.session.flight import FLIGHT_CLIMB_M
+
+    span = getattr(session, "altitude_range_m", None)
+    return span is not None and span[1] - span[0] >= FLIGHT_CLIMB_M
+
+
+@contextlib.contextmanager
+def reading_progress(path: Path) -> Iterator[Callable[[float], None] | None]:
+    """A progress bar with the time left while the recording is read, on stderr when it is a
+    terminal (never on stdout, which may carry the JSON report); None otherwise."""
+    if not sys.stderr.isatty():
+        yield None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    with Progress(TextColumn(f"reading {path.name}"), BarColumn(), TextColumn("{task.percentage:>3.0f} %"),
+                  TimeRemainingColumn(), console=Console(file=sys.stderr), transient=True) as bar:
+        task = bar.add_task("read", total=1.0)
+        yield lambda fraction: bar.update(task, completed=fraction)

@@ -398,7 +398,11 @@ class OnboardLog:
         if len(self.events) < 1000:
             self.events.append(event)
         if kind == "report" and event.compass_id is not None and int(data.get("cal_status", 0)) >= MAG_CAL_SUCCESS:
-            self.results[int(event.compass_id)] = OnboardResult.from_data(event.compass_id, data, event.time_us)
+            result = OnboardResult.from_data(event.compass_id, data, event.time_us)
+            self.results[int(event.compass_id)] = result
+            if self.attempts and self.attempts[-1]["outcome"] in ("not finished", "success"):
+                self.attempts[-1]["outcome"] = "success" if all(r.succeeded for r in self.results.values()) \
+                    else "failed"
         elif kind == "started":
             self.results.clear()
             self.progress.clear()
@@ -407,12 +411,16 @@ class OnboardLog:
             self.attempts.append({"outcome": "not finished", "reason": None, "started_us": event.time_us})
         elif kind == "accepted":
             self.state = "accepted"
+            if self.attempts:
+                self.attempts[-1]["outcome"] = "accepted"
             compasses = data.get("compasses")
             if compasses is None:
                 self.accepted_all = True
             else:
                 self.accepted_ids |= {int(c) for c in compasses}
         elif kind in ("cancelled", "done", "failed", "refused"):
+            if kind == "cancelled" and self.state not in ("started", "accepted") and not self.results:
+                return  # a cancel with nothing running (a ground station clearing stale reports)
             self.state = kind
             self.reason = str(data.get("reason") or ("" if kind in ("cancelled", "done") else event.text))
             if not self.attempts or self.attempts[-1]["outcome"] != "not finished":

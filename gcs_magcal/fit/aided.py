@@ -58,10 +58,9 @@ MOTOR_KINDS = ("current", "throttle")
 INCLINATION_PRIOR_STD_DEG = 1.0
 #: the inclination counts as measured when the data shrink its prior σ by at least this factor
 _MEASURED_RATIO = 0.5
-#: Levenberg–Marquardt iterates on at most this many samples, then polishes on every one
-_SUBSAMPLE = 20_000
+#: Levenberg–Marquardt iterates on at most this many samples, then takes one Gauss–Newton step on all
+_SUBSAMPLE = 10_000
 _MAX_ITER = 50
-_POLISH_ITER = 4
 _TOL = 1e-10
 #: reweighting rounds at least (σ per sample depends on θ through A's gain)
 _MIN_ROUNDS = 3
@@ -185,40 +184,66 @@ class _Problem:
         return b, a, k, float(theta[-1])
 
     def system(self, theta: NDArray[np.float64], xt: NDArray[np.float64], gt: NDArray[np.float64],
-               t: NDArray[np.float64], sigma: tuple[float, Any], jacobian: bool = True
+               t: NDArray[np.float64], sigma: tuple[Any, Any], jacobian: bool = True
                ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
-        """Residuals (2N + 1,) [r_n/σ_n, r_v/σ_v, prior] and, if asked, their Jacobian (p, 2N + 1).
+        """Residuals (2N + 1,) [d_n/σ_n, d_v/σ_v, prior] and, if asked, their Jacobian (p, 2N + 1).
 
-        σ (two arrays of N) is held: reweighting is the caller's (:func:`_sigma`)."""
+        d = r / |∇_raw r| is each equation's residual in raw-sensor units (Sampson): |A ĉ| for
+        the norm, |A ĝ| for the vertical. In corrected units a smaller A would shrink the noise
+        and the fit would be biased towards it (by 6 % on a flight's near-planar samples).
+        σ (raw units, scalars or N-arrays) is held; :func:`_sigma` re-estimates it."""
         b, a, k, inc = self.unpack(theta)
         v = xt - b[:, None] - k[:, None] * t
         c = a @ v
         nc = np.sqrt(np.einsum("in,in->n", c, c))
-        s = np.einsum("in,in->n", c, gt)
+        u_n = c / nc
+        au_n, au_v = a @ u_n, a @ gt  # A symmetric: ∂(uᵀ A v)/∂b = −A u
+        w_n = 1.0 / (np.sqrt(np.einsum("in,in->n", au_n, au_n)) * sigma[0])
+        w_v = 1.0 / (np.sqrt(np.einsum("in,in->n", au_v, au_v)) * sigma[1])
         n = xt.shape[1]
-        sn, sv = sigma  # per sample
         r = np.empty(2 * n + 1)
-        r[:n] = (nc - self.h_ut) / sn
-        r[n:2 * n] = (s - self.h_ut * math.sin(inc)) / sv
+        r[:n] = (nc - self.h_ut) * w_n
+        r[n:2 * n] = (np.einsum("in,in->n", c, gt) - self.h_ut * math.sin(inc)) * w_v
         r[-1] = (inc - self.inc0) / self.inc_std
         if not jacobian:
             return r, None
+        # d = f w, w = 1/(g σ): ∂d = w ∂f − d ∂g/g. Norm: g = |q|, q = A ĉ, q̂ = q/g,
+        # p = (I − ĉĉᵀ) A q̂ / |c|: ∂g = q̂ᵀ dA ĉ + pᵀ dA v − (A p)ᵀ (db + t dk). Vertical: g = |A ĝ|,
+        # ∂g = q̂ᵀ dA ĝ. Without ∂g a flight's flat valley (offset z, A's scale, inclination) pulls
+        # the solution towards a smaller A.
+        q_n = au_n * (w_n * sigma[0])
+        p_n = (a @ q_n - u_n * np.einsum("in,in->n", u_n, a @ q_n)) / nc
+        q_v = au_v * (w_v * sigma[1])
+        d_n, d_v = r[:n] * (w_n * sigma[0]), r[n:2 * n] * (w_v * sigma[1])  # d/g
+        ap_n = a @ p_n
         jac = np.zeros((self.n_params, 2 * n + 1))
         ns = self.basis.shape[1]
-        for rows, u, sd in ((slice(0, n), c / nc, sn), (slice(n, 2 * n), gt, sv)):
-            au = a @ u  # A symmetric: ∂(uᵀ A v)/∂b = −A u
-            jac[:3, rows] = -au / sd
-            sym = np.stack([u[0] * v[0], u[1] * v[1], u[2] * v[2], u[0] * v[1] + u[1] * v[0],
-                            u[0] * v[2] + u[2] * v[0], u[1] * v[2] + u[2] * v[1]])
-            jac[3:3 + ns, rows] = self.basis.T @ sym / sd
-            if self.fit_motor:
-                jac[3 + ns:6 + ns, rows] = -au * t / sd
-        jac[-1, n:2 * n] = -self.h_ut * math.cos(inc) / sv
+        jac[:3, :n] = -au_n * w_n + d_n * ap_n
+        jac[:3, n:2 * n] = -au_v * w_v
+        # sym(·, ·) is bilinear: w sym(ĉ, v) − d (sym(q̂, ĉ) + sym(p, v)) = sym(wĉ − dp, v) − sym(dq̂, ĉ)
+        shape = (_sym(u_n * w_n - d_n * p_n, v) - _sym(d_n * q_n, u_n),
+                 _sym(gt * w_v, v) - _sym(d_v * q_v, gt))
+        for rows, entries in zip((slice(0, n), slice(n, 2 * n)), shape, strict=True):
+            jac[3:3 + ns, rows] = entries if ns == 6 else self.basis.T @ entries
+        if self.fit_motor:
+            jac[3 + ns:6 + ns, :n] = jac[:3, :n] * t
+            jac[3 + ns:6 + ns, n:2 * n] = jac[:3, n:2 * n] * t
+        jac[-1, n:2 * n] = -self.h_ut * math.cos(inc) * w_v
         jac[-1, -1] = 1.0 / self.inc_std
         return r, jac
 
 
-def _solve(p: _Problem, theta: NDArray[np.float64], xt: NDArray, gt: NDArray, t: NDArray, sigma: tuple[float, Any],
+def _sym(a: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
+    """aᵀ E_jk c per sample for the six symmetric unit matrices (xx, yy, zz, xy, xz, yz): (6, N)."""
+    out = np.empty((6, a.shape[1]))
+    np.multiply(a, c, out=out[:3])
+    out[3] = a[0] * c[1] + a[1] * c[0]
+    out[4] = a[0] * c[2] + a[2] * c[0]
+    out[5] = a[1] * c[2] + a[2] * c[1]
+    return out
+
+
+def _solve(p: _Problem, theta: NDArray[np.float64], xt: NDArray, gt: NDArray, t: NDArray, sigma: tuple[Any, Any],
            max_iter: int) -> tuple[NDArray[np.float64], int]:
     """Levenberg–Marquardt with the σ held; returns θ and the iterations."""
     r, j = p.system(theta, xt, gt, t, sigma)
@@ -230,7 +255,11 @@ def _solve(p: _Problem, theta: NDArray[np.float64], xt: NDArray, gt: NDArray, t:
         grad = j @ r
         improved = False
         while lam < 1e8:
-            step = np.linalg.lstsq(info + lam * np.diag(np.diag(info) + 1e-12), -grad, rcond=None)[0]
+            try:
+                step = np.linalg.solve(info + lam * np.diag(np.diag(info) + 1e-12), -grad)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
             new = theta + step
             r_new, _ = p.system(new, xt, gt, t, sigma, jacobian=False)
             cost_new = float(r_new @ r_new)
@@ -262,7 +291,7 @@ def _linear_start(x: NDArray, g: NDArray, t: NDArray | None, h_ut: float, b_down
     m[n:, :n_bk] = np.hstack(cols_s) / (2 * h_ut)
     m[n:, n_bk:] = np.column_stack(extra) / (2 * h_ut)
     rhs = np.r_[np.einsum("ij,ij->i", g, x) - b_down, (np.einsum("ij,ij->i", x, x) - h_ut**2) / (2 * h_ut)]
-    sol = np.linalg.lstsq(m, rhs, rcond=None)[0]
+    sol = np.linalg.lstsq(m.T @ m, m.T @ rhs, rcond=None)[0]  # normal equations: N can be large
     return sol[:n_bk]
 
 
@@ -315,22 +344,19 @@ def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLi
         for name in models:
             if len(xs) < _MIN_SAMPLES[name]:
                 continue
-            p = _Problem(name, fm, h_ut, inc0, inc_std)
             try:
-                cand = _fit_model(p, xs, gn, ts, noise_std, robust)
+                cand = _fit_model(_Problem(name, fm, h_ut, inc0, inc_std), xs, gn, ts, noise_std, robust)
             except NotPositiveDefiniteError:
                 continue
+            if fm and not _motor_determined(cand, ts, h_ut):
+                note = (f"the {motor_kind} varied too little to separate the motor term from the offset "
+                        f"(k uncertain by {np.max(cand.cov_motor_std):.2g} µT/{_UNIT[motor_kind]}); it is "
+                        f"left out and the offset holds it at the mean {motor_kind}")
+                break  # a smaller model would not separate it either
             last = cand
             if model != "auto" or cand.worst_rel <= select.REL_STD_MAX:
                 chosen = cand
                 break
-        if chosen is not None and fm and not _motor_determined(chosen, ts, h_ut):
-            std = chosen.cov_motor_std
-            note = (f"the current varied too little to separate the motor term from the offset "
-                    f"(k uncertain by {np.max(std):.2g} µT/{_UNIT[motor_kind]}); it is left out and the "
-                    f"offset holds it at the mean {motor_kind}")
-            chosen = None
-            continue
         if chosen is not None:
             break
     if chosen is None:
@@ -393,24 +419,29 @@ def _fit_model(p: _Problem, x: NDArray, g: NDArray, t: NDArray | None, noise_std
             break
         mask = new
     xt, gt = np.ascontiguousarray(x.T), np.ascontiguousarray(g.T)
-    if len(work) < n:  # polish on every sample
-        mask = _inliers(_raw_residuals(p, theta, xt, gt, tt)) if robust else np.ones(n, dtype=bool)
-        sigma = _sigma(p, theta, xt, gt, tt, noise_std)
-        theta, it = _solve(p, theta, xt[:, mask], gt[:, mask], tt[mask], _masked(sigma, mask), _POLISH_ITER)
-        it_total += it
-    else:
-        full = np.zeros(n, dtype=bool)
-        full[work[mask]] = True
-        mask = full
-    sigma = _sigma(p, theta, xt, gt, tt, noise_std)
-    _r, j = p.system(theta, xt[:, mask], gt[:, mask], tt[mask], _masked(sigma, mask))
-    cov = np.linalg.pinv(j @ j.T)
+    full_mask = np.zeros(n, dtype=bool)
+    full_mask[work[mask]] = True
+    res = _raw_residuals(p, theta, xt, gt, tt)
+    if len(work) < n:  # every sample: its inliers, and one Gauss–Newton step from the subsample's optimum
+        full_mask = _inliers(res) if robust else np.ones(n, dtype=bool)
+    sigma = _masked(_sigma_of(res, noise_std), full_mask)
+    xm, gm, tm = xt[:, full_mask], gt[:, full_mask], tt[full_mask]
+    r, j = p.system(theta, xm, gm, tm, sigma)
+    info = j @ j.T
+    cov = np.linalg.pinv(info)
+    if len(work) < n:
+        step = -cov @ (j @ r)
+        r_new, _ = p.system(theta + step, xm, gm, tm, sigma, jacobian=False)
+        if float(r_new @ r_new) <= float(r @ r):
+            theta = theta + step
+            it_total += 1
+    mask = full_mask
     _b, a, _k, _inc = p.unpack(theta)
     if np.linalg.eigvalsh(a)[0] <= 0:
         raise NotPositiveDefiniteError("the fitted matrix is not positive definite", _COVERAGE_HINT)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     worst = max(float(std[:3].max()) / p.h_ut, float(std[3:3 + ns].max()))
-    sn_raw = float(np.sqrt(np.mean(_raw_residuals(p, theta, xt[:, mask], gt[:, mask], tt[mask])[0] ** 2)))
+    sn_raw = float(np.sqrt(np.mean(_raw_residuals(p, theta, xm, gm, tm)[0] ** 2)))
     return _Cand(p, theta, cov, mask, sn_raw if noise_std is None else noise_std, worst, it_total)
 
 
@@ -420,42 +451,33 @@ def _masked(sigma: tuple[NDArray, NDArray], mask: NDArray[np.bool_]) -> tuple[ND
 
 def _raw_residuals(p: _Problem, theta: NDArray, xt: NDArray, gt: NDArray, t: NDArray
                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Both equations' residuals in raw-sensor units: r / |∇_raw r| (Sampson), i.e. divided by
-    |A ĉ| for the norm and |A ĝ| for the vertical. Measured in corrected units a smaller A would
-    shrink the noise and bias the fit towards it."""
+    """Both equations' residuals in raw-sensor units (µT)."""
     n = xt.shape[1]
-    ones = np.ones(n)
-    r, _ = p.system(theta, xt, gt, t, (ones, ones), jacobian=False)
-    gain_n, gain_v = _gains(p, theta, xt, gt, t)
-    return r[:n] / gain_n, r[n:2 * n] / gain_v
-
-
-def _gains(p: _Problem, theta: NDArray, xt: NDArray, gt: NDArray, t: NDArray
-           ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    b, a, k, _inc = p.unpack(theta)
-    c = a @ (xt - b[:, None] - k[:, None] * t)
-    u = c / np.sqrt(np.einsum("in,in->n", c, c))
-    au, ag = a @ u, a @ gt
-    return np.sqrt(np.einsum("in,in->n", au, au)), np.sqrt(np.einsum("in,in->n", ag, ag))
+    r, _ = p.system(theta, xt, gt, t, (1.0, 1.0), jacobian=False)
+    return r[:n], r[n:2 * n]
 
 
 def _sigma(p: _Problem, theta: NDArray, xt: NDArray, gt: NDArray, t: NDArray, noise_std: float | None
            ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Per-sample σ of each equation (corrected units) at θ: the raw noise times the gain.
+    return _sigma_of(_raw_residuals(p, theta, xt, gt, t), noise_std)
 
-    The norm's raw σ is the sensor's noise (one value, or ``noise_std``). The vertical's is
-    estimated per window of :data:`_ATTITUDE_WINDOW` consecutive samples, never below the
-    norm's: it also carries the attitude's error (B_h per radian of tilt), and an EKF's tilt
-    error comes in stretches (after a wrong heading, during accelerations), so a window that
-    disagrees weighs less."""
-    rn, rv = _raw_residuals(p, theta, xt, gt, t)
+
+def _sigma_of(res: tuple[NDArray[np.float64], NDArray[np.float64]], noise_std: float | None
+              ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-sample σ of each equation (raw units) from its residuals.
+
+    The norm's is the sensor's noise (one value, or ``noise_std``). The vertical's is estimated
+    per window of :data:`_ATTITUDE_WINDOW` consecutive samples, never below the norm's: it also
+    carries the attitude's error (B_h per radian of tilt), and an EKF's tilt error comes in
+    stretches (after a wrong heading, during accelerations), so a window that disagrees weighs
+    less."""
+    rn, rv = res
     n = len(rn)
     sn = noise_std if noise_std is not None else max(float(np.sqrt(np.mean(rn**2))), 1e-6)
     starts = np.arange(0, n, _ATTITUDE_WINDOW)
     sizes = np.diff(np.r_[starts, n])
     sv = np.repeat(np.sqrt(np.add.reduceat(rv**2, starts) / sizes), sizes)
-    gain_n, gain_v = _gains(p, theta, xt, gt, t)
-    return sn * gain_n, np.maximum(sv, sn) * gain_v
+    return np.full(n, sn), np.maximum(sv, sn)
 
 
 def _inliers(r: tuple[NDArray[np.float64], NDArray[np.float64]]) -> NDArray[np.bool_]:

@@ -35,7 +35,7 @@ import numpy as np
 
 from gcs_magcal.errors import InputError
 from gcs_magcal.session import events as ev
-from gcs_magcal.session.recording import Recording
+from gcs_magcal.session.recording import Recording, is_simulator_param
 
 _MG_TO_UT = 0.1
 _MOTOR_COLUMNS = (("MOX", "MOY", "MOZ"), ("MOfsX", "MOfsY", "MOfsZ"))
@@ -134,6 +134,8 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
     for msg in messages:
         kind = msg.get_type()
         if kind == "PARM":
+            if is_simulator_param(str(msg.Name)):
+                continue
             params[str(msg.Name)] = float(msg.Value)
             in_log.add(str(msg.Name))
         else:
@@ -163,8 +165,9 @@ def events(recording: Recording, *, progress: Callable[[float], None] | None = N
             progress(messages.fraction)
         kind = msg.get_type()
         if kind == "PARM":
-            params[str(msg.Name)] = float(msg.Value)
-            yield ev.ParamEvent(str(msg.Name), float(msg.Value))
+            if not is_simulator_param(str(msg.Name)):
+                params[str(msg.Name)] = float(msg.Value)
+                yield ev.ParamEvent(str(msg.Name), float(msg.Value))
         elif kind == "GPS":
             if int(getattr(msg, "Status", 0)) >= 3 and (msg.Lat, msg.Lng) != (0, 0):
                 yield ev.PositionEvent(float(msg.Lat), float(msg.Lng), float(msg.Alt))

@@ -179,6 +179,7 @@ class CalibrationSession:
         self.attitude_log: list[tuple[int, NDArray[np.float64]]] = []  # (vehicle µs, q) for the rotation check
         self.rotation_checks: dict[int, Any] = {}  # gcs_magcal.rotation_check.RotationCheck per compass
         self.position: tuple[float, float, float] | None = None
+        self.altitude_range_m: tuple[float, float] | None = None  # lowest, highest position seen
         self.field_ned_ut = field_ned_ut
         self.outcomes: list[CompassOutcome] = []
         self.plan: Any = None  # gcs_magcal.upload.plan.UploadPlan of the accepted compasses
@@ -381,6 +382,9 @@ class CalibrationSession:
         self._go(State.COLLECT, f"calibrating compass {', '.join(map(str, sorted(self.tracks)))}")
 
     def _on_position(self, event: ev.PositionEvent) -> None:
+        if np.isfinite(event.alt_m) and (event.lat_deg, event.lon_deg) != (0.0, 0.0):
+            low, high = self.altitude_range_m or (event.alt_m, event.alt_m)
+            self.altitude_range_m = (min(low, event.alt_m), max(high, event.alt_m))  # a flight climbs
         if self.position is None and np.isfinite([event.lat_deg, event.lon_deg]).all() \
                 and (event.lat_deg, event.lon_deg) != (0.0, 0.0):
             from gcs_magcal.geomag import earth_field

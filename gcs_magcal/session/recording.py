@@ -25,6 +25,21 @@ from typing import Any
 from gcs_magcal.errors import InputError
 
 _DATAFLASH_MAGIC = b"\xa3\x95"
+_SIMULATOR_PREFIX = "SIM_"
+
+
+def is_simulator_param(name: str) -> bool:
+    """ArduPilot SITL's own parameters (``SIM_*``: the simulator's truth, not the vehicle's):
+    the readers leave them out, so nothing outside ``gcs_magcal.sim`` ever reads them."""
+    return name.startswith(_SIMULATOR_PREFIX)
+
+
+def is_simulator_message(msg: Any) -> bool:
+    """A PARAM_VALUE / PARAM_SET of a simulator parameter (see :func:`is_simulator_param`)."""
+    name = getattr(msg, "param_id", None)
+    if isinstance(name, bytes):
+        name = name.decode("ascii", "replace")
+    return isinstance(name, str) and is_simulator_param(name)
 
 
 @dataclass
@@ -97,7 +112,7 @@ def read_params_file(path: str | Path) -> dict[str, float]:
         raise InputError(f"the parameter file {path} does not exist" if not path.exists()
                          else f"{path} is not a parameter file", hint="give the .param / .params file saved "
                                                                       "from this vehicle")
-    return read_param_file(path)
+    return {k: v for k, v in read_param_file(path).items() if not is_simulator_param(k)}
 
 
 def scan(path: str | Path, *, params_file: str | Path | None = None) -> Recording:

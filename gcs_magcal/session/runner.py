@@ -29,6 +29,7 @@ from gcs_magcal.errors import ExitCode, GcsMagcalError, LinkError
 from gcs_magcal.report import build_report, fit_width, format_report
 from gcs_magcal.session import events as ev
 from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
+from gcs_magcal.session.onboard_driver import CHOICES, OnboardDriver, ask_choice, default_choice, offer_reboot
 from gcs_magcal.session.sources import AUX_MESSAGE_IDS, MessageEvents, message_types
 from gcs_magcal.session.store import (
     TLOG_NAME,
@@ -64,6 +65,7 @@ class LiveOptions:
     signing_key: bytes | Path | None = None  # MAVLink 2 signing (32 bytes, or a key file)
     export_param: Path | None = None  # write the accepted plan as a Mission Planner .param file
     export_qgc: Path | None = None  # … and/or as a QGroundControl .params file
+    onboard: bool = False  # --onboard: run the autopilot's own calibrator beside our fit
 
 
 @dataclass
@@ -120,8 +122,11 @@ class SessionRunner:
     def __init__(self, options: LiveOptions, *, out: IO[str] | None = None, views: list[Any] | None = None,
                  advice_observers: list[Callable[[Any], None]] | None = None,
                  prompt: Callable[[str], bool | None] = ask_yes_no, stdin: IO[str] | None = None,
-                 truth: Callable[[CalibrationSession], dict[int, dict[str, Any]]] | None = None) -> None:
+                 truth: Callable[[CalibrationSession], dict[int, dict[str, Any]]] | None = None,
+                 choose: Callable[[str, tuple[str, ...], str], str | None] = ask_choice) -> None:
         self.options = options
+        self.choose = choose  # --onboard: which result to keep (onboard / ours / cancel)
+        self.onboard: OnboardDriver | None = None
         self.out = out or sys.stderr
         self.say = _say_to(self.out)
         self.views = list(views or [])
@@ -179,6 +184,7 @@ class SessionRunner:
         except GcsMagcalError as err:
             session.fail(str(err), err.hint, int(err.exit_code))
         finally:
+            self._finish_onboard()
             self._close()
         return self._result()
 
@@ -270,7 +276,7 @@ class SessionRunner:
 
     def _resume_one(self, tlog: Path, count: Callable[[], int]) -> None:
         """Re-read one earlier tlog's samples (un-applied with the calibration in force then)."""
-        from gcs_magcal.replay import recording_events, scan
+        from gcs_magcal.session.recording import scan, single_events
 
         session = self.session
         assert session is not None
@@ -286,7 +292,7 @@ class SessionRunner:
                                 hint="resume only on the vehicle the tlog was recorded with")
         n_before = count()
         with Ticker(self.out, lambda: f"re-reading {tlog} … {count() - n_before} samples"):
-            for event in recording_events(recording):
+            for event in single_events(recording):
                 if isinstance(event, ev.SampleEvent | ev.AttitudeEvent | ev.PositionEvent):
                     session.handle(event)
                 if session.state is not State.COLLECT:
@@ -300,6 +306,9 @@ class SessionRunner:
         rates[AUX_MESSAGE_IDS["GLOBAL_POSITION_INT"]] = 1.0
         if firmware.name == "px4":
             rates[AUX_MESSAGE_IDS["MAG_CAL_REPORT"]] = 1.0  # says which sensor sits in which CAL_MAG slot
+        elif self.options.onboard:  # ArduPilot's calibrator speaks only through these
+            rates[AUX_MESSAGE_IDS["MAG_CAL_PROGRESS"]] = 10.0
+            rates[AUX_MESSAGE_IDS["MAG_CAL_REPORT"]] = 2.0
         for msg_id, rate in rates.items():
             self.link.set_message_rate(msg_id, rate)
 
@@ -317,6 +326,9 @@ class SessionRunner:
                                target_system=self.link.target_system)
         with self.link.subscribe(message_types(session.firmware), maxsize=50_000, any_system=True) as sub:
             self._request_streams()
+            if self.options.onboard:
+                self.onboard = OnboardDriver(self.link, session, say=self.say)
+                self.onboard.start()
             if self._stdin_is_tty():
                 self._hint = "Enter: stop and fit now · Ctrl-C: abort (nothing is written)"
                 self.say("turn the vehicle as the screen says; press Enter to stop early, Ctrl-C to abort")
@@ -342,6 +354,11 @@ class SessionRunner:
                     if self._live_start_us is None and isinstance(event, ev.SampleEvent):
                         self._live_start_us = int(event.sample.time_us)
                     session.handle(event)
+                if self.onboard is not None:
+                    self.onboard.update()
+                    if self.onboard.overdue() and session.state is State.COLLECT:
+                        session.handle(ev.StopCollect(f"the onboard calibrator did not finish within "
+                                                      f"{self.onboard.wait_s:g} s of full coverage"))
             elif now - last_message > self.options.link_lost_timeout_s:
                 self._link_silent = True
                 session.handle(ev.LinkLostEvent(f"nothing heard for {self.options.link_lost_timeout_s:g} s"))
@@ -350,7 +367,8 @@ class SessionRunner:
                 last_status = now
                 quiet_s = now - last_message
                 self._message = (f"no data from the vehicle for {quiet_s:.0f} s — check the link"
-                                 if quiet_s > 2.0 else self._hint)
+                                 if quiet_s > 2.0 else self.onboard.status_line() if self.onboard is not None
+                                 else self._hint)
                 self._publish()
                 if self._enter_pressed():
                     session.handle(ev.StopCollect("the pilot pressed Enter"))
@@ -429,6 +447,9 @@ class SessionRunner:
     def _review(self) -> None:
         session = self.session
         assert session is not None
+        if self.onboard is not None:
+            self._review_onboard()
+            return
         print(format_report(self._report(final=False)), file=self.out, flush=True)
         self._export()
         if session.plan is None:
@@ -444,6 +465,59 @@ class SessionRunner:
             self.say("not asking: no terminal. Re-run with --yes to upload unattended; nothing was written.")
             answer = False
         session.handle(ev.ReviewDecision(bool(answer)))
+
+    def _review_onboard(self) -> None:
+        """--onboard: keep the autopilot's result, upload ours (the normal gate / backup / verified
+        write), or neither; the default is the one with the lower predicted heading error
+        (``onboard_driver.default_choice``); ``--yes`` takes it, no terminal means neither."""
+        session, driver = self.session, self.onboard
+        assert session is not None and driver is not None
+        driver.update()
+        report = self._report(final=False)
+        print(format_report(report), file=self.out, flush=True)
+        self._export()
+        onboard_ok = driver.state == "finished" and all(
+            (c.get("onboard") or {}).get("status") == "success" for c in report["compasses"])
+        choices = tuple(c for c in CHOICES if (c != "onboard" or onboard_ok) and (c != "ours" or session.plan))
+        default = default_choice(report["compasses"])
+        default = default if default in choices else "cancel"
+        if self.options.yes:
+            choice: str | None = default
+        else:
+            choice = self.choose("Keep which calibration (onboard: the autopilot's, ours: upload our fit)?",
+                                 choices, default)
+            if choice is None:
+                self.say("not asking: no terminal. Re-run with --yes to take the default; nothing was written.")
+                choice = "cancel"
+        driver.choice = choice
+        self.say(f"keeping: {choice} (default {default})")
+        if choice == "onboard":
+            if not driver.accept():
+                session.fail("the autopilot did not keep its own result", exit_code=int(ExitCode.UPLOAD))
+                return
+            session.handle(ev.ReviewDecision(False, "the pilot kept the autopilot's own result"))
+        elif choice == "ours":
+            driver.cancel("our fit is uploaded instead", restore=False)
+            session.handle(ev.ReviewDecision(True))
+        else:
+            driver.cancel("the pilot kept neither result")
+            session.handle(ev.ReviewDecision(False, "the pilot kept neither result; nothing was written"))
+
+    def _finish_onboard(self) -> None:
+        """Leave no onboard run going (Ctrl-C, an error, the end), then say whether the autopilot
+        needs a reboot before it will arm and offer it (after a yes, only when disarmed)."""
+        session = self.session
+        if session is None or self.link is None or self._link_silent or getattr(self.link, "lost", False):
+            return
+        try:
+            if self.onboard is not None:
+                self.onboard.close("interrupted" if self._interrupted else "the session ended")
+            if offer_reboot(self.link, session.onboard, say=self.say, prompt=self.prompt) and self.onboard:
+                self.onboard.rebooted = True
+        except (GcsMagcalError, OSError) as err:
+            self.say(f"WARNING: could not finish the onboard calibration cleanly ({err})")
+        except KeyboardInterrupt:
+            self._interrupted = True
 
     def _export(self) -> None:
         """Write the accepted plan to the export files asked for (before the yes/no, so declining
@@ -562,6 +636,8 @@ class SessionRunner:
         truth = self.truth(session) if self.truth is not None else {}
         for outcome in session.outcomes:
             outcome.truth = truth.get(outcome.instance)
+            if session.onboard.seen:  # --onboard: accepted or cancelled since the fit
+                outcome.onboard = session.onboard.summary(session.firmware, session.params, outcome.instance)
         extra: dict[str, Any] = {"state": session.state.value, "source": self.options.url,
                                  "session_dir": str(self.folder), "tlog": str(self.tlog)}
         if self.options.resume is not None:
@@ -576,6 +652,8 @@ class SessionRunner:
             extra["verify"] = [c.to_dict() for c in self._verify_checks]
         if session.failure is not None:
             extra["error"] = session.failure.reason
+        if self.onboard is not None:
+            extra["onboard_run"] = self.onboard.to_dict()
         uploaded = self._write_report is not None and self._write_report.ok and not (
             session.state is State.FAILED and self._interrupted)
         verified = session.verify_result is not None and session.verify_result.ok

@@ -33,7 +33,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from gcs_magcal.errors import GcsMagcalError, InputError
 from gcs_magcal.session import events as ev
-from gcs_magcal.session.recording import Recording
+from gcs_magcal.session.recording import Recording, is_simulator_message, is_simulator_param
 
 #: decoded in bulk besides the magnetometers (what MessageEvents / MagDecoder do with them is
 #: mirrored in _StateColumns); every other type the session reads is decoded one by one
@@ -150,6 +150,8 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
         bad += n_bad
         names = _param_names(cols["param_id"])
         for name, value, kind in zip(names, cols["param_value"].tolist(), cols["param_type"].tolist(), strict=True):
+            if is_simulator_param(name):
+                continue
             params[name] = firmware.param_from_wire(float(value), int(kind))
             in_log.add(name)
         own = cols["compid"] == component
@@ -205,7 +207,7 @@ class _Reader:
             start = cut
             if index is not None:
                 msg = frames.one(index)
-                if msg is not None:
+                if msg is not None and not is_simulator_message(msg):
                     yield from self.source.events(msg)
 
     def _bulk_rows(self, frames: _Frames, target: int) -> dict[str, np.ndarray]:
@@ -381,6 +383,7 @@ def reference_events(recording: Recording) -> Iterator[Any]:
                                target_system=link.target_system, params=recording.initial_params)
         with link.subscribe(message_types(firmware), maxsize=100_000, any_system=True) as sub:
             while (msg := sub.get(timeout_s=5.0)) is not None:
-                yield from source.events(msg)
+                if not is_simulator_message(msg):
+                    yield from source.events(msg)
     finally:
         link.close()

@@ -43,14 +43,14 @@ def _section_corners() -> NDArray[np.float64]:
     return np.array(corners)  # (80, 3 corners, 3 axes)
 
 
-#: per section, the matrix whose product with v gives v's weights on the three corners
-_WEIGHTS = np.linalg.inv(np.transpose(_section_corners(), (0, 2, 1)))
+#: per section, the rows whose products with v give v's weights on the three corners, stacked (240, 3)
+_WEIGHTS = np.linalg.inv(np.transpose(_section_corners(), (0, 2, 1))).reshape(3 * SECTION_COUNT, 3)
 
 
 def sections(vectors: ArrayLike) -> NDArray[np.int64]:
     """Section index (0..79) of each direction (N, 3); -1 for a zero vector."""
     v = np.atleast_2d(np.asarray(vectors, dtype=float))
-    weights = np.einsum("sij,nj->nsi", _WEIGHTS, v)  # (N, 80, 3)
+    weights = (v @ _WEIGHTS.T).reshape(len(v), SECTION_COUNT, 3)
     inside = np.all(weights >= 0.0, axis=2)
     found = inside.any(axis=1) & (np.linalg.norm(v, axis=1) > 0.0)
     return np.where(found, inside.argmax(axis=1), -1)

@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs_magcal.sim import geodesic
-from gcs_magcal.sim.frames import SENSOR_ROTATIONS_DEG, quat_from_euler, quat_to_dcm, sensor_rotation
+from gcs_magcal.sim.frames import SENSOR_ROTATIONS_DEG, sensor_rotation
 from gcs_magcal.sim.outbox import Outbox
 from gcs_magcal.sim.params import ParamStore
 from gcs_magcal.sim.params_ardupilot import INDEX_NONE, param_value
@@ -192,18 +192,20 @@ class CompassCalibrator:
     def new_sample(self, raw_body_mg: NDArray[np.float64], euler_rad: tuple[float, float, float], now_s: float) -> None:
         if self.status == WAITING_TO_START and now_s - self._start_s >= self._delay_s:
             self.status = RUNNING_STEP_ONE
-        if self.status not in (RUNNING_STEP_ONE, RUNNING_STEP_TWO) or len(self._samples) >= NUM_SAMPLES:
+        n = len(self._samples)
+        if self.status not in (RUNNING_STEP_ONE, RUNNING_STEP_TWO) or n >= NUM_SAMPLES:
             return
-        sample = np.clip(np.round(np.asarray(raw_body_mg, dtype=float) * 8.0), -32767, 32767) / 8.0
-        if len(self._samples):
+        sample = np.array([max(-32767, min(32767, round(float(v) * 8.0))) / 8.0 for v in raw_body_mg])
+        if n:
             min_distance = self._params.radius * MIN_DISTANCE_FACTOR
-            if np.min(np.linalg.norm(self._samples - sample, axis=1)) < min_distance:
+            d = self._samples - sample
+            if float(np.einsum("ij,ij->i", d, d).min()) < min_distance * min_distance:
                 return
         roll, pitch, yaw = euler_rad
-        att = np.array([np.round(roll * 127 / math.pi), np.round(pitch * 127 / (math.pi / 2)),
-                        np.round(yaw * 127 / math.pi)])
+        att = [max(-127, min(127, round(a * s))) for a, s in ((roll, 127 / math.pi), (pitch, 127 / (math.pi / 2)),
+                                                              (yaw, 127 / math.pi))]
         self._samples = np.vstack([self._samples, sample])
-        self._attitudes = np.vstack([self._attitudes, np.clip(att, -127, 127)])
+        self._attitudes = np.vstack([self._attitudes, att])
         self._add_to_mask(sample[None, :])
         if len(self._samples) == NUM_SAMPLES:
             self._fit()
@@ -330,10 +332,13 @@ class CompassCalibrator:
         return float(np.mean(np.sum((earth - earth.mean(axis=0)) ** 2, axis=1)))
 
     def _attitude_dcms(self) -> NDArray[np.float64]:
-        """Body → earth rotation of each sample from its int8-quantised attitude."""
+        """Body → earth rotation Rz(yaw) · Ry(pitch) · Rx(roll) of each sample's int8-quantised attitude."""
         a = self._attitudes
-        angles = np.column_stack([a[:, 0] * math.pi / 127, a[:, 1] * (math.pi / 2) / 127, a[:, 2] * math.pi / 127])
-        return np.array([quat_to_dcm(quat_from_euler(*row)) for row in angles])
+        r, p, y = a[:, 0] * math.pi / 127, a[:, 1] * (math.pi / 2) / 127, a[:, 2] * math.pi / 127
+        cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+        return np.stack([np.stack([cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy], axis=1),
+                         np.stack([cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy], axis=1),
+                         np.stack([-sp, sr * cp, cr * cp], axis=1)], axis=1)
 
     def _calculate_orientation(self) -> bool:
         self._new_orientation = self._orientation

@@ -32,7 +32,7 @@ from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs_magcal.sim import firmware_ardupilot, firmware_px4, params_ardupilot, params_px4, telemetry
-from gcs_magcal.sim.frames import body_rate, quat_to_dcm, quat_to_euler
+from gcs_magcal.sim.frames import body_rate, quat_slerp, quat_to_dcm, quat_to_euler
 from gcs_magcal.sim.magnetometer import Magnetometer
 from gcs_magcal.sim.motion import Follow, make_motion
 from gcs_magcal.sim.onboard_ardupilot import OnboardCalibration
@@ -42,7 +42,8 @@ from gcs_magcal.sim.truth import AP_SUFFIX, complete_truth, generate_truth, load
 BOOT_TIME_S = 2.0  # silence after a reboot before the first heartbeat
 PARAM_STREAM_RATE_HZ = 1000.0
 _MAX_CATCH_UP_S = 0.5  # wall seconds: a stream further behind skips ahead instead of bursting
-CAL_SAMPLE_RATE_HZ = 50.0  # raw compass samples offered to the onboard calibrator (sim time)
+CAL_SAMPLE_RATE_HZ = 25.0  # raw compass samples offered to the onboard calibrator (sim time)
+_MAX_CAL_CATCH_UP_S = 2.0  # sim seconds of calibrator samples made up after a stalled tick
 PREARM_REPORT_PERIOD_S = 30.0  # ArduPilot repeats a failing pre-arm check this often while disarmed
 AUTOREBOOT_DELAY_S = 1.0  # cal_update waits 1 s before an onboard calibration's autoreboot
 
@@ -198,6 +199,7 @@ class SimVehicle:
         self._next_heartbeat_s = 0.0
         self._q = self._motion.attitude(0.0)
         self._q_time_s = 0.0
+        self._q_prev, self._q_prev_time_s = self._q, 0.0
         self._rate = np.zeros(3)
         self.armed = False
         self._next_cal_sample_s = 0.0
@@ -485,25 +487,31 @@ class SimVehicle:
             for target in self._channels if channel is None else [channel]:
                 if target in self._channels:
                     self._send(target, msg)
+        if self._reboot_at_s is not None and now >= self._reboot_at_s:  # after what was queued before it
+            self._reboot_at_s = None
+            self._reboot()
         self._flush(now)
 
     def _onboard_tick(self, now: float) -> None:
-        """Feed the onboard calibrator raw samples, autosave / autoreboot, repeat a failing pre-arm check."""
+        """Feed the onboard calibrator raw samples, autosave, plan an autoreboot, repeat a failing pre-arm check."""
         out = _Reply(self, None)
         if self.onboard is not None:
-            if self.onboard.running() and now >= self._next_cal_sample_s:
-                self._next_cal_sample_s = now + 1.0 / CAL_SAMPLE_RATE_HZ
-                field = self._field_body_ut()
-                euler = quat_to_euler(self._q)
+            self._next_cal_sample_s = max(self._next_cal_sample_s, now - _MAX_CAL_CATCH_UP_S)
+            while self.onboard.running() and self._next_cal_sample_s <= now:
+                # a fixed sample rate in sim time, whatever the loop's tick rate: the attitude in
+                # between two ticks is interpolated
+                t = self._next_cal_sample_s
+                self._next_cal_sample_s += 1.0 / CAL_SAMPLE_RATE_HZ
+                span = self._q_time_s - self._q_prev_time_s
+                q = self._q if span <= 0.0 else quat_slerp(self._q_prev, self._q,
+                                                           min(1.0, max(0.0, (t - self._q_prev_time_s) / span)))
+                field = self._field_body_ut(q)
+                euler = quat_to_euler(q)
                 for k, mag in enumerate(self.compasses.by_priority):
                     raw_body = self.compasses.raw_body_mg(k, mag.read(field))
-                    self.onboard.feed(k, raw_body, euler, now)
+                    self.onboard.feed(k, raw_body, euler, t)
             if self.onboard.update(out, [m.device_id for m in self.compasses.by_priority]):
-                self._reboot_at_s = now + AUTOREBOOT_DELAY_S
-        if self._reboot_at_s is not None and now >= self._reboot_at_s:
-            self._reboot_at_s = None
-            self._reboot()
-            return
+                self._reboot_at_s = self._now_s() + AUTOREBOOT_DELAY_S  # the fit may have taken a while
         if now - self._boot_s >= self._next_prearm_s:
             self._next_prearm_s += PREARM_REPORT_PERIOD_S
             failure = None if self.armed else self.prearm_failure()
@@ -546,14 +554,15 @@ class SimVehicle:
         dt = now - self._q_time_s
         if dt > 1e-4:
             self._rate = body_rate(self._q, q, dt)
+            self._q_prev, self._q_prev_time_s = self._q, self._q_time_s
             self._q, self._q_time_s = q, now
 
     def _state(self, now: float) -> telemetry.State:
         return telemetry.State(int((now - self._boot_s) * 1e6), self._q, self._rate, self.lat_deg, self.lon_deg,
                                self.alt_m)
 
-    def _field_body_ut(self) -> np.ndarray:
-        field = quat_to_dcm(self._q).T @ self.field_ned_ut
+    def _field_body_ut(self, q: np.ndarray | None = None) -> np.ndarray:
+        field = quat_to_dcm(self._q if q is None else q).T @ self.field_ned_ut
         for _, extra in self._disturbances:
             field = field + extra
         return field

@@ -266,11 +266,12 @@ class TerminalView:
         each once, not every second); nothing when it would repeat the line before."""
         line, advice = plain_line(status), plain_advice(status)
         last_line, last_advice = self._printed
-        new_advice = [a for a in advice if a not in last_advice]
-        if line.partition("] ")[2] == last_line.partition("] ")[2] and not new_advice:
-            return  # nothing but the clock moved
-        self._printed = (line, advice)
-        for text in (line, *new_advice):
+        lines = [a for a in advice if a not in last_advice]
+        if line.partition("] ")[2] != last_line.partition("] ")[2]:  # more than the clock moved
+            lines.insert(0, line)
+            last_line = line
+        self._printed = (last_line, advice)
+        for text in lines:
             self.console.print(text, markup=False, highlight=False, soft_wrap=True)
 
     def stop(self) -> None:

@@ -139,13 +139,44 @@ def _fmt(value: float, param_type: int) -> str:
     return f"{round(value)}" if param_type in _INT_TYPES else f"{value:.6g}"
 
 
+#: a flight fit's motor term per compass: (kind "current" | "throttle", k µT per A or per unit
+#: throttle in the fitting frame, the fit's matrix A) — see gcs_magcal.fit.aided
+MotorTerm = tuple[str, Any, Any]
+
+
+def motor_values(firmware: Any, params: Mapping[str, float], index: int, motor: MotorTerm) -> dict[str, float]:
+    """Parameter values of a motor compensation (the flight fit's raw = A⁻¹h + b + k t).
+
+    ArduPilot adds ``COMPASS_MOT · t`` after the correction (ardupilot.md §1): MOT = −A k, mG
+    per A (COMPASS_MOTCT 2) or mG at full throttle (1). PX4 adds ``p · comp`` to the raw
+    sensor reading before the offset (px4-gcs-peers.md §0.1): comp = −k, gauss per kA of
+    battery 0 (CAL_MAG_COMP_TYP 2) or gauss at full throttle (1).
+    """
+    kind, k, a = motor
+    k = np.asarray(k, dtype=float)
+    if firmware.name == "ardupilot":
+        names = firmware.names(params, index).get("motor")
+        values = -np.asarray(a, dtype=float) @ k * 10.0
+        type_name, type_value = firmware.profile.globals["motor_comp_type"], 2.0 if kind == "current" else 1.0
+    else:
+        names = firmware.names(params, index).get("power_comp")
+        values = -k * (10.0 if kind == "current" else 0.01)
+        type_name, type_value = firmware.profile.globals["power_comp_type"], 2.0 if kind == "current" else 1.0
+    if not names:
+        raise FirmwareError(f"compass {index} has no motor compensation parameters on this vehicle")
+    return {**dict(zip(names, values.tolist(), strict=True)), type_name: type_value}
+
+
 def make_plan(firmware: Any, params: Mapping[str, float], calibrations: Mapping[int, Calibration],
-              rotations: Mapping[int, tuple[str, int]] | None = None) -> UploadPlan:
+              rotations: Mapping[int, tuple[str, int]] | None = None,
+              motors: Mapping[int, MotorTerm] | None = None) -> UploadPlan:
     """The plan for writing ``calibrations`` (stream index → Calibration) with ``firmware``.
 
     ``rotations`` (stream index → (parameter, enum value)): a mount rotation the check found
     (COMPASS_ORIENTn / CAL_MAGn_ROT), written first, so that the offsets and matrix — given in
     the frame the firmware applies them with that rotation — land in the frame they are for.
+    ``motors`` (stream index → :data:`MotorTerm`): a flight fit's motor compensation
+    (:func:`motor_values`), written after the offsets, with the compensation type.
 
     On PX4 pass a firmware bound to the vehicle's sensors (``with_device_ids``): the slot a
     calibration goes to is the CAL_MAGk whose CAL_MAGk_ID is the sensor's device id. A firmware
@@ -159,8 +190,10 @@ def make_plan(firmware: Any, params: Mapping[str, float], calibrations: Mapping[
     commands: list[CommandStep] = []
     ardupilot = firmware.name == "ardupilot"
     for index in sorted(calibrations):
-        encoded = {name: stored_value(value, firmware.param_type(name))
-                   for name, value in firmware.encode(calibrations[index], params, index).items()}
+        values = firmware.encode(calibrations[index], params, index)
+        if motors and index in motors:
+            values |= motor_values(firmware, params, index, motors[index])
+        encoded = {name: stored_value(value, firmware.param_type(name)) for name, value in values.items()}
         lacking = [name for name in encoded if firmware.absent(name)]
         if lacking:
             raise FirmwareError(f"compass {index}: the vehicle has no {', '.join(lacking)}; "
@@ -172,6 +205,8 @@ def make_plan(firmware: Any, params: Mapping[str, float], calibrations: Mapping[
         if firmware_notes is not None:
             notes += [f"compass {index}: {note}" for note in firmware_notes(encoded, params, index)]
         for name, value in encoded.items():
+            if any(c.name == name for c in changes):  # the global compensation type, once
+                continue
             changes.append(ParamChange(name, params.get(name), value, firmware.param_type(name), index,
                                        param_role(name)))
         if rotations and index in rotations:

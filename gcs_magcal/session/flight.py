@@ -1,0 +1,337 @@
+"""Calibrating from a flight log (``replay --flight``): the gravity-referenced fit per compass.
+
+The session reads the recording as every replay does (each sample un-applied with the
+calibration in force at its time, the attitude and the position, H7's per-sample pairing:
+``CompassTrack.times_us`` and ``CalibrationSession.attitude_log``). A flight fit needs three
+things more, in vehicle time: the motor input (battery current, or throttle), the height above
+the take-off point and the GPS fix. :func:`read_vehicle_state` reads them in one light pass
+(SYS_STATUS / BATTERY_STATUS / VFR_HUD / GLOBAL_POSITION_INT / GPS_RAW_INT / HEARTBEAT of a
+tlog, BAT / CTUN / POS / GPS of a DataFlash log; never SIMSTATE or SIM). A tlog message
+without a boot time gets one from the receive times of those that have one.
+
+:func:`fit_flight` then pairs each sample with roll, pitch (never the yaw), the motor input and
+the filters of :func:`gcs_magcal.fit.aided.flight_mask`, drops the stream's repeats, and fits
+``fit_aided`` with the motor input's delay found from the data (:mod:`gcs_magcal.fit.pairing`).
+:func:`judge_flight` runs the gate on the samples with the motor term removed and makes the
+plan, motor compensation included (:func:`gcs_magcal.upload.plan.motor_changes`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gcs_magcal.fit.pairing import Series
+
+#: ArduPilot's compass value is the mean of the driver's readings since the previous read
+#: (10 Hz): it describes the field about half an interval before it is logged
+_AVERAGING_DELAY_S = {"ardupilot": 0.05}
+#: a log is a flight when the vehicle climbed at least this much above its start
+FLIGHT_CLIMB_M = 3.0
+#: the tilt a multicopter in cruise reaches, for the coverage the gate asks of a flight
+FLIGHT_TILT_DEG = 10.0
+_MAV_MODE_FLAG_SAFETY_ARMED = 128
+
+
+@dataclass
+class VehicleState:
+    """What the vehicle said besides its compasses, as time series in vehicle time (s)."""
+
+    current_a: Series | None = None
+    throttle: Series | None = None  # 0..1
+    height_m: Series | None = None  # above the take-off point
+    gps_ok: Series | None = None  # 1 = 3D fix or better
+    armed: Series | None = None
+
+    @property
+    def climbed_m(self) -> float:
+        if self.height_m is None or not len(self.height_m.values):
+            return 0.0
+        return float(np.max(self.height_m.values) - np.min(self.height_m.values))
+
+    @property
+    def is_flight(self) -> bool:
+        """Armed (or drawing current) and climbing: a flight, not a calibration dance."""
+        powered = ((self.armed is not None and bool(np.any(self.armed.values > 0.5)))
+                   or (self.current_a is not None and bool(np.any(self.current_a.values > 1.0))))
+        return powered and self.climbed_m >= FLIGHT_CLIMB_M
+
+
+def read_vehicle_state(recording: Any) -> VehicleState:
+    """One pass over the recording for the motor input, height, GPS fix and arming (see module)."""
+    if recording.kind == "dataflash":
+        return _dataflash_state(recording.path)
+    return _tlog_state(recording.path, int(getattr(recording, "target_system", 0) or 0))
+
+
+def _series(rows: list[tuple[float, float]]) -> Series | None:
+    if not rows:
+        return None
+    a = np.asarray(rows, dtype=float)
+    return Series.of(a[:, 0], a[:, 1])
+
+
+def _tlog_state(path: Any, target_system: int) -> VehicleState:
+    from pymavlink import mavutil
+
+    wanted = ["ATTITUDE", "SYS_STATUS", "BATTERY_STATUS", "VFR_HUD", "GLOBAL_POSITION_INT", "GPS_RAW_INT",
+              "HEARTBEAT"]
+    with contextlib.redirect_stdout(io.StringIO()):
+        conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+    clock: list[tuple[float, float]] = []  # (receive time, boot time) pairs
+    timed: dict[str, list[tuple[float, float]]] = {"current": [], "throttle": [], "gps": [], "armed": [],
+                                                   "battery": []}
+    height: list[tuple[float, float]] = []
+    while True:
+        with contextlib.redirect_stdout(io.StringIO()):
+            msg = conn.recv_match(type=wanted)
+        if msg is None:
+            break
+        src = msg.get_srcSystem()
+        if src == 255 or (target_system and src != target_system):
+            continue
+        kind = msg.get_type()
+        stamp = float(getattr(msg, "_timestamp", 0.0))
+        if kind == "ATTITUDE":
+            clock.append((stamp, msg.time_boot_ms * 1e-3))
+        elif kind == "GLOBAL_POSITION_INT":
+            clock.append((stamp, msg.time_boot_ms * 1e-3))
+            height.append((msg.time_boot_ms * 1e-3, msg.relative_alt * 1e-3))
+        elif kind == "SYS_STATUS" and msg.current_battery >= 0:
+            timed["current"].append((stamp, msg.current_battery * 0.01))
+        elif kind == "BATTERY_STATUS" and msg.current_battery >= 0 and getattr(msg, "id", 0) == 0:
+            timed["battery"].append((stamp, msg.current_battery * 0.01))
+        elif kind == "VFR_HUD":
+            timed["throttle"].append((stamp, msg.throttle / 100.0))
+        elif kind == "GPS_RAW_INT":
+            timed["gps"].append((stamp, float(msg.fix_type >= 3)))
+        elif kind == "HEARTBEAT" and msg.type != mavutil.mavlink.MAV_TYPE_GCS:
+            timed["armed"].append((stamp, float(msg.base_mode & _MAV_MODE_FLAG_SAFETY_ARMED != 0)))
+    to_boot = _clock_map(clock)
+    boot = {k: [(to_boot(t), v) for t, v in rows] for k, rows in timed.items()}
+    current = boot["battery"] if len(boot["battery"]) >= len(boot["current"]) else boot["current"]
+    return VehicleState(_series(current), _series(boot["throttle"]), _series(height), _series(boot["gps"]),
+                        _series(boot["armed"]))
+
+
+def _clock_map(pairs: list[tuple[float, float]]) -> Any:
+    """Receive time → boot time, interpolated between messages that carry both (a reboot restarts
+    the boot clock: only the pairs after the last restart are used)."""
+    if not pairs:
+        return lambda t: float("nan")
+    a = np.asarray(pairs, dtype=float)
+    restart = np.flatnonzero(np.diff(a[:, 1]) < -1.0)
+    if len(restart):
+        a = a[restart[-1] + 1:]
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    offset = a[:, 1] - a[:, 0]
+    return lambda t: float(t + np.interp(t, a[:, 0], offset))
+
+
+def _dataflash_state(path: Any) -> VehicleState:
+    from gcs_magcal.session.dataflash_reader import DataFlashMessages
+
+    current, throttle, height, gps = [], [], [], []
+    for msg in DataFlashMessages(path):
+        kind = msg.get_type()
+        if kind not in ("BAT", "CTUN", "POS", "GPS"):
+            continue
+        t = msg.TimeUS * 1e-6
+        if kind == "BAT" and int(getattr(msg, "Inst", getattr(msg, "Instance", 0)) or 0) == 0:
+            current.append((t, float(msg.Curr)))
+        elif kind == "CTUN":
+            throttle.append((t, float(msg.ThO)))
+        elif kind == "POS" and hasattr(msg, "RelHomeAlt"):
+            height.append((t, float(msg.RelHomeAlt)))
+        elif kind == "GPS" and int(getattr(msg, "I", 0) or 0) == 0:
+            gps.append((t, float(msg.Status >= 3)))
+    # DataFlash logs while armed (LOG_DISARMED 0): a BAT row drawing current says armed
+    armed = [(t, float(c > 0.5)) for t, c in current]
+    return VehicleState(_series(current), _series(throttle), _series(height), _series(gps), _series(armed))
+
+
+def motor_kind(firmware_name: str, params: dict[str, float], state: VehicleState) -> str | None:
+    """"current" or "throttle": what the firmware's compensation type in force uses, else the
+    battery current when it was logged, else the throttle; None when neither was."""
+    typ = params.get("COMPASS_MOTCT" if firmware_name == "ardupilot" else "CAL_MAG_COMP_TYP")
+    kind = {1: "throttle", 2: "current", 3: "current"}.get(int(typ or 0))
+    if kind == "throttle" and state.throttle is not None:
+        return kind
+    if state.current_a is not None and np.ptp(state.current_a.values) > 0:
+        return "current"
+    return "throttle" if state.throttle is not None else None
+
+
+@dataclass
+class FlightFit:
+    """One compass's flight fit and the samples it rests on."""
+
+    result: Any  # gcs_magcal.fit.aided.AidedFitResult
+    lag_s: float
+    raw_ut: NDArray[np.float64]  # the samples used (after the pre-filter), motor term included
+    motor_input: NDArray[np.float64] | None  # per sample, at the chosen lag
+    excluded: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def raw_without_motor(self) -> NDArray[np.float64]:
+        """The samples with the fitted motor term taken out: what the plain gate can judge."""
+        k = self.result.motor_vector
+        if k is None or self.motor_input is None:
+            return self.raw_ut
+        return self.raw_ut - np.outer(self.motor_input, k)
+
+
+def _rates_dps(times_s: NDArray[np.float64], q: NDArray[np.float64]) -> Series:
+    """Angular rate from consecutive attitudes: 2 acos|q_i · q_{i+1}| / Δt."""
+    dot = np.abs(np.einsum("ij,ij->i", q[1:], q[:-1])) / (np.linalg.norm(q[1:], axis=1) *
+                                                       np.linalg.norm(q[:-1], axis=1))
+    dt = np.maximum(np.diff(times_s), 1e-3)
+    rate = np.degrees(2 * np.arccos(np.clip(dot, -1.0, 1.0))) / dt
+    return Series.of(0.5 * (times_s[1:] + times_s[:-1]), rate)
+
+
+def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | None) -> FlightFit:
+    """The flight fit of one compass (raises a FitError / InputError with a hint when it cannot)."""
+    from gcs_magcal.attitude import q_to_matrices
+    from gcs_magcal.errors import InputError
+    from gcs_magcal.fit.aided import fit_aided, flight_mask
+    from gcs_magcal.fit.pairing import fit_with_lag
+
+    if session.field_ned_ut is None:
+        raise InputError("the flight log has no GPS position, so the earth field is not known",
+                         hint="log GLOBAL_POSITION_INT / GPS, or fly with a GPS fix")
+    log = session.attitude_log
+    if len(log) < 2:
+        raise InputError("the flight log has no attitude (ATTITUDE / ATT)", hint="log the attitude stream")
+    track = session.tracks[instance]
+    raw = np.asarray(track.raw, dtype=float).reshape(-1, 3)
+    t = np.asarray(track.times_us, dtype=float) * 1e-6 - _AVERAGING_DELAY_S.get(session.firmware.name, 0.0)
+    fresh = np.r_[True, np.any(np.diff(raw, axis=0) != 0, axis=1)]  # a 20 Hz stream of a 10 Hz compass
+    raw, t = raw[fresh], t[fresh]
+    att_t = np.array([a for a, _ in log], dtype=float) * 1e-6
+    att_q = np.asarray([q for _, q in log], dtype=float)
+    order = np.argsort(att_t, kind="stable")
+    att_t, att_q = att_t[order], att_q[order]
+    rot = q_to_matrices(att_q)
+    down = Series.of(att_t, rot[:, 2, :]).at(t)  # Rᵀ e_down: the third row of R; the yaw drops out
+    attitude = Series.of(att_t, att_t)
+    motor = None if kind is None else (state.current_a if kind == "current" else state.throttle)
+    height0 = None if state.height_m is None else state.height_m
+    gps = None if state.gps_ok is None else state.gps_ok.at(t) > 0.5
+    mask, counts = flight_mask(
+        len(t), rate_dps=_rates_dps(att_t, att_q).at(t),
+        height_m=None if height0 is None else height0.at(t) - float(np.min(height0.values)),
+        gps_ok=gps, attitude_age_s=np.where(attitude.covers(t), attitude.age(t), np.inf))
+    if motor is not None:
+        outside = ~motor.covers(t) & mask
+        counts["no motor input"] = int(outside.sum())
+        mask &= ~outside
+    raw_m, down_m, t_m = raw[mask], down[mask], t[mask]
+    ned = np.asarray(session.field_ned_ut, dtype=float)
+
+    def fit_at(idx: NDArray[np.int64], motor_input: NDArray[np.float64] | None) -> tuple[float, Any]:
+        res = fit_aided(raw_m[idx], down_m[idx], ned, motor_input, motor_kind=kind or "current",
+                        excluded=counts)
+        return res.noise_std, res
+
+    if motor is None:
+        result = fit_at(np.arange(len(t_m)), None)[1]
+        return FlightFit(result, 0.0, raw_m, None, counts)
+    lag, result = fit_with_lag(t_m, motor, fit_at)
+    return FlightFit(result, lag, raw_m, motor.at(t_m - lag), counts)
+
+
+def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str]) -> None:
+    """Gate each flight fit and plan the writes (motor compensation included) into the session's
+    ``outcomes`` and ``plan``, as its own judgement would."""
+    from gcs_magcal.coverage import CoverageMap
+    from gcs_magcal.coverage_need import yaw_and_tilt
+    from gcs_magcal.firmware import FirmwareError
+    from gcs_magcal.gate import evaluate
+    from gcs_magcal.report import CompassOutcome
+    from gcs_magcal.upload.plan import make_plan
+
+    need = yaw_and_tilt(session.field_ned_ut, FLIGHT_TILT_DEG)
+    outcomes, accepted, motors = [], {}, {}
+    for index, track in sorted(session.tracks.items()):
+        ff = fits.get(index)
+        if ff is None:
+            outcome = CompassOutcome(index, track.device_id, np.zeros((0, 3)), 0.0, received=track.n_samples)
+            outcome.fit_error = errors.get(index, "no fit")
+            outcome.reasons = [outcome.fit_error]
+            outcomes.append(outcome)
+            continue
+        result = ff.result
+        cal = result.calibration
+        coverage = CoverageMap(cal)
+        for r in ff.raw_without_motor[result.inliers]:
+            coverage.add(r)
+        outcome = CompassOutcome(index, track.device_id, ff.raw_without_motor, coverage.fraction,
+                                 received=track.n_samples)
+        outcomes.append(outcome)
+        with contextlib.suppress(KeyError, ValueError, FirmwareError):
+            outcome.current = session.current_calibration(index)
+        outcome.fit = result
+        decision = evaluate(result, ff.raw_without_motor, firmware=session.firmware, params=session.params,
+                            stream_index=index, coverage_fraction=coverage.fraction, coverage_need=need,
+                            coverage_mask=coverage.mask, expected_strength_ut=session.expected_strength_ut,
+                            current=outcome.current, force=session.config.force)
+        outcome.accepted = decision.accepted
+        outcome.reasons = list(decision.reasons)
+        outcome.warnings = list(decision.warnings)
+        if result.motor_note:
+            outcome.warnings.append(result.motor_note)
+        motor = None if result.compensation is None else (result.motor_kind, result.motor_vector, cal.matrix)
+        try:
+            single = make_plan(session.firmware, session.params, {index: cal},
+                               motors=None if motor is None else {index: motor})
+        except FirmwareError as err:
+            outcome.accepted = False
+            outcome.reasons.append(str(err))
+            continue
+        outcome.params = dict(single.new_values)
+        outcome.old_params = {k: v for k, v in single.old_values.items() if v is not None}
+        if outcome.accepted:
+            accepted[index] = cal
+            if motor is not None:
+                motors[index] = motor
+    session.outcomes = outcomes
+    session.plan = make_plan(session.firmware, session.params, accepted, motors=motors) if accepted else None
+
+
+def flight_summary(ff: FlightFit) -> dict[str, Any]:
+    """The report's ``flight`` entry of a compass: what was left out and how the field came out."""
+    r = ff.result
+    igrf = r.inclination_prior_deg
+    return {"motor_lag_s": ff.lag_s, "excluded": dict(ff.excluded), "samples_used": int(r.n_used),
+            "inclination_deg": r.inclination_deg, "inclination_igrf_deg": igrf,
+            "inclination_minus_igrf_deg": r.inclination_deg - igrf if math.isfinite(igrf) else None,
+            "raw_radius_ut": r.fitted_radius, "field_measured": r.field_measured}
+
+
+def calibrate_flight(session: Any, recording: Any) -> dict[str, Any]:
+    """Replace a replayed session's judgement with the flight fits (``replay --flight``);
+    returns the report's ``flight`` entry (the vehicle state read, per compass what was used)."""
+    from gcs_magcal.errors import InputError
+
+    state = read_vehicle_state(recording)
+    kind = motor_kind(session.firmware.name, session.params, state)
+    fits: dict[int, FlightFit] = {}
+    errors: dict[int, str] = {}
+    for index, track in sorted(session.tracks.items()):
+        if track.silent or not track.n_samples:
+            errors[index] = f"{track.label or f'compass {index}'} sent no readings"
+            continue
+        try:
+            fits[index] = fit_flight(session, state, index, kind=kind)
+        except InputError as err:  # FitError is one: a refusal with its reason
+            errors[index] = str(err)
+    judge_flight(session, fits, errors)
+    return {"is_flight": state.is_flight, "climbed_m": round(state.climbed_m, 1), "motor_input": kind,
+            "compasses": {str(i): flight_summary(f) for i, f in fits.items()}}

@@ -1,0 +1,94 @@
+"""The fast tlog reader against the reference (the tlog replayed as a link, pymavlink per frame).
+
+On every tlog in recordings/ the two must give the same events in the same order: every sample
+with the same time, stream, raw and streamed field, and the same known/unknown verdict and
+reason; the same attitudes, positions, parameters and onboard-calibrator events between them.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs_magcal.session import events as ev
+from gcs_magcal.session import tlog_reader
+from gcs_magcal.session.recording import scan, single_events
+
+RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
+TLOGS = sorted(RECORDINGS.glob("*.tlog"))
+
+
+def _flat(events):
+    for event in events:
+        if isinstance(event, ev.SampleBatch):
+            yield from event.events()
+        else:
+            yield event
+
+
+def _same(fast, slow):
+    assert type(fast) is type(slow), (fast, slow)
+    if isinstance(fast, ev.SampleEvent):
+        a, b = fast.sample, slow.sample
+        assert (a.time_us, a.instance, a.calibration_known, a.reason) == (b.time_us, b.instance,
+                                                                          b.calibration_known, b.reason)
+        assert np.array_equal(a.streamed_ut, b.streamed_ut)
+        assert np.array_equal(a.raw_ut, b.raw_ut)
+    elif isinstance(fast, ev.AttitudeEvent):
+        assert fast.time_us == slow.time_us
+        np.testing.assert_allclose(fast.q_wxyz, slow.q_wxyz, rtol=0, atol=1e-12)
+    elif isinstance(fast, ev.PositionEvent):
+        assert (fast.lat_deg, fast.lon_deg, fast.alt_m) == pytest.approx((slow.lat_deg, slow.lon_deg, slow.alt_m),
+                                                                         rel=1e-12)
+    else:
+        assert repr(fast) == repr(slow)
+
+
+@pytest.mark.parametrize("path", TLOGS, ids=[p.name for p in TLOGS])
+def test_fast_reader_gives_the_reference_events(path):
+    recording = scan(path)
+    fast = list(_flat(tlog_reader.events(recording)))
+    slow = list(tlog_reader.reference_events(recording))
+    assert sum(isinstance(e, ev.SampleEvent) for e in fast) > 100
+    assert len(fast) == len(slow)
+    for a, b in zip(fast, slow, strict=True):
+        _same(a, b)
+
+
+def test_a_calibration_written_mid_log_splits_the_batches(tmp_path):
+    """Samples after a PARAM_VALUE that changes COMPASS_OFS_X are un-applied with the new value."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from gcs_magcal.link.tlog import _read_buffer, walk_records
+
+    source = RECORDINGS / "ardupilot_3compass_tumble.tlog"
+    buf = _read_buffer(source)
+    starts, lengths, _ = walk_records(buf)
+    records = [buf[s - 8:s + n].tobytes() for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)]
+    middle = len(records) // 2
+    vehicle = scan(source)
+    mav = mavlink2.MAVLink(None, srcSystem=vehicle.target_system, srcComponent=vehicle.target_component)
+    write = mav.param_value_encode(b"COMPASS_OFS_X", 123.0, 9, 0, 65535).pack(mav)
+    path = tmp_path / "change.tlog"
+    path.write_bytes(b"".join(records[:middle]) + records[middle][:8] + write + b"".join(records[middle:]))
+    recording = scan(path)
+    fast = list(_flat(tlog_reader.events(recording)))
+    slow = list(tlog_reader.reference_events(recording))
+    assert len(fast) == len(slow)
+    for a, b in zip(fast, slow, strict=True):
+        _same(a, b)
+    at = next(k for k, e in enumerate(fast) if isinstance(e, ev.ParamEvent) and e.value == 123.0)
+    before = next(e.sample for e in reversed(fast[:at]) if isinstance(e, ev.SampleEvent) and e.sample.instance == 0)
+    after = next(e.sample for e in fast[at:] if isinstance(e, ev.SampleEvent) and e.sample.instance == 0)
+    old = {e.name: e.value for e in fast[:at] if isinstance(e, ev.ParamEvent)}  # in force just before
+    new = old | {"COMPASS_OFS_X": 123.0}
+    firmware = recording.firmware
+    np.testing.assert_allclose(before.raw_ut, firmware.unapply(before.streamed_ut, old, 0), atol=1e-9)
+    np.testing.assert_allclose(after.raw_ut, firmware.unapply(after.streamed_ut, new, 0), atol=1e-9)
+    # ArduPilot adds COMPASS_OFS (mG): raising it lowers the raw field the streamed one came from
+    assert not np.allclose(after.raw_ut, firmware.unapply(after.streamed_ut, old, 0), atol=1.0)
+
+
+def test_resume_reads_single_events():
+    recording = scan(RECORDINGS / "px4_2compass_tumble.tlog")
+    assert not any(isinstance(e, ev.SampleBatch) for e in single_events(recording))
