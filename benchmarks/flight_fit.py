@@ -105,6 +105,7 @@ class Trial:
     motor_rel: dict[str, float]
     heading: dict[str, NDArray[np.float64]]
     before_deg: float
+    offset_std_ut: float = 0.0  # the aided fit's own predicted 1σ of |b| (√ trace of its covariance)
 
 
 def _wrong_yaw_offset(true_cal: Calibration, comp: NDArray, ned: NDArray, current: float) -> Calibration:
@@ -120,8 +121,9 @@ def _wrong_yaw_offset(true_cal: Calibration, comp: NDArray, ned: NDArray, curren
     return Calibration(true_cal.offset + direction * lo, true_cal.matrix, true_cal.field_strength)
 
 
-def simulated_trial(rng: np.random.Generator, ned: NDArray, noise_ut: float = 0.3) -> Trial:
-    f = syn.flight_history(rng, 180.0, 10.0)
+def simulated_trial(rng: np.random.Generator, ned: NDArray, noise_ut: float = 0.3, duration_s: float = 180.0
+                    ) -> Trial:
+    f = syn.flight_history(rng, duration_s, 10.0)
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     e_true = (q * (1 + rng.uniform(-0.05, 0.05, 3))) @ q.T  # raw = E⁻¹ h + ...  (A = E)
     a_true = e_true
@@ -150,6 +152,7 @@ def simulated_trial(rng: np.random.Generator, ned: NDArray, noise_ut: float = 0.
     fits = {"ours": (ours.calibration, ours_comp), "baseline": (base_cal, base_comp)}
     out = Trial({}, {}, {}, {}, float(np.max(np.abs(level_heading_errors(true_cal, comp_true, in_force,
                                                                           comp_true, hover, ned)))))
+    out.offset_std_ut = float(np.linalg.norm(ours.offset_std))
     currents = np.linspace(13.0, 46.0, 12)
     for name, (cal, comp) in fits.items():
         out.offset_err[name] = float(np.linalg.norm(cal.offset - b_true))
@@ -169,32 +172,41 @@ def _tilt_compensated_yaw(body: NDArray, roll: NDArray, pitch: NDArray) -> NDArr
 
 
 def monte_carlo(trials: int, seed: int, ned: NDArray) -> list[str]:
-    rng = np.random.default_rng(seed)
-    res = [simulated_trial(rng, ned) for _ in range(trials)]
-    md = [f"## (a) Simulated flights: {trials} Monte-Carlo trials\n",
-          "180 s at 10 Hz (1 800 samples), σ 0.3 µT/axis, roll/pitch noise 0.2°, soft iron ±5 %, offsets "
-          "±30 µT, motor term 0.5–2 µT/A, current 13–46 A. Calibration in force: 30° of heading wrong at "
-          f"hover current (median worst level error {np.median([r.before_deg for r in res]):.1f}°); the "
-          "baseline's yaw is the EKF yaw that calibration produces. Heading errors: level vehicle, 360°, "
-          "at 12 currents 13–46 A.\n",
-          "| fit | offset error p95 (µT) | matrix error p95 | motor error p95 (%) | heading p95 (°) | heading max (°) |",
-          "|---|---:|---:|---:|---:|---:|"]
-    summary = {}
-    for name in ("ours", "baseline"):
-        off = np.percentile([r.offset_err[name] for r in res], 95)
-        mat = np.percentile([r.matrix_err[name] for r in res], 95)
-        mot = 100 * np.percentile([r.motor_rel[name] for r in res], 95)
-        hd = np.concatenate([r.heading[name] for r in res])
-        summary[name] = (off, mot, float(np.percentile(hd, 95)))
-        md.append(f"| {name} | {off:.3f} | {mat:.4f} | {mot:.2f} | {np.percentile(hd, 95):.3f} | {hd.max():.2f} |")
-    o, b = summary["ours"], summary["baseline"]
-    md.append("")
-    md.append(f"- offset p95 {o[0]:.3f} µT ≤ 0.5 µT: **{_met(o[0] <= TARGETS['offset_ut'])}**")
-    md.append(f"- motor term p95 {o[1]:.2f} % ≤ 5 %: **{_met(o[1] <= 100 * TARGETS['motor_rel'])}**")
-    md.append(f"- heading p95 {o[2]:.3f}° ≤ 1°: **{_met(o[2] <= TARGETS['heading_p95_deg'])}**")
-    md.append(f"- heading p95 ours / baseline = {o[2] / b[2]:.3f} ≤ 0.5: "
-              f"**{_met(o[2] <= TARGETS['baseline_ratio'] * b[2])}**\n")
-    return md
+    md = [f"## (a) Simulated flights: {trials} Monte-Carlo trials per row\n",
+          "10 Hz compass, roll/pitch noise 0.2°, soft iron ±5 %, offsets ±30 µT, motor term 0.5–2 µT/A, "
+          "current 13–46 A (`synthetic.flight_history`: four box legs, two circles banked both ways, climb, "
+          "descent). Calibration in force: 30° of heading wrong at its worst heading; the baseline's yaw is "
+          "the EKF yaw that calibration produces (tilt-compensated heading + 0.5° noise). Heading errors: "
+          "level vehicle, 360°, at 12 currents 13–46 A. The first row carries the targets; the predicted "
+          "σ is the aided fit's own √trace(Cov b), median over the trials.\n",
+          "| flight, σ | fit | offset err p95 (µT) | predicted σ(b) (µT) | matrix err p95 | motor err p95 (%) "
+          "| heading p95 (°) | heading max (°) |",
+          "|---|---|---:|---:|---:|---:|---:|---:|"]
+    verdict = []
+    for label, noise, duration in (("180 s, σ 0.3 µT", 0.3, 180.0), ("180 s, σ 0.15 µT", 0.15, 180.0),
+                                   ("360 s, σ 0.3 µT", 0.3, 360.0)):
+        rng = np.random.default_rng(seed)
+        res = [simulated_trial(rng, ned, noise, duration) for _ in range(trials)]
+        summary = {}
+        for name in ("ours", "baseline"):
+            off = np.percentile([r.offset_err[name] for r in res], 95)
+            mat = np.percentile([r.matrix_err[name] for r in res], 95)
+            mot = 100 * np.percentile([r.motor_rel[name] for r in res], 95)
+            hd = np.concatenate([r.heading[name] for r in res])
+            summary[name] = (off, mot, float(np.percentile(hd, 95)))
+            pred = f"{np.median([r.offset_std_ut for r in res]):.3f}" if name == "ours" else "—"
+            md.append(f"| {label} | {name} | {off:.3f} | {pred} | {mat:.4f} | {mot:.2f} | "
+                      f"{np.percentile(hd, 95):.3f} | {hd.max():.2f} |")
+        if not verdict:
+            o, b = summary["ours"], summary["baseline"]
+            verdict = [f"- offset p95 {o[0]:.3f} µT ≤ 0.5 µT: **{_met(o[0] <= TARGETS['offset_ut'])}**",
+                       f"- motor term p95 {o[1]:.2f} % ≤ 5 %: **{_met(o[1] <= 100 * TARGETS['motor_rel'])}**",
+                       f"- heading p95 {o[2]:.3f}° ≤ 1°: **{_met(o[2] <= TARGETS['heading_p95_deg'])}**",
+                       f"- heading p95 ours / baseline = {o[2] / b[2]:.3f} ≤ 0.5: "
+                       f"**{_met(o[2] <= TARGETS['baseline_ratio'] * b[2])}**",
+                       f"- (median worst level heading error of the calibration in force: "
+                       f"{np.median([r.before_deg for r in res]):.1f}°)"]
+    return [*md, "", *verdict, ""]
 
 
 def _met(ok: bool) -> str:
@@ -399,7 +411,8 @@ def sitl_rows(name: str) -> tuple[list[str], dict]:
                         f"{head:.2f} | " + (f"{ours.model}, {ours.n_used}/{len(m)} used, left out "
                         f"{_counts(d['counts'])}; I {ours.inclination_deg:.2f}±{ours.inclination_std_deg:.2f}° "
                         f"(IGRF {ours.inclination_prior_deg:.2f}°), raw radius {ours.fitted_radius / MG:.1f} mG "
-                        f"(IGRF {d['field'].strength_ut / MG:.1f}); current lag {1e3 * lag:.0f} ms; read {read_s:.2f} s, fit {1e3 * fit_s:.0f} ms"
+                        f"(IGRF {d['field'].strength_ut / MG:.1f}); current lag {1e3 * lag:.0f} ms; "
+                        f"read {read_s:.2f} s, fit {1e3 * fit_s:.0f} ms"
                         if label == "ours" else "EKF yaw") + " |")
     return rows, figures
 

@@ -11,8 +11,8 @@ entry point, ``gcs_magcal.cli.main([...,"--json"])``, in a pool of worker proces
 runs its cases in-process (no interpreter start per case), with stdout and stderr captured both
 at the Python level and on the file descriptors.
 
-A case is a **hang** when it has used more than ``--timeout`` (20) s of CPU, or three times that
-of wall-clock time (a blocked read uses no CPU; a busy shared machine stretches wall time). The
+A case is a **hang** when it has used more than ``--timeout`` (20) s of CPU, or ``--wall-timeout``
+(120) s of wall-clock time (a blocked read uses no CPU; a shared machine stretches wall time). The
 watchdog is the parent process: it kills the worker and starts a new one, so a hang inside C
 code is caught too. A worker that dies (a segfault, the memory limit) is a **crash**.
 
@@ -116,7 +116,8 @@ class Worker:
         self.proc.wait()
 
 
-def run_pool(all_cases: list[str], workers: int, timeout_s: float, progress: bool = True) -> list[Outcome]:
+def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_s: float,
+             progress: bool = True) -> list[Outcome]:
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", CI="1")
     home = tempfile.mkdtemp(prefix="fuzz_home_")
     env.update(GCS_MAGCAL_SESSIONS_DIR=f"{home}/sessions", GCS_MAGCAL_BACKUP_DIR=f"{home}/backups")
@@ -158,7 +159,7 @@ def run_pool(all_cases: list[str], workers: int, timeout_s: float, progress: boo
                 if w.case is None:
                     continue
                 wall, cpu = w.used()
-                if cpu > timeout_s or wall > 3 * timeout_s:
+                if cpu > timeout_s or wall > wall_timeout_s:
                     done.append(Outcome(w.case, "hang", None,
                                         f"killed after {cpu:.1f} s CPU, {wall:.1f} s wall", "", wall))
                     w.case = None
@@ -218,7 +219,7 @@ def _quantile(values: list[float], q: float) -> float:
 
 
 def write_results(path: Path, command: str, outcomes: list[Outcome], sources: list, workers: int,
-                  timeout_s: float, wall_s: float) -> None:
+                  timeout_s: float, wall_timeout_s: float, wall_s: float) -> None:
     counts = Counter(o.verdict for o in outcomes)
     by_src: dict[str, Counter] = defaultdict(Counter)
     by_mut: dict[str, Counter] = defaultdict(Counter)
@@ -227,14 +228,17 @@ def write_results(path: Path, command: str, outcomes: list[Outcome], sources: li
         by_src[name][o.verdict] += 1
         by_mut[mutation][o.verdict] += 1
     secs = [o.seconds for o in outcomes if o.verdict != "hang"]
+    cpus = [o.cpu_seconds for o in outcomes if o.verdict != "hang"]
     ok = counts["crash"] == 0 and counts["hang"] == 0 and counts["unclear"] == 0
     lines = [header("Fuzzed recordings through replay / fit", command)]
     lines += [
         f"{len(outcomes)} damaged recordings from {len(sources)} sources, {workers} worker processes, "
-        f"{wall_s:.0f} s in all. Hang: more than {timeout_s:.0f} s CPU or {3 * timeout_s:.0f} s wall.",
+        f"{wall_s:.0f} s in all. Hang: more than {timeout_s:.0f} s CPU or {wall_timeout_s:.0f} s wall.",
         "",
         f"Per case (wall, in-process): mean {statistics.fmean(secs) if secs else 0:.2f} s, "
-        f"median {_quantile(secs, 0.5):.2f} s, p95 {_quantile(secs, 0.95):.2f} s, max {max(secs, default=0):.2f} s.",
+        f"median {_quantile(secs, 0.5):.2f} s, p95 {_quantile(secs, 0.95):.2f} s, max {max(secs, default=0):.2f} s; "
+        f"CPU: mean {statistics.fmean(cpus) if cpus else 0:.2f} s, p95 {_quantile(cpus, 0.95):.2f} s, "
+        f"max {max(cpus, default=0):.2f} s.",
         "",
         "| target | result | met |",
         "|---|---|---|",
@@ -243,7 +247,8 @@ def write_results(path: Path, command: str, outcomes: list[Outcome], sources: li
         f"| every case a report or one clear error | {counts['report'] + counts['error']} of {len(outcomes)} "
         f"({counts['unclear']} unclear) | {'yes' if ok else 'NO'} |",
         "",
-        "Classes: **report** = one JSON report on stdout, nothing else (exit 0, or 1 when the gate refused); "
+        "Classes: **report** = one JSON report on stdout (exit 0, or 1 when the gate refused), nothing on stderr "
+        "but the tool's own `warning: …` lines; "
         "**error** = nothing on stdout, one `error: …` message (and at most one `  try: …`, either wrapped "
         "onto indented lines) on stderr, an exit code of `gcs_magcal.errors.ExitCode`; "
         "**crash** = an exception escaped `main` (or the worker died); "
@@ -276,7 +281,8 @@ def write_results(path: Path, command: str, outcomes: list[Outcome], sources: li
                   "|---:|---|---|---|---|"]
         for key, group in sorted(groups.items(), key=lambda kv: -len(kv[1])):
             first = group[0]
-            lines.append(f"| {len(group)} | {key.replace('|', '/')} | {_owner(first.where)} | "
+            owner = _owner(first.where) if verdict == "crash" else "–"
+            lines.append(f"| {len(group)} | {key.replace('|', '/')} | {owner} | "
                          f"`{reproducer(first.case)}` | {first.detail[:160].replace('|', '/')} |")
         if verdict in ("crash", "hang"):
             lines += ["", f"Every {verdict}:", ""]
@@ -291,6 +297,8 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--seed", type=int, default=0, help="picks the cases (default 0)")
     parser.add_argument("--timeout", type=float, default=20.0, help="CPU seconds before a case is a hang")
+    parser.add_argument("--wall-timeout", type=float, default=120.0,
+                        help="wall-clock seconds before a case is a hang (a shared machine is slow; default 120)")
     parser.add_argument("--only", choices=("recordings", "datasets"), help="one of the two source folders")
     parser.add_argument("--case", metavar="SRC:MUTATION:SEED", help="reproduce one case and print its traceback")
     parser.add_argument("--keep", type=Path, default=Path(tempfile.gettempdir()) / "fuzz_case",
@@ -311,12 +319,12 @@ def main() -> int:
         sources += recording_sources(SHARED_DATASETS, "datasets")
     todo = cases(sources, args.cases, seed=args.seed)
     t0 = time.perf_counter()
-    outcomes = run_pool(todo, args.workers, args.timeout)
+    outcomes = run_pool(todo, args.workers, args.timeout, args.wall_timeout)
     wall = time.perf_counter() - t0
     if args.jsonl:
         args.jsonl.write_text("".join(json.dumps(o.to_dict()) + "\n" for o in outcomes), encoding="utf-8")
     command = "python benchmarks/fuzz_replay.py " + " ".join(sys.argv[1:])
-    write_results(args.out, command.strip(), outcomes, sources, args.workers, args.timeout, wall)
+    write_results(args.out, command.strip(), outcomes, sources, args.workers, args.timeout, args.wall_timeout, wall)
     counts = Counter(o.verdict for o in outcomes)
     print(f"{dict(counts)} in {wall:.0f} s; results in {args.out}")
     return 0 if counts["crash"] == counts["hang"] == 0 else 1

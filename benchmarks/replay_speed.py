@@ -77,7 +77,8 @@ def pymavlink_loop(path: Path) -> dict:
     readings = messages = 0
     while (msg := conn.recv_match(type=types)) is not None:
         messages += 1
-        if msg.get_srcSystem() == target and (msg.xmag or msg.ymag or msg.zmag) and getattr(msg, "id", 0) == 0:
+        first_imu = msg.get_type() != "RAW_IMU" or msg.id == 0  # RAW_IMU.id: which IMU (an extension field)
+        if msg.get_srcSystem() == target and (msg.xmag or msg.ymag or msg.zmag) and first_imu:
             readings += 1
     return {"seconds": time.perf_counter() - start, "samples": readings, "messages": messages}
 

@@ -19,7 +19,8 @@ Run: python benchmarks/sitl_accuracy.py [--datasets ../shared/datasets]
 3. **Every dataset replays**: every tlog, .bin and CSV in ``../shared/datasets`` through the tool
    (CSVs through ``fit``): a report or one clear refusal, its exit code and message.
 
-Times are wall-clock seconds of one in-process replay (the interpreter already started).
+Times are seconds of one in-process replay (the interpreter already started): wall clock, and
+the CPU time of this process (the fairer figure on a shared machine).
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +42,19 @@ from test_sitl_precal import ardupilot_matrix, shape  # noqa: E402
 RESULTS = HERE / "results" / "sitl_accuracy.md"
 GOAL_OFS_MG = 0.5
 GOAL_SHAPE = 0.005
+_RUNS: dict[tuple[str, ...], object] = {}
+
+
+def run(argv: list[str], label: str):
+    """One in-process run of the tool (each command line once per benchmark run)."""
+    key = tuple(argv)
+    if key not in _RUNS:
+        _RUNS[key] = run_argv(argv, label, timeout_s=300.0)
+    return _RUNS[key]
+
+
+def _time(outcome) -> str:
+    return f"{outcome.seconds:.1f} / {outcome.cpu_seconds:.1f}"
 
 
 def replay_has_flight_option() -> bool:
@@ -119,25 +132,23 @@ def accuracy_section(datasets: Path) -> tuple[list[str], list[dict]]:
              f"(COMPASS_SCALE·M scaled to det 1, vs E/SCALING scaled to det 1) within {GOAL_SHAPE} per element.",
              "",
              "| recording | compass | ours: OFS error (mG) | max | shape err | met | verdict | "
-             "onboard: OFS error (mG) | max | shape err | fitness | time (s) |",
+             "onboard: OFS error (mG) | max | shape err | fitness | time wall / CPU (s) |",
              "|---|---:|---|---:|---:|---|---|---|---:|---:|---:|---:|"]
     rows = []
     for path in sorted((datasets / "ardupilot-sitl").glob("*.tlog")):
         meta = json.loads(path.with_suffix(".json").read_text())
         if "flight" in path.stem or "truth" not in meta:
             continue
-        t0 = time.perf_counter()
-        outcome = run_argv(["replay", str(path), "--json"], path.name, timeout_s=300.0)
-        seconds = time.perf_counter() - t0
+        outcome = run(["replay", str(path), "--json"], path.name)
         if outcome.verdict != "report":
             lines.append(f"| `{path.name}` | – | {outcome.verdict}: {outcome.detail[:120]} | | | NO | | | | | | "
-                         f"{seconds:.1f} |")
+                         f"{_time(outcome)} |")
             continue
         fallback = None
         for entry in outcome.report["compasses"]:
             i = entry["instance"]
             ideal_ofs, ideal_m = truth_of(meta, i)
-            row = {"file": path.name, "instance": i, "seconds": seconds}
+            row = {"file": path.name, "instance": i, "seconds": outcome.seconds}
             if entry.get("params") and f"COMPASS_OFS{suffix(i)}_X" in entry["params"]:
                 ofs_err, shape_err = errors(entry["params"], i, ideal_ofs, ideal_m)
                 met = np.abs(ofs_err).max() <= GOAL_OFS_MG and shape_err <= GOAL_SHAPE
@@ -162,26 +173,25 @@ def accuracy_section(datasets: Path) -> tuple[list[str], list[dict]]:
                 row |= {"onboard_ofs_err_mg": np.abs(ob_ofs).max(), "onboard_shape_err": ob_shape}
             else:
                 theirs = "not run | | |"
-            lines.append(f"| `{path.name}` | {i} | {ours} | {verdict} | {theirs} | {seconds:.1f} |")
+            lines.append(f"| `{path.name}` | {i} | {ours} | {verdict} | {theirs} | {_time(outcome)} |")
             rows.append(row)
-    lines += ["", "† from the log's last MAG_CAL_REPORT (the report had no `onboard` object).",
-              "The truth's SCALING enters the ideal offset (COMPASS_OFS = SCALING·SIM_OFS) and the shape only as a "
+    if any("†" in line for line in lines):
+        lines += ["", "† from the log's last MAG_CAL_REPORT (the report had no `onboard` object)."]
+    lines += ["", "The truth's SCALING enters the ideal offset (COMPASS_OFS = SCALING·SIM_OFS) and the shape only as a "
               "factor; `onboard_poses_noisy` has SCALING 1.03 and noise 5 mG, its pose changes leave outliers.", ""]
     return lines, rows
 
 
 def other_sessions_section(datasets: Path, flight: bool) -> list[str]:
     lines = ["## Other real-firmware sessions: report or refusal", "",
-             "| recording | command | verdict | exit | message | OFS error vs ideal (mG) | time (s) |",
+             "| recording | command | verdict | exit | message | OFS error vs ideal (mG) | time wall / CPU (s) |",
              "|---|---|---|---:|---|---|---:|"]
     files = sorted((datasets / "ardupilot-sitl").glob("flight_*")) + sorted((datasets / "px4-sitl").glob("*.tlog"))
     for path in files:
         if path.suffix not in (".tlog", ".bin"):
             continue
         argv = ["replay", str(path), "--json"] + (["--flight"] if flight and "flight" in path.stem else [])
-        t0 = time.perf_counter()
-        outcome = run_argv(argv, path.name, timeout_s=300.0)
-        seconds = time.perf_counter() - t0
+        outcome = run(argv, path.name)
         err = ""
         meta_path = path.with_suffix(".json")
         if outcome.verdict == "report" and meta_path.exists():
@@ -191,7 +201,7 @@ def other_sessions_section(datasets: Path, flight: bool) -> list[str]:
                 err = _fmt_vec(offsets_mg(entry["params"], 0) - offsets_mg(ideal, 0)) + " (compass 0)"
         command = " ".join(["replay", path.name, *argv[3:]])
         lines.append(f"| `{path.parent.name}/{path.name}` | `{command}` | {outcome.verdict} | {outcome.exit_code} | "
-                     f"{_summary(outcome)} | {err} | {seconds:.1f} |")
+                     f"{_summary(outcome)} | {err} | {_time(outcome)} |")
     lines += ["", "Flights: " + ("replayed with `--flight`." if flight else
                                   "replay has no `--flight` yet (a flight fit with motor compensation is separate "
                                   "work), so these are plain replays; a refusal or a poor fit is expected."),
@@ -204,16 +214,17 @@ def every_dataset_section(datasets: Path) -> tuple[list[str], int]:
     lines = ["## Every dataset replays", "",
              "Every tlog and .bin through `replay FILE --json`, every CSV through `fit FILE --json` "
              "(gauss files with `--scale 100`).", "",
-             "| file | bytes | verdict | exit | message / result | time (s) |", "|---|---:|---|---:|---|---:|"]
+             "| file | bytes | verdict | exit | message / result | time wall / CPU (s) |",
+             "|---|---:|---|---:|---|---:|"]
     bad = 0
     for src in recording_sources(datasets, "datasets"):
-        outcome = run_argv(src.argv(src.path), src.name, timeout_s=300.0)
+        outcome = run(src.argv(src.path), src.name)
         bad += outcome.verdict not in ("report", "error")
         what = {"report": "report", "error": "refusal"}.get(outcome.verdict, f"**{outcome.verdict}**")
         lines.append(f"| `{src.path.relative_to(datasets)}` | {src.path.stat().st_size} | {what} | "
                      f"{outcome.exit_code if outcome.exit_code is not None else '–'} | "
                      f"{_summary(outcome) if outcome.verdict in ('report', 'error') else outcome.detail[:200]} | "
-                     f"{outcome.seconds:.1f} |")
+                     f"{_time(outcome)} |")
     lines += ["", f"{'Every file' if bad == 0 else f'{bad} files did NOT'} end in a report or one clear refusal.", ""]
     return lines, bad
 

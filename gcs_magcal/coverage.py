@@ -157,6 +157,13 @@ def mask_from_bytes(data: ArrayLike | bytes) -> NDArray[np.bool_]:
     return np.array([bool(raw[s // 8] >> (s % 8) & 1) for s in range(NUM_SECTIONS)])
 
 
+def _chord_d2(d: NDArray[np.float64], calibration: Calibration | None) -> NDArray[np.float64]:
+    """Squared corrected chords |A d|² of differences ``d`` (M, 3) (|d|² without an estimate)."""
+    if calibration is not None:
+        d = d @ calibration.matrix.T
+    return np.einsum("ij,ij->i", d, d)
+
+
 class CoverageMap:
     """Coverage of one compass: thinned samples, their sections and display cells.
 
@@ -258,13 +265,35 @@ class CoverageMap:
             self.n_seen += int(near.sum())
             x = x[~near]
         n_kept = 0
-        for row in x:  # far from every sample in the tree: judged against those kept since
-            self.n_seen += 1
-            if self._n > tree_n and self._closer_than(row, limit, self._n, start=tree_n):
-                continue
-            self._keep(row)
-            n_kept += 1
+        for start in range(0, len(x), _BLOCK):  # far from every sample in the tree: judged in order
+            n_kept += self._keep_greedily(x[start:start + _BLOCK], limit, tree_n)
         return n_kept
+
+    def _keep_greedily(self, x: NDArray[np.float64], limit: float, tree_n: int) -> int:
+        """Keep each of ``x`` in turn unless it is within the chord of one kept after the tree was
+        built or of one kept before it here: all those distances at once, then the greedy pass."""
+        self.n_seen += len(x)
+        near_new = self._close(x, self._kept[tree_n:self._n], limit).any(axis=1)
+        near_each = self._close(x, x, limit)
+        chosen: list[int] = []
+        for i in range(len(x)):
+            if not near_new[i] and not (chosen and near_each[i, chosen].any()):
+                chosen.append(i)
+        for i in chosen:
+            self._keep(x[i])
+        return len(chosen)
+
+    def _close(self, x: NDArray[np.float64], kept: NDArray[np.float64], limit: float) -> NDArray[np.bool_]:
+        """(len(x), len(kept)): x[i] lies within the chord of kept[j], by :meth:`add`'s test (its
+        own arithmetic decides the distances within 1e-9 of the limit)."""
+        d = kept[None, :, :] - x[:, None, :]
+        if self._calibration is not None:
+            d = d @ self._calibration.matrix.T
+        d2 = np.einsum("ijk,ijk->ij", d, d)
+        close = d2 < limit
+        for i, j in np.argwhere(np.abs(d2 - limit) <= 1e-9 * limit).tolist():
+            close[i, j] = bool(_chord_d2(kept[j:j + 1] - x[i], self._calibration)[0] < limit)
+        return close
 
     def _tree_size(self) -> int:
         """How many kept samples the k-d tree holds, rebuilt when the estimate changed or the kept
@@ -280,10 +309,7 @@ class CoverageMap:
 
     def _closer_than(self, x: NDArray[np.float64], limit: float, stop: int, start: int = 0) -> bool:
         """Whether ``x`` lies within the chord of a kept sample ``start … stop − 1`` (add's test)."""
-        d = self._kept[start:stop] - x
-        if self._calibration is not None:
-            d = d @ self._calibration.matrix.T
-        return bool(np.min(np.einsum("ij,ij->i", d, d)) < limit)
+        return bool(np.min(_chord_d2(self._kept[start:stop] - x, self._calibration)) < limit)
 
     def _keep(self, x: NDArray[np.float64]) -> None:
         if self._n == len(self._kept):

@@ -11,7 +11,7 @@ from enum import IntEnum
 
 
 class ExitCode(IntEnum):
-    """Exit codes of ``gcs-magcal`` (documented in the README)."""
+    """Exit codes of ``gcs-magcal`` (documented in docs/report.md)."""
 
     OK = 0
     REFUSED = 1  # the fit was refused by the gate, or verification failed

@@ -26,6 +26,12 @@ Pure logic (no I/O). A fit is accepted only when every check passes:
    (RMS of |c|/median|c| − 1) of the new calibration must not exceed the current one's by more
    than a small margin; a refit that degrades a good calibration is refused.
 
+6. **Mount rotation** (:func:`judge_rotation`, on the session's
+   :mod:`~gcs_magcal.rotation_check` result): refused when no rotation of the enum makes the
+   corrected field agree with the attitude and IGRF, when the one in force does not fit and
+   several others do, or when an internal compass disagrees with the board rotation; a rotation
+   found for an external compass is written instead of refused.
+
 ``force=True`` turns refusals into warnings (the decision says it was forced). The limits come
 from the firmware profile (``Firmware.limits``) and the vehicle's parameters, never from here.
 """

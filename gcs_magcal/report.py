@@ -60,15 +60,23 @@ class CompassOutcome:
 
 
 def level_heading_error_deg(reference: Calibration, other: Calibration,
-                            field_ned_ut: ArrayLike | None = None, step_deg: float = 2.0) -> float:
-    """Worst heading error of a level vehicle corrected by ``other`` when ``reference`` is the truth."""
+                            field_ned_ut: ArrayLike | None = None, step_deg: float = 2.0,
+                            reference_to_body: ArrayLike | None = None,
+                            other_to_body: ArrayLike | None = None) -> float:
+    """Worst heading error of a level vehicle corrected by ``other`` when ``reference`` is the truth.
+
+    ``reference_to_body`` / ``other_to_body``: rotations from each calibration's output to the
+    body frame when they differ (a mount rotation found: the truth is R_found's frame, the
+    firmware now applies R_in_force); identity by default."""
     ned = np.asarray(_DEFAULT_FIELD_NED_UT if field_ned_ut is None else field_ned_ut, dtype=float)
     ned = ned * (reference.field_strength / np.linalg.norm(ned))
     psi = np.radians(np.arange(0.0, 360.0, step_deg))
     c, s = np.cos(psi), np.sin(psi)
     # body = R_z(ψ)ᵀ · ned for a level vehicle
     body = np.stack([c * ned[0] + s * ned[1], -s * ned[0] + c * ned[1], np.full_like(psi, ned[2])], axis=1)
-    seen = other.correct(reference.uncorrect(body))
+    r_ref = np.eye(3) if reference_to_body is None else np.asarray(reference_to_body, dtype=float)
+    r_other = np.eye(3) if other_to_body is None else np.asarray(other_to_body, dtype=float)
+    seen = other.correct(reference.uncorrect(body @ np.linalg.inv(r_ref).T)) @ r_other.T
     error = np.arctan2(-seen[:, 1], seen[:, 0]) - np.arctan2(-body[:, 1], body[:, 0])
     error = (error + np.pi) % (2 * np.pi) - np.pi
     return float(np.degrees(np.max(np.abs(error))))
@@ -86,9 +94,23 @@ def _before(outcome: CompassOutcome, field_ned_ut: ArrayLike | None) -> dict[str
         # a flight fit's truth at its mean current (its offset holds k·t̄); the in-force MOT is not counted
         "heading_error_deg": _finite(level_heading_error_deg(
             fit.effective_calibration() if hasattr(fit, "effective_calibration") else fit.calibration,
-            outcome.current, field_ned_ut)),
+            outcome.current, field_ned_ut, **_mount_frames(outcome))),
         "residual_rms_ut": _finite(relative_spread(outcome.current, raw) * strength),
     }
+
+
+def _mount_frames(outcome: CompassOutcome) -> dict[str, Any]:
+    """(fit → body, in force → body) when the rotation check found another mount: the heading
+    "now" then includes the wrong rotation. ArduPilot fits in the in-force body frame
+    (P = R_found R_in⁻¹ turns it into the true one); PX4 in the sensor frame."""
+    check = outcome.rotation
+    if check is None or getattr(check, "status", None) != "found" or check.in_force is None \
+            or check.in_force.matrix is None:
+        return {}
+    found, in_force = check.found.matrix, check.in_force.matrix
+    if check.found.firmware == "ardupilot":
+        return {"reference_to_body": found @ np.linalg.inv(in_force)}
+    return {"reference_to_body": found, "other_to_body": in_force}
 
 
 def _finite(value: Any) -> float | None:
@@ -268,10 +290,17 @@ WIDTH = 80
 def wrap(text: str, indent: str = "", subsequent: str | None = None, width: int = WIDTH) -> list[str]:
     """``text`` as lines of at most ``width`` columns, the first starting with ``indent``, the
     rest with ``subsequent`` (default: ``indent`` and two spaces). Words are never split, so a
-    file path longer than the width stays whole, alone on its line, ready to copy."""
+    file path longer than the width stays whole, on a line of its own (or after a lone leading
+    label such as ``error:``), ready to copy."""
     rest = indent + "  " if subsequent is None else subsequent
-    return textwrap.wrap(text, width, initial_indent=indent, subsequent_indent=rest, break_long_words=False,
-                         break_on_hyphens=False) or [indent.rstrip()]
+    options = {"break_long_words": False, "break_on_hyphens": False}
+    lines = textwrap.wrap(text, width, initial_indent=indent, subsequent_indent=rest, **options)
+    if len(lines) > 1 and len(lines[0].split()) == 1:
+        # a lone "error:" above a path too long to join it: keep the label with the path
+        path, _, tail = " ".join(line.strip() for line in lines[1:]).partition(" ")
+        lines = [f"{lines[0]} {path}", *textwrap.wrap(tail, width, initial_indent=rest, subsequent_indent=rest,
+                                                       **options)]
+    return lines or [indent.rstrip()]
 
 
 def fit_width(text: str, width: int = WIDTH) -> str:

@@ -11,8 +11,8 @@ rotation (sensor → body). The candidate predicts the body field ``R T⁻¹ c_i
 * inclination residual (needs only roll and pitch, which the accelerometers reference):
   ``δ_i(R) = asin(g_i · R T⁻¹ c_i / |R T⁻¹ c_i|) − I``, with ``g_i = Q_iᵀ (0, 0, 1)`` the
   down direction in body axes and ``I`` the IGRF inclination;
-* with a heading reference (attitude quaternions ``H_i`` whose yaw does not come from this
-  compass: GPS yaw, another compass, the simulator's truth), the full residual
+* with a heading reference (attitudes ``H_i`` whose yaw does not come from this compass: GPS
+  yaw, another compass through :func:`triad_attitudes`, the simulator's truth), the full residual
   ``δ_i(R) = ∠(H_i R T⁻¹ c_i, f)``, which also sees the declination.
 
 Each candidate's score is the RMS of ``δ_i`` (degrees) over its 90 % smallest (a burst of
@@ -84,6 +84,7 @@ class RotationCheck:
     off_sphere: int = 0  # samples left out because |corrected| is off the fitted sphere (disturbed)
     attitude_lag_ms: float = 0.0  # samples paired with the attitude this much later (check_rotation_timed)
     heading_reference: bool = False
+    heading_source: str = ""  # what the heading reference was ("compass 1", "the attitude"), if any
     reason: str = ""
 
     @property
@@ -155,9 +156,33 @@ def pair_attitudes(sample_time_us: ArrayLike, attitude_time_us: ArrayLike, attit
     return q, ok
 
 
+def _as_matrices(attitude: ArrayLike) -> NDArray[np.float64]:
+    a = np.asarray(attitude, dtype=float)
+    return a.reshape(-1, 3, 3) if a.ndim == 3 else q_to_matrices(a.reshape(-1, 4))
+
+
+def triad_attitudes(down_body: ArrayLike, field_body_ut: ArrayLike,
+                    field_ned_ut: ArrayLike) -> NDArray[np.float64]:
+    """Full attitudes (N, 3, 3, body → NED) from gravity and another compass (TRIAD): the
+    down direction in body axes (from the AHRS's roll and pitch) and the field another compass
+    measures in body axes, matched to (0, 0, 1) and the IGRF field. That compass's heading
+    becomes the reference: ``H = [w₁ w₂ w₃] [v₁ v₂ v₃]ᵀ`` with v₁ = down, v₂ = v₁ × m / |…|,
+    v₃ = v₁ × v₂ (w the same in NED)."""
+    v1 = np.asarray(down_body, dtype=float).reshape(-1, 3)
+    v1 = v1 / np.linalg.norm(v1, axis=1, keepdims=True)
+    v2 = np.cross(v1, np.asarray(field_body_ut, dtype=float).reshape(-1, 3))
+    v2 /= np.linalg.norm(v2, axis=1, keepdims=True)
+    body = np.stack([v1, v2, np.cross(v1, v2)], axis=2)  # columns v1 v2 v3
+    w1 = np.array([0.0, 0.0, 1.0])
+    w2 = np.cross(w1, np.asarray(field_ned_ut, dtype=float))
+    w2 /= np.linalg.norm(w2)
+    earth = np.stack([w1, w2, np.cross(w1, w2)], axis=1)
+    return np.einsum("ij,nkj->nik", earth, body)
+
+
 def residuals_deg(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: ArrayLike,
                   rotations: Sequence[NDArray[np.float64]], frame_rotation: ArrayLike | None = None,
-                  heading_q_wxyz: ArrayLike | None = None) -> NDArray[np.float64]:
+                  heading_attitude: ArrayLike | None = None) -> NDArray[np.float64]:
     """δ_i(R) of the module docstring for every candidate: array (K, N), degrees."""
     c = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
     t = np.eye(3) if frame_rotation is None else np.asarray(frame_rotation, dtype=float)
@@ -166,8 +191,8 @@ def residuals_deg(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: Arra
     rs = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
     body = np.einsum("kij,nj->kni", rs, sensor)
     body /= np.linalg.norm(body, axis=2, keepdims=True)
-    if heading_q_wxyz is not None:
-        h = q_to_matrices(np.asarray(heading_q_wxyz, dtype=float).reshape(-1, 4))
+    if heading_attitude is not None:
+        h = _as_matrices(heading_attitude)
         earth = np.einsum("nij,knj->kni", h, body)
         cosang = np.clip(earth @ (f / np.linalg.norm(f)), -1.0, 1.0)
         return np.degrees(np.arccos(cosang))
@@ -179,14 +204,15 @@ def residuals_deg(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: Arra
 
 def check_rotation(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: ArrayLike, *,
                    firmware: str, in_force: Rotation | None, frame_rotation: ArrayLike | None = None,
-                   heading_q_wxyz: ArrayLike | None = None, stale_attitude: int = 0,
+                   heading_attitude: ArrayLike | None = None, stale_attitude: int = 0,
                    field_strength_ut: float | None = None, k_sigma: float = K_SIGMA, max_rms_deg: float = MAX_RMS_DEG,
                    min_sigma_deg: float = MIN_SIGMA_DEG) -> RotationCheck:
     """Score every rotation of ``firmware``'s enum on samples in body or sensor frame (see the
     module docstring): ``corrected_ut`` (N, 3) after the fit, in the frame ``frame_rotation``
     (sensor → that frame; None = the in-force rotation's, i.e. the body frame, or the sensor
     frame when nothing is in force), ``q_wxyz`` (N, 4) the attitude per sample, ``field_ned_ut``
-    IGRF at the vehicle, ``heading_q_wxyz`` an independent full attitude per sample, if any.
+    IGRF at the vehicle, ``heading_attitude`` an independent full attitude per sample, if any
+    (quaternions (N, 4) or body → NED matrices (N, 3, 3)).
     With ``field_strength_ut`` (the fit's H), samples whose |corrected| is more than 5 % off it
     are left out first: a disturbance the fit treated as outliers must not decide the mount.
 
@@ -199,8 +225,8 @@ def check_rotation(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: Arr
         on = np.abs(np.linalg.norm(c, axis=1) / field_strength_ut - 1.0) <= MAX_MAGNITUDE_ERROR
         off_sphere = int(np.count_nonzero(~on))
         c, q = c[on], q[on]
-        if heading_q_wxyz is not None:
-            heading_q_wxyz = np.asarray(heading_q_wxyz, dtype=float).reshape(-1, 4)[on]
+        if heading_attitude is not None:
+            heading_attitude = _as_matrices(heading_attitude)[on]
     if in_force is not None and in_force.matrix is None:
         return not_checked(in_force, in_force.reason or "the rotation in force is not a fixed one",
                            stale=stale_attitude, samples=len(c))
@@ -210,7 +236,7 @@ def check_rotation(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: Arr
     if frame_rotation is None:
         frame_rotation = np.eye(3) if in_force is None else in_force.matrix
     cands = candidates(firmware)
-    res = residuals_deg(c, q, field_ned_ut, [r.matrix for r in cands], frame_rotation, heading_q_wxyz)
+    res = residuals_deg(c, q, field_ned_ut, [r.matrix for r in cands], frame_rotation, heading_attitude)
     rms = trimmed_rms(res)
     order = np.argsort(rms, kind="stable")
     scores = [CandidateScore(cands[i], float(rms[i]), float(np.mean(res[i]))) for i in order]
@@ -221,8 +247,8 @@ def check_rotation(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: Arr
     fitting = [cands[i] for i in order if rms[i] <= threshold]
     out = RotationCheck("confirmed", in_force, fitting=fitting, scores=scores, sigma_deg=sigma,
                         threshold_rms_deg=threshold, samples=len(c), stale_attitude=stale_attitude,
-                        off_sphere=off_sphere, heading_reference=heading_q_wxyz is not None)
-    what = "field direction" if heading_q_wxyz is not None else "inclination"
+                        off_sphere=off_sphere, heading_reference=heading_attitude is not None)
+    what = "field direction" if heading_attitude is not None else "inclination"
     if rms[best] > max_rms_deg:
         out.status, out.fitting = "no_fit", []
         out.reason = (f"no rotation makes the field's {what} agree with the attitude and IGRF (best "
@@ -292,8 +318,43 @@ def check_rotation_timed(sample_time_us: ArrayLike, corrected_ut: ArrayLike, att
             if score < best_score - 1e-9 or (abs(score - best_score) <= 1e-9 and abs(lag) < abs(best_lag)):
                 best_lag, best_score = lag, score
     q, ok = pair_attitudes(t + best_lag, ta, qa)
+    if kw.get("heading_attitude") is not None:
+        kw["heading_attitude"] = _as_matrices(kw["heading_attitude"])[ok]
     check = check_rotation(c[ok], q[ok], field_ned_ut, stale_attitude=int(np.count_nonzero(~ok)), **kw)
     check.attitude_lag_ms = best_lag / 1000.0
+    return check
+
+
+def check_with_reference(sample_time_us: ArrayLike, corrected_ut: ArrayLike, attitude_time_us: ArrayLike,
+                         attitude_q: ArrayLike, field_ned_ut: ArrayLike, *, lag_us: float,
+                         reference_time_us: ArrayLike, reference_body_ut: ArrayLike, reference_lag_us: float,
+                         reference_name: str, **kw: Any) -> RotationCheck:
+    """:func:`check_rotation` with another compass as the heading reference (the declination).
+
+    Roll and pitch alone cannot tell rotations that differ by a yaw about the vertical (a heavy
+    vehicle that is only yawed); an internal compass, whose rotation is the board's (it turns
+    the accelerometers too, so the attitude cannot contradict it), gives the heading: each
+    sample at t is paired with the attitude at t + ``lag_us`` and with the reference's body-frame
+    field nearest to the same instant (its own lag; within 100 ms), and
+    :func:`triad_attitudes` turns gravity and that field into a full attitude.
+    """
+    t = np.asarray(sample_time_us, dtype=float).reshape(-1)
+    c = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
+    q, ok = pair_attitudes(t + lag_us, attitude_time_us, attitude_q)
+    tr = np.asarray(reference_time_us, dtype=float).reshape(-1) + reference_lag_us
+    order = np.argsort(tr, kind="stable")
+    tr, ref = tr[order], np.asarray(reference_body_ut, dtype=float).reshape(-1, 3)[order]
+    j = np.clip(np.searchsorted(tr, t + lag_us), 1, max(1, len(tr) - 1))
+    j = np.where(np.abs(tr[j - 1] - (t + lag_us)) <= np.abs(tr[j] - (t + lag_us)), j - 1, j)
+    ok &= np.abs(tr[j] - (t + lag_us)) <= MAX_ATTITUDE_GAP_US
+    heading = triad_attitudes(q_to_matrices(np.where(ok[:, None], q, [1.0, 0, 0, 0]))[:, 2, :], ref[j],
+                              field_ned_ut)
+    check = check_rotation(c[ok], q[ok], field_ned_ut, heading_attitude=heading[ok],
+                           stale_attitude=int(np.count_nonzero(~ok)), **kw)
+    check.attitude_lag_ms = lag_us / 1000.0
+    check.heading_source = reference_name
+    if check.checked:
+        check.reason += f" (heading from {reference_name})"
     return check
 
 
@@ -320,7 +381,7 @@ def to_json(check: RotationCheck | None) -> dict[str, Any] | None:
             "sigma_deg": check.sigma_deg, "samples": check.samples,
             "stale_attitude": check.stale_attitude, "off_sphere": check.off_sphere,
             "attitude_lag_ms": check.attitude_lag_ms,
-            "heading_reference": check.heading_reference, "reason": check.reason}
+            "heading_reference": check.heading_source or check.heading_reference, "reason": check.reason}
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,12 @@ L int32 ×1e-7, e int32 ×0.01, ...) and Columns (64s, comma separated).
 The log holds what an offline fitter needs and nothing else: PARM (the parameters in force,
 re-logged when they change), GPS (position and date, for the expected field), ATT, and MAG
 with an instance column ``I`` (ArduPilot 4.x) or, with ``legacy=True``, MAG/MAG2/MAG3 without it.
+
+``generation`` writes the row layouts and parameter set of older firmware (AP_Logger
+LogStructure.h of each release; :data:`GENERATIONS`): "3.6" has ``TimeUS`` rows, MAG/MAG2/MAG3
+without ``I``, the motor term as ``MOfsX..Z``, PARM without ``Default`` and no COMPASS_SCALE;
+"3.2" has ``TimeMS`` rows, PARM rows of just ``Name,Value``, the old GPS layout and no soft-iron
+parameters at all (offsets only: the matrix in force is the identity).
 MAG.MagX..Z is the *corrected* field in milligauss, int16, exactly as the firmware logs it
 (AP_Compass_Logging.cpp): ``corrected = M · (s · (raw + OFS)) + MO`` (ardupilot.md §2.1). That
 forward model is written out here on purpose rather than taken from ``gcs_magcal.firmware``, so
@@ -31,7 +37,16 @@ HEAD = b"\xa3\x95"
 FMT_TYPE = 128
 #: struct letters for the DataFlash format characters this writer uses
 _STRUCT = {"Q": "Q", "B": "B", "h": "h", "I": "I", "f": "f", "N": "16s", "n": "4s", "Z": "64s",
-           "L": "i", "e": "i", "c": "h", "C": "H", "H": "H", "i": "i"}
+           "L": "i", "e": "i", "E": "I", "c": "h", "C": "H", "H": "H", "i": "i"}
+#: what each firmware generation logs (time column, PARM layout, MAG layout, parameters it has)
+GENERATIONS = {
+    "4.x": {"time": "TimeUS", "parm": ("QNff", "TimeUS,Name,Value,Default"), "motor": "MOX,MOY,MOZ",
+            "soft_iron": True, "scale": True},
+    "3.6": {"time": "TimeUS", "parm": ("QNf", "TimeUS,Name,Value"), "motor": "MOfsX,MOfsY,MOfsZ",
+            "soft_iron": True, "scale": False},
+    "3.2": {"time": "TimeMS", "parm": ("Nf", "Name,Value"), "motor": "MOfsX,MOfsY,MOfsZ",
+            "soft_iron": False, "scale": False},
+}
 _GPS_EPOCH = dt.datetime(1980, 1, 6)
 
 
@@ -80,15 +95,19 @@ def _symmetric(diag: list[float], offdiag: list[float]) -> np.ndarray:
     return np.array([[dx, ox, oy], [ox, dy, oz], [oy, oz, dz]])
 
 
-def _compass_params(index: int, ofs_mg: list[float], dia: list[float], odi: list[float], scale: float) -> dict:
+def _compass_params(index: int, ofs_mg: list[float], dia: list[float], odi: list[float], scale: float,
+                    gen: dict | None = None) -> dict:
+    gen = gen or GENERATIONS["4.x"]
     suffix = "" if index == 0 else str(index + 1)
     params = {}
     for axis, o, d, od in zip("XYZ", ofs_mg, dia, odi, strict=True):
         params[f"COMPASS_OFS{suffix}_{axis}"] = o
-        params[f"COMPASS_DIA{suffix}_{axis}"] = d
-        params[f"COMPASS_ODI{suffix}_{axis}"] = od
+        if gen["soft_iron"]:
+            params[f"COMPASS_DIA{suffix}_{axis}"] = d
+            params[f"COMPASS_ODI{suffix}_{axis}"] = od
         params[f"COMPASS_MOT{suffix}_{axis}"] = 0.0
-    params[f"COMPASS_SCALE{suffix}"] = scale
+    if gen["scale"]:
+        params[f"COMPASS_SCALE{suffix}"] = scale
     return params
 
 
@@ -112,9 +131,12 @@ LAT_DEG, LON_DEG, ALT_M = -35.363261, 149.165230, 584.0
 START = dt.datetime(2026, 6, 1, 10, 0, 0)
 
 
-def write_log(path: Path, *, legacy: bool = False, duration_s: float = 90.0, rate_hz: float = 10.0,
-              noise_ut: float = 0.25, seed: int = 7) -> dict:
+def write_log(path: Path, *, legacy: bool = False, generation: str = "4.x", duration_s: float = 90.0,
+              rate_hz: float = 10.0, noise_ut: float = 0.25, seed: int = 7) -> dict:
     """Write the log to ``path``; return the sidecar dict (truth in µT, fitting frame = body)."""
+    gen = GENERATIONS[generation]
+    legacy = legacy or generation != "4.x"  # MAG/MAG2/MAG3 without an instance column before 4.0
+    ms = gen["time"] == "TimeMS"
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from gcs_magcal.geomag import earth_field
 
@@ -122,20 +144,29 @@ def write_log(path: Path, *, legacy: bool = False, duration_s: float = 90.0, rat
     field_ned_ut = earth_field(LAT_DEG, LON_DEG, ALT_M, START.date()).ned_ut
     strength_ut = float(np.linalg.norm(field_ned_ut))
     log = DataFlashWriter(path)
-    log.define("PARM", "QNff", "TimeUS,Name,Value,Default")
-    log.define("GPS", "QBBIHBcLLeffffB", "TimeUS,I,Status,GMS,GWk,NSats,HDop,Lat,Lng,Alt,Spd,GCrs,VZ,Yaw,U")
-    log.define("ATT", "QccccCCCC", "TimeUS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw,ErrRP,ErrYaw")
+    log.define("PARM", *gen["parm"])
+    if ms:  # ArduPilot 3.2: GPS status first, times in ms
+        log.define("GPS", "BIHBcLLeeEefI", "Status,TimeMS,Week,NSats,HDop,Lat,Lng,RelAlt,Alt,Spd,GCrs,VZ,T")
+        log.define("ATT", "IccccCCCC", "TimeMS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw,ErrRP,ErrYaw")
+    else:
+        log.define("GPS", "QBBIHBcLLeffffB", "TimeUS,I,Status,GMS,GWk,NSats,HDop,Lat,Lng,Alt,Spd,GCrs,VZ,Yaw,U")
+        log.define("ATT", "QccccCCCC", "TimeUS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw,ErrRP,ErrYaw")
     mag_names = ["MAG", "MAG2", "MAG3"] if legacy else ["MAG"]
     for name in mag_names:
-        if legacy:
-            log.define(name, "QhhhhhhhhhB", "TimeUS,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,MOX,MOY,MOZ,Health")
+        if ms:
+            log.define(name, "Ihhhhhhhhh", f"TimeMS,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,{gen['motor']}")
+        elif legacy:
+            log.define(name, "QhhhhhhhhhB", f"TimeUS,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,{gen['motor']},Health")
         else:
             log.define(name, "QBhhhhhhhhhBI", "TimeUS,I,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,MOX,MOY,MOZ,Health,S")
+
+    def stamp(time_us: int) -> int:
+        return time_us // 1000 if ms else time_us
 
     def params_for(stage: str) -> dict:
         params = {"COMPASS_MOTCT": 0.0, "AHRS_ORIENTATION": 0.0}
         for i, c in enumerate(COMPASSES):
-            params.update(_compass_params(i, *c[stage]))
+            params.update(_compass_params(i, *c[stage], gen=gen))
             suffix = "" if i == 0 else str(i + 1)
             params[f"COMPASS_DEV_ID{suffix}"] = float(c["device_id"])
             params[f"COMPASS_ORIENT{suffix}"] = 0.0
@@ -145,7 +176,8 @@ def write_log(path: Path, *, legacy: bool = False, duration_s: float = 90.0, rat
     def log_params(time_us: int, params: dict, only_changed_from: dict | None = None) -> None:
         for name, value in sorted(params.items()):
             if only_changed_from is None or only_changed_from.get(name) != value:
-                log.write("PARM", time_us, name, value, 0.0)
+                row = {"Name": name, "Value": value, "TimeUS": time_us, "Default": 0.0}
+                log.write("PARM", *(row[c] for c in gen["parm"][1].split(",")))
 
     t0_us = 2_000_000
     in_force = params_for("before")
@@ -164,24 +196,31 @@ def write_log(path: Path, *, legacy: bool = False, duration_s: float = 90.0, rat
         if k % int(rate_hz) == 0:
             tow_ms = int(((gps_s + t) % 604800) * 1000)
             week = int((gps_s + t) // 604800)
-            log.write("GPS", time_us, 0, 3, tow_ms, week, 12, 80, int(LAT_DEG * 1e7), int(LON_DEG * 1e7),
-                      int(ALT_M * 100), 0.0, 0.0, 0.0, 0.0, 1)
+            if ms:
+                log.write("GPS", 3, tow_ms, week, 12, 80, int(LAT_DEG * 1e7), int(LON_DEG * 1e7), 0,
+                          int(ALT_M * 100), 0, 0, 0.0, stamp(time_us))
+            else:
+                log.write("GPS", time_us, 0, 3, tow_ms, week, 12, 80, int(LAT_DEG * 1e7), int(LON_DEG * 1e7),
+                          int(ALT_M * 100), 0.0, 0.0, 0.0, 0.0, 1)
         roll, pitch, yaw = 0.9 * t, 1.45 * np.sin(0.37 * t), 0.31 * t
-        log.write("ATT", time_us, 0, int(np.degrees(np.arctan2(np.sin(roll), np.cos(roll))) * 100), 0,
+        log.write("ATT", stamp(time_us), 0, int(np.degrees(np.arctan2(np.sin(roll), np.cos(roll))) * 100), 0,
                   int(np.degrees(pitch) * 100), 0, int(np.degrees(yaw % (2 * np.pi)) * 100), 0, 0)
         body_ut = _rot_zyx(roll, pitch, yaw).T @ field_ned_ut
         for i, c in enumerate(COMPASSES):
             raw_ut = np.linalg.solve(true_matrices[i], body_ut + rng.normal(0.0, noise_ut, 3)) + c["offset_ut"]
             suffix = "" if i == 0 else str(i + 1)
             ofs_mg = np.array([in_force[f"COMPASS_OFS{suffix}_{a}"] for a in "XYZ"])
-            M = _symmetric([in_force[f"COMPASS_DIA{suffix}_{a}"] for a in "XYZ"],
-                           [in_force[f"COMPASS_ODI{suffix}_{a}"] for a in "XYZ"])
-            scale = in_force[f"COMPASS_SCALE{suffix}"]
+            # a generation without a parameter applies its identity (no matrix, scale 1)
+            M = _symmetric([in_force.get(f"COMPASS_DIA{suffix}_{a}", 1.0) for a in "XYZ"],
+                           [in_force.get(f"COMPASS_ODI{suffix}_{a}", 0.0) for a in "XYZ"])
+            scale = in_force.get(f"COMPASS_SCALE{suffix}", 1.0)
             s = scale if 1 / 1.5 <= scale <= 1.5 else 1.0
             corrected_mg = M @ (s * (raw_ut * 10.0 + ofs_mg))
             mag = np.trunc(corrected_mg).astype(int).tolist()  # int16 cast truncates, as the firmware does
             ofs = np.rint(ofs_mg).astype(int).tolist()
-            if legacy:
+            if ms:
+                log.write(mag_names[i], stamp(time_us) + i, *mag, *ofs, 0, 0, 0)
+            elif legacy:
                 log.write(mag_names[i], time_us + i * 100, *mag, *ofs, 0, 0, 0, 1)
             else:
                 log.write("MAG", time_us + i * 100, i, *mag, *ofs, 0, 0, 0, 1, time_us)
@@ -189,8 +228,12 @@ def write_log(path: Path, *, legacy: bool = False, duration_s: float = 90.0, rat
     return {
         "format": "dataflash",
         "autopilot": "ardupilot",
-        "description": "ArduPilot DataFlash log, three compasses, a smooth tumble; the calibration in force "
-                       "changes half-way through (PARM), so replay must un-apply the one in force at each sample",
+        "description": f"ArduPilot {generation} DataFlash log ({gen['time']} rows, "
+                       f"{'MAG with I' if not legacy else 'MAG/MAG2/MAG3'}, PARM {gen['parm'][1]}"
+                       f"{'' if gen['soft_iron'] else ', offsets only'}), three compasses, a smooth tumble; the "
+                       "calibration in force changes half-way through (PARM), so replay must un-apply the one in "
+                       "force at each sample",
+        "generation": generation,
         "generator": "recordings/make_dataflash.py",
         "duration_s": duration_s,
         "mag_rate_hz": rate_hz,
@@ -208,12 +251,31 @@ def write_log(path: Path, *, legacy: bool = False, duration_s: float = 90.0, rat
     }
 
 
+def damage(path: Path, out: Path, *, seed: int = 11) -> int:
+    """A copy of ``path`` with three bursts of junk inserted and a record cut at the end (a log
+    copied from a failing SD card); returns the number of damaged stretches written."""
+    rng = np.random.default_rng(seed)
+    data = bytearray(path.read_bytes())
+    for at in sorted(rng.integers(len(data) // 4, 3 * len(data) // 4, 3).tolist(), reverse=True):
+        data[at:at] = rng.integers(0, 256, 600, dtype=np.uint8).tobytes()
+    out.write_bytes(bytes(data[:-7]))
+    return 3
+
+
 def main() -> None:
     here = Path(__file__).resolve().parent
-    out = here / "ardupilot_dataflash.bin"
-    sidecar = write_log(out)
-    out.with_suffix(".json").write_text(json.dumps(sidecar, indent=2) + "\n")
-    print(f"wrote {out} ({out.stat().st_size} bytes) and its sidecar")
+    for name, generation in (("ardupilot_dataflash", "4.x"), ("ardupilot_dataflash_3_6", "3.6"),
+                             ("ardupilot_dataflash_3_2", "3.2")):
+        out = here / f"{name}.bin"
+        sidecar = write_log(out, generation=generation)
+        out.with_suffix(".json").write_text(json.dumps(sidecar, indent=2) + "\n")
+        print(f"wrote {out} ({out.stat().st_size} bytes) and its sidecar")
+    damaged = here / "ardupilot_dataflash_damaged.bin"
+    sidecar["description"] = ("ardupilot_dataflash.bin with three bursts of junk inserted and the last record cut "
+                              "(a log copied from a failing card): it still calibrates, the damage is counted")
+    sidecar["damaged_stretches"] = damage(here / "ardupilot_dataflash.bin", damaged)
+    damaged.with_suffix(".json").write_text(json.dumps(sidecar, indent=2) + "\n")
+    print(f"wrote {damaged} ({damaged.stat().st_size} bytes) and its sidecar")
 
 
 if __name__ == "__main__":

@@ -118,6 +118,11 @@ def _onboard_reports(vehicle: SimVehicle) -> dict[str, Any]:
     return {"onboard_reports": out}
 
 
+def _px4_saved(vehicle: SimVehicle) -> dict[str, Any]:
+    """The CAL_MAG* values PX4's onboard calibration saved (what its PARAM_VALUEs carried)."""
+    return {"cal_mag_after": {k: v for k, v in vehicle.params.items() if k.startswith("CAL_MAG")}}
+
+
 def _disturbance(field_ut: tuple[float, float, float], duration_s: float) -> Callable[[SimVehicle, Any], dict]:
     def run(vehicle: SimVehicle, conn: Any) -> dict[str, Any]:
         vehicle.inject("disturbance", field_ut=field_ut, duration_s=duration_s)
@@ -166,6 +171,21 @@ RECORDINGS = [
                       Event(13.0, "DO_ACCEPT_MAG_CAL mask 0, 3 s after every compass reported",
                             _command(42425, 0, what=_onboard_reports),
                             ready=lambda v: _onboard_finished(v) and v.sim_time_s >= _finished_at(v) + 3.0)]),
+    Recording("px4_onboard_sides", "px4", "sides", 60.0, 7,
+              "PX4 quad, two magnetometers, held on its six sides in turn (2 s to turn, 8 s turning about the "
+              "vertical); PX4's onboard calibration is started at 5 s (PREFLIGHT_CALIBRATION param2 = 1), runs its "
+              "[cal] STATUSTEXT protocol to 'calibration done: mag' and saves CAL_MAGn_* into the slot of each "
+              "uORB instance (the internal mag moves from slot 1 to slot 0); the MAG_CAL_REPORTs are PX4's "
+              "placeholders after the parameter update (SUCCESS, fitness 0). 3 s after it finished a second "
+              "calibration is started and cancelled 6 s later (all-zero 241: ACCEPTED, then TEMPORARILY_REJECTED)",
+              extra_rates_hz={192: 1.0}, log_sent=True, tail_s=5.0,
+              events=[Event(5.0, "PREFLIGHT_CALIBRATION param2=1 (mag)", _command(241, 0, 1, 0, 0, 0, 0, 0)),
+                      Event(8.0, "PREFLIGHT_CALIBRATION param2=1 again, 3 s after 'calibration done'",
+                            _command(241, 0, 1, 0, 0, 0, 0, 0, what=_px4_saved),
+                            ready=lambda v: not v.px4_calibration.running and v.sim_time_s >= _finished_at(v) + 3.0),
+                      Event(14.0, "cancel: PREFLIGHT_CALIBRATION all zero, 6 s after the second start",
+                            _command(241, 0, 0, 0, 0, 0, 0, 0),
+                            ready=lambda v: v.sim_time_s >= _FINISHED_AT[id(v)] + 9.0)]),
     Recording("ardupilot_truncated", "ardupilot", "tumble", 20.0, 3,
               "ArduPilot, 20 s of tumbling, the file cut in the middle of its last frame (a crashed logger)",
               truncate=True),

@@ -9,7 +9,8 @@ from ``random.Random("MUTATION:SEED")``, so a case names the same damaged bytes 
 Each case runs through the real entry point, ``gcs_magcal.cli.main``: ``replay FILE --json`` for
 tlogs and DataFlash logs, ``fit FILE --json`` for CSVs. Its outcome is one of
 
-* ``report``: one JSON document on stdout (exit 0, or 1 when the gate refused), nothing else;
+* ``report``: one JSON document on stdout (exit 0, or 1 when the gate refused), and on stderr
+  nothing but the tool's own ``warning: …`` lines;
 * ``error``: nothing on stdout, on stderr one ``error: …`` message (and at most one ``  try: …``;
   both may be wrapped onto indented lines), and a non-zero exit code of
   :class:`gcs_magcal.errors.ExitCode`;
@@ -45,6 +46,7 @@ FIT_OPTIONS: dict[str, tuple[str, ...]] = {
     "ck-explorer-acc-mag.csv": ("--scale", "100"),
     "sunsided-hmc5883l-full-sphere.csv": ("--scale", "100"),
     "sunsided-hmc5883l-unmoved.csv": ("--scale", "100"),
+    "hmc5883l-full-sphere-slice.csv": ("--scale", "100"),
     "bazhin-mag-out.txt": (),
 }
 TEXT_SUFFIXES = (".csv", ".txt")
@@ -243,10 +245,11 @@ class Outcome:
     exit_code: int | None
     detail: str  # the error's first line, the exception's last line, or what was unclear
     where: str = ""  # crash: innermost gcs_magcal frame "path:line in function"
-    seconds: float = 0.0
+    seconds: float = 0.0  # wall clock
     traceback: str = ""
     output: str = ""  # unclear: the start of what reached stderr
     report: dict | None = None  # report: the JSON document
+    cpu_seconds: float = 0.0  # this process's CPU time during the case
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -270,8 +273,10 @@ def judge(exit_code: int, stdout: str, stderr: str) -> tuple[str, str]:
             return "unclear", f"stdout is not one JSON document: {_first_line(stdout)!r}"
         if not isinstance(doc, dict):
             return "unclear", "stdout holds JSON but not a report object"
-        if stderr.strip():
-            return "unclear", f"a report, but also on stderr: {_first_line(stderr)!r}"
+        stray = [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith("warning: ")
+                 and not ln[:1].isspace()]  # the tool's own warnings (wrapped onto indented lines) may stay
+        if stray:
+            return "unclear", f"a report, but also on stderr: {stray[0][:160]!r}"
         if exit_code not in (ExitCode.OK, ExitCode.REFUSED):
             return "unclear", f"a report with exit code {exit_code}"
         return "report", f"exit {exit_code}"
@@ -350,7 +355,7 @@ def run_argv(argv: list[str], label: str, timeout_s: float | None = 20.0,
     from gcs_magcal.cli import main
 
     out, err = io.StringIO(), io.StringIO()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     code: int | None = None
     crash: BaseException | None = None
     hang = False
@@ -375,7 +380,7 @@ def run_argv(argv: list[str], label: str, timeout_s: float | None = 20.0,
         if timeout_s:
             signal.setitimer(signal.ITIMER_REAL, 0)
             signal.signal(signal.SIGALRM, previous)
-    seconds = time.perf_counter() - start
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     if hang:
         return Outcome(label, "hang", None, f"still running after {timeout_s:.0f} s", seconds=seconds)
     if crash is not None:
@@ -388,7 +393,7 @@ def run_argv(argv: list[str], label: str, timeout_s: float | None = 20.0,
     for name, shown_name in (shown_as or {}).items():
         detail = detail.replace(name, shown_name)
     report = json.loads(out.getvalue()) if verdict == "report" else None
-    return Outcome(label, verdict, int(code), detail, seconds=seconds, output=shown, report=report)
+    return Outcome(label, verdict, int(code), detail, seconds=seconds, output=shown, report=report, cpu_seconds=cpu)
 
 
 def reproducer(case: str) -> str:

@@ -34,7 +34,7 @@ def _flight(seed: int = 1, noise_ut: float = 0.3, motor_ut_per_a=(0.6, -1.0, 0.4
 
 
 def test_recovers_offset_matrix_and_motor_vector_from_a_flight():
-    raw, down, current, truth, k_true, interference, _ = _flight()
+    raw, down, current, truth, k_true, _interference, _ = _flight()
     res = fit_aided(raw, down, NED_UT, current)
     assert isinstance(res, AidedFitResult)
     assert res.model == "full" and res.method == "aided"
@@ -51,7 +51,7 @@ def test_recovers_offset_matrix_and_motor_vector_from_a_flight():
 def test_compensation_is_what_ardupilot_adds_after_the_correction():
     """corrected = A (raw − b) + MOT·I must give back the true field: MOT = −A k (a sign flip
     here would double the interference instead of removing it)."""
-    raw, down, current, truth, _k, interference, f = _flight(noise_ut=0.0)
+    raw, down, current, truth, _k, interference, _f = _flight(noise_ut=0.0)
     res = fit_aided(raw, down, NED_UT, current)
     np.testing.assert_allclose(res.compensation, -interference, atol=0.01)
     corrected = res.calibration.correct(raw) + np.outer(current, res.compensation)
@@ -132,7 +132,7 @@ def test_bad_input_is_refused_with_a_named_error():
 
 
 def test_a_vehicle_that_never_turns_is_refused():
-    raw, down, current, *_ = _flight()
+    raw, down, _current, *_ = _flight()
     still = np.repeat(raw[:1], 200, axis=0) + np.random.default_rng(0).normal(scale=0.3, size=(200, 3))
     with pytest.raises(InsufficientCoverageError):
         fit_aided(still, np.repeat(down[:1], 200, axis=0), NED_UT, None)
@@ -186,7 +186,7 @@ def test_heading_error_grows_with_the_motor_terms_uncertainty():
 
 def test_the_current_delay_is_found_from_the_data():
     """Current logged 100 ms late: the lag search undoes it (a wrong lag costs accuracy)."""
-    raw, down, current, truth, k_true, _i, f = _flight(seed=2, noise_ut=0.1)
+    raw, down, current, _truth, k_true, _i, f = _flight(seed=2, noise_ut=0.1)
     t = f["time_s"]
     series = Series.of(t + 0.1, current)  # the log says each current is 0.1 s later than it was
 

@@ -186,10 +186,22 @@ def test_decoder_takes_the_identity_only_for_parameters_the_vehicle_lacks():
     assert not dec.decode(raw_imu(1000, (300, 0, 0))).calibration_known
     for name in ("COMPASS_OFS_X", "COMPASS_OFS_Y", "COMPASS_OFS_Z"):
         dec.decode(param_value(name, p[name]))
+    waiting = dec.decode(raw_imu(1500, (300, 0, 0)))  # listed, not read yet: unknown, not 0
+    assert not waiting.calibration_known and "COMPASS_MOTCT" in waiting.reason
+    dec.decode(param_value("COMPASS_MOTCT", 0, mavlink.MAV_PARAM_TYPE_INT8))
     s = dec.decode(raw_imu(2000, (300, 0, 0)))
     assert s.calibration_known and np.allclose(s.raw_ut, [20.0, 0.0, 0.0])
     unbound = MagDecoder(AP, dict(p))
     assert not unbound.decode(raw_imu(3000, (300, 0, 0))).calibration_known
+
+
+def test_a_listed_scale_not_yet_read_is_unknown_not_unset():
+    """A download sends COMPASS_SCALE after the offsets: in between, s is not known to be 1."""
+    p = ap_params("4.5") | {"COMPASS_SCALE": 1.02}
+    fw = AP.for_vehicle(p, complete=True)
+    with pytest.raises(CalibrationUnknownError, match="COMPASS_SCALE"):
+        fw.unapply(np.ones(3), {k: v for k, v in p.items() if k != "COMPASS_SCALE"}, 0)
+    assert np.allclose(fw.unapply(np.full(3, 1.02), p, 0), np.ones(3))  # raw = streamed / s
 
 
 def test_plan_never_writes_a_parameter_the_vehicle_lacks():
@@ -255,3 +267,25 @@ def test_px4_1_10_plan_and_match_slots_use_the_identity_for_missing_offdiagonals
     assert fw.match_slots(raw, p) == {0: 396809, 1: 396825}
     plan = make_plan(fw, p, {0: calibration_for("diagonal", rng)})
     assert plan.names and not [n for n in plan.names if "ODIAG" in n] and set(plan.names) <= set(p)
+
+
+def test_the_gate_refuses_a_matrix_an_offsets_only_firmware_cannot_hold():
+    """The session fits the model the vehicle can hold; a full fit reaching the gate anyway is
+    refused in words (it would be stored without its matrix), even with force."""
+    from gcs_magcal.fit import fit
+    from gcs_magcal.gate import evaluate
+
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=(600, 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    raw = (50.0 * d) @ np.linalg.inv(np.diag([1.1, 0.95, 1.0])).T + [10.0, -5.0, 3.0]
+    p = ap_params("3.2")
+    fw = AP.for_vehicle(p, complete=True)
+    for force in (False, True):
+        decision = evaluate(fit(raw, model="full"), raw, firmware=fw, params=p, stream_index=0,
+                            coverage_fraction=1.0, force=force)
+        text = " ".join(decision.reasons + decision.warnings)
+        assert "holds offsets only" in text
+    offsets = fit(raw, model="offset")
+    assert not [r for r in evaluate(offsets, raw, firmware=fw, params=p, stream_index=0,
+                                    coverage_fraction=1.0).reasons if "stored" in r]

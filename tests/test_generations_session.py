@@ -204,6 +204,7 @@ def test_a_silent_slot_does_not_hold_a_live_session_open(tmp_path, monkeypatch):
     assert silent["silent"] and not silent["accepted"] and not silent["params"]
     assert silent["reasons"] == ["compass 1 (CAL_MAG1, id 197644) sends no readings: left out"]
     assert result.report["compasses"][0]["accepted"]
+    assert result.report["firmware"]["complete_param_list"] is True  # a live download is whole
     assert not [n for n in session.plan.names if n.startswith("CAL_MAG1_")]
     shutil.copy(result.tlog, tmp_path / "sih.tlog")
 
@@ -234,3 +235,32 @@ def test_silence_is_decided_after_five_seconds_of_vehicle_time():
         assert session.tracks[1].silent == (n * 0.02 >= 5.0), n
     session.handle(ev.SampleEvent(Sample(7_000_000, 1, raw, raw, True)))  # it speaks after all
     assert not session.tracks[1].silent
+
+
+def test_the_parameter_client_says_whether_the_list_is_whole():
+    """Only a whole list (param_count known, every index seen) may show a parameter absent."""
+    with SimVehicle("px4", seed=2) as sim:
+        link = open_link(f"tcp:127.0.0.1:{sim.listen_tcp()}")
+        try:
+            link.params.fetch_all(timeout_s=0.05, allow_partial=True)  # cut short: not whole
+            assert not link.params.complete
+            link.params.fetch_all(timeout_s=30.0)
+            assert link.params.complete and "CAL_MAG0_XODIAG" in link.params.cache
+        finally:
+            link.close()
+
+
+def test_a_session_of_silent_compasses_only_ends_and_says_so():
+    """--compass 1 on the SIH-like vehicle: compass 0 streams, the chosen one never does."""
+    from gcs_magcal.firmware import Sample, get_firmware
+
+    params = {"CAL_MAG0_ID": 197388, "CAL_MAG1_ID": 197644, "CAL_MAG2_ID": 0, "CAL_MAG3_ID": 0}
+    session = CalibrationSession(get_firmware("px4"), config=SessionConfig(compasses=frozenset({1})))
+    session.handle(ev.Connected("px4", 1))
+    session.handle(ev.ParamsRead(params))
+    raw = np.array([20.0, 0.0, 45.0])
+    for n in range(400):
+        session.handle(ev.SampleEvent(Sample(n * 20_000, 0, raw, raw, True)))
+    assert session.state is State.REVIEW and session.plan is None
+    assert session.transitions[-2].reason == "no compass being calibrated sends readings"
+    assert session.outcomes[0].silent

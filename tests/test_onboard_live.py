@@ -37,7 +37,8 @@ def calibration(params: dict) -> dict:
     return {k: v for k, v in params.items() if k.startswith(CAL_NAMES)}
 
 
-def run(sim: SimVehicle, choice: str, *, reboot: bool | None = False, yes: bool = False, tmp_path=None):
+def run(sim: SimVehicle, choice: str, *, reboot: bool | None = False, yes: bool = False, tmp_path=None,
+        force: bool = False):
     said: list[str] = []
     asked: list[tuple[str, tuple, str]] = []
 
@@ -53,7 +54,8 @@ def run(sim: SimVehicle, choice: str, *, reboot: bool | None = False, yes: bool 
         return choice if choice in choices else None
 
     url = f"tcp:127.0.0.1:{sim.listen_tcp()}"
-    options = LiveOptions(url=url, config=SessionConfig(onboard=True), onboard=True, yes=yes,
+    options = LiveOptions(url=url, config=SessionConfig(onboard=True, force=force, max_collect_s=300.0),
+                          onboard=True, yes=yes,
                           sessions_dir=None if tmp_path is None else tmp_path / "sessions")
     runner = SessionRunner(options, out=Out(), choose=choose, prompt=lambda question: reboot)
     result = runner.run()
@@ -122,17 +124,19 @@ def set_param(sim: SimVehicle, name: str, value: float) -> None:
 
 
 def test_onboard_bad_fitness_fails_and_ours_is_the_default():
-    """COMPASS_CAL_FIT far below the noise: the autopilot's fit is refused; ours still stands."""
-    with SimVehicle("ardupilot", seed=6, motion="tumble", speed=SPEED, mag_noise_mg=10.0) as sim:
+    """COMPASS_CAL_FIT (0.5 mG) below the noise (3 mG): the autopilot refuses its own fit. Our gate
+    takes the same limit, so only --force passes ours; the onboard result is never offered."""
+    with SimVehicle("ardupilot", seed=6, motion="tumble", speed=SPEED, mag_noise_mg=3.0) as sim:
         set_param(sim, "COMPASS_CAL_FIT", 0.5)
-        result, said, asked = run(sim, "ours", yes=True)
+        result, said, asked = run(sim, "onboard", yes=True, force=True)
         report = result.report
         assert not asked  # --yes takes the default
         assert result.session.state is State.DONE, said[-2000:]
-        assert report["uploaded"] is True and "keeping: ours (default ours)" in said
+        assert "keeping: ours (default ours)" in said and report["uploaded"] is True
         for entry in report["compasses"]:
-            assert entry["onboard"]["status"] != "success" and entry["onboard"]["reason"]
-            assert entry["accepted"]
+            assert entry["onboard"]["status"] == "failed" and "failed" in entry["onboard"]["reason"]
+            assert entry["onboard"]["fitness"] > 0.5 and not entry["onboard"]["accepted"]
+        assert "the onboard run did not succeed: use ours" in said
 
 
 def test_ctrl_c_mid_run_cancels_the_onboard_calibrator(tmp_path):

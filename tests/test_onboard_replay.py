@@ -117,7 +117,8 @@ def test_px4_attempts_and_placeholders(capsys):
     from gcs_magcal.replay import replay
 
     report = replay_json(PX4, capsys)
-    (entry,) = report["compasses"]
+    entry, silent = report["compasses"]  # SIH has one magnetometer; CAL_MAG1 is listed but silent
+    assert silent["silent"] and "onboard" not in silent
     assert entry["device_id"] == 197388  # the placeholder reports still name the slot's sensor
     onboard = entry["onboard"]
     assert [a["outcome"] for a in onboard["attempts"]] == ["failed", "cancelled"]

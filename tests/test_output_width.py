@@ -6,15 +6,15 @@ collect in a pipe, report, plan, upload, verify, notes, the result beside the tr
 vehicle refuses half-way (rollback and the error), ``restore`` of the backup the demo wrote, and
 ``fit``. Two rules are checked on every line:
 
-* **width** — at most 80 columns. The one exception is a file path printed alone on its line
-  (indented, no spaces), so that it can be copied whole.
+* **width** — at most 80 columns. The one exception is a file path too long to fit, printed
+  alone on its line (or after one label such as ``error:``), so that it can be copied whole.
 * **repeats** — the same line twice is a fact said twice. Lines are compared with their clock
   (``[00:12]``) and stage-change (``[upload → verify]``) prefixes and indentation removed, and
   table borders are ignored. A compass's block of the report (``Compass N …`` to the blank
   line) is compared only within itself, since two compasses may well share a value
-  ("field 48.4 µT, model full"). The live progress stream (clock lines and the coach's
-  instructions under them) may come back to an earlier instruction, so there only a line
-  identical to the one just before counts.
+  ("field 48.4 µT, model full"); its header line, though, must not come twice. The live
+  progress stream (clock lines and the coach's instructions under them) may come back to an
+  earlier instruction, so there only a line identical to the one just before counts.
 """
 
 from __future__ import annotations
@@ -36,9 +36,10 @@ _COMPASS_BLOCK = re.compile(r"^Compass \d+\b")
 
 
 def too_wide(text: str) -> list[str]:
-    """Lines wider than the terminal, except a path alone on its line."""
+    """Lines wider than the terminal, except for a file path too long to fit (alone on its line,
+    or after one label such as ``error:``)."""
     return [line for line in text.splitlines()
-            if len(line) > WIDTH and not (" " not in line.strip() and "/" in line)]
+            if len(line) > WIDTH and not (len(line.split()) <= 2 and "/" in line.split()[-1])]
 
 
 def repeats(text: str) -> list[str]:
@@ -64,7 +65,8 @@ def repeats(text: str) -> list[str]:
                 found.append(raw)
             previous_progress = key
             continue
-        seen = block if block is not None else said
+        # a compass's header is a global fact: the same compass reported twice is a repeat
+        seen = said if block is None or _COMPASS_BLOCK.match(line) else block
         if key in seen:
             found.append(raw)
         seen.add(key)
@@ -86,6 +88,7 @@ def test_the_rules_catch_what_they_are_for():
     two_compasses = "Compass 0 (device 1): ACCEPTED\n  field 48 µT\n\nCompass 1 (device 2): ACCEPTED\n  field 48 µT"
     assert not repeats(two_compasses)
     assert repeats("Compass 0 (device 1): ACCEPTED\n  field 48 µT\n  field 48 µT")
+    assert repeats("Compass 0 (device 1): ACCEPTED\n  field 48 µT\n\nCompass 0 (device 1): ACCEPTED")
     progress = "[00:01] collect  c0 5%\n  → Nose up\n[00:02] collect  c0 9%\n  → Roll left\n  → Nose up"
     assert not repeats(progress)
     assert repeats("[00:01] collect  c0 5%\n[00:02] collect  c0 5%")

@@ -21,8 +21,10 @@ from gcs_magcal.rotation_check import (
     Mount,
     check_rotation,
     check_rotation_timed,
+    check_with_reference,
     pair_attitudes,
     reexpress,
+    triad_attitudes,
 )
 
 FIELD_NED_UT = np.array([21.5, 1.4, 43.3])
@@ -95,7 +97,7 @@ def test_a_heading_reference_resolves_the_yaw_family() -> None:
     body = np.einsum("nji,j->ni", q_to_matrices(q), FIELD_NED_UT)
     c = body @ np.linalg.inv(rot.lookup("ardupilot", 2).matrix).T + rng.normal(0, 0.3, (300, 3))
     check = check_rotation(c, q, FIELD_NED_UT, firmware="ardupilot", in_force=rot.lookup("ardupilot", 0),
-                           heading_q_wxyz=q)
+                           heading_attitude=q)
     assert check.status == "found" and check.found.value == 2 and check.heading_reference
 
 
@@ -177,3 +179,32 @@ def test_force_never_writes_a_rotation_the_check_contradicts() -> None:
     assert judge_rotation(check, _mount(True, "px4")).reasons
     forced = judge_rotation(check, _mount(True, "px4"), force=True)
     assert forced.target is None and forced.reasons == () and "kept" in forced.warnings[0]
+
+
+def test_an_internal_compass_gives_the_heading_a_yawed_vehicle_lacks() -> None:
+    """Yaw only: the inclination cannot single out a GPS puck turned by 90° (several yaws fit
+    alike), the internal compass's heading can."""
+    rng = np.random.default_rng(7)
+    n = 400
+    q = random_attitudes(rng, n, 3.0)
+    body = np.einsum("nji,j->ni", q_to_matrices(q), FIELD_NED_UT)
+    external = body @ np.linalg.inv(rot.lookup("ardupilot", 2).matrix).T + rng.normal(0, 0.3, (n, 3))
+    internal = body + rng.normal(0, 0.45, (n, 3))
+    times = np.arange(n) * 50_000.0
+    q_seen = _noisy(rng, q, 0.5)
+    alone = check_rotation(external, q_seen, FIELD_NED_UT, firmware="ardupilot", in_force=rot.lookup("ardupilot", 0))
+    assert alone.status == "ambiguous" and alone.found is None and len(alone.fitting) > 1
+    check = check_with_reference(times, external, times, q_seen, FIELD_NED_UT, lag_us=0.0, reference_time_us=times,
+                                 reference_body_ut=internal, reference_lag_us=0.0, reference_name="compass 1",
+                                 firmware="ardupilot", in_force=rot.lookup("ardupilot", 0))
+    assert check.status == "found" and check.found.value == 2 and check.heading_source == "compass 1"
+    assert "heading from compass 1" in check.reason
+
+
+def test_triad_rebuilds_the_attitude() -> None:
+    rng = np.random.default_rng(8)
+    q = random_attitudes(rng, 50)
+    m = q_to_matrices(q)
+    down = m[:, 2, :]
+    field_body = np.einsum("nji,j->ni", m, FIELD_NED_UT)
+    np.testing.assert_allclose(triad_attitudes(down, field_body, FIELD_NED_UT), m, atol=1e-9)

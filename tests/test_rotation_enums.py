@@ -179,3 +179,13 @@ def test_duplicates_left_out_of_candidates() -> None:
     assert 26 not in values and 27 not in values and 14 in values and 10 in values
     assert rot.canonical(rot.lookup("ardupilot", 26)).value == 14
     assert len(values) == len(rot.ARDUPILOT_NAMES) - 2
+
+
+@pytest.mark.parametrize("firmware", ["ardupilot", "px4"])
+def test_the_simulators_own_table_agrees(firmware: str) -> None:
+    """The simulated vehicle transcribes the enums itself (it must not import the tool's): two
+    independent readings of the firmware source, entry by entry."""
+    from gcs_magcal.sim.frames import sensor_rotation
+
+    for value, entry in rot.TABLES[firmware].items():
+        np.testing.assert_allclose(sensor_rotation(value, firmware), entry.matrix, atol=1e-9, err_msg=str(value))

@@ -194,7 +194,8 @@ def _column_indices(header: list[str] | None, width: int, columns: str | None, p
                 raise InputError(f"{path} has no column {name!r}", f"columns are: {', '.join(header or [])}")
         return out
     if header is not None:
-        found = [next((i for i, h in enumerate(header) if _AXIS_PATTERNS[a].match(_BRACKETED.sub("", h))), None) for a in "xyz"]
+        bare = [_BRACKETED.sub("", h) for h in header]
+        found = [next((i for i, h in enumerate(bare) if _AXIS_PATTERNS[a].match(h)), None) for a in "xyz"]
         if all(i is not None for i in found):
             return found  # type: ignore[return-value]
         raise InputError(f"{path}: cannot tell which columns are x, y, z ({', '.join(header)})",

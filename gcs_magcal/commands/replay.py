@@ -97,9 +97,9 @@ def run(args: argparse.Namespace) -> int:
                               firmware=session.firmware_info())
         emit(args, report, format_report(report))
         return int(ExitCode.OK) if any(o.accepted for o in session.outcomes) else int(ExitCode.REFUSED)
-    print(format_report(build_report(recording.autopilot, session.outcomes, field_ned_ut=session.field_ned_ut)),
-          file=out)
-    print(fit_width(f"uploading the result of {recording.path} to {args.upload}"), file=out)
+    # the report comes once, re-judged against the vehicle's own parameters (the runner's review)
+    print(fit_width(f"uploading the result of {recording.path} to {args.upload}, judged again "
+                    "against that vehicle's parameters"), file=out)
     runner = SessionRunner(LiveOptions(url=args.upload, baud=args.baud, config=config, yes=args.yes, signing_key=key,
                                        export_param=export_param, export_qgc=export_qgc), out=out)
     result = runner.upload_reviewed(session)

@@ -171,6 +171,10 @@ class ArduPilotFirmware(FirmwareBase):
         odi = self._values(params, n["offdiagonal"], _IDENTITY["offdiagonal"])
         missing = [name for name, v in zip(n["offset"] + n["diagonal"] + n["offdiagonal"], ofs + dia + odi,
                                            strict=True) if v is None]
+        # with a complete list, SCALE and MOTCT the vehicle has but that were not read yet are
+        # unknown too (a download sends them after the offsets); without one, unread means unset
+        missing += [name for name in (n["scale"], self.profile.globals["motor_comp_type"])
+                    if self.params_complete and name not in params and not self.absent(name)]
         if missing:
             raise CalibrationUnknownError(
                 f"the calibration in force for compass {stream_index} is unknown: {', '.join(missing)} not read",

@@ -9,6 +9,10 @@ which calibration slot each stream's sensor uses.
 A PARAM_SET seen for a parameter the un-apply depends on (the tool's own writes, recorded in
 the tlog) makes that compass's samples *unknown* until the matching PARAM_VALUE arrives:
 ArduPilot applies a value before it echoes it, so in between nobody knows which was in force.
+
+Pass the firmware bound to the vehicle's parameter list (``Firmware.for_vehicle``, as the
+session's ``firmware`` is after a complete ``ParamsRead``): then a calibration parameter the
+vehicle does not have takes its identity default, one it has but not yet sent stays unknown.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from gcs_magcal.firmware.base import UT_PER_UNIT, CalibrationUnknownError, Firmw
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 _MAV_AUTOPILOT_INVALID = 8
 _MAV_TYPE_GCS = 6
+_MAX_CACHED = 4096  # un-apply maps kept (stream × motor state)
 
 
 def _name(param_id: Any) -> str:
@@ -50,6 +55,14 @@ def mag_columns(firmware: Firmware, message: str,
     return int(inst["stream_index"]), time_us, counts * UT_PER_UNIT[firmware.profile.data["stream_unit"]], present
 
 
+def apply_affine(affine: tuple[np.ndarray, np.ndarray], streamed_ut: np.ndarray) -> np.ndarray:
+    """``raw = L·streamed + c`` for rows (N, 3), column by column (elementwise operations only),
+    so a row gives the same bits whether it is un-applied alone or among many."""
+    L, c = affine
+    s = streamed_ut
+    return s[:, 0:1] * L[:, 0] + s[:, 1:2] * L[:, 1] + s[:, 2:3] * L[:, 2] + c
+
+
 class MagDecoder:
     """Turns magnetometer messages into samples for one vehicle (pinned interface, BRIEF §4)."""
 
@@ -59,8 +72,9 @@ class MagDecoder:
         self.motor = MotorState()
         self._pending: dict[str, set[int]] = {}  # parameter → stream indices waiting for its echo
         self._cal_reports: dict[int, Any] = {}  # PX4 MAG_CAL_REPORT per compass_id, for device ids
-        # Per stream index, the un-apply as raw = L @ streamed + c; dropped on any state change.
-        self._affine: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # Per (stream index, motor state), the un-apply as raw = L @ streamed + c, or why it is
+        # unknown; dropped when a parameter changes.
+        self._affine: dict[tuple[int, MotorState], tuple[np.ndarray, np.ndarray] | str] = {}
         self._motor_free: dict[int, bool] = {}  # stream index → its un-apply ignores the motor state
 
     def update_param(self, name: str, value: float) -> None:
@@ -77,6 +91,7 @@ class MagDecoder:
         indices = self.firmware.affects_unapply(name)
         if indices:
             self._pending[name] = set(indices)
+            self._affine.clear()
             self._motor_free.clear()
 
     def update_motor(self, *, throttle: float | None = None, current_a: float | None = None,
@@ -88,9 +103,7 @@ class MagDecoder:
             current_a=m.current_a if current_a is None else float(current_a),
             armed=m.armed if armed is None else bool(armed),
         )
-        if new != m:
-            self.motor = new
-            self._affine.clear()
+        self.motor = new
 
     def _observe(self, msg: Any, kind: str) -> None:
         if kind == "PARAM_VALUE":
@@ -130,23 +143,30 @@ class MagDecoder:
     def unapply_rows(self, index: int, streamed_ut: np.ndarray) -> tuple[np.ndarray, bool, str | None]:
         """The bulk form of :meth:`decode` for rows (N, 3) of stream ``index`` streamed while the
         current state (parameters, pending writes, motor) was in force: (raw (N, 3), known, reason).
-
-        ``raw = L·streamed + c`` is evaluated column by column (elementwise operations only), so a
-        row gives the same bits whether it is un-applied alone or among many.
         """
-        waiting = [name for name, indices in self._pending.items() if index in indices]
-        if waiting:
-            return streamed_ut.copy(), False, f"waiting for the echo of {', '.join(sorted(waiting))}"
-        affine = self._affine.get(index)
+        affine = self.affine_at(index, self.motor)
+        if isinstance(affine, str):
+            return streamed_ut.copy(), False, affine
+        return apply_affine(affine, streamed_ut), True, None
+
+    def affine_at(self, index: int, motor: MotorState) -> tuple[np.ndarray, np.ndarray] | str:
+        """Stream ``index``'s un-apply ``(L, c)`` under the parameters in force and ``motor``, or
+        the reason it is unknown (a write awaiting its echo, a parameter not read …); cached."""
+        key = (index, motor)
+        affine = self._affine.get(key)
         if affine is None:
-            try:
-                affine = self.firmware.unapply_affine(self.params, index, motor=self.motor)
-            except CalibrationUnknownError as err:
-                return streamed_ut.copy(), False, str(err)
-            self._affine[index] = affine
-        L, c = affine
-        s = streamed_ut
-        return s[:, 0:1] * L[:, 0] + s[:, 1:2] * L[:, 1] + s[:, 2:3] * L[:, 2] + c, True, None
+            waiting = [name for name, indices in self._pending.items() if index in indices]
+            if waiting:
+                affine = f"waiting for the echo of {', '.join(sorted(waiting))}"
+            else:
+                try:
+                    affine = self.firmware.unapply_affine(self.params, index, motor=motor)
+                except CalibrationUnknownError as err:
+                    affine = str(err)
+            if len(self._affine) >= _MAX_CACHED:  # a long flight: currents and throttles without end
+                self._affine.clear()
+            self._affine[key] = affine
+        return affine
 
     def motor_matters(self, index: int) -> bool:
         """Whether stream ``index``'s un-apply depends on the motor state under the parameters in

@@ -270,8 +270,11 @@ def _result(c: _Candidate, x: NDArray[np.float64], x_all: NDArray[np.float64], f
     cov = c.cov_n * np.outer(scale, scale)
     inliers = np.zeros(len(x_all), dtype=bool)
     inliers[np.flatnonzero(finite)[c.mask]] = True
-    y = cal.correct(x[c.mask])
-    mag = np.sqrt(np.einsum("ij,ij->i", y, y)) - h_ut
+    # A (x − b) on component rows (3, N): a (N, 3) @ (3, 3) product is BLAS-bound and slower
+    v = np.ascontiguousarray(x[c.mask].T) - cal.offset[:, None]
+    y = np.array([cal.matrix[i, 0] * v[0] + cal.matrix[i, 1] * v[1] + cal.matrix[i, 2] * v[2] for i in range(3)])
+    norm_y = np.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+    mag = norm_y - h_ut
     return FitResult(
         calibration=cal,
         method=method,
@@ -286,6 +289,6 @@ def _result(c: _Candidate, x: NDArray[np.float64], x_all: NDArray[np.float64], f
         fitted_radius=radius,
         radius_held=c.fit.model.held_radius is not None,
         worst_relative_std=c.worst_rel,
-        missing_directions=missing_directions(y / np.linalg.norm(y, axis=1)[:, None]),
+        missing_directions=missing_directions((y / norm_y).T),
         iterations=c.fit.iterations,
     )

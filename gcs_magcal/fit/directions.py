@@ -10,7 +10,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 AXIS_NAMES = ("+X / forward", "-X / back", "+Y / right", "-Y / left", "+Z / down", "-Z / up")
-_AXES = np.vstack([np.eye(3), -np.eye(3)])[[0, 3, 1, 4, 2, 5]]
 _CAP_COS = 0.5
 
 
@@ -18,7 +17,9 @@ def missing_directions(unit_vectors: NDArray[np.float64]) -> tuple[str, ...]:
     """Names of the axis caps no sample points into."""
     if len(unit_vectors) == 0:
         return AXIS_NAMES
-    seen = (unit_vectors @ _AXES.T).max(axis=0) >= _CAP_COS
+    # the largest projection on ±axis j is max(u_j) or −min(u_j): no (N, 6) product needed
+    hi, lo = unit_vectors.max(axis=0), -unit_vectors.min(axis=0)
+    seen = np.array([hi[0], lo[0], hi[1], lo[1], hi[2], lo[2]]) >= _CAP_COS
     return tuple(name for name, ok in zip(AXIS_NAMES, seen, strict=True) if not ok)
 
 

@@ -26,6 +26,9 @@ from gcs_magcal.fit.quadric import Ellipsoid
 
 _MAX_ITER = 50
 _TOL = 1e-9  # relative cost change that counts as converged
+#: also converged when the cost falls by less than this many noise variances (σ̂² ≈ cost/N): the
+#: parameters then move by about √(this) (3 %) of their own standard error, far below what matters
+_STAT_TOL = 1e-3
 
 
 @dataclass(frozen=True)
@@ -83,19 +86,11 @@ def residuals_and_jacobian(xt: NDArray[np.float64], b: NDArray[np.float64],
     Dropping ∂g would shift the fixed point by σ²/r (the mean residual would not be zero).
     """
     w_mat = shape_matrix(w)
-    v = (xt[0] - b[0], xt[1] - b[1], xt[2] - b[2])
-    y = _mat_rows(w_mat, v)
-    ny = np.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
-    inv_ny = 1.0 / ny
-    yh = (y[0] * inv_ny, y[1] * inv_ny, y[2] * inv_ny)
-    q = _mat_rows(w_mat, yh)
-    g = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
-    inv_g = 1.0 / g
+    d, v, yh, inv_ny, q, inv_g = _distances_rows(xt, b, w_mat)
     qh = (q[0] * inv_g, q[1] * inv_g, q[2] * inv_g)
     wq = _mat_rows(w_mat, qh)
     dot = yh[0] * wq[0] + yh[1] * wq[1] + yh[2] * wq[2]
     p = ((wq[0] - yh[0] * dot) * inv_ny, (wq[1] - yh[1] * dot) * inv_ny, (wq[2] - yh[2] * dot) * inv_ny)
-    d = (ny - 1.0) * inv_g
     wp = _mat_rows(w_mat, p)
     jac = np.empty((9, len(d)))
     for i in range(3):
@@ -106,12 +101,21 @@ def residuals_and_jacobian(xt: NDArray[np.float64], b: NDArray[np.float64],
     return d, jac
 
 
+def _distances_rows(xt: NDArray[np.float64], b: NDArray[np.float64], w_mat: NDArray[np.float64]) -> tuple:
+    """d = (|y| − 1)/|Wŷ| on component rows, with the intermediates the Jacobian reuses."""
+    v = (xt[0] - b[0], xt[1] - b[1], xt[2] - b[2])
+    y = _mat_rows(w_mat, v)
+    ny = np.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+    inv_ny = 1.0 / ny
+    yh = (y[0] * inv_ny, y[1] * inv_ny, y[2] * inv_ny)
+    q = _mat_rows(w_mat, yh)
+    inv_g = 1.0 / np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+    return (ny - 1.0) * inv_g, v, yh, inv_ny, q, inv_g
+
+
 def distances(x: NDArray[np.float64], e: Ellipsoid) -> NDArray[np.float64]:
     """Approximate orthogonal distance of each sample to the ellipsoid (same units as x)."""
-    y = (x - e.offset) @ e.shape
-    ny = np.sqrt(np.einsum("ij,ij->i", y, y))
-    grad = (y / ny[:, None]) @ e.shape
-    return (ny - 1.0) / np.sqrt(np.einsum("ij,ij->i", grad, grad))
+    return _distances_rows(np.ascontiguousarray(np.asarray(x, dtype=float).T), e.offset, e.shape)[0]
 
 
 @dataclass(frozen=True)
@@ -155,7 +159,13 @@ def _system(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.flo
     """Residuals d, Jacobian (n, N) in the model's parameters, the shape vector w, and the lift to (b, w)."""
     w, lift = _shape_and_lift(phi, model)
     d, jac = residuals_and_jacobian(xt, b, w)
-    return d, lift.T @ jac, w, lift
+    return d, (jac if model.name == "full" and model.held_radius is None else lift.T @ jac), w, lift
+
+
+def _cost(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel) -> float:
+    """Σ d² at (b, φ): what a trial step is judged by (no Jacobian: most trials are not taken)."""
+    d = _distances_rows(xt, b, shape_matrix(_shape_and_lift(phi, model)[0]))[0]
+    return float(d @ d)
 
 
 def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter: int = _MAX_ITER) -> MLFit:
@@ -174,17 +184,16 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
         while lam < 1e8:
             step = np.linalg.lstsq(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtd, rcond=None)[0]
             b_new, phi_new = b + step[:3], phi + step[3:]
-            new = _system(xt, b_new, phi_new, model)
-            cost_new = float(new[0] @ new[0])
+            cost_new = _cost(xt, b_new, phi_new, model)
             if np.isfinite(cost_new) and cost_new <= cost:
                 improved = True
                 break
             lam *= 10.0
         if not improved:
             break
-        converged = cost - cost_new <= _TOL * cost
+        converged = cost - cost_new <= max(_TOL, _STAT_TOL / len(d)) * cost
         b, phi, cost = b_new, phi_new, cost_new
-        d, j, w, lift = new
+        d, j, w, lift = _system(xt, b, phi, model)
         lam = max(lam / 10.0, 1e-9)
         if converged:
             break

@@ -27,6 +27,9 @@ from __future__ import annotations
 import contextlib
 import io
 import math
+import os
+import sys
+import tempfile
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -38,8 +41,11 @@ from gcs_magcal.session import events as ev
 from gcs_magcal.session.recording import Recording, is_simulator_param
 
 _MG_TO_UT = 0.1
+_HEADER = b"\xa3\x95"
 _MOTOR_COLUMNS = (("MOX", "MOY", "MOZ"), ("MOfsX", "MOfsY", "MOfsZ"))
-_MAX_SKIPS = 10_000  # exceptions inside DFReader skipped over before the rest of the file is given up
+_INSTANCES = (0, 1, 2)  # ArduPilot's compass streams / COMPASS_* parameter sets
+_MAX_SKIPS = 10_000
+_MAX_JUMP_US = 60_000_000  # exceptions inside DFReader skipped over before the rest of the file is given up
 
 
 class _Complaints(io.StringIO):
@@ -47,11 +53,41 @@ class _Complaints(io.StringIO):
     "Skipped N bad bytes" / failed parse while reading (the indexing pass's per-byte "bad header"
     lines describe the same stretches; counted only if nothing else is)."""
 
+    def _lines(self) -> list[str]:
+        return [line for line in self.getvalue().splitlines() if line.strip() and "dfindexer" not in line
+                and "pip install" not in line]
+
+    def reading(self) -> int:
+        """Complaints of the reading pass (one per damaged stretch)."""
+        return sum(1 for line in self._lines() if line.startswith(("Skipped", "Failed to parse", "bad msg")))
+
     def stretches(self) -> int:
-        lines = [line for line in self.getvalue().splitlines() if line.strip() and "dfindexer" not in line
-                 and "pip install" not in line]
-        reading = sum(1 for line in lines if line.startswith(("Skipped", "Failed to parse", "bad msg")))
-        return reading or (1 if lines else 0)
+        return self.reading() or (1 if self._lines() else 0)
+
+
+@contextlib.contextmanager
+def _captured(sink: io.StringIO) -> Iterator[None]:
+    """What is printed meanwhile goes to ``sink``, not the screen: Python's ``print`` and also
+    what a C extension writes to file descriptors 1 and 2 (pymavlink's fast DataFlash indexer
+    reports every bad header byte that way)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    try:
+        with tempfile.TemporaryFile() as spool:
+            os.dup2(spool.fileno(), 1)
+            os.dup2(spool.fileno(), 2)
+            try:
+                with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
+                    yield
+            finally:
+                os.dup2(saved[0], 1)
+                os.dup2(saved[1], 2)
+                spool.seek(0)
+                sink.write(spool.read().decode("utf-8", "replace"))
+    finally:
+        for fd in saved:
+            os.close(fd)
 
 
 class DataFlashMessages:
@@ -63,7 +99,11 @@ class DataFlashMessages:
         self.path = path
         self.complaints = _Complaints()
         self.skips = 0
-        with contextlib.redirect_stdout(self.complaints), contextlib.redirect_stderr(self.complaints):
+        self.implausible = 0  # stretches of rows whose time cannot be right (junk read as rows)
+        self.cut = 0  # rows cut by junk (each also makes DFReader skip bytes: the same stretch)
+        self._clock: int | None = None
+        self._rejected = 0
+        with _captured(self.complaints):
             try:
                 self.reader = DFReader.DFReader_binary(str(path))
             except Exception as err:  # DFReader raises bare Exceptions on malformed FMT records
@@ -72,7 +112,7 @@ class DataFlashMessages:
 
     @property
     def damaged(self) -> int:
-        return self.complaints.stretches() + self.skips
+        return max(self.complaints.stretches(), self.cut) + self.skips + self.implausible
 
     @property
     def fraction(self) -> float:
@@ -94,7 +134,36 @@ class DataFlashMessages:
                     continue
             if msg is None:
                 return
-            yield msg
+            if self._followed_by_a_row() and self._plausible(msg):
+                yield msg
+
+    def _followed_by_a_row(self) -> bool:
+        """DataFlash rows carry no checksum; a row that junk cut into is recognised by what
+        follows it: not the next row's ``A3 95`` header (nor the end of the file)."""
+        reader = self.reader
+        after = reader.data_map[reader.offset:reader.offset + 2]
+        if len(after) < 2 or after == _HEADER:
+            return True
+        self.cut += 1
+        return False
+
+    def _plausible(self, msg: Any) -> bool:
+        """False for a row read out of damaged bytes: DFReader resynchronises on any ``A3 95``
+        followed by a known type, so junk can pass as a row, but its time column is then random.
+        A magnetometer row must not run backwards nor jump more than a minute ahead of the ones
+        before it (a log is one boot: its clock only runs forward); after many rows that all
+        disagree, the clock is taken to have been the damaged one. (Only MAG rows: old GPS rows'
+        ``TimeMS`` is GPS time of week, another clock.)"""
+        time_us = _time_us(msg) if _mag_instance(msg) is not None else None
+        if time_us is None:
+            return True
+        if self._clock is None or self._clock <= time_us <= self._clock + _MAX_JUMP_US or self._rejected > 50:
+            self._clock, self._rejected = time_us, 0
+            return True
+        if not self._rejected:
+            self.implausible += 1  # a new damaged stretch
+        self._rejected += 1
+        return False
 
 
 def _time_us(msg: Any) -> int | None:
@@ -106,12 +175,17 @@ def _time_us(msg: Any) -> int | None:
 
 
 def _mag_instance(msg: Any) -> int | None:
+    """The compass (stream index 0…2) of a MAG / MAG2 / MAG3 row; None for any other row, and for
+    an instance the MAVLink streams and parameter sets do not have (a 4th compass, or a row read
+    out of damaged bytes)."""
     kind = msg.get_type()
     if kind == "MAG":
-        return int(getattr(msg, "I", 0) or 0)
-    if kind in ("MAG2", "MAG3"):
-        return int(kind[-1]) - 1
-    return None
+        instance = getattr(msg, "I", 0) or 0
+    elif kind in ("MAG2", "MAG3"):
+        instance = int(kind[-1]) - 1
+    else:
+        return None
+    return int(instance) if instance in _INSTANCES else None
 
 
 def _motor_term_mg(msg: Any) -> np.ndarray | None:
@@ -142,8 +216,9 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
             instance = _mag_instance(msg)
             if instance is not None:
                 instances.add(instance)
-                if damaged_before_first_reading is None:
-                    damaged_before_first_reading = messages.damaged
+                if damaged_before_first_reading is None:  # the parameter block is before it
+                    damaged_before_first_reading = messages.skips + messages.implausible + messages.cut + \
+                        messages.complaints.reading()
     complete = bool(in_log) and not damaged_before_first_reading
     return Recording(path, "dataflash", get_firmware("ardupilot"), params, instances, params_complete=complete,
                      params_in_log=len(in_log), initial_params=dict(initial_params), damaged=messages.damaged)

@@ -34,8 +34,9 @@ from gcs_magcal.fit.pairing import Series
 _AVERAGING_DELAY_S = {"ardupilot": 0.05}
 #: a log is a flight when the vehicle climbed at least this much above its start
 FLIGHT_CLIMB_M = 3.0
-#: the tilt a multicopter in cruise reaches, for the coverage the gate asks of a flight
-FLIGHT_TILT_DEG = 10.0
+#: the coverage the gate asks of a flight: every heading (a full circle); what tilt must add is
+#: judged by the fit itself (every parameter determined, fit.select.REL_STD_MAX)
+FLIGHT_TILT_DEG = 0.0
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 
@@ -196,12 +197,23 @@ def _rates_dps(times_s: NDArray[np.float64], q: NDArray[np.float64]) -> Series:
     return Series.of(0.5 * (times_s[1:] + times_s[:-1]), rate)
 
 
+def body_to_fit_frame(firmware: Any, params: Any, index: int) -> NDArray[np.float64]:
+    """Body → the frame a compass's samples are fitted in: T·R⁻¹ with R the mount in force and
+    T = ``Mount.frame_rotation`` (ArduPilot: the body frame itself; PX4: the sensor frame)."""
+    from gcs_magcal.rotation_check import mount_in_force
+
+    mount = mount_in_force(firmware, params, index)
+    matrix = None if mount.rotation is None else mount.rotation.matrix
+    return mount.frame_rotation @ (np.eye(3) if matrix is None else np.asarray(matrix, dtype=float).T)
+
+
 def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | None) -> FlightFit:
     """The flight fit of one compass (raises a FitError / InputError with a hint when it cannot)."""
     from gcs_magcal.attitude import q_to_matrices
     from gcs_magcal.errors import InputError
     from gcs_magcal.fit.aided import fit_aided, flight_mask
     from gcs_magcal.fit.pairing import fit_with_lag
+    from gcs_magcal.rotation_check import pair_attitudes
 
     if session.field_ned_ut is None:
         raise InputError("the flight log has no GPS position, so the earth field is not known",
@@ -218,16 +230,16 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     att_q = np.asarray([q for _, q in log], dtype=float)
     order = np.argsort(att_t, kind="stable")
     att_t, att_q = att_t[order], att_q[order]
-    rot = q_to_matrices(att_q)
-    down = Series.of(att_t, rot[:, 2, :]).at(t)  # Rᵀ e_down: the third row of R; the yaw drops out
-    attitude = Series.of(att_t, att_t)
+    q, fresh_attitude = pair_attitudes(t * 1e6, att_t * 1e6, att_q)  # the rotation check's pairing
+    down = q_to_matrices(np.where(fresh_attitude[:, None], q, [1.0, 0, 0, 0]))[:, 2, :]  # Rᵀ e_down, body
+    down = down @ body_to_fit_frame(session.firmware, session.params, instance).T
     motor = None if kind is None else (state.current_a if kind == "current" else state.throttle)
-    height0 = None if state.height_m is None else state.height_m
-    gps = None if state.gps_ok is None else state.gps_ok.at(t) > 0.5
+    height = state.height_m
     mask, counts = flight_mask(
         len(t), rate_dps=_rates_dps(att_t, att_q).at(t),
-        height_m=None if height0 is None else height0.at(t) - float(np.min(height0.values)),
-        gps_ok=gps, attitude_age_s=np.where(attitude.covers(t), attitude.age(t), np.inf))
+        height_m=None if height is None else height.at(t) - float(np.min(height.values)),
+        gps_ok=None if state.gps_ok is None else state.gps_ok.at(t) > 0.5,
+        attitude_age_s=np.where(fresh_attitude, 0.0, np.inf))
     if motor is not None:
         outside = ~motor.covers(t) & mask
         counts["no motor input"] = int(outside.sum())

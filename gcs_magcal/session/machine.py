@@ -381,10 +381,17 @@ class CalibrationSession:
                                               label=label)
         self._go(State.COLLECT, f"calibrating compass {', '.join(map(str, sorted(self.tracks)))}")
 
-    def _on_position(self, event: ev.PositionEvent) -> None:
-        if np.isfinite(event.alt_m) and (event.lat_deg, event.lon_deg) != (0.0, 0.0):
-            low, high = self.altitude_range_m or (event.alt_m, event.alt_m)
-            self.altitude_range_m = (min(low, event.alt_m), max(high, event.alt_m))  # a flight climbs
+    def _note_altitudes(self, alt_m: Any) -> None:
+        """Widen :attr:`altitude_range_m` (a flight climbs: replay points to ``--flight``)."""
+        alt = np.asarray(alt_m, dtype=float)
+        alt = alt[np.isfinite(alt)]
+        if len(alt):
+            low, high = self.altitude_range_m or (float(alt[0]), float(alt[0]))
+            self.altitude_range_m = (min(low, float(alt.min())), max(high, float(alt.max())))
+
+    def _on_position(self, event: ev.PositionEvent, noted: bool = False) -> None:
+        if not noted and (event.lat_deg, event.lon_deg) != (0.0, 0.0):
+            self._note_altitudes([event.alt_m])
         if self.position is None and np.isfinite([event.lat_deg, event.lon_deg]).all() \
                 and (event.lat_deg, event.lon_deg) != (0.0, 0.0):
             from gcs_magcal.geomag import earth_field
@@ -472,8 +479,11 @@ class CalibrationSession:
         return [t for _, t in sorted(self.tracks.items()) if t.silent]
 
     def _on_sample(self, sample: Any) -> None:
-        if not self._silence_decided and int(sample.instance) in self.tracks:
+        if not self._silence_decided:  # readings of any compass count as the vehicle's time passing
             self._watch_silence(int(sample.time_us))
+            if self._silence_decided and all(t.silent for t in self.tracks.values()):
+                self._go(State.FIT, "no compass being calibrated sends readings")
+                return
         if not self.accept_sample(sample):
             return
         now = int(sample.time_us)
@@ -522,10 +532,13 @@ class CalibrationSession:
             self.attitude_log.extend(zip(batch.attitude_time_us[done_attitudes:].tolist(),
                                          batch.attitude_q[done_attitudes:], strict=True))
             self.attitude_q = np.asarray(batch.attitude_q[-1], dtype=float)
+        fixed = batch.position[np.any(batch.position[:, :2] != 0.0, axis=1)] if len(batch.position) else []
+        if len(fixed):
+            self._note_altitudes(fixed[:, 2])
         for lat, lon, alt in batch.position.tolist():
             if self.position is not None:
                 break
-            self._on_position(ev.PositionEvent(lat, lon, alt))
+            self._on_position(ev.PositionEvent(lat, lon, alt), noted=True)
 
     def accept_samples(self, batch: ev.SampleBatch, rows: NDArray[np.int64]) -> int:
         """:meth:`accept_sample` for the samples ``rows`` of a batch at once: the same rules, in
@@ -587,7 +600,10 @@ class CalibrationSession:
         (the inclination sets the predicted heading error the coach's completion waits on).
 
         Heavy (yaw and tilt): the fit's own model selection decides what the samples determine,
-        relative to the calibration in force, which keeps the rest (``fit_from_current``).
+        relative to the calibration in force, which keeps the rest (``fit_from_current``). With
+        the attitude streamed and the position known, the gravity-referenced fit
+        (``fit.aided``: |c| = H and c·ĝ = B_down, roll and pitch only) determines what yaw and a
+        little tilt cannot; it is used when it is sure of every parameter.
         """
         from gcs_magcal.firmware import FirmwareError
         from gcs_magcal.fit import fit, fit_from_current
@@ -599,12 +615,40 @@ class CalibrationSession:
         if not self.config.heavy:
             return fit(samples, field_strength=self.expected_strength_ut, model=model,
                        inclination_deg=self.inclination_deg)
+        aided = self._aided_fit(track, model)
+        if aided is not None:
+            return aided
         try:
             current = self.current_calibration(track.instance)
         except (KeyError, ValueError, FirmwareError):  # nothing known in force: keep the identity
             current = Calibration(np.zeros(3), np.eye(3), self.expected_strength_ut or 1.0)
         return fit_from_current(samples, current, self.expected_strength_ut, model=model,
                                 inclination_deg=self.inclination_deg)
+
+    def _aided_fit(self, track: CompassTrack, model: str) -> Any:
+        """Heavy mode's gravity-referenced fit on every sample with a fresh attitude (the rotation
+        check's pairing), or None: no attitude or position, or a fit unsure of some parameter."""
+        from gcs_magcal.attitude import q_to_matrices
+        from gcs_magcal.fit import FitError
+        from gcs_magcal.fit.aided import fit_aided
+        from gcs_magcal.fit.select import REL_STD_MAX
+        from gcs_magcal.rotation_check import pair_attitudes
+        from gcs_magcal.session.flight import body_to_fit_frame
+
+        if self.field_ned_ut is None or len(self.attitude_log) < 2 or not track.raw:
+            return None
+        q, fresh = pair_attitudes(track.times_us, [t for t, _ in self.attitude_log],
+                                  np.asarray([q for _, q in self.attitude_log]))
+        if fresh.sum() < self.config.min_fit_samples:
+            return None
+        raw = np.asarray(track.raw, dtype=float).reshape(-1, 3)
+        to_frame = body_to_fit_frame(self.firmware, self.params, track.instance)
+        down = q_to_matrices(q[fresh])[:, 2, :] @ to_frame.T  # Rᵀ e_down, in the samples' frame
+        try:
+            result = fit_aided(raw[fresh], down, self.field_ned_ut, model=model)
+        except FitError:
+            return None
+        return result if result.worst_relative_std <= REL_STD_MAX else None
 
     def _live_fit(self, track: CompassTrack) -> None:
         from gcs_magcal.fit import FitError
@@ -689,10 +733,11 @@ class CalibrationSession:
         vehicle time (interpolated, at most 100 ms away, after the streams' skew is taken out:
         rotation_check.check_rotation_timed; the others are counted as stale)."""
         from gcs_magcal.firmware.rotations import lookup
-        from gcs_magcal.rotation_check import check_rotation_timed, mount_in_force, not_checked
+        from gcs_magcal.rotation_check import check_rotation_timed, check_with_reference, mount_in_force, not_checked
 
         self.rotation_checks = {}
         log = self.attitude_log
+        prepared: dict[int, tuple[Any, NDArray[np.float64], NDArray[np.float64]]] = {}
         for index, result in self.fits.items():
             track = self.tracks[index]
             mount = mount_in_force(self.firmware, self.params, index)
@@ -707,11 +752,32 @@ class CalibrationSession:
             raw = np.asarray(track.raw, dtype=float).reshape(-1, 3)
             keep = slice(None, None, max(1, len(times) // 3000))  # bounded work on a long session
             in_force = mount.rotation if mount.rotation is not None else lookup(self.firmware.name, 0)
+            corrected = result.calibration.correct(raw[keep])
+            prepared[index] = (mount, times[keep], corrected)
             self.rotation_checks[index] = check_rotation_timed(
-                times[keep], result.calibration.correct(raw[keep]), [t for t, _ in log],
-                np.asarray([q for _, q in log]), self.field_ned_ut, firmware=self.firmware.name,
-                in_force=in_force, frame_rotation=mount.frame_rotation,
+                times[keep], corrected, [t for t, _ in log], np.asarray([q for _, q in log]), self.field_ned_ut,
+                firmware=self.firmware.name, in_force=in_force, frame_rotation=mount.frame_rotation,
                 field_strength_ut=result.calibration.field_strength)
+        # an external compass the inclination cannot settle (a yawed-only vehicle): an internal
+        # compass the attitude does not contradict gives the heading (its rotation is the board's)
+        references = [i for i, (m, _, _) in prepared.items() if not m.external and m.rotation is not None
+                      and m.rotation.matrix is not None and self.rotation_checks[i].checked
+                      and not self.rotation_checks[i].contradicts_in_force]
+        for index, (mount, times, corrected) in prepared.items():
+            check = self.rotation_checks[index]
+            others = [i for i in references if i != index]
+            if not (mount.external and check.status == "ambiguous" and others):
+                continue
+            ref = others[0]
+            ref_mount, ref_times, ref_corrected = prepared[ref]
+            ref_body = ref_corrected @ (ref_mount.rotation.matrix @ np.linalg.inv(ref_mount.frame_rotation)).T
+            self.rotation_checks[index] = check_with_reference(
+                times, corrected, [t for t, _ in log], np.asarray([q for _, q in log]), self.field_ned_ut,
+                lag_us=check.attitude_lag_ms * 1000.0, reference_time_us=ref_times, reference_body_ut=ref_body,
+                reference_lag_us=self.rotation_checks[ref].attitude_lag_ms * 1000.0,
+                reference_name=self.tracks[ref].label or f"compass {ref}", firmware=self.firmware.name,
+                in_force=check.in_force, frame_rotation=mount.frame_rotation,
+                field_strength_ut=self.fits[index].calibration.field_strength)
 
     def _judge(self, device_ids: Mapping[int, int | None] | None = None) -> None:
         """Gate every fit against ``self.params`` and make the plan of the accepted ones.

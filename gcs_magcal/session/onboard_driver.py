@@ -114,9 +114,10 @@ def default_choice(compasses: Sequence[Mapping[str, Any]]) -> str:
     return "ours" if ours_ok else "onboard" if onboard_ok else "cancel"
 
 
-def reboot_needed(log: OnboardLog, autopilot: str) -> bool:
-    """ArduPilot will not arm after any onboard attempt until rebooted; PX4 applies CAL_MAG at once."""
-    return autopilot == "ardupilot" and log.reboot_required
+def reboot_needed(log: OnboardLog, autopilot: str, *, started: bool = False) -> bool:
+    """ArduPilot will not arm after any onboard attempt (seen on the link, or ``started`` by us)
+    until rebooted; PX4 applies CAL_MAG at once."""
+    return autopilot == "ardupilot" and (log.reboot_required or started)
 
 
 class OnboardDriver:
@@ -262,7 +263,13 @@ class OnboardDriver:
 
     def to_dict(self) -> dict[str, Any]:
         return {"state": self.state, "history": list(self.history), "choice": self.choice,
-                "reboot_required": reboot_needed(self.session.onboard, self.autopilot), "rebooted": self.rebooted}
+                "reboot_required": reboot_needed(self.session.onboard, self.autopilot, started=self.started),
+                "rebooted": self.rebooted}
+
+    @property
+    def started(self) -> bool:
+        """The autopilot accepted our start (whatever happened since)."""
+        return "running" in self.history
 
 
 def ask_choice(question: str, choices: Sequence[str], default: str, stream_in: Any = None,
@@ -293,11 +300,11 @@ def vehicle_armed(link: Any, timeout_s: float = 3.0) -> bool | None:
 
 
 def offer_reboot(link: Any, log: OnboardLog, *, say: Callable[[str], None],
-                 prompt: Callable[[str], bool | None]) -> bool:
+                 prompt: Callable[[str], bool | None], started: bool = False) -> bool:
     """Say whether the autopilot needs a reboot before it will arm, and reboot it after a yes
     (only when disarmed). Returns True when the reboot was sent and acknowledged."""
-    if not reboot_needed(log, link.firmware.name):
-        if log.seen:
+    if not reboot_needed(log, link.firmware.name, started=started):
+        if log.seen or started:
             say("no reboot is needed: PX4 uses the new calibration at once")
         return False
     say("the autopilot will not arm until it is rebooted (any onboard calibration attempt sets this)")

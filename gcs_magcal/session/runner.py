@@ -512,7 +512,9 @@ class SessionRunner:
         try:
             if self.onboard is not None:
                 self.onboard.close("interrupted" if self._interrupted else "the session ended")
-            if offer_reboot(self.link, session.onboard, say=self.say, prompt=self.prompt) and self.onboard:
+            started = self.onboard is not None and self.onboard.started
+            if offer_reboot(self.link, session.onboard, say=self.say, prompt=self.prompt, started=started) \
+                    and self.onboard is not None:
                 self.onboard.rebooted = True
         except (GcsMagcalError, OSError) as err:
             self.say(f"WARNING: could not finish the onboard calibration cleanly ({err})")

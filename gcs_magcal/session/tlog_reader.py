@@ -313,41 +313,41 @@ class _Reader:
     def _samples(self, rows: dict[str, np.ndarray], a: int, b: int,
                  code: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple | None, np.ndarray]:
         """Un-apply the stretch's magnetometer rows with the calibration and motor state in force
-        at each (the motor state changes at HEARTBEAT / SYS_STATUS / VFR_HUD rows)."""
+        at each (the motor state changes at HEARTBEAT / SYS_STATUS / VFR_HUD rows; the rows are
+        grouped by the state they were streamed in, one un-apply map per stream and state)."""
+        from gcs_magcal.firmware.decoder import apply_affine
+
         samples = np.flatnonzero(code == _SAMPLE)
         motor = np.flatnonzero(code == _MOTOR)
-        instance = rows["instance"][a:b]
+        instance = rows["instance"][a:b][samples]
         streamed = rows["vec"][a:b][samples]
+        present = np.unique(instance).tolist()
+        states = [self.decoder.motor]
+        for k in (a + motor).tolist():
+            self._apply_motor(rows, k)
+            states.append(self.decoder.motor)
+        if any(self.decoder.motor_matters(i) for i in present):
+            # the state each sample was streamed in: after the motor rows before it
+            state_of = np.searchsorted(motor, samples)
+        else:
+            state_of = np.zeros(len(samples), np.int64)
         raw = np.empty_like(streamed)
         known = np.ones(len(samples), bool)
-        reasons: list[str | None] = [None] * len(samples)
-        any_unknown = False
-        present = np.unique(instance[samples]).tolist()
-        follow = [i for i in present if self.decoder.motor_matters(i)]
-        # runs of samples with one motor state: split at the motor rows (only if the un-apply cares)
-        bounds = np.searchsorted(samples, motor) if follow else np.zeros(0, np.int64)
-        edges = [0, *bounds.tolist(), len(samples)]
-        for run, (lo, hi) in enumerate(itertools.pairwise(edges)):
-            if run > 0:
-                self._apply_motor(rows, a + motor[run - 1])
-            if hi <= lo:
-                continue
-            sel = np.arange(lo, hi)
-            for index in present:
-                mine = sel[instance[samples[sel]] == index]
-                if not len(mine):
-                    continue
-                out, ok, reason = self.decoder.unapply_rows(index, streamed[mine])
-                raw[mine] = out
-                if not ok:
-                    any_unknown = True
-                    known[mine] = False
-                    for k in mine.tolist():
-                        reasons[k] = reason
-        if not follow:
-            for m in motor.tolist():
-                self._apply_motor(rows, a + m)
-        return raw, streamed, known, tuple(reasons) if any_unknown else None, samples
+        reasons: list[str | None] | None = None
+        group = state_of * 8 + instance  # ≤ 3 streams: one key per (state, stream)
+        keys, first, which = np.unique(group, return_index=True, return_inverse=True)
+        for g, k in enumerate(first.tolist()):
+            mine = np.flatnonzero(which == g) if len(keys) > 1 else np.arange(len(samples))
+            affine = self.decoder.affine_at(int(instance[k]), states[int(state_of[k])])
+            if isinstance(affine, str):
+                raw[mine] = streamed[mine]
+                known[mine] = False
+                reasons = reasons or [None] * len(samples)
+                for j in mine.tolist():
+                    reasons[j] = affine
+            else:
+                raw[mine] = apply_affine(affine, streamed[mine])
+        return raw, streamed, known, None if reasons is None else tuple(reasons), samples
 
     def _apply_motor(self, rows: dict[str, np.ndarray], k: int) -> None:
         armed, current, throttle = int(rows["armed"][k]), float(rows["current"][k]), float(rows["throttle"][k])

@@ -24,6 +24,8 @@ class SimConfigError(InputError):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
+    parser.add_argument("--firmware-version", metavar="VERSION", default=None,
+                        help="firmware generation: ArduPilot 3.2, 3.6, 4.x; PX4 1.10, 1.14, 1.16 (default: newest)")
     parser.add_argument("--listen", action="append", default=[], metavar="tcp:HOST:PORT|udp:HOST:PORT",
                         help=f"accept ground stations here (repeatable; default {DEFAULT_LISTEN})")
     parser.add_argument("--out", action="append", default=[], metavar="udp:HOST:PORT",
@@ -86,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"truth written to {args.truth}")
             truth = generated
         vehicle = SimVehicle(args.autopilot, seed=args.seed, truth=truth, motion=args.motion, speed=args.speed,
-                             param_file=args.params, faults=faults, mag_noise_mg=args.mag_noise_mg)
+                             param_file=args.params, faults=faults, mag_noise_mg=args.mag_noise_mg,
+                             firmware_version=args.firmware_version)
     except (ValueError, KeyError, OSError) as err:
         raise SimConfigError(f"cannot set up the simulated vehicle: {err}",
                              hint="check --truth and --params are files written by this tool") from None
@@ -105,7 +108,8 @@ def run(args: argparse.Namespace) -> int:
         vehicle.stop()
         raise LinkError(f"cannot open the simulator's endpoint: {err}",
                         hint="pick another port, or stop what is using it") from None
-    print(f"simulated {args.autopilot} vehicle running (sysid 1); Ctrl-C to stop", flush=True)
+    print(f"simulated {args.autopilot} {vehicle.personality.version} vehicle running (sysid 1); Ctrl-C to stop",
+          flush=True)
     vehicle.start()
     try:
         while args.duration is None or vehicle.sim_time_s < args.duration:

@@ -61,6 +61,9 @@ class ArduPilotCompasses:
     def boot(self) -> list[str]:
         """Build the priority order and move parameter sets with their devices; returns changed names."""
         v = self.store.values
+        if "COMPASS_PRIO1_ID" not in v:  # before 4.1: no priorities, the detection order
+            self.by_priority = self.mags[:3]
+            return []
         detected = {m.device_id: m for m in self.mags}
         changed: list[str] = []
         order: list[Magnetometer] = []
@@ -103,9 +106,10 @@ class ArduPilotCompasses:
         """Step 2, correct_field: M · (s · (raw_body + OFS)) + MOT term, mG."""
         v = self.store.values
         s = SUFFIX[k]
-        vec = lambda p: np.array([v[f"COMPASS_{p}{s}_{ax}"] for ax in "XYZ"])  # noqa: E731
+        # a generation without DIA/ODI (3.2) or SCALE (3.6) corrects with their identity
+        vec = lambda p: np.array([v.get(f"COMPASS_{p}{s}_{ax}", 0.0) for ax in "XYZ"])  # noqa: E731
         mag = raw_body_mg + vec("OFS")
-        scale = v[f"COMPASS_SCALE{s}"]
+        scale = v.get(f"COMPASS_SCALE{s}", 0.0)
         if MIN_SCALE <= scale <= MAX_SCALE:
             mag = mag * scale
         dia, odi = vec("DIA"), vec("ODI")
@@ -130,7 +134,8 @@ class ArduPilotCompasses:
         v = self.store.values
         s = SUFFIX[k]
         ofs = [v[f"COMPASS_OFS{s}_{ax}"] for ax in "XYZ"]
-        return int(v[f"COMPASS_DEV_ID{s}"]) == self.by_priority[k].device_id and any(ofs)
+        dev_id = v.get(f"COMPASS_DEV_ID{s}")  # 3.2 saves only the first compass's id
+        return (dev_id is None or int(dev_id) == self.by_priority[k].device_id) and any(ofs)
 
     def handle_command(self, msg: Any, out: Outbox) -> int | None:
         """MAV_CMD_PREFLIGHT_SET_SENSOR_OFFSETS and _CALIBRATION p2 = 76; None if not ours."""
@@ -155,6 +160,6 @@ class ArduPilotCompasses:
 
     def _save_dev_id(self, k: int, out: Outbox) -> None:
         name = f"COMPASS_DEV_ID{SUFFIX[k]}"
-        if int(self.store.values[name]) != self.by_priority[k].device_id:
+        if name in self.store and int(self.store.values[name]) != self.by_priority[k].device_id:
             self.store.store(name, self.by_priority[k].device_id)
             out.broadcast(param_value(self.store, name, INDEX_NONE))

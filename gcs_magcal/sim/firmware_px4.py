@@ -97,8 +97,15 @@ class PX4Magnetometers:
         raw_g = np.asarray(raw_sensor_ut, dtype=float) / 100.0
         return self._rotation(instance) @ (applied.matrix() @ (raw_g - applied.offset_g))
 
+    def applied(self, instance: int) -> _Applied:
+        """The calibration this sensor uses now (not necessarily the parameter values)."""
+        return self._applied[instance]
+
     def primary(self) -> int | None:
         """Instance with the highest CAL_MAGn_PRIO (> 0); uncalibrated mags count as PRIO 50."""
+        if "CAL_MAG0_PRIO" not in self.store:  # 1.10: CAL_MAG_PRIME names the primary's device id
+            prime = int(self.store.values.get("CAL_MAG_PRIME", 0))
+            return next((i for i, m in enumerate(self.mags) if m.device_id == prime), 0 if self.mags else None)
         best, best_prio = None, 0
         for i in range(len(self.mags)):
             slot = self.slot(i)
@@ -123,4 +130,4 @@ class PX4Magnetometers:
         v = self.store.values
         p = f"CAL_MAG{slot}_"
         return (np.array([v[p + f"{ax}OFF"] for ax in "XYZ"]), np.array([v[p + f"{ax}SCALE"] for ax in "XYZ"]),
-                np.array([v[p + f"{ax}ODIAG"] for ax in "XYZ"]))
+                np.array([v.get(p + f"{ax}ODIAG", 0.0) for ax in "XYZ"]))  # 1.10 has no off-diagonals

@@ -121,6 +121,50 @@ class FitParams:
         return _soft_iron(self.diag, self.offdiag)
 
 
+def mean_sq_residual(samples: NDArray[np.float64], p: FitParams) -> float:
+    """mean((r − |M (s + o)|)²), mG² (calc_mean_squared_residuals)."""
+    return _mean_sq_residual(samples, p.radius, p.offset, p.matrix())
+
+
+def _lm_choose(samples: NDArray[np.float64], current: FitParams, fitness: float, lam: list[float],
+               candidates: list[FitParams]) -> tuple[FitParams, float]:
+    """Keep the better of the λ and λ/10 steps if it improves the fit; adapt λ (factor 10)."""
+    f1, f2 = (mean_sq_residual(samples, c) for c in candidates)
+    if not (f1 < fitness or f2 < fitness):
+        lam[0] *= 10.0
+        return current, fitness
+    if f2 < fitness and f2 < f1:
+        lam[0] /= 10.0
+        return candidates[1], f2
+    return candidates[0], f1
+
+
+def sphere_step(samples: NDArray[np.float64], p: FitParams, fitness: float,
+                lam: list[float]) -> tuple[FitParams, float]:
+    """One LM iteration on (r, o), M held (run_sphere_fit); returns the kept parameters and fitness."""
+    jac, norm = _sphere_jacobian(samples, p.offset, p.matrix())
+    res = p.radius - norm
+    jtj, jtr = jac.T @ jac, jac.T @ res
+    candidates = []
+    for damping in (lam[0], lam[0] / 10.0):
+        step = np.linalg.solve(jtj + damping * np.eye(4), jtr)
+        candidates.append(FitParams(p.radius - step[0], p.offset - step[1:], p.diag.copy(), p.offdiag.copy()))
+    return _lm_choose(samples, p, fitness, lam, candidates)
+
+
+def ellipsoid_step(samples: NDArray[np.float64], p: FitParams, fitness: float,
+                   lam: list[float]) -> tuple[FitParams, float]:
+    """One LM iteration on (o, diag, offdiag), r held (run_ellipsoid_fit)."""
+    jac, norm = _ellipsoid_jacobian(samples, p.offset, p.matrix())
+    res = p.radius - norm
+    jtj, jtr = jac.T @ jac, jac.T @ res
+    candidates = []
+    for damping in (lam[0], lam[0] / 10.0):
+        step = np.linalg.solve(jtj + damping * np.eye(9), jtr)
+        candidates.append(FitParams(p.radius, p.offset - step[0:3], p.diag - step[3:6], p.offdiag - step[6:9]))
+    return _lm_choose(samples, p, fitness, lam, candidates)
+
+
 @dataclass
 class Report:
     """MAG_CAL_REPORT's content for one compass."""
@@ -158,13 +202,16 @@ class CompassCalibrator:
 
     # ------------------------------------------------------------------ control
     def start(self, *, now_s: float, retry: bool, delay_s: float, offsets_max: float, tolerance_mg: float,
-              field_strength_mg: float, orientation: int, external: bool, auto_rot: int) -> None:
+              field_strength_mg: float, orientation: int, external: bool, auto_rot: int,
+              fix_radius: bool = True) -> None:
+        """``fix_radius`` False: a generation before the WMM scale factor (3.6; scale_factor stays 0)."""
         self._retry, self._delay_s, self._start_s = retry, delay_s, now_s
         self._offsets_max, self._tolerance_mg, self._field_strength_mg = offsets_max, tolerance_mg, field_strength_mg
         self._orientation = orientation if external else 0
         self._external = external
         self._check_orientation = auto_rot >= 1
         self._fix_orientation = auto_rot >= 2
+        self._fix_radius_enabled = fix_radius
         self.attempt = 1
         self._reset()
         self.status = WAITING_TO_START
@@ -243,7 +290,7 @@ class CompassCalibrator:
             self._ellipsoid_step(lam_ellipsoid)
         if not self._fit_acceptable():
             self._fail(FAILED)
-        elif self._fix_radius() and self._calculate_orientation():
+        elif (not self._fix_radius_enabled or self._fix_radius()) and self._calculate_orientation():
             self.status = SUCCESS
             self._report = self._make_report()
         # else: BAD_RADIUS / BAD_ORIENTATION already set
@@ -252,41 +299,13 @@ class CompassCalibrator:
         p = p or self._params
         return _mean_sq_residual(self._samples, p.radius, p.offset, p.matrix())
 
-    def _lm_choose(self, lam: list[float], candidates: list[FitParams]) -> None:
-        """Keep the better of the λ and λ/10 steps if it improves the fit; adapt λ (factor 10)."""
-        f1, f2 = (self._mse(c) for c in candidates)
-        current = self._fitness
-        if not (f1 < current or f2 < current):
-            lam[0] *= 10.0
-        elif f2 < current and f2 < f1:
-            lam[0] /= 10.0
-            self._params, self._fitness = candidates[1], f2
-        elif f1 < current:
-            self._params, self._fitness = candidates[0], f1
+    def _sphere_step(self, lam: list[float]) -> None:
+        self._params, self._fitness = sphere_step(self._samples, self._params, self._fitness, lam)
         self._recompute_mask()
 
-    def _sphere_step(self, lam: list[float]) -> None:
-        p = self._params
-        m = p.matrix()
-        jac, norm = _sphere_jacobian(self._samples, p.offset, m)
-        res = p.radius - norm
-        jtj, jtr = jac.T @ jac, jac.T @ res
-        candidates = []
-        for damping in (lam[0], lam[0] / 10.0):
-            step = np.linalg.solve(jtj + damping * np.eye(4), jtr)
-            candidates.append(FitParams(p.radius - step[0], p.offset - step[1:], p.diag.copy(), p.offdiag.copy()))
-        self._lm_choose(lam, candidates)
-
     def _ellipsoid_step(self, lam: list[float]) -> None:
-        p = self._params
-        jac, norm = _ellipsoid_jacobian(self._samples, p.offset, p.matrix())
-        res = p.radius - norm
-        jtj, jtr = jac.T @ jac, jac.T @ res
-        candidates = []
-        for damping in (lam[0], lam[0] / 10.0):
-            step = np.linalg.solve(jtj + damping * np.eye(9), jtr)
-            candidates.append(FitParams(p.radius, p.offset - step[0:3], p.diag - step[3:6], p.offdiag - step[6:9]))
-        self._lm_choose(lam, candidates)
+        self._params, self._fitness = ellipsoid_step(self._samples, self._params, self._fitness, lam)
+        self._recompute_mask()
 
     def _thin(self) -> None:
         """Shuffle, then drop every sample that is now closer than the new spacing to a kept one."""
@@ -510,7 +529,8 @@ class OnboardCalibration:
         auto_rot = int(v.get("COMPASS_AUTO_ROT", 0)) if self.has_orientation_check else 0
         cal.start(now_s=now_s, retry=retry, delay_s=delay_s, offsets_max=float(v.get("COMPASS_OFFS_MAX", 1800)),
                   tolerance_mg=tolerance, field_strength_mg=self.field_strength_mg,
-                  orientation=int(v[f"COMPASS_ORIENT{sfx}"]), external=external, auto_rot=auto_rot)
+                  orientation=int(v[f"COMPASS_ORIENT{sfx}"]), external=external, auto_rot=auto_rot,
+                  fix_radius=self.has_scale)
         self.saved[k] = False
         self.requires_reboot = True
         return True

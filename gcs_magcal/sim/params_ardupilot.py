@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs_magcal.sim.outbox import Outbox
 from gcs_magcal.sim.params import INT8, INT16, INT32, REAL32, UINT8, ParamStore, c_cast, param_name
+from gcs_magcal.sim.personality import Personality
 
 INDEX_NONE = 65535  # param_index −1 as the uint16 on the wire
 READ_ONLY = frozenset(["COMPASS_DEV_ID", "COMPASS_DEV_ID2", "COMPASS_DEV_ID3",
@@ -133,8 +134,14 @@ ARDUPILOT_TABLE: tuple[tuple[str, int, float], ...] = tuple(_OTHER[:23] + _compa
 _VECTOR_PREFIXES = ("COMPASS_OFS", "COMPASS_MOT", "COMPASS_DIA", "COMPASS_ODI", "INS_", "AHRS_TRIM")
 
 
-def new_store(path: str | Path | None) -> ParamStore:
-    return ParamStore("ardupilot", ARDUPILOT_TABLE, path)
+def new_store(path: str | Path | None, personality: Personality | None = None) -> ParamStore:
+    """The parameter table of today's ArduCopter, or of an older generation (its missing names
+    left out, its own added after the compass block)."""
+    if personality is None:
+        return ParamStore("ardupilot", ARDUPILOT_TABLE, path)
+    table = [row for row in ARDUPILOT_TABLE if personality.has(row[0])]
+    at = next(i for i, row in enumerate(table) if row[0] == "COMPASS_DEV_ID") + 1
+    return ParamStore("ardupilot", table[:at] + list(personality.extra) + table[at:], path)
 
 
 def _vector_siblings(name: str, store: ParamStore) -> list[str]:

@@ -25,6 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs_magcal.sim.outbox import Outbox
 from gcs_magcal.sim.params import INT32, REAL32, ParamStore, param_name
+from gcs_magcal.sim.personality import Personality
 
 INDEX_NONE = 65535
 DUPLICATE_ECHO_DELAY_S = 0.015
@@ -112,11 +113,14 @@ def _table() -> list[tuple[str, int, float]]:
 PX4_TABLE: tuple[tuple[str, int, float], ...] = tuple(_table())
 
 
-def new_store(path: str | Path | None, n_mags: int) -> ParamStore:
-    hidden = [name for name, _, _ in PX4_TABLE
+def new_store(path: str | Path | None, n_mags: int, personality: Personality | None = None) -> ParamStore:
+    """PX4's table (of an older generation: its missing names left out, its own added, in name order)."""
+    table = PX4_TABLE if personality is None else tuple(sorted(
+        [row for row in PX4_TABLE if personality.has(row[0])] + list(personality.extra)))
+    hidden = [name for name, _, _ in table
               if name.startswith(("CAL_MAG2_", "CAL_MAG3_")) and int(name[7]) >= n_mags
               and not name.endswith(("_ID", "_ROT"))]
-    return ParamStore("px4", PX4_TABLE, path, hidden=hidden)
+    return ParamStore("px4", table, path, hidden=hidden)
 
 
 def param_value(store: ParamStore, name: str) -> Any:

@@ -36,6 +36,8 @@ from gcs_magcal.sim.frames import body_rate, quat_slerp, quat_to_dcm, quat_to_eu
 from gcs_magcal.sim.magnetometer import Magnetometer
 from gcs_magcal.sim.motion import Follow, make_motion
 from gcs_magcal.sim.onboard_ardupilot import OnboardCalibration
+from gcs_magcal.sim.onboard_px4 import PX4MagCalibration
+from gcs_magcal.sim.personality import capabilities, personality
 from gcs_magcal.sim.transport import FaultConfig, FaultyWire, PtyEndpoint, TcpListener, UdpEndpoint
 from gcs_magcal.sim.truth import AP_SUFFIX, complete_truth, generate_truth, load_truth
 
@@ -53,7 +55,8 @@ _COMMON_STREAMS = {M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_SYSTEM_TIME, M.
                    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_SCALED_IMU2, M.MAVLINK_MSG_ID_SCALED_IMU3}
 STREAMS = {"ardupilot": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_RAW_IMU, M.MAVLINK_MSG_ID_SCALED_IMU,
                                            M.MAVLINK_MSG_ID_MAG_CAL_PROGRESS, M.MAVLINK_MSG_ID_MAG_CAL_REPORT},
-           "px4": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_SCALED_IMU, M.MAVLINK_MSG_ID_HIGHRES_IMU}}
+           "px4": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_SCALED_IMU, M.MAVLINK_MSG_ID_HIGHRES_IMU,
+                                     M.MAVLINK_MSG_ID_MAG_CAL_REPORT}}
 #: ArduPilot REQUEST_DATA_STREAM groups (GCS_Mavlink.cpp STREAM_*_msgs, the parts simulated)
 DATA_STREAM_GROUPS = {
     M.MAV_DATA_STREAM_RAW_SENSORS: (M.MAVLINK_MSG_ID_RAW_IMU, M.MAVLINK_MSG_ID_SCALED_IMU2,
@@ -64,24 +67,14 @@ DATA_STREAM_GROUPS = {
     M.MAV_DATA_STREAM_EXTRA3: (M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_MAG_CAL_PROGRESS,
                                M.MAVLINK_MSG_ID_MAG_CAL_REPORT),
 }
-FIRMWARE_VERSION = {"ardupilot": (4 << 24) | (7 << 16) | (0 << 8) | 0, "px4": (1 << 24) | (16 << 16) | (0 << 8) | 255}
-CAPABILITIES = {
-    "ardupilot": (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                  | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                  | M.MAV_PROTOCOL_CAPABILITY_COMPASS_CALIBRATION | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET),
-    "px4": (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-            | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-            | M.MAV_PROTOCOL_CAPABILITY_FTP | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET),
-}
-BOOT_BANNER = {"ardupilot": ("ArduCopter V4.7.0-dev (gcs_magcal sim)", "Frame: QUAD/X"),
-               "px4": ("PX4 v1.16.0 (gcs_magcal sim)", "[commander] Ready for takeoff!")}
 
 
 class _Channel:
     """One peer link: its own MAVLink parser/encoder (sequence numbers), rates and faulty wire."""
 
-    def __init__(self, transport: Any, faults: FaultConfig, rng: random.Random) -> None:
+    def __init__(self, transport: Any, faults: FaultConfig, rng: random.Random, mavlink1: bool = False) -> None:
         self.transport = transport
+        self.mavlink1 = mavlink1  # an old ArduPilot (3.2) frames everything as MAVLink 1
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
         self.mav.robust_parsing = True
         self.wire = FaultyWire(faults, rng)
@@ -91,7 +84,7 @@ class _Channel:
         self.param_credit = 0.0
 
     def encode(self, msg: Any) -> bytes:
-        frame = msg.pack(self.mav)
+        frame = msg.pack(self.mav, force_mavlink1=self.mavlink1)
         self.mav.seq = (self.mav.seq + 1) % 256
         return frame
 
@@ -144,7 +137,8 @@ class SimVehicle:
                  truth: Mapping[str, Any] | str | Path | None = None, motion: str = "still", speed: float = 1.0,
                  param_file: str | Path | None = None,
                  faults: FaultConfig | None = None, lat_deg: float = 47.397742, lon_deg: float = 8.545594,
-                 alt_m: float = 488.0, mag_noise_mg: float | None = None) -> None:
+                 alt_m: float = 488.0, mag_noise_mg: float | None = None,
+                 firmware_version: str | None = None) -> None:
         if autopilot not in ("ardupilot", "px4"):
             raise ValueError(f"autopilot must be 'ardupilot' or 'px4', not {autopilot!r}")
         if not speed > 0.0:
@@ -163,6 +157,8 @@ class SimVehicle:
             for spec in truth["compasses"]:
                 spec["noise_std_ut"] = float(mag_noise_mg) / 10.0
         self.autopilot = autopilot
+        #: the firmware generation (parameter set, version announcement, services): personality.py
+        self.personality = personality(autopilot, firmware_version)
         self.speed = float(speed)
         self.faults = faults or FaultConfig()
         self._truth = truth
@@ -177,6 +173,8 @@ class SimVehicle:
         self._mags = [Magnetometer(spec, noise_rng) for spec in specs]
         self._motion = make_motion(motion, seed)
         self.onboard: OnboardCalibration | None = None  # ArduPilot's onboard calibrator
+        self.px4_calibration: PX4MagCalibration | None = None  # PX4's commander mag calibration
+        self._px4_report_pending = False  # PX4 sends MAG_CAL_REPORT only after a parameter update
         self._setup_firmware(specs, param_file)
 
         self._selector = selectors.DefaultSelector()
@@ -211,7 +209,7 @@ class SimVehicle:
     def _setup_firmware(self, specs: list[dict[str, Any]], param_file: str | Path | None) -> None:
         f = self.faults
         if self.autopilot == "ardupilot":
-            self.store = params_ardupilot.new_store(param_file)
+            self.store = params_ardupilot.new_store(param_file, self.personality)
             boot = {}
             for spec in specs:
                 sfx = AP_SUFFIX[spec["slot"]]
@@ -220,12 +218,12 @@ class SimVehicle:
                 boot[firmware_ardupilot.EXTERN_NAMES[spec["slot"]]] = 1 if spec["external"] else 0
                 boot[f"COMPASS_ORIENT{sfx}"] = spec.get("orientation_param", max(0, spec["orientation"]))
                 boot.update(spec.get("current_params", {}))
-            self.store.set_initial(boot)
+            self.store.set_initial(self._present(boot, specs))
             self.compasses = firmware_ardupilot.ArduPilotCompasses(self.store, self._mags)
             self.param_protocol = params_ardupilot.ArduPilotParamProtocol(
                 self.store, lose_echo=f.lose_param_echo, refuse=f.refuse_params, rng=self._rng)
         else:
-            self.store = params_px4.new_store(param_file, len(specs))
+            self.store = params_px4.new_store(param_file, len(specs), self.personality)
             boot = {}
             for spec in specs:
                 p = f"CAL_MAG{spec['slot']}_"
@@ -233,22 +231,39 @@ class SimVehicle:
                 boot[p + "PRIO"] = 75 if spec["external"] else 50
                 boot[p + "ROT"] = spec.get("orientation_param", spec["orientation"] if spec["external"] else -1)
                 boot.update(spec.get("current_params", {}))
-            self.store.set_initial(boot)
+            self.store.set_initial(self._present(boot, specs))
             self.compasses = firmware_px4.PX4Magnetometers(self.store, self._mags)
             self.param_protocol = params_px4.PX4ParamProtocol(
                 self.store, lose_echo=f.lose_param_echo, refuse=f.refuse_params, rng=self._rng,
-                on_change=lambda _name: self.compasses.parameters_update())
+                on_change=lambda _name: self._px4_parameters_update())
+            self.px4_calibration = PX4MagCalibration(
+                self.store, [m.device_id for m in self._mags], [bool(spec["external"]) for spec in specs],
+                float(np.linalg.norm(self.field_ned_ut)) / 100.0)
         self.store.save_all()
         self.compasses.boot()
         self._new_onboard()
 
+    def _present(self, boot: dict[str, float], specs: list[dict[str, Any]]) -> dict[str, float]:
+        """The boot values this generation has parameters for; the truth's record of the calibration
+        in force (``current_params``) is trimmed to match, so it stays the truth."""
+        for spec in specs:
+            spec["current_params"] = {k: v for k, v in spec.get("current_params", {}).items() if k in self.store}
+        for spec in self._truth["compasses"]:
+            spec["current_params"] = {k: v for k, v in spec.get("current_params", {}).items() if k in self.store}
+        return {k: v for k, v in boot.items() if k in self.store}
+
+    def _px4_parameters_update(self) -> None:
+        self.compasses.parameters_update()
+        self._px4_report_pending = True
+
     def _new_onboard(self) -> None:
         """ArduPilot's calibrator state lives in RAM: a boot starts without it (no reboot required)."""
-        if self.autopilot == "ardupilot":
+        if self.autopilot == "ardupilot" and self.personality.onboard_calibrator:
             self.onboard = OnboardCalibration(
                 self.store, len(self.compasses.by_priority), suffixes=firmware_ardupilot.SUFFIX,
                 extern_names=firmware_ardupilot.EXTERN_NAMES,
-                field_strength_mg=float(np.linalg.norm(self.field_ned_ut)) * 10.0)
+                field_strength_mg=float(np.linalg.norm(self.field_ned_ut)) * 10.0,
+                has_scale="COMPASS_SCALE" in self.store, has_orientation_check=self.personality.orientation_check)
 
     # ------------------------------------------------------------------ public API
     def listen_tcp(self, host: str = "127.0.0.1", port: int = 0) -> int:
@@ -282,7 +297,7 @@ class SimVehicle:
         self._started = True
         self._boot_s = 0.0
         self._next_heartbeat_s = 0.0
-        for text in BOOT_BANNER[self.autopilot]:
+        for text in self.personality.banner:
             self._later(0.0, None, telemetry.statustext(M.MAV_SEVERITY_INFO, text))
         self._thread = threading.Thread(target=self._run, name="sim-vehicle", daemon=True)
         self._thread.start()
@@ -380,7 +395,7 @@ class SimVehicle:
         self._selector.register(listener, selectors.EVENT_READ, listener)
 
     def _add_channel(self, transport: Any) -> _Channel:
-        channel = _Channel(transport, self.faults, self._rng)
+        channel = _Channel(transport, self.faults, self._rng, mavlink1=self.personality.mavlink1)
         self._channels.append(channel)
         self._selector.register(transport, selectors.EVENT_READ, channel)
         return channel
@@ -496,15 +511,7 @@ class SimVehicle:
         """Feed the onboard calibrator raw samples, autosave, plan an autoreboot, repeat a failing pre-arm check."""
         out = _Reply(self, None)
         if self.onboard is not None:
-            self._next_cal_sample_s = max(self._next_cal_sample_s, now - _MAX_CAL_CATCH_UP_S)
-            while self.onboard.running() and self._next_cal_sample_s <= now:
-                # a fixed sample rate in sim time, whatever the loop's tick rate: the attitude in
-                # between two ticks is interpolated
-                t = self._next_cal_sample_s
-                self._next_cal_sample_s += 1.0 / CAL_SAMPLE_RATE_HZ
-                span = self._q_time_s - self._q_prev_time_s
-                q = self._q if span <= 0.0 else quat_slerp(self._q_prev, self._q,
-                                                           min(1.0, max(0.0, (t - self._q_prev_time_s) / span)))
+            for t, q in self._cal_sample_instants(now, self.onboard.running()):
                 field = self._field_body_ut(q)
                 euler = quat_to_euler(q)
                 for k, mag in enumerate(self.compasses.by_priority):
@@ -512,11 +519,39 @@ class SimVehicle:
                     self.onboard.feed(k, raw_body, euler, t)
             if self.onboard.update(out, [m.device_id for m in self.compasses.by_priority]):
                 self._reboot_at_s = self._now_s() + AUTOREBOOT_DELAY_S  # the fit may have taken a while
+        cal = self.px4_calibration
+        if cal is not None:
+            for t, q in self._cal_sample_instants(now, cal.running):
+                field = self._field_body_ut(q)
+                accel = quat_to_dcm(q).T @ np.array([0.0, 0.0, -telemetry.GRAVITY_M_S2])
+                raw_gauss = [mag.read(field) / 100.0 for mag in self._mags]
+                saved = cal.tick(t, accel, self._rate, 1.0 / CAL_SAMPLE_RATE_HZ, raw_gauss, out)
+                for name in saved:
+                    out.broadcast(params_px4.param_value(self.store, name))
+                if saved:
+                    self._px4_parameters_update()
+                if not cal.running:
+                    break
+            cal.flush_texts(now, out)
         if now - self._boot_s >= self._next_prearm_s:
             self._next_prearm_s += PREARM_REPORT_PERIOD_S
             failure = None if self.armed else self.prearm_failure()
             if failure is not None:
                 out.statustext(M.MAV_SEVERITY_CRITICAL, f"PreArm: {failure}")
+
+    def _cal_sample_instants(self, now: float, running: bool) -> Iterable[tuple[float, np.ndarray]]:
+        """Sample times of an onboard calibration at CAL_SAMPLE_RATE_HZ of sim time, whatever the
+        loop's tick rate, each with the attitude interpolated between the last two ticks."""
+        self._next_cal_sample_s = max(self._next_cal_sample_s, now - _MAX_CAL_CATCH_UP_S)
+        if not running:
+            self._next_cal_sample_s = now
+            return
+        span = self._q_time_s - self._q_prev_time_s
+        while self._next_cal_sample_s <= now:
+            t = self._next_cal_sample_s
+            self._next_cal_sample_s += 1.0 / CAL_SAMPLE_RATE_HZ
+            yield t, self._q if span <= 0.0 else quat_slerp(
+                self._q_prev, self._q, min(1.0, max(0.0, (t - self._q_prev_time_s) / span)))
 
     def prearm_failure(self) -> str | None:
         """The first failing compass pre-arm check (AP_Arming compass_checks order), None if all pass."""
@@ -574,8 +609,10 @@ class SimVehicle:
         if self.autopilot == "ardupilot":
             return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 81 | armed_flag, 0,
                                                state, 3)
-        return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 81, 1 << 16,
-                                           M.MAV_STATE_STANDBY, 3)
+        if self.px4_calibration is not None and self.px4_calibration.calibrating_status(self._now_s()):
+            state = M.MAV_STATE_CALIBRATING
+        return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 81 | armed_flag, 1 << 16,
+                                           state, 3)
 
     def _build(self, msg_id: int, s: telemetry.State) -> Any:
         if msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
@@ -595,7 +632,9 @@ class SimVehicle:
         if msg_id == M.MAVLINK_MSG_ID_MAG_CAL_PROGRESS:
             return self.onboard.progress_messages() if self.onboard is not None else None
         if msg_id == M.MAVLINK_MSG_ID_MAG_CAL_REPORT:
-            return self.onboard.report_messages() if self.onboard is not None else None
+            if self.onboard is not None:
+                return self.onboard.report_messages()
+            return self._px4_mag_cal_reports()
         kind = M.mavlink_map[msg_id].msgname if msg_id in M.mavlink_map else ""
         if self.autopilot == "ardupilot":
             k = firmware_ardupilot.MAG_MESSAGES.get(kind)
@@ -616,9 +655,25 @@ class SimVehicle:
         raw = self._mags[i].read(self._field_body_ut())
         return telemetry.scaled_imu(kind, s, self.compasses.streamed(raw))
 
+    def _px4_mag_cal_reports(self) -> list[Any] | None:
+        """PX4's MAG_CAL_REPORT stream: only after a parameter update, one per calibrated magnetometer,
+        with the calibration in use and placeholders (SUCCESS, fitness 0, confidence 1)."""
+        if not self._px4_report_pending:
+            return None
+        self._px4_report_pending = False
+        out = []
+        for i in range(len(self._mags)):
+            if self.compasses.slot(i) is None:
+                continue
+            applied = self.compasses.applied(i)
+            out.append(M.MAVLink_mag_cal_report_message(i, 0, M.MAG_CAL_SUCCESS, 0, 0.0, *map(float, applied.offset_g),
+                                                        *map(float, applied.diag), *map(float, applied.offdiag),
+                                                        1.0, 0, 0, 1.0))
+        return out
+
     def _autopilot_version(self) -> Any:
         uid = 0x5349_4D00_0000_0001 if self.autopilot == "ardupilot" else 0x5349_4D00_0000_0002
-        return M.MAVLink_autopilot_version_message(CAPABILITIES[self.autopilot], FIRMWARE_VERSION[self.autopilot],
+        return M.MAVLink_autopilot_version_message(capabilities(self.personality), self.personality.flight_sw_version,
                                                    0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5741, uid)
 
     def _mag_healthy(self) -> bool:
@@ -639,6 +694,10 @@ class SimVehicle:
             return
         out = _Reply(self, channel)
         if self.param_protocol.handle(msg, out):
+            if msg.get_type() == "PARAM_REQUEST_LIST" and self.autopilot == "ardupilot":
+                # send_banner: "requesting parameters is a convenient way to get extra information"
+                for text in self.personality.banner:
+                    out.reply(telemetry.statustext(M.MAV_SEVERITY_INFO, text))
             return
         kind = msg.get_type()
         if kind == "COMMAND_LONG":
@@ -656,20 +715,27 @@ class SimVehicle:
     def _command(self, msg: Any, channel: _Channel, out: _Reply) -> None:
         cmd = msg.command
         then: Callable[[], None] | None = None
-        if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+        p = self.personality
+        if ((cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL and not p.set_message_interval)
+                or (cmd == M.MAV_CMD_REQUEST_MESSAGE and not p.request_message)
+                or (cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES and not p.autopilot_version)):
+            result = M.MAV_RESULT_UNSUPPORTED  # an older generation does not have the service
+        elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id, interval_us = int(msg.param1), msg.param2
             if msg_id not in STREAMS[self.autopilot]:
                 result = M.MAV_RESULT_FAILED
             else:
                 channel.set_interval(msg_id, interval_us / 1e6 if interval_us > 0 else None, self._now_s())
                 result = M.MAV_RESULT_ACCEPTED
+                if msg_id == M.MAVLINK_MSG_ID_MAG_CAL_REPORT and self.autopilot == "px4":
+                    self._px4_report_pending = True  # PX4 sends one when the stream starts
         elif cmd in (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
             msg_id = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION if cmd != M.MAV_CMD_REQUEST_MESSAGE else int(msg.param1)
             reply = self._build(msg_id, self._state(self._now_s())) if msg_id in (
                 STREAMS[self.autopilot] | {M.MAVLINK_MSG_ID_AUTOPILOT_VERSION}) else None
             result = M.MAV_RESULT_ACCEPTED if reply is not None else M.MAV_RESULT_FAILED
             if reply is not None:
-                then = lambda: out.reply(reply)  # noqa: E731
+                then = lambda: [out.reply(r) for r in (reply if isinstance(reply, list) else [reply])]  # noqa: E731
         elif cmd == M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN and int(msg.param1) == 1:
             if self.armed:  # both firmwares refuse to reboot an armed vehicle
                 result = M.MAV_RESULT_FAILED
@@ -687,7 +753,10 @@ class SimVehicle:
                 fw = self.compasses.handle_command(msg, out)
             result = M.MAV_RESULT_UNSUPPORTED if fw is None else fw
         else:
-            result = M.MAV_RESULT_DENIED if cmd == M.MAV_CMD_PREFLIGHT_CALIBRATION else M.MAV_RESULT_UNSUPPORTED
+            if cmd == M.MAV_CMD_PREFLIGHT_CALIBRATION and self.px4_calibration is not None:
+                result = self.px4_calibration.handle_command(msg, out, now_s=self._now_s(), armed=self.armed)
+            else:
+                result = M.MAV_RESULT_UNSUPPORTED
         out.reply(M.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
         if then is not None:
             then()
@@ -731,5 +800,5 @@ class SimVehicle:
         self.compasses.boot()
         self._new_onboard()
         self._next_prearm_s = PREARM_REPORT_PERIOD_S
-        for text in BOOT_BANNER[self.autopilot]:
+        for text in self.personality.banner:
             self._later(now, None, telemetry.statustext(M.MAV_SEVERITY_INFO, text))

@@ -9,8 +9,9 @@ in a large bold banner; below, the warnings.
 
 :class:`TerminalView` draws only the latest snapshot, on rich's own refresh thread (10 Hz), so
 it never falls behind the stream; on a non-terminal (a pipe, CI) it prints one plain progress
-line a second instead. :func:`render_text` renders a snapshot to plain text at a given size (tests,
-the README capture).
+line a second instead, with the coach's instruction under it when that changes (80 columns).
+:func:`render_text` renders a snapshot to plain text at a given size (tests, docs/coach.md's
+capture).
 """
 
 from __future__ import annotations

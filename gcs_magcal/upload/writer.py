@@ -85,7 +85,7 @@ class WriteReport:
             return f"all {len(self.states)} parameters written and read back"
         if self.rolled_back:
             return (f"upload failed ({self.failure}); every parameter was put back to its previous value "
-                    f"and read back — the vehicle is exactly as before; backup: {self.backup_path}")
+                    f"and read back — the vehicle is exactly as before")
         return (f"WARNING: UPLOAD INCOMPLETE ({self.failure}) and the rollback could not be confirmed — the "
                 f"vehicle may hold a HALF-APPLIED CALIBRATION. Do not fly. Reconnect and run: "
                 f"gcs-magcal restore URL {self.backup_path}")
@@ -232,7 +232,7 @@ def write_plan(link: Any, plan: UploadPlan, *, backup_dir: Path | None = None, u
         failure, report.interrupted = "interrupted by the user", True
     report.failure = failure
     if failure is not None:
-        say(f"upload failed: {failure}; rolling back")
+        say("rolling back the parameters already written …")  # why: in the summary, said once
         journal.update({n: s.state for n, s in states.items()}, phase="rolling back")
         _roll_back(link, plan.changes, states, journal, timing, say)
         report.rolled_back = all(states[c.name].state == "old" for c in plan.changes if c.changed)
