@@ -503,3 +503,34 @@ def _emptiness(candidates: NDArray[np.float64], dirs: NDArray[np.float64]) -> ND
     if len(dirs) == 0:
         return np.full(len(candidates), math.pi)
     return np.arccos(np.clip((candidates @ dirs.T).max(axis=1), -1, 1))
+
+
+#: flight mode: a heading sector (of 12) counts as flown with this many samples in it
+_FLIGHT_SECTOR_SAMPLES = 5
+#: a bank counts when the roll passes this, each way
+_FLIGHT_BANK_DEG = 5.0
+
+
+def flight_missing(yaw_rad: ArrayLike, roll_rad: ArrayLike, motor_determined: bool,
+                   motor_kind: str | None = "current") -> list[str]:
+    """Flight mode: what the flight still lacks, in the pilot's words (empty when nothing).
+
+    A full circle: every 30° heading sector flown (the horizontal offsets and the soft iron
+    need every heading). Banks both ways: roll past ±5° (the vertical offset and scale need
+    tilt both ways). A climb at high throttle: the motor term needs the current (or throttle)
+    to change, which the fit says it did not (``motor_determined`` False).
+    """
+    yaw = np.mod(np.asarray(yaw_rad, dtype=float), 2 * np.pi)
+    roll = np.degrees(np.asarray(roll_rad, dtype=float))
+    out = []
+    sectors = np.bincount((yaw / (np.pi / 6)).astype(int) % 12, minlength=12)
+    empty = int(np.sum(sectors < _FLIGHT_SECTOR_SAMPLES))
+    if empty:
+        out.append(f"fly a full circle ({empty} of 12 heading sectors not flown)")
+    if not (np.sum(roll > _FLIGHT_BANK_DEG) >= _FLIGHT_SECTOR_SAMPLES
+            and np.sum(roll < -_FLIGHT_BANK_DEG) >= _FLIGHT_SECTOR_SAMPLES):
+        out.append(f"bank both ways (roll past ±{_FLIGHT_BANK_DEG:.0f}°, a circle each way)")
+    if not motor_determined and motor_kind is not None:
+        out.append("climb at high throttle, then descend: the motor term needs the "
+                   f"{motor_kind} to change")
+    return out

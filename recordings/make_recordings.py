@@ -29,10 +29,11 @@ from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
+import numpy as np
 from pymavlink import mavutil
 
 from gcs_magcal.sim import SimVehicle
-from gcs_magcal.sim.truth import generate_truth
+from gcs_magcal.sim.truth import AP_SUFFIX, complete_truth, generate_truth
 
 HERE = Path(__file__).resolve().parent
 DATE = dt.date(2026, 12, 1)  # IGRF epoch of the truths: fixed so the sidecars do not drift
@@ -70,6 +71,11 @@ class Recording:
     log_sent: bool = False
     #: sim seconds recorded after the last event (the recording ends at max(duration_s, that))
     tail_s: float = 0.0
+    #: firmware generation of the simulated vehicle (gcs_magcal/sim/personality.py); None: the newest
+    firmware_version: str | None = None
+    #: "full" soft iron and non-orthogonality, "diagonal" (scale errors only: what PX4 1.10 can hold) or
+    #: "none" (a spherical chip: what ArduPilot 3.2's offsets can hold)
+    soft_iron: str = "full"
 
 
 def _param_set(name: str, delta: float) -> Callable[[SimVehicle, Any], dict[str, Any]]:
@@ -186,6 +192,17 @@ RECORDINGS = [
                       Event(14.0, "cancel: PREFLIGHT_CALIBRATION all zero, 6 s after the second start",
                             _command(241, 0, 0, 0, 0, 0, 0, 0),
                             ready=lambda v: v.sim_time_s >= _FINISHED_AT[id(v)] + 9.0)]),
+    Recording("ardupilot_v32_tumble", "ardupilot", "tumble", 60.0, 8,
+              "ArduCopter 3.2.1 (APM:Copter V3.2.1 banner on the parameter request), tumbled: MAVLink 1 frames, "
+              "offsets-only parameters (no COMPASS_DIA/ODI/SCALE, one COMPASS_DEV_ID, COMPASS_PRIMARY), no "
+              "SET_MESSAGE_INTERVAL or AUTOPILOT_VERSION (both refused UNSUPPORTED; streams asked with "
+              "REQUEST_DATA_STREAM); spherical compasses (no soft iron), so the offsets are the whole calibration",
+              firmware_version="3.2", log_sent=True, soft_iron="none"),
+    Recording("px4_v110_tumble", "px4", "tumble", 60.0, 9,
+              "PX4 v1.10.2 (AUTOPILOT_VERSION flight_sw_version 1.10.2 official), two magnetometers, tumbled: no "
+              "CAL_MAGn_xODIAG, no CAL_MAGn_PRIO (CAL_MAG_PRIME instead), no power compensation; SCALED_IMU* raw; "
+              "the magnetometers have scale errors only (what offsets and scales can hold)",
+              firmware_version="1.10", log_sent=True, soft_iron="diagonal"),
     Recording("ardupilot_truncated", "ardupilot", "tumble", 20.0, 3,
               "ArduPilot, 20 s of tumbling, the file cut in the middle of its last frame (a crashed logger)",
               truncate=True),
@@ -202,9 +219,17 @@ def _finished_at(vehicle: SimVehicle) -> float:
 
 def _record(rec: Recording) -> dict[str, Any]:
     truth = generate_truth(rec.autopilot, rec.seed, date=DATE)
+    for spec in truth["compasses"]:
+        if rec.soft_iron != "full":
+            spec["nonorthogonality"] = np.eye(3).tolist()
+            spec["soft_iron"] = np.diag(np.diag(spec["soft_iron"])).tolist()
+        if rec.soft_iron == "none":
+            spec["scale"], spec["soft_iron"] = [1.0, 1.0, 1.0], np.eye(3).tolist()
+    truth = complete_truth(truth)
     for index, (mounted, in_force) in rec.mounts.items():
         truth["compasses"][index].update(orientation=mounted, orientation_param=in_force)
-    vehicle = SimVehicle(rec.autopilot, seed=rec.seed, truth=truth, motion=rec.motion, speed=SPEED)
+    vehicle = SimVehicle(rec.autopilot, seed=rec.seed, truth=truth, motion=rec.motion, speed=SPEED,
+                         firmware_version=rec.firmware_version)
     port = vehicle.listen_tcp()
     vehicle.start()
     conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=255, source_component=190,
@@ -237,13 +262,19 @@ def _record(rec: Recording) -> dict[str, Any]:
                 last_boot_ms = getattr(msg, "time_boot_ms", getattr(msg, "time_usec", last_boot_ms * 1000) // 1000)
 
         pump(lambda: counts["HEARTBEAT"] > 0, 10.0)
+        if rec.log_sent:  # as ground stations do on connect: ask what the autopilot is
+            conn.mav.command_long_send(1, 1, 520, 0, 1, 0, 0, 0, 0, 0, 0)
         conn.mav.param_request_list_send(1, 1)
         n_params = len(vehicle.store.listed)
         pump(lambda: counts["PARAM_VALUE"] >= n_params, 20.0)
-        for msg_id in MAG_IDS[rec.autopilot]:
-            conn.mav.command_long_send(1, 1, 511, 0, msg_id, 1e6 / rec.mag_rate_hz, 0, 0, 0, 0, 0)
-        for msg_id, rate in {**OTHER_RATES_HZ, **rec.extra_rates_hz}.items():
-            conn.mav.command_long_send(1, 1, 511, 0, msg_id, 1e6 / rate, 0, 0, 0, 0, 0)
+        if vehicle.personality.set_message_interval:
+            for msg_id in MAG_IDS[rec.autopilot]:
+                conn.mav.command_long_send(1, 1, 511, 0, msg_id, 1e6 / rec.mag_rate_hz, 0, 0, 0, 0, 0)
+            for msg_id, rate in {**OTHER_RATES_HZ, **rec.extra_rates_hz}.items():
+                conn.mav.command_long_send(1, 1, 511, 0, msg_id, 1e6 / rate, 0, 0, 0, 0, 0)
+        else:  # an old ArduPilot: stream groups (RAW_SENSORS, EXTRA1, POSITION, EXTENDED_STATUS)
+            for stream_id, rate in ((1, rec.mag_rate_hz), (10, 10.0), (6, 2.0), (2, 1.0)):
+                conn.mav.request_data_stream_send(1, 1, stream_id, int(rate), 1)
         for event in rec.events:
             pump(lambda e=event: vehicle.sim_time_s >= e.at_s and (e.ready is None or e.ready(vehicle)), 120.0)
             info = event.run(vehicle, conn)
@@ -259,14 +290,17 @@ def _record(rec: Recording) -> dict[str, Any]:
         path = HERE / f"{rec.name}.tlog"
         data = path.read_bytes()
         path.write_bytes(data[: len(data) - len(frames[-1]) // 2])
-    return {"truth": vehicle.truth, "counts": dict(counts), "events": done_events}
+    return {"truth": vehicle.truth, "counts": dict(counts), "events": done_events,
+            "param_names": set(vehicle.store.values),
+            "version": vehicle.personality.version, "mavlink1": vehicle.personality.mavlink1}
 
 
 def _sidecar(rec: Recording, result: dict[str, Any]) -> dict[str, Any]:
     truth = result["truth"]
     compasses = []
     for c in truth["compasses"]:
-        ideal = dict(c["ideal_params"])
+        # the ideal parameters this generation has (3.2 has no DIA/ODI/SCALE, PX4 1.10 no ODIAG)
+        ideal = {k: v for k, v in c["ideal_params"].items() if k in result["param_names"]}
         mount_param = ("COMPASS_ORIENT" + ("", "2", "3")[c["slot"]] if rec.autopilot == "ardupilot"
                        else f"CAL_MAG{c['slot']}_ROT")
         changes = [e for e in result["events"] if e.get("name") == mount_param]
@@ -275,7 +309,10 @@ def _sidecar(rec: Recording, result: dict[str, Any]) -> dict[str, Any]:
             ideal[mount_param] = float(c["orientation"])
         compasses.append({
             "orientation_in_force": in_force,
-            "instance": c["instance"], "device_id": c["device_id"], "slot": c["slot"], "name": c["name"],
+            # as the firmware reports it: ArduPilot 3.2 keeps only the first compass's COMPASS_DEV_ID
+            "device_id": c["device_id"] if rec.autopilot == "px4" or f"COMPASS_DEV_ID{AP_SUFFIX[c['slot']]}"
+            in result["param_names"] else 0, "chip_device_id": c["device_id"],
+            "instance": c["instance"], "slot": c["slot"], "name": c["name"],
             "external": c["external"], "orientation": c["orientation"], "fitting_frame": c["fitting_frame"],
             "true_distortion": {k: c[k] for k in ("scale", "nonorthogonality", "soft_iron", "hard_iron_ut",
                                                   "sensor_offset_ut", "noise_std_ut")} | {"combined": c["distortion"]},
@@ -284,12 +321,13 @@ def _sidecar(rec: Recording, result: dict[str, Any]) -> dict[str, Any]:
         })
     return {
         "format": "tlog", "file": f"{rec.name}.tlog", "autopilot": rec.autopilot, "description": rec.description,
-        "expect": "truncated" if rec.truncate else ("coverage-limited" if rec.motion == "yaw" else "ok"),
+        "expect": "truncated" if rec.truncate else ("coverage-limited" if rec.motion in ("yaw", "sides") else "ok"),
         "truncated_mid_frame": rec.truncate,
         "position": truth["position"], "date": truth["date"], "field_ned_ut": truth["field_ned_ut"],
         "field_strength_ut": truth["field_strength_ut"], "compasses": compasses, "events": result["events"],
         "message_counts": result["counts"],
         "ground_frames_logged": rec.log_sent,
+        "firmware": {"version": result["version"], "mavlink1": result["mavlink1"]},
         "made_by": {"script": "recordings/make_recordings.py", "vehicle": "gcs_magcal.sim.SimVehicle",
                     "gcs": "plain pymavlink over TCP", "seed": rec.seed, "motion": rec.motion,
                     "speed": SPEED, "duration_s": rec.duration_s, "mag_rate_hz": rec.mag_rate_hz,

@@ -10,7 +10,7 @@ Each case runs through the real entry point, ``gcs_magcal.cli.main``: ``replay F
 tlogs and DataFlash logs, ``fit FILE --json`` for CSVs. Its outcome is one of
 
 * ``report``: one JSON document on stdout (exit 0, or 1 when the gate refused), and on stderr
-  nothing but the tool's own ``warning: …`` lines;
+  nothing but the tool's own notices (``warning: …``, "FILE: N damaged stretches skipped");
 * ``error``: nothing on stdout, on stderr one ``error: …`` message (and at most one ``  try: …``;
   both may be wrapped onto indented lines), and a non-zero exit code of
   :class:`gcs_magcal.errors.ExitCode`;
@@ -51,6 +51,8 @@ FIT_OPTIONS: dict[str, tuple[str, ...]] = {
 }
 TEXT_SUFFIXES = (".csv", ".txt")
 VERDICTS = ("report", "error", "crash", "hang", "unclear")
+#: the tool's own notices, which may stand beside a report or before an error on stderr
+TOOL_NOTICES = (re.compile(r"^warning: "), re.compile(r"^\S.*: \d+ damaged stretch(es)? skipped$"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -264,6 +266,13 @@ def judge(exit_code: int, stdout: str, stderr: str) -> tuple[str, str]:
     from gcs_magcal.errors import ExitCode
 
     documented = {int(c) for c in ExitCode}
+    lines, notice = [], False
+    for ln in stderr.splitlines():  # drop the tool's notices, with their indented continuation lines
+        if any(p.match(ln) for p in TOOL_NOTICES):
+            notice = True
+        elif not (notice and ln[:1].isspace()) and ln.strip():
+            notice = False
+            lines.append(ln)
     if exit_code not in documented:
         return "unclear", f"exit code {exit_code} is not one of gcs_magcal.errors.ExitCode"
     if stdout.strip():
@@ -273,14 +282,11 @@ def judge(exit_code: int, stdout: str, stderr: str) -> tuple[str, str]:
             return "unclear", f"stdout is not one JSON document: {_first_line(stdout)!r}"
         if not isinstance(doc, dict):
             return "unclear", "stdout holds JSON but not a report object"
-        stray = [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith("warning: ")
-                 and not ln[:1].isspace()]  # the tool's own warnings (wrapped onto indented lines) may stay
-        if stray:
-            return "unclear", f"a report, but also on stderr: {stray[0][:160]!r}"
+        if lines:
+            return "unclear", f"a report, but also on stderr: {lines[0][:160]!r}"
         if exit_code not in (ExitCode.OK, ExitCode.REFUSED):
             return "unclear", f"a report with exit code {exit_code}"
         return "report", f"exit {exit_code}"
-    lines = [ln for ln in stderr.splitlines() if ln.strip()]
     if exit_code == ExitCode.OK:
         return "unclear", "exit 0 without a report"
     # the message may be wrapped to the terminal's width: continuation lines are indented

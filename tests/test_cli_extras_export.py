@@ -83,7 +83,7 @@ def test_calibrate_without_yes_still_exports_and_restore_applies_it(tmp_path, ca
         captured = capsys.readouterr()
         report = json.loads(captured.out)
         assert report["uploaded"] is False and sim.params == before
-        assert f"QGroundControl .params file: {qgc}" in captured.err
+        assert f"QGroundControl .params file: {qgc}" in " ".join(captured.err.split())  # wrapped at 80
         plan = plan_of(report)
         assert_file_holds(qgc, plan)
         assert {(r[0], r[1]) for r in qgc_rows(qgc)} == {("1", "1")}  # the vehicle's own ids

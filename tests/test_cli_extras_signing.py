@@ -144,7 +144,8 @@ def test_calibrate_through_a_signing_vehicle(tmp_path, capsys):
         assert after[name] == pytest.approx(value, rel=1e-5, abs=1e-6), name
     # the export is the plan that was uploaded
     assert report["exported"] == {"param": str(exported)}
-    assert f"exported the calibration as a Mission Planner / MAVProxy .param file: {exported}" in out
+    assert f"exported the calibration as a Mission Planner / MAVProxy .param file: {exported}" in " ".join(
+        out.split())  # the line is wrapped at 80 columns
     from_file = read_param_file(exported)
     assert set(from_file) == set(written)
     for name, value in written.items():

@@ -138,3 +138,14 @@ def test_example_runs(block: Block, tmp_path: Path):
     expected = int(block.markers.get("expect-exit", "0"))
     assert proc.returncode == expected, f"{block.id} exited {proc.returncode}, expected {expected}:\n{out[-3000:]}"
     assert "Traceback" not in out, f"{block.id}:\n{out[-3000:]}"
+
+
+def test_every_page_starts_with_its_question_and_every_link_resolves():
+    for page in PAGES:
+        text = page.read_text(encoding="utf-8")
+        if page.parent.name == "docs":
+            opening = [line.strip() for line in text.splitlines()[:8] if line.strip()]
+            assert any(line.rstrip("*").endswith("?") for line in opening), f"{page.name}: no question at the top"
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text):
+            if "://" not in target:
+                assert (page.parent / target).exists(), f"{page.relative_to(ROOT)}: broken link {target}"

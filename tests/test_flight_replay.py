@@ -65,3 +65,24 @@ def test_plain_replay_of_a_flight_log_points_to_flight(capsys: pytest.CaptureFix
 def test_flight_with_upload_is_refused_until_the_writer_waits_for_disarm(capsys: pytest.CaptureFixture[str]):
     assert main(["replay", str(FLIGHT), "--flight", "--upload", "udp:127.0.0.1:1"]) != 0
     assert "--flight does not upload yet" in capsys.readouterr().err
+
+
+def test_vehicle_state_of_the_flight_and_of_a_bench_log():
+    from gcs_magcal.session.flight import read_vehicle_state
+    from gcs_magcal.session.recording import scan
+
+    state = read_vehicle_state(scan(FLIGHT))
+    assert state.is_flight and state.climbed_m > 60
+    assert 40 < state.current_a.values.max() < 50  # BATTERY_STATUS cA → A
+    # the current's times are boot times (from the receive clock): inside the attitude's span
+    assert 0 < state.current_a.time_s[0] < state.current_a.time_s[-1] < 300
+    bench = read_vehicle_state(scan(RECORDINGS / "ardupilot_dataflash.bin"))
+    assert not bench.is_flight
+
+
+def test_receive_clock_maps_to_boot_time_across_a_reboot():
+    from gcs_magcal.session.flight import _clock_map
+
+    pairs = np.array([[100.0, 50.0], [101.0, 51.0], [102.0, 0.5], [103.0, 1.5]])  # reboot at 102 s
+    to_boot = _clock_map(pairs)
+    np.testing.assert_allclose(to_boot(np.array([102.5, 103.0])), [1.0, 1.5])

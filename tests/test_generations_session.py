@@ -264,3 +264,22 @@ def test_a_session_of_silent_compasses_only_ends_and_says_so():
     assert session.state is State.REVIEW and session.plan is None
     assert session.transitions[-2].reason == "no compass being calibrated sends readings"
     assert session.outcomes[0].silent
+
+
+@pytest.mark.parametrize(("autopilot", "version", "model"), [
+    ("ardupilot", "3.2", "offset"), ("ardupilot", "3.6", "full"), ("px4", "1.10", "diagonal")])
+def test_old_firmware_calibrates_live_over_tcp(tmp_path, monkeypatch, autopilot, version, model):
+    """The simulated generation's own parameter list, over a real link: the fit holds what the
+    vehicle can, only its parameters are written, and the field verifies."""
+    monkeypatch.setenv("GCS_MAGCAL_BACKUP_DIR", str(tmp_path / "backups"))
+    with SimVehicle(autopilot, firmware_version=version, motion="tumble", speed=8.0, seed=3) as sim:
+        listed = set(sim.store.listed)
+        options = LiveOptions(url=f"tcp:127.0.0.1:{sim.listen_tcp()}", config=SessionConfig(max_collect_s=240.0),
+                              yes=True, sessions_dir=tmp_path / "s")
+        said = io.StringIO()
+        result = SessionRunner(options, out=said).run()
+    assert result.exit_code == 0, said.getvalue()[-3000:]
+    assert result.report["firmware"]["complete_param_list"] is True
+    assert {c["model"] for c in result.report["compasses"]} == {model}
+    assert result.report["uploaded"] and result.report["verified"]
+    assert result.session.plan.names and set(result.session.plan.names) <= listed

@@ -166,3 +166,59 @@ def test_ctrl_c_mid_run_cancels_the_onboard_calibrator(tmp_path):
         report = json.loads(out)
         assert report["onboard_run"]["state"] == "cancelled"
         assert "will not arm until it is rebooted" in err
+
+
+# -- PX4: the [cal] protocol, six sides held in turn (motion "sides") ---------------------------------
+
+PX4_CAL = ("_XOFF", "_YOFF", "_ZOFF", "SCALE", "ODIAG")
+
+
+def px4_calibration(params: dict) -> dict:
+    return {k: v for k, v in params.items() if k.startswith("CAL_MAG") and k.endswith(PX4_CAL)}
+
+
+def test_px4_onboard_done_is_kept_and_needs_no_reboot():
+    with SimVehicle("px4", seed=6, motion="sides", speed=SPEED) as sim:
+        before = px4_calibration(sim.params)
+        result, said, _ = run(sim, "onboard")
+        report = result.report
+        assert result.session.state is State.DONE, said[-2000:]
+        assert report["onboard_run"]["state"] == "accepted" and report["uploaded"] is False
+        assert px4_calibration(sim.params) != before  # PX4 saved its own result when it said done
+        for entry in report["compasses"]:
+            onboard = entry["onboard"]
+            assert onboard["status"] == "success" and onboard["fitness"] is None  # PX4 reports no fitness
+            assert [a["outcome"] for a in onboard["attempts"]] == ["done"]
+            # its result is what the slot now holds (PX4 subtracts OFF, gauss: b = 100·OFF µT)
+            for name, value in onboard["params"].items():
+                assert sim.params[name] == pytest.approx(value, rel=1e-5, abs=1e-6), name
+            true = next(c for c in sim.truth["compasses"] if c["instance"] == entry["instance"])
+            assert np.linalg.norm(np.subtract(onboard["offset_ut"], true["calibration"]["offset_ut"])) < 1.0
+        assert "no reboot is needed" in said and "will not arm" not in said
+
+
+def test_px4_onboard_cancel_puts_the_old_calibration_back():
+    with SimVehicle("px4", seed=7, motion="sides", speed=SPEED) as sim:
+        before = px4_calibration(sim.params)
+        result, said, _ = run(sim, "cancel")
+        assert result.session.state is State.DONE, said[-2000:]
+        assert result.report["onboard_run"]["state"] == "cancelled"
+        after = px4_calibration(sim.params)
+        assert after == pytest.approx(before, abs=1e-6)
+
+
+def test_px4_onboard_fails_without_rotation():
+    """Held still, PX4 gives up: "Failed: This calibration requires rotation." then failed."""
+    with SimVehicle("px4", seed=8, motion="still", speed=SPEED) as sim:
+        before = px4_calibration(sim.params)
+        url = f"tcp:127.0.0.1:{sim.listen_tcp()}"
+        options = LiveOptions(url=url, config=SessionConfig(onboard=True, max_collect_s=60.0), onboard=True, yes=True)
+        with open(os.devnull, "w") as quiet:
+            result = SessionRunner(options, out=quiet, prompt=lambda q: None).run()
+        (entry, *_) = result.report["compasses"]
+        onboard = entry["onboard"]
+        assert onboard["status"] == "failed" and onboard["attempts"][0]["reason"] == \
+            "This calibration requires rotation."
+        assert not onboard["accepted"] and onboard["offset_ut"] is None
+        assert result.report["onboard_run"]["choice"] == "cancel"  # neither passed: nothing kept
+        assert px4_calibration(sim.params) == before

@@ -173,3 +173,36 @@ def test_message_events_count_only_the_vehicle():
     assert list(source.events(command(MAV_CMD_DO_START_MAG_CAL, 1))) == []
     (started,) = source.events(ack(MAV_CMD_DO_START_MAG_CAL, 0))
     assert started.kind == "started" and started.data["compasses"] == [0] and started.data["by_ground_station"]
+
+
+def test_status_line_in_words_and_the_default_choice():
+    from gcs_magcal.session.onboard_driver import default_choice, status_line
+
+    log = OnboardLog()
+    monitor = OnboardMonitor("px4")
+    for event in run(monitor, [text("[cal] calibration started: 2 mag"),
+                               text("[cal] pending: left right up down")]):
+        log.handle(event)
+    assert status_line(log, "px4", [0]) == "onboard: hold the left side down, still (4 sides left)"
+    for event in run(monitor, [text("[cal] left orientation detected"), text("[cal] left side done, rotate to a "
+                                                                            "different side")]):
+        log.handle(event)
+    assert status_line(log, "px4", [0]).startswith("onboard: hold the right side down")
+    ap = OnboardLog()
+    mask = [0xFF] + [0] * 9
+    ap.handle(ev.OnboardEvent(1, "started", None, "", {}))
+    ap.handle(ev.OnboardEvent(2, "progress", 0, "", {"completion_pct": 64, "completion_mask": mask}))
+    for e in run(OnboardMonitor("ardupilot"), [report(compass_id=1)]):
+        ap.handle(e)
+    assert status_line(ap, "ardupilot", [0, 1]) == "onboard 0: 64% · 1: success"
+
+    def compass(ours_ok, ours_deg, status, onboard_deg):
+        return {"accepted": ours_ok, "heading_error_deg": ours_deg,
+                "onboard": {"status": status, "offset_ut": [0, 0, 0], "heading_error_deg": onboard_deg}}
+
+    assert default_choice([compass(True, 0.3, "success", 0.1)]) == "onboard"
+    assert default_choice([compass(True, 0.3, "success", 0.5)]) == "ours"
+    assert default_choice([compass(True, 0.3, "success", 0.3)]) == "ours"  # a tie goes to ours
+    assert default_choice([compass(True, 0.3, "failed", 0.1)]) == "ours"
+    assert default_choice([compass(False, 0.3, "success", 0.9)]) == "onboard"
+    assert default_choice([compass(False, 0.3, "bad_orientation", 0.1)]) == "cancel"

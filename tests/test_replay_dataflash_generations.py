@@ -75,3 +75,28 @@ def test_a_row_cut_by_junk_is_dropped_not_fitted(tmp_path):
     truth = json.loads((RECORDINGS / "ardupilot_dataflash.json").read_text())
     for o, c in zip(session.outcomes, truth["compasses"], strict=True):
         np.testing.assert_allclose(o.fit.calibration.offset, c["calibration"]["offset_ut"], atol=0.3)
+
+
+def test_rows_whose_format_lacks_their_columns_are_skipped(tmp_path):
+    """A damaged FMT row gives ATT / GPS / PARM / MAG other columns (fuzz case R1: AttributeError:
+    Roll); such rows are left out, the rest of the log still reads."""
+    maker = _maker()
+    path = tmp_path / "odd.bin"
+    log = maker.DataFlashWriter(path)
+    log.define("PARM", "QNff", "TimeUS,Name,Value,Default")
+    log.define("ATT", "Qhh", "TimeUS,DesRoll,Foo")
+    log.define("GPS", "QB", "TimeUS,Status")
+    log.define("MAG", "QBhhN", "TimeUS,I,MagX,MagY,MagZ")  # MagZ as text
+    log.define("MAG2", "Qhhhhhhhhh", "TimeUS,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,MOX,MOY,MOZ")
+    log.write("PARM", 1000, "COMPASS_OFS2_X", 10.0, 0.0)
+    for k in range(50):
+        log.write("ATT", 2000 + k, 1, 2)
+        log.write("GPS", 2000 + k, 3)
+        log.write("MAG", 2000 + k, 0, 100, 200, "junk")
+        log.write("MAG2", 2000 + k, 100 + k, 200, 300, 0, 0, 0, 0, 0, 0)
+    log.close()
+    recording = scan(path)
+    from gcs_magcal.session.dataflash_reader import events
+
+    samples = [e.sample for e in events(recording) if hasattr(e, "sample")]
+    assert {s.instance for s in samples} == {1} and len(samples) == 50

@@ -118,3 +118,17 @@ def test_csv_fit_says_the_rotation_was_not_checked(tmp_path, capsys):
     assert report["rotation"]["checked"] is False
     assert main(["fit", str(path)]) == 0
     assert "mount rotation:       not checked" in capsys.readouterr().out
+
+
+def test_a_plan_for_a_vehicle_told_another_mount_is_refused():
+    """replay --upload: the fit is in the body frame of the recording's COMPASS_ORIENT; a vehicle
+    whose ORIENT differs would apply it in another frame."""
+    from gcs_magcal.replay import replay
+
+    session, recording = replay(RECORDINGS / "ardupilot_rotation_wrong.tlog")
+    assert next(o for o in session.outcomes if o.instance == 0).params["COMPASS_ORIENT"] == 6
+    params = dict(recording.params)
+    params["COMPASS_ORIENT"] = 6.0
+    session.retarget(params)
+    outcome = next(o for o in session.outcomes if o.instance == 0)
+    assert not outcome.accepted and any("another mounting" in r for r in outcome.reasons)

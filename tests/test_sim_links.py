@@ -138,7 +138,7 @@ def test_reboot_keeps_parameters_resets_rates_and_restarts_the_boot_clock():
         conn.mav.param_set_send(1, 1, b"CAL_MAG0_XOFF", 0.25, mav.MAV_PARAM_TYPE_REAL32)
         assert wait_param(conn, "CAL_MAG0_XOFF") is not None
         vehicle.inject("reboot")
-        assert recv(conn, "STATUSTEXT", 5.0, cond=lambda m: "PX4" in m.text) is not None
+        assert recv(conn, "STATUSTEXT", 5.0, cond=lambda m: "Ready for takeoff" in m.text) is not None
         assert collect(conn, "SCALED_IMU", 0.4) == []
         set_interval(conn, mav.MAVLINK_MSG_ID_SCALED_IMU, 20.0)
         after = recv(conn, "SCALED_IMU")

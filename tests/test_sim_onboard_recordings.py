@@ -68,3 +68,28 @@ def test_px4_onboard_sides_replays_with_both_attempts_and_our_fit_of_the_same_mo
         onboard_ut = [saved[f"CAL_MAG{k}_{a}OFF"] * 100.0 for a in "XYZ"]
         assert np.allclose(onboard_ut, truth[k]["calibration"]["offset_ut"], atol=0.5)
         assert [a["outcome"] for a in c["onboard"]["attempts"]] == ["done", "cancelled"]
+
+
+def test_ardupilot_3_2_recording_is_mavlink1_offsets_only_and_names_its_firmware(capsys):
+    data = (RECORDINGS / "ardupilot_v32_tumble.tlog").read_bytes()
+    assert data[8] == 0xFE  # MAVLink 1 after the 8-byte tlog stamp
+    code, report, meta = _replay_json("ardupilot_v32_tumble", capsys)
+    assert code == ExitCode.OK
+    assert report["firmware"]["version"] == "3.2.1" and meta["firmware"] == {"version": "3.2.1", "mavlink1": True}
+    truth = {c["instance"]: c for c in meta["compasses"]}
+    for c in report["compasses"]:
+        sfx = ("", "2", "3")[c["instance"]]
+        assert c["accepted"] and c["model"] == "offset"
+        assert sorted(c["params"]) == [f"COMPASS_OFS{sfx}_{a}" for a in "XYZ"]
+        assert np.allclose(c["offset_ut"], truth[c["instance"]]["calibration"]["offset_ut"], atol=0.3)
+        assert c["device_id"] == truth[c["instance"]]["device_id"]  # 0 for compasses 2 and 3: one DEV_ID in 3.2
+
+
+def test_px4_1_10_recording_fits_the_diagonal_model_and_names_its_firmware(capsys):
+    code, report, meta = _replay_json("px4_v110_tumble", capsys)
+    assert code == ExitCode.OK and report["firmware"]["version"] == "1.10.2"
+    truth = {c["instance"]: c for c in meta["compasses"]}
+    for c in report["compasses"]:
+        assert c["accepted"] and c["model"] == "diagonal"
+        assert not [name for name in c["params"] if "ODIAG" in name or "PRIO" in name]
+        assert np.allclose(c["offset_ut"], truth[c["instance"]]["calibration"]["offset_ut"], atol=0.3)

@@ -85,3 +85,43 @@ def test_px4_1_10_corrects_with_scales_only_and_picks_the_primary_by_cal_mag_pri
     vehicle.store.store("CAL_MAG_PRIME", internal)
     assert vehicle.compasses.primary() == 0
     assert vehicle.personality.flight_sw_version == (1 << 24) | (10 << 16) | (2 << 8) | 255
+
+
+def test_ardupilot_3_6_onboard_calibration_has_no_scale_factor_and_saves_no_scale():
+    with connected("ardupilot", firmware_version="3.6", motion="tumble", speed=12.0) as (vehicle, conn):
+        assert set_interval(conn, M.MAVLINK_MSG_ID_MAG_CAL_REPORT, 1.0) == M.MAV_RESULT_ACCEPTED
+        assert command(conn, M.MAV_CMD_DO_START_MAG_CAL, 1) == M.MAV_RESULT_ACCEPTED
+        report = recv(conn, "MAG_CAL_REPORT", 40.0)
+        assert report is not None and report.cal_status == M.MAG_CAL_SUCCESS
+        assert report.scale_factor == 0.0 and report.orientation_confidence == 0.0
+        assert command(conn, M.MAV_CMD_DO_ACCEPT_MAG_CAL, 0) == M.MAV_RESULT_ACCEPTED
+        names = [m.param_id for m in collect(conn, "PARAM_VALUE", 0.5)]
+        assert names == ["COMPASS_OFS_X", "COMPASS_OFS_Y", "COMPASS_OFS_Z", "COMPASS_DEV_ID", "COMPASS_DIA_X",
+                         "COMPASS_DIA_Y", "COMPASS_DIA_Z", "COMPASS_ODI_X", "COMPASS_ODI_Y", "COMPASS_ODI_Z"]
+        assert vehicle.params["COMPASS_DIA_X"] == pytest.approx(report.diag_x, abs=1e-6)
+
+
+def test_px4_1_10_onboard_calibration_saves_offsets_and_scales_only():
+    with connected("px4", firmware_version="1.10", motion="sides", speed=12.0) as (vehicle, conn):
+        assert command(conn, M.MAV_CMD_PREFLIGHT_CALIBRATION, 0, 1) == M.MAV_RESULT_ACCEPTED
+        done = recv(conn, "STATUSTEXT", 60.0, cond=lambda m: m.text.startswith("[cal] calibration "))
+        while done is not None and done.text.startswith("[cal] calibration started"):
+            done = recv(conn, "STATUSTEXT", 60.0, cond=lambda m: m.text.startswith("[cal] calibration "))
+        assert done is not None and done.text == "[cal] calibration done: mag"
+        assert int(vehicle.params["CAL_MAG0_ID"]) == vehicle._mags[0].device_id
+        assert "CAL_MAG0_XODIAG" not in vehicle.params
+
+
+def test_a_silent_slot_is_listed_with_an_id_and_never_streams():
+    with connected("px4", silent_slot=True, speed=4.0) as (vehicle, conn):
+        conn.mav.param_request_list_send(1, 1)
+        listed = {m.param_id: m for m in collect(conn, "PARAM_VALUE", 1.5)}
+        assert {"CAL_MAG2_ID", "CAL_MAG2_XOFF", "CAL_MAG2_PRIO"} <= set(listed)  # a slot in use is listed whole
+        assert vehicle.params["CAL_MAG2_ID"] == 197644
+        # SET_MESSAGE_INTERVAL is ACCEPTED, as on the real PX4, and then nothing comes
+        assert set_interval(conn, M.MAVLINK_MSG_ID_SCALED_IMU3, 20.0) == M.MAV_RESULT_ACCEPTED
+        assert set_interval(conn, M.MAVLINK_MSG_ID_SCALED_IMU2, 20.0) == M.MAV_RESULT_ACCEPTED
+        got = {m.get_type() for m in collect(conn, ["SCALED_IMU2", "SCALED_IMU3"], 0.8)}
+        assert got == {"SCALED_IMU2"}
+    with pytest.raises(ValueError, match="free compass slot"):
+        SimVehicle("ardupilot", silent_slot=True)

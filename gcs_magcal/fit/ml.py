@@ -162,10 +162,11 @@ def _system(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.flo
     return d, (jac if model.name == "full" and model.held_radius is None else lift.T @ jac), w, lift
 
 
-def _cost(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel) -> float:
-    """Σ d² at (b, φ): what a trial step is judged by (no Jacobian: most trials are not taken)."""
+def _cost(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel
+          ) -> tuple[float, NDArray[np.float64]]:
+    """Σ d² and d at (b, φ): what a trial step is judged by (no Jacobian: most trials are not taken)."""
     d = _distances_rows(xt, b, shape_matrix(_shape_and_lift(phi, model)[0]))[0]
-    return float(d @ d)
+    return float(d @ d), d
 
 
 def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter: int = _MAX_ITER) -> MLFit:
@@ -184,7 +185,7 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
         while lam < 1e8:
             step = np.linalg.lstsq(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtd, rcond=None)[0]
             b_new, phi_new = b + step[:3], phi + step[3:]
-            cost_new = _cost(xt, b_new, phi_new, model)
+            cost_new, d_new = _cost(xt, b_new, phi_new, model)
             if np.isfinite(cost_new) and cost_new <= cost:
                 improved = True
                 break
@@ -193,10 +194,12 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
             break
         converged = cost - cost_new <= max(_TOL, _STAT_TOL / len(d)) * cost
         b, phi, cost = b_new, phi_new, cost_new
+        if converged:  # the last step was negligible: its Jacobian is the one before it, to O(step)
+            d = d_new
+            w, lift = _shape_and_lift(phi, model)
+            break
         d, j, w, lift = _system(xt, b, phi, model)
         lam = max(lam / 10.0, 1e-9)
-        if converged:
-            break
     return MLFit(Ellipsoid(b, shape_matrix(w)), model, j, lift, d, it)
 
 

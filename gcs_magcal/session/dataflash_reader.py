@@ -166,12 +166,33 @@ class DataFlashMessages:
         return False
 
 
+def _number(msg: Any, name: str) -> float | None:
+    """A row's column as a finite number; None when the row lacks it or holds something else
+    (a row whose FMT was damaged has other columns, or text where a number should be)."""
+    try:
+        value = float(getattr(msg, name, None))
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) else None
+
+
 def _time_us(msg: Any) -> int | None:
-    stamp = getattr(msg, "TimeUS", None)
+    stamp = _number(msg, "TimeUS")
     if stamp is not None:
         return int(stamp)
-    stamp = getattr(msg, "TimeMS", None)
+    stamp = _number(msg, "TimeMS")
     return None if stamp is None else int(stamp) * 1000
+
+
+def _parameter(msg: Any) -> tuple[str, float] | None:
+    """(name, value) of a PARM row, None for a damaged one or a simulator parameter."""
+    name, value = getattr(msg, "Name", None), _number(msg, "Value")
+    if isinstance(name, bytes):
+        name = name.decode("ascii", "replace")
+    if not isinstance(name, str) or value is None:
+        return None
+    name = name.rstrip("\0")
+    return None if not name or is_simulator_param(name) else (name, value)
 
 
 def _mag_instance(msg: Any) -> int | None:
@@ -190,7 +211,7 @@ def _mag_instance(msg: Any) -> int | None:
 
 def _motor_term_mg(msg: Any) -> np.ndarray | None:
     for names in _MOTOR_COLUMNS:
-        values = [getattr(msg, n, None) for n in names]
+        values = [_number(msg, n) for n in names]
         if all(v is not None for v in values):
             return np.array(values, dtype=float)
     return None
@@ -208,10 +229,10 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
     for msg in messages:
         kind = msg.get_type()
         if kind == "PARM":
-            if is_simulator_param(str(msg.Name)):
-                continue
-            params[str(msg.Name)] = float(msg.Value)
-            in_log.add(str(msg.Name))
+            parameter = _parameter(msg)
+            if parameter is not None:
+                params[parameter[0]] = parameter[1]
+                in_log.add(parameter[0])
         else:
             instance = _mag_instance(msg)
             if instance is not None:
@@ -240,27 +261,30 @@ def events(recording: Recording, *, progress: Callable[[float], None] | None = N
             progress(messages.fraction)
         kind = msg.get_type()
         if kind == "PARM":
-            if not is_simulator_param(str(msg.Name)):
-                params[str(msg.Name)] = float(msg.Value)
-                yield ev.ParamEvent(str(msg.Name), float(msg.Value))
+            parameter = _parameter(msg)
+            if parameter is not None:
+                params[parameter[0]] = parameter[1]
+                yield ev.ParamEvent(*parameter)
         elif kind == "GPS":
-            if int(getattr(msg, "Status", 0)) >= 3 and (msg.Lat, msg.Lng) != (0, 0):
-                yield ev.PositionEvent(float(msg.Lat), float(msg.Lng), float(msg.Alt))
+            lat, lon, alt, status = (_number(msg, c) for c in ("Lat", "Lng", "Alt", "Status"))
+            if status is not None and status >= 3 and None not in (lat, lon, alt) and (lat, lon) != (0, 0):
+                yield ev.PositionEvent(lat, lon, alt)
         elif kind == "ATT":
-            angles = [math.radians(float(getattr(msg, a))) for a in ("Roll", "Pitch", "Yaw")]
+            angles = [_number(msg, a) for a in ("Roll", "Pitch", "Yaw")]
             time_us = _time_us(msg)
-            if time_us is not None and all(map(math.isfinite, angles)):
-                yield ev.AttitudeEvent(time_us, q_from_euler(*angles))
-        elif kind == "BAT" and getattr(msg, "Curr", None) is not None:
-            current_a = float(msg.Curr)
-        elif kind == "CTUN" and getattr(msg, "ThO", None) is not None:
-            throttle = float(msg.ThO)
+            if time_us is not None and None not in angles:
+                yield ev.AttitudeEvent(time_us, q_from_euler(*(math.radians(a) for a in angles)))
+        elif kind == "BAT" and _number(msg, "Curr") is not None:
+            current_a = _number(msg, "Curr")
+        elif kind == "CTUN" and _number(msg, "ThO") is not None:
+            throttle = _number(msg, "ThO")
         else:
             instance = _mag_instance(msg)
             time_us = _time_us(msg)
-            if instance is None or time_us is None:
+            field_mg = [_number(msg, c) for c in ("MagX", "MagY", "MagZ")]
+            if instance is None or time_us is None or None in field_mg:
                 continue
-            streamed = np.array([msg.MagX, msg.MagY, msg.MagZ], dtype=float) * _MG_TO_UT
+            streamed = np.array(field_mg, dtype=float) * _MG_TO_UT
             if not np.any(streamed):
                 continue  # an absent compass logs zeros
             motor_mg = _motor_term_mg(msg)

@@ -6,8 +6,8 @@ calibration in force at its time, the attitude and the position, H7's per-sample
 things more, in vehicle time: the motor input (battery current, or throttle), the height above
 the take-off point and the GPS fix. :func:`read_vehicle_state` reads them in one light pass
 (SYS_STATUS / BATTERY_STATUS / VFR_HUD / GLOBAL_POSITION_INT / GPS_RAW_INT / HEARTBEAT of a
-tlog, BAT / CTUN / POS / GPS of a DataFlash log; never SIMSTATE or SIM). A tlog message
-without a boot time gets one from the receive times of those that have one.
+tlog, decoded in bulk; BAT / CTUN / POS / GPS of a DataFlash log; never SIMSTATE or SIM). A
+tlog message without a boot time gets one from the receive times of those that have one.
 
 :func:`fit_flight` then pairs each sample with roll, pitch (never the yaw), the motor input and
 the filters of :func:`gcs_magcal.fit.aided.flight_mask`, drops the stream's repeats, and fits
@@ -19,7 +19,6 @@ plan, motor compensation included (:func:`gcs_magcal.upload.plan.motor_changes`)
 from __future__ import annotations
 
 import contextlib
-import io
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -38,6 +37,7 @@ FLIGHT_CLIMB_M = 3.0
 #: judged by the fit itself (every parameter determined, fit.select.REL_STD_MAX)
 FLIGHT_TILT_DEG = 0.0
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
+_MAV_TYPE_GCS = 6
 
 
 @dataclass
@@ -79,60 +79,66 @@ def _series(rows: list[tuple[float, float]]) -> Series | None:
 
 
 def _tlog_state(path: Any, target_system: int) -> VehicleState:
-    from pymavlink import mavutil
+    """The tlog's state messages in bulk (``link.tlog.scan_tlog``: nothing else is decoded)."""
+    from gcs_magcal.link.tlog import scan_tlog
 
-    wanted = ["ATTITUDE", "SYS_STATUS", "BATTERY_STATUS", "VFR_HUD", "GLOBAL_POSITION_INT", "GPS_RAW_INT",
-              "HEARTBEAT"]
-    with contextlib.redirect_stdout(io.StringIO()):
-        conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
-    clock: list[tuple[float, float]] = []  # (receive time, boot time) pairs
-    timed: dict[str, list[tuple[float, float]]] = {"current": [], "throttle": [], "gps": [], "armed": [],
-                                                   "battery": []}
-    height: list[tuple[float, float]] = []
-    while True:
-        with contextlib.redirect_stdout(io.StringIO()):
-            msg = conn.recv_match(type=wanted)
-        if msg is None:
-            break
-        src = msg.get_srcSystem()
-        if src == 255 or (target_system and src != target_system):
+    types = ("ATTITUDE", "SYS_STATUS", "BATTERY_STATUS", "VFR_HUD", "GLOBAL_POSITION_INT", "GPS_RAW_INT",
+             "HEARTBEAT")
+    scan = scan_tlog(path, types)
+    cols: dict[str, dict[str, NDArray[Any]]] = {}
+    for name in types:
+        c = scan.messages.get(name) or {}
+        if not c or not len(c.get("t_us", ())):
+            cols[name] = {}
             continue
-        kind = msg.get_type()
-        stamp = float(getattr(msg, "_timestamp", 0.0))
-        if kind == "ATTITUDE":
-            clock.append((stamp, msg.time_boot_ms * 1e-3))
-        elif kind == "GLOBAL_POSITION_INT":
-            clock.append((stamp, msg.time_boot_ms * 1e-3))
-            height.append((msg.time_boot_ms * 1e-3, msg.relative_alt * 1e-3))
-        elif kind == "SYS_STATUS" and msg.current_battery >= 0:
-            timed["current"].append((stamp, msg.current_battery * 0.01))
-        elif kind == "BATTERY_STATUS" and msg.current_battery >= 0 and getattr(msg, "id", 0) == 0:
-            timed["battery"].append((stamp, msg.current_battery * 0.01))
-        elif kind == "VFR_HUD":
-            timed["throttle"].append((stamp, msg.throttle / 100.0))
-        elif kind == "GPS_RAW_INT":
-            timed["gps"].append((stamp, float(msg.fix_type >= 3)))
-        elif kind == "HEARTBEAT" and msg.type != mavutil.mavlink.MAV_TYPE_GCS:
-            timed["armed"].append((stamp, float(msg.base_mode & _MAV_MODE_FLAG_SAFETY_ARMED != 0)))
-    to_boot = _clock_map(clock)
-    boot = {k: [(to_boot(t), v) for t, v in rows] for k, rows in timed.items()}
-    current = boot["battery"] if len(boot["battery"]) >= len(boot["current"]) else boot["current"]
-    return VehicleState(_series(current), _series(boot["throttle"]), _series(height), _series(boot["gps"]),
-                        _series(boot["armed"]))
+        own = c["sysid"] != 255
+        if target_system:
+            own &= c["sysid"] == target_system
+        if name == "HEARTBEAT":
+            own &= c["type"] != _MAV_TYPE_GCS
+        cols[name] = {k: v[own] for k, v in c.items()}
+    # receive time → boot time, from the messages that carry both
+    clock = [(c["t_us"] * 1e-6, c["time_boot_ms"] * 1e-3) for c in (cols["ATTITUDE"], cols["GLOBAL_POSITION_INT"])
+             if c]
+    to_boot = _clock_map(np.concatenate([np.column_stack(p) for p in clock]) if clock else np.zeros((0, 2)))
+
+    def series(name: str, values: Any, keep: Any = None) -> Series | None:
+        c = cols[name]
+        if not c:
+            return None
+        keep = np.ones(len(c["t_us"]), bool) if keep is None else keep
+        return Series.of(to_boot(c["t_us"][keep] * 1e-6), np.asarray(values, dtype=float)[keep]) if keep.any() else None
+
+    battery = cols["BATTERY_STATUS"]
+    if battery:
+        current = series("BATTERY_STATUS", battery["current_battery"] * 0.01,
+                         (battery["current_battery"] >= 0) & (battery["id"] == 0))
+    else:
+        sys_status = cols["SYS_STATUS"]
+        current = series("SYS_STATUS", sys_status["current_battery"] * 0.01,
+                         sys_status["current_battery"] >= 0) if sys_status else None
+    pos = cols["GLOBAL_POSITION_INT"]
+    height = Series.of(pos["time_boot_ms"] * 1e-3, pos["relative_alt"] * 1e-3) if pos else None
+    return VehicleState(
+        current,
+        series("VFR_HUD", cols["VFR_HUD"]["throttle"] / 100.0) if cols["VFR_HUD"] else None,
+        height,
+        series("GPS_RAW_INT", cols["GPS_RAW_INT"]["fix_type"] >= 3) if cols["GPS_RAW_INT"] else None,
+        series("HEARTBEAT", (cols["HEARTBEAT"]["base_mode"] & _MAV_MODE_FLAG_SAFETY_ARMED) != 0)
+        if cols["HEARTBEAT"] else None)
 
 
-def _clock_map(pairs: list[tuple[float, float]]) -> Any:
-    """Receive time → boot time, interpolated between messages that carry both (a reboot restarts
-    the boot clock: only the pairs after the last restart are used)."""
-    if not pairs:
-        return lambda t: float("nan")
-    a = np.asarray(pairs, dtype=float)
+def _clock_map(pairs: NDArray[np.float64]) -> Any:
+    """Receive time → boot time (s, vectorised), interpolated between messages that carry both
+    (a reboot restarts the boot clock: only the pairs after the last restart are used)."""
+    if not len(pairs):
+        return lambda t: np.full(np.shape(t), np.nan)
+    a = pairs[np.argsort(pairs[:, 0], kind="stable")]
     restart = np.flatnonzero(np.diff(a[:, 1]) < -1.0)
     if len(restart):
         a = a[restart[-1] + 1:]
-    a = a[np.argsort(a[:, 0], kind="stable")]
     offset = a[:, 1] - a[:, 0]
-    return lambda t: float(t + np.interp(t, a[:, 0], offset))
+    return lambda t: t + np.interp(t, a[:, 0], offset)
 
 
 def _dataflash_state(path: Any) -> VehicleState:
@@ -178,6 +184,8 @@ class FlightFit:
     raw_ut: NDArray[np.float64]  # the samples used (after the pre-filter), motor term included
     motor_input: NDArray[np.float64] | None  # per sample, at the chosen lag
     excluded: dict[str, int] = field(default_factory=dict)
+    time_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))  # vehicle time per sample
+    advice: list[str] = field(default_factory=list)  # what the flight lacked (coach.flight_missing)
 
     @property
     def raw_without_motor(self) -> NDArray[np.float64]:
@@ -210,6 +218,7 @@ def body_to_fit_frame(firmware: Any, params: Any, index: int) -> NDArray[np.floa
 def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | None) -> FlightFit:
     """The flight fit of one compass (raises a FitError / InputError with a hint when it cannot)."""
     from gcs_magcal.attitude import q_to_matrices
+    from gcs_magcal.coach import flight_missing
     from gcs_magcal.errors import InputError
     from gcs_magcal.fit.aided import fit_aided, flight_mask
     from gcs_magcal.fit.pairing import fit_with_lag
@@ -231,8 +240,8 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     order = np.argsort(att_t, kind="stable")
     att_t, att_q = att_t[order], att_q[order]
     q, fresh_attitude = pair_attitudes(t * 1e6, att_t * 1e6, att_q)  # the rotation check's pairing
-    down = q_to_matrices(np.where(fresh_attitude[:, None], q, [1.0, 0, 0, 0]))[:, 2, :]  # Rᵀ e_down, body
-    down = down @ body_to_fit_frame(session.firmware, session.params, instance).T
+    rot = q_to_matrices(np.where(fresh_attitude[:, None], q, [1.0, 0, 0, 0]))
+    down = rot[:, 2, :] @ body_to_fit_frame(session.firmware, session.params, instance).T  # Rᵀ e_down
     motor = None if kind is None else (state.current_a if kind == "current" else state.throttle)
     height = state.height_m
     mask, counts = flight_mask(
@@ -245,6 +254,8 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
         counts["no motor input"] = int(outside.sum())
         mask &= ~outside
     raw_m, down_m, t_m = raw[mask], down[mask], t[mask]
+    yaw_m = np.arctan2(rot[mask, 1, 0], rot[mask, 0, 0])  # for the advice only, never the fit
+    roll_m = np.arctan2(rot[mask, 2, 1], rot[mask, 2, 2])
     ned = np.asarray(session.field_ned_ut, dtype=float)
 
     def fit_at(idx: NDArray[np.int64], motor_input: NDArray[np.float64] | None) -> tuple[float, Any]:
@@ -253,10 +264,12 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
         return res.noise_std, res
 
     if motor is None:
-        result = fit_at(np.arange(len(t_m)), None)[1]
-        return FlightFit(result, 0.0, raw_m, None, counts)
-    lag, result = fit_with_lag(t_m, motor, fit_at)
-    return FlightFit(result, lag, raw_m, motor.at(t_m - lag), counts)
+        lag, result, motor_input = 0.0, fit_at(np.arange(len(t_m)), None)[1], None
+    else:
+        lag, result = fit_with_lag(t_m, motor, fit_at)
+        motor_input = motor.at(t_m - lag)
+    advice = flight_missing(yaw_m, roll_m, result.motor_vector is not None, kind)
+    return FlightFit(result, lag, raw_m, motor_input, counts, t_m, advice)
 
 
 def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str]) -> None:
@@ -270,7 +283,7 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
     from gcs_magcal.upload.plan import make_plan
 
     need = yaw_and_tilt(session.field_ned_ut, FLIGHT_TILT_DEG)
-    outcomes, accepted, motors = [], {}, {}
+    outcomes, accepted, motors, rotations = [], {}, {}, {}
     for index, track in sorted(session.tracks.items()):
         ff = fits.get(index)
         if ff is None:
@@ -299,9 +312,16 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
         outcome.warnings = list(decision.warnings)
         if result.motor_note:
             outcome.warnings.append(result.motor_note)
+        outcome.warnings += [f"next flight: {a}" for a in ff.advice]
         motor = None if result.compensation is None else (result.motor_kind, result.motor_vector, cal.matrix)
+        session.rotation_checks[index] = _rotation_check(session, index, ff)
+        cal, rotation = session._apply_rotation_check(index, outcome, cal)  # the session's own verdict
+        if rotation and motor is not None:
+            outcome.warnings.append("the motor compensation is left out of the plan: the mount rotation "
+                                    "changes; fly again with the new rotation to fit it")
+            motor = None
         try:
-            single = make_plan(session.firmware, session.params, {index: cal},
+            single = make_plan(session.firmware, session.params, {index: cal}, rotations=rotation,
                                motors=None if motor is None else {index: motor})
         except FirmwareError as err:
             outcome.accepted = False
@@ -311,10 +331,29 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
         outcome.old_params = {k: v for k, v in single.old_values.items() if v is not None}
         if outcome.accepted:
             accepted[index] = cal
+            rotations.update(rotation)
             if motor is not None:
                 motors[index] = motor
     session.outcomes = outcomes
-    session.plan = make_plan(session.firmware, session.params, accepted, motors=motors) if accepted else None
+    session.plan = (make_plan(session.firmware, session.params, accepted, rotations=rotations, motors=motors)
+                    if accepted else None)
+
+
+def _rotation_check(session: Any, index: int, ff: FlightFit) -> Any:
+    """The mount-rotation check (rotation_check, the same as after a tumble) on the flight's
+    samples, corrected with the flight fit, motor term removed, against the attitude."""
+    from gcs_magcal.firmware.rotations import lookup
+    from gcs_magcal.rotation_check import check_rotation_timed, mount_in_force
+
+    mount = mount_in_force(session.firmware, session.params, index)
+    log = session.attitude_log
+    cal = ff.result.calibration
+    in_force = mount.rotation if mount.rotation is not None else lookup(session.firmware.name, 0)
+    keep = slice(None, None, max(1, len(ff.time_s) // 3000))
+    return check_rotation_timed(ff.time_s[keep] * 1e6, cal.correct(ff.raw_without_motor[keep]), [t for t, _ in log],
+                                np.asarray([q for _, q in log]), session.field_ned_ut,
+                                firmware=session.firmware.name, in_force=in_force,
+                                frame_rotation=mount.frame_rotation, field_strength_ut=cal.field_strength)
 
 
 def flight_summary(ff: FlightFit) -> dict[str, Any]:
@@ -324,7 +363,7 @@ def flight_summary(ff: FlightFit) -> dict[str, Any]:
     return {"motor_lag_s": ff.lag_s, "excluded": dict(ff.excluded), "samples_used": int(r.n_used),
             "inclination_deg": r.inclination_deg, "inclination_igrf_deg": igrf,
             "inclination_minus_igrf_deg": r.inclination_deg - igrf if math.isfinite(igrf) else None,
-            "raw_radius_ut": r.fitted_radius, "field_measured": r.field_measured}
+            "raw_radius_ut": r.fitted_radius, "field_measured": r.field_measured, "advice": list(ff.advice)}
 
 
 def calibrate_flight(session: Any, recording: Any) -> dict[str, Any]:

@@ -852,6 +852,7 @@ class CalibrationSession:
                               calibration: Calibration) -> tuple[Calibration, dict[int, tuple[str, int]]]:
         """Gate the mount rotation (gate.judge_rotation) and return the calibration to write, in the
         frame the firmware applies it, with the rotation change to write (if any)."""
+        from gcs_magcal.firmware.rotations import same_rotation
         from gcs_magcal.gate import judge_rotation
         from gcs_magcal.rotation_check import mount_in_force, reexpress
 
@@ -860,6 +861,14 @@ class CalibrationSession:
         if check is None:
             return calibration, {}
         mount = mount_in_force(self.firmware, self.params, index)
+        if check.checked and mount.rotation is not None and not same_rotation(mount.rotation, check.in_force):
+            # replay --upload to a vehicle told another mount than the recording's: the fit's
+            # frame is not the one this vehicle applies
+            outcome.accepted = False
+            outcome.reasons.append(f"this vehicle's compass {index} has rotation {mount.rotation.describe()}, the "
+                                   f"recording's had {check.in_force.describe()}: the calibration is for another "
+                                   f"mounting")
+            return calibration, {}
         verdict = judge_rotation(check, mount, force=self.config.force)
         outcome.reasons += list(verdict.reasons)
         outcome.warnings += list(verdict.warnings)

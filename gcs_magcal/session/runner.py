@@ -561,16 +561,17 @@ class SessionRunner:
         session.handle(ev.UploadFinished(True, report.summary(), report))
 
     def _verify(self) -> None:
-        from gcs_magcal.upload.verify import notices, still_note, verify_field
+        from gcs_magcal.upload.verify import expected_after, notices, still_note, verify_field
 
         session = self.session
         assert session is not None
         params = dict(session.params) | dict(session.plan.new_values)
-        expected = {o.instance: float(o.fit.calibration.field_strength) for o in session.outcomes
-                    if o.accepted and o.fit is not None}
+        # what the firmware will hold (offsets only on old builds), not the fit as such
+        expected, bounds = expected_after(session.firmware, params, session.outcomes)
         self.say(f"verifying: streaming the compasses for {self.options.verify_s:g} s …")
         try:
-            checks = verify_field(self.link, params, expected, duration_s=self.options.verify_s)
+            checks = verify_field(self.link, params, expected, duration_s=self.options.verify_s,
+                                  bounds=bounds)
         except KeyboardInterrupt:
             self._roll_back_after_write("interrupted during verification")
             return

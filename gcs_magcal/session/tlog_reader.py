@@ -23,7 +23,6 @@ checks that on every recording. The state messages decoded in bulk mirror what
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -191,24 +190,46 @@ class _Reader:
 
     # -- one stretch of the file -------------------------------------------------------------
     def window_events(self, window: Any) -> Iterator[Any]:
+        """The events of one stretch of the file. A message decoded one by one ends the batch of
+        bulk rows before it only if it changes what the decoder knows (a parameter, a write
+        awaiting its echo, PX4's slot report) or gives events of its own; the others (a ground
+        station's commands, status texts that say nothing here …) leave the batch whole."""
+        from gcs_magcal.session.sources import DECODER_TYPES
+
         frames = _Frames(window)
         target = self.recording.target_system
         rows = self._bulk_rows(frames, target)
+        code = rows["code"]
+        clocked = np.flatnonzero((code == _SAMPLE) | (code == _ATTITUDE))  # what sets the vehicle's clock
         singles = np.flatnonzero(np.isin(window.msgid, self.one_ids))
-        single_offsets = window.starts[singles] + window.base
         # bulk rows before each single message (rows are sorted by file offset)
-        cuts = np.searchsorted(rows["offset"], single_offsets)
+        cuts = np.searchsorted(rows["offset"], window.starts[singles] + window.base).tolist()
+        decoder_ids = {_msg_id(m) for m in DECODER_TYPES if hasattr(mavlink2, f"MAVLINK_MSG_ID_{m}")}
         start = 0
-        for cut, index in zip([*cuts.tolist(), len(rows["offset"])], [*singles.tolist(), None], strict=True):
-            if cut > start:
-                batch = self._stretch(rows, start, cut)
-                if batch is not None:
-                    yield batch
-            start = cut
-            if index is not None:
-                msg = frames.one(index)
-                if msg is not None and not is_simulator_message(msg):
-                    yield from self.source.events(msg)
+        for cut, index in zip(cuts, singles.tolist(), strict=True):
+            msg = frames.one(index)
+            if msg is None or is_simulator_message(msg):
+                continue
+            if int(window.msgid[index]) in decoder_ids and int(window.sysid[index]) == target:
+                yield from self._flush(rows, start, cut)
+                start = cut
+                yield from self.source.events(msg)
+                continue
+            before = int(np.searchsorted(clocked, cut)) - 1  # the vehicle's time when it came
+            if before >= 0 and clocked[before] >= start:
+                self.source.time_us = int(rows["time_us"][clocked[before]])
+            said = list(self.source.events(msg))
+            if said:
+                yield from self._flush(rows, start, cut)
+                start = cut
+                yield from said
+        yield from self._flush(rows, start, len(code))
+
+    def _flush(self, rows: dict[str, np.ndarray], a: int, b: int) -> Iterator[ev.SampleBatch]:
+        if b > a:
+            batch = self._stretch(rows, a, b)
+            if batch is not None:
+                yield batch
 
     def _bulk_rows(self, frames: _Frames, target: int) -> dict[str, np.ndarray]:
         """Every bulk-decoded row of the stretch, sorted by file offset, as flat columns."""
@@ -322,15 +343,14 @@ class _Reader:
         instance = rows["instance"][a:b][samples]
         streamed = rows["vec"][a:b][samples]
         present = np.unique(instance).tolist()
-        states = [self.decoder.motor]
-        for k in (a + motor).tolist():
-            self._apply_motor(rows, k)
-            states.append(self.decoder.motor)
-        if any(self.decoder.motor_matters(i) for i in present):
-            # the state each sample was streamed in: after the motor rows before it
-            state_of = np.searchsorted(motor, samples)
+        states, final = self._motor_states(rows, a + motor)
+        if len(motor) and any(self.decoder.motor_matters(i) for i in present):
+            # the state each sample was streamed in: the one after the motor rows before it
+            codes, state_of = np.unique(states[np.searchsorted(motor, samples)], axis=0, return_inverse=True)
+            state_of = state_of.reshape(-1)
         else:
-            state_of = np.zeros(len(samples), np.int64)
+            codes, state_of = states[:1], np.zeros(len(samples), np.int64)
+        motors = [_motor_state(*row) for row in codes.tolist()]
         raw = np.empty_like(streamed)
         known = np.ones(len(samples), bool)
         reasons: list[str | None] | None = None
@@ -338,7 +358,7 @@ class _Reader:
         keys, first, which = np.unique(group, return_index=True, return_inverse=True)
         for g, k in enumerate(first.tolist()):
             mine = np.flatnonzero(which == g) if len(keys) > 1 else np.arange(len(samples))
-            affine = self.decoder.affine_at(int(instance[k]), states[int(state_of[k])])
+            affine = self.decoder.affine_at(int(instance[k]), motors[int(state_of[k])])
             if isinstance(affine, str):
                 raw[mine] = streamed[mine]
                 known[mine] = False
@@ -347,13 +367,33 @@ class _Reader:
                     reasons[j] = affine
             else:
                 raw[mine] = apply_affine(affine, streamed[mine])
+        self.decoder.motor = final
         return raw, streamed, known, None if reasons is None else tuple(reasons), samples
 
-    def _apply_motor(self, rows: dict[str, np.ndarray], k: int) -> None:
-        armed, current, throttle = int(rows["armed"][k]), float(rows["current"][k]), float(rows["throttle"][k])
-        self.decoder.update_motor(armed=None if armed < 0 else bool(armed),
-                                  current_a=None if np.isnan(current) else current,
-                                  throttle=None if np.isnan(throttle) else throttle)
+    def _motor_states(self, rows: dict[str, np.ndarray], motor_rows: np.ndarray) -> tuple[np.ndarray, Any]:
+        """The motor state (armed, current A, throttle; −1 / NaN unknown) in force from the start
+        of the stretch and after each motor row, (M + 1, 3), as MagDecoder.update_motor keeps it
+        (a row that does not say one of them keeps it), and the final MotorState."""
+        m = self.decoder.motor
+        start = [-1.0 if m.armed is None else float(m.armed), np.nan if m.current_a is None else m.current_a,
+                 np.nan if m.throttle is None else m.throttle]
+        said = np.stack([rows["armed"][motor_rows].astype(float), rows["current"][motor_rows],
+                         rows["throttle"][motor_rows]], axis=1)
+        said[:, 0][said[:, 0] < 0] = np.nan
+        table = np.vstack([start, said])
+        for col in range(3):  # forward fill: the last value said before each row
+            known = ~np.isnan(table[:, col])
+            known[0] = True
+            table[:, col] = table[np.maximum.accumulate(np.where(known, np.arange(len(table)), 0)), col]
+        return table, _motor_state(*table[-1].tolist())
+
+
+def _motor_state(armed: float, current_a: float, throttle: float) -> Any:
+    from gcs_magcal.firmware.base import MotorState
+
+    return MotorState(throttle=None if np.isnan(throttle) else throttle,
+                      current_a=None if np.isnan(current_a) else current_a,
+                      armed=None if np.isnan(armed) or armed < 0 else bool(armed))
 
 
 def events(recording: Recording, *, progress: Callable[[float], None] | None = None) -> Iterator[Any]:

@@ -37,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed", type=float, default=1.0, help="sim-time multiplier (4 = four times real time)")
     parser.add_argument("--params", type=Path, metavar="FILE", help="persist parameters here across restarts")
     parser.add_argument("--seed", type=int, default=0, help="seed of the generated truth and the noise")
+    parser.add_argument("--silent-slot", action="store_true",
+                        help="list one more calibration slot whose device never streams (as PX4 SIH's CAL_MAG1)")
     parser.add_argument("--mag-noise-mg", type=float, default=None, metavar="MG",
                         help="sensor noise σ of every compass, mG (default: each chip's own, 1.5-4.5 mG)")
     parser.add_argument("--lat", type=float, default=47.397742, help="latitude, degrees")
@@ -89,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
             truth = generated
         vehicle = SimVehicle(args.autopilot, seed=args.seed, truth=truth, motion=args.motion, speed=args.speed,
                              param_file=args.params, faults=faults, mag_noise_mg=args.mag_noise_mg,
-                             firmware_version=args.firmware_version)
+                             firmware_version=args.firmware_version, silent_slot=args.silent_slot)
     except (ValueError, KeyError, OSError) as err:
         raise SimConfigError(f"cannot set up the simulated vehicle: {err}",
                              hint="check --truth and --params are files written by this tool") from None

@@ -15,6 +15,14 @@ the scripted ones are closed-form in t so a recording is the same whatever the l
 * heavy: "follow" for a vehicle that cannot be turned over: its tilt from level never exceeds
   :data:`HEAVY_MAX_TILT_DEG`, whatever it is asked (a target beyond is taken back to the limit
   about the horizontal axis it leans on, keeping its heading; so is the jittered attitude).
+* flight: a quadcopter flight (:class:`Flight`): armed on the ground, take-off to 20 m, a 100 m
+  box at 12 m/s with the nose turned onto each leg, a figure eight of two banked 30 m circles
+  at 8 m/s (right, then left), a climb to 67 m at 8 m/s, a descent at 5 m/s, landing, disarm.
+
+Besides the attitude, a motion gives the kinematics the telemetry reports (position from home,
+velocity, acceleration, all NED) and the power train: throttle (0..1), battery current (A) and
+whether the vehicle is armed. Only "flight" moves; the others stay at home, disarmed, drawing
+the avionics' :data:`IDLE_CURRENT_A`.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from gcs_magcal.sim.frames import (
     quat_angle_between,
     quat_from_axis_angle,
+    quat_from_dcm,
     quat_from_euler,
     quat_multiply,
     quat_normalize,
@@ -35,7 +44,9 @@ from gcs_magcal.sim.frames import (
 )
 
 Quat = NDArray[np.float64]
-MOTIONS = ("still", "tumble", "yaw", "sides", "follow", "heavy")
+MOTIONS = ("still", "tumble", "yaw", "sides", "follow", "heavy", "flight")
+#: battery current of a disarmed vehicle (avionics), A
+IDLE_CURRENT_A = 0.5
 #: the most a "heavy" vehicle tilts from level, degrees
 HEAVY_MAX_TILT_DEG = 30.0
 
@@ -45,10 +56,30 @@ _SIDE_TURN_S, _SIDE_HOLD_S, _SIDE_YAW_RATE_DEG = 2.0, 8.0, 45.0
 
 
 class Motion:
-    """Base: a closed-form attitude of sim time."""
+    """Base: a closed-form attitude of sim time; a vehicle that stays at home, disarmed."""
 
     def attitude(self, t_s: float) -> Quat:
         raise NotImplementedError
+
+    def kinematics(self, t_s: float) -> Kinematics:
+        """Where the vehicle is and what its power train does at t_s."""
+        return Kinematics()
+
+
+class Kinematics:
+    """Position from home, velocity and acceleration (NED, m, m/s, m/s²) and the power train."""
+
+    __slots__ = ("position_ned_m", "velocity_ned_m_s", "accel_ned_m_s2", "throttle", "current_a", "armed")
+
+    def __init__(self, position_ned_m: NDArray[np.float64] | None = None,
+                 velocity_ned_m_s: NDArray[np.float64] | None = None, accel_ned_m_s2: NDArray[np.float64] | None = None,
+                 throttle: float = 0.0, current_a: float = IDLE_CURRENT_A, armed: bool = False) -> None:
+        self.position_ned_m = np.zeros(3) if position_ned_m is None else position_ned_m
+        self.velocity_ned_m_s = np.zeros(3) if velocity_ned_m_s is None else velocity_ned_m_s
+        self.accel_ned_m_s2 = np.zeros(3) if accel_ned_m_s2 is None else accel_ned_m_s2
+        self.throttle = throttle
+        self.current_a = current_a
+        self.armed = armed
 
 
 class Still(Motion):
@@ -136,8 +167,157 @@ class Follow(Motion):
         return q if self._max_tilt_deg is None else limit_tilt(q, self._max_tilt_deg)
 
 
+GRAVITY_M_S2 = 9.80665
+FLIGHT_RATE_HZ = 50.0
+HOVER_THROTTLE = 0.4
+HOVER_CURRENT_A = 28.0  # motors at hover, on top of the avionics
+ARMED_IDLE = (0.1, 2.0)  # throttle, current on the ground with the motors spinning (MOT_SPIN_ARM)
+_DRAG_H, _DRAG_V = 0.15, 0.3  # 1/s: aerodynamic drag per unit mass and speed
+_RAMP_S = 2.0
+
+
+def _smoothstep(x: float) -> float:
+    x = min(1.0, max(0.0, x))
+    return x * x * (3.0 - 2.0 * x)
+
+
+class Flight(Motion):
+    """A scripted quadcopter flight, computed once on a 50 Hz grid and interpolated.
+
+    Commanded velocity and heading per phase (ramps of 2 s), smoothed over 1 s, integrated to
+    position and differentiated to acceleration. The attitude is the one that points the thrust
+    where it must go: thrust/mass f = a − g + drag (drag = k_h v_h + k_v v_z), body z = −f̂, the
+    nose along the heading as far as the tilt allows. Throttle = hover · |f| / g; current =
+    avionics + hover current · (throttle / hover)^1.5 (rotor power ∝ thrust^1.5).
+    """
+
+    def __init__(self) -> None:
+        rows = list(self._commands())
+        n = len(rows)
+        dt = 1.0 / FLIGHT_RATE_HZ
+        self.t_s = np.arange(n) * dt
+        v_cmd = np.array([r[0] for r in rows])
+        kernel = np.ones(int(FLIGHT_RATE_HZ)) / FLIGHT_RATE_HZ
+        pad = len(kernel) // 2
+        padded = np.vstack([np.repeat(v_cmd[:1], pad, 0), v_cmd, np.repeat(v_cmd[-1:], pad, 0)])
+        vel = np.column_stack([np.convolve(padded[:, i], kernel, mode="same")[pad:pad + n] for i in range(3)])
+        on_ground = np.array([r[2] for r in rows])
+        vel[on_ground] = 0.0
+        pos = np.cumsum(vel, axis=0) * dt
+        pos[:, 2] = np.minimum(pos[:, 2], 0.0)  # never below the ground
+        acc = np.gradient(vel, dt, axis=0)
+        drag = np.column_stack([_DRAG_H * vel[:, 0], _DRAG_H * vel[:, 1], _DRAG_V * vel[:, 2]])
+        thrust = acc + drag - np.array([0.0, 0.0, GRAVITY_M_S2])  # f = a − g + drag, NED
+        yaw = np.array([r[1] for r in rows])
+        self.q = np.array([_attitude_for(f, y) for f, y in zip(thrust, yaw, strict=True)])
+        armed = np.array([r[3] for r in rows])
+        throttle = HOVER_THROTTLE * np.linalg.norm(thrust, axis=1) / GRAVITY_M_S2
+        current = IDLE_CURRENT_A + HOVER_CURRENT_A * (throttle / HOVER_THROTTLE) ** 1.5
+        grounded_armed = on_ground & armed
+        throttle[grounded_armed], current[grounded_armed] = ARMED_IDLE
+        throttle[~armed], current[~armed] = 0.0, IDLE_CURRENT_A
+        self.position_ned_m, self.velocity_ned_m_s, self.accel_ned_m_s2 = pos, vel, acc
+        self.throttle, self.current_a, self.armed = throttle, current, armed
+        self.duration_s = float(self.t_s[-1])
+
+    @staticmethod
+    def _commands():
+        """(commanded velocity NED, heading rad, on the ground, armed) per 50 Hz step."""
+        dt = 1.0 / FLIGHT_RATE_HZ
+        state = {"yaw": 0.0, "alt": 0.0}
+
+        def hold(duration_s: float, *, ground: bool = False, armed: bool = True, v=(0.0, 0.0, 0.0)):
+            for _ in range(int(duration_s * FLIGHT_RATE_HZ)):
+                yield np.array(v, dtype=float), state["yaw"], ground, armed
+
+        def vertical(target_alt_m: float, speed_m_s: float):
+            dist = target_alt_m - state["alt"]
+            duration = abs(dist) / speed_m_s + _RAMP_S
+            for i in range(int(duration * FLIGHT_RATE_HZ)):
+                t = i * dt
+                ramp = _smoothstep(t / _RAMP_S) * _smoothstep((duration - t) / _RAMP_S)
+                yield np.array([0.0, 0.0, -np.sign(dist) * speed_m_s * ramp]), state["yaw"], False, True
+            state["alt"] = target_alt_m
+
+        def turn(to_yaw: float, duration_s: float = 3.0):
+            start = state["yaw"]
+            delta = (to_yaw - start + math.pi) % (2 * math.pi) - math.pi
+            for i in range(int(duration_s * FLIGHT_RATE_HZ)):
+                yield np.zeros(3), start + delta * _smoothstep(i * dt / duration_s), False, True
+            state["yaw"] = start + delta
+
+        def leg(distance_m: float, speed_m_s: float):
+            duration = distance_m / speed_m_s + _RAMP_S
+            direction = np.array([math.cos(state["yaw"]), math.sin(state["yaw"]), 0.0])
+            for i in range(int(duration * FLIGHT_RATE_HZ)):
+                t = i * dt
+                ramp = _smoothstep(t / _RAMP_S) * _smoothstep((duration - t) / _RAMP_S)
+                yield direction * speed_m_s * ramp, state["yaw"], False, True
+
+        def figure_eight(radius_m: float, speed_m_s: float):
+            """Two full banked circles, nose forward: right (yaw rising), then left."""
+            yaw = state["yaw"]
+            speed = 0.0
+            for sign in (+1.0, -1.0):
+                turned = 0.0
+                while turned < 2 * math.pi:
+                    speed = min(speed_m_s, speed + speed_m_s / _RAMP_S * dt)
+                    step = speed / radius_m * dt
+                    yaw += sign * step
+                    turned += step
+                    yield np.array([math.cos(yaw), math.sin(yaw), 0.0]) * speed, yaw, False, True
+            for i in range(int(_RAMP_S * FLIGHT_RATE_HZ)):
+                yield np.array([math.cos(yaw), math.sin(yaw), 0.0]) * speed * (1 - _smoothstep(i * dt / _RAMP_S)), \
+                    yaw, False, True
+            state["yaw"] = yaw
+
+        yield from hold(4.0, ground=True, armed=False)
+        yield from hold(3.0, ground=True)  # armed, motors at MOT_SPIN_ARM
+        yield from vertical(20.0, 2.0)  # take-off
+        yield from hold(2.0)
+        for heading_deg in (0.0, 90.0, 180.0, 270.0):  # the box, nose onto each leg
+            yield from turn(math.radians(heading_deg))
+            yield from leg(100.0, 12.0)
+            yield from hold(1.0)
+        yield from figure_eight(30.0, 8.0)
+        yield from hold(2.0)
+        yield from vertical(67.0, 8.0)  # climb at high throttle
+        yield from hold(2.0)
+        yield from vertical(20.0, 5.0)
+        yield from hold(1.0)
+        yield from vertical(0.0, 1.5)  # land
+        yield from hold(2.0, ground=True)
+        yield from hold(6.0, ground=True, armed=False)  # auto-disarm
+
+    def _index(self, t_s: float) -> tuple[int, float]:
+        x = min(max(t_s, 0.0), self.duration_s) * FLIGHT_RATE_HZ
+        i = min(int(x), len(self.t_s) - 2)
+        return i, x - i
+
+    def attitude(self, t_s: float) -> Quat:
+        i, frac = self._index(t_s)
+        a, b = self.q[i], self.q[i + 1]
+        return quat_normalize(a + frac * ((b if np.dot(a, b) >= 0 else -b) - a))
+
+    def kinematics(self, t_s: float) -> Kinematics:
+        i, frac = self._index(t_s)
+        lerp = lambda arr: arr[i] + frac * (arr[i + 1] - arr[i])  # noqa: E731
+        return Kinematics(lerp(self.position_ned_m), lerp(self.velocity_ned_m_s), lerp(self.accel_ned_m_s2),
+                          float(lerp(self.throttle)), float(lerp(self.current_a)), bool(self.armed[i]))
+
+
+def _attitude_for(thrust_ned: NDArray[np.float64], yaw_rad: float) -> Quat:
+    """The attitude whose body −z points along the thrust and whose nose is as near the heading as that allows."""
+    z = -thrust_ned / np.linalg.norm(thrust_ned)
+    heading = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
+    x = heading - np.dot(heading, z) * z
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return quat_from_dcm(np.column_stack([x, y, z]))
+
+
 def make_motion(name: str, seed: int = 0) -> Motion:
-    classes = {"still": Still, "tumble": Tumble, "yaw": YawOnly, "sides": Sides}
+    classes = {"still": Still, "tumble": Tumble, "yaw": YawOnly, "sides": Sides, "flight": Flight}
     if name == "follow":
         return Follow(seed)
     if name == "heavy":

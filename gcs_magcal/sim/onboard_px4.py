@@ -287,7 +287,7 @@ class PX4MagCalibration:
         """Magnetometer::ParametersSave into slot = uORB instance, keeping the device's PRIO and ROT."""
         v = self.store.values
         p = f"CAL_MAG{instance}_"
-        prio = int(v[f"CAL_MAG{old_slot}_PRIO"]) if old_slot is not None else -1
+        prio = int(v.get(f"CAL_MAG{old_slot}_PRIO", -1)) if old_slot is not None else -1
         rot = int(v[f"CAL_MAG{old_slot}_ROT"]) if old_slot is not None else 0
         values: dict[str, float] = {p + "ID": self.device_ids[instance],
                                     p + "PRIO": prio if prio >= 0 else (75 if self.externals[instance] else 50),

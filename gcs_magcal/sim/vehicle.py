@@ -44,6 +44,7 @@ from gcs_magcal.sim.truth import AP_SUFFIX, complete_truth, generate_truth, load
 BOOT_TIME_S = 2.0  # silence after a reboot before the first heartbeat
 PARAM_STREAM_RATE_HZ = 1000.0
 _MAX_CATCH_UP_S = 0.5  # wall seconds: a stream further behind skips ahead instead of bursting
+SILENT_DEVICE_ID = 197644  # the id PX4 SIH's first-boot autoconfig gave CAL_MAG1 (no such device)
 CAL_SAMPLE_RATE_HZ = 25.0  # raw compass samples offered to the onboard calibrator (sim time)
 _MAX_CAL_CATCH_UP_S = 2.0  # sim seconds of calibrator samples made up after a stalled tick
 PREARM_REPORT_PERIOD_S = 30.0  # ArduPilot repeats a failing pre-arm check this often while disarmed
@@ -138,7 +139,7 @@ class SimVehicle:
                  param_file: str | Path | None = None,
                  faults: FaultConfig | None = None, lat_deg: float = 47.397742, lon_deg: float = 8.545594,
                  alt_m: float = 488.0, mag_noise_mg: float | None = None,
-                 firmware_version: str | None = None) -> None:
+                 firmware_version: str | None = None, silent_slot: bool = False) -> None:
         if autopilot not in ("ardupilot", "px4"):
             raise ValueError(f"autopilot must be 'ardupilot' or 'px4', not {autopilot!r}")
         if not speed > 0.0:
@@ -175,6 +176,8 @@ class SimVehicle:
         self.onboard: OnboardCalibration | None = None  # ArduPilot's onboard calibrator
         self.px4_calibration: PX4MagCalibration | None = None  # PX4's commander mag calibration
         self._px4_report_pending = False  # PX4 sends MAG_CAL_REPORT only after a parameter update
+        #: a calibration slot listed with a device id that never streams (PX4 SIH's CAL_MAG1)
+        self.silent_slot = silent_slot
         self._setup_firmware(specs, param_file)
 
         self._selector = selectors.DefaultSelector()
@@ -211,6 +214,12 @@ class SimVehicle:
         if self.autopilot == "ardupilot":
             self.store = params_ardupilot.new_store(param_file, self.personality)
             boot = {}
+            if self.silent_slot:  # a compass that was configured once and is not detected now
+                if len(specs) >= 3:
+                    raise ValueError("silent_slot needs a free compass slot: this truth has 3 compasses")
+                sfx = AP_SUFFIX[len(specs)]
+                boot.update({f"COMPASS_DEV_ID{sfx}": SILENT_DEVICE_ID,
+                             f"COMPASS_PRIO{len(specs) + 1}_ID": SILENT_DEVICE_ID})
             for spec in specs:
                 sfx = AP_SUFFIX[spec["slot"]]
                 boot[f"COMPASS_PRIO{spec['slot'] + 1}_ID"] = spec["device_id"]
@@ -223,8 +232,11 @@ class SimVehicle:
             self.param_protocol = params_ardupilot.ArduPilotParamProtocol(
                 self.store, lose_echo=f.lose_param_echo, refuse=f.refuse_params, rng=self._rng)
         else:
-            self.store = params_px4.new_store(param_file, len(specs), self.personality)
+            self.store = params_px4.new_store(param_file, len(specs) + int(self.silent_slot), self.personality)
             boot = {}
+            if self.silent_slot:  # first-boot autoconfig gave a device that is not there a slot
+                free = next(n for n in range(4) if n not in {spec["slot"] for spec in specs})
+                boot.update({f"CAL_MAG{free}_ID": SILENT_DEVICE_ID, f"CAL_MAG{free}_PRIO": 50})
             for spec in specs:
                 p = f"CAL_MAG{spec['slot']}_"
                 boot[p + "ID"] = spec["device_id"]

@@ -98,9 +98,32 @@ def corrected_field(firmware: Any, sample: Any, params: Mapping[str, float]) -> 
     return np.asarray(firmware.correct(sample.raw_ut, params, sample.instance), dtype=float).reshape(3)
 
 
+def expected_after(firmware: Any, params: Mapping[str, float], outcomes: Any, *, tolerance: float = 0.05,
+                   steadiness: float = 0.03) -> tuple[dict[int, float], dict[int, tuple[float, float]]]:
+    """Per accepted compass, what the check should see once ``params`` are in force: the median
+    |B| (µT) and the (tolerance, steadiness) bounds, from the calibration the firmware will hold
+    applied to the fit's own samples. Where the firmware holds the whole fit that is the fit's H
+    and the default bounds; where it holds less (offsets only: no DIA/ODI/SCALE, so |B| is the
+    fitted radius and the soft iron it cannot hold remains as spread s) the check expects that
+    radius, within max(tolerance, 2.5 s) — a few seconds see only some directions of the
+    ellipsoid — and a spread of at most max(steadiness, 1.5 s)."""
+    expected: dict[int, float] = {}
+    bounds: dict[int, tuple[float, float]] = {}
+    for o in outcomes:
+        if not o.accepted or o.fit is None:
+            continue
+        magnitude = np.linalg.norm(firmware.current_calibration(params, o.instance).correct(o.raw_ut), axis=1)
+        median = float(np.median(magnitude))
+        left = float(np.sqrt(np.mean((magnitude / median - 1.0) ** 2)))
+        expected[o.instance] = median
+        bounds[o.instance] = (max(tolerance, 2.5 * left), max(steadiness, 1.5 * left))
+    return expected, bounds
+
+
 def verify_field(link: Any, params: Mapping[str, float], expected_ut: Mapping[int, float], *,
                  duration_s: float = 3.0, rate_hz: float = 50.0, timeout_s: float = 15.0,
-                 tolerance: float = 0.05, steadiness: float = 0.03) -> list[FieldCheck]:
+                 tolerance: float = 0.05, steadiness: float = 0.03,
+                 bounds: Mapping[int, tuple[float, float]] | None = None) -> list[FieldCheck]:
     """Stream every compass in ``expected_ut`` (stream index → µT) for ``duration_s`` of vehicle
     time (bounded by ``timeout_s`` of wall time) and judge the corrected field of each.
 
@@ -130,8 +153,10 @@ def verify_field(link: Any, params: Mapping[str, float], expected_ut: Mapping[in
                     break
     except LinkError:
         pass  # judged below on what arrived: too few readings is reported as "not verified"
+    bounds = bounds or {}
     return [judge_field(i, np.array(fields[i]).reshape(-1, 3), float(expected_ut[i]),
-                        tolerance=tolerance, steadiness=steadiness) for i in sorted(fields)]
+                        tolerance=bounds.get(i, (tolerance, steadiness))[0],
+                        steadiness=bounds.get(i, (tolerance, steadiness))[1]) for i in sorted(fields)]
 
 
 def notices(plan: Any, firmware: Any) -> list[str]:
