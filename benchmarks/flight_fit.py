@@ -3,7 +3,8 @@
     python benchmarks/flight_fit.py [--trials 100] [--seed 1] [--skip-speed]
 
 (a) Monte-Carlo flights with known truth (``synthetic.flight_history``: box legs, banked
-    circles both ways, climb and descent, current following thrust), σ = 0.3 µT per axis,
+    circles both ways, climb and descent, current following thrust; and H4's scripted
+    ``sim.motion.Flight`` when the simulator has it), σ = 0.3 µT per axis,
     roll/pitch noise 0.2°, a soft iron up to 5 %, offsets up to 30 µT and a motor term up to
     2 µT/A. The yaw the baseline gets is the EKF's: it is the true yaw plus the heading error
     of the calibration in force, which is 30° wrong at hover current (plus 0.5° noise).
@@ -22,6 +23,7 @@ solved for symmetric A, d and m (12 unknowns, 3 equations per sample); OFS = A�
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import json
 import math
@@ -121,9 +123,24 @@ def _wrong_yaw_offset(true_cal: Calibration, comp: NDArray, ned: NDArray, curren
     return Calibration(true_cal.offset + direction * lo, true_cal.matrix, true_cal.field_strength)
 
 
-def simulated_trial(rng: np.random.Generator, ned: NDArray, noise_ut: float = 0.3, duration_s: float = 180.0
-                    ) -> Trial:
-    f = syn.flight_history(rng, duration_s, 10.0)
+def sim_flight_history(rng: np.random.Generator) -> dict[str, NDArray[np.float64]]:
+    """H4's simulated quadcopter flight (``gcs_magcal.sim.motion.Flight``), airborne above 3 m,
+    at 10 Hz, with 1.5° of gusts on roll and pitch (the script itself is smooth)."""
+    from gcs_magcal.sim.motion import FLIGHT_RATE_HZ, Flight
+
+    fl = Flight()
+    step = int(FLIGHT_RATE_HZ // 10)
+    keep = np.flatnonzero(-fl.position_ned_m[:, 2] > 3.0)[::step]
+    rot = q_to_matrices(fl.q[keep])
+    roll = np.arctan2(rot[:, 2, 1], rot[:, 2, 2]) + np.radians(1.5) * rng.standard_normal(len(keep))
+    pitch = -np.arcsin(np.clip(rot[:, 2, 0], -1, 1)) + np.radians(1.5) * rng.standard_normal(len(keep))
+    yaw = np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
+    return {"time_s": fl.t_s[keep], "roll": roll, "pitch": pitch, "yaw": yaw, "current_a": fl.current_a[keep]}
+
+
+def simulated_trial(rng: np.random.Generator, ned: NDArray, noise_ut: float = 0.3, duration_s: float = 180.0,
+                    motion: str = "synthetic") -> Trial:
+    f = sim_flight_history(rng) if motion == "sim" else syn.flight_history(rng, duration_s, 10.0)
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     e_true = (q * (1 + rng.uniform(-0.05, 0.05, 3))) @ q.T  # raw = E⁻¹ h + ...  (A = E)
     a_true = e_true
@@ -183,10 +200,15 @@ def monte_carlo(trials: int, seed: int, ned: NDArray) -> list[str]:
           "| heading p95 (°) | heading max (°) |",
           "|---|---|---:|---:|---:|---:|---:|---:|"]
     verdict = []
-    for label, noise, duration in (("180 s, σ 0.3 µT", 0.3, 180.0), ("180 s, σ 0.15 µT", 0.15, 180.0),
-                                   ("360 s, σ 0.3 µT", 0.3, 360.0)):
+    rows = [("180 s, σ 0.3 µT", 0.3, 180.0, "synthetic"), ("180 s, σ 0.15 µT", 0.15, 180.0, "synthetic"),
+            ("360 s, σ 0.3 µT", 0.3, 360.0, "synthetic")]
+    with contextlib.suppress(ImportError):  # H4's simulated flight, when the sim has it
+        from gcs_magcal.sim.motion import Flight  # noqa: F401
+
+        rows.append(("sim.motion.Flight, σ 0.3 µT", 0.3, 0.0, "sim"))
+    for label, noise, duration, motion in rows:
         rng = np.random.default_rng(seed)
-        res = [simulated_trial(rng, ned, noise, duration) for _ in range(trials)]
+        res = [simulated_trial(rng, ned, noise, duration, motion) for _ in range(trials)]
         summary = {}
         for name in ("ours", "baseline"):
             off = np.percentile([r.offset_err[name] for r in res], 95)
@@ -498,15 +520,18 @@ def speed_section() -> list[str]:
     h = np.einsum("nji,j->ni", q_to_matrices(q_from_euler(f["roll"], f["pitch"], f["yaw"])), ned)
     raw = cal.uncorrect(h) + np.outer(f["current_a"], [0.6, -1.0, 0.4]) + rng.normal(scale=0.3, size=h.shape)
     g = down_in_body(f["roll"], f["pitch"])
-    times = []
+    wall, cpu = [], []
     for _ in range(3):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fit_aided(raw, g, ned, f["current_a"])
-        times.append(time.perf_counter() - t0)
-    med = float(np.median(times))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    med, med_cpu = float(np.median(wall)), float(np.median(cpu))
     return ["## (d) Speed\n",
             f"`fit_aided` on {len(raw):,} samples (2 h at 50 Hz, current fitted): median of 3 runs "
-            f"{med:.2f} s ≤ 2 s: **{_met(med <= 2.0)}**\n"]
+            f"{med:.2f} s wall, {med_cpu:.2f} s CPU (this process; on a shared machine the wall time "
+            f"includes waiting for a core) ≤ 2 s: **{_met(med <= 2.0)}** (wall), "
+            f"**{_met(med_cpu <= 2.0)}** (CPU)\n"]
 
 
 def main() -> None:

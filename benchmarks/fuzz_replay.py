@@ -117,7 +117,8 @@ class Worker:
 
 
 def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_s: float,
-             progress: bool = True) -> list[Outcome]:
+             progress: bool = True, jsonl: Path | None = None) -> list[Outcome]:
+    """Run the cases in ``workers`` processes; each outcome is also appended to ``jsonl`` at once."""
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", CI="1")
     home = tempfile.mkdtemp(prefix="fuzz_home_")
     env.update(GCS_MAGCAL_SESSIONS_DIR=f"{home}/sessions", GCS_MAGCAL_BACKUP_DIR=f"{home}/backups")
@@ -129,6 +130,13 @@ def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_
     done: list[Outcome] = []
     t0 = time.perf_counter()
     shown = 0
+    sink = jsonl.open("w", encoding="utf-8") if jsonl else None
+
+    def finish(outcome: Outcome) -> None:
+        done.append(outcome)
+        if sink:
+            sink.write(json.dumps(outcome.to_dict()) + "\n")
+            sink.flush()
 
     def replace(w: Worker) -> None:
         sel.unregister(w.proc.stdout)
@@ -148,20 +156,19 @@ def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_
                 if not line:  # the worker died under its case
                     wall, _ = w.used()
                     code = w.proc.wait()
-                    done.append(Outcome(w.case, "crash", None, f"worker died (exit status {code})", "?", wall))
+                    finish(Outcome(w.case, "crash", None, f"worker died (exit status {code})", "?", wall))
                     w.case = None
                     replace(w)
                     continue
-                outcome = Outcome(**json.loads(line))
                 w.case = None
-                done.append(outcome)
+                finish(Outcome(**json.loads(line)))
             for w in list(pool):
                 if w.case is None:
                     continue
                 wall, cpu = w.used()
                 if cpu > timeout_s or wall > wall_timeout_s:
-                    done.append(Outcome(w.case, "hang", None,
-                                        f"killed after {cpu:.1f} s CPU, {wall:.1f} s wall", "", wall))
+                    finish(Outcome(w.case, "hang", None, f"killed after {cpu:.1f} s CPU, {wall:.1f} s wall", "", wall,
+                                   cpu_seconds=cpu))
                     w.case = None
                     replace(w)
             if progress and len(done) != shown and (len(done) % 50 == 0 or len(done) == len(all_cases)):
@@ -174,6 +181,8 @@ def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_
     finally:
         for w in pool:
             w.stop()
+        if sink:
+            sink.close()
         if progress:
             print(file=sys.stderr)
     return done
@@ -304,7 +313,7 @@ def main() -> int:
     parser.add_argument("--keep", type=Path, default=Path(tempfile.gettempdir()) / "fuzz_case",
                         help="with --case: folder for the damaged file (default /tmp/fuzz_case)")
     parser.add_argument("--out", type=Path, default=RESULTS, help="results file")
-    parser.add_argument("--jsonl", type=Path, help="also write every outcome as one JSON line")
+    parser.add_argument("--jsonl", type=Path, help="also write every outcome as one JSON line, as it comes")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -319,10 +328,8 @@ def main() -> int:
         sources += recording_sources(SHARED_DATASETS, "datasets")
     todo = cases(sources, args.cases, seed=args.seed)
     t0 = time.perf_counter()
-    outcomes = run_pool(todo, args.workers, args.timeout, args.wall_timeout)
+    outcomes = run_pool(todo, args.workers, args.timeout, args.wall_timeout, jsonl=args.jsonl)
     wall = time.perf_counter() - t0
-    if args.jsonl:
-        args.jsonl.write_text("".join(json.dumps(o.to_dict()) + "\n" for o in outcomes), encoding="utf-8")
     command = "python benchmarks/fuzz_replay.py " + " ".join(sys.argv[1:])
     write_results(args.out, command.strip(), outcomes, sources, args.workers, args.timeout, args.wall_timeout, wall)
     counts = Counter(o.verdict for o in outcomes)

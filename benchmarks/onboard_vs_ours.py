@@ -4,8 +4,10 @@ Each run is ``calibrate --onboard`` in this process (``SessionRunner``, real TCP
 against a simulated vehicle whose onboard calibrator is the firmware's, written from the
 reference (``gcs_magcal/sim/onboard_ardupilot.py``, ``onboard_px4.py``), never from our fit:
 
-* ArduPilot: motion "follow" (the simulated pilot follows our coach, as in ``demo``), while
-  ArduPilot's CompassCalibrator samples the same raw field;
+* ArduPilot: motion "tumble" (spins about changing axes, as a pilot turning the vehicle by
+  hand); ArduPilot's CompassCalibrator samples the same raw field. ("follow", the pilot that
+  obeys our coach, stops moving once our coach is satisfied, and the onboard run then never
+  completes.)
 * PX4: motion "sides" (the six sides PX4's ``[cal]`` protocol asks for, each held and turned
   about the vertical), which is what a pilot following PX4's prompts does.
 
@@ -37,7 +39,7 @@ from _machine import header
 
 RESULTS = Path(__file__).resolve().parent / "results" / "onboard_vs_ours.md"
 NOISES_MG = (3.0, 10.0)
-MOTION = {"ardupilot": "follow", "px4": "sides"}
+MOTION = {"ardupilot": "tumble", "px4": "sides"}
 
 
 def one_run(autopilot: str, seed: int, noise_mg: float, speed: float, max_collect_s: float) -> dict:
@@ -54,11 +56,7 @@ def one_run(autopilot: str, seed: int, noise_mg: float, speed: float, max_collec
         options = LiveOptions(url=url, config=SessionConfig(onboard=True, max_collect_s=max_collect_s),
                               onboard=True)
 
-        def pilot(advice) -> None:
-            if autopilot == "ardupilot" and advice.target_q is not None:
-                sim.set_target_attitude(advice.target_q)
-
-        runner = SessionRunner(options, out=quiet, advice_observers=[pilot], prompt=lambda q: False,
+        runner = SessionRunner(options, out=quiet, prompt=lambda q: False,
                                choose=lambda question, choices, default: "cancel")
         result = runner.run()
         truth = {c["instance"]: c for c in sim.truth["compasses"]}

@@ -161,6 +161,7 @@ def most_needed(advices: Sequence[Advice]) -> Advice:
     pending = [a for a in advices if not a.done]
     return min(pending or advices, key=lambda a: a.progress)
 
+_OTHER_AXES = (np.array([1, 2]), np.array([0, 2]), np.array([0, 1]))  # per axis, the other two
 
 class Coach:
     """Coaches one compass. Feed it samples and attitudes (vehicle timestamps), then ``advise``.
@@ -282,7 +283,7 @@ class Coach:
             # other axes move a lot, impossible for a real peak (there the field lies along the
             # axis and the others are still); judged only once the axis has swung.
             ext = self._extreme[i]
-            others = np.delete(s, i)
+            others = s[_OTHER_AXES[i]]
             for key, sign in (("hi", 1.0), ("lo", -1.0)):
                 at = ext["at_" + key]
                 if sign * (s[i] - ext[key]) > _FLAT_TOL_UT:

@@ -183,6 +183,7 @@ class CoverageMap:
         self._calibration = calibration
         self._sections = np.empty(0, dtype=np.int64)
         self._cells = np.empty(0, dtype=np.int64)
+        self._counts = np.zeros(NUM_SECTIONS, dtype=np.int64)
         self._dirty = True
         self._tree: Any = None  # scipy k-d tree of the first _tree_n kept samples (extend)
         self._tree_matrix = np.eye(3)
@@ -316,7 +317,6 @@ class CoverageMap:
             self._kept = np.concatenate([self._kept, np.empty_like(self._kept)])
         self._kept[self._n] = x
         self._n += 1
-        self._dirty = True
 
     @property
     def kept_ut(self) -> NDArray[np.float64]:
@@ -337,18 +337,23 @@ class CoverageMap:
 
     # -- coverage ----------------------------------------------------------------------------
     def _rebin(self) -> None:
-        if self._dirty:
-            v = self.directions()
-            self._cells = display_cells_of(v) if self._n else np.empty(0, dtype=np.int64)
-            self._sections = np.where(self._cells >= 0, self._cells // 4, -1)
-            self._dirty = False
+        """Sections and display cells of the kept samples: all of them again after the estimate
+        changed (``recentre``), else only those kept since (a sample's cell depends on it alone)."""
+        start = 0 if self._dirty else len(self._cells)
+        if start == self._n and not self._dirty:
+            return
+        cells = display_cells_of(self.directions(self._kept[start:self._n])) if self._n > start \
+            else np.empty(0, dtype=np.int64)
+        self._cells = np.concatenate([self._cells[:start], cells])
+        self._sections = np.where(self._cells >= 0, self._cells // 4, -1)
+        self._counts = np.bincount(self._sections[self._sections >= 0], minlength=NUM_SECTIONS)
+        self._dirty = False
 
     @property
     def section_counts(self) -> NDArray[np.int64]:
         """Kept samples per section (80,)."""
         self._rebin()
-        s = self._sections[self._sections >= 0]
-        return np.bincount(s, minlength=NUM_SECTIONS)
+        return self._counts.copy()
 
     @property
     def mask(self) -> NDArray[np.bool_]:

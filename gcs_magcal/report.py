@@ -426,5 +426,5 @@ def _onboard_verdict(c: Mapping[str, Any], o: Mapping[str, Any]) -> str:
     if theirs <= max(ours, 0.1):
         return f"they agree within our uncertainty (±{max(ours, 0.1):.2f}°)"
     worse = (o.get("residual_rms_ut") or 0.0) > 1.05 * (c.get("residual_rms_ut") or 0.0)
-    why = "; it fits our samples worse" if worse else ""
-    return f"onboard is {theirs:.2f}° off ours, beyond our ±{ours:.2f}°{why}"
+    why = "; fits our samples worse" if worse else ""
+    return f"{theirs:.2f}° off ours, beyond our ±{ours:.2f}°{why}"

@@ -76,6 +76,8 @@ class Recording:
     #: "full" soft iron and non-orthogonality, "diagonal" (scale errors only: what PX4 1.10 can hold) or
     #: "none" (a spherical chip: what ArduPilot 3.2's offsets can hold)
     soft_iron: str = "full"
+    #: the compasses see a field proportional to the battery current (truth ``motor_mg_per_a``)
+    motor_interference: bool = False
 
 
 def _param_set(name: str, delta: float) -> Callable[[SimVehicle, Any], dict[str, Any]]:
@@ -203,6 +205,18 @@ RECORDINGS = [
               "CAL_MAGn_xODIAG, no CAL_MAGn_PRIO (CAL_MAG_PRIME instead), no power compensation; SCALED_IMU* raw; "
               "the magnetometers have scale errors only (what offsets and scales can hold)",
               firmware_version="1.10", log_sent=True, soft_iron="diagonal"),
+    Recording("ardupilot_flight", "ardupilot", "flight", 186.0, 10,
+              "ArduCopter flight (the simulator's 'flight' motion): armed on the ground, take-off to 20 m, a 100 m box "
+              "at 12 m/s with the nose onto each leg, a figure eight of banked 30 m circles (right, then left), a "
+              "climb to 67 m at 8 m/s, a descent at 5 m/s, landing and disarm. Battery current follows thrust "
+              "(0.5 A disarmed, ~28 A hover, up to ~60 A in the climb; SYS_STATUS, BATTERY_STATUS), VFR_HUD "
+              "throttle, GLOBAL_POSITION_INT moving. Every compass sees motor_mg_per_a × current; COMPASS_MOTCT is "
+              "set to 2 at 1 s with COMPASS_MOT 0, so the interference is in the samples uncompensated (the ideal "
+              "COMPASS_MOT is in ideal_params)",
+              mag_rate_hz=10.0, motor_interference=True, log_sent=True,
+              extra_rates_hz={30: 10.0, 33: 5.0, 24: 2.0, 1: 2.0, 147: 2.0, 74: 2.0},
+              events=[Event(1.0, "PARAM_SET COMPASS_MOTCT 2 (current), COMPASS_MOT stays 0",
+                            _param_set_to("COMPASS_MOTCT", 2.0))]),
     Recording("ardupilot_truncated", "ardupilot", "tumble", 20.0, 3,
               "ArduPilot, 20 s of tumbling, the file cut in the middle of its last frame (a crashed logger)",
               truncate=True),
@@ -218,7 +232,7 @@ def _finished_at(vehicle: SimVehicle) -> float:
 
 
 def _record(rec: Recording) -> dict[str, Any]:
-    truth = generate_truth(rec.autopilot, rec.seed, date=DATE)
+    truth = generate_truth(rec.autopilot, rec.seed, date=DATE, motor_interference=rec.motor_interference)
     for spec in truth["compasses"]:
         if rec.soft_iron != "full":
             spec["nonorthogonality"] = np.eye(3).tolist()
@@ -318,10 +332,15 @@ def _sidecar(rec: Recording, result: dict[str, Any]) -> dict[str, Any]:
                                                   "sensor_offset_ut", "noise_std_ut")} | {"combined": c["distortion"]},
             "calibration": c["calibration"], "residual_rotation_deg": c["residual_rotation_deg"],
             "current_params": c["current_params"], "ideal_params": ideal,
+            "truth_motor_mg_per_a": c.get("motor_mg_per_a", [0.0, 0.0, 0.0]),
         })
     return {
         "format": "tlog", "file": f"{rec.name}.tlog", "autopilot": rec.autopilot, "description": rec.description,
-        "expect": "truncated" if rec.truncate else ("coverage-limited" if rec.motion in ("yaw", "sides") else "ok"),
+        # a flight covers too few attitudes for a tumble fit: plain replay is coverage-limited; "flight" says
+        # that ``replay --flight`` applies (truth motor_mg_per_a, ideal COMPASS_MOT with COMPASS_MOTCT 2)
+        "expect": "truncated" if rec.truncate else ("coverage-limited" if rec.motion in ("yaw", "sides", "flight")
+                                                    else "ok"),
+        "flight": rec.motion == "flight",
         "truncated_mid_frame": rec.truncate,
         "position": truth["position"], "date": truth["date"], "field_ned_ut": truth["field_ned_ut"],
         "field_strength_ut": truth["field_strength_ut"], "compasses": compasses, "events": result["events"],

@@ -267,7 +267,7 @@ def test_a_session_of_silent_compasses_only_ends_and_says_so():
 
 
 @pytest.mark.parametrize(("autopilot", "version", "model"), [
-    ("ardupilot", "3.2", "offset"), ("ardupilot", "3.6", "full"), ("px4", "1.10", "diagonal")])
+    ("ardupilot", "3.2", "offset"), ("px4", "1.10", "diagonal")])  # 3.6: the mapping tests, DataFlash 3.6
 def test_old_firmware_calibrates_live_over_tcp(tmp_path, monkeypatch, autopilot, version, model):
     """The simulated generation's own parameter list, over a real link: the fit holds what the
     vehicle can, only its parameters are written, and the field verifies."""

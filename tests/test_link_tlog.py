@@ -261,3 +261,22 @@ def test_telemetry_attitude_from_euler_and_quaternion_agree() -> None:
     assert from_euler.attitude_q == pytest.approx(q)
     assert from_quat.attitude_q == pytest.approx(q, abs=1e-6)
     assert (from_quat.roll_rad, from_quat.pitch_rad, from_quat.yaw_rad) == pytest.approx((roll, pitch, yaw), abs=1e-6)
+
+
+@pytest.mark.parametrize("window_bytes", [4096, 65536, 1 << 24])
+def test_windowed_walk_finds_the_records_of_the_whole_file_walk(window_bytes: int) -> None:
+    """walk_windows (bounded memory) gives the records walk_records finds in the whole file,
+    on a clean recording and on one with junk inserted and a record cut at the end."""
+    from gcs_magcal.link.tlog import WalkStats, _read_buffer, walk_records, walk_windows
+
+    clean = _read_buffer(RECORDINGS / "ardupilot_3compass_tumble.tlog")
+    rng = np.random.default_rng(5)
+    damaged = np.insert(clean, [20_000, 90_000, 150_000], rng.integers(0, 256, 3).astype(np.uint8))[:-5]
+    for buf in (clean, damaged):
+        starts, lengths, whole = walk_records(buf)
+        stats = WalkStats()
+        got = [(w.base + w.starts, w.lengths) for w in walk_windows(buf, stats, window_bytes=window_bytes)]
+        assert np.array_equal(np.concatenate([g[0] for g in got]), starts)
+        assert np.array_equal(np.concatenate([g[1] for g in got]), lengths)
+        assert stats.records == whole.records and stats.truncated_bytes == whole.truncated_bytes
+        assert stats.skipped_bytes == whole.skipped_bytes

@@ -69,6 +69,7 @@ def test_onboard_success_accepted_and_saved_by_the_autopilot():
         assert result.session.state is State.DONE, said[-2000:]
         assert asked and asked[0][1] == ("onboard", "ours", "cancel")
         assert report["onboard_run"]["state"] == "accepted" and report["uploaded"] is False
+        assert report["firmware"]["name"] and report["firmware"]["version"]  # AUTOPILOT_VERSION, asked for
         on_vehicle = sim.params
         for entry in report["compasses"]:
             onboard = entry["onboard"]

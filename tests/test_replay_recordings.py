@@ -65,7 +65,7 @@ def test_replay_json_matches_the_sidecar_truth(path, capsys):
             continue
         assert entry["offset_ut"] is not None, entry["reasons"]
         offset_ut, matrix = entry["offset_ut"], entry["matrix"]
-        if true.get("orientation_in_force", true["orientation"]) != true["orientation"]:
+        if true.get("orientation_in_force", true.get("orientation")) != true.get("orientation"):
             # mounted otherwise than the firmware is told: the rotation check must find the mount,
             # and the calibration written is the fit moved into that body frame
             rotation = entry["rotation"]

@@ -93,3 +93,23 @@ def test_px4_1_10_recording_fits_the_diagonal_model_and_names_its_firmware(capsy
         assert c["accepted"] and c["model"] == "diagonal"
         assert not [name for name in c["params"] if "ODIAG" in name or "PRIO" in name]
         assert np.allclose(c["offset_ut"], truth[c["instance"]]["calibration"]["offset_ut"], atol=0.3)
+
+
+def test_ardupilot_flight_recording_is_a_flight_with_current_and_motor_interference(capsys):
+    kinds = _types("ardupilot_flight")
+    assert {(1, "BATTERY_STATUS"), (1, "VFR_HUD"), (1, "GLOBAL_POSITION_INT"), (255, "PARAM_SET")} <= set(kinds)
+    conn = mavutil.mavlink_connection(str(RECORDINGS / "ardupilot_flight.tlog"), dialect="ardupilotmega")
+    currents, armed = [], []
+    while (msg := conn.recv_match(type=["SYS_STATUS", "HEARTBEAT"])) is not None:
+        if msg.get_type() == "SYS_STATUS":
+            currents.append(msg.current_battery / 100.0)
+        elif msg.get_srcSystem() == 1:
+            armed.append(bool(msg.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED))
+    assert min(currents) == 0.5 and max(currents) > 40.0
+    assert armed[0] is False and any(armed) and armed[-1] is False
+    meta = json.loads((RECORDINGS / "ardupilot_flight.json").read_text())
+    assert meta["flight"] and all(np.linalg.norm(c["truth_motor_mg_per_a"]) > 0.5 for c in meta["compasses"])
+    assert "COMPASS_MOT_X" in meta["compasses"][0]["ideal_params"]
+    code = main(["replay", str(RECORDINGS / "ardupilot_flight.tlog")])
+    assert code in (ExitCode.OK, ExitCode.REFUSED)
+    assert "this is a flight log" in capsys.readouterr().err

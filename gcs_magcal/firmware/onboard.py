@@ -47,6 +47,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gcs_magcal.calibration import Calibration
+from gcs_magcal.firmware.base import FirmwareError
 from gcs_magcal.session import events as ev
 
 MAV_CMD_PREFLIGHT_CALIBRATION = 241
@@ -460,7 +461,10 @@ class OnboardLog:
         if firmware.name == "px4":
             if self.state == "done":  # PX4 saved its result itself: it is the calibration now in force
                 out["status"], out["accepted"] = "success", True
-                out["calibration"] = firmware.current_calibration(params, index)
+                try:
+                    out["calibration"] = firmware.current_calibration(params, index)
+                except (KeyError, ValueError, FirmwareError):  # the saved values were not read
+                    out["calibration"] = None
                 names = firmware.names(params, index)
                 out["params"] = {n: float(params[n]) for role in ("offset", "scale", "offdiagonal")
                                  for n in names.get(role, ()) if n in params}
@@ -483,4 +487,4 @@ class OnboardLog:
 
     def _run_status(self) -> str:
         """A run without a result: how far it got."""
-        return {"started": "not finished", None: "not finished"}.get(self.state, self.state or "not finished")
+        return "not finished" if self.state in (None, "started") else str(self.state)

@@ -11,15 +11,23 @@ calibration it comes from the very compass being fitted. Only gravity is trusted
 ĝᵢ = Rᵢᵀ e_down, the body-frame down direction from roll and pitch, the corrected field
 cᵢ = A (rawᵢ − b − k tᵢ) must satisfy two yaw-free equations,
 
-    r_v,i = cᵢ · ĝᵢ − B_d = 0                    (vertical component, B_d = H sin I)
-    r_h,i = |cᵢ − (cᵢ·ĝᵢ) ĝᵢ| − B_h = 0          (horizontal magnitude, B_h = H cos I)
+    r_n,i = |cᵢ| − H = 0              (the norm: needs no attitude at all)
+    r_v,i = cᵢ · ĝᵢ − H sin I = 0     (the vertical component: roll and pitch only)
 
-(together equivalent to |cᵢ| = H and cᵢ·ĝᵢ = B_d). The parameters θ = (b, A's free entries, k,
-I) minimise Σ (r_v² + r_h²)/σ² + ((I − I₀)/σ_I)² by Levenberg–Marquardt, with the analytic
-Jacobian (u = ĝ or the horizontal unit vector ĉ_h, v = raw − b − k t):
+Each is measured in raw-sensor units (Sampson): d = r/|∇_raw r|, with |∇_raw r_n| = |A ĉ|
+and |∇_raw r_v| = |A ĝ|; in corrected units a smaller A would shrink the noise and bias the
+fit towards it. θ = (b, A's free entries, k, I) minimises Σ (d_n/σ_n)² + (d_v/σ_v,i)² +
+((I − I₀)/σ_I)² by Levenberg–Marquardt with the exact Jacobian (u = ĉ or ĝ, v = raw − b − k t,
+w = 1/(gσ), ∂d = w ∂r − d ∂g/g):
 
-    ∂r/∂b = −A u,   ∂r/∂k = −t A u,   ∂r/∂A_jk = uᵀ E_jk v,
-    ∂r_v/∂I = −H cos I,   ∂r_h/∂I = H sin I.
+    ∂r/∂b = −A u,   ∂r/∂k = −t A u,   ∂r/∂A_jk = uᵀ E_jk v,   ∂r_v/∂I = −H cos I,
+    ∂g_n = q̂ᵀ dA ĉ + pᵀ dA v − (A p)ᵀ (db + t dk),  q̂ = Aĉ/g_n,  p = (I − ĉĉᵀ) A q̂ / |c|,
+    ∂g_v = q̂_vᵀ dA ĝ,  q̂_v = Aĝ/g_v.
+
+σ_n is the sensor's noise; σ_v,i is estimated per window of consecutive samples and never
+below σ_n: the vertical equation also carries the attitude's error (B_h per radian of tilt),
+which an EKF makes in stretches (after a wrong heading, during accelerations). Both are
+re-estimated between rounds of the robust loop (median/MAD outliers of either equation).
 
 H is held at the prior field strength (IGRF): an overall gain common to A and the field is
 not observable from a magnetometer, and ArduPilot's own calibrator anchors it the same way.

@@ -92,12 +92,16 @@ def residuals_and_jacobian(xt: NDArray[np.float64], b: NDArray[np.float64],
     dot = yh[0] * wq[0] + yh[1] * wq[1] + yh[2] * wq[2]
     p = ((wq[0] - yh[0] * dot) * inv_ny, (wq[1] - yh[1] * dot) * inv_ny, (wq[2] - yh[2] * dot) * inv_ny)
     wp = _mat_rows(w_mat, p)
+    ds = d * inv_g
     jac = np.empty((9, len(d)))
     for i in range(3):
-        jac[i] = (d * wp[i] - q[i]) * inv_g
-    for i, (f1, f2, f3) in enumerate(zip(_sym_products(yh, v), _sym_products(qh, yh), _sym_products(p, v),
-                                         strict=True)):
-        jac[3 + i] = (f1 - d * (f2 + f3)) * inv_g
+        np.subtract(wp[i] * ds, q[i] * inv_g, out=jac[i])
+    # ∂d/∂W_jk = (ŷᵀE v − d (q̂ᵀE ŷ + pᵀE v))/g = αᵀE v − βᵀE ŷ with α = (ŷ − d p)/g, β = d q̂/g
+    # (E ↦ aᵀE c is bilinear): two products per entry instead of three
+    alpha = tuple(yh[k] * inv_g - p[k] * ds for k in range(3))
+    beta = tuple(qh[k] * ds for k in range(3))
+    for i, (f, h) in enumerate(zip(_sym_products(alpha, v), _sym_products(beta, yh), strict=True)):
+        np.subtract(f, h, out=jac[3 + i])
     return d, jac
 
 

@@ -137,6 +137,7 @@ class CompassTrack:
     coach: Any = None  # gcs_magcal.coach.Coach of this compass (None: not coached)
     advice: Any = None  # latest coach Advice
     rejected: Counter = field(default_factory=Counter)
+    fit_inputs: tuple | None = None  # what the last live fit was made of (kept samples, field)
     times_us: list[int] = field(default_factory=list)  # vehicle time of each accepted sample (pairs the attitude)
     frame_rotation: NDArray[np.float64] | None = None  # sensor → the frame ``raw`` is in (the mount in force)
     silent: bool = False  # listed by the parameters, but no reading arrived (see SessionConfig)
@@ -653,7 +654,12 @@ class CalibrationSession:
     def _live_fit(self, track: CompassTrack) -> None:
         from gcs_magcal.fit import FitError
 
-        if track.coverage.n_kept >= self.config.min_fit_samples:
+        # the fit depends on the kept samples and the expected field only (heavy mode: also on the
+        # calibration in force): with neither changed since the last one, it would be the same fit
+        inputs = (id(track.coverage), track.coverage.n_kept,
+                  None if self.field_ned_ut is None else tuple(self.field_ned_ut))
+        if track.coverage.n_kept >= self.config.min_fit_samples and (self.config.heavy or inputs != track.fit_inputs):
+            track.fit_inputs = inputs
             try:
                 track.fit = self._fit(track)
                 track.fit_error = None

@@ -41,6 +41,8 @@ from gcs_magcal.session.store import (
     write_report,
 )
 
+_MAV_CMD_REQUEST_MESSAGE = 512
+
 
 @dataclass
 class LiveOptions:
@@ -311,6 +313,9 @@ class SessionRunner:
             rates[AUX_MESSAGE_IDS["MAG_CAL_REPORT"]] = 2.0
         for msg_id, rate in rates.items():
             self.link.set_message_rate(msg_id, rate)
+        # the firmware's version for the report (AUTOPILOT_VERSION, id 148): asked once, not waited for
+        self.link.send(self.link.mav.command_long_encode(self.link.target_system, self.link.target_component,
+                                                         _MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
 
     def _collect(self) -> None:
         from gcs_magcal.firmware import MagDecoder
@@ -703,6 +708,7 @@ def exit_code_for(session: CalibrationSession, report: dict[str, Any]) -> int:
         if session.upload_result is not None or session.verify_result is not None:
             return int(ExitCode.REFUSED)  # verification failed
         return int(ExitCode.LINK)
-    if report["compasses"] and not any(c["accepted"] for c in report["compasses"]):
+    kept_onboard = (report.get("onboard_run") or {}).get("state") == "accepted"
+    if report["compasses"] and not kept_onboard and not any(c["accepted"] for c in report["compasses"]):
         return int(ExitCode.REFUSED)
     return int(ExitCode.OK)

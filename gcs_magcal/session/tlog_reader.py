@@ -156,10 +156,12 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
         own = cols["compid"] == component
         counts.append(cols["param_count"][own])
         indices.append(cols["param_index"][own])
-        for message in firmware.mag_messages:
+        for message, index in firmware.mag_messages.items():
+            if index in instances:
+                continue  # seen streaming already: the rest of the file need not be decoded for it
             cols, n_bad = frames.bulk(message, target)
             bad += n_bad
-            index, _, _, present = mag_columns(firmware, message, cols)
+            _, _, _, present = mag_columns(firmware, message, cols)
             if present.any():
                 instances.add(index)
     complete = bool(counts) and list_complete(np.concatenate(counts), np.concatenate(indices))

@@ -84,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
         truth = args.truth
     try:
         if truth is None:
-            generated = generate_truth(args.autopilot, args.seed, lat_deg=args.lat, lon_deg=args.lon, alt_m=args.alt)
+            generated = generate_truth(args.autopilot, args.seed, lat_deg=args.lat, lon_deg=args.lon, alt_m=args.alt,
+                                       motor_interference=args.motion == "flight")
             if args.truth is not None:
                 dump_truth(generated, args.truth)
                 print(f"truth written to {args.truth}")

@@ -124,9 +124,10 @@ class ArduPilotCompasses:
             mag = mag + vec("MOT") * current_a
         return mag
 
-    def streamed(self, k: int, raw_sensor_ut: NDArray[np.float64], current_a: float) -> tuple[int, int, int]:
-        """Step 3: int16 mG as RAW_IMU / SCALED_IMU2 / SCALED_IMU3 carry it."""
-        corrected = self.correct_mg(k, self.raw_body_mg(k, raw_sensor_ut), current_a=current_a)
+    def streamed(self, k: int, raw_sensor_ut: NDArray[np.float64], current_a: float,
+                 throttle: float = 0.0) -> tuple[int, int, int]:
+        """Step 3: int16 mG as RAW_IMU / SCALED_IMU2 / SCALED_IMU3 carry it (throttle 0..1, 0 disarmed)."""
+        corrected = self.correct_mg(k, self.raw_body_mg(k, raw_sensor_ut), throttle=throttle, current_a=current_a)
         return tuple(int(np.clip(np.trunc(c), -32767, 32767)) for c in corrected)
 
     def configured(self, k: int) -> bool:

@@ -91,10 +91,17 @@ class PX4Magnetometers:
         """SCALED_IMU* xmag/ymag/zmag: raw sensor frame, int16 mG (truncated)."""
         return tuple(int(np.clip(np.trunc(v * 10.0), -32767, 32767)) for v in raw_sensor_ut)
 
-    def corrected_g(self, instance: int, raw_sensor_ut: NDArray[np.float64]) -> NDArray[np.float64]:
-        """R · S · (raw − OFF) in gauss, with the applied calibration."""
+    def corrected_g(self, instance: int, raw_sensor_ut: NDArray[np.float64], *, throttle: float = 0.0,
+                    current_a: float = 0.0) -> NDArray[np.float64]:
+        """R · S · ((raw + p · COMP) − OFF) in gauss, with the applied calibration; p per
+        CAL_MAG_COMP_TYP: 1 throttle (0 disarmed), 2/3 battery current in kA, else 0."""
         applied = self._applied[instance]
         raw_g = np.asarray(raw_sensor_ut, dtype=float) / 100.0
+        slot = self.slot(instance)
+        comp_type = int(self.store.values.get("CAL_MAG_COMP_TYP", 0))
+        power = {1: throttle, 2: current_a / 1000.0, 3: current_a / 1000.0}.get(comp_type, 0.0)
+        if slot is not None and power:
+            raw_g = raw_g + power * np.array([self.store.values.get(f"CAL_MAG{slot}_{ax}COMP", 0.0) for ax in "XYZ"])
         return self._rotation(instance) @ (applied.matrix() @ (raw_g - applied.offset_g))
 
     def applied(self, instance: int) -> _Applied:

@@ -64,6 +64,23 @@ def quat_to_dcm(q: ArrayLike) -> NDArray[np.float64]:
     ])
 
 
+def quats_from_dcms(m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation matrices (N, 3, 3), v_ned = R · v_body → quaternions (N, 4) [w, x, y, z], w ≥ 0
+    (Shepperd: of the four pivots the largest is used per row)."""
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    pivots = np.stack([1 + tr, 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], 1 + m[:, 1, 1] - m[:, 0, 0] - m[:, 2, 2],
+                       1 + m[:, 2, 2] - m[:, 0, 0] - m[:, 1, 1]], axis=1)
+    k = np.argmax(pivots, axis=1)
+    s = 2.0 * np.sqrt(np.maximum(pivots[np.arange(len(m)), k], 1e-12))
+    a, b, c = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    d, e, f = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
+    q = np.select([k[:, None] == 0, k[:, None] == 1, k[:, None] == 2], [
+        np.column_stack([s / 4, a / s, b / s, c / s]), np.column_stack([a / s, s / 4, d / s, e / s]),
+        np.column_stack([b / s, d / s, s / 4, f / s])], np.column_stack([c / s, e / s, f / s, s / 4]))
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    return np.where(q[:, :1] < 0, -q, q)
+
+
 def quat_to_euler(q: ArrayLike) -> tuple[float, float, float]:
     """Quaternion → (roll, pitch, yaw) radians, ZYX."""
     r = quat_to_dcm(q)

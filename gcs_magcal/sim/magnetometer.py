@@ -41,6 +41,9 @@ class Magnetometer:
         self.sensor_offset_ut = np.asarray(spec["sensor_offset_ut"], dtype=float).reshape(3)
         self.noise_std_ut = float(spec.get("noise_std_ut", 0.0))
         self.range_ut = float(spec.get("range_ut", 1600.0))
+        #: the field the motor / battery current adds at the compass, body axes, per amp (truth
+        #: ``motor_mg_per_a``): h_body + k · I, before the chip's distortion (SITL does the same)
+        self.motor_ut_per_a = np.asarray(spec.get("motor_mg_per_a", (0.0, 0.0, 0.0)), dtype=float).reshape(3) / 10.0
         sm = np.diag(self.scale) @ self.nonorthogonality
         #: eq. 3.7 in sensor axes: Ĥ = A_d h + b
         self.distortion = sm @ self.soft_iron
@@ -48,9 +51,9 @@ class Magnetometer:
         self._rng = rng
         self._stuck_axis: int | None = None
 
-    def read(self, field_body_ut: ArrayLike) -> NDArray[np.float64]:
-        """One reading in sensor axes (µT) for the true field in body axes."""
-        h_sensor = self.r_mount.T @ np.asarray(field_body_ut, dtype=float)
+    def read(self, field_body_ut: ArrayLike, current_a: float = 0.0) -> NDArray[np.float64]:
+        """One reading in sensor axes (µT) for the true field in body axes and the battery current."""
+        h_sensor = self.r_mount.T @ (np.asarray(field_body_ut, dtype=float) + self.motor_ut_per_a * current_a)
         reading = self.distortion @ h_sensor + self.bias_ut
         if self.noise_std_ut > 0.0:
             reading = reading + self._rng.normal(0.0, self.noise_std_ut, 3)

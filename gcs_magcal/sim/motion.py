@@ -35,12 +35,12 @@ from numpy.typing import ArrayLike, NDArray
 from gcs_magcal.sim.frames import (
     quat_angle_between,
     quat_from_axis_angle,
-    quat_from_dcm,
     quat_from_euler,
     quat_multiply,
     quat_normalize,
     quat_slerp,
     quat_to_dcm,
+    quats_from_dcms,
 )
 
 Quat = NDArray[np.float64]
@@ -69,7 +69,7 @@ class Motion:
 class Kinematics:
     """Position from home, velocity and acceleration (NED, m, m/s, m/s²) and the power train."""
 
-    __slots__ = ("position_ned_m", "velocity_ned_m_s", "accel_ned_m_s2", "throttle", "current_a", "armed")
+    __slots__ = ("accel_ned_m_s2", "armed", "current_a", "position_ned_m", "throttle", "velocity_ned_m_s")
 
     def __init__(self, position_ned_m: NDArray[np.float64] | None = None,
                  velocity_ned_m_s: NDArray[np.float64] | None = None, accel_ned_m_s2: NDArray[np.float64] | None = None,
@@ -209,7 +209,7 @@ class Flight(Motion):
         drag = np.column_stack([_DRAG_H * vel[:, 0], _DRAG_H * vel[:, 1], _DRAG_V * vel[:, 2]])
         thrust = acc + drag - np.array([0.0, 0.0, GRAVITY_M_S2])  # f = a − g + drag, NED
         yaw = np.array([r[1] for r in rows])
-        self.q = np.array([_attitude_for(f, y) for f, y in zip(thrust, yaw, strict=True)])
+        self.q = _attitudes_for(thrust, yaw)
         armed = np.array([r[3] for r in rows])
         throttle = HOVER_THROTTLE * np.linalg.norm(thrust, axis=1) / GRAVITY_M_S2
         current = IDLE_CURRENT_A + HOVER_CURRENT_A * (throttle / HOVER_THROTTLE) ** 1.5
@@ -246,12 +246,12 @@ class Flight(Motion):
                 yield np.zeros(3), start + delta * _smoothstep(i * dt / duration_s), False, True
             state["yaw"] = start + delta
 
-        def leg(distance_m: float, speed_m_s: float):
-            duration = distance_m / speed_m_s + _RAMP_S
+        def leg(distance_m: float, speed_m_s: float, ramp_s: float = 4.0):
+            duration = distance_m / speed_m_s + ramp_s
             direction = np.array([math.cos(state["yaw"]), math.sin(state["yaw"]), 0.0])
             for i in range(int(duration * FLIGHT_RATE_HZ)):
                 t = i * dt
-                ramp = _smoothstep(t / _RAMP_S) * _smoothstep((duration - t) / _RAMP_S)
+                ramp = _smoothstep(t / ramp_s) * _smoothstep((duration - t) / ramp_s)
                 yield direction * speed_m_s * ramp, state["yaw"], False, True
 
         def figure_eight(radius_m: float, speed_m_s: float):
@@ -306,14 +306,16 @@ class Flight(Motion):
                           float(lerp(self.throttle)), float(lerp(self.current_a)), bool(self.armed[i]))
 
 
-def _attitude_for(thrust_ned: NDArray[np.float64], yaw_rad: float) -> Quat:
-    """The attitude whose body −z points along the thrust and whose nose is as near the heading as that allows."""
-    z = -thrust_ned / np.linalg.norm(thrust_ned)
-    heading = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
-    x = heading - np.dot(heading, z) * z
-    x /= np.linalg.norm(x)
+def _attitudes_for(thrust_ned: NDArray[np.float64], yaw_rad: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per row, the attitude whose body −z points along the thrust and whose nose is as near the
+    heading as that allows, as [w, x, y, z] (from the rotation matrix, largest pivot first)."""
+    z = -thrust_ned / np.linalg.norm(thrust_ned, axis=1)[:, None]
+    heading = np.column_stack([np.cos(yaw_rad), np.sin(yaw_rad), np.zeros(len(yaw_rad))])
+    x = heading - np.sum(heading * z, axis=1)[:, None] * z
+    x /= np.linalg.norm(x, axis=1)[:, None]
     y = np.cross(z, x)
-    return quat_from_dcm(np.column_stack([x, y, z]))
+    m = np.stack([x, y, z], axis=2)  # columns: body axes in NED
+    return quats_from_dcms(m)
 
 
 def make_motion(name: str, seed: int = 0) -> Motion:

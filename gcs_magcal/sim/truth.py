@@ -83,8 +83,11 @@ def _random_compass(rng: np.random.Generator, field_ut: float, hard_iron_factor:
 
 
 def generate_truth(autopilot: str, seed: int = 0, *, lat_deg: float = 47.397742, lon_deg: float = 8.545594,
-                   alt_m: float = 488.0, date: dt.date | None = None) -> dict[str, Any]:
-    """A realistic, seeded truth: hard iron 0.3–1.5× the field, soft iron up to ~15 %."""
+                   alt_m: float = 488.0, date: dt.date | None = None, motor_interference: bool = False
+                   ) -> dict[str, Any]:
+    """A realistic, seeded truth: hard iron 0.3–1.5× the field, soft iron up to ~15 %;
+    ``motor_interference``: each compass also sees a field proportional to the battery current
+    (``motor_mg_per_a``, body axes: about 1 mG/A on a GPS mast, 8 mG/A inside the frame)."""
     if autopilot not in ("ardupilot", "px4"):
         raise ValueError(f"autopilot must be 'ardupilot' or 'px4', not {autopilot!r}")
     day = date or dt.date.today()
@@ -113,6 +116,12 @@ def generate_truth(autopilot: str, seed: int = 0, *, lat_deg: float = 47.397742,
              "date": day.isoformat(), "field_ned_ut": field.ned_ut.tolist(), "compasses": compasses}
     for spec in compasses:
         spec["current_params"] = _stale_params(autopilot, spec, truth, rng)
+    if motor_interference:
+        motor_rng = np.random.default_rng(seed + 1000)  # its own stream: the rest of the truth is unchanged
+        for spec in compasses:
+            direction = motor_rng.normal(size=3)
+            strength = (1.0 if spec["external"] else 8.0) * motor_rng.uniform(0.7, 1.3)
+            spec["motor_mg_per_a"] = (direction / np.linalg.norm(direction) * strength).tolist()
     return complete_truth(truth)
 
 
@@ -153,6 +162,11 @@ def ideal_params(autopilot: str, spec: Mapping[str, Any], field_strength_ut: flo
         params = {f"COMPASS_OFS{sfx}_{ax}": float(-v * 10.0) for ax, v in zip("XYZ", cal.offset, strict=True)}
         params.update(_ap_matrix_params(sfx, cal.matrix))
         params[f"COMPASS_SCALE{sfx}"] = 1.0
+        if mag.motor_ut_per_a.any():
+            # MOTCT 2: corrected = M (raw + OFS) + MOT · I; raw carries D_body k I, so MOT = −M D_body k
+            d_body, _ = mag._frame("body")
+            mot = -(cal.matrix @ d_body @ mag.motor_ut_per_a) * 10.0
+            params.update({f"COMPASS_MOT{sfx}_{ax}": float(v) for ax, v in zip("XYZ", mot, strict=True)})
         return params
     cal = mag.calibration("sensor", field_strength_ut)
     slot = spec["slot"]
@@ -161,6 +175,11 @@ def ideal_params(autopilot: str, spec: Mapping[str, Any], field_strength_ut: flo
     params.update({f"CAL_MAG{slot}_XSCALE": float(a[0, 0]), f"CAL_MAG{slot}_YSCALE": float(a[1, 1]),
                    f"CAL_MAG{slot}_ZSCALE": float(a[2, 2]), f"CAL_MAG{slot}_XODIAG": float(a[0, 1]),
                    f"CAL_MAG{slot}_YODIAG": float(a[0, 2]), f"CAL_MAG{slot}_ZODIAG": float(a[1, 2])})
+    if mag.motor_ut_per_a.any():
+        # COMP_TYP 2: corrected = R S ((raw + I_kA · COMP) − OFF); raw carries D R_mᵀ k I, so
+        # COMP = −D R_mᵀ k in G/kA, which is the same number as mG/A
+        comp = -(mag.distortion @ mag.r_mount.T @ mag.motor_ut_per_a) * 10.0
+        params.update({f"CAL_MAG{slot}_{ax}COMP": float(v) for ax, v in zip("XYZ", comp, strict=True)})
     return params
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import heapq
 import itertools
+import math
 import random
 import selectors
 import socket
@@ -44,6 +45,7 @@ from gcs_magcal.sim.truth import AP_SUFFIX, complete_truth, generate_truth, load
 BOOT_TIME_S = 2.0  # silence after a reboot before the first heartbeat
 PARAM_STREAM_RATE_HZ = 1000.0
 _MAX_CATCH_UP_S = 0.5  # wall seconds: a stream further behind skips ahead instead of bursting
+EARTH_RADIUS_M = 6_378_137.0
 SILENT_DEVICE_ID = 197644  # the id PX4 SIH's first-boot autoconfig gave CAL_MAG1 (no such device)
 CAL_SAMPLE_RATE_HZ = 25.0  # raw compass samples offered to the onboard calibrator (sim time)
 _MAX_CAL_CATCH_UP_S = 2.0  # sim seconds of calibrator samples made up after a stalled tick
@@ -52,6 +54,7 @@ AUTOREBOOT_DELAY_S = 1.0  # cal_update waits 1 s before an onboard calibration's
 
 M = mavlink
 _COMMON_STREAMS = {M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_GPS_RAW_INT,
+                   M.MAVLINK_MSG_ID_BATTERY_STATUS, M.MAVLINK_MSG_ID_VFR_HUD,
                    M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
                    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_SCALED_IMU2, M.MAVLINK_MSG_ID_SCALED_IMU3}
 STREAMS = {"ardupilot": _COMMON_STREAMS | {M.MAVLINK_MSG_ID_RAW_IMU, M.MAVLINK_MSG_ID_SCALED_IMU,
@@ -65,8 +68,9 @@ DATA_STREAM_GROUPS = {
     M.MAV_DATA_STREAM_EXTENDED_STATUS: (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT),
     M.MAV_DATA_STREAM_POSITION: (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,),
     M.MAV_DATA_STREAM_EXTRA1: (M.MAVLINK_MSG_ID_ATTITUDE,),
+    M.MAV_DATA_STREAM_EXTRA2: (M.MAVLINK_MSG_ID_VFR_HUD,),
     M.MAV_DATA_STREAM_EXTRA3: (M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_MAG_CAL_PROGRESS,
-                               M.MAVLINK_MSG_ID_MAG_CAL_REPORT),
+                               M.MAVLINK_MSG_ID_MAG_CAL_REPORT, M.MAVLINK_MSG_ID_BATTERY_STATUS),
 }
 
 
@@ -144,8 +148,9 @@ class SimVehicle:
             raise ValueError(f"autopilot must be 'ardupilot' or 'px4', not {autopilot!r}")
         if not speed > 0.0:
             raise ValueError(f"speed must be > 0, not {speed}")
-        if truth is None:
-            truth = generate_truth(autopilot, seed, lat_deg=lat_deg, lon_deg=lon_deg, alt_m=alt_m)
+        if truth is None:  # a flight's current magnetises the frame: its truth has motor interference
+            truth = generate_truth(autopilot, seed, lat_deg=lat_deg, lon_deg=lon_deg, alt_m=alt_m,
+                                   motor_interference=motion == "flight")
         elif isinstance(truth, (str, Path)):
             truth = load_truth(truth)
         else:
@@ -202,7 +207,9 @@ class SimVehicle:
         self._q_time_s = 0.0
         self._q_prev, self._q_prev_time_s = self._q, 0.0
         self._rate = np.zeros(3)
-        self.armed = False
+        self._armed_by_command = False
+        self._kin = self._motion.kinematics(0.0)
+        self._consumed_mah = 0.0
         self._next_cal_sample_s = 0.0
         self._next_prearm_s = PREARM_REPORT_PERIOD_S
         self._reboot_at_s: float | None = None
@@ -352,6 +359,15 @@ class SimVehicle:
                 c["instance"] = order.get(c["device_id"], c["instance"])
         out["compasses"] = compasses
         return out
+
+    @property
+    def armed(self) -> bool:
+        """Armed by MAV_CMD_COMPONENT_ARM_DISARM, or by the pilot of the "flight" motion."""
+        return self._armed_by_command or self._kin.armed
+
+    @armed.setter
+    def armed(self, value: bool) -> None:
+        self._armed_by_command = bool(value)
 
     @property
     def params(self) -> dict[str, float]:
@@ -527,7 +543,7 @@ class SimVehicle:
                 field = self._field_body_ut(q)
                 euler = quat_to_euler(q)
                 for k, mag in enumerate(self.compasses.by_priority):
-                    raw_body = self.compasses.raw_body_mg(k, mag.read(field))
+                    raw_body = self.compasses.raw_body_mg(k, mag.read(field, self._kin.current_a))
                     self.onboard.feed(k, raw_body, euler, t)
             if self.onboard.update(out, [m.device_id for m in self.compasses.by_priority]):
                 self._reboot_at_s = self._now_s() + AUTOREBOOT_DELAY_S  # the fit may have taken a while
@@ -536,7 +552,7 @@ class SimVehicle:
             for t, q in self._cal_sample_instants(now, cal.running):
                 field = self._field_body_ut(q)
                 accel = quat_to_dcm(q).T @ np.array([0.0, 0.0, -telemetry.GRAVITY_M_S2])
-                raw_gauss = [mag.read(field) / 100.0 for mag in self._mags]
+                raw_gauss = [mag.read(field, self._kin.current_a) / 100.0 for mag in self._mags]
                 saved = cal.tick(t, accel, self._rate, 1.0 / CAL_SAMPLE_RATE_HZ, raw_gauss, out)
                 for name in saved:
                     out.broadcast(params_px4.param_value(self.store, name))
@@ -598,6 +614,9 @@ class SimVehicle:
 
     def _advance_motion(self, now: float) -> None:
         q = self._motion.attitude(now)
+        kin = self._motion.kinematics(now)
+        self._consumed_mah += kin.current_a * max(0.0, now - self._q_time_s) / 3.6
+        self._kin = kin
         dt = now - self._q_time_s
         if dt > 1e-4:
             self._rate = body_rate(self._q, q, dt)
@@ -605,8 +624,14 @@ class SimVehicle:
             self._q, self._q_time_s = q, now
 
     def _state(self, now: float) -> telemetry.State:
-        return telemetry.State(int((now - self._boot_s) * 1e6), self._q, self._rate, self.lat_deg, self.lon_deg,
-                               self.alt_m)
+        k = self._kin
+        north, east, down = k.position_ned_m
+        lat = self.lat_deg + math.degrees(north / EARTH_RADIUS_M)
+        lon = self.lon_deg + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg))))
+        return telemetry.State(int((now - self._boot_s) * 1e6), self._q, self._rate, lat, lon, self.alt_m - down,
+                               velocity_ned_m_s=k.velocity_ned_m_s, accel_ned_m_s2=k.accel_ned_m_s2,
+                               relative_alt_m=-down, throttle=k.throttle, current_a=k.current_a,
+                               consumed_mah=self._consumed_mah)
 
     def _field_body_ut(self, q: np.ndarray | None = None) -> np.ndarray:
         field = quat_to_dcm(self._q if q is None else q).T @ self.field_ned_ut
@@ -636,7 +661,11 @@ class SimVehicle:
         if msg_id == M.MAVLINK_MSG_ID_GPS_RAW_INT:
             return telemetry.gps_raw_int(s)
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
-            return telemetry.sys_status(self._mag_healthy())
+            return telemetry.sys_status(self._mag_healthy(), s)
+        if msg_id == M.MAVLINK_MSG_ID_BATTERY_STATUS:
+            return telemetry.battery_status(s)
+        if msg_id == M.MAVLINK_MSG_ID_VFR_HUD:
+            return telemetry.vfr_hud(s)
         if msg_id == M.MAVLINK_MSG_ID_SYSTEM_TIME:
             return M.MAVLink_system_time_message(int(time.time() * 1e6), s.time_boot_ms)
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
@@ -652,19 +681,22 @@ class SimVehicle:
             k = firmware_ardupilot.MAG_MESSAGES.get(kind)
             if k is None or k >= len(self.compasses.by_priority):
                 return None
-            raw = self.compasses.by_priority[k].read(self._field_body_ut())
-            mag = self.compasses.streamed(k, raw, telemetry.BATTERY_CURRENT_A)
+            raw = self.compasses.by_priority[k].read(self._field_body_ut(), self._kin.current_a)
+            throttle = self._kin.throttle if self.armed else 0.0
+            mag = self.compasses.streamed(k, raw, self._kin.current_a, throttle)
             return telemetry.raw_imu(s, mag) if kind == "RAW_IMU" else telemetry.scaled_imu(kind, s, mag)
         if msg_id == M.MAVLINK_MSG_ID_HIGHRES_IMU:
             primary = self.compasses.primary()
             if primary is None:
                 return None
-            raw = self._mags[primary].read(self._field_body_ut())
-            return telemetry.highres_imu(s, self.compasses.corrected_g(primary, raw))
+            raw = self._mags[primary].read(self._field_body_ut(), self._kin.current_a)
+            throttle = self._kin.throttle if self.armed else 0.0
+            return telemetry.highres_imu(s, self.compasses.corrected_g(primary, raw, throttle=throttle,
+                                                                       current_a=self._kin.current_a))
         i = firmware_px4.MAG_MESSAGES.index(kind) if kind in firmware_px4.MAG_MESSAGES else None
         if i is None or i >= len(self._mags):
             return None
-        raw = self._mags[i].read(self._field_body_ut())
+        raw = self._mags[i].read(self._field_body_ut(), self._kin.current_a)
         return telemetry.scaled_imu(kind, s, self.compasses.streamed(raw))
 
     def _px4_mag_cal_reports(self) -> list[Any] | None:

@@ -211,6 +211,8 @@ def make_plan(firmware: Any, params: Mapping[str, float], calibrations: Mapping[
                                        param_role(name)))
         if rotations and index in rotations:
             name, value = rotations[index]
+            if firmware.absent(name):
+                raise FirmwareError(f"compass {index}: the vehicle has no {name}; refusing to write it")
             changes.append(ParamChange(name, params.get(name), float(value), firmware.param_type(name), index,
                                        "orientation"))
         if ardupilot and offsets and index in _AP_MAG_SENSOR:
