@@ -257,7 +257,7 @@ def write_results(path: Path, command: str, outcomes: list[Outcome], sources: li
         f"({counts['unclear']} unclear) | {'yes' if ok else 'NO'} |",
         "",
         "Classes: **report** = one JSON report on stdout (exit 0, or 1 when the gate refused), nothing on stderr "
-        "but the tool's own `warning: …` lines; "
+        "but the tool's own notices (`warning: …`, `note: …`, `FILE: N damaged stretches skipped`); "
         "**error** = nothing on stdout, one `error: …` message (and at most one `  try: …`, either wrapped "
         "onto indented lines) on stderr, an exit code of `gcs_magcal.errors.ExitCode`; "
         "**crash** = an exception escaped `main` (or the worker died); "

@@ -316,6 +316,17 @@ def fit_width(text: str, width: int = WIDTH) -> str:
     return "\n".join(out)
 
 
+def _grouped(warnings: Sequence[str]) -> list[str]:
+    """Warnings that end in the same advice said once: "A: do X", "B: do X" → "A; B: do X"
+    (PX4's "… changes by 0.0011 (≤ 0.005): PX4 applies it only after a reboot", per parameter)."""
+    subjects: dict[str, list[str]] = {}
+    for warning in warnings:
+        subject, sep, advice = warning.rpartition(": ")
+        subjects.setdefault(advice if sep else warning, []).append(subject if sep else "")
+    return [f"{'; '.join(s for s in subject if s)}: {advice}" if any(subject) else advice
+            for advice, subject in subjects.items()]
+
+
 def _num(value: float | None, fmt: str = ".2f", unit: str = "") -> str:
     return "n/a" if value is None else f"{value:{fmt}}{unit}"
 
@@ -363,7 +374,7 @@ def format_report(report: Mapping[str, Any]) -> str:
             lines += wrap(rotation_line(c["rotation"]), "  ", " " * 17)
         for reason in c["reasons"]:
             lines += wrap(f"✗ {reason}", "  ", "    ")
-        for warning in c.get("warnings", []):
+        for warning in _grouped(c.get("warnings", [])):
             lines += wrap(f"! {warning}", "  ", "    ")
         if c["params"]:
             lines.append("  parameter plan (old → new):")

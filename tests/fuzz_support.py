@@ -10,7 +10,8 @@ Each case runs through the real entry point, ``gcs_magcal.cli.main``: ``replay F
 tlogs and DataFlash logs, ``fit FILE --json`` for CSVs. Its outcome is one of
 
 * ``report``: one JSON document on stdout (exit 0, or 1 when the gate refused), and on stderr
-  nothing but the tool's own notices (``warning: …``, "FILE: N damaged stretches skipped");
+  nothing but the tool's own notices (``warning: …``, ``note: …``, "FILE: N damaged stretches
+  skipped");
 * ``error``: nothing on stdout, on stderr one ``error: …`` message (and at most one ``  try: …``;
   both may be wrapped onto indented lines), and a non-zero exit code of
   :class:`gcs_magcal.errors.ExitCode`;
@@ -52,7 +53,7 @@ FIT_OPTIONS: dict[str, tuple[str, ...]] = {
 TEXT_SUFFIXES = (".csv", ".txt")
 VERDICTS = ("report", "error", "crash", "hang", "unclear")
 #: the tool's own notices, which may stand beside a report or before an error on stderr
-TOOL_NOTICES = (re.compile(r"^warning: "), re.compile(r"^\S.*: \d+ damaged stretch(es)? skipped$"))
+TOOL_NOTICES = (re.compile(r"^(warning|note): "), re.compile(r"^\S.*: \d+ damaged stretch(es)? skipped$"))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -194,14 +194,25 @@ def test_recordings_replay(path: Path) -> None:
         assert link.autopilot == meta["autopilot"]
     if meta.get("truncated_mid_frame"):
         assert scan.walk.truncated_bytes > 0 and link.stats["truncated_bytes"] > 0
-    decoder = MagDecoder(link.firmware, link.params.fetch_all())
-    samples = [s for s in stream_samples(link, decoder) if s.calibration_known]
+    from gcs_magcal.session import events as ev
+    from gcs_magcal.session import tlog_reader
+    from gcs_magcal.session.recording import scan as scan_recording
+
+    # the reference reader: the firmware bound to the vehicle's list, as a session's decoder is
+    samples = [e.sample for e in tlog_reader.reference_events(scan_recording(path))
+               if isinstance(e, ev.SampleEvent) and e.sample.calibration_known]
     assert samples
+    if meta.get("flight"):
+        return  # in flight the motors' field is in the samples, uncompensated: not on the sphere
     for spec in meta.get("compasses", []):
-        if "calibration" not in spec:
+        strength = spec.get("calibration", {}).get("field_strength_ut", meta.get("field_strength_ut"))
+        if "calibration" not in spec or strength is None:
             continue
+        if spec.get("orientation_in_force", spec.get("orientation")) != spec.get("orientation") \
+                or "ORIENT" in json.dumps(meta.get("events", [])):
+            continue  # a mount rotation wrong or changed in the log: the truth is in another frame
         cal = Calibration(np.array(spec["calibration"]["offset_ut"]), np.array(spec["calibration"]["matrix"]),
-                          spec["calibration"].get("field_strength_ut", meta.get("field_strength_ut")))
+                          strength)
         raw = np.array([s.raw_ut for s in samples if s.instance == spec["instance"]])
         assert len(raw), f"no samples of compass {spec['instance']}"
         error = np.abs(np.linalg.norm(cal.correct(raw), axis=1) - cal.field_strength)

@@ -2,9 +2,10 @@
 
 Each stage a pilot sees is rendered by the real command: ``demo`` (ArduPilot and PX4: connect,
 collect in a pipe, report, plan, upload, verify, notes, the result beside the truth), replays
-(three compasses, PX4, a refused heavy session, a DataFlash log), a ``replay --upload`` that the
-vehicle refuses half-way (rollback and the error), ``restore`` of the backup the demo wrote, and
-``fit``. Two rules are checked on every line:
+(three compasses, PX4, a refused heavy session, a DataFlash log, an onboard calibration, a
+wrong mount rotation, a flight), a ``replay --upload`` that the vehicle refuses half-way
+(rollback and the error), ``restore`` of the backup the demo wrote, and ``fit``. Two rules are
+checked on every line:
 
 * **width** — at most 80 columns. The one exception is a file path too long to fit, printed
   alone on its line (or after one label such as ``error:``), so that it can be copied whole.
@@ -111,7 +112,7 @@ def run(capsys, *argv: str) -> tuple[int, str]:
 
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 def test_demo_every_stage(autopilot, homes, capsys):
-    code, text = run(capsys, "demo", "--autopilot", autopilot, "--speed", "8")
+    code, text = run(capsys, "demo", "--autopilot", autopilot)
     assert code == 0, text
     for stage in ("collect", "Compass calibration report", "parameter plan", "[review → upload]",
                   "written and read back", "verified", "note:", "beside the simulator's truth"):
@@ -132,6 +133,9 @@ def test_demo_every_stage(autopilot, homes, capsys):
     ("px4_2compass_tumble.tlog", (), 0),
     ("ardupilot_yaw_heavy.tlog", ("--heavy",), 1),
     ("ardupilot_dataflash.bin", (), 0),
+    ("px4_onboard_sides.tlog", (), 1),  # the onboard run beside ours; PX4's small-change warnings
+    ("ardupilot_rotation_wrong.tlog", (), 0),  # a compass found mounted otherwise
+    ("flight_box_B_trim.tlog", ("--flight",), 0),  # motor compensation from a flight
 ])
 def test_replay(recording, args, expected, capsys):
     code, text = run(capsys, "replay", str(RECORDINGS / recording), *args)

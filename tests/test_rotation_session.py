@@ -132,3 +132,22 @@ def test_a_plan_for_a_vehicle_told_another_mount_is_refused():
     session.retarget(params)
     outcome = next(o for o in session.outcomes if o.instance == 0)
     assert not outcome.accepted and any("another mounting" in r for r in outcome.reasons)
+
+
+def test_real_sitl_recording_told_a_wrong_orientation_is_found():
+    """Real ArduCopter SITL data (recordings/no_onboard_tumble_precal.tlog, compasses mounted at
+    0), replayed as if COMPASS_ORIENT were 6: the attitude must say 0, and the plan move back."""
+    recording = rec.scan(RECORDINGS / "no_onboard_tumble_precal.tlog")
+    params = dict(recording.params)
+    params["COMPASS_ORIENT"] = 6.0
+    session = CalibrationSession(recording.firmware, config=SessionConfig(
+        compasses=frozenset({0}), live_fit=False, compasses_seen=True))
+    session.handle(ev.Connected("ardupilot", 0))
+    session.handle(ev.ParamsRead(params))
+    session.feed(e for e in rec.single_events(recording)
+                 if not (isinstance(e, ev.ParamEvent) and e.name == "COMPASS_ORIENT"))
+    session.handle(ev.StopCollect("end"))
+    (outcome,) = session.outcomes
+    assert outcome.rotation.status == "found" and outcome.rotation.found.value == 0, outcome.rotation.reason
+    assert outcome.rotation.in_force.value == 6 and outcome.params["COMPASS_ORIENT"] == 0
+    assert outcome.rotation.best_rms_deg() < 1.5

@@ -112,4 +112,5 @@ def test_ardupilot_flight_recording_is_a_flight_with_current_and_motor_interfere
     assert "COMPASS_MOT_X" in meta["compasses"][0]["ideal_params"]
     code = main(["replay", str(RECORDINGS / "ardupilot_flight.tlog")])
     assert code in (ExitCode.OK, ExitCode.REFUSED)
-    assert "this is a flight log" in capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert "this is a flight log" in captured.out + captured.err

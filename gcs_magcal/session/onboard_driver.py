@@ -262,7 +262,9 @@ class OnboardDriver:
             self.cancel(why)
 
     def to_dict(self) -> dict[str, Any]:
+        limit = self.session.params.get("COMPASS_CAL_FIT") if self.autopilot != "px4" else None
         return {"state": self.state, "history": list(self.history), "choice": self.choice,
+                "fitness_limit_mg": None if limit is None else float(limit),
                 "reboot_required": reboot_needed(self.session.onboard, self.autopilot, started=self.started),
                 "rebooted": self.rebooted}
 
