@@ -344,7 +344,11 @@ def judge_rotation(check: Any, mount: Any, *, force: bool = False) -> RotationDe
     if check.status == "found" and mount.external and mount.param:
         return RotationDecision((), (f"mount rotation: {mount.param} changes from {check.in_force.describe()} to "
                                      f"{check.found.describe()}: {check.reason}",), check.found)
-    if check.status == "found":
+    if check.status == "found" and mount.external is None:
+        reason = (f"{check.reason}; whether this compass is external is not known (its COMPASS_EXTERNn was not "
+                  f"read), so neither is which parameter sets its rotation: if it is external, set its "
+                  f"orientation parameter to {check.found.value} and calibrate again")
+    elif check.status == "found":
         reason = (f"internal compass mounted differently from the board: {check.reason}; its rotation is the "
                   f"board's ({mount.board_param}), so it is not changed here: check the board orientation and "
                   f"the compass driver")

@@ -396,7 +396,7 @@ class Mount:
 
     firmware: str
     rotation: Rotation | None
-    external: bool
+    external: bool | None  # None: the parameters do not say (ArduPilot COMPASS_EXTERNn not read)
     param: str | None
     board_param: str | None
     frame_rotation: NDArray[np.float64]
@@ -418,7 +418,7 @@ def mount_in_force(firmware: Any, params: Any, stream_index: int) -> Mount:
     board = _BOARD_PARAM[name]
     board_rot = lookup(name, int(params.get(board, 0) or 0))
     if name == "ardupilot":
-        external = bool(slot is not None and slot.external)
+        external = None if slot is None else slot.external
         param = names.get("orientation") if external else None
         rotation = lookup(name, int(params.get(param, 0) or 0)) if param else board_rot
         frame = rotation.matrix if rotation.matrix is not None else np.eye(3)

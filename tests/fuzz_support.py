@@ -31,6 +31,7 @@ import os
 import random
 import re
 import signal
+import struct
 import sys
 import tempfile
 import time
@@ -204,11 +205,130 @@ def cells(data: bytes, rng: random.Random) -> bytes:
     return b"".join([*out, data[last:]])
 
 
+#: extreme values a damaged (or odd) autopilot could put in a field that still passes the CRC
+_FLOATS = (math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, 0.0, 1e-30, -1.0, 1e6)
+_NAMES = (b"", b"COMPASS_OFS_X", b"COMPASS_DIA2_Y", b"COMPASS_DEV_ID", b"COMPASS_SCALE3", b"CAL_MAG0_XOFF",
+          b"CAL_MAG1_ID", b"COMPASS_ORIENT", b"\xff\xfe\x00junk", b"x" * 16)
+
+
+def _int_extremes(ftype: str) -> tuple[int, ...]:
+    bits = int(re.sub(r"\D", "", ftype) or 8)
+    if ftype.startswith("u"):
+        return 0, 1, (1 << bits) - 1, (1 << (bits - 1))
+    return 0, -1, -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+
+
+def _tlog_records(data: bytes) -> list[tuple[int, int]]:
+    """(start, length) of the leading undamaged records: 8 timestamp bytes, then one frame."""
+    out, p, n = [], 0, len(data)
+    while p + 16 <= n:
+        magic = data[p + 8]
+        if magic == 0xFD:
+            length = 8 + 10 + data[p + 9] + 2 + (13 if data[p + 10] & 1 else 0)
+        elif magic == 0xFE:
+            length = 8 + 6 + data[p + 9] + 2
+        else:
+            break
+        if p + length > n:
+            break
+        out.append((p, length))
+        p += length
+    return out
+
+
+def _tlog_values(data: bytes, rng: random.Random) -> bytes:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    mav = mavlink2.MAVLink(None)
+    frames = [(p, n) for p, n in _tlog_records(data) if data[p + 8] == 0xFD and not data[p + 10] & 1]
+    changed: dict[int, tuple[int, bytes]] = {}
+    for _ in range(_log_length(rng, 32) if frames else 0):
+        start, length = rng.choice(frames)
+        stamp = data[start:start + 8]
+        if rng.random() < 0.2:  # the recorder's clock: zero, far future, or back in time
+            back = int.from_bytes(stamp, "big") - rng.randrange(1, 10**10)
+            stamp = rng.choice((0, 2**63, max(0, back))).to_bytes(8, "big")
+            changed[start] = (length, stamp + data[start + 8:start + length])
+            continue
+        try:
+            msg = mav.decode(bytearray(data[start + 8:start + length]))
+        except Exception:  # a frame pymavlink cannot decode is left as it is
+            continue
+        arrays = dict(zip(msg.ordered_fieldnames, msg.array_lengths, strict=True))
+        fields = [(f, t) for f, t in zip(msg.fieldnames, msg.fieldtypes, strict=True)
+                  if not arrays.get(f) or t == "char"]
+        if not fields:
+            continue
+        name, ftype = rng.choice(fields)
+        if ftype == "char":
+            value = rng.choice(_NAMES)
+            setattr(msg, f"_{name}_raw", value)
+        elif ftype in ("float", "double"):
+            value = rng.choice(_FLOATS)
+        else:
+            value = rng.choice(_int_extremes(ftype))
+        setattr(msg, name, value)
+        mav.seq, mav.srcSystem, mav.srcComponent = msg.get_seq(), msg.get_srcSystem(), msg.get_srcComponent()
+        try:
+            changed[start] = (length, stamp + msg.pack(mav))
+        except Exception:  # a value the packer refuses: try another
+            continue
+    out = bytearray(data)
+    for start in sorted(changed, reverse=True):
+        length, record = changed[start]
+        out[start:start + length] = record
+    return bytes(out)
+
+
+#: DataFlash format characters → bytes (ArduPilot's AP_Logger / pymavlink DFReader)
+_DF_SIZES = {"a": 64, "b": 1, "B": 1, "h": 2, "H": 2, "i": 4, "I": 4, "f": 4, "d": 8, "n": 4, "N": 16, "Z": 64,
+             "c": 2, "C": 2, "e": 4, "E": 4, "L": 4, "M": 1, "q": 8, "Q": 8}
+_DF_INTS = {"b": "<b", "B": "<B", "h": "<h", "H": "<H", "i": "<i", "I": "<I", "c": "<h", "C": "<H", "e": "<i",
+            "E": "<I", "L": "<i", "M": "<B", "q": "<q", "Q": "<Q"}
+
+
+def _dataflash_values(data: bytes, rng: random.Random) -> bytes:
+    formats: dict[int, str] = {}
+    for m in re.finditer(rb"\xa3\x95\x80", data):  # FMT rows: type, length, name, format, columns
+        p = m.start()
+        if p + 89 <= len(data):
+            formats[data[p + 3]] = data[p + 9:p + 25].rstrip(b"\0").decode("ascii", "replace")
+    rows = [m.start() for m in re.finditer(rb"\xa3\x95", data)
+            if m.start() + 2 < len(data) and data[m.start() + 2] in formats and data[m.start() + 2] != 0x80]
+    out = bytearray(data)
+    for _ in range(_log_length(rng, 32) if rows else 0):
+        row = rng.choice(rows)
+        fmt = formats[data[row + 2]]
+        if not fmt or any(c not in _DF_SIZES for c in fmt):
+            continue
+        k = rng.randrange(len(fmt))
+        at = row + 3 + sum(_DF_SIZES[c] for c in fmt[:k])
+        c = fmt[k]
+        if c in "fd":
+            value = struct.pack("<f" if c == "f" else "<d", rng.choice(_FLOATS))
+        elif c in _DF_INTS:
+            code = _DF_INTS[c]
+            bits = 8 * struct.calcsize(code)
+            value = struct.pack(code, rng.choice(_int_extremes(("u" if code[1].isupper() else "") + f"int{bits}")))
+        else:
+            value = rng.choice(_NAMES).ljust(_DF_SIZES[c], b"\0")[:_DF_SIZES[c]]
+        out[at:at + len(value)] = value[:max(0, len(out) - at)]
+    return bytes(out[:len(data)])
+
+
+def values(data: bytes, rng: random.Random) -> bytes:
+    """Extreme values in 1–32 fields of intact records (NaN, ±inf, huge, integer limits, odd
+    parameter names; for tlogs also the recorder's clock), re-packed with a valid CRC so the
+    readers pass them on: the session, firmware mapping, fit and report meet them."""
+    return _dataflash_values(data, rng) if data.startswith(b"\xa3\x95") else _tlog_values(data, rng)
+
+
 MUTATIONS: dict[str, Callable[[bytes, random.Random], bytes]] = {
     "truncate": truncate, "bitflip": bitflip, "burst": burst, "insert": insert,
-    "zero": zero, "splice": splice, "duplicate": duplicate,
+    "zero": zero, "splice": splice, "duplicate": duplicate, "values": values,
 }
-TEXT_MUTATIONS: dict[str, Callable[[bytes, random.Random], bytes]] = {**MUTATIONS, "cells": cells}
+_BYTE_MUTATIONS = {k: v for k, v in MUTATIONS.items() if k != "values"}
+TEXT_MUTATIONS: dict[str, Callable[[bytes, random.Random], bytes]] = {**_BYTE_MUTATIONS, "cells": cells}
 
 
 def damaged(src: Source, mutation: str, seed: int) -> bytes:

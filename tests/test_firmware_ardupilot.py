@@ -157,6 +157,16 @@ def test_missing_parameters_are_unknown_not_guessed():
         AP.unapply([1.0, 2.0, 3.0], p, 1)
 
 
+@pytest.mark.parametrize("bad", [{"dia": (0.0, 1.0, 1.0), "odi": (0.0, 0.0, 0.0)},  # singular M
+                                 {"dia": (1.0, 1.0, 1.0), "odi": (1.0, 0.0, 0.0)},  # singular M
+                                 {"ofs": (float("nan"), 0.0, 0.0)}, {"odi": (float("inf"), 0.0, 0.0)}])
+def test_a_calibration_that_cannot_be_undone_is_unknown_not_a_crash(bad):
+    """Values a damaged log can hold (found by benchmarks/fuzz_replay.py: LinAlgError in unapply)."""
+    p = vehicle_params(0, **bad)
+    with pytest.raises(CalibrationUnknownError, match="cannot be undone"):
+        AP.unapply([1.0, 2.0, 3.0], p, 0)
+
+
 def test_compass1_spelling():
     p = {f"COMPASS1_{k}_{a}": v for k, v in (("OFS", 50.0), ("DIA", 1.0), ("ODI", 0.0)) for a in "XYZ"}
     p["COMPASS1_DEV_ID"] = 97539

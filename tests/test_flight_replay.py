@@ -86,3 +86,25 @@ def test_receive_clock_maps_to_boot_time_across_a_reboot():
     pairs = np.array([[100.0, 50.0], [101.0, 51.0], [102.0, 0.5], [103.0, 1.5]])  # reboot at 102 s
     to_boot = _clock_map(pairs)
     np.testing.assert_allclose(to_boot(np.array([102.5, 103.0])), [1.0, 1.5])
+
+
+def test_the_simulators_flight_gives_its_own_truth_back(tmp_path: Path):
+    """recordings/ardupilot_flight.tlog: the simulated vehicle's 'flight' motion (written
+    independently of the tool's firmware code) with interference on three compasses. COMPASS_MOT
+    comes back with the truth's sign and size on each, the offsets within the fit's own 4σ."""
+    import contextlib
+
+    sim = RECORDINGS / "ardupilot_flight.tlog"
+    truth = json.loads(sim.with_suffix(".json").read_text())["compasses"]
+    out = tmp_path / "report.json"
+    with open(out, "w") as f, contextlib.redirect_stdout(f):
+        assert main(["replay", str(sim), "--flight", "--json"]) == 0
+    for c, t in zip(json.loads(out.read_text())["compasses"], truth, strict=True):
+        assert c["accepted"], c["reasons"]
+        ideal = t["ideal_params"]
+        mot = np.array([v for k, v in c["params"].items() if "_MOT" in k and "MOTCT" not in k])
+        want = np.array([v for k, v in ideal.items() if "MOT" in k])
+        assert mot @ want > 0.9 * want @ want and np.linalg.norm(mot - want) < 0.15 * np.linalg.norm(want)
+        ofs = np.array([v for k, v in c["params"].items() if "_OFS" in k])
+        want_ofs = np.array([v for k, v in ideal.items() if "OFS" in k])
+        assert np.all(np.abs(ofs - want_ofs) < 4 * 10 * np.array(c["offset_std_ut"]) + 3.0)

@@ -80,6 +80,10 @@ def test_replay_json_matches_the_sidecar_truth(path, capsys):
             continue
         assert entry["accepted"], entry["reasons"]
         assert np.all(err < 0.5), (path.name, index, err)
+        if any("holds offsets only" in w for w in entry["warnings"]):
+            # no DIA/ODI on this firmware (ArduPilot 3.2): offsets only, the soft iron stays
+            assert entry["model"] == "offset" and not [n for n in entry["params"] if "DIA" in n or "ODI" in n]
+            continue
         np.testing.assert_allclose(matrix, true["calibration"]["matrix"], atol=0.02)
         assert entry["residual_rms_ut"] < 1.0
         ideal = true.get("ideal_params")

@@ -171,6 +171,9 @@ def test_gate_writes_a_found_rotation_only_on_an_external_compass() -> None:
     assert internal.target is None and "AHRS_ORIENTATION" in internal.reasons[0]
     forced = judge_rotation(check, _mount(False), force=True)
     assert forced.target is None and forced.reasons == ()
+    unknown = Mount("ardupilot", rot.lookup("ardupilot", 0), None, None, "AHRS_ORIENTATION", np.eye(3))
+    verdict = judge_rotation(check, unknown)
+    assert verdict.target is None and "whether this compass is external is not known" in verdict.reasons[0]
 
 
 def test_force_never_writes_a_rotation_the_check_contradicts() -> None:

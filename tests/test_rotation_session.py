@@ -134,20 +134,34 @@ def test_a_plan_for_a_vehicle_told_another_mount_is_refused():
     assert not outcome.accepted and any("another mounting" in r for r in outcome.reasons)
 
 
-def test_real_sitl_recording_told_a_wrong_orientation_is_found():
-    """Real ArduCopter SITL data (recordings/no_onboard_tumble_precal.tlog, compasses mounted at
-    0), replayed as if COMPASS_ORIENT were 6: the attitude must say 0, and the plan move back."""
+def test_real_sitl_recording_with_the_compass_turned_is_found():
+    """Real ArduCopter SITL data (recordings/no_onboard_tumble_precal.tlog): compass 0's
+    readings turned as a chip mounted at yaw 270° would give them with COMPASS_ORIENT left at 0
+    (raw' = R(6)ᵀ raw, the real noise, timing and attitude kept): the plan sets ORIENT to 6."""
+    import dataclasses
+
+    from gcs_magcal.firmware.rotations import lookup
+
+    turn = lookup("ardupilot", 6).matrix.T
     recording = rec.scan(RECORDINGS / "no_onboard_tumble_precal.tlog")
-    params = dict(recording.params)
-    params["COMPASS_ORIENT"] = 6.0
     session = CalibrationSession(recording.firmware, config=SessionConfig(
         compasses=frozenset({0}), live_fit=False, compasses_seen=True))
     session.handle(ev.Connected("ardupilot", 0))
+    params = dict(recording.params)
+    assert "COMPASS_EXTERNAL" not in params
+    params["COMPASS_EXTERNAL"] = 1.0  # SITL's compass 1 is external (the dataset's README)
     session.handle(ev.ParamsRead(params))
-    session.feed(e for e in rec.single_events(recording)
-                 if not (isinstance(e, ev.ParamEvent) and e.name == "COMPASS_ORIENT"))
+
+    def turned(events):
+        for e in events:
+            if isinstance(e, ev.SampleEvent) and e.sample.instance == 0:
+                e = ev.SampleEvent(dataclasses.replace(e.sample, raw_ut=turn @ e.sample.raw_ut,
+                                                       streamed_ut=turn @ e.sample.streamed_ut))
+            yield e
+
+    session.feed(turned(rec.single_events(recording)))
     session.handle(ev.StopCollect("end"))
     (outcome,) = session.outcomes
-    assert outcome.rotation.status == "found" and outcome.rotation.found.value == 0, outcome.rotation.reason
-    assert outcome.rotation.in_force.value == 6 and outcome.params["COMPASS_ORIENT"] == 0
+    assert outcome.rotation.status == "found" and outcome.rotation.found.value == 6, outcome.rotation.reason
+    assert outcome.rotation.in_force.value == 0 and outcome.params["COMPASS_ORIENT"] == 6, outcome.reasons
     assert outcome.rotation.best_rms_deg() < 1.5

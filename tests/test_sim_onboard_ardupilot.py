@@ -16,8 +16,11 @@ import pytest
 from pymavlink import mavutil
 from sim_support import collect, command, connected, param_set, recv, set_interval, wait_param
 
-from gcs_magcal.sim import geodesic
+from gcs_magcal.sim import SimVehicle, geodesic
+from gcs_magcal.sim.frames import quat_to_euler
 from gcs_magcal.sim.onboard_ardupilot import FAILED, SUCCESS, CompassCalibrator
+from gcs_magcal.sim.truth import generate_truth
+from gcs_magcal.sim.vehicle import _Reply
 
 M = mavutil.mavlink
 START, ACCEPT, CANCEL = M.MAV_CMD_DO_START_MAG_CAL, M.MAV_CMD_DO_ACCEPT_MAG_CAL, M.MAV_CMD_DO_CANCEL_MAG_CAL
@@ -199,3 +202,37 @@ def test_calibrator_recovers_a_known_ellipsoid_from_well_spread_samples():
     assert np.allclose(report.diag * report.scale_factor, np.diag(m_true), atol=0.003)
     assert np.allclose(report.offdiag * report.scale_factor, [0.02, -0.01, 0.015], atol=0.003)
     assert report.fitness_mg == pytest.approx(1.0, abs=0.3)
+
+
+
+class _Command:
+    """A COMMAND_LONG as the calibrator reads it (for driving it without a link)."""
+
+    def __init__(self, command: int, *params: float) -> None:
+        self.command = command
+        self.param1, self.param2, self.param3, self.param4, self.param5 = (*params, *[0.0] * (5 - len(params)))
+
+
+def _command_offline(vehicle: Any, cmd: int, *params: float) -> int | None:
+    return vehicle.onboard.handle_command(_Command(cmd, *params), _Reply(vehicle, None), now_s=0.0, armed=False,
+                                          healthy=[True] * 3,
+                                          device_ids=[m.device_id for m in vehicle.compasses.by_priority])
+
+
+def test_a_wrong_compass_orient_is_found_and_fixed_on_an_external_compass():
+    truth = generate_truth("ardupilot", 0)
+    truth["compasses"][0].update(orientation=6, orientation_param=0)  # mounted yaw 270°, told "none"
+    vehicle = SimVehicle("ardupilot", truth=truth, motion="tumble")
+    assert _command_offline(vehicle, START, 1) == M.MAV_RESULT_ACCEPTED
+    t = 0.0
+    while vehicle.onboard.running() and t < 200.0:  # the raw samples at 25 Hz, no link needed
+        q = vehicle._motion.attitude(t)
+        field = vehicle._field_body_ut(q)
+        for k, mag in enumerate(vehicle.compasses.by_priority):
+            vehicle.onboard.feed(k, vehicle.compasses.raw_body_mg(k, mag.read(field)), quat_to_euler(q), t)
+        t += 0.04
+    report = vehicle.onboard.calibrators[0].report
+    assert report.status == SUCCESS and report.orientation_confidence > 4.0
+    assert (report.old_orientation, report.new_orientation) == (0, 6)
+    assert _command_offline(vehicle, ACCEPT, 0) == M.MAV_RESULT_ACCEPTED
+    assert vehicle.params["COMPASS_ORIENT"] == 6  # COMPASS_AUTO_ROT 2 fixes an external compass

@@ -185,6 +185,14 @@ class ArduPilotFirmware(FirmwareBase):
             d = np.ones(3)  # the firmware's own substitution for an all-zero DIA
         ox, oy, oz = odi
         M = np.array([[d[0], ox, oy], [ox, d[1], oz], [oy, oz, d[2]]], dtype=float)
+        # a damaged log (or a broken vehicle) can hold values no correction can be undone from:
+        # the samples under them are unusable, not a reason to stop
+        if not (np.all(np.isfinite(M)) and np.all(np.isfinite(ofs)) and np.linalg.cond(M) < 1e12):
+            raise CalibrationUnknownError(
+                f"the calibration in force for compass {stream_index} cannot be undone: "
+                f"{', '.join(n['offset'] + n['diagonal'] + n['offdiagonal'])} are not finite or make a singular matrix",
+                hint="check these COMPASS_* values; samples collected under them are not used",
+            )
         scale = params.get(n["scale"])
         s = float(scale) if scale is not None and self.scale_honoured(float(scale)) else 1.0
         return M, s, np.array(ofs, dtype=float), self._motor_term_mg(params, stream_index, n, motor)

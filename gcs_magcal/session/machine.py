@@ -766,7 +766,7 @@ class CalibrationSession:
                 field_strength_ut=result.calibration.field_strength)
         # an external compass the inclination cannot settle (a yawed-only vehicle): an internal
         # compass the attitude does not contradict gives the heading (its rotation is the board's)
-        references = [i for i, (m, _, _) in prepared.items() if not m.external and m.rotation is not None
+        references = [i for i, (m, _, _) in prepared.items() if m.external is False and m.rotation is not None
                       and m.rotation.matrix is not None and self.rotation_checks[i].checked
                       and not self.rotation_checks[i].contradicts_in_force]
         for index, (mount, times, corrected) in prepared.items():

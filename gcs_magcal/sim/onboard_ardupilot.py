@@ -67,19 +67,13 @@ NOT_STARTED, WAITING_TO_START, RUNNING_STEP_ONE, RUNNING_STEP_TWO = 0, 1, 2, 3
 SUCCESS, FAILED, BAD_ORIENTATION, BAD_RADIUS = 4, 5, 6, 7
 RUNNING = (WAITING_TO_START, RUNNING_STEP_ONE, RUNNING_STEP_TWO)
 REPORTED = (SUCCESS, FAILED, BAD_ORIENTATION)  # send_mag_cal_report skips BAD_RADIUS
-#: candidate rotations of calculate_orientation (ArduPilot skips 26/27, duplicates of 10/14)
-_SKIPPED_ROTATIONS = frozenset({26, 27})
+#: calculate_orientation skips 26/27 (duplicates of 10/14) and 41 (PITCH_7, too close to NONE)
+_SKIPPED_ROTATIONS = frozenset({26, 27, 41})
 
 
 def _soft_iron(diag: NDArray[np.float64], offdiag: NDArray[np.float64]) -> NDArray[np.float64]:
     d, o = diag, offdiag
     return np.array([[d[0], o[0], o[1]], [o[0], d[1], o[2]], [o[1], o[2], d[2]]])
-
-
-def _mean_sq_residual(samples: NDArray[np.float64], radius: float, offset: NDArray[np.float64],
-                      m: NDArray[np.float64]) -> float:
-    res = radius - np.linalg.norm((samples + offset) @ m, axis=1)
-    return float(np.mean(res * res))
 
 
 def _sphere_jacobian(samples: NDArray[np.float64], offset: NDArray[np.float64],
@@ -123,7 +117,8 @@ class FitParams:
 
 def mean_sq_residual(samples: NDArray[np.float64], p: FitParams) -> float:
     """mean((r − |M (s + o)|)²), mG² (calc_mean_squared_residuals)."""
-    return _mean_sq_residual(samples, p.radius, p.offset, p.matrix())
+    res = p.radius - np.linalg.norm((samples + p.offset) @ p.matrix(), axis=1)
+    return float(np.mean(res * res))
 
 
 def _lm_choose(samples: NDArray[np.float64], current: FitParams, fitness: float, lam: list[float],
@@ -295,9 +290,8 @@ class CompassCalibrator:
             self._report = self._make_report()
         # else: BAD_RADIUS / BAD_ORIENTATION already set
 
-    def _mse(self, p: FitParams | None = None) -> float:
-        p = p or self._params
-        return _mean_sq_residual(self._samples, p.radius, p.offset, p.matrix())
+    def _mse(self) -> float:
+        return mean_sq_residual(self._samples, self._params)
 
     def _sphere_step(self, lam: list[float]) -> None:
         self._params, self._fitness = sphere_step(self._samples, self._params, self._fitness, lam)
@@ -449,8 +443,9 @@ class CompassCalibrator:
 class OnboardCalibration:
     """AP_Compass_Calibration: commands, streams, saving and the reboot-required flag.
 
-    ``has_diagonals`` / ``has_scale`` / ``has_orientation_check`` describe the firmware
-    generation (3.6 saves no COMPASS_SCALE and reports no orientation).
+    ``has_scale`` / ``has_orientation_check`` describe the firmware generation (3.6 has no
+    COMPASS_SCALE, no WMM scale factor and no orientation check); DIA/ODI are saved where the
+    parameters exist.
     """
 
     def __init__(self, store: ParamStore, n_compasses: int, *, suffixes: Sequence[str], extern_names: Sequence[str],
