@@ -25,6 +25,8 @@ from gcs_magcal.fit import synthetic as syn
 
 SIZES = (300, 1_000, 10_000, 100_000)
 TARGETS_MS = {1_000: 10.0, 100_000: 300.0}
+#: issue 12's speed target for the default method on the way to a 2-hour flight log
+STRETCH_100K_MS = 60.0
 
 
 def median_ms(x: np.ndarray, repeats: int, **kw) -> float:
@@ -62,15 +64,19 @@ def main() -> None:
             for n, target in TARGETS_MS.items():
                 t = row[SIZES.index(n)]
                 verdicts.append(f"{n:,} samples: {t:.1f} ms ≤ {target:g} ms: **{'met' if t <= target else 'NOT met'}**")
+            t = row[-1]
+            verdicts.append(f"issue 12: 100,000 samples {t:.1f} ms ≤ {STRETCH_100K_MS:g} ms: "
+                            f"**{'met' if t <= STRETCH_100K_MS else 'NOT met'}**")
     yaw = syn.samples(rng, syn.body_directions(rng, 1_000, 20), d * 50 / np.linalg.det(d) ** (1 / 3), b, 0.5)
     t_yaw = median_ms(yaw, args.repeats, field_strength=50.0)
     md.append(f"\nYaw-only (tilt ≤ 20°), 1 000 samples, field strength given (auto tries several models): "
               f"{t_yaw:.1f} ms.\n")
     md.append("Targets (default method `ml`): " + "; ".join(verdicts) + "\n")
     md.append("Above 5 000 samples `ml` iterates (and rejects outliers) on a fixed 5 000-sample subset, then "
-              "polishes on every sample with Levenberg–Marquardt until converged (3 steps on a full sphere, up to "
-              "10 when coverage is thin; its ALS start uses the subsample too); the result equals a full ML "
-              "fit to well below its own uncertainty (1e-10 µT on a full sphere, 3e-5 µT at tilt ≤ 30°). "
+              "polishes on every sample with Levenberg–Marquardt until the cost falls by less than 10⁻³ σ̂² "
+              "(2 steps on a full sphere, up to 10 when coverage is thin; trial steps cost no Jacobian; its ALS "
+              "start uses the subsample too); the result equals a full ML fit to well below its own "
+              "uncertainty (4e-9 µT on a full sphere, 3e-5 µT at tilt ≤ 30°, 1e-4 σ). "
               "The other methods' robust loop refits on every sample each round.\n")
     Path(args.out).write_text("\n".join(md), encoding="utf-8")
     print("\n".join(md[-3:]))

@@ -3,11 +3,12 @@
 Run: python benchmarks/fuzz_replay.py [--cases 10000] [--workers 2] [--seed 0] [--only recordings]
      python benchmarks/fuzz_replay.py --case SOURCE:MUTATION:SEED      (reproduce one case)
 
-Every recording in ``recordings/`` (tlogs, the DataFlash .bin) and in ``../shared/datasets/``
+Every recording in ``recordings/`` (tlogs, DataFlash .bins, the CSV) and in ``../shared/datasets/``
 (tlogs and .bins; the CSVs through ``fit``, a tenth of the cases) is damaged by a seeded
 mutation (see ``tests/fuzz_support.py``: truncation, bit flips, random bursts, inserted garbage,
-zeroed blocks, spliced and duplicated stretches, damaged CSV cells) and run through the real
-entry point, ``gcs_magcal.cli.main([...,"--json"])``, in a pool of worker processes. Each worker
+zeroed blocks, spliced and duplicated stretches, extreme values re-packed into intact records,
+damaged CSV cells) and run through the real entry point, ``gcs_magcal.cli.main([...,"--json"])``,
+in a pool of worker processes. Each worker
 runs its cases in-process (no interpreter start per case), with stdout and stderr captured both
 at the Python level and on the file descriptors.
 

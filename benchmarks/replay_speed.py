@@ -85,13 +85,24 @@ def pymavlink_loop(path: Path) -> dict:
 
 def gcs_magcal_replay(path: Path) -> dict:
     from gcs_magcal.replay import replay
+    from gcs_magcal.session.machine import CalibrationSession
 
+    final = {"s": 0.0}
+    final_fit = CalibrationSession._final_fit
+
+    def timed_final_fit(self: CalibrationSession) -> None:  # the end: fit, rotation check, gate, plan
+        t = time.perf_counter()
+        final_fit(self)
+        final["s"] += time.perf_counter() - t
+
+    CalibrationSession._final_fit = timed_final_fit
     start = time.perf_counter()
     session, _ = replay(path)
     seconds = time.perf_counter() - start
     readings = sum(t.n_readings for t in session.tracks.values()) + sum(session.rejected.values())
     accepted = sum(t.n_samples for t in session.tracks.values())
-    return {"seconds": seconds, "samples": readings, "accepted": accepted, "state": session.state.value,
+    return {"seconds": seconds, "final_s": final["s"], "samples": readings, "accepted": accepted,
+            "state": session.state.value,
             "kept": sum(t.coverage.n_kept for t in session.tracks.values())}
 
 
@@ -134,8 +145,12 @@ def main() -> None:
              f"| pymavlink `recv_match` loop over the magnetometer messages | {base['seconds']:.2f} | "
              f"{base['samples']:,} | {base['peak_rss_mb']:.0f} |\n"
              f"| `gcs_magcal.replay.replay` (read, session, fit, gate, plan) | {ours['seconds']:.2f} | "
-             f"{ours['samples']:,} | {ours['peak_rss_mb']:.0f} |\n\n"
-             f"**Speed-up: {ratio:.1f}×** (target ≥ 20×). Sample counts "
+             f"{ours['samples']:,} | {ours['peak_rss_mb']:.0f} |\n"
+             f"| … of which reading the file and every sample through the session | "
+             f"{ours['seconds'] - ours['final_s']:.2f} | | |\n"
+             f"| … of which the end: final fit, mount-rotation check, gate, plan | {ours['final_s']:.2f} | | |\n\n"
+             f"**Speed-up: {ratio:.1f}×** (target ≥ 20×); reading and session alone: "
+             f"{base['seconds'] / (ours['seconds'] - ours['final_s']):.1f}×. Sample counts "
              f"{'agree' if base['samples'] == ours['samples'] else 'DIFFER'}; the session accepted "
              f"{ours['accepted']:,} of them (the others repeat a timestamp or come before the calibration "
              f"is known) and kept {ours['kept']:,} for the fit; it ended in {ours['state']}.\n")

@@ -3,8 +3,9 @@
 A case is ``SOURCE:MUTATION:SEED``. SOURCE names a recording, ``recordings/<file>`` (this
 repository) or ``datasets/<path>`` (``../shared/datasets``), optionally cut to a window of bytes
 first with ``@START+LENGTH``. The mutation (truncation, bit flips, random bursts, inserted
-garbage, zeroed blocks, spliced and duplicated stretches; for CSVs also damaged cells) is drawn
-from ``random.Random("MUTATION:SEED")``, so a case names the same damaged bytes on every machine.
+garbage, zeroed blocks, spliced and duplicated stretches, extreme values in intact records; for
+CSVs also damaged cells) is drawn from ``random.Random("MUTATION:SEED")``, so a case names the
+same damaged bytes on every machine.
 
 Each case runs through the real entry point, ``gcs_magcal.cli.main``: ``replay FILE --json`` for
 tlogs and DataFlash logs, ``fit FILE --json`` for CSVs. Its outcome is one of

@@ -167,6 +167,17 @@ def test_a_calibration_that_cannot_be_undone_is_unknown_not_a_crash(bad):
         AP.unapply([1.0, 2.0, 3.0], p, 0)
 
 
+def test_non_finite_integer_parameters_are_unset_not_a_crash():
+    """A damaged log's NaN / inf in an integer parameter (found by the fuzz benchmark: ValueError
+    in compass_slots) reads as not set; a NaN COMPASS_MOTCT leaves the un-apply unknown."""
+    p = vehicle_params(0) | {"COMPASS_DEV_ID": float("nan"), "COMPASS_PRIO1_ID": float("inf"),
+                             "COMPASS_ORIENT": float("nan")}
+    slot = next(s for s in AP.compass_slots(p) if s.stream_index == 0)
+    assert slot.device_id == 0 and slot.orientation is None
+    with pytest.raises(CalibrationUnknownError, match="COMPASS_MOTCT"):
+        AP.unapply([1.0, 2.0, 3.0], vehicle_params(0) | {"COMPASS_MOTCT": float("nan")}, 0)
+
+
 def test_compass1_spelling():
     p = {f"COMPASS1_{k}_{a}": v for k, v in (("OFS", 50.0), ("DIA", 1.0), ("ODI", 0.0)) for a in "XYZ"}
     p["COMPASS1_DEV_ID"] = 97539

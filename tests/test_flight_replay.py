@@ -108,3 +108,10 @@ def test_the_simulators_flight_gives_its_own_truth_back(tmp_path: Path):
         ofs = np.array([v for k, v in c["params"].items() if "_OFS" in k])
         want_ofs = np.array([v for k, v in ideal.items() if "OFS" in k])
         assert np.all(np.abs(ofs - want_ofs) < 4 * 10 * np.array(c["offset_std_ut"]) + 3.0)
+
+
+def test_flight_on_a_bench_tumble_is_refused_with_the_reason(capsys: pytest.CaptureFixture[str]):
+    code = main(["replay", str(RECORDINGS / "ardupilot_3compass_tumble.tlog"), "--flight", "--compass", "0"])
+    out = capsys.readouterr().out
+    assert code != 0
+    assert "usable for a flight fit" in out and "angular" in out and "without --flight" in out

@@ -158,3 +158,18 @@ def test_fit(capsys):
     code, text = run(capsys, "fit", str(RECORDINGS / "hmc5883l-full-sphere-slice.csv"))
     assert code == 0, text
     check(text)
+
+
+def test_wrap_keeps_tables_paths_and_labels_whole():
+    from gcs_magcal.report import fit_width, wrap
+
+    table = "    COMPASS_OFS_X          -106.3 → -102\n" + "x" * 80
+    assert fit_width(table) == table  # lines that fit are left exactly as they are
+    path = "/home/pilot/.local/share/gcs-magcal/backups/gcs-magcal-backup-ardupilot-sys1-20261212-060001Z.param"
+    lines = wrap(f"backup of the current values: {path}")
+    assert lines == ["backup of the current values:", f"  {path}"]  # never split, alone to copy
+    lines = wrap(f"error: {path} is not a Mission Planner file", "", "  ")
+    assert lines[0] == f"error: {path}" and lines[1] == "  is not a Mission Planner file"
+    long = "the readings do not lie on one clean ellipsoid " * 4
+    assert all(len(line) <= 80 for line in wrap(long, "  ✗ ", "    "))
+    assert " ".join(" ".join(wrap(long)).split()) == " ".join(long.split())  # no word lost

@@ -21,3 +21,11 @@ def test_quick_start_has_exactly_two_commands():
 def test_ci_runs_the_readme_test_command_verbatim():
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     assert _quick_start_commands()[1] in ci
+
+
+def test_readme_stays_short_and_points_to_every_docs_page():
+    # the README is the short path a pilot follows; reference material lives in docs/ (issue 14)
+    text = (ROOT / "README.md").read_text()
+    assert len(text.splitlines()) <= 220
+    unlinked = [p.name for p in sorted((ROOT / "docs").glob("*.md")) if f"(docs/{p.name})" not in text]
+    assert not unlinked, f"README.md does not link to {unlinked}"

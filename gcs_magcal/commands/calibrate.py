@@ -5,6 +5,8 @@ vehicle, fit, show the report (per compass: heading error before → after, resi
 uncertainty, the parameter plan old → new), ask yes/no on the terminal (``--yes`` for unattended
 use), write with echo checks and rollback, verify. ``--onboard`` also runs the autopilot's own
 calibrator on the same motion (``session.onboard_driver``) and lets the pilot keep either result.
+``--flight`` collects during a flight instead (``session.flight_live``: the flight coach, the
+flight fit with its motor term) and writes only after the vehicle has disarmed.
 Every session is a tlog under the sessions folder (``$GCS_MAGCAL_SESSIONS_DIR``, default
 ``~/.local/share/gcs-magcal/sessions``).
 """
@@ -48,6 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--onboard", action="store_true",
                         help="also run the autopilot's own calibrator on the same motion and show both results; "
                              "then keep the onboard one, upload ours, or neither (docs/onboard.md)")
+    parser.add_argument("--flight", action="store_true",
+                        help="collect during a flight (attitude, GPS, battery current) and fit the offsets, "
+                             "matrix and motor compensation; writes only once the vehicle is disarmed "
+                             "(docs/flight.md)")
     parser.add_argument("--sessions-dir", type=Path, metavar="DIR",
                         help="where session folders (tlog, report) go (default ~/.local/share/gcs-magcal/sessions)")
     parser.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
@@ -55,18 +61,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from gcs_magcal.errors import InputError
     from gcs_magcal.report import fit_width
     from gcs_magcal.session.runner import LiveOptions, SessionRunner
 
+    if args.flight and (args.onboard or args.heavy or args.resume is not None):
+        raise InputError("--flight cannot be combined with --onboard, --heavy or --resume",
+                         hint="calibrate from one flight with --flight alone (or replay its tlog with --flight)")
     key = signing_key(args)
     export_param, export_qgc = export_paths(args)
     config = session_config(args)
     if args.onboard:
         config = dataclasses.replace(config, onboard=True)
+    if args.flight:  # the sphere fit's live refits mean nothing on a flight: the flight fit runs at the end
+        config = dataclasses.replace(config, live_fit=False)
     options = LiveOptions(url=args.url, baud=args.baud, sysid=args.sysid, config=config, yes=args.yes,
                           resume=args.resume, sessions_dir=args.sessions_dir, rerun=args.rerun,
                           rerun_save=Path(args.rerun_save) if args.rerun_save else None, backend=args.backend,
-                          signing_key=key, export_param=export_param, export_qgc=export_qgc, onboard=args.onboard)
+                          signing_key=key, export_param=export_param, export_qgc=export_qgc, onboard=args.onboard,
+                          flight=args.flight)
     runner = SessionRunner(options, out=human_stream(args), views=terminal_views(args))
     result = runner.run()
     closing = f"session saved in {result.folder}"

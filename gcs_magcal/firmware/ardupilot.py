@@ -47,6 +47,7 @@ from gcs_magcal.firmware.base import (
     as_rows,
     decode_device_id,
     float32,
+    int_param,
     quantize_int16_mg,
     symmetric_matrix,
 )
@@ -127,17 +128,17 @@ class ArduPilotFirmware(FirmwareBase):
         slots = []
         for i, inst in self._instances.items():
             n = self.names(params, i)
-            dev = int(params.get(n["device_id"]) or 0)
+            dev = int_param(params.get(n["device_id"]))
             # no COMPASS_DEV_IDn on this firmware: the set exists when its offsets do
             exists = dev != 0 or (self.absent(n["device_id"]) and not any(map(self.absent, n["offset"])))
             use = params.get(n["use"])
             ext = params.get(n["external"])
             orient = params.get(n["orientation"])
-            prio_id = params.get(n["priority_id"])
+            prio_id = int_param(params.get(n["priority_id"]), None)
             notes = []
-            if prio_id is not None and int(prio_id) != 0 and int(prio_id) != dev:
+            if prio_id is not None and prio_id != 0 and prio_id != dev:
                 notes.append(
-                    f"{n['priority_id']} = {int(prio_id)} but {n['device_id']} = {dev}: priorities change at "
+                    f"{n['priority_id']} = {prio_id} but {n['device_id']} = {dev}: priorities change at "
                     "reboot, so this stream may not be the compass the priority list names"
                 )
             slots.append(
@@ -150,7 +151,7 @@ class ArduPilotFirmware(FirmwareBase):
                     present=exists,
                     enabled=exists and (use is None or use != 0) and (enable is None or enable != 0),
                     external=None if ext is None else ext != 0,
-                    orientation=None if orient is None else int(orient),
+                    orientation=int_param(orient, None),
                     priority=i,
                     names=n,
                     notes=tuple(notes),
@@ -215,12 +216,15 @@ class ArduPilotFirmware(FirmwareBase):
     ) -> NDArray[np.float64]:
         motor = motor or MotorState()
         g = self.profile.globals
-        if stream_index == 0 and int(params.get(g["per_motor_enable"]) or 0) != 0 and motor.armed:
+        if stream_index == 0 and int_param(params.get(g["per_motor_enable"])) != 0 and motor.armed:
             raise CalibrationUnknownError(
                 "per-motor compass compensation (COMPASS_PMOT_EN) is active while armed: its term is unknown",
                 hint="calibrate disarmed",
             )
-        motct = int(params.get(g["motor_comp_type"]) or 0)
+        motct_value = params.get(g["motor_comp_type"])
+        motct = int_param(motct_value)
+        if motct_value is not None and not np.isfinite(motct_value):
+            raise CalibrationUnknownError(f"COMPASS_MOTCT = {motct_value} is not a compensation type gcs-magcal knows")
         if motct == 0:
             return np.zeros(3)
         mot = self._values(params, n["motor"], _IDENTITY["motor"])

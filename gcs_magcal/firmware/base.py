@@ -459,6 +459,12 @@ class _Either:
         return name in self._a or name in self._b
 
 
+def int_param(value: float | None, default: int | None = 0) -> int | None:
+    """An integer parameter's value (device id, priority, orientation, type); ``default`` when it
+    is missing or not a finite number (only a damaged log holds one: the firmware stores ints)."""
+    return default if value is None or not np.isfinite(value) else int(value)
+
+
 def float32(value: float) -> float:
     """The value as the firmware stores it (IEEE single), back as a Python float (no −0.0)."""
     return float(np.float32(value)) + 0.0

@@ -467,7 +467,7 @@ class RecordWindow:
         return self.base + (int(self.starts[-1] + self.lengths[-1]) if len(self.starts) else 0)
 
 
-def walk_windows(buf: np.ndarray, stats: WalkStats, window_bytes: int = 1 << 24) -> Iterable[RecordWindow]:
+def walk_windows(buf: np.ndarray, stats: WalkStats, window_bytes: int = 1 << 22) -> Iterable[RecordWindow]:
     """:func:`walk_records` over consecutive stretches of ``buf``, so memory stays bounded.
 
     Each stretch starts where the previous one's last complete record ended (a record cut by

@@ -38,6 +38,8 @@ FLIGHT_CLIMB_M = 3.0
 FLIGHT_TILT_DEG = 0.0
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 _MAV_TYPE_GCS = 6
+#: fewer usable samples than this: not a flight the fit can use
+_MIN_FLIGHT_SAMPLES = 50
 
 
 @dataclass
@@ -253,6 +255,12 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
         outside = ~motor.covers(t) & mask
         counts["no motor input"] = int(outside.sum())
         mask &= ~outside
+    if mask.sum() < _MIN_FLIGHT_SAMPLES:
+        left = ", ".join(f"{v} {k}" for k, v in counts.items() if v) or "none"
+        raise InputError(f"only {int(mask.sum())} of {len(t)} samples are usable for a flight fit "
+                         f"(left out: {left})",
+                         hint="--flight needs a flight: above 3 m, turning slower than 30°/s; for a "
+                              "calibration on the ground use replay without --flight")
     raw_m, down_m, t_m = raw[mask], down[mask], t[mask]
     yaw_m = np.arctan2(rot[mask, 1, 0], rot[mask, 0, 0])  # for the advice only, never the fit
     roll_m = np.arctan2(rot[mask, 2, 1], rot[mask, 2, 2])
@@ -369,9 +377,14 @@ def flight_summary(ff: FlightFit) -> dict[str, Any]:
 def calibrate_flight(session: Any, recording: Any) -> dict[str, Any]:
     """Replace a replayed session's judgement with the flight fits (``replay --flight``);
     returns the report's ``flight`` entry (the vehicle state read, per compass what was used)."""
+    return calibrate_from_state(session, read_vehicle_state(recording))
+
+
+def calibrate_from_state(session: Any, state: VehicleState) -> dict[str, Any]:
+    """:func:`calibrate_flight` with the vehicle state given (``calibrate --flight`` follows it
+    live: :class:`gcs_magcal.session.flight_live.FlightWatch`)."""
     from gcs_magcal.errors import InputError
 
-    state = read_vehicle_state(recording)
     kind = motor_kind(session.firmware.name, session.params, state)
     fits: dict[int, FlightFit] = {}
     errors: dict[int, str] = {}
@@ -382,7 +395,7 @@ def calibrate_flight(session: Any, recording: Any) -> dict[str, Any]:
         try:
             fits[index] = fit_flight(session, state, index, kind=kind)
         except InputError as err:  # FitError is one: a refusal with its reason
-            errors[index] = str(err)
+            errors[index] = f"{err}: {err.hint}" if err.hint else str(err)
     judge_flight(session, fits, errors)
     return {"is_flight": state.is_flight, "climbed_m": round(state.climbed_m, 1), "motor_input": kind,
             "compasses": {str(i): flight_summary(f) for i, f in fits.items()}}

@@ -194,6 +194,9 @@ class CalibrationSession:
 
         self.onboard = OnboardLog()  # the autopilot's own calibrator, as seen on the link
         self.covered_at_us: int | None = None  # --onboard: when the coach was satisfied, still waiting
+        #: replaces the final fit, rotation check and gate on entering FIT (calibrate --flight:
+        #: session.flight.calibrate_from_state); it fills ``outcomes`` and ``plan``
+        self.final_judge: Callable[[CalibrationSession], None] | None = None
         self.failure: ev.Failed | None = None
         self.upload_result: ev.UploadFinished | None = None
         self.verify_result: ev.VerifyFinished | None = None
@@ -713,6 +716,10 @@ class CalibrationSession:
                 track.silent = True
         self._bind_slots()
         self.fits, self.fit_errors = {}, {}
+        if self.final_judge is not None:  # calibrate --flight: the flight fit and its gate instead
+            self.final_judge(self)
+            self._go(State.REVIEW, self._gate_summary())
+            return
         for index, track in sorted(self.tracks.items()):
             if track.silent:
                 continue
@@ -729,8 +736,10 @@ class CalibrationSession:
             self.fits[index] = result
         self._check_rotations()
         self._judge()
-        n_ok = sum(o.accepted for o in self.outcomes)
-        self._go(State.REVIEW, f"{n_ok} of {len(self.outcomes)} compasses passed the gate")
+        self._go(State.REVIEW, self._gate_summary())
+
+    def _gate_summary(self) -> str:
+        return f"{sum(o.accepted for o in self.outcomes)} of {len(self.outcomes)} compasses passed the gate"
 
     def _check_rotations(self) -> None:
         """Check every fitted compass's mount rotation against the attitude (rotation_check).

@@ -68,6 +68,7 @@ class LiveOptions:
     export_param: Path | None = None  # write the accepted plan as a Mission Planner .param file
     export_qgc: Path | None = None  # … and/or as a QGroundControl .params file
     onboard: bool = False  # --onboard: run the autopilot's own calibrator beside our fit
+    flight: bool = False  # --flight: collect during a flight, fit with the motor term, write once disarmed
 
 
 @dataclass
@@ -97,8 +98,9 @@ def ask_yes_no(question: str, stream_in: IO[str] | None = None, stream_out: IO[s
 
 
 class Ticker:
-    """Says how a slow step is going, once a second, from a helper thread (the step itself keeps
-    the main thread, so Ctrl-C still reaches it). Silent for steps shorter than a second."""
+    """Says how a slow step is going, at most once a second and only when that changed, from a
+    helper thread (the step itself keeps the main thread, so Ctrl-C still reaches it). Silent
+    for steps shorter than a second."""
 
     def __init__(self, stream: IO[str], text: Callable[[], str], every_s: float = 1.0) -> None:
         self._stream, self._text, self._every_s = stream, text, every_s
@@ -106,8 +108,12 @@ class Ticker:
         self._thread = threading.Thread(target=self._run, name="progress", daemon=True)
 
     def _run(self) -> None:
+        said = ""
         while not self._stop.wait(self._every_s):
-            print(self._text(), file=self._stream, flush=True)
+            text = self._text()
+            if text != said:  # a stalled step says nothing new: no line a second repeating it
+                print(fit_width(text), file=self._stream, flush=True)
+                said = text
 
     def __enter__(self) -> Ticker:
         self._thread.start()
@@ -152,6 +158,8 @@ class SessionRunner:
         self._chain: list[Path] = []  # --resume: every earlier session's tlog, oldest first
         self._resumed: list[Path] = []  # those of them re-read (all, unless the coach was satisfied early)
         self._exported: dict[str, str] = {}  # export kind → file written
+        self.flight: Any = None  # --flight: session.flight_live.FlightWatch while collecting
+        self._flight_entry: dict[str, Any] | None = None  # --flight: the report's "flight" entry
 
     # -- the whole run -----------------------------------------------------------------------
     def run(self) -> SessionResult:
@@ -235,7 +243,7 @@ class SessionRunner:
                               heartbeat_timeout_s=o.heartbeat_timeout_s, tlog_path=self.tlog, backend=o.backend)
         firmware = self.link.firmware
         coach_factory = None
-        if o.coach:
+        if o.coach and not o.flight:  # a flight has its own coach (coach_flight), on the runner
             coach_factory = coach_factory_for(o.config)
         self.session = CalibrationSession(firmware, config=o.config, coach_factory=coach_factory)
         self.session.observers.append(self._on_transition)
@@ -306,6 +314,10 @@ class SessionRunner:
         rates = {msg_id: self.options.rate_hz for msg_id in firmware.mag_message_ids.values()}
         rates[AUX_MESSAGE_IDS["ATTITUDE_QUATERNION"]] = 10.0
         rates[AUX_MESSAGE_IDS["GLOBAL_POSITION_INT"]] = 1.0
+        if self.options.flight:  # current, throttle, height and roll/pitch for the flight fit
+            from gcs_magcal.session.flight_live import FLIGHT_STREAM_RATES_HZ
+
+            rates.update(dict(FLIGHT_STREAM_RATES_HZ.values()))
         if firmware.name == "px4":
             rates[AUX_MESSAGE_IDS["MAG_CAL_REPORT"]] = 1.0  # says which sensor sits in which CAL_MAG slot
         elif self.options.onboard:  # ArduPilot's calibrator speaks only through these
@@ -329,7 +341,14 @@ class SessionRunner:
             self.say(self.rerun.message)
         source = MessageEvents(session.firmware, MagDecoder(session.firmware, session.params),
                                target_system=self.link.target_system)
-        with self.link.subscribe(message_types(session.firmware), maxsize=50_000, any_system=True) as sub:
+        types = message_types(session.firmware)
+        if self.options.flight:
+            from gcs_magcal.session.flight_live import FLIGHT_TYPES, FlightWatch
+
+            self.flight = FlightWatch(session.firmware.name, session.params)
+            types |= FLIGHT_TYPES
+            session.final_judge = self._judge_flight
+        with self.link.subscribe(types, maxsize=50_000, any_system=True) as sub:
             self._request_streams()
             if self.options.onboard:
                 self.onboard = OnboardDriver(self.link, session, say=self.say)
@@ -359,6 +378,10 @@ class SessionRunner:
                     if self._live_start_us is None and isinstance(event, ev.SampleEvent):
                         self._live_start_us = int(event.sample.time_us)
                     session.handle(event)
+                if self.flight is not None and msg.get_srcSystem() == self.link.target_system:
+                    self.flight.observe(msg, source.time_us)
+                    if (why := self.flight.stop_reason()) is not None and session.state is State.COLLECT:
+                        session.handle(ev.StopCollect(why))
                 if self.onboard is not None:
                     self.onboard.update()
                     if self.onboard.overdue() and session.state is State.COLLECT:
@@ -378,6 +401,13 @@ class SessionRunner:
                 if self._enter_pressed():
                     session.handle(ev.StopCollect("the pilot pressed Enter"))
         self._publish()
+
+    def _judge_flight(self, session: CalibrationSession) -> None:
+        """--flight: the flight fit (motor term included) and its gate, on the state followed live."""
+        from gcs_magcal.session.flight import calibrate_from_state
+
+        assert self.flight is not None
+        self._flight_entry = calibrate_from_state(session, self.flight.state())
 
     def _stdin_is_tty(self) -> bool:
         try:
@@ -405,18 +435,21 @@ class SessionRunner:
         session = self.session
         assert session is not None
         compasses = []
+        flight_advice = None if self.flight is None else self.flight.coach.advice()
         for index, track in sorted(session.tracks.items()):
             field_ut = None
             if track.raw and track.fit is not None:
                 field_ut = float(np.linalg.norm(track.fit.calibration.correct(track.raw[-1])))
-            status = compass_status(index, track.coverage, track.fit, track.advice, device_id=track.device_id,
+            advice = track.advice if flight_advice is None else flight_advice
+            status = compass_status(index, track.coverage, track.fit, advice, device_id=track.device_id,
                                     label=f"compass {index}", rate_hz=track.rate_hz(), field_ut=field_ut,
                                     silent=track.silent)
             compasses.append(status)
         start, now = self._live_start_us, session.last_time_us
         elapsed = 0.0 if start is None or now is None else max(0.0, (now - start) * 1e-6)  # vehicle time
         q = None if session.attitude_q is None else tuple(float(v) for v in session.attitude_q)
-        return LiveStatus(state=session.state.value, compasses=tuple(compasses), advice=session.lead_advice(),
+        advice = session.lead_advice() if flight_advice is None else flight_advice
+        return LiveStatus(state=session.state.value, compasses=tuple(compasses), advice=advice,
                           attitude_q=q, elapsed_s=elapsed, autopilot=session.firmware.name, message=self._message)
 
     def _publish(self) -> None:
@@ -551,6 +584,10 @@ class SessionRunner:
 
         session = self.session
         assert session is not None
+        if self.options.flight:
+            from gcs_magcal.session.flight_live import wait_for_disarm
+
+            wait_for_disarm(self.link, self.say)
         self.say("writing parameters …")
         # the session's mapping may since have been bound to this vehicle's device ids (PX4 slots)
         self.link.firmware = session.firmware
@@ -662,6 +699,8 @@ class SessionRunner:
             extra["error"] = session.failure.reason
         if self.onboard is not None:
             extra["onboard_run"] = self.onboard.to_dict()
+        if self._flight_entry is not None:
+            extra["flight"] = self._flight_entry
         uploaded = self._write_report is not None and self._write_report.ok and not (
             session.state is State.FAILED and self._interrupted)
         verified = session.verify_result is not None and session.verify_result.ok

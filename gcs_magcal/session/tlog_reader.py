@@ -1,7 +1,7 @@
 """Telemetry logs (this tool's sessions, Mission Planner, QGroundControl, MAVProxy) → session events.
 
 The fast reader never decodes a frame it does not need. The file is memory-mapped and walked in
-stretches of 16 MB (:func:`gcs_magcal.link.tlog.walk_windows`, so memory stays bounded); the
+stretches of 4 MB (:func:`gcs_magcal.link.tlog.walk_windows`, so memory stays bounded); the
 message id and system id of every record come from its header bytes. Then:
 
 * the magnetometer messages and the frequent state messages (attitude, position, HEARTBEAT,
@@ -203,7 +203,9 @@ class _Reader:
         rows = self._bulk_rows(frames, target)
         code = rows["code"]
         clocked = np.flatnonzero((code == _SAMPLE) | (code == _ATTITUDE))  # what sets the vehicle's clock
-        singles = np.flatnonzero(np.isin(window.msgid, self.one_ids))
+        # MessageEvents ignores another system's messages but a command to the vehicle: not decoded
+        singles = np.flatnonzero(np.isin(window.msgid, self.one_ids)
+                                 & ((window.sysid == target) | (window.msgid == _msg_id("COMMAND_LONG"))))
         # bulk rows before each single message (rows are sorted by file offset)
         cuts = np.searchsorted(rows["offset"], window.starts[singles] + window.base).tolist()
         decoder_ids = {_msg_id(m) for m in DECODER_TYPES if hasattr(mavlink2, f"MAVLINK_MSG_ID_{m}")}
