@@ -13,7 +13,7 @@ runs its cases in-process (no interpreter start per case), with stdout and stder
 at the Python level and on the file descriptors.
 
 A case is a **hang** when it has used more than ``--timeout`` (20) s of CPU, or ``--wall-timeout``
-(120) s of wall-clock time (a blocked read uses no CPU; a shared machine stretches wall time). The
+(300) s of wall-clock time (a blocked read uses no CPU; a shared machine stretches wall time). The
 watchdog is the parent process: it kills the worker and starts a new one, so a hang inside C
 code is caught too. A worker that dies (a segfault, the memory limit) is a **crash**.
 
@@ -28,6 +28,7 @@ import json
 import os
 import re
 import selectors
+import signal
 import statistics
 import subprocess
 import sys
@@ -69,6 +70,7 @@ def worker_main() -> None:
     import resource
 
     resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT_BYTES, MEMORY_LIMIT_BYTES))
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the parent, which ends the workers
     reply = os.fdopen(os.dup(1), "w", buffering=1)
     workdir = Path(tempfile.mkdtemp(prefix="fuzz_worker_"))
     reply.write("ready\n")
@@ -131,6 +133,12 @@ def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_
     done: list[Outcome] = []
     t0 = time.perf_counter()
     shown = 0
+    stop: list[int] = []
+
+    def stop_soon(signum, frame) -> None:  # Ctrl-C / kill: keep what is done, write the results
+        stop.append(signum)
+
+    previous = {sig: signal.signal(sig, stop_soon) for sig in (signal.SIGINT, signal.SIGTERM)}
     sink = jsonl.open("w", encoding="utf-8") if jsonl else None
 
     def finish(outcome: Outcome) -> None:
@@ -147,7 +155,7 @@ def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_
         sel.register(fresh.proc.stdout, selectors.EVENT_READ, fresh)
 
     try:
-        while pending or any(w.case for w in pool):
+        while (pending or any(w.case for w in pool)) and not stop:
             for w in pool:
                 if w.case is None and pending:
                     w.start(pending.pop())
@@ -180,6 +188,8 @@ def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_
                 print(f"\r{len(done)}/{len(all_cases)} cases, {dict(counts)}, {elapsed:.0f} s, ETA {eta:.0f} s   ",
                       end="", file=sys.stderr, flush=True)
     finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         for w in pool:
             w.stop()
         if sink:
@@ -229,7 +239,7 @@ def _quantile(values: list[float], q: float) -> float:
 
 
 def write_results(path: Path, command: str, outcomes: list[Outcome], sources: list, workers: int,
-                  timeout_s: float, wall_timeout_s: float, wall_s: float) -> None:
+                  timeout_s: float, wall_timeout_s: float, wall_s: float | None, requested: int) -> None:
     counts = Counter(o.verdict for o in outcomes)
     by_src: dict[str, Counter] = defaultdict(Counter)
     by_mut: dict[str, Counter] = defaultdict(Counter)
@@ -241,9 +251,11 @@ def write_results(path: Path, command: str, outcomes: list[Outcome], sources: li
     cpus = [o.cpu_seconds for o in outcomes if o.verdict != "hang"]
     ok = counts["crash"] == 0 and counts["hang"] == 0 and counts["unclear"] == 0
     lines = [header("Fuzzed recordings through replay / fit", command)]
+    stopped = f" (stopped after {len(outcomes)} of the {requested} asked for)" if len(outcomes) < requested else ""
+    took = f"{wall_s:.0f} s in all" if wall_s is not None else "time in all not recorded"
     lines += [
-        f"{len(outcomes)} damaged recordings from {len(sources)} sources, {workers} worker processes, "
-        f"{wall_s:.0f} s in all. Hang: more than {timeout_s:.0f} s CPU or {wall_timeout_s:.0f} s wall.",
+        f"{len(outcomes)} damaged recordings{stopped} from {len(sources)} sources, {workers} worker processes, "
+        f"{took}. Hang: more than {timeout_s:.0f} s CPU or {wall_timeout_s:.0f} s wall.",
         "",
         f"Per case (wall, in-process): mean {statistics.fmean(secs) if secs else 0:.2f} s, "
         f"median {_quantile(secs, 0.5):.2f} s, p95 {_quantile(secs, 0.95):.2f} s, max {max(secs, default=0):.2f} s; "
@@ -307,14 +319,16 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--seed", type=int, default=0, help="picks the cases (default 0)")
     parser.add_argument("--timeout", type=float, default=20.0, help="CPU seconds before a case is a hang")
-    parser.add_argument("--wall-timeout", type=float, default=120.0,
-                        help="wall-clock seconds before a case is a hang (a shared machine is slow; default 120)")
+    parser.add_argument("--wall-timeout", type=float, default=300.0,
+                        help="wall-clock seconds before a case is a hang (a shared machine is slow; default 300)")
     parser.add_argument("--only", choices=("recordings", "datasets"), help="one of the two source folders")
     parser.add_argument("--case", metavar="SRC:MUTATION:SEED", help="reproduce one case and print its traceback")
     parser.add_argument("--keep", type=Path, default=Path(tempfile.gettempdir()) / "fuzz_case",
                         help="with --case: folder for the damaged file (default /tmp/fuzz_case)")
     parser.add_argument("--out", type=Path, default=RESULTS, help="results file")
     parser.add_argument("--jsonl", type=Path, help="also write every outcome as one JSON line, as it comes")
+    parser.add_argument("--from-jsonl", type=Path, metavar="FILE",
+                        help="write the results from the outcomes of an earlier (e.g. stopped) run's --jsonl")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -329,12 +343,17 @@ def main() -> int:
         sources += recording_sources(SHARED_DATASETS, "datasets")
     todo = cases(sources, args.cases, seed=args.seed)
     t0 = time.perf_counter()
-    outcomes = run_pool(todo, args.workers, args.timeout, args.wall_timeout, jsonl=args.jsonl)
-    wall = time.perf_counter() - t0
+    if args.from_jsonl:
+        outcomes = [Outcome(**json.loads(line)) for line in args.from_jsonl.read_text().splitlines() if line]
+        wall = None
+    else:
+        outcomes = run_pool(todo, args.workers, args.timeout, args.wall_timeout, jsonl=args.jsonl)
+        wall = time.perf_counter() - t0
     command = "python benchmarks/fuzz_replay.py " + " ".join(sys.argv[1:])
-    write_results(args.out, command.strip(), outcomes, sources, args.workers, args.timeout, args.wall_timeout, wall)
+    write_results(args.out, command.strip(), outcomes, sources, args.workers, args.timeout, args.wall_timeout, wall,
+                  len(todo))
     counts = Counter(o.verdict for o in outcomes)
-    print(f"{dict(counts)} in {wall:.0f} s; results in {args.out}")
+    print(f"{dict(counts)} in {wall or 0:.0f} s; results in {args.out}")
     return 0 if counts["crash"] == counts["hang"] == 0 else 1
 
 

@@ -92,6 +92,7 @@ def main() -> int:
     parser.add_argument("--speed", type=float, default=10.0, help="simulator speed-up (default 10)")
     parser.add_argument("--max-collect", type=float, default=240.0, help="vehicle seconds per run at most")
     parser.add_argument("--autopilot", choices=("ardupilot", "px4"), action="append")
+    parser.add_argument("--out", type=Path, default=RESULTS, help=f"results file (default {RESULTS.name})")
     args = parser.parse_args()
     os.environ.setdefault("RERUN_ANALYTICS", "false")
     scratch = Path(tempfile.mkdtemp(prefix="onboard-bench-"))
@@ -123,8 +124,8 @@ def main() -> int:
                              f"{_stats([r[f'{key}_deg'] for r in rows])} | {have} / {len(rows)} | {wall:.0f} |")
             statuses = sorted({str(r["onboard_status"]) for r in rows})
             lines.append(f"| | | onboard status seen: {', '.join(statuses)} | | | | |")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
     print("\n".join(lines))
     return 0
 

@@ -153,7 +153,10 @@ def main() -> None:
              f"{base['seconds'] / (ours['seconds'] - ours['final_s']):.1f}×. Sample counts "
              f"{'agree' if base['samples'] == ours['samples'] else 'DIFFER'}; the session accepted "
              f"{ours['accepted']:,} of them (the others repeat a timestamp or come before the calibration "
-             f"is known) and kept {ours['kept']:,} for the fit; it ended in {ours['state']}.\n")
+             f"is known) and kept {ours['kept']:,} for the fit; it ended in {ours['state']}.\n\n"
+             "The reader walks the file in 4 MB stretches; its peak RSS counts the memory-mapped file's pages "
+             "(file-backed, given back under pressure) and the session's own per-sample records (every "
+             "accepted sample with its time, every attitude, for the fit and the mount-rotation check).\n")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(text)
     print(text)

@@ -140,6 +140,38 @@ def display_cells_of(vectors: ArrayLike) -> NDArray[np.int64]:
     return out
 
 
+def even_rows(sections: ArrayLike, *, max_rows: int | None = None, spread: float = 3.0) -> NDArray[np.int64]:
+    """Indices (ascending) of the samples to fit on, given each one's section: every sample,
+    except that no section keeps more than ``spread`` times the median count of the lit sections,
+    nor more than the cap that keeps the total within ``max_rows``; a crowded section keeps
+    samples evenly spaced in arrival order. Samples without a section (−1) are left out.
+
+    The ML fit is unbiased however unevenly the sphere is sampled, and every sample lowers its
+    variance, so nothing is dropped where the motion was even; the cap only stops one region
+    (a vehicle held still, a pose the pilot lingered in) from outweighing the rest, where an
+    unmodelled error there (a slow drift, a nearby disturbance) would otherwise steer the fit.
+    """
+    sec = np.asarray(sections, dtype=np.int64).reshape(-1)
+    counts = np.bincount(sec[sec >= 0], minlength=NUM_SECTIONS)
+    lit = counts[counts > 0]
+    if not len(lit):
+        return np.empty(0, dtype=np.int64)
+    cap = max(1, int(spread * float(np.median(lit))))
+    if max_rows is not None and np.minimum(counts, cap).sum() > max_rows:
+        low, high = 1, cap  # the largest cap whose total fits: Σ min(counts, c) grows with c
+        while low < high:
+            mid = (low + high + 1) // 2
+            low, high = (mid, high) if np.minimum(counts, mid).sum() <= max_rows else (low, mid - 1)
+        cap = low
+    order = np.argsort(sec, kind="stable")
+    starts = np.searchsorted(sec[order], np.arange(NUM_SECTIONS))
+    picked = []
+    for s in np.flatnonzero(counts):
+        rows = order[starts[s]:starts[s] + counts[s]]
+        picked.append(rows if counts[s] <= cap else rows[np.linspace(0, counts[s] - 1, cap).round().astype(np.int64)])
+    return np.sort(np.concatenate(picked))
+
+
 def mask_to_bytes(mask: ArrayLike) -> bytes:
     """80 bools → MAG_CAL_PROGRESS.completion_mask: bit ``s % 8`` of byte ``s // 8``."""
     m = np.asarray(mask, dtype=bool).reshape(NUM_SECTIONS)

@@ -217,9 +217,10 @@ def test_compass_slots_inventory():
 
 
 def test_decode_messages_units_and_instances():
-    assert AP.decode(raw_imu(123, (2500, -1200, 4000))) == (0, pytest.approx([250.0, -120.0, 400.0]))
+    # int16 counts truncated toward zero: n + ½·sign(n) mG
+    assert AP.decode(raw_imu(123, (2500, -1200, 4000))) == (0, pytest.approx([250.05, -120.05, 400.05]))
     idx, field = AP.decode(scaled_imu(3, 42, (1, 2, 3)))
-    assert idx == 2 and np.allclose(field, [0.1, 0.2, 0.3])
+    assert idx == 2 and np.allclose(field, [0.15, 0.25, 0.35])
     assert AP.decode(scaled_imu(1, 42, (1, 2, 3))) is None  # SCALED_IMU is not an ArduPilot compass stream
     assert AP.decode(raw_imu(5, (0, 0, 0))) is None  # no compass
     assert AP.message_time_us(scaled_imu(2, 42, (1, 2, 3))) == 42_000

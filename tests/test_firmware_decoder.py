@@ -48,7 +48,7 @@ def test_samples_between_a_write_and_its_echo_are_flagged():
     assert dec.decode(raw_imu(40, (100, 200, 300))).calibration_known  # another compass is unaffected
     dec.decode(param_value("COMPASS_OFS2_X", 50.0))
     s = dec.decode(scaled_imu(2, 50, (150, 200, 300)))
-    assert s.calibration_known and np.allclose(s.raw_ut, [10.0, 20.0, 30.0])
+    assert s.calibration_known and np.allclose(s.raw_ut, [10.05, 20.05, 30.05])  # counts truncated: n + ½
 
 
 def test_unknown_before_parameters_are_read():
@@ -80,7 +80,7 @@ def test_px4_samples_are_raw_and_known():
     dec = MagDecoder(fw, {})
     s = dec.decode(scaled_imu(1, 250, (2197, -1000, 4000)))
     assert s.calibration_known and s.instance == 0 and s.time_us == 250_000
-    assert np.allclose(s.raw_ut, [219.7, -100.0, 400.0])
+    assert np.allclose(s.raw_ut, [219.75, -100.05, 400.05])  # n + ½·sign(n) mG
     import struct
 
     wire = struct.unpack("<f", struct.pack("<i", 197388))[0]

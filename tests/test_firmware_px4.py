@@ -106,7 +106,7 @@ def test_without_device_ids_the_slot_is_assumed():
 
 def test_decode_scaled_imu_is_raw_in_ut():
     idx, field = PX4.decode(scaled_imu(2, 1500, (2197, -1000, 4000)))
-    assert idx == 1 and np.allclose(field, [219.7, -100.0, 400.0])
+    assert idx == 1 and np.allclose(field, [219.75, -100.05, 400.05])  # truncated counts: n + ½·sign(n) mG
     assert PX4.decode(scaled_imu(1, 1, (1, 2, 3)))[0] == 0
     assert PX4.message_time_us(scaled_imu(3, 1500, (1, 2, 3))) == 1_500_000
 

@@ -92,3 +92,33 @@ def test_a_calibration_written_mid_log_splits_the_batches(tmp_path):
 def test_resume_reads_single_events():
     recording = scan(RECORDINGS / "px4_2compass_tumble.tlog")
     assert not any(isinstance(e, ev.SampleBatch) for e in single_events(recording))
+
+
+def test_a_non_finite_attitude_is_dropped_without_a_warning(tmp_path):
+    """Fuzz case R4: an ATTITUDE with an infinite roll printed numpy's RuntimeWarning."""
+    import warnings
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from gcs_magcal.link.tlog import _message_ids, _read_buffer, walk_records
+
+    source = RECORDINGS / "px4_2compass_tumble.tlog"
+    buf = _read_buffer(source)
+    starts, lengths, _ = walk_records(buf)
+    _, msgid = _message_ids(buf, starts)
+    records = [buf[s - 8:s + n].tobytes() for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)]
+    k = int(np.flatnonzero(msgid == mavlink2.MAVLINK_MSG_ID_ATTITUDE)[len(records) // 10 % 50])
+    parser = mavlink2.MAVLink(None)
+    old = parser.decode(bytearray(records[k][8:]))
+    mav = mavlink2.MAVLink(None, srcSystem=old.get_srcSystem(), srcComponent=old.get_srcComponent())
+    bad = mav.attitude_encode(old.time_boot_ms, float("inf"), old.pitch, old.yaw, 0, 0, 0).pack(mav)
+    path = tmp_path / "inf.tlog"
+    path.write_bytes(b"".join(records[:k]) + records[k][:8] + bad + b"".join(records[k + 1:]))
+    recording = scan(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fast = list(_flat(tlog_reader.events(recording)))
+    slow = list(tlog_reader.reference_events(recording))
+    assert len(fast) == len(slow)
+    for a, b in zip(fast, slow, strict=True):
+        _same(a, b)

@@ -8,6 +8,12 @@ toward each target attitude (``SimVehicle.set_target_attitude``) exactly as a pe
 screen. Then fit, gate, upload (``--yes``), verify, and the result beside the simulator's truth.
 The simulator runs ``--speed`` times faster than real time (default 4) so the demo takes well
 under two minutes; every timestamp is the vehicle's, so nothing else changes.
+
+``--flight``: the simulated vehicle flies its scripted flight instead (``motion="flight"``:
+take-off, box, banked figure eight, climb, descent, landing; compass interference proportional to
+the battery current) and the tool runs ``calibrate --flight`` on it: the flight coach on screen,
+the flight fit with its motor term, the write once the vehicle has landed and disarmed. The
+closing table then also puts the COMPASS_MOT found beside the simulator's.
 """
 
 from __future__ import annotations
@@ -37,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--heavy", action="store_true",
                         help="a heavy vehicle: the simulated pilot cannot tilt it past 30°; the coach's "
                              "yaw-and-tilt mode and the heavy fit are used")
+    parser.add_argument("--flight", action="store_true",
+                        help="the simulated vehicle flies (take-off, turns, banks, climb, landing) with motor "
+                             "interference; calibrate --flight fits it and writes after the landing")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated vehicle's compass errors")
     parser.add_argument("--sessions-dir", type=Path, metavar="DIR",
                         help="where the session folder (tlog, report) goes")
@@ -70,9 +79,29 @@ def beside_truth(report: dict[str, Any]) -> str:
         true = ", ".join(f"{v:+.2f}" for v in truth["offset_ut"])
         matrix_error = float(np.max(np.abs(np.asarray(c["matrix"]) - np.asarray(truth["matrix"]))))
         lines.append(f"{c['instance']:<3}{found:<26}{true:<26}{c['offset_error_ut']:>6.2f}µT  {matrix_error:.4f}")
+    lines += _motor_beside_truth(report)
     lines.append(f"uploaded: {'yes' if report.get('uploaded') else 'no'}, "
                  f"verified: {'yes' if report.get('verified') else 'no'}")
     return "\n".join(lines)
+
+
+def _motor_beside_truth(report: dict[str, Any]) -> list[str]:
+    """A flight's motor compensation (COMPASS_MOT / CAL_MAGn_xCOMP) found beside the simulator's."""
+    import numpy as np
+
+    lines = []
+    for c in report["compasses"]:
+        found = (c.get("motor") or {}).get("params") or {}
+        true = (c.get("truth") or {}).get("params") or {}
+        names = [k for k in found if k in true and k[-1] in "XYZ"]
+        if len(names) != 3:
+            continue
+        f, t = np.array([found[k] for k in names]), np.array([true[k] for k in names])
+        error = float(np.linalg.norm(f - t) / max(np.linalg.norm(t), 1e-9))
+        prefix = names[0][:-2]
+        lines.append(f"{c['instance']:<3}{prefix} found {', '.join(f'{v:+.2f}' for v in f)}, true "
+                     f"{', '.join(f'{v:+.2f}' for v in t)} ({error * 100:.1f} % off)")
+    return ["motor compensation found beside the simulator's:", *lines] if lines else []
 
 
 def run(args: argparse.Namespace) -> int:
@@ -82,21 +111,30 @@ def run(args: argparse.Namespace) -> int:
     from gcs_magcal.sim import SimVehicle
     from gcs_magcal.sim.motion import HEAVY_MAX_TILT_DEG
 
+    if args.flight and args.heavy:
+        from gcs_magcal.errors import InputError
+
+        raise InputError("--flight and --heavy are two different demos", hint="pick one of them")
     out = human_stream(args)
     export_param, export_qgc = export_paths(args)
-    sim = SimVehicle(args.autopilot, seed=args.seed, motion="heavy" if args.heavy else "follow", speed=args.speed)
+    motion = "flight" if args.flight else "heavy" if args.heavy else "follow"
+    sim = SimVehicle(args.autopilot, seed=args.seed, motion=motion, speed=args.speed)
     port = sim.listen_tcp("127.0.0.1", 0)
     with sim:
         print(f"simulated {args.autopilot} vehicle on tcp:127.0.0.1:{port} (×{args.speed:g} speed, "
-              f"{len(sim.truth['compasses'])} compasses);\n  the simulated pilot follows the coach", file=out)
+              f"{len(sim.truth['compasses'])} compasses);\n  "
+              + ("it flies its scripted flight; the tool writes after it lands" if args.flight else
+                 "the simulated pilot follows the coach"), file=out)
 
         def pilot(advice: Any) -> None:
             # the pilot's hands: turn toward what the screen shows (nothing when there is no target)
             if advice.target_q is not None:
                 sim.set_target_attitude(advice.target_q)
 
-        config = SessionConfig(heavy=args.heavy, max_tilt_deg=HEAVY_MAX_TILT_DEG)
-        options = LiveOptions(url=f"tcp:127.0.0.1:{port}", config=config, yes=True,
+        config = SessionConfig(heavy=args.heavy, max_tilt_deg=HEAVY_MAX_TILT_DEG, live_fit=not args.flight)
+        # a flight at 10 Hz: the rate ArduPilot reads its compasses at, and a fifth of the work
+        options = LiveOptions(url=f"tcp:127.0.0.1:{port}", config=config, yes=True, flight=args.flight,
+                              rate_hz=10.0 if args.flight else 50.0,
                               sessions_dir=args.sessions_dir, rerun=args.rerun,
                               rerun_save=Path(args.rerun_save) if args.rerun_save else None,
                               export_param=export_param, export_qgc=export_qgc)

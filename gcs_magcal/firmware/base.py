@@ -38,6 +38,9 @@ _INT_PARAM_TYPES = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}  # byt
 
 # Field units the profiles may name, as µT per unit.
 UT_PER_UNIT = {"uT": 1.0, "mG": 0.1, "G": 100.0}
+#: how the firmware turns its float field into the message's integer counts (profile
+#: ``stream_rounding``): "toward_zero" (a C cast: ArduPilot and PX4) or "nearest"
+STREAM_ROUNDINGS = ("toward_zero", "nearest")
 
 #: the calibration models a firmware can hold, from least to most (the fit's model names)
 MODELS_BY_SIZE = ("offset", "diagonal", "full")
@@ -280,6 +283,7 @@ class FirmwareBase:
             inst["message"]: inst["message_id"] for inst in self._instances.values()
         }
         self._stream_scale = UT_PER_UNIT[profile.data["stream_unit"]]
+        self._stream_rounding = stream_rounding(profile)
         self._bytewise = profile.data.get("param_encoding", "c_cast") == "bytewise"
         self._types: dict[str, int] = {}
         self._roles: dict[str, tuple[str, int | None]] = {}  # name → (role, stream index or None)
@@ -426,7 +430,7 @@ class FirmwareBase:
         counts = np.array([getattr(msg, f) for f in fields], dtype=float)
         if not np.any(counts):
             return None
-        return index, counts * self._stream_scale
+        return index, counts_to_ut(counts, self._stream_scale, self._stream_rounding)
 
     def message_time_us(self, msg: Any) -> int:
         """Vehicle time of a magnetometer message in µs (time_usec, or time_boot_ms × 1000)."""
@@ -479,6 +483,30 @@ def symmetric_matrix(matrix: ArrayLike, what: str) -> NDArray[np.float64]:
             hint="fit with the symmetric (SPD root) soft-iron form",
         )
     return (m + m.T) / 2.0
+
+
+def stream_rounding(profile: Profile) -> str:
+    """The profile's ``stream_rounding`` (default "nearest"), checked."""
+    rounding = profile.data.get("stream_rounding", "nearest")
+    if rounding not in STREAM_ROUNDINGS:
+        raise FirmwareError(f"profile {profile.name}: unknown stream_rounding {rounding!r}",
+                            hint=f"use one of {', '.join(STREAM_ROUNDINGS)}")
+    return rounding
+
+
+def counts_to_ut(counts: ArrayLike, ut_per_count: float, rounding: str) -> NDArray[np.float64]:
+    """Integer field counts off the wire → the expected field in µT.
+
+    A count truncated toward zero (``int16(x)`` of a float x in counts: RAW_IMU / SCALED_IMU*
+    on ArduPilot and PX4) stands for x ∈ [n, n + 1) when n > 0 and x ∈ (n − 1, n] when n < 0:
+    its expected value is n + ½·sign(n), not n. Taking n itself biases every axis by half a
+    count toward zero (0.05 µT at 1 mG a count), which shifts a fitted offset by about as
+    much. n = 0 covers (−1, 1), whose centre is 0. Rounded counts ("nearest") are centred.
+    """
+    n = np.asarray(counts, dtype=float)
+    if rounding == "toward_zero":
+        n = n + 0.5 * np.sign(n)
+    return n * ut_per_count
 
 
 def quantize_int16_mg(field_mg: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -22,7 +22,15 @@ from typing import Any
 
 import numpy as np
 
-from gcs_magcal.firmware.base import UT_PER_UNIT, CalibrationUnknownError, Firmware, MotorState, Sample
+from gcs_magcal.firmware.base import (
+    UT_PER_UNIT,
+    CalibrationUnknownError,
+    Firmware,
+    MotorState,
+    Sample,
+    counts_to_ut,
+    stream_rounding,
+)
 
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 _MAV_AUTOPILOT_INVALID = 8
@@ -52,7 +60,9 @@ def mag_columns(firmware: Firmware, message: str,
         present &= columns["id"] == 0
     stamp = columns[inst["time_field"]].astype(np.int64)
     time_us = stamp if inst["time_field"] == "time_usec" else stamp * 1000
-    return int(inst["stream_index"]), time_us, counts * UT_PER_UNIT[firmware.profile.data["stream_unit"]], present
+    unit = UT_PER_UNIT[firmware.profile.data["stream_unit"]]
+    field_ut = counts_to_ut(counts, unit, stream_rounding(firmware.profile))
+    return int(inst["stream_index"]), time_us, field_ut, present
 
 
 def apply_affine(affine: tuple[np.ndarray, np.ndarray], streamed_ut: np.ndarray) -> np.ndarray:

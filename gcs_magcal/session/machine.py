@@ -18,6 +18,7 @@ are then computed on entering FIT.
 
 from __future__ import annotations
 
+import contextlib
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -70,6 +71,7 @@ class SessionConfig:
     compasses: frozenset[int] | None = None  # stream indices to calibrate; None = every one present
     refit_interval_s: float = 1.0  # live fit for the coach, in vehicle time
     min_fit_samples: int = 40  # before this many kept samples a live fit is not tried
+    live_fit_max_samples: int = 3000  # the live fit's share of the accepted samples (CPU); the final fit takes all
     live_fit: bool = True  # False for offline replay: fit once at the end
     force: bool = False  # gate refusals become warnings
     heavy: bool = False  # yaw and tilt only: fit relative to the current calibration (fit_from_current)
@@ -137,7 +139,8 @@ class CompassTrack:
     coach: Any = None  # gcs_magcal.coach.Coach of this compass (None: not coached)
     advice: Any = None  # latest coach Advice
     rejected: Counter = field(default_factory=Counter)
-    fit_inputs: tuple | None = None  # what the last live fit was made of (kept samples, field)
+    fit_inputs: tuple | None = None  # what the last live fit was made of (samples, field)
+    fit_samples_ut: NDArray[np.float64] | None = None  # what ``fit`` was fitted on (None: coverage.kept_ut)
     times_us: list[int] = field(default_factory=list)  # vehicle time of each accepted sample (pairs the attitude)
     frame_rotation: NDArray[np.float64] | None = None  # sensor → the frame ``raw`` is in (the mount in force)
     silent: bool = False  # listed by the parameters, but no reading arrived (see SessionConfig)
@@ -597,8 +600,32 @@ class CalibrationSession:
         return n_accepted
 
     # -- fitting -----------------------------------------------------------------------------
-    def _fit(self, track: CompassTrack) -> Any:
-        """Fit one compass on its coverage-thinned samples (raises the fit's FitError).
+    def fit_samples(self, track: CompassTrack, max_rows: int | None = None) -> NDArray[np.float64]:
+        """The samples a fit of ``track`` is made on: every accepted sample, de-duplicated, evenly
+        spread (:func:`~gcs_magcal.coverage.even_rows`, at most ``max_rows``).
+
+        Not the coverage-thinned set: thinning at the onboard spacing keeps a few hundred of
+        thousands, and the fit's variance falls as 1/N. A reading equal to the one before is the
+        same measurement sent again (ArduPilot's RAW_IMU at 20 Hz repeats its 10 Hz compass read,
+        ardupilot-sitl README "Duplicate samples"): counted twice, it would claim a certainty the
+        data do not hold.
+        """
+        from gcs_magcal.coverage import even_rows, sections_of
+        from gcs_magcal.fit import FitError, fit
+
+        raw = track.raw[:]
+        if len(raw) > 1:
+            raw = raw[np.r_[True, np.any(raw[1:] != raw[:-1], axis=1)]]
+        if track.coverage.calibration is None and not self.config.heavy:
+            # no live fit placed the sphere (an offline replay): raw directions are skewed by the
+            # hard iron, so judge evenness on the thinned set's fit (it is small and cheap)
+            with contextlib.suppress(FitError, ValueError, np.linalg.LinAlgError):  # the real fit says why
+                track.coverage.recentre(fit(track.coverage.kept_ut, field_strength=self.expected_strength_ut)
+                                        .calibration)
+        return raw[even_rows(sections_of(track.coverage.directions(raw)), max_rows=max_rows)]
+
+    def _fit(self, track: CompassTrack, max_rows: int | None = None) -> Any:
+        """Fit one compass on :meth:`fit_samples` (raises the fit's FitError).
 
         The field strength and inclination are IGRF's at the vehicle when its position is known
         (the inclination sets the predicted heading error the coach's completion waits on).
@@ -612,16 +639,19 @@ class CalibrationSession:
         from gcs_magcal.firmware import FirmwareError
         from gcs_magcal.fit import fit, fit_from_current
 
-        samples = track.coverage.kept_ut
         # what the vehicle's parameters can hold (no DIA/ODI: offsets only; no ODIAG: a diagonal)
         capacity = self.firmware.model_capacity(self.params, track.instance)
         model = "auto" if capacity == "full" else capacity
+        track.fit_samples_ut = None
+        if self.config.heavy:
+            aided = self._aided_fit(track, model)
+            if aided is not None:
+                return aided
+        samples = self.fit_samples(track, max_rows)
+        track.fit_samples_ut = samples
         if not self.config.heavy:
             return fit(samples, field_strength=self.expected_strength_ut, model=model,
                        inclination_deg=self.inclination_deg)
-        aided = self._aided_fit(track, model)
-        if aided is not None:
-            return aided
         try:
             current = self.current_calibration(track.instance)
         except (KeyError, ValueError, FirmwareError):  # nothing known in force: keep the identity
@@ -657,14 +687,14 @@ class CalibrationSession:
     def _live_fit(self, track: CompassTrack) -> None:
         from gcs_magcal.fit import FitError
 
-        # the fit depends on the kept samples and the expected field only (heavy mode: also on the
+        # the fit depends on the samples and the expected field only (heavy mode: also on the
         # calibration in force): with neither changed since the last one, it would be the same fit
-        inputs = (id(track.coverage), track.coverage.n_kept,
+        inputs = (id(track.coverage), track.n_samples,
                   None if self.field_ned_ut is None else tuple(self.field_ned_ut))
         if track.coverage.n_kept >= self.config.min_fit_samples and (self.config.heavy or inputs != track.fit_inputs):
             track.fit_inputs = inputs
             try:
-                track.fit = self._fit(track)
+                track.fit = self._fit(track, self.config.live_fit_max_samples)
                 track.fit_error = None
                 track.coverage.recentre(track.fit.calibration)
             except FitError as err:
@@ -809,7 +839,8 @@ class CalibrationSession:
         rotation_writes: dict[int, tuple[str, int]] = {}
         need = self.coverage_need()
         for index, track in sorted(self.tracks.items()):
-            outcome = CompassOutcome(index, track.device_id, track.coverage.kept_ut, track.coverage.fraction,
+            fitted = track.fit_samples_ut if track.fit_samples_ut is not None else track.coverage.kept_ut
+            outcome = CompassOutcome(index, track.device_id, fitted, track.coverage.fraction,
                                      received=track.n_samples)
             outcomes.append(outcome)
             if track.silent:  # in the report as silent; never fitted, judged or planned

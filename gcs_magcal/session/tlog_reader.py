@@ -293,8 +293,9 @@ class _Reader:
 
             angles = [cols[f].astype(float) for f in ("roll", "pitch", "yaw")]
             valid = np.isfinite(np.stack(angles, axis=1)).all(axis=1)
-            add(off, _ATTITUDE, time_us=cols["time_boot_ms"].astype(np.int64) * 1000,
-                q=q_from_euler(*angles).reshape(-1, 4), valid=valid)
+            q = np.zeros((len(off), 4))
+            q[valid] = q_from_euler(*(a[valid] for a in angles)).reshape(-1, 4)  # no cos(inf) warnings
+            add(off, _ATTITUDE, time_us=cols["time_boot_ms"].astype(np.int64) * 1000, q=q, valid=valid)
         elif message in ("GLOBAL_POSITION_INT", "GPS_RAW_INT"):
             own = (cols["lat"] != 0) | (cols["lon"] != 0) if message == "GLOBAL_POSITION_INT" \
                 else cols["fix_type"] >= 2
