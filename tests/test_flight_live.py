@@ -137,8 +137,8 @@ def test_demo_flight_end_to_end(tmp_path, capsys):
     assert code == 0, out[-3000:]
     assert "it flies its scripted flight" in out
     assert "uploaded: yes, verified: yes" in out
-    table = out[out.index("motor compensation found beside the simulator's:"):]
-    rows = [line for line in table.splitlines()[1:4]]
+    table = out[out.index("motor compensation found vs the simulator's:"):]
+    rows = table.splitlines()[1:4]
     assert [r.split()[1] for r in rows] == ["COMPASS_MOT", "COMPASS_MOT2", "COMPASS_MOT3"]
     off_pct = [float(r.rsplit("(", 1)[1].split(" %")[0]) for r in rows]
     assert min(off_pct) < 10.0  # the strongest interference (compass 2, ~9 mG/A) is found to a few %

@@ -86,22 +86,25 @@ def beside_truth(report: dict[str, Any]) -> str:
 
 
 def _motor_beside_truth(report: dict[str, Any]) -> list[str]:
-    """A flight's motor compensation (COMPASS_MOT / CAL_MAGn_xCOMP) found beside the simulator's."""
+    """A flight's motor compensation (COMPASS_MOTn_X/Y/Z, CAL_MAGn_X/Y/ZCOMP) found beside the
+    simulator's ideal parameters, and how far off it is (% of the true vector)."""
+    import re
+
     import numpy as np
 
     lines = []
     for c in report["compasses"]:
         found = (c.get("motor") or {}).get("params") or {}
         true = (c.get("truth") or {}).get("params") or {}
-        names = [k for k in found if k in true and k[-1] in "XYZ"]
+        names = sorted(k for k in found if k in true and re.search(r"_[XYZ](COMP)?$", k))
         if len(names) != 3:
             continue
         f, t = np.array([found[k] for k in names]), np.array([true[k] for k in names])
-        error = float(np.linalg.norm(f - t) / max(np.linalg.norm(t), 1e-9))
-        prefix = names[0][:-2]
-        lines.append(f"{c['instance']:<3}{prefix} found {', '.join(f'{v:+.2f}' for v in f)}, true "
+        error = float(np.linalg.norm(f - t) / max(float(np.linalg.norm(t)), 1e-9))
+        label = re.sub(r"_X(COMP)?$", lambda m: "_xCOMP" if m.group(1) else "", names[0])
+        lines.append(f"{c['instance']:<3}{label:<15}{', '.join(f'{v:+.2f}' for v in f)} vs "
                      f"{', '.join(f'{v:+.2f}' for v in t)} ({error * 100:.1f} % off)")
-    return ["motor compensation found beside the simulator's:", *lines] if lines else []
+    return ["motor compensation found vs the simulator's:", *lines] if lines else []
 
 
 def run(args: argparse.Namespace) -> int:
