@@ -203,10 +203,10 @@ def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_
 # One case, for a reproducer
 
 
-def reproduce(case: str, out_dir: Path) -> int:
+def reproduce(case: str, out_dir: Path, timeout_s: float) -> int:
     src, mutation, seed = parse_case(case)
     out_dir.mkdir(parents=True, exist_ok=True)
-    outcome = run_case(case, out_dir, timeout_s=20.0)
+    outcome = run_case(case, out_dir, timeout_s=timeout_s)
     kept = out_dir / f"{src.path.stem}-{mutation}-{seed}{src.path.suffix}"
     kept.write_bytes(damaged(src, mutation, seed))
     print(f"case {case}: {outcome.verdict} (exit {outcome.exit_code}) after {outcome.seconds:.2f} s")
@@ -335,7 +335,7 @@ def main() -> int:
         worker_main()
         return 0
     if args.case:
-        return reproduce(args.case, args.keep)
+        return reproduce(args.case, args.keep, args.wall_timeout)
     sources = []
     if args.only in (None, "recordings"):
         sources += recording_sources(ROOT / "recordings", "recordings")

@@ -87,25 +87,27 @@ class SessionConfig:
 
 class SampleStore:
     """Accepted raw samples (µT) in one growing (N, 3) array: 24 bytes a sample, so a long
-    recording's samples stay small. Reads like a list of (3,) rows; ``np.asarray`` gives (N, 3)."""
+    recording's samples stay small. Reads like a list of (3,) rows; ``np.asarray`` gives (N, 3).
+    ``width=None`` stores scalars instead (an (N,) array: the samples' times, say)."""
 
-    def __init__(self) -> None:
-        self._rows = np.empty((1024, 3))
+    def __init__(self, width: int | None = 3, dtype: Any = float) -> None:
+        self._shape = () if width is None else (width,)
+        self._rows = np.empty((1024, *self._shape), dtype=dtype)
         self._n = 0
 
     def _reserve(self, extra: int) -> None:
         if self._n + extra > len(self._rows):
-            grown = np.empty((max(2 * len(self._rows), self._n + extra), 3))
+            grown = np.empty((max(2 * len(self._rows), self._n + extra), *self._shape), dtype=self._rows.dtype)
             grown[:self._n] = self._rows[:self._n]
             self._rows = grown
 
-    def append(self, row: NDArray[np.float64]) -> None:
+    def append(self, row: Any) -> None:
         self._reserve(1)
         self._rows[self._n] = row
         self._n += 1
 
-    def extend(self, rows: NDArray[np.float64]) -> None:
-        rows = np.asarray(rows, dtype=float).reshape(-1, 3)
+    def extend(self, rows: Any) -> None:
+        rows = np.asarray(rows, dtype=self._rows.dtype).reshape(-1, *self._shape)
         self._reserve(len(rows))
         self._rows[self._n:self._n + len(rows)] = rows
         self._n += len(rows)
@@ -113,14 +115,46 @@ class SampleStore:
     def __len__(self) -> int:
         return self._n
 
-    def __getitem__(self, index: Any) -> NDArray[np.float64]:
+    def __getitem__(self, index: Any) -> Any:
         return self._rows[:self._n][index]
 
     def __iter__(self) -> Any:
         return iter(self._rows[:self._n])
 
-    def __array__(self, dtype: Any = None, copy: Any = None) -> NDArray[np.float64]:
-        return self._rows[:self._n].astype(dtype or float, copy=True)
+    def __array__(self, dtype: Any = None, copy: Any = None) -> NDArray[Any]:
+        return self._rows[:self._n].astype(dtype or self._rows.dtype, copy=True)
+
+
+class AttitudeLog:
+    """The session's attitudes (vehicle µs, q_wxyz body → NED) in growing arrays (40 bytes
+    each; a 2-hour log has ~300 k). Iterates as ``(time_us, q)`` pairs; ``times_us`` and ``q``
+    are the arrays the rotation check pairs with."""
+
+    def __init__(self) -> None:
+        self._times = SampleStore(None, np.int64)
+        self._q = SampleStore(4)
+
+    def append(self, time_us: int, q_wxyz: Any) -> None:
+        self._times.append(time_us)
+        self._q.append(q_wxyz)
+
+    def extend(self, times_us: Any, q_wxyz: Any) -> None:
+        self._times.extend(times_us)
+        self._q.extend(q_wxyz)
+
+    @property
+    def times_us(self) -> NDArray[np.int64]:
+        return self._times[:]
+
+    @property
+    def q(self) -> NDArray[np.float64]:
+        return self._q[:]
+
+    def __len__(self) -> int:
+        return len(self._times)
+
+    def __iter__(self) -> Any:
+        return zip(self._times[:].tolist(), self._q[:], strict=True)
 
 
 @dataclass
@@ -141,7 +175,8 @@ class CompassTrack:
     rejected: Counter = field(default_factory=Counter)
     fit_inputs: tuple | None = None  # what the last live fit was made of (samples, field)
     fit_samples_ut: NDArray[np.float64] | None = None  # what ``fit`` was fitted on (None: coverage.kept_ut)
-    times_us: list[int] = field(default_factory=list)  # vehicle time of each accepted sample (pairs the attitude)
+    times_us: SampleStore = field(default_factory=lambda: SampleStore(None, np.int64))  # vehicle time (µs) of
+    #                                           each accepted sample (pairs the attitude)
     frame_rotation: NDArray[np.float64] | None = None  # sensor → the frame ``raw`` is in (the mount in force)
     silent: bool = False  # listed by the parameters, but no reading arrived (see SessionConfig)
     label: str = ""  # "compass 1 (CAL_MAG1, id 197644)", for what is said about it
@@ -180,7 +215,7 @@ class CalibrationSession:
         self.transitions: list[ev.Transition] = []
         self.observers: list[Callable[[ev.Transition], None]] = []
         self.attitude_q: NDArray[np.float64] | None = None
-        self.attitude_log: list[tuple[int, NDArray[np.float64]]] = []  # (vehicle µs, q) for the rotation check
+        self.attitude_log = AttitudeLog()  # (vehicle µs, q) for the rotation check
         self.rotation_checks: dict[int, Any] = {}  # gcs_magcal.rotation_check.RotationCheck per compass
         self.position: tuple[float, float, float] | None = None
         self.altitude_range_m: tuple[float, float] | None = None  # lowest, highest position seen
@@ -289,7 +324,7 @@ class CalibrationSession:
 
     def _on_attitude(self, event: ev.AttitudeEvent) -> None:
         self.attitude_q = np.asarray(event.q_wxyz, dtype=float)
-        self.attitude_log.append((int(event.time_us), self.attitude_q))
+        self.attitude_log.append(int(event.time_us), self.attitude_q)
         for track in self.tracks.values():
             if track.coach is not None:
                 track.coach.observe_attitude(event.time_us, self.attitude_q)
@@ -536,8 +571,7 @@ class CalibrationSession:
                 return
         self.accept_samples(batch, np.arange(done, len(batch.time_us)))
         if len(batch.attitude_q) > done_attitudes:
-            self.attitude_log.extend(zip(batch.attitude_time_us[done_attitudes:].tolist(),
-                                         batch.attitude_q[done_attitudes:], strict=True))
+            self.attitude_log.extend(batch.attitude_time_us[done_attitudes:], batch.attitude_q[done_attitudes:])
             self.attitude_q = np.asarray(batch.attitude_q[-1], dtype=float)
         fixed = batch.position[np.any(batch.position[:, :2] != 0.0, axis=1)] if len(batch.position) else []
         if len(fixed):
@@ -584,7 +618,7 @@ class CalibrationSession:
                 continue
             stamps = times[~duplicate]
             track.raw.extend(accepted)
-            track.times_us.extend(stamps.tolist())
+            track.times_us.extend(stamps)
             if track.first_time_us is None:
                 track.first_time_us = int(stamps[0])
             track.last_time_us = int(stamps[-1])
@@ -671,8 +705,7 @@ class CalibrationSession:
 
         if self.field_ned_ut is None or len(self.attitude_log) < 2 or not track.raw:
             return None
-        q, fresh = pair_attitudes(track.times_us, [t for t, _ in self.attitude_log],
-                                  np.asarray([q for _, q in self.attitude_log]))
+        q, fresh = pair_attitudes(track.times_us[:], self.attitude_log.times_us, self.attitude_log.q)
         if fresh.sum() < self.config.min_fit_samples:
             return None
         raw = np.asarray(track.raw, dtype=float).reshape(-1, 3)

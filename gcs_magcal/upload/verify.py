@@ -91,11 +91,12 @@ def still_note(checks: list[FieldCheck]) -> str | None:
     return f"{which} hardly moved during the check, so only one direction was tested"
 
 
-def corrected_field(firmware: Any, sample: Any, params: Mapping[str, float]) -> np.ndarray:
-    """The field after the firmware's correction with ``params``, for one :class:`Sample`."""
+def corrected_field(firmware: Any, sample: Any, params: Mapping[str, float], motor: Any = None) -> np.ndarray:
+    """The field after the firmware's correction with ``params``, for one :class:`Sample`;
+    ``motor`` (a MotorState) is the current / throttle PX4's power compensation adds."""
     if firmware.profile.data.get("streamed") == "corrected":
         return np.asarray(sample.streamed_ut, dtype=float)
-    return np.asarray(firmware.correct(sample.raw_ut, params, sample.instance), dtype=float).reshape(3)
+    return np.asarray(firmware.correct(sample.raw_ut, params, sample.instance, motor=motor), dtype=float).reshape(3)
 
 
 def expected_after(firmware: Any, params: Mapping[str, float], outcomes: Any, *, tolerance: float = 0.05,
@@ -132,6 +133,7 @@ def verify_field(link: Any, params: Mapping[str, float], expected_ut: Mapping[in
     """
     from gcs_magcal.errors import LinkError
     from gcs_magcal.firmware import MagDecoder
+    from gcs_magcal.firmware.base import CalibrationUnknownError
     from gcs_magcal.link.samples import stream_samples
 
     firmware = link.firmware
@@ -141,13 +143,17 @@ def verify_field(link: Any, params: Mapping[str, float], expected_ut: Mapping[in
     wall_end = time.monotonic() + timeout_s
     span_us = int(duration_s * 1e6)
     try:
-        with stream_samples(link, MagDecoder(firmware, dict(params)), rate_hz=rate_hz,
-                            idle_timeout_s=min(5.0, timeout_s)) as samples:
+        decoder = MagDecoder(firmware, dict(params))  # follows the current, for a motor compensation
+        with stream_samples(link, decoder, rate_hz=rate_hz, idle_timeout_s=min(5.0, timeout_s)) as samples:
             for sample in samples:
                 if sample.instance in fields and sample.calibration_known:
+                    try:
+                        field = corrected_field(firmware, sample, params, decoder.motor)
+                    except CalibrationUnknownError:  # the current is not known yet (its first SYS_STATUS)
+                        continue
                     first_us.setdefault(sample.instance, sample.time_us)
                     last_us[sample.instance] = sample.time_us
-                    fields[sample.instance].append(corrected_field(firmware, sample, params))
+                    fields[sample.instance].append(field)
                 done = all(last_us.get(i, 0) - first_us.get(i, 0) >= span_us for i in fields)
                 if done or time.monotonic() > wall_end:
                     break
