@@ -30,6 +30,7 @@ import os
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -76,14 +77,35 @@ def one_run(autopilot: str, seed: int, noise_mg: float, speed: float, max_collec
             row[f"{key}_ut"] = float(np.linalg.norm(cal.offset - ref.offset))
             row[f"{key}_deg"] = level_heading_error_deg(ref, cal, field)
         rows.append(row)
-    return {"rows": rows, "wall_s": time.monotonic() - start, "state": result.session.state.value}
+    session = result.session
+    coach_done = session.covered_at_us is not None or any(
+        t.reason == "the coach says every compass is covered" for t in session.transitions)
+    return {"rows": rows, "wall_s": time.monotonic() - start, "state": session.state.value,
+            "coach_done": coach_done,
+            "samples": [track.n_samples for track in session.tracks.values() if not track.silent]}
 
 
 def _stats(values: list[float | None]) -> str:
+    """'median | p95' of the values that exist (two table cells)."""
     got = np.array([v for v in values if v is not None], dtype=float)
     if not len(got):
         return "n/a | n/a"
     return f"{np.median(got):.3f} | {np.percentile(got, 95):.3f}"
+
+
+def _table_rows(lines: list[str], autopilot: str, noise: float, runs: list[dict]) -> None:
+    """The cell's two result rows (ours, onboard) and the onboard statuses seen."""
+    rows = [r for run in runs for r in run["rows"]]
+    wall = np.mean([run["wall_s"] for run in runs]) if runs else float("nan")
+    done = f"{sum(run['coach_done'] for run in runs)} / {len(runs)}"
+    samples = f"{np.median([n for run in runs for n in run['samples']]):.0f}" if runs else "n/a"
+    for key in ("ours", "onboard"):
+        have = sum(r[f"{key}_ut"] is not None for r in rows)
+        extra = f"{done} | {samples}" if key == "ours" else " | "
+        lines.append(f"| {autopilot} | {noise:g} mG | {key} | {_stats([r[f'{key}_ut'] for r in rows])} | "
+                     f"{_stats([r[f'{key}_deg'] for r in rows])} | {have} / {len(rows)} | {extra} | {wall:.0f} |")
+    statuses = sorted({str(r["onboard_status"]) for r in rows})
+    lines.append(f"| | | onboard status seen: {', '.join(statuses)} | | | | | | | | |")
 
 
 def main() -> int:
@@ -93,6 +115,7 @@ def main() -> int:
     parser.add_argument("--max-collect", type=float, default=240.0, help="vehicle seconds per run at most")
     parser.add_argument("--autopilot", choices=("ardupilot", "px4"), action="append")
     parser.add_argument("--out", type=Path, default=RESULTS, help=f"results file (default {RESULTS.name})")
+    parser.add_argument("--jobs", type=int, default=1, help="runs at once, each in its own process (default 1)")
     args = parser.parse_args()
     os.environ.setdefault("RERUN_ANALYTICS", "false")
     scratch = Path(tempfile.mkdtemp(prefix="onboard-bench-"))
@@ -103,28 +126,28 @@ def main() -> int:
     lines.append(f"{args.runs} runs per firmware and noise level (seeds 0…{args.runs - 1}), simulator speed "
                  f"{args.speed:g}×, at most {args.max_collect:g} s of vehicle time per run. Offset error "
                  "|b − b_true| in µT (1 µT = 10 mG); heading: worst level-heading error against the truth, "
-                 "degrees. Median | p95 over every compass of every run.\n")
-    lines.append("| firmware | noise σ | result | offset error µT (median \\| p95) | heading ° (median \\| p95) "
-                 "| results / compasses | wall s per run |")
-    lines.append("|---|---:|---|---|---|---:|---:|")
-    for autopilot in args.autopilot or ("ardupilot", "px4"):
-        for noise in NOISES_MG:
+                 "degrees. Median and p95 over every compass of every run. \"coach done\": runs in which our "
+                 "coach said every compass was covered before the time limit; \"samples\": accepted samples per "
+                 "compass (median), what our fit is made of (the onboard calibrator samples the sensor inside "
+                 "the simulator, unaffected by the link or the machine's load).\n")
+    lines.append("| firmware | noise σ | result | offset error µT median | p95 | heading ° median | p95 "
+                 "| results / compasses | coach done | samples | wall s per run |")
+    lines.append("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    cells = [(autopilot, noise) for autopilot in args.autopilot or ("ardupilot", "px4") for noise in NOISES_MG]
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        futures = {((ap, noise), seed): pool.submit(one_run, ap, seed, noise, args.speed, args.max_collect)
+                   for ap, noise in cells for seed in range(args.runs)}
+        for autopilot, noise in cells:
             runs = []
             for seed in range(args.runs):
                 try:
-                    runs.append(one_run(autopilot, seed, noise, args.speed, args.max_collect))
+                    runs.append(futures[(autopilot, noise), seed].result())
                 except Exception as err:  # a benchmark keeps going; the count below shows the loss
                     print(f"{autopilot} noise {noise} seed {seed}: {err!r}", file=sys.stderr)
                 print(f"{autopilot} noise {noise:g} mG seed {seed} done", file=sys.stderr, flush=True)
-            rows = [r for run in runs for r in run["rows"]]
-            wall = np.mean([run["wall_s"] for run in runs]) if runs else float("nan")
-            for key, name in (("ours", "ours"), ("onboard", "onboard")):
-                have = sum(r[f"{key}_ut"] is not None for r in rows)
-                lines.append(f"| {autopilot} | {noise:g} mG | {name} | {_stats([r[f'{key}_ut'] for r in rows])} | "
-                             f"{_stats([r[f'{key}_deg'] for r in rows])} | {have} / {len(rows)} | {wall:.0f} |")
-            statuses = sorted({str(r["onboard_status"]) for r in rows})
-            lines.append(f"| | | onboard status seen: {', '.join(statuses)} | | | | |")
+            _table_rows(lines, autopilot, noise, runs)
     args.out.parent.mkdir(parents=True, exist_ok=True)
+
     args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
     print("\n".join(lines))
     return 0

@@ -72,7 +72,7 @@ def pymavlink_loop(path: Path) -> dict:
 
     target = TlogLink(path).target_system  # the vehicle's system id, as replay takes it
     types = ["RAW_IMU", "SCALED_IMU2", "SCALED_IMU3"]
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
     readings = messages = 0
     while (msg := conn.recv_match(type=types)) is not None:
@@ -80,28 +80,31 @@ def pymavlink_loop(path: Path) -> dict:
         first_imu = msg.get_type() != "RAW_IMU" or msg.id == 0  # RAW_IMU.id: which IMU (an extension field)
         if msg.get_srcSystem() == target and (msg.xmag or msg.ymag or msg.zmag) and first_imu:
             readings += 1
-    return {"seconds": time.perf_counter() - start, "samples": readings, "messages": messages}
+    return {"seconds": time.perf_counter() - start, "cpu_s": time.process_time() - cpu, "samples": readings,
+            "messages": messages}
 
 
 def gcs_magcal_replay(path: Path) -> dict:
     from gcs_magcal.replay import replay
     from gcs_magcal.session.machine import CalibrationSession
 
-    final = {"s": 0.0}
+    final = {"s": 0.0, "cpu_s": 0.0}
     final_fit = CalibrationSession._final_fit
 
     def timed_final_fit(self: CalibrationSession) -> None:  # the end: fit, rotation check, gate, plan
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         final_fit(self)
         final["s"] += time.perf_counter() - t
+        final["cpu_s"] += time.process_time() - c
 
     CalibrationSession._final_fit = timed_final_fit
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     session, _ = replay(path)
-    seconds = time.perf_counter() - start
+    seconds, cpu_s = time.perf_counter() - start, time.process_time() - cpu
     readings = sum(t.n_readings for t in session.tracks.values()) + sum(session.rejected.values())
     accepted = sum(t.n_samples for t in session.tracks.values())
-    return {"seconds": seconds, "final_s": final["s"], "samples": readings, "accepted": accepted,
+    return {"seconds": seconds, "cpu_s": cpu_s, "final_s": final["s"], "final_cpu_s": final["cpu_s"],
+            "samples": readings, "accepted": accepted,
             "state": session.state.value,
             "kept": sum(t.coverage.n_kept for t in session.tracks.values())}
 
@@ -137,26 +140,33 @@ def main() -> None:
     base = _run("pymavlink", path)
     print(f"pymavlink: {base}", flush=True)
     ratio = base["seconds"] / ours["seconds"]
+    cpu_ratio = base["cpu_s"] / ours["cpu_s"]
     text = header("replay speed", f"python benchmarks/replay_speed.py --size-mb {args.size_mb:g}")
     text += (f"File: {size_mb:.1f} MB tlog (`/tmp`), {copies} copies of `{args.source.name}` (real ArduPilot "
              f"SITL flight, 3 compasses), re-timed, with one parameter download. Each side ran in its own "
              f"process on the same file (page cache warm).\n\n"
-             "| reader | time s | samples | peak RSS MB |\n|---|---:|---:|---:|\n"
+             "| reader | time s | CPU s | samples | peak RSS MB |\n|---|---:|---:|---:|---:|\n"
              f"| pymavlink `recv_match` loop over the magnetometer messages | {base['seconds']:.2f} | "
-             f"{base['samples']:,} | {base['peak_rss_mb']:.0f} |\n"
+             f"{base['cpu_s']:.2f} | {base['samples']:,} | {base['peak_rss_mb']:.0f} |\n"
              f"| `gcs_magcal.replay.replay` (read, session, fit, gate, plan) | {ours['seconds']:.2f} | "
-             f"{ours['samples']:,} | {ours['peak_rss_mb']:.0f} |\n"
+             f"{ours['cpu_s']:.2f} | {ours['samples']:,} | {ours['peak_rss_mb']:.0f} |\n"
              f"| … of which reading the file and every sample through the session | "
-             f"{ours['seconds'] - ours['final_s']:.2f} | | |\n"
-             f"| … of which the end: final fit, mount-rotation check, gate, plan | {ours['final_s']:.2f} | | |\n\n"
-             f"**Speed-up: {ratio:.1f}×** (target ≥ 20×); reading and session alone: "
-             f"{base['seconds'] / (ours['seconds'] - ours['final_s']):.1f}×. Sample counts "
+             f"{ours['seconds'] - ours['final_s']:.2f} | {ours['cpu_s'] - ours['final_cpu_s']:.2f} | | |\n"
+             f"| … of which the end: final fit, mount-rotation check, gate, plan | {ours['final_s']:.2f} | "
+             f"{ours['final_cpu_s']:.2f} | | |\n\n"
+             f"**Speed-up: {ratio:.1f}×** in wall time, **{cpu_ratio:.1f}×** in CPU time (target ≥ 20×; on a "
+             f"loaded machine the wall time also counts the waits for a core, CPU time the work done); "
+             f"reading and session alone: {base['seconds'] / (ours['seconds'] - ours['final_s']):.1f}× wall, "
+             f"{base['cpu_s'] / (ours['cpu_s'] - ours['final_cpu_s']):.1f}× CPU. Sample counts "
              f"{'agree' if base['samples'] == ours['samples'] else 'DIFFER'}; the session accepted "
              f"{ours['accepted']:,} of them (the others repeat a timestamp or come before the calibration "
              f"is known) and kept {ours['kept']:,} for the fit; it ended in {ours['state']}.\n\n"
              "The reader walks the file in 4 MB stretches; its peak RSS counts the memory-mapped file's pages "
              "(file-backed, given back under pressure) and the session's own per-sample records (every "
-             "accepted sample with its time, every attitude, for the fit and the mount-rotation check).\n")
+             "accepted sample with its time, every attitude, in growing numpy arrays: 32 and 40 bytes "
+             "each). The final fit takes an evenly spread subset of at most "
+             "`SessionConfig.final_fit_max_samples` samples per compass, the mount-rotation check about "
+             "3000.\n")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(text)
     print(text)

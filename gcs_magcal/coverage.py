@@ -199,8 +199,8 @@ def _chord_d2(d: NDArray[np.float64], calibration: Calibration | None) -> NDArra
 class CoverageMap:
     """Coverage of one compass: thinned samples, their sections and display cells.
 
-    ``add`` decides whether a sample is kept (the one place that does); kept samples are what the
-    fitter should be fed for even weighting over the sphere. The caller keeps the raw stream.
+    ``add`` decides whether a sample is kept (the one place that does); kept samples measure
+    coverage. The caller keeps the raw stream and fits all of it (:func:`even_rows`).
     """
 
     def __init__(self, calibration: Calibration | None = None, *, min_angle_deg: float = DEFAULT_MIN_ANGLE_DEG):

@@ -125,10 +125,12 @@ def not_checked(in_force: Rotation | None, reason: str, *, stale: int = 0, sampl
 
 
 def pair_attitudes(sample_time_us: ArrayLike, attitude_time_us: ArrayLike, attitude_q: ArrayLike,
-                   max_gap_us: int = MAX_ATTITUDE_GAP_US) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+                   max_gap_us: int = MAX_ATTITUDE_GAP_US, *,
+                   time_ordered: bool = False) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Attitude at each sample time: interpolated (normalised lerp, the short way) between the
     two attitudes around it when both are within ``max_gap_us``, else the nearest one within
-    it; ``ok`` is False where none is (a stale attitude)."""
+    it; ``ok`` is False where none is (a stale attitude). ``time_ordered``: the attitudes are
+    already in time order (a caller pairing many times with one long stream sorts it once)."""
     t = np.asarray(sample_time_us, dtype=float).reshape(-1)
     ta = np.asarray(attitude_time_us, dtype=float).reshape(-1)
     qa = np.asarray(attitude_q, dtype=float).reshape(-1, 4)
@@ -136,8 +138,9 @@ def pair_attitudes(sample_time_us: ArrayLike, attitude_time_us: ArrayLike, attit
     ok = np.zeros(len(t), dtype=bool)
     if len(ta) == 0 or len(t) == 0:
         return q, ok
-    order = np.argsort(ta, kind="stable")
-    ta, qa = ta[order], qa[order]
+    if not time_ordered:
+        order = np.argsort(ta, kind="stable")
+        ta, qa = ta[order], qa[order]
     hi = np.clip(np.searchsorted(ta, t), 1, max(1, len(ta) - 1))
     lo = hi - 1
     if len(ta) == 1:
@@ -184,18 +187,31 @@ def residuals_deg(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: Arra
                   rotations: Sequence[NDArray[np.float64]], frame_rotation: ArrayLike | None = None,
                   heading_attitude: ArrayLike | None = None) -> NDArray[np.float64]:
     """δ_i(R) of the module docstring for every candidate: array (K, N), degrees."""
-    c = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
-    t = np.eye(3) if frame_rotation is None else np.asarray(frame_rotation, dtype=float)
-    sensor = c @ np.linalg.inv(t).T  # T⁻¹ c_i
+    body = _body_directions(corrected_ut, rotations, frame_rotation)
     f = np.asarray(field_ned_ut, dtype=float).reshape(3)
-    rs = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
-    body = np.einsum("kij,nj->kni", rs, sensor)
-    body /= np.linalg.norm(body, axis=2, keepdims=True)
     if heading_attitude is not None:
         h = _as_matrices(heading_attitude)
         earth = np.einsum("nij,knj->kni", h, body)
         cosang = np.clip(earth @ (f / np.linalg.norm(f)), -1.0, 1.0)
         return np.degrees(np.arccos(cosang))
+    return _inclination_residuals_deg(body, q_wxyz, f)
+
+
+def _body_directions(corrected_ut: ArrayLike, rotations: Sequence[NDArray[np.float64]],
+                     frame_rotation: ArrayLike | None) -> NDArray[np.float64]:
+    """The unit body-frame field ``R T⁻¹ c_i / |…|`` each candidate predicts: (K, N, 3)."""
+    c = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
+    t = np.eye(3) if frame_rotation is None else np.asarray(frame_rotation, dtype=float)
+    sensor = c @ np.linalg.inv(t).T  # T⁻¹ c_i
+    rs = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
+    body = np.einsum("kij,nj->kni", rs, sensor)
+    body /= np.linalg.norm(body, axis=2, keepdims=True)
+    return body
+
+
+def _inclination_residuals_deg(body: NDArray[np.float64], q_wxyz: ArrayLike,
+                               field_ned_ut: NDArray[np.float64]) -> NDArray[np.float64]:
+    f = field_ned_ut
     down_body = q_to_matrices(np.asarray(q_wxyz, dtype=float).reshape(-1, 4))[:, 2, :]  # Q_iᵀ ẑ
     dip = np.degrees(np.arcsin(np.clip(np.einsum("ni,kni->kn", down_body, body), -1.0, 1.0)))
     inclination = np.degrees(np.arctan2(f[2], np.hypot(f[0], f[1])))
@@ -283,8 +299,10 @@ def trimmed_rms(residuals: ArrayLike, trim: float = TRIM_FRACTION) -> NDArray[np
     """RMS per row over the ``1 − trim`` smallest |residuals|: a burst of disturbed samples (a
     tool near the compass for a few seconds) cannot decide the mount, while a wrong rotation,
     whose residual is systematic over the whole session, keeps its size."""
-    r = np.sort(np.abs(np.asarray(residuals, dtype=float)), axis=-1)
+    r = np.abs(np.asarray(residuals, dtype=float))
     n = max(1, round(r.shape[-1] * (1.0 - trim)))
+    if n < r.shape[-1]:  # the n smallest, in any order: a partition, not a sort
+        r = np.partition(r, n - 1, axis=-1)
     return np.sqrt(np.mean(r[..., :n] ** 2, axis=-1))
 
 
@@ -302,22 +320,25 @@ def check_rotation_timed(sample_time_us: ArrayLike, corrected_ut: ArrayLike, att
     """
     t = np.asarray(sample_time_us, dtype=float).reshape(-1)
     c = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
-    ta, qa = np.asarray(attitude_time_us, dtype=float), np.asarray(attitude_q, dtype=float)
+    ta, qa = np.asarray(attitude_time_us, dtype=float).reshape(-1), np.asarray(attitude_q, dtype=float).reshape(-1, 4)
+    order = np.argsort(ta, kind="stable")  # once, not for every lag tried
+    ta, qa = ta[order], qa[order]
     firmware, in_force = kw["firmware"], kw.get("in_force")
     frame = kw.get("frame_rotation")
     if frame is None:
         frame = np.eye(3) if in_force is None or in_force.matrix is None else in_force.matrix
-    mats = [r.matrix for r in candidates(firmware)]
     best_lag, best_score = 0, np.inf
     if in_force is None or in_force.matrix is not None:
+        body = _body_directions(c, [r.matrix for r in candidates(firmware)], frame)  # the same for every lag
+        f = np.asarray(field_ned_ut, dtype=float).reshape(3)
         for lag in range(-max_lag_us, max_lag_us + 1, step_us):
-            q, ok = pair_attitudes(t + lag, ta, qa)
+            q, ok = pair_attitudes(t + lag, ta, qa, time_ordered=True)
             if np.count_nonzero(ok) < MIN_SAMPLES:
                 continue
-            score = float(trimmed_rms(residuals_deg(c[ok], q[ok], field_ned_ut, mats, frame)).min())
+            score = float(trimmed_rms(_inclination_residuals_deg(body[:, ok], q[ok], f)).min())
             if score < best_score - 1e-9 or (abs(score - best_score) <= 1e-9 and abs(lag) < abs(best_lag)):
                 best_lag, best_score = lag, score
-    q, ok = pair_attitudes(t + best_lag, ta, qa)
+    q, ok = pair_attitudes(t + best_lag, ta, qa, time_ordered=True)
     if kw.get("heading_attitude") is not None:
         kw["heading_attitude"] = _as_matrices(kw["heading_attitude"])[ok]
     check = check_rotation(c[ok], q[ok], field_ned_ut, stale_attitude=int(np.count_nonzero(~ok)), **kw)

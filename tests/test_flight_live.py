@@ -131,17 +131,23 @@ def test_waiting_for_disarm_keeps_waiting_and_ctrl_c_leaves_it(tmp_path):
         assert said == ["waiting for disarm to write … (land and disarm; Ctrl-C leaves the vehicle untouched)"]
 
 
-def test_demo_flight_end_to_end(tmp_path, capsys):
-    code = main(["demo", "--flight", "--speed", str(SPEED), "--sessions-dir", str(tmp_path)])
+@pytest.mark.parametrize("autopilot, names", [
+    ("ardupilot", ["COMPASS_MOT", "COMPASS_MOT2", "COMPASS_MOT3"]),
+    # PX4's compensation is added to the raw reading: the check after the write needs the current
+    ("px4", ["CAL_MAG1_xCOMP", "CAL_MAG0_xCOMP"]),
+])
+def test_demo_flight_end_to_end(tmp_path, capsys, autopilot, names):
+    code = main(["demo", "--flight", "--autopilot", autopilot, "--speed", str(SPEED), "--sessions-dir",
+                 str(tmp_path)])
     out = capsys.readouterr().out
     assert code == 0, out[-3000:]
     assert "it flies its scripted flight" in out
     assert "uploaded: yes, verified: yes" in out
     table = out[out.index("motor compensation found vs the simulator's:"):]
-    rows = table.splitlines()[1:4]
-    assert [r.split()[1] for r in rows] == ["COMPASS_MOT", "COMPASS_MOT2", "COMPASS_MOT3"]
+    rows = table.splitlines()[1:1 + len(names)]
+    assert [r.split()[1] for r in rows] == names
     off_pct = [float(r.rsplit("(", 1)[1].split(" %")[0]) for r in rows]
-    assert min(off_pct) < 10.0  # the strongest interference (compass 2, ~9 mG/A) is found to a few %
+    assert min(off_pct) < 10.0  # the strongest interference (~7-9 mG/A) is found to a few %
 
 
 def test_flight_refuses_the_options_it_cannot_combine(capsys):

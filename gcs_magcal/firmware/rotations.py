@@ -20,6 +20,7 @@ the body's y axis (``rotate()``: x' = −y, y' = x).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -176,12 +177,17 @@ def candidates(firmware: str) -> list[Rotation]:
     14 and 10, as its own ``calculate_orientation`` notes); :func:`same_rotation` still
     treats them as equal to the value kept.
     """
+    return list(_distinct(firmware))
+
+
+@functools.cache
+def _distinct(firmware: str) -> tuple[Rotation, ...]:  # the tables are fixed: compare their matrices once
     out: list[Rotation] = []
     for value in sorted(TABLES[firmware]):
         rot = TABLES[firmware][value]
         if not any(np.allclose(rot.matrix, kept.matrix, atol=1e-9) for kept in out):
             out.append(rot)
-    return out
+    return tuple(out)
 
 
 def same_rotation(a: Rotation, b: Rotation) -> bool:

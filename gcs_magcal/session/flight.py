@@ -237,8 +237,8 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     t = np.asarray(track.times_us, dtype=float) * 1e-6 - _AVERAGING_DELAY_S.get(session.firmware.name, 0.0)
     fresh = np.r_[True, np.any(np.diff(raw, axis=0) != 0, axis=1)]  # a 20 Hz stream of a 10 Hz compass
     raw, t = raw[fresh], t[fresh]
-    att_t = np.array([a for a, _ in log], dtype=float) * 1e-6
-    att_q = np.asarray([q for _, q in log], dtype=float)
+    att_t = np.asarray(log.times_us, dtype=float) * 1e-6
+    att_q = np.asarray(log.q, dtype=float)
     order = np.argsort(att_t, kind="stable")
     att_t, att_q = att_t[order], att_q[order]
     q, fresh_attitude = pair_attitudes(t * 1e6, att_t * 1e6, att_q)  # the rotation check's pairing
@@ -358,8 +358,8 @@ def _rotation_check(session: Any, index: int, ff: FlightFit) -> Any:
     cal = ff.result.calibration
     in_force = mount.rotation if mount.rotation is not None else lookup(session.firmware.name, 0)
     keep = slice(None, None, max(1, len(ff.time_s) // 3000))
-    return check_rotation_timed(ff.time_s[keep] * 1e6, cal.correct(ff.raw_without_motor[keep]), [t for t, _ in log],
-                                np.asarray([q for _, q in log]), session.field_ned_ut,
+    return check_rotation_timed(ff.time_s[keep] * 1e6, cal.correct(ff.raw_without_motor[keep]), log.times_us,
+                                log.q, session.field_ned_ut,
                                 firmware=session.firmware.name, in_force=in_force,
                                 frame_rotation=mount.frame_rotation, field_strength_ut=cal.field_strength)
 

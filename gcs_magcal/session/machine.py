@@ -71,7 +71,9 @@ class SessionConfig:
     compasses: frozenset[int] | None = None  # stream indices to calibrate; None = every one present
     refit_interval_s: float = 1.0  # live fit for the coach, in vehicle time
     min_fit_samples: int = 40  # before this many kept samples a live fit is not tried
-    live_fit_max_samples: int = 3000  # the live fit's share of the accepted samples (CPU); the final fit takes all
+    live_fit_max_samples: int = 3000  # the live fit's share of the accepted samples (CPU)
+    final_fit_max_samples: int = 10_000  # the final fit's: every sample of a tumble; of a 2-hour log an evenly
+    #                                      spread subset (its model error, not the sample count, bounds it)
     live_fit: bool = True  # False for offline replay: fit once at the end
     force: bool = False  # gate refusals become warnings
     heavy: bool = False  # yaw and tilt only: fit relative to the current calibration (fit_from_current)
@@ -647,7 +649,7 @@ class CalibrationSession:
         from gcs_magcal.coverage import even_rows, sections_of
         from gcs_magcal.fit import FitError, fit
 
-        raw = track.raw[:]
+        raw = np.asarray(track.raw, dtype=float).reshape(-1, 3)  # a SampleStore, or rows a mount change rotated
         if len(raw) > 1:
             raw = raw[np.r_[True, np.any(raw[1:] != raw[:-1], axis=1)]]
         if track.coverage.calibration is None and not self.config.heavy:
@@ -787,7 +789,7 @@ class CalibrationSession:
             if track.silent:
                 continue
             try:
-                result = self._fit(track)
+                result = self._fit(track, self.config.final_fit_max_samples)
             except FitError as err:
                 self.fit_errors[index] = str(err)
                 continue
@@ -815,6 +817,7 @@ class CalibrationSession:
 
         self.rotation_checks = {}
         log = self.attitude_log
+        log_times, log_q = log.times_us, log.q  # once: a long log has ~300 k
         prepared: dict[int, tuple[Any, NDArray[np.float64], NDArray[np.float64]]] = {}
         for index, result in self.fits.items():
             track = self.tracks[index]
@@ -826,14 +829,15 @@ class CalibrationSession:
             if not log:
                 self.rotation_checks[index] = not_checked(mount.rotation, "the session has no attitude")
                 continue
-            times = np.asarray(track.times_us, dtype=float)
-            raw = np.asarray(track.raw, dtype=float).reshape(-1, 3)
-            keep = slice(None, None, max(1, len(times) // 3000))  # bounded work on a long session
+            # bounded work on a long session: a few thousand samples spread evenly over it decide
+            # as well as all (a wrong mount is wrong on every sample; the scores are RMS and MAD)
+            keep = slice(None, None, max(1, len(track.times_us) // 3000))
+            times = track.times_us[keep].astype(float)
             in_force = mount.rotation if mount.rotation is not None else lookup(self.firmware.name, 0)
-            corrected = result.calibration.correct(raw[keep])
-            prepared[index] = (mount, times[keep], corrected)
+            corrected = result.calibration.correct(track.raw[keep])
+            prepared[index] = (mount, times, corrected)
             self.rotation_checks[index] = check_rotation_timed(
-                times[keep], corrected, [t for t, _ in log], np.asarray([q for _, q in log]), self.field_ned_ut,
+                times, corrected, log_times, log_q, self.field_ned_ut,
                 firmware=self.firmware.name, in_force=in_force, frame_rotation=mount.frame_rotation,
                 field_strength_ut=result.calibration.field_strength)
         # an external compass the inclination cannot settle (a yawed-only vehicle): an internal
@@ -850,7 +854,7 @@ class CalibrationSession:
             ref_mount, ref_times, ref_corrected = prepared[ref]
             ref_body = ref_corrected @ (ref_mount.rotation.matrix @ np.linalg.inv(ref_mount.frame_rotation)).T
             self.rotation_checks[index] = check_with_reference(
-                times, corrected, [t for t, _ in log], np.asarray([q for _, q in log]), self.field_ned_ut,
+                times, corrected, log_times, log_q, self.field_ned_ut,
                 lag_us=check.attitude_lag_ms * 1000.0, reference_time_us=ref_times, reference_body_ut=ref_body,
                 reference_lag_us=self.rotation_checks[ref].attitude_lag_ms * 1000.0,
                 reference_name=self.tracks[ref].label or f"compass {ref}", firmware=self.firmware.name,

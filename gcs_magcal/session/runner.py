@@ -380,8 +380,6 @@ class SessionRunner:
                     session.handle(event)
                 if self.flight is not None and msg.get_srcSystem() == self.link.target_system:
                     self.flight.observe(msg, source.time_us)
-                    if (why := self.flight.stop_reason()) is not None and session.state is State.COLLECT:
-                        session.handle(ev.StopCollect(why))
                 if self.onboard is not None:
                     self.onboard.update()
                     if self.onboard.overdue() and session.state is State.COLLECT:
@@ -398,6 +396,8 @@ class SessionRunner:
                                  if quiet_s > 2.0 else self.onboard.status_line() if self.onboard is not None
                                  else self._hint)
                 self._publish()
+                if self.flight is not None and (why := self.flight.stop_reason()) is not None:
+                    session.handle(ev.StopCollect(why))  # flown what the fit needs, or landed
                 if self._enter_pressed():
                     session.handle(ev.StopCollect("the pilot pressed Enter"))
         self._publish()

@@ -146,11 +146,12 @@ def verify_field(link: Any, params: Mapping[str, float], expected_ut: Mapping[in
         decoder = MagDecoder(firmware, dict(params))  # follows the current, for a motor compensation
         with stream_samples(link, decoder, rate_hz=rate_hz, idle_timeout_s=min(5.0, timeout_s)) as samples:
             for sample in samples:
-                if sample.instance in fields and sample.calibration_known:
-                    try:
-                        field = corrected_field(firmware, sample, params, decoder.motor)
-                    except CalibrationUnknownError:  # the current is not known yet (its first SYS_STATUS)
-                        continue
+                try:
+                    field = corrected_field(firmware, sample, params, decoder.motor) \
+                        if sample.instance in fields and sample.calibration_known else None
+                except CalibrationUnknownError:  # the current is not known yet (before its first SYS_STATUS)
+                    field = None
+                if field is not None:
                     first_us.setdefault(sample.instance, sample.time_us)
                     last_us[sample.instance] = sample.time_us
                     fields[sample.instance].append(field)
