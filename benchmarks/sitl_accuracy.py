@@ -225,7 +225,8 @@ def every_dataset_section(datasets: Path) -> tuple[list[str], int]:
                      f"{outcome.exit_code if outcome.exit_code is not None else '–'} | "
                      f"{_summary(outcome) if outcome.verdict in ('report', 'error') else outcome.detail[:200]} | "
                      f"{_time(outcome)} |")
-    lines += ["", f"{'Every file' if bad == 0 else f'{bad} files did NOT'} end in a report or one clear refusal.", ""]
+    verdict = "Every file ends" if bad == 0 else f"{bad} files do NOT end"
+    lines += ["", f"{verdict} in a report or one clear refusal.", ""]
     return lines, bad
 
 

@@ -90,6 +90,8 @@ class MagDecoder:
     def update_param(self, name: str, value: float) -> None:
         """Record a parameter value in force (from PARAM_VALUE, or a fetch)."""
         name = _name(name)
+        if self.params.get(name) == float(value) and name not in self._pending:
+            return  # the value already in force (a parameter download): the cached un-applies hold
         self.params[name] = float(value)
         self._pending.pop(name, None)
         self._affine.clear()
