@@ -76,6 +76,7 @@ _HALVES = [
 INT16_LIMIT_UT = 32767 * 0.1
 _FLAT_TOL_UT = 0.05
 _MIN_SECTIONS_FOR_FIELD_CHECK = 24
+_START = object()  # no estimate seen yet
 
 
 def _rotation_between(u: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -212,6 +213,8 @@ class Coach:
         self._now_us: int | None = None
         self._bad_field_run = 0
         self._field_ratio = 1.0
+        self._estimate: object = _START  # the coverage's estimate last seen, and the sections lit when it came
+        self._estimate_lit: int | None = None
         self._saturated: set[str] = set()
         self._extreme: list[dict[str, object]] = [
             {"hi": -np.inf, "lo": np.inf, "at_hi": [], "at_lo": []} for _ in range(3)
@@ -255,8 +258,14 @@ class Coach:
         self._last_dir = d
         cal = coverage.calibration
         # The field strength is judged only once the estimate rests on a fair part of the sphere:
-        # an early fit on a few sections is itself off by tens of per cent in places.
-        if cal is not None and coverage.n_lit >= _MIN_SECTIONS_FOR_FIELD_CHECK:
+        # an early fit on a few sections is itself off by tens of per cent in places. What counts
+        # is the sections lit when a fit's estimate arrived (what it was fitted on), not those lit
+        # since; the estimate the map started with (the calibration in force) counts those seen.
+        if cal is not self._estimate:
+            self._estimate_lit = None if self._estimate is _START else coverage.n_lit
+            self._estimate = cal
+        lit = coverage.n_lit if self._estimate_lit is None else self._estimate_lit
+        if cal is not None and lit >= _MIN_SECTIONS_FOR_FIELD_CHECK:
             self._field_ratio = float(np.linalg.norm(cal.correct(x))) / cal.field_strength
             self._bad_field_run = self._bad_field_run + 1 if abs(self._field_ratio - 1) > 0.15 else 0
         s = x if streamed_ut is None else np.asarray(streamed_ut, dtype=float).reshape(3)
