@@ -190,7 +190,7 @@ def test_decoder_takes_the_identity_only_for_parameters_the_vehicle_lacks():
     assert not waiting.calibration_known and "COMPASS_MOTCT" in waiting.reason
     dec.decode(param_value("COMPASS_MOTCT", 0, mavlink.MAV_PARAM_TYPE_INT8))
     s = dec.decode(raw_imu(2000, (300, 0, 0)))
-    assert s.calibration_known and np.allclose(s.raw_ut, [20.0, 0.0, 0.0])
+    assert s.calibration_known and np.allclose(s.raw_ut, [20.05, 0.0, 0.0])  # count 300 → 300.5 mG (truncated)
     unbound = MagDecoder(AP, dict(p))
     assert not unbound.decode(raw_imu(3000, (300, 0, 0))).calibration_known
 
@@ -254,7 +254,7 @@ def test_px4_1_10_signs_units_and_no_offdiagonals():
     with pytest.raises(CalibrationUnknownError, match="CAL_MAG0_XODIAG"):
         PX4.current_calibration(p, 0)  # not complete: unknown, as before
     streamed = MagDecoder(fw, p).decode(scaled_imu(1, 100, (216, 12, 429)))
-    assert streamed.calibration_known and np.allclose(streamed.raw_ut, [21.6, 1.2, 42.9])
+    assert streamed.calibration_known and np.allclose(streamed.raw_ut, [21.65, 1.25, 42.95])  # n + ½ mG
 
 
 def test_px4_1_10_plan_and_match_slots_use_the_identity_for_missing_offdiagonals():
