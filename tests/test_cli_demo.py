@@ -14,7 +14,7 @@ def test_demo_json_beside_truth(autopilot, n_compasses, tmp_path):
     env = dict(os.environ, GCS_MAGCAL_SESSIONS_DIR=str(tmp_path / "sessions"),
                GCS_MAGCAL_BACKUP_DIR=str(tmp_path / "backups"), RERUN_ANALYTICS="false")
     proc = subprocess.run([sys.executable, "-m", "gcs_magcal.cli", "demo", "--autopilot", autopilot, "--json",
-                           "--speed", "8"], capture_output=True, text=True, env=env, timeout=120)
+                           "--speed", "4"], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)  # stdout holds the report and nothing else
     assert report["autopilot"] == autopilot

@@ -104,7 +104,7 @@ def test_demo_exports_both_files(tmp_path, capsys, monkeypatch):
     home.mkdir()
     monkeypatch.setenv("HOME", str(home))
     param, qgc = tmp_path / "demo.param", tmp_path / "demo.params"
-    code = main(["demo", "--json", "--speed", "8", "--export-param", str(param), "--export-qgc", str(qgc)])
+    code = main(["demo", "--json", "--speed", "4", "--export-param", str(param), "--export-qgc", str(qgc)])
     captured = capsys.readouterr()
     assert code == 0, captured.err[-3000:]
     report = json.loads(captured.out)

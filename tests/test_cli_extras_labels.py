@@ -24,7 +24,7 @@ LABEL = re.compile(r"\b[Cc]ompass (\d+)\b")
 
 
 def test_demo_uses_one_compass_numbering(capsys):
-    assert main(["demo", "--speed", "8"]) == 0
+    assert main(["demo", "--speed", "4"]) == 0
     out = capsys.readouterr().out
     report = json.loads((Path(re.search(r"session saved in\s+(\S+)", out).group(1)) / "report.json").read_text())
     instances = {c["instance"] for c in report["compasses"]}

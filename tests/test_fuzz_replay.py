@@ -56,3 +56,16 @@ def test_every_damaged_recording_ends_in_a_report_or_one_clear_error(outcomes):
     if bad:
         pytest.fail(f"{len(bad)} of {len(outcomes)} cases ended otherwise:\n{_listing(bad)}", pytrace=False)
     assert {o.verdict for o in outcomes} == {"report", "error"}  # both ends are reached
+
+
+#: cases the benchmark once crashed on, kept as they were found
+FOUND_BY_THE_BENCHMARK = (
+    "recordings/ardupilot_dataflash_3_6.bin:bitflip:1000315",  # an ATT row's TimeUS bit-flipped past int64
+    "recordings/ardupilot_dataflash_damaged.bin:values:1000305",  # a TimeUS of 2**64 - 1 written in
+)
+
+
+@pytest.mark.parametrize("case", FOUND_BY_THE_BENCHMARK)
+def test_cases_the_benchmark_found(case, tmp_path):
+    outcome = run_case(case, tmp_path, timeout_s=20.0)
+    assert outcome.verdict in ("report", "error"), f"{reproducer(case)}\n    {outcome.detail} {outcome.where}"

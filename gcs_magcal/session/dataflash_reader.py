@@ -166,6 +166,10 @@ class DataFlashMessages:
         return False
 
 
+#: a century of uptime: a larger boot time is a damaged byte, not a clock
+_MAX_BOOT_US = 100 * 365 * 86400 * 10**6
+
+
 def _number(msg: Any, name: str) -> float | None:
     """A row's column as a finite number; None when the row lacks it or holds something else
     (a row whose FMT was damaged has other columns, or text where a number should be)."""
@@ -177,11 +181,13 @@ def _number(msg: Any, name: str) -> float | None:
 
 
 def _time_us(msg: Any) -> int | None:
+    """The row's boot time in µs; None when it has none, or one no boot can reach (negative, or
+    past ``_MAX_BOOT_US``): a damaged byte in a TimeUS column, which must not reach the session."""
     stamp = _number(msg, "TimeUS")
-    if stamp is not None:
-        return int(stamp)
-    stamp = _number(msg, "TimeMS")
-    return None if stamp is None else int(stamp) * 1000
+    if stamp is None:
+        stamp = _number(msg, "TimeMS")
+        stamp = None if stamp is None else stamp * 1000
+    return None if stamp is None or not 0 <= stamp < _MAX_BOOT_US else int(stamp)
 
 
 def _parameter(msg: Any) -> tuple[str, float] | None:
