@@ -190,3 +190,15 @@ def test_px4_compass_is_written_to_the_slot_holding_its_device_id(told):
     assert sorted(outcome.params) == sorted(f"CAL_MAG1_{a}{r}" for a in "XYZ" for r in ("OFF", "SCALE", "ODIAG"))
     # PX4 subtracts the offset, in gauss: XOFF = b / 100
     assert outcome.params["CAL_MAG1_XOFF"] == pytest.approx(TRUE.offset[0] / 100.0, abs=0.002)
+
+
+def test_a_sitl_vehicles_simulator_parameters_never_reach_the_session():
+    """A SITL vehicle lists its simulator's truth (SIM_MAG_OFS_X …) among its parameters; the
+    session must never hold it, from the download or from a later PARAM_VALUE."""
+    session = CalibrationSession(get_firmware("ardupilot"), config=SessionConfig(live_fit=False))
+    session.handle(ev.Connected("ardupilot", 1))
+    session.handle(ev.ParamsRead({**PARAMS, "SIM_MAG1_OFS_X": 5.0, "SIM_MAG_RND": 2.0}))
+    session.handle(ev.ParamEvent("SIM_MAG1_OFS_Y", 13.0))
+    session.handle(ev.ParamEvent("COMPASS_OFS_Y", 42.0))
+    assert not [name for name in session.params if name.startswith("SIM_")]
+    assert session.params["COMPASS_OFS_Y"] == 42.0

@@ -48,6 +48,7 @@ from gcs_magcal.firmware.base import (
     decode_device_id,
     float32,
     int_param,
+    matrix_params,
     quantize_int16_mg,
     symmetric_matrix,
 )
@@ -346,14 +347,8 @@ class ArduPilotFirmware(FirmwareBase):
         ofs = [float32(-_MG_PER_UT * b) for b in calibration.offset]
         if not any(ofs):
             ofs[0] = _NONZERO_OFS_MG
-        out: dict[str, float] = {}
         # only what this firmware has: no DIA/ODI before soft iron (M = I is then implied)
-        if capacity != "offset":
-            for name, value in zip(n["diagonal"], np.diag(M), strict=True):
-                out[name] = float32(value)
-        if capacity == "full":
-            for name, value in zip(n["offdiagonal"], (M[0, 1], M[0, 2], M[1, 2]), strict=True):
-                out[name] = float32(value)
+        out = matrix_params(n["diagonal"], n["offdiagonal"], M, capacity)
         if has_scale:
             out[n["scale"]] = s_param
         for name, value in zip(n["offset"], ofs, strict=True):

@@ -474,6 +474,20 @@ def float32(value: float) -> float:
     return float(np.float32(value)) + 0.0
 
 
+def matrix_params(diagonal_names: Iterable[str], offdiagonal_names: Iterable[str], matrix: ArrayLike,
+                  capacity: str) -> dict[str, float]:
+    """The soft-iron entries a firmware generation holds, float32-exact: the diagonal unless it
+    holds offsets only, the off-diagonals (xy, xz, yz) only when it holds a full matrix."""
+    m = np.asarray(matrix, dtype=float)
+    out: dict[str, float] = {}
+    if capacity != "offset":
+        out.update({name: float32(value) for name, value in zip(diagonal_names, np.diag(m), strict=True)})
+    if capacity == "full":
+        out.update({name: float32(value)
+                    for name, value in zip(offdiagonal_names, (m[0, 1], m[0, 2], m[1, 2]), strict=True)})
+    return out
+
+
 def symmetric_matrix(matrix: ArrayLike, what: str) -> NDArray[np.float64]:
     """``matrix`` symmetrised; refuses one that is not symmetric (firmwares store only 6 numbers)."""
     m = np.asarray(matrix, dtype=float).reshape(3, 3)

@@ -46,6 +46,7 @@ from gcs_magcal.firmware.base import (
     as_rows,
     decode_device_id,
     float32,
+    matrix_params,
     quantize_int16_mg,
     symmetric_matrix,
 )
@@ -338,13 +339,7 @@ class PX4Firmware(FirmwareBase):
         S = symmetric_matrix(calibration.matrix, "soft-iron")
         capacity = self.model_capacity(params, stream_index, device_ids)
         self._representable(S, capacity, stream_index)
-        out: dict[str, float] = {}
-        if capacity != "offset":
-            for name, value in zip(n["scale"], np.diag(S), strict=True):
-                out[name] = float32(value)
-        if capacity == "full":
-            for name, value in zip(n["offdiagonal"], (S[0, 1], S[0, 2], S[1, 2]), strict=True):
-                out[name] = float32(value)
+        out = matrix_params(n["scale"], n["offdiagonal"], S, capacity)
         for name, value in zip(n["offset"], calibration.offset / _UT_PER_G, strict=True):
             out[name] = float32(value)
         return out

@@ -32,6 +32,7 @@ from gcs_magcal.calibration import Calibration
 from gcs_magcal.errors import ExitCode
 from gcs_magcal.report import CompassOutcome
 from gcs_magcal.session import events as ev
+from gcs_magcal.session.recording import is_simulator_param
 
 
 class State(StrEnum):
@@ -288,7 +289,8 @@ class CalibrationSession:
 
     def _on_params_read(self, event: ev.ParamsRead) -> None:
         if self.state is State.READ_PARAMS:
-            self.params = dict(event.params)
+            # a SITL vehicle also lists its simulator's truth (SIM_*): never the session's to read
+            self.params = {k: v for k, v in event.params.items() if not is_simulator_param(k)}
             self.params_complete = bool(event.complete)
             # a complete list tells which calibration parameters this firmware generation has:
             # one it lacks takes its identity default (for the decoder too, which gets this firmware)
@@ -297,6 +299,8 @@ class CalibrationSession:
             self._follow_mounts()
 
     def _on_param(self, event: ev.ParamEvent) -> None:
+        if is_simulator_param(event.name):
+            return
         self.params[event.name] = float(event.value)
         if self.tracks and ("ORIENT" in event.name or event.name.endswith("_ROT") or "EXTERN" in event.name):
             self._follow_mounts()
