@@ -43,7 +43,7 @@ from gcs_magcal.attitude import q_from_euler, q_to_matrices
 from gcs_magcal.fit import fit
 from gcs_magcal.fit import synthetic as syn
 from gcs_magcal.fit.aided import down_in_body, fit_aided, flight_mask
-from gcs_magcal.fit.pairing import Series, angle_at, fit_with_lag
+from gcs_magcal.fit.pairing import Series, angle_at, fit_with_lag, gyro_heading
 from gcs_magcal.geomag import earth_field
 
 DATA = Path("/work/shared/datasets/ardupilot-sitl")
@@ -262,13 +262,15 @@ class FlightLog:
     params: dict[str, float]
     true_t: NDArray
     true_att: NDArray  # evaluation only
+    gyro_t: NDArray
+    gyro: NDArray  # body rates p, q, r (rad/s)
 
 
 def read_tlog(path: Path) -> FlightLog:
     from pymavlink import mavutil
 
     conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
-    mag, att, cur, pos, gps, sim, rate = [], [], [], [], [], [], []
+    mag, att, cur, pos, gps, sim, rate, gyro = [], [], [], [], [], [], [], []
     params: dict[str, float] = {}
     unix0 = None
     while True:
@@ -285,6 +287,7 @@ def read_tlog(path: Path) -> FlightLog:
             t = msg.time_boot_ms * 1e-3
             att.append((t, msg.roll, msg.pitch, msg.yaw))
             rate.append((t, math.degrees(math.sqrt(msg.rollspeed**2 + msg.pitchspeed**2 + msg.yawspeed**2))))
+            gyro.append((t, msg.rollspeed, msg.pitchspeed, msg.yawspeed))
         elif kind == "BATTERY_STATUS":
             cur.append((conn.timestamp, msg.current_battery * 0.01))
         elif kind == "GLOBAL_POSITION_INT":
@@ -312,16 +315,18 @@ def read_tlog(path: Path) -> FlightLog:
     date = dt.datetime.fromtimestamp(unix0 or ref["tlog_unix_us"] * 1e-6, dt.UTC).date()
     a = np.array(att)
     r = np.array(rate)
+    w = np.array(gyro)
     return FlightLog(m[:, 0] - 0.05, m[:, 1:], a[:, 0], a[:, 1:], r[:, 0], r[:, 1], cur_a[:, 0] + to_boot,
                      cur_a[:, 1], p[:, 0], p[:, 4], gps_a[:, 0] + to_boot, gps_a[:, 1], float(first[1]),
-                     float(first[2]), float(first[3]), date, params, sim_a[:, 0] + to_boot, sim_a[:, 1:])
+                     float(first[2]), float(first[3]), date, params, sim_a[:, 0] + to_boot, sim_a[:, 1:],
+                     w[:, 0], w[:, 1:])
 
 
 def read_bin(path: Path) -> FlightLog:
     from pymavlink import mavutil
 
     conn = mavutil.mavlink_connection(str(path))
-    mag, att, cur, pos, gps, sim, rate = [], [], [], [], [], [], []
+    mag, att, cur, pos, gps, sim, rate, gyro = [], [], [], [], [], [], [], []
     params: dict[str, float] = {}
     date = None
     while True:
@@ -336,6 +341,7 @@ def read_bin(path: Path) -> FlightLog:
             att.append((t, *(math.radians(v) for v in (msg.Roll, msg.Pitch, msg.Yaw))))
         elif kind == "IMU" and msg.I == 0:
             rate.append((t, math.degrees(math.sqrt(msg.GyrX**2 + msg.GyrY**2 + msg.GyrZ**2))))
+            gyro.append((t, msg.GyrX, msg.GyrY, msg.GyrZ))
         elif kind == "BAT":
             cur.append((t, msg.Curr))
         elif kind == "POS":
@@ -348,11 +354,11 @@ def read_bin(path: Path) -> FlightLog:
             sim.append((t, *(math.radians(v) for v in (msg.Roll, msg.Pitch, msg.Yaw))))
         elif kind == "PARM" and msg.Name.startswith(("COMPASS_", "BATT_")):
             params[msg.Name] = float(msg.Value)
-    m, a, r, c, p, g, s = (np.array(v, dtype=float) for v in (mag, att, rate, cur, pos, gps, sim))
+    m, a, r, c, p, g, s, w = (np.array(v, dtype=float) for v in (mag, att, rate, cur, pos, gps, sim, gyro))
     m = m[np.any(m[:, 1:] != 0, axis=1)]
     return FlightLog(m[:, 0], m[:, 1:], a[:, 0], a[:, 1:], r[:, 0], r[:, 1], c[:, 0], c[:, 1], p[:, 0], p[:, 4],
                      g[:, 0], g[:, 1], float(p[0, 1]), float(p[0, 2]), float(p[0, 3]), date or dt.date.today(),
-                     params, s[:, 0], s[:, 1:])
+                     params, s[:, 0], s[:, 1:], w[:, 0], w[:, 1:])
 
 
 def prepare(log: FlightLog) -> dict:
@@ -376,18 +382,24 @@ def prepare(log: FlightLog) -> dict:
                                attitude_age_s=att.age(t))
     field = earth_field(log.lat, log.lon, log.alt_m, log.date)
     true_yaw = angle_at(Series.of(log.true_t, log.true_att[:, 2]), t)
-    return {"raw": raw, "roll": roll_pitch[:, 0], "pitch": roll_pitch[:, 1], "yaw": yaw, "current": cur,
+    gyro_rp = Series.of(log.att_t, log.att[:, :2]).at(log.gyro_t)
+    heading = gyro_heading(log.gyro_t, log.gyro, gyro_rp[:, 0], gyro_rp[:, 1]).at(t)
+    return {"heading": heading, "raw": raw, "roll": roll_pitch[:, 0], "pitch": roll_pitch[:, 1], "yaw": yaw,
+            "current": cur,
             "current_series": current, "mask": mask, "counts": counts, "field": field, "true_yaw": true_yaw,
             "t": t}
 
 
-def fit_ours(d: dict):
-    """fit_aided on the pre-filtered samples, the current's delay chosen by fit_with_lag."""
+def fit_ours(d: dict, heading: bool = True):
+    """fit_aided on the pre-filtered samples, the current's delay chosen by fit_with_lag; with
+    ``heading`` the gyros' heading adds the heading equation (segment headings free)."""
     m = d["mask"]
     raw, down, ned = d["raw"][m], down_in_body(d["roll"][m], d["pitch"][m]), d["field"].ned_ut
+    psi, times = d["heading"][m], d["t"][m]
 
     def fit_at(idx, current):
-        res = fit_aided(raw[idx], down[idx], ned, current, excluded=d["counts"])
+        extra = {"heading_rad": psi[idx], "time_s": times[idx]} if heading else {}
+        res = fit_aided(raw[idx], down[idx], ned, current, excluded=d["counts"], **extra)
         return res.noise_std, res
 
     lag, res = fit_with_lag(d["t"][m], d["current_series"], fit_at)

@@ -1,7 +1,13 @@
 """Robustness: thousands of damaged recordings through ``gcs-magcal replay`` / ``fit``.
 
 Run: python benchmarks/fuzz_replay.py [--cases 10000] [--workers 2] [--seed 0] [--only recordings]
+                                      [--checkpoint FILE]
      python benchmarks/fuzz_replay.py --case SOURCE:MUTATION:SEED      (reproduce one case)
+
+With ``--checkpoint FILE`` every outcome is appended to FILE (one JSON line) as it comes, and a
+run given the same FILE again skips the cases already in it and goes on: a stopped run (Ctrl-C,
+``kill``, the end of the day) is resumed by repeating its command. The results then count every
+case in the checkpoint.
 
 Every recording in ``recordings/`` (tlogs, DataFlash .bins, the CSV) and in ``../shared/datasets/``
 (tlogs and .bins; the CSVs through ``fit``, a tenth of the cases) is damaged by a seeded
@@ -119,6 +125,22 @@ class Worker:
         self.proc.wait()
 
 
+def load_checkpoint(path: Path, wanted: list[str]) -> list[Outcome]:
+    """The outcomes already in a checkpoint, of the cases in ``wanted`` (a line cut by a kill is
+    dropped: its case runs again)."""
+    if not path.is_file():
+        return []
+    todo, out = set(wanted), {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            outcome = Outcome(**json.loads(line))
+        except (ValueError, TypeError):
+            continue
+        if outcome.case in todo:
+            out[outcome.case] = outcome
+    return list(out.values())
+
+
 def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_s: float,
              progress: bool = True, jsonl: Path | None = None) -> list[Outcome]:
     """Run the cases in ``workers`` processes; each outcome is also appended to ``jsonl`` at once."""
@@ -139,7 +161,7 @@ def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_
         stop.append(signum)
 
     previous = {sig: signal.signal(sig, stop_soon) for sig in (signal.SIGINT, signal.SIGTERM)}
-    sink = jsonl.open("w", encoding="utf-8") if jsonl else None
+    sink = jsonl.open("a", encoding="utf-8") if jsonl else None
 
     def finish(outcome: Outcome) -> None:
         done.append(outcome)
@@ -186,7 +208,7 @@ def run_pool(all_cases: list[str], workers: int, timeout_s: float, wall_timeout_
                 eta = elapsed / len(done) * (len(all_cases) - len(done))
                 counts = Counter(o.verdict for o in done)
                 print(f"\r{len(done)}/{len(all_cases)} cases, {dict(counts)}, {elapsed:.0f} s, ETA {eta:.0f} s   ",
-                      end="", file=sys.stderr, flush=True)
+                      end="" if sys.stderr.isatty() else "\n", file=sys.stderr, flush=True)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -239,7 +261,7 @@ def _quantile(values: list[float], q: float) -> float:
 
 
 def write_results(path: Path, command: str, outcomes: list[Outcome], sources: list, workers: int,
-                  timeout_s: float, wall_timeout_s: float, wall_s: float | None, requested: int) -> None:
+                  timeout_s: float, wall_timeout_s: float, wall_s: float, requested: int, resumed: int = 0) -> None:
     counts = Counter(o.verdict for o in outcomes)
     by_src: dict[str, Counter] = defaultdict(Counter)
     by_mut: dict[str, Counter] = defaultdict(Counter)
@@ -252,7 +274,9 @@ def write_results(path: Path, command: str, outcomes: list[Outcome], sources: li
     ok = counts["crash"] == 0 and counts["hang"] == 0 and counts["unclear"] == 0
     lines = [header("Fuzzed recordings through replay / fit", command)]
     stopped = f" (stopped after {len(outcomes)} of the {requested} asked for)" if len(outcomes) < requested else ""
-    took = f"{wall_s:.0f} s in all" if wall_s is not None else "time in all not recorded"
+    cpu_all = sum(o.cpu_seconds for o in outcomes)
+    took = (f"{cpu_all:.0f} s of CPU in all (the cases' own), {wall_s:.0f} s wall in the last session"
+            + (f", which resumed {resumed} cases from the checkpoint" if resumed else ""))
     lines += [
         f"{len(outcomes)} damaged recordings{stopped} from {len(sources)} sources, {workers} worker processes, "
         f"{took}. Hang: more than {timeout_s:.0f} s CPU or {wall_timeout_s:.0f} s wall.",
@@ -326,9 +350,10 @@ def main() -> int:
     parser.add_argument("--keep", type=Path, default=Path(tempfile.gettempdir()) / "fuzz_case",
                         help="with --case: folder for the damaged file (default /tmp/fuzz_case)")
     parser.add_argument("--out", type=Path, default=RESULTS, help="results file")
-    parser.add_argument("--jsonl", type=Path, help="also write every outcome as one JSON line, as it comes")
-    parser.add_argument("--from-jsonl", type=Path, metavar="FILE",
-                        help="write the results from the outcomes of an earlier (e.g. stopped) run's --jsonl")
+    parser.add_argument("--checkpoint", type=Path, metavar="FILE",
+                        help="append every outcome to FILE as it comes; skip the cases already in it (resume)")
+    parser.add_argument("--no-run", action="store_true",
+                        help="with --checkpoint: only write the results from the cases in it")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -342,16 +367,17 @@ def main() -> int:
     if args.only in (None, "datasets") and SHARED_DATASETS.is_dir():
         sources += recording_sources(SHARED_DATASETS, "datasets")
     todo = cases(sources, args.cases, seed=args.seed)
+    earlier = load_checkpoint(args.checkpoint, todo) if args.checkpoint else []
+    done = {o.case for o in earlier}
     t0 = time.perf_counter()
-    if args.from_jsonl:
-        outcomes = [Outcome(**json.loads(line)) for line in args.from_jsonl.read_text().splitlines() if line]
-        wall = None
-    else:
-        outcomes = run_pool(todo, args.workers, args.timeout, args.wall_timeout, jsonl=args.jsonl)
-        wall = time.perf_counter() - t0
+    outcomes = list(earlier)
+    if not args.no_run:
+        outcomes += run_pool([c for c in todo if c not in done], args.workers, args.timeout, args.wall_timeout,
+                             jsonl=args.checkpoint)
+    wall = time.perf_counter() - t0
     command = "python benchmarks/fuzz_replay.py " + " ".join(sys.argv[1:])
     write_results(args.out, command.strip(), outcomes, sources, args.workers, args.timeout, args.wall_timeout, wall,
-                  len(todo))
+                  len(todo), resumed=len(earlier))
     counts = Counter(o.verdict for o in outcomes)
     print(f"{dict(counts)} in {wall or 0:.0f} s; results in {args.out}")
     return 0 if counts["crash"] == counts["hang"] == 0 else 1

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gcs_magcal.attitude import q_angle_deg, q_from_axis_angle, q_mul, q_to_euler, q_to_matrices, q_to_matrix
+from gcs_magcal.attitude import q_angle_deg, q_from_axis_angle, q_mul, q_to_euler, q_to_matrix
 from gcs_magcal.coverage import DISPLAY_CENTRES, NUM_SECTIONS, SECTION_CENTRES, CoverageMap, sections_of
 from gcs_magcal.coverage_need import (
     DEFAULT_FIELD_NED,
@@ -250,7 +250,7 @@ class Coach:
             self._sample_dt_s.append((time_us - self._last_sample_us) * 1e-6)
         self._last_sample_us = time_us
         self._now_us = max(self._now_us or 0, time_us)
-        d = coverage.directions(x)[0]
+        d = coverage.direction(x)
         if self._anchor_dir is None or float(d @ self._anchor_dir) < _COS_5DEG:
             self._anchor_dir, self._moved_us = d, time_us
         if self._last_dir is not None:
@@ -264,8 +264,8 @@ class Coach:
         if cal is not self._estimate:
             self._estimate_lit = None if self._estimate is _START else coverage.n_lit
             self._estimate = cal
-        lit = coverage.n_lit if self._estimate_lit is None else self._estimate_lit
-        if cal is not None and lit >= _MIN_SECTIONS_FOR_FIELD_CHECK:
+        if cal is not None and (coverage.n_lit if self._estimate_lit is None
+                                else self._estimate_lit) >= _MIN_SECTIONS_FOR_FIELD_CHECK:
             self._field_ratio = float(np.linalg.norm(cal.correct(x))) / cal.field_strength
             self._bad_field_run = self._bad_field_run + 1 if abs(self._field_ratio - 1) > 0.15 else 0
         s = x if streamed_ut is None else np.asarray(streamed_ut, dtype=float).reshape(3)
@@ -285,21 +285,22 @@ class Coach:
         self._now_us = max(self._now_us or 0, time_us)
 
     def _check_saturation(self, s: NDArray[np.float64], radius_ut: float) -> None:
+        values = s.tolist()  # plain floats: this runs for every sample
         for i, name in enumerate("XYZ"):
-            if abs(s[i]) >= INT16_LIMIT_UT - 0.1:
-                self._saturated.add(f"{name} axis at the int16 limit ({s[i]:.0f} µT): the sensor saturates")
+            v = values[i]
+            if abs(v) >= INT16_LIMIT_UT - 0.1:
+                self._saturated.add(f"{name} axis at the int16 limit ({v:.0f} µT): the sensor saturates")
             # Flat top: many samples at an axis extreme (within half a milligauss step) while the
             # other axes move a lot, impossible for a real peak (there the field lies along the
             # axis and the others are still); judged only once the axis has swung.
             ext = self._extreme[i]
-            others = s[_OTHER_AXES[i]]
             for key, sign in (("hi", 1.0), ("lo", -1.0)):
                 at = ext["at_" + key]
-                if sign * (s[i] - ext[key]) > _FLAT_TOL_UT:
-                    ext[key] = s[i]
+                if sign * (v - ext[key]) > _FLAT_TOL_UT:
+                    ext[key] = v
                     at.clear()
-                if abs(s[i] - ext[key]) <= _FLAT_TOL_UT:
-                    at.append(others)
+                if abs(v - ext[key]) <= _FLAT_TOL_UT:
+                    at.append(s[_OTHER_AXES[i]])
                     swept = ext["hi"] - ext["lo"] > 1.2 * radius_ut
                     if swept and len(at) >= 8 and np.ptp(np.array(at), axis=0).max() > 0.3 * radius_ut:
                         self._saturated.add(f"{name} axis flat-topped at {ext[key]:.1f} µT: the sensor saturates")
@@ -445,7 +446,41 @@ class Coach:
             return Advice(q_now, "Done: hold still", 0.0, True, **common)
         if cand_q is not None:
             return self._advise_tilt(cand_q, cand, empt, q_now, f, mask, common)
+        return self._toward(coverage, cand, empt, q_now, f, mask, common)
 
+    def advise_onboard(
+        self,
+        coverage: CoverageMap,
+        onboard_mask: ArrayLike,
+        attitude_q: ArrayLike | None = None,
+        field_ned_ut: ArrayLike | None = None,
+        *,
+        progress: float = 0.0,
+        done: bool = False,
+        now_us: int | None = None,
+    ) -> Advice:
+        """Advice toward the sections another calibrator still lacks: ``onboard_mask`` (80 bools)
+        is the autopilot's MAG_CAL_PROGRESS completion mask, the same geodesic grid in the same
+        frame (ArduPilot: body, M·(s + o), ``ardupilot.md`` §1.9). The target is the nearest
+        display cell of a section it has not lit; with every section lit (ArduPilot finishes on
+        300 spaced samples, not on the mask) the emptiest place of our own samples. ``progress``
+        and ``done`` are the autopilot's (completion_pct / 100, a result reported)."""
+        f = _unit(DEFAULT_FIELD_NED if field_ned_ut is None else field_ned_ut)
+        q_now = None if attitude_q is None else _unit(attitude_q)
+        mask = np.asarray(onboard_mask, dtype=bool).reshape(NUM_SECTIONS)
+        empt = _emptiness(DISPLAY_CENTRES, coverage.directions())
+        if not mask.all():  # every cell of a section the autopilot lacks comes before any other
+            empt = np.where(mask[np.arange(len(DISPLAY_CENTRES)) // 4], 0.0, empt + math.pi)
+        lit = int(np.count_nonzero(mask))
+        common = dict(warnings=self.warnings(now_us), progress=1.0 if done else float(progress), sections_lit=lit,
+                      sections_needed=NUM_SECTIONS,
+                      reasons_not_done=() if done else (f"the autopilot's calibrator is at {progress * 100:.0f}%",))
+        if done:
+            return Advice(q_now, "Done: hold still", 0.0, True, **common)
+        return self._toward(coverage, DISPLAY_CENTRES, empt, q_now, f, mask, common)
+
+    def _toward(self, coverage, cand, empt, q_now, f, mask, common) -> Advice:
+        """Full mode: the advice toward the chosen candidate direction (``_choose`` on ``empt``)."""
         # Current body-frame field direction: from the samples once a fit exists (consistent with
         # the map), else from the attitude and the expected field.
         if coverage.calibration is not None and self._last_dir is not None:
@@ -487,12 +522,18 @@ class Coach:
         if remaining < 10:
             return "Hold it like this, turning slowly"
         text = _capital(describe_attitude(q_t)) + _yaw_phrase(q_now, q_t)
-        # If a slow yaw at that tilt sweeps through several empty sections, say so.
-        yaws = np.array([q_mul(q_from_axis_angle([0, 0, 1], a), q_t) for a in np.radians(np.arange(0, 360, 15))])
-        swept = set(sections_of(self._to_fit(np.einsum("nji,j->ni", q_to_matrices(yaws), f))).tolist())
+        # If a slow yaw at that tilt sweeps through several empty sections, say so. A yaw ψ about
+        # the vertical first: the body sees R(q_z(ψ) ⊗ q_t)ᵀ f = R_tᵀ R_z(ψ)ᵀ f (rows: v @ R_t).
+        c, s = _YAW_COS, _YAW_SIN
+        turned = np.stack([c * f[0] + s * f[1], c * f[1] - s * f[0], np.full_like(c, f[2])], axis=1)
+        swept = set(sections_of(self._to_fit(turned @ q_to_matrix(q_t))).tolist())
         if sum(not mask[s] for s in swept if s >= 0) >= 4:
             text += ", then yaw slowly"
         return f"{text} ({remaining:.0f}° to go)"
+
+
+_YAW_STEPS = np.radians(np.arange(0, 360, 15))
+_YAW_COS, _YAW_SIN = np.cos(_YAW_STEPS), np.sin(_YAW_STEPS)
 
 
 def _capital(s: str) -> str:

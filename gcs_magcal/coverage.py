@@ -83,7 +83,8 @@ def _inverse_bases(tri: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.linalg.inv(np.swapaxes(tri, -1, -2))
 
 
-_FACE_INV = _inverse_bases(TRIANGLES)
+_FACE_CENTRES_T = np.ascontiguousarray((TRIANGLES.mean(axis=1) / np.linalg.norm(TRIANGLES.mean(axis=1), axis=1,
+                                                                                keepdims=True)).T)
 _MID, _SECTION_TRIANGLES = _split(TRIANGLES)
 _MID_INV = _inverse_bases(_MID)
 #: The 80 section triangles (80, 3, 3): section s = 4·face + sub.
@@ -113,13 +114,14 @@ def sections_of(vectors: ArrayLike) -> NDArray[np.int64]:
     ok = np.all(np.isfinite(v), axis=1) & np.any(v != 0, axis=1)
     if not np.any(ok):
         return out
-    w = v[ok]
-    # The face the ray crosses has all three coefficients ≥ 0; picking the largest minimum also
-    # settles rays on an edge deterministically.
-    coef = np.einsum("fij,nj->nfi", _FACE_INV, w)
-    face = np.argmax(coef.min(axis=2), axis=1)
-    sub = _sub_index(np.einsum("nij,nj->ni", _MID_INV[face], w))
-    out[ok] = 4 * face + sub
+    w = v[ok] if not ok.all() else v
+    # The face the ray crosses (all three coefficients ≥ 0) is the one whose centre is nearest:
+    # the icosahedron is regular, so the radial projections of its faces are the Voronoi cells of
+    # their centres. One 20-column product instead of 60 coefficients; a ray exactly on an edge
+    # takes the lower face.
+    face = np.argmax(w @ _FACE_CENTRES_T, axis=1)
+    m = _MID_INV[face]
+    out[ok] = 4 * face + _sub_index(m[:, :, 0] * w[:, 0:1] + m[:, :, 1] * w[:, 1:2] + m[:, :, 2] * w[:, 2:3])
     return out
 
 
@@ -213,9 +215,9 @@ class CoverageMap:
         self.n_seen = 0
         self.n_rejected_nonfinite = 0
         self._calibration = calibration
-        self._sections = np.empty(0, dtype=np.int64)
-        self._cells = np.empty(0, dtype=np.int64)
+        self._cells = np.empty(0, dtype=np.int64)  # display cell of each kept sample binned so far
         self._counts = np.zeros(NUM_SECTIONS, dtype=np.int64)
+        self._cell_counts = np.zeros(NUM_DISPLAY_CELLS, dtype=np.int64)
         self._dirty = True
         self._tree: Any = None  # scipy k-d tree of the first _tree_n kept samples (extend)
         self._tree_matrix = np.eye(3)
@@ -367,18 +369,31 @@ class CoverageMap:
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(n > 0, v / n, 0.0)
 
+    def direction(self, raw_ut: ArrayLike) -> NDArray[np.float64]:
+        """:meth:`directions` of one sample (3,): the same arithmetic without the batch overhead,
+        for the per-sample callers (the coach, at the stream's rate)."""
+        x = np.asarray(raw_ut, dtype=float).reshape(3)
+        v = self._calibration.correct(x) if self._calibration is not None else x
+        n = math.sqrt(float(v @ v))
+        return v / n if n > 0 else np.zeros(3)
+
     # -- coverage ----------------------------------------------------------------------------
     def _rebin(self) -> None:
         """Sections and display cells of the kept samples: all of them again after the estimate
-        changed (``recentre``), else only those kept since (a sample's cell depends on it alone)."""
+        changed (``recentre``), else only those kept since, added to the counts (a sample's cell
+        depends on it alone): asked after every sample, this stays O(new samples)."""
         start = 0 if self._dirty else len(self._cells)
         if start == self._n and not self._dirty:
             return
         cells = display_cells_of(self.directions(self._kept[start:self._n])) if self._n > start \
             else np.empty(0, dtype=np.int64)
-        self._cells = np.concatenate([self._cells[:start], cells])
-        self._sections = np.where(self._cells >= 0, self._cells // 4, -1)
-        self._counts = np.bincount(self._sections[self._sections >= 0], minlength=NUM_SECTIONS)
+        new = np.bincount(cells[cells >= 0], minlength=NUM_DISPLAY_CELLS)
+        if start == 0:
+            self._cells, self._cell_counts = cells, new
+        else:
+            self._cells = np.concatenate([self._cells, cells])
+            self._cell_counts = self._cell_counts + new
+        self._counts = self._cell_counts.reshape(NUM_SECTIONS, 4).sum(axis=1)  # cells nest: cell // 4 = section
         self._dirty = False
 
     @property
@@ -396,8 +411,7 @@ class CoverageMap:
     def display_mask(self) -> NDArray[np.bool_]:
         """320 bools on the display grid."""
         self._rebin()
-        c = self._cells[self._cells >= 0]
-        return np.bincount(c, minlength=NUM_DISPLAY_CELLS) > 0
+        return self._cell_counts > 0
 
     @property
     def n_lit(self) -> int:

@@ -7,6 +7,10 @@ body under those attitudes: with R = R_z(ψ) · R_k(θ) (yaw ψ, then a tilt θ 
 horizontal axis k), the body field is Rᵀ f; θ is the angle between the body's down axis and the
 vertical, so "30°" means 30° whichever way the vehicle leans.
 
+PX4's onboard calibration (``calibrate --onboard``) has the pilot hold the vehicle on each of its
+six sides and turn it about the vertical there: the reachable directions are then six cones about
+the body axes, R = R_z(ψ) · R_side (:func:`six_sides`, 36 of 80 sections at 60° inclination).
+
 A calibration needs :data:`COVERAGE_FRACTION` (75 %) of the *reachable* sections lit. The gate
 refuses less; the coach asks for a small margin more, because the final fit moves the centre a
 little and a sample near a section edge may cross it.
@@ -38,6 +42,7 @@ class CoverageNeed:
     reachable: NDArray[np.bool_]
     fraction: float = COVERAGE_FRACTION
     max_tilt_deg: float | None = None
+    motion: str = ""  # the motion that bounds ``reachable`` in the pilot's words, when not a tilt limit
 
     @property
     def n_reachable(self) -> int:
@@ -57,6 +62,8 @@ class CoverageNeed:
 
     def describe(self) -> str:
         """The vehicle's freedom in the pilot's words."""
+        if self.motion:
+            return self.motion
         if self.max_tilt_deg is None:
             return "every orientation"
         return f"yaw with tilts up to {self.max_tilt_deg:.0f}°"
@@ -105,3 +112,30 @@ def yaw_and_tilt(field_ned_ut: ArrayLike | None, max_tilt_deg: float, *, frame_t
     sections = sections_of(u_fit)
     reachable[sections[sections >= 0]] = True
     return CoverageNeed(reachable, fraction, float(max_tilt_deg))
+
+
+#: the six sides PX4 asks for (detect_orientation), as ZYX roll and pitch in degrees: level, upside
+#: down, nose down, nose up (tail down), left side down, right side down
+_SIX_SIDES_DEG = ((0.0, 0.0), (180.0, 0.0), (0.0, -90.0), (0.0, 90.0), (-90.0, 0.0), (90.0, 0.0))
+
+
+def six_sides(field_ned_ut: ArrayLike | None, *, frame_to_body: ArrayLike | None = None,
+              fraction: float = COVERAGE_FRACTION, yaw_step_deg: float = 3.0) -> CoverageNeed:
+    """The need of PX4's six-sides motion: each side down, turned through a full circle about the
+    vertical (q = q_z(ψ) ⊗ q_side), in a field ``field_ned_ut`` (None: :data:`DEFAULT_FIELD_NED`)."""
+    f = DEFAULT_FIELD_NED if field_ned_ut is None else np.asarray(field_ned_ut, dtype=float)
+    yaw = np.radians(np.arange(0.0, 360.0, yaw_step_deg))
+    qs = []
+    for roll_deg, pitch_deg in _SIX_SIDES_DEG:
+        r, p = math.radians(roll_deg) / 2, math.radians(pitch_deg) / 2
+        side = np.array([math.cos(r) * math.cos(p), math.sin(r) * math.cos(p), math.cos(r) * math.sin(p),
+                         -math.sin(r) * math.sin(p)])  # q_y(pitch) ⊗ q_x(roll)
+        cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+        w, x, y, z = side  # (cy, 0, 0, sy) ⊗ side
+        qs.append(np.column_stack([cy * w - sy * z, cy * x - sy * y, cy * y + sy * x, cy * z + sy * w]))
+    u_body = body_field_directions(np.vstack(qs), f)
+    u_fit = u_body if frame_to_body is None else u_body @ np.asarray(frame_to_body, dtype=float).reshape(3, 3)
+    reachable = np.zeros(NUM_SECTIONS, dtype=bool)
+    sections = sections_of(u_fit)
+    reachable[sections[sections >= 0]] = True
+    return CoverageNeed(reachable, fraction, None, "the six sides PX4 asks for, each turned about the vertical")

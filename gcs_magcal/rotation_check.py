@@ -211,9 +211,30 @@ def _body_directions(corrected_ut: ArrayLike, rotations: Sequence[NDArray[np.flo
 
 def _inclination_residuals_deg(body: NDArray[np.float64], q_wxyz: ArrayLike,
                                field_ned_ut: NDArray[np.float64]) -> NDArray[np.float64]:
+    return _dip_residuals_deg(_component_rows(body), _down_body(q_wxyz), field_ned_ut)
+
+
+def _component_rows(body: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(K, N, 3) → (K, 3, N) contiguous: the dot products below run on unit strides."""
+    return np.ascontiguousarray(body.transpose(0, 2, 1))
+
+
+def _down_body(q_wxyz: ArrayLike) -> NDArray[np.float64]:
+    """Qᵢᵀ ẑ, the down direction in body axes (the last row of :func:`q_to_matrices`), (N, 3)."""
+    q = np.asarray(q_wxyz, dtype=float).reshape(-1, 4)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)
+
+
+def _dip_residuals_deg(body_rows: NDArray[np.float64], down_body: NDArray[np.float64],
+                       field_ned_ut: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Each candidate's dip of the field below the horizontal minus IGRF's inclination, (K, N);
+    ``body_rows`` the candidates' unit body-frame fields as (K, 3, N)."""
     f = field_ned_ut
-    down_body = q_to_matrices(np.asarray(q_wxyz, dtype=float).reshape(-1, 4))[:, 2, :]  # Q_iᵀ ẑ
-    dip = np.degrees(np.arcsin(np.clip(np.einsum("ni,kni->kn", down_body, body), -1.0, 1.0)))
+    d = down_body
+    sin_dip = body_rows[:, 0] * d[:, 0] + body_rows[:, 1] * d[:, 1] + body_rows[:, 2] * d[:, 2]
+    dip = np.degrees(np.arcsin(np.clip(sin_dip, -1.0, 1.0, out=sin_dip)))
     inclination = np.degrees(np.arctan2(f[2], np.hypot(f[0], f[1])))
     return dip - inclination
 
@@ -321,21 +342,27 @@ def check_rotation_timed(sample_time_us: ArrayLike, corrected_ut: ArrayLike, att
     t = np.asarray(sample_time_us, dtype=float).reshape(-1)
     c = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
     ta, qa = np.asarray(attitude_time_us, dtype=float).reshape(-1), np.asarray(attitude_q, dtype=float).reshape(-1, 4)
-    order = np.argsort(ta, kind="stable")  # once, not for every lag tried
-    ta, qa = ta[order], qa[order]
+    if np.any(ta[1:] < ta[:-1]):  # once, not for every lag tried (a session's log is in order already)
+        order = np.argsort(ta, kind="stable")
+        ta, qa = ta[order], qa[order]
     firmware, in_force = kw["firmware"], kw.get("in_force")
     frame = kw.get("frame_rotation")
     if frame is None:
         frame = np.eye(3) if in_force is None or in_force.matrix is None else in_force.matrix
     best_lag, best_score = 0, np.inf
     if in_force is None or in_force.matrix is not None:
-        body = _body_directions(c, [r.matrix for r in candidates(firmware)], frame)  # the same for every lag
+        body = _component_rows(_body_directions(c, [r.matrix for r in candidates(firmware)], frame))  # every lag's
         f = np.asarray(field_ned_ut, dtype=float).reshape(3)
         for lag in range(-max_lag_us, max_lag_us + 1, step_us):
             q, ok = pair_attitudes(t + lag, ta, qa, time_ordered=True)
-            if np.count_nonzero(ok) < MIN_SAMPLES:
+            n_ok = np.count_nonzero(ok)
+            if n_ok < MIN_SAMPLES:
                 continue
-            score = float(trimmed_rms(_inclination_residuals_deg(body[:, ok], q[ok], f)).min())
+            if n_ok == len(ok):  # every sample paired (the usual case): no copy of the candidates' fields
+                residuals = _dip_residuals_deg(body, _down_body(q), f)
+            else:
+                residuals = _dip_residuals_deg(body[:, :, ok], _down_body(q[ok]), f)
+            score = float(trimmed_rms(residuals).min())
             if score < best_score - 1e-9 or (abs(score - best_score) <= 1e-9 and abs(lag) < abs(best_lag)):
                 best_lag, best_score = lag, score
     q, ok = pair_attitudes(t + best_lag, ta, qa, time_ordered=True)

@@ -16,7 +16,9 @@ without ``I``, the motor term as ``MOfsX..Z``, PARM without ``Default`` and no C
 "3.2" has ``TimeMS`` rows, PARM rows of just ``Name,Value``, the old GPS layout and no soft-iron
 parameters at all (offsets only: the matrix in force is the identity).
 MAG.MagX..Z is the *corrected* field in milligauss, int16, exactly as the firmware logs it
-(AP_Compass_Logging.cpp): ``corrected = M · (s · (raw + OFS)) + MO`` (ardupilot.md §2.1). That
+(AP_Compass_Logging.cpp): ``corrected = M · (s · (raw + OFS)) + MO`` (ardupilot.md §2.1; before 4.0
+``M · (raw + OFS + MO)``, and the logs here have MO = 0 — tests/test_replay_dataflash_generations.py
+writes its own rows with a motor term to check that order). That
 forward model is written out here on purpose rather than taken from ``gcs_magcal.firmware``, so
 the replay test checks the tool's un-apply against an independent statement of the firmware.
 

@@ -203,3 +203,56 @@ def test_angles_interpolate_across_the_wrap():
     s = Series.of([0.0, 1.0], [np.radians(179.0), np.radians(-179.0)])
     assert np.degrees(abs(angle_at(s, np.array([0.5]))[0])) == pytest.approx(180.0)
     assert s.age(np.array([0.4, 2.0])).tolist() == pytest.approx([0.4, 1.0])
+
+
+def _gyro_heading(f: dict, rng: np.random.Generator, bias_deg_s: float = 0.15):
+    """What integrated gyros say: the true heading, an unknown start, a constant rate bias and a
+    random walk (never the compass)."""
+    t = f["time_s"]
+    walk = np.cumsum(np.radians(0.05) * np.sqrt(0.1) * rng.standard_normal(len(t)))
+    return 1.234 + f["yaw"] + np.radians(bias_deg_s) * t + walk
+
+
+def test_gyro_heading_adds_the_horizontal_information():
+    """With the gyros' heading (free per 10 s segment, bias fitted) the fit uses the horizontal
+    components as well: offsets and motor term come out better, and the predicted σ says so."""
+    raw, down, current, truth, k_true, _i, f = _flight(seed=3)
+    heading = _gyro_heading(f, np.random.default_rng(5))
+    plain = fit_aided(raw, down, NED_UT, current)
+    aided = fit_aided(raw, down, NED_UT, current, heading_rad=heading, time_s=f["time_s"])
+    assert np.linalg.norm(aided.offset_std) < 0.7 * np.linalg.norm(plain.offset_std)
+    assert np.linalg.norm(aided.calibration.offset - truth.offset) < 4 * np.linalg.norm(aided.offset_std)
+    np.testing.assert_allclose(aided.motor_vector, k_true, atol=0.02)
+    assert aided.residual_rms < 0.5
+
+
+def test_a_heading_turning_the_wrong_way_is_not_believed():
+    """A gyro heading with the wrong sign (a frame flip) contradicts the field's turn: the heading
+    equation's scatter is then estimated large and the fit does not follow it."""
+    raw, down, current, truth, _k, _i, f = _flight(seed=3)
+    wrong = fit_aided(raw, down, NED_UT, current, heading_rad=-f["yaw"], time_s=f["time_s"])
+    right = fit_aided(raw, down, NED_UT, current, heading_rad=f["yaw"], time_s=f["time_s"])
+    assert np.linalg.norm(right.calibration.offset - truth.offset) < 0.5
+    assert np.linalg.norm(wrong.offset_std) > 1.3 * np.linalg.norm(right.offset_std)
+
+
+def test_heading_segments_break_at_gaps_and_every_length():
+    from gcs_magcal.fit.aided import heading_segments
+
+    t = np.r_[np.arange(0.0, 12.0, 1.0), np.arange(14.0, 20.0, 1.0)]
+    np.testing.assert_array_equal(heading_segments(t, 5.0), [0] * 5 + [1] * 5 + [2] * 2 + [3] * 5 + [4])
+    with pytest.raises(FitError, match="times"):
+        fit_aided(np.ones((30, 3)), np.tile([0, 0, 1.0], (30, 1)), NED_UT, heading_rad=np.zeros(30),
+                  time_s=np.arange(30.0)[::-1])
+
+
+def test_gyro_heading_integrates_the_euler_yaw_rate():
+    """ψ̇ = (q sin φ + r cos φ)/cos θ: banked at 30° and turning, a body z rate alone under-reads."""
+    from gcs_magcal.fit.pairing import gyro_heading
+
+    t = np.linspace(0.0, 10.0, 101)
+    roll, pitch = np.full_like(t, np.radians(30.0)), np.zeros_like(t)
+    yaw_rate = np.radians(20.0)  # a coordinated turn: body q = ψ̇ sin φ, r = ψ̇ cos φ
+    rates = np.column_stack([np.zeros_like(t), yaw_rate * np.sin(roll), yaw_rate * np.cos(roll)])
+    h = gyro_heading(t, rates, roll, pitch)
+    assert h.at(np.array([10.0]))[0] - h.at(np.array([0.0]))[0] == pytest.approx(np.radians(200.0), rel=1e-6)

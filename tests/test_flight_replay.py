@@ -62,9 +62,94 @@ def test_plain_replay_of_a_flight_log_points_to_flight(capsys: pytest.CaptureFix
     assert "this is a flight log; --flight calibrates from it" in capsys.readouterr().out
 
 
-def test_flight_with_upload_is_refused_until_the_writer_waits_for_disarm(capsys: pytest.CaptureFixture[str]):
-    assert main(["replay", str(FLIGHT), "--flight", "--upload", "udp:127.0.0.1:1"]) != 0
-    assert "--flight does not upload yet" in capsys.readouterr().err
+def test_flight_upload_waits_for_disarm_then_writes_the_motor_compensation(capsys, tmp_path, monkeypatch):
+    """replay --flight --upload, over TCP to the simulated vehicle the recording was made on (seed
+    10: the same compasses), armed: the write waits, nothing changes while it is armed, and 2 s
+    after the tool says it waits the pilot disarms; then the plan (COMPASS_MOT with COMPASS_MOTCT
+    2) is backed up, written and verified."""
+    import io
+    import threading
+
+    from gcs_magcal.sim import SimVehicle
+
+    monkeypatch.setenv("GCS_MAGCAL_SESSIONS_DIR", str(tmp_path / "sessions"))
+    monkeypatch.setenv("GCS_MAGCAL_BACKUP_DIR", str(tmp_path / "backups"))
+    recording = RECORDINGS / "ardupilot_flight.tlog"
+    with SimVehicle("ardupilot", seed=10, motion="still", speed=10.0) as sim:
+        sim.armed = True
+        before = sim.params
+        written_while_armed: list[str] = []
+        stop = threading.Event()
+        timers = [threading.Timer(90.0, setattr, (sim, "armed", False))]  # never hang: the asserts fail
+
+        class Pilot(io.StringIO):  # reads the screen; disarms 2 s after the tool says it waits
+            def write(self, text: str) -> int:
+                if "waiting for disarm to write" in text and len(timers) == 1:
+                    timers.append(threading.Timer(2.0, setattr, (sim, "armed", False)))
+                    timers[-1].start()
+                return super().write(text)
+
+        def watch_writes() -> None:
+            while not stop.wait(0.02):
+                armed, now = sim.armed, sim.params
+                written_while_armed.extend(k for k in now if armed and now[k] != before.get(k))
+
+        watcher = threading.Thread(target=watch_writes, daemon=True)
+        watcher.start()
+        timers[0].start()
+        screen = Pilot()
+        monkeypatch.setattr("sys.stderr", screen)
+        try:
+            code = main(["replay", str(recording), "--flight", "--upload", f"tcp:127.0.0.1:{sim.listen_tcp()}",
+                         "--yes", "--json"])
+        finally:
+            for timer in timers:
+                timer.cancel()
+            stop.set()
+            watcher.join(1.0)
+            monkeypatch.undo()
+        after = sim.params
+    out = capsys.readouterr().out
+    err = screen.getvalue()
+    assert code == 0, err[-3000:]
+    assert written_while_armed == []
+    waiting, writing = err.find("waiting for disarm to write"), err.find("writing parameters")
+    assert 0 <= waiting < writing, err[-3000:]
+    report = json.loads(out)
+    assert report["uploaded"] is True and report["verified"] is True
+    assert report["flight"]["motor_input"] == "current"
+    assert after["COMPASS_MOTCT"] == 2.0
+    truth = json.loads(recording.with_suffix(".json").read_text())["compasses"]
+    for c, t in zip(report["compasses"], truth, strict=True):
+        assert c["accepted"], c["reasons"]
+        for name, value in c["params"].items():
+            assert after[name] == pytest.approx(value, abs=1e-3)  # what the vehicle now holds
+        mot = np.array([after[k] for k in sorted(t["ideal_params"]) if "MOT" in k])
+        want = np.array([v for k, v in sorted(t["ideal_params"].items()) if "MOT" in k])
+        assert np.linalg.norm(mot - want) < 0.15 * np.linalg.norm(want)  # a flipped sign would fail
+    assert list((tmp_path / "backups").rglob("*.param"))
+
+
+def test_flight_upload_is_refused_for_another_vehicles_compasses(capsys, tmp_path, monkeypatch):
+    """The flight fit is judged again for the vehicle at URL: the SITL flight's compasses are not
+    the simulated vehicle's (other device ids), so nothing is written."""
+    from gcs_magcal.sim import SimVehicle
+
+    monkeypatch.setenv("GCS_MAGCAL_SESSIONS_DIR", str(tmp_path / "sessions"))
+    monkeypatch.setenv("GCS_MAGCAL_BACKUP_DIR", str(tmp_path / "backups"))
+    with SimVehicle("ardupilot", seed=1, motion="still", speed=10.0) as sim:
+        before = sim.params
+        code = main(["replay", str(FLIGHT), "--flight", "--upload",
+                     f"tcp:127.0.0.1:{sim.listen_tcp()}", "--yes", "--json"])
+        after = sim.params
+    captured = capsys.readouterr()
+    assert after == before
+    assert code == 1, captured.err[-2000:]
+    report = json.loads(captured.out)
+    assert report["uploaded"] is False
+    assert not any(c["accepted"] for c in report["compasses"])
+    first = report["compasses"][0]  # the trim's only compass with readings
+    assert any("device 97539: this calibration belongs to another compass" in r for r in first["reasons"])
 
 
 def test_vehicle_state_of_the_flight_and_of_a_bench_log():

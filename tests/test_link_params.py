@@ -110,3 +110,21 @@ def test_value_encodings() -> None:
     assert values_match(0.1 + 1e-9, 0.1, mavlink2.MAV_PARAM_TYPE_REAL32)
     assert not values_match(0.1001, 0.1, mavlink2.MAV_PARAM_TYPE_REAL32)
     assert not values_match(4.0, 3.7, mavlink2.MAV_PARAM_TYPE_INT8)
+
+
+def test_ardupilot_answers_reads_by_name_with_index_65535_and_the_link_keys_on_names() -> None:
+    """Real ArduPilot replies to PARAM_REQUEST_READ by name with param_index −1 (65535 on the
+    wire), as the simulated vehicle now does: reads, the verified write's read-back and a later
+    list all go by name, and such replies never count as an index of the list."""
+    with SimVehicle("ardupilot", seed=5, speed=4.0, faults=FaultConfig(loss=0.1)) as sim, _link(sim) as link:
+        replies: list[int] = []
+        link.add_listener(lambda m: replies.append(m.param_index) if m.get_type() == "PARAM_VALUE" else None)
+        names = ["COMPASS_OFS_X", "COMPASS_DIA2_Y", "COMPASS_SCALE3", "COMPASS_MOTCT"]
+        got = link.params.read(names, timeout_s=10.0)
+        assert got == pytest.approx({n: sim.params[n] for n in names})
+        assert replies and set(replies) == {65535}
+        result = link.params.set("COMPASS_OFS_X", 321.5, timeout_s=6.0)
+        assert result.state == "confirmed" and sim.params["COMPASS_OFS_X"] == 321.5
+        assert link.params.read(["COMPASS_OFS_X"], timeout_s=5.0)["COMPASS_OFS_X"] == 321.5
+        params = link.params.fetch_all(timeout_s=20.0)
+        assert link.params.complete and link.params.count == len(sim.params) <= len(params)

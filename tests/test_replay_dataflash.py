@@ -1,23 +1,13 @@
 """DataFlash replay: both MAG layouts, the calibration in force per sample, damaged files."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from dataflash_support import RECORDINGS, dataflash_maker
 
 from gcs_magcal.errors import InputError
 from gcs_magcal.replay import replay, scan
-
-RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
-
-
-def _maker():
-    spec = importlib.util.spec_from_file_location("make_dataflash", RECORDINGS / "make_dataflash.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _offsets(session):
@@ -26,7 +16,7 @@ def _offsets(session):
 
 def test_legacy_mag2_mag3_layout_gives_the_same_result(tmp_path):
     path = tmp_path / "legacy.bin"
-    truth = _maker().write_log(path, legacy=True)
+    truth = dataflash_maker().write_log(path, legacy=True)
     recording = scan(path)
     assert recording.instances == {0, 1, 2}
     session, _ = replay(path)

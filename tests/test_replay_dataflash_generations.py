@@ -1,31 +1,21 @@
 """DataFlash logs of every ArduPilot generation, and damaged ones, replay without a word from
 pymavlink's reader on the screen (its complaints are counted instead)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from dataflash_support import RECORDINGS, dataflash_maker
 
 from gcs_magcal.replay import replay
 from gcs_magcal.session.recording import scan
-
-RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
-
-
-def _maker():
-    spec = importlib.util.spec_from_file_location("make_dataflash", RECORDINGS / "make_dataflash.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.mark.parametrize("generation", ["3.2", "3.6", "4.x"])
 def test_each_generation_calibrates_to_the_truth(tmp_path, generation):
     """3.2: TimeMS rows, PARM Name,Value, offsets only; 3.6: MAG2/MAG3, MOfs*, no COMPASS_SCALE."""
     path = tmp_path / f"gen_{generation}.bin"
-    truth = _maker().write_log(path, generation=generation)
+    truth = dataflash_maker().write_log(path, generation=generation)
     recording = scan(path)
     assert recording.instances == {0, 1, 2}
     assert recording.params_complete  # the PARM block at the start of the log is the whole list
@@ -39,7 +29,7 @@ def test_each_generation_calibrates_to_the_truth(tmp_path, generation):
 
 def test_a_generation_without_soft_iron_has_no_dia_parameters(tmp_path):
     path = tmp_path / "old.bin"
-    _maker().write_log(path, generation="3.2")
+    dataflash_maker().write_log(path, generation="3.2")
     params = scan(path).params
     assert "COMPASS_OFS_X" in params and not [k for k in params if "DIA" in k or "ODI" in k or "SCALE" in k]
 
@@ -80,7 +70,7 @@ def test_a_row_cut_by_junk_is_dropped_not_fitted(tmp_path):
 def test_rows_whose_format_lacks_their_columns_are_skipped(tmp_path):
     """A damaged FMT row gives ATT / GPS / PARM / MAG other columns (fuzz case R1: AttributeError:
     Roll); such rows are left out, the rest of the log still reads."""
-    maker = _maker()
+    maker = dataflash_maker()
     path = tmp_path / "odd.bin"
     log = maker.DataFlashWriter(path)
     log.define("PARM", "QNff", "TimeUS,Name,Value,Default")
@@ -100,3 +90,62 @@ def test_rows_whose_format_lacks_their_columns_are_skipped(tmp_path):
 
     samples = [e.sample for e in events(recording) if hasattr(e, "sample")]
     assert {s.instance for s in samples} == {1} and len(samples) == 50
+
+
+#: one compass's calibration in force, far from identity so the motor term's place shows:
+#: (M − I)·MO is tens of mG, against 1 mG of int16 truncation
+_OFS_MG = np.array([-120.0, 85.0, 40.0])
+_DIA = np.array([1.2, 0.85, 1.1])
+_ODI = np.array([0.05, -0.04, 0.03])
+
+
+def _motor_log(path, generation: str, raw_mg: np.ndarray, motor_mg: np.ndarray) -> None:
+    """A one-compass log whose MAG rows carry a logged motor term, corrected the way that
+    generation's ``correct_field`` does it (written out here, independently of the tool):
+    before 4.0 ``mag += OFS; mag += motor_offset; mag = M·mag``, since ``M·(s·(raw + OFS)) + MO``."""
+    maker = dataflash_maker()
+    log = maker.DataFlashWriter(path)
+    M = maker._symmetric(list(_DIA), list(_ODI))
+    params = {"COMPASS_MOTCT": 2.0, "AHRS_ORIENTATION": 0.0, "COMPASS_DEV_ID": 97539.0, "COMPASS_ORIENT": 0.0,
+              "COMPASS_USE": 1.0}
+    for axis, o, d, od in zip("XYZ", _OFS_MG, _DIA, _ODI, strict=True):
+        params |= {f"COMPASS_OFS_{axis}": o, f"COMPASS_DIA_{axis}": d, f"COMPASS_ODI_{axis}": od,
+                   f"COMPASS_MOT_{axis}": 1.0}
+    if generation == "4.x":
+        params["COMPASS_SCALE"] = 1.0
+        log.define("PARM", "QNff", "TimeUS,Name,Value,Default")
+        log.define("MAG", "QBhhhhhhhhhBI", "TimeUS,I,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,MOX,MOY,MOZ,Health,S")
+    else:
+        log.define("PARM", "QNf", "TimeUS,Name,Value")
+        log.define("MAG", "QhhhhhhhhhB", "TimeUS,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,MOfsX,MOfsY,MOfsZ,Health")
+    for name, value in sorted(params.items()):
+        log.write("PARM", 1000, name, value, *([0.0] if generation == "4.x" else []))
+    for k, (raw, mo) in enumerate(zip(raw_mg, motor_mg, strict=True)):
+        corrected = M @ (raw + _OFS_MG) + mo if generation == "4.x" else M @ (raw + _OFS_MG + mo)
+        mag = np.trunc(corrected).astype(int).tolist()
+        ofs, mot = np.rint(_OFS_MG).astype(int).tolist(), np.rint(mo).astype(int).tolist()
+        if generation == "4.x":
+            log.write("MAG", 2_000_000 + k * 100_000, 0, *mag, *ofs, *mot, 1, 0)
+        else:
+            log.write("MAG", 2_000_000 + k * 100_000, *mag, *ofs, *mot, 1)
+    log.close()
+
+
+@pytest.mark.parametrize("generation", ["3.6", "4.x"])
+def test_the_logged_motor_term_comes_out_where_the_firmware_put_it_in(tmp_path, generation):
+    """Before 4.0 ArduPilot adds the motor term before the soft-iron matrix, since 4.0 after it
+    (ardupilot.md §2.1). Each row's raw field must come back within the int16 truncation; taking
+    the term out on the wrong side of M is off by (M − I)·MO, about 3 µT here."""
+    from gcs_magcal.session.dataflash_reader import events
+
+    rng = np.random.default_rng(4)
+    raw_mg = rng.normal(0.0, 300.0, (40, 3))
+    motor_mg = np.rint(np.outer(np.linspace(20.0, 200.0, 40), [1.0, -0.8, 0.6]))  # a current ramp × MOT
+    path = tmp_path / f"motor_{generation}.bin"
+    _motor_log(path, generation, raw_mg, motor_mg)
+    recording = scan(path)
+    assert recording.params_complete and ("COMPASS_SCALE" in recording.params) == (generation == "4.x")
+    samples = [e.sample for e in events(recording) if hasattr(e, "sample")]
+    assert len(samples) == 40 and all(s.calibration_known for s in samples), samples[0].reason
+    got_ut = np.array([s.raw_ut for s in samples])
+    np.testing.assert_allclose(got_ut, raw_mg / 10.0, atol=0.2)

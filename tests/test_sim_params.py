@@ -67,10 +67,15 @@ def test_ardupilot_set_is_c_cast_and_echoes_all_three_vector_elements():
         echo = wait_param(conn, "COMPASS_ORIENT")
         assert echo.param_value == 3.0 and echo.param_type == mav.MAV_PARAM_TYPE_INT8
         assert vehicle.params["COMPASS_ORIENT"] == 3.0
-        # read back by name
+        # read back by name: the reply carries the request's index −1 (GCS_Param.cpp
+        # param_io_timer: reply.param_index = req.param_index), by index the index itself
         conn.mav.param_request_read_send(1, 1, b"COMPASS_OFS_X", -1)
         back = wait_param(conn, "COMPASS_OFS_X")
-        assert back.param_value == 123.25 and back.param_index != 65535
+        assert back.param_value == 123.25 and back.param_index == 65535
+        index = vehicle.store.index("COMPASS_OFS_X")
+        conn.mav.param_request_read_send(1, 1, b"", index)
+        by_index = recv(conn, "PARAM_VALUE", cond=lambda m: m.param_index == index)
+        assert by_index is not None and by_index.param_id == "COMPASS_OFS_X"
 
 
 def test_ardupilot_unknown_name_gets_param_error_and_refused_write_echoes_old_value():

@@ -78,12 +78,8 @@ def run(args: argparse.Namespace) -> int:
     if args.flight:
         from gcs_magcal.session.flight import calibrate_flight
 
-        if args.upload is not None:  # the writer does not yet wait for disarm (issue 12)
-            print(fit_width("error: --flight does not upload yet; use --export-param and write the file "
-                            "with the vehicle disarmed"), file=sys.stderr)
-            return int(ExitCode.USAGE)
         extra["flight"] = calibrate_flight(session, recording)
-    elif _is_flight_log(session):
+    elif _is_flight_log(session, recording):
         extra["flight_log"] = True
         print(fit_width("note: this is a flight log; --flight calibrates from it"), file=out)
     if args.upload is None:
@@ -100,8 +96,9 @@ def run(args: argparse.Namespace) -> int:
     # the report comes once, re-judged against the vehicle's own parameters (the runner's review)
     print(fit_width(f"uploading the result of {recording.path} to {args.upload}, judged again "
                     "against that vehicle's parameters"), file=out)
+    # --flight: as calibrate --flight, the write waits for the vehicle to be disarmed
     runner = SessionRunner(LiveOptions(url=args.upload, baud=args.baud, config=config, yes=args.yes, signing_key=key,
-                                       export_param=export_param, export_qgc=export_qgc), out=out)
+                                       export_param=export_param, export_qgc=export_qgc, flight=args.flight), out=out)
     result = runner.upload_reviewed(session)
     result.report.update(extra)
     emit(args, result.report)
@@ -111,12 +108,15 @@ def run(args: argparse.Namespace) -> int:
     return result.exit_code
 
 
-def _is_flight_log(session: object) -> bool:
-    """The positions climbed: a flight (:data:`gcs_magcal.session.flight.FLIGHT_CLIMB_M`)."""
-    from gcs_magcal.session.flight import FLIGHT_CLIMB_M
+def _is_flight_log(session: object, recording: object) -> bool:
+    """The vehicle climbed while armed or drawing current (``VehicleState.is_flight``). The
+    positions the session saw must have climbed first: that costs nothing, and spares every
+    bench log the extra pass over the file (a still vehicle's GPS altitude alone wanders by
+    metres, so it cannot decide)."""
+    from gcs_magcal.session.flight import FLIGHT_CLIMB_M, read_vehicle_state
 
     span = getattr(session, "altitude_range_m", None)
-    return span is not None and span[1] - span[0] >= FLIGHT_CLIMB_M
+    return span is not None and span[1] - span[0] >= FLIGHT_CLIMB_M and read_vehicle_state(recording).is_flight
 
 
 @contextlib.contextmanager

@@ -3,9 +3,10 @@
 Uses the upload's verified protocol (:mod:`gcs_magcal.upload.writer`): the vehicle's present
 values are backed up first, every write is confirmed by its echo and read back, and a failed
 restore is rolled back with an exact per-parameter state. A successful restore clears the
-"interrupted upload" journal of that backup. Exit codes: 0 restored (or nothing to do),
-1 declined, 2 no confirmation possible, 3 link, 4 unreadable file or a parameter the vehicle
-does not have, 5 write failed.
+"interrupted upload" journal of that backup. An armed vehicle is refused before the question
+is asked (:mod:`gcs_magcal.upload.armed`; the writer checks again right before its backup).
+Exit codes: 0 restored (or nothing to do), 1 declined, 2 no confirmation possible, 3 link,
+4 unreadable file or a parameter the vehicle does not have, 5 write failed or vehicle armed.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from gcs_magcal.link import open_link
     from gcs_magcal.report import fit_width
+    from gcs_magcal.upload.armed import refuse_if_armed
     from gcs_magcal.upload.backup import read_param_file
     from gcs_magcal.upload.journal import clear_for_backup
     from gcs_magcal.upload.plan import plan_from_values
@@ -74,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
             clear_for_backup(args.backup)
             _print_json(args, {"restored": True, "written": 0})
             return int(ExitCode.OK)
+        refuse_if_armed(link)
         if not args.yes and not _confirm(f"write {sum(c.changed for c in plan.changes)} values to the vehicle?"):
             say("nothing was written")
             _print_json(args, {"restored": False, "declined": True})

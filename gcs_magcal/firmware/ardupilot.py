@@ -12,7 +12,10 @@ RAW_IMU / SCALED_IMU2 / SCALED_IMU3 carry ``streamed`` of the priority-1/2/3 com
 
     raw = M⁻¹ (streamed − MOT_term) / s − OFS
 
-(Builds without COMPASS_SCALE, before 4.0, added MOT_term before M: ``M · (raw + OFS + MOT_term)``.)
+Builds without COMPASS_SCALE, before 4.0, added MOT_term before M (3.x ``correct_field``:
+``mag += offsets; mag += motor_offset; mag = mat * mag``), so there ``streamed = M (raw + OFS +
+MOT_term)`` and ``raw = M⁻¹ streamed − MOT_term − OFS``. A DataFlash MAG row's own motor column
+(``MotorState.logged_term_mg``) goes in the same place as the term computed from MOT.
 
 Generations (bound with ``for_vehicle(names, complete=True)``): a complete list without
 COMPASS_DIA*/ODI* (before soft iron) holds offsets only, M = I; without COMPASS_SCALE, s = 1 and
@@ -216,6 +219,8 @@ class ArduPilotFirmware(FirmwareBase):
         self, params: Mapping[str, float], stream_index: int, n: dict[str, Any], motor: MotorState | None
     ) -> NDArray[np.float64]:
         motor = motor or MotorState()
+        if motor.logged_term_mg is not None:  # the exact term the firmware added (per-motor included)
+            return np.array(motor.logged_term_mg, dtype=float)
         g = self.profile.globals
         if stream_index == 0 and int_param(params.get(g["per_motor_enable"])) != 0 and motor.armed:
             raise CalibrationUnknownError(

@@ -120,12 +120,15 @@ class MotorState:
     """What the motor-interference term needs: throttle 0..1, battery current (A), armed.
 
     ``None`` means unknown. Disarmed (or unknown arming) with no throttle known counts as
-    throttle 0; a current is never guessed.
+    throttle 0; a current is never guessed. ``logged_term_mg``: the motor term (mG, body frame)
+    the firmware recorded itself (ArduPilot DataFlash MAG ``MOX..Z`` / ``MOfsX..Z``); when given it
+    is the term, used as is, in the place the firmware's correction adds it (ArduPilot only).
     """
 
     throttle: float | None = None
     current_a: float | None = None
     armed: bool | None = None
+    logged_term_mg: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)

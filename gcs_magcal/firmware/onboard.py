@@ -95,6 +95,11 @@ _PX4_TEXT = [  # (pattern, event kind, what the match means); first match wins
 #: PX4's side names (detect_orientation_str) → what the pilot is asked to hold down
 PX4_SIDE_WORDS = {"back": "the tail down", "front": "the nose down", "left": "the left side down",
                   "right": "the right side down", "up": "it upside down", "down": "it level, right side up"}
+#: PX4's side names → the attitude that puts that side down, (roll, pitch) degrees, ZYX Euler of body →
+#: NED (detect_orientation: the side whose body axis carries the specific force +g or −g; "back" is
+#: +x up, the tail down; "left" is +y up, the left side down; "down" is level)
+PX4_SIDE_EULER_DEG = {"back": (0.0, 90.0), "front": (0.0, -90.0), "left": (-90.0, 0.0), "right": (90.0, 0.0),
+                      "up": (180.0, 0.0), "down": (0.0, 0.0)}
 _ARDUPILOT_MAG_TEXT = re.compile(r"^Mag\((?P<compass>\d+)\) ")
 _MG_PER_UT = 10.0
 

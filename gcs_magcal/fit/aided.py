@@ -76,6 +76,11 @@ _MIN_SAMPLES = {"offset": 10, "diagonal": 16, "full": 24}
 _BASES = {"full": np.eye(6), "diagonal": np.eye(6)[:, :3], "offset": np.array([[1.0, 1, 1, 0, 0, 0]]).T}
 #: consecutive samples over which the vertical equation's scatter is estimated (a few seconds)
 _ATTITUDE_WINDOW = 40
+#: the heading equation's segment length, seconds: its heading is a free parameter, the change
+#: within it comes from the gyros (whose drift over it stays well below a degree)
+SEGMENT_S = 10.0
+#: prior 1-σ of the gyros' heading-rate bias (rad/s; 1°/s: a weak one, the turns determine it)
+_GYRO_BIAS_PRIOR = math.radians(1.0)
 _COVERAGE_HINT = "fly a full circle, bank both ways and climb at high throttle"
 
 
@@ -166,15 +171,67 @@ def flight_mask(n: int, *, rate_dps: ArrayLike | None = None, height_m: ArrayLik
     return keep, counts
 
 
+def heading_segments(time_s: ArrayLike, length_s: float = SEGMENT_S, max_gap_s: float = 1.0) -> NDArray[np.int64]:
+    """Segment id per sample (times increasing): a new one after every gap longer than
+    ``max_gap_s`` (a stretch left out) and every ``length_s`` after that (the gyros' heading is
+    trusted over what a segment spans)."""
+    t = np.asarray(time_s, dtype=float).reshape(-1)
+    if not len(t):
+        return np.zeros(0, dtype=np.int64)
+    run = np.r_[0, np.cumsum(np.diff(t) > max_gap_s)]
+    run_start = t[np.r_[0, np.flatnonzero(np.diff(run)) + 1]][run]
+    piece = np.floor((t - run_start) / length_s).astype(np.int64)
+    key = np.r_[True, (np.diff(run) != 0) | (np.diff(piece) != 0)]
+    return np.cumsum(key) - 1
+
+
+@dataclass
+class _Data:
+    """The samples of one fit, columns per sample: raw ``x`` (3, N), down ``g`` (3, N), motor input
+    ``t`` (N,), and for the heading equation (None without it) the level axes ``f``, ``y`` (3, N)
+    (body x projected on the horizontal plane, ĝ × f̂), cos/sin of the relative heading Δ (N,) and
+    the segment id (N,, non-decreasing)."""
+
+    x: NDArray[np.float64]
+    g: NDArray[np.float64]
+    t: NDArray[np.float64]
+    f: NDArray[np.float64] | None = None
+    y: NDArray[np.float64] | None = None
+    cd: NDArray[np.float64] | None = None
+    sd: NDArray[np.float64] | None = None
+    seg: NDArray[np.int64] | None = None
+    tau: NDArray[np.float64] | None = None  # time from the segment's mean time, s
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[1]
+
+    @property
+    def heading(self) -> bool:
+        return self.seg is not None
+
+    def take(self, idx: NDArray[Any]) -> _Data:
+        def cols(a: NDArray | None) -> NDArray | None:
+            return None if a is None else np.ascontiguousarray(a[..., idx])
+
+        return _Data(cols(self.x), cols(self.g), self.t[idx], cols(self.f), cols(self.y), cols(self.cd),
+                     cols(self.sd), cols(self.seg), cols(self.tau))
+
+    def segment_starts(self) -> NDArray[np.int64]:
+        assert self.seg is not None
+        return np.flatnonzero(np.r_[True, np.diff(self.seg) != 0])
+
+
 @dataclass
 class _Problem:
-    """Whitened residuals and Jacobian of the two yaw-free equations for one model."""
+    """Whitened residuals and Jacobian of the yaw-free equations for one model."""
 
     model: str
     fit_motor: bool
     h_ut: float
     inc0: float  # rad
     inc_std: float  # rad
+    heading: bool = False  # the heading equation too, with the gyros' heading-rate bias β before I
 
     @property
     def basis(self) -> NDArray[np.float64]:
@@ -182,7 +239,7 @@ class _Problem:
 
     @property
     def n_params(self) -> int:
-        return 3 + self.basis.shape[1] + (3 if self.fit_motor else 0) + 1
+        return 3 + self.basis.shape[1] + (3 if self.fit_motor else 0) + (1 if self.heading else 0) + 1
 
     def unpack(self, theta: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray, float]:
         ns = self.basis.shape[1]
@@ -191,16 +248,18 @@ class _Problem:
         k = theta[3 + ns:6 + ns] if self.fit_motor else np.zeros(3)
         return b, a, k, float(theta[-1])
 
-    def system(self, theta: NDArray[np.float64], xt: NDArray[np.float64], gt: NDArray[np.float64],
-               t: NDArray[np.float64], sigma: tuple[Any, Any], jacobian: bool = True
+    def system(self, theta: NDArray[np.float64], d: _Data, sigma: tuple[Any, ...], jacobian: bool = True
                ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
-        """Residuals (2N + 1,) [d_n/σ_n, d_v/σ_v, prior] and, if asked, their Jacobian (p, 2N + 1).
+        """Residuals [d_n/σ_n, d_v/σ_v, (d_h/σ_h), prior] (2N + 1 or 3N + 1,) and, if asked, their
+        Jacobian (p, ·).
 
         d = r / |∇_raw r| is each equation's residual in raw-sensor units (Sampson): |A ĉ| for
-        the norm, |A ĝ| for the vertical. In corrected units a smaller A would shrink the noise
-        and the fit would be biased towards it (by 6 % on a flight's near-planar samples).
-        σ (raw units, scalars or N-arrays) is held; :func:`_sigma` re-estimates it."""
+        the norm, |A ĝ| for the vertical, |A p̂| for the heading. In corrected units a smaller A
+        would shrink the noise and the fit would be biased towards it (by 6 % on a flight's
+        near-planar samples). σ (raw units, scalars or N-arrays) is held; :func:`_sigma`
+        re-estimates it."""
         b, a, k, inc = self.unpack(theta)
+        xt, gt, t = d.x, d.g, d.t
         v = xt - b[:, None] - k[:, None] * t
         c = a @ v
         nc = np.sqrt(np.einsum("in,in->n", c, c))
@@ -208,11 +267,19 @@ class _Problem:
         au_n, au_v = a @ u_n, a @ gt  # A symmetric: ∂(uᵀ A v)/∂b = −A u
         w_n = 1.0 / (np.sqrt(np.einsum("in,in->n", au_n, au_n)) * sigma[0])
         w_v = 1.0 / (np.sqrt(np.einsum("in,in->n", au_v, au_v)) * sigma[1])
-        n = xt.shape[1]
-        r = np.empty(2 * n + 1)
+        n = d.n
+        rows = 3 if d.heading else 2
+        r = np.empty(rows * n + 1 + (1 if d.heading else 0))
         r[:n] = (nc - self.h_ut) * w_n
         r[n:2 * n] = (np.einsum("in,in->n", c, gt) - self.h_ut * math.sin(inc)) * w_v
         r[-1] = (inc - self.inc0) / self.inc_std
+        if d.heading:
+            beta = float(theta[-2])
+            r[-2] = beta / _GYRO_BIAS_PRIOR
+            p_h, e_h, starts = _heading_axes(c, d, beta)
+            au_h = a @ p_h
+            w_h = 1.0 / (np.sqrt(np.einsum("in,in->n", au_h, au_h)) * sigma[2])
+            r[2 * n:3 * n] = np.einsum("in,in->n", c, p_h) * w_h
         if not jacobian:
             return r, None
         # d = f w, w = 1/(g σ): ∂d = w ∂f − d ∂g/g. Norm: g = |q|, q = A ĉ, q̂ = q/g,
@@ -224,21 +291,76 @@ class _Problem:
         q_v = au_v * (w_v * sigma[1])
         d_n, d_v = r[:n] * (w_n * sigma[0]), r[n:2 * n] * (w_v * sigma[1])  # d/g
         ap_n = a @ p_n
-        jac = np.zeros((self.n_params, 2 * n + 1))
+        jac = np.zeros((self.n_params, len(r)))
         ns = self.basis.shape[1]
         jac[:3, :n] = -au_n * w_n + d_n * ap_n
         jac[:3, n:2 * n] = -au_v * w_v
         # sym(·, ·) is bilinear: w sym(ĉ, v) − d (sym(q̂, ĉ) + sym(p, v)) = sym(wĉ − dp, v) − sym(dq̂, ĉ)
         shape = (_sym(u_n * w_n - d_n * p_n, v) - _sym(d_n * q_n, u_n),
                  _sym(gt * w_v, v) - _sym(d_v * q_v, gt))
-        for rows, entries in zip((slice(0, n), slice(n, 2 * n)), shape, strict=True):
-            jac[3:3 + ns, rows] = entries if ns == 6 else self.basis.T @ entries
+        for cols, entries in zip((slice(0, n), slice(n, 2 * n)), shape, strict=True):
+            jac[3:3 + ns, cols] = entries if ns == 6 else self.basis.T @ entries
         if self.fit_motor:
             jac[3 + ns:6 + ns, :n] = jac[:3, :n] * t
             jac[3 + ns:6 + ns, n:2 * n] = jac[:3, n:2 * n] * t
         jac[-1, n:2 * n] = -self.h_ut * math.cos(inc) * w_v
         jac[-1, -1] = 1.0 / self.inc_std
+        if d.heading:
+            assert d.tau is not None
+            jac[:-1, 2 * n:3 * n] = self._heading_jacobian(a, v, t, d.tau, c, p_h, e_h, starts, w_h, sigma[2],
+                                                           r[2 * n:3 * n])
+            jac[-2, -2] = 1.0 / _GYRO_BIAS_PRIOR
         return r, jac
+
+    def _heading_jacobian(self, a: NDArray, v: NDArray, t: NDArray, tau: NDArray, c: NDArray, p_h: NDArray,
+                          e_h: NDArray, starts: NDArray, w_h: NDArray, sigma_h: Any, r_h: NDArray
+                          ) -> NDArray[np.float64]:
+        """∂d_h/∂θ (p − 1, N: I does not enter) with each segment's heading ψ_s profiled out.
+
+        r_h = c · p̂(ψ_s + Δ + β τ) with ψ_s(θ) the segment's heading where Σ_s r_h = 0
+        (:func:`_heading_axes`): ∂r_h,i/∂θ = J_i − h_i Σ_s J / Σ_s h, J the derivative at a held
+        ψ_s (that of the vertical equation with ĝ → p̂; ∂r/∂β = h τ) and h_i = c · ê_i =
+        ∂r_h,i/∂ψ_s. Then d = w r: ∂d = w ∂r − d ∂g/g, g = |A p̂|, ∂g = q̂ᵀ dA p̂."""
+        ns = self.basis.shape[1]
+        au_h = a @ p_h
+        sym = _sym(p_h, v)
+        parts = [-au_h, sym if ns == 6 else self.basis.T @ sym]
+        h = np.einsum("in,in->n", c, e_h)
+        if self.fit_motor:
+            parts.append(-au_h * t)
+        parts.append((h * tau)[None])
+        j = np.vstack(parts)
+        sizes = np.diff(np.r_[starts, len(h)])
+        ratio = np.add.reduceat(j, starts, axis=1) / np.add.reduceat(h, starts)
+        j -= h * np.repeat(ratio, sizes, axis=1)
+        j *= w_h
+        q_h = au_h * (w_h * sigma_h)
+        dg = _sym(r_h * (w_h * sigma_h) * q_h, p_h)  # (d/g) ∂g
+        j[3:3 + ns] -= dg if ns == 6 else self.basis.T @ dg
+        return j
+
+
+def _heading_axes(c: NDArray[np.float64], d: _Data, beta: float) -> tuple[NDArray, NDArray, NDArray]:
+    """(p̂, ê, segment starts): per sample the body-frame unit vectors across and along the
+    horizontal field expected at heading ψ_s + Δ_i (Δ the gyros' heading less their bias β τ),
+    ψ_s each segment's heading (declination included) where the cross components sum to zero.
+
+    In the level frame (f̂, ŷ, ĝ) a heading ψ expects the field (H_h cos ψ, −H_h sin ψ, B_down):
+    p̂ = sin ψ f̂ + cos ψ ŷ, ê = cos ψ f̂ − sin ψ ŷ. With α_i = c·(cos Δ f̂ − sin Δ ŷ) and
+    β_i = c·(sin Δ f̂ + cos Δ ŷ), Σ_s (α sin ψ_s + β cos ψ_s) = 0 gives ψ_s = atan2(−Σβ, Σα)."""
+    assert d.f is not None and d.y is not None and d.cd is not None and d.sd is not None and d.tau is not None
+    hx = np.einsum("in,in->n", c, d.f)
+    hy = np.einsum("in,in->n", c, d.y)
+    ramp = beta * d.tau
+    cr, sr = np.cos(ramp), np.sin(ramp)
+    cd, sd = d.cd * cr - d.sd * sr, d.sd * cr + d.cd * sr  # cos, sin of Δ + β τ
+    alpha = hx * cd - hy * sd
+    across = hx * sd + hy * cd
+    starts = d.segment_starts()
+    psi_s = np.arctan2(-np.add.reduceat(across, starts), np.add.reduceat(alpha, starts))
+    psi = np.repeat(psi_s, np.diff(np.r_[starts, d.n])) + np.arctan2(sd, cd)
+    cp, sp = np.cos(psi), np.sin(psi)
+    return sp * d.f + cp * d.y, cp * d.f - sp * d.y, starts
 
 
 def _sym(a: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -251,10 +373,10 @@ def _sym(a: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def _solve(p: _Problem, theta: NDArray[np.float64], xt: NDArray, gt: NDArray, t: NDArray, sigma: tuple[Any, Any],
+def _solve(p: _Problem, theta: NDArray[np.float64], d: _Data, sigma: tuple[Any, ...],
            max_iter: int) -> tuple[NDArray[np.float64], int]:
     """Levenberg–Marquardt with the σ held; returns θ and the iterations."""
-    r, j = p.system(theta, xt, gt, t, sigma)
+    r, j = p.system(theta, d, sigma)
     cost = float(r @ r)
     lam = 1e-4
     it = 0
@@ -269,7 +391,7 @@ def _solve(p: _Problem, theta: NDArray[np.float64], xt: NDArray, gt: NDArray, t:
                 lam *= 10.0
                 continue
             new = theta + step
-            r_new, _ = p.system(new, xt, gt, t, sigma, jacobian=False)
+            r_new, _ = p.system(new, d, sigma, jacobian=False)
             cost_new = float(r_new @ r_new)
             if np.isfinite(cost_new) and cost_new <= cost:
                 improved = True
@@ -279,7 +401,7 @@ def _solve(p: _Problem, theta: NDArray[np.float64], xt: NDArray, gt: NDArray, t:
             break
         converged = cost - cost_new <= _TOL * cost
         theta, cost = new, cost_new
-        r, j = p.system(theta, xt, gt, t, sigma)
+        r, j = p.system(theta, d, sigma)
         lam = max(lam / 10.0, 1e-12)
         if converged:
             break
@@ -307,14 +429,20 @@ def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLi
               motor_input: ArrayLike | None = None, *, motor_kind: str = "current", model: str = "auto",
               noise_std: float | None = None, robust: bool = True,
               inclination_prior_std_deg: float = INCLINATION_PRIOR_STD_DEG,
-              excluded: dict[str, int] | None = None) -> AidedFitResult:
+              excluded: dict[str, int] | None = None, heading_rad: ArrayLike | None = None,
+              time_s: ArrayLike | None = None, forward_axis: ArrayLike = (1.0, 0.0, 0.0)) -> AidedFitResult:
     """Fit b, A, k and the inclination from raw samples paired with the gravity direction.
 
     ``samples_ut`` (N, 3) raw readings (calibration in force un-applied, motor term included);
     ``down_body`` (N, 3) unit down vector in the body frame per sample (:func:`down_in_body`);
     ``earth_ned_ut`` the IGRF field (prior: its strength anchors A, its inclination is a prior);
     ``motor_input`` (N,) battery current (A) or throttle (0..1) per sample, or None;
-    ``excluded`` the caller's pre-filter counts (:func:`flight_mask`), carried into the result.
+    ``excluded`` the caller's pre-filter counts (:func:`flight_mask`), carried into the result;
+    ``heading_rad`` (N,) the gyros' heading up to a constant and a slow drift
+    (:func:`~gcs_magcal.fit.pairing.gyro_heading`) and ``time_s`` (N,, increasing) the sample
+    times: with both, the heading equation is fitted too, its heading free per segment
+    (:func:`heading_segments`) and the gyros' bias fitted; ``forward_axis`` the vehicle's nose
+    (body x) in the samples' frame, whose horizontal projection the heading is that of.
     """
     if motor_kind not in MOTOR_KINDS:
         raise FitError(f"unknown motor input {motor_kind!r}", f"use one of {', '.join(MOTOR_KINDS)}")
@@ -332,12 +460,23 @@ def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLi
     t_all = None if motor_input is None else np.asarray(motor_input, dtype=float).reshape(-1)
     if t_all is not None and len(t_all) != len(x):
         raise FitError(f"{len(t_all)} motor inputs for {len(x)} samples")
+    if (heading_rad is None) != (time_s is None):
+        raise FitError("the heading equation needs both the gyros' heading and the sample times")
+    psi = None if heading_rad is None else np.asarray(heading_rad, dtype=float).reshape(-1)
+    times = None if time_s is None else np.asarray(time_s, dtype=float).reshape(-1)
+    if psi is not None and (len(psi) != len(x) or len(times) != len(x) or np.any(np.diff(times) < 0)):
+        raise FitError(f"{len(psi)} headings and {len(times)} times for {len(x)} samples "
+                       "(one each, times increasing)")
     finite = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(g), axis=1)
     if t_all is not None:
         finite &= np.isfinite(t_all)
+    if psi is not None:
+        finite &= np.isfinite(psi) & np.isfinite(times)
     idx = np.flatnonzero(finite)
     gn = g[idx] / np.linalg.norm(g[idx], axis=1, keepdims=True)
     xs, ts = x[idx], (None if t_all is None else t_all[idx])
+    data = _data(xs, gn, ts, None if psi is None else psi[idx], None if times is None else times[idx],
+                 np.asarray(forward_axis, dtype=float).reshape(3))
     needed = _MIN_SAMPLES["offset" if model == "auto" else model]
     if len(xs) < needed:
         raise TooFewSamplesError(f"only {len(xs)} usable samples; the aided fit needs at least {needed}",
@@ -353,7 +492,7 @@ def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLi
             if len(xs) < _MIN_SAMPLES[name]:
                 continue
             try:
-                cand = _fit_model(_Problem(name, fm, h_ut, inc0, inc_std), xs, gn, ts, noise_std, robust)
+                cand = _fit_model(_Problem(name, fm, h_ut, inc0, inc_std, data.heading), data, noise_std, robust)
             except NotPositiveDefiniteError:
                 continue
             if fm and not _motor_determined(cand, ts, h_ut):
@@ -406,42 +545,59 @@ def _motor_determined(c: _Cand, t: NDArray, h_ut: float) -> bool:
     return float(np.max(c.cov_motor_std)) * rms_t <= select.REL_STD_MAX * h_ut
 
 
-def _fit_model(p: _Problem, x: NDArray, g: NDArray, t: NDArray | None, noise_std: float | None,
-               robust: bool) -> _Cand:
-    n = len(x)
-    tt = np.zeros(n) if t is None else t
+def _data(x: NDArray, g: NDArray, t: NDArray | None, psi: NDArray | None, times: NDArray | None,
+          forward: NDArray[np.float64]) -> _Data:
+    """The fit's columns (:class:`_Data`); the level axes f̂ = (e − (e·ĝ) ĝ)/|·|, ŷ = ĝ × f̂ with e
+    the vehicle's nose in the samples' frame."""
+    gt = np.ascontiguousarray(g.T)
+    tt = np.zeros(len(x)) if t is None else t
+    if psi is None:
+        return _Data(np.ascontiguousarray(x.T), gt, tt)
+    f = forward[:, None] - (forward @ gt) * gt
+    f /= np.sqrt(np.einsum("in,in->n", f, f))
+    y = np.cross(gt, f, axis=0)
+    assert times is not None
+    seg = heading_segments(times)
+    starts = np.flatnonzero(np.r_[True, np.diff(seg) != 0])
+    sizes = np.diff(np.r_[starts, len(seg)])
+    tau = times - np.repeat(np.add.reduceat(times, starts) / sizes, sizes)
+    return _Data(np.ascontiguousarray(x.T), gt, tt, f, y, np.cos(psi), np.sin(psi), seg, tau)
+
+
+def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool) -> _Cand:
+    n = data.n
     ns = p.basis.shape[1]
-    bk = _linear_start(x, g, t if p.fit_motor else None, p.h_ut, p.h_ut * math.sin(p.inc0))
-    theta = np.r_[bk[:3], np.linalg.lstsq(p.basis, np.r_[1.0, 1, 1, 0, 0, 0], rcond=None)[0],
-                  bk[3:6] if p.fit_motor else [], p.inc0]
     work = np.arange(n) if n <= _SUBSAMPLE else np.sort(np.random.default_rng(0).choice(n, _SUBSAMPLE, False))
-    xt, gt, tw = np.ascontiguousarray(x[work].T), np.ascontiguousarray(g[work].T), tt[work]
+    dw = data.take(work) if len(work) < n else data
+    bk = _linear_start(dw.x.T, dw.g.T, dw.t if p.fit_motor else None, p.h_ut, p.h_ut * math.sin(p.inc0))
+    theta = np.r_[bk[:3], np.linalg.lstsq(p.basis, np.r_[1.0, 1, 1, 0, 0, 0], rcond=None)[0],
+                  bk[3:6] if p.fit_motor else [], [0.0] if p.heading else [], p.inc0]
     mask = np.ones(len(work), dtype=bool)
     it_total = 0
     for rnd in range(_MIN_ROUNDS + (MAX_ROUNDS if robust else 0)):
-        sigma = _sigma(p, theta, xt, gt, tw, noise_std)
-        theta, it = _solve(p, theta, xt[:, mask], gt[:, mask], tw[mask], _masked(sigma, mask), _MAX_ITER)
+        sigma = _sigma(p, theta, dw, noise_std)
+        dm = dw.take(mask)
+        theta, it = _solve(p, theta, dm, _masked(sigma, mask), _MAX_ITER)
         it_total += it
-        new = _inliers(_raw_residuals(p, theta, xt, gt, tw)) if robust else mask
+        new = _inliers(_raw_residuals(p, theta, dw)) if robust else mask
         if rnd + 1 >= _MIN_ROUNDS and np.array_equal(new, mask):
             break
         mask = new
-    xt, gt = np.ascontiguousarray(x.T), np.ascontiguousarray(g.T)
     full_mask = np.zeros(n, dtype=bool)
     full_mask[work[mask]] = True
-    res = _raw_residuals(p, theta, xt, gt, tt)
+    res = _raw_residuals(p, theta, data)
     if len(work) < n:  # every sample: its inliers, and one Gauss–Newton step from the subsample's optimum
         full_mask = _inliers(res) if robust else np.ones(n, dtype=bool)
-    sigma = _masked(_sigma_of(res, noise_std), full_mask)
-    xm, gm, tm = xt[:, full_mask], gt[:, full_mask], tt[full_mask]
-    r, j = p.system(theta, xm, gm, tm, sigma)
+    sigma = _masked(_sigma_of(res, noise_std, data), full_mask)
+    dm = data.take(full_mask)
+    r, j = p.system(theta, dm, sigma)
     info = j @ j.T
     cov = np.linalg.pinv(info)
     if len(work) < n:
         step = -cov @ (j @ r)
-        r_new, _ = p.system(theta + step, xm, gm, tm, sigma, jacobian=False)
+        r_new, _ = p.system(theta + step, dm, sigma, jacobian=False)
         if float(r_new @ r_new) <= float(r @ r):
-            theta = theta + step
+            theta, r = theta + step, r_new
             it_total += 1
     mask = full_mask
     _b, a, _k, _inc = p.unpack(theta)
@@ -449,48 +605,56 @@ def _fit_model(p: _Problem, x: NDArray, g: NDArray, t: NDArray | None, noise_std
         raise NotPositiveDefiniteError("the fitted matrix is not positive definite", _COVERAGE_HINT)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     worst = max(float(std[:3].max()) / p.h_ut, float(std[3:3 + ns].max()))
-    sn_raw = float(np.sqrt(np.mean(_raw_residuals(p, theta, xm, gm, tm)[0] ** 2)))
+    sn_raw = float(np.sqrt(np.mean((r[:dm.n] * sigma[0]) ** 2)))  # the norm's rows, back in raw units
     return _Cand(p, theta, cov, mask, sn_raw if noise_std is None else noise_std, worst, it_total)
 
 
-def _masked(sigma: tuple[NDArray, NDArray], mask: NDArray[np.bool_]) -> tuple[NDArray, NDArray]:
-    return sigma[0][mask], sigma[1][mask]
+def _masked(sigma: tuple[NDArray, ...], mask: NDArray[np.bool_]) -> tuple[NDArray, ...]:
+    return tuple(s[mask] for s in sigma)
 
 
-def _raw_residuals(p: _Problem, theta: NDArray, xt: NDArray, gt: NDArray, t: NDArray
-                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Both equations' residuals in raw-sensor units (µT)."""
-    n = xt.shape[1]
-    r, _ = p.system(theta, xt, gt, t, (1.0, 1.0), jacobian=False)
-    return r[:n], r[n:2 * n]
+def _raw_residuals(p: _Problem, theta: NDArray, d: _Data) -> tuple[NDArray[np.float64], ...]:
+    """Each equation's residuals in raw-sensor units (µT): norm, vertical (, heading)."""
+    n = d.n
+    r, _ = p.system(theta, d, (1.0, 1.0, 1.0), jacobian=False)
+    return tuple(r[i * n:(i + 1) * n] for i in range(3 if d.heading else 2))
 
 
-def _sigma(p: _Problem, theta: NDArray, xt: NDArray, gt: NDArray, t: NDArray, noise_std: float | None
-           ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    return _sigma_of(_raw_residuals(p, theta, xt, gt, t), noise_std)
+def _sigma(p: _Problem, theta: NDArray, d: _Data, noise_std: float | None) -> tuple[NDArray[np.float64], ...]:
+    return _sigma_of(_raw_residuals(p, theta, d), noise_std, d)
 
 
-def _sigma_of(res: tuple[NDArray[np.float64], NDArray[np.float64]], noise_std: float | None
-              ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _sigma_of(res: tuple[NDArray[np.float64], ...], noise_std: float | None, d: _Data
+              ) -> tuple[NDArray[np.float64], ...]:
     """Per-sample σ of each equation (raw units) from its residuals.
 
     The norm's is the sensor's noise (one value, or ``noise_std``). The vertical's is estimated
     per window of :data:`_ATTITUDE_WINDOW` consecutive samples, never below the norm's: it also
     carries the attitude's error (B_h per radian of tilt), and an EKF's tilt error comes in
     stretches (after a wrong heading, during accelerations), so a window that disagrees weighs
-    less."""
-    rn, rv = res
+    less. The heading's likewise per segment (n − 1 degrees of freedom: its heading is fitted),
+    which also carries the tilt error (× tan I) and the gyros' drift."""
+    rn, rv = res[0], res[1]
     n = len(rn)
     sn = noise_std if noise_std is not None else max(float(np.sqrt(np.mean(rn**2))), 1e-6)
     starts = np.arange(0, n, _ATTITUDE_WINDOW)
     sizes = np.diff(np.r_[starts, n])
     sv = np.repeat(np.sqrt(np.add.reduceat(rv**2, starts) / sizes), sizes)
-    return np.full(n, sn), np.maximum(sv, sn)
+    out = [np.full(n, sn), np.maximum(sv, sn)]
+    if len(res) == 3:
+        starts = d.segment_starts()
+        sizes = np.diff(np.r_[starts, n])
+        sh = np.sqrt(np.add.reduceat(res[2] ** 2, starts) / np.maximum(sizes - 1, 1))
+        out.append(np.maximum(np.repeat(sh, sizes), sn))
+    return tuple(out)
 
 
-def _inliers(r: tuple[NDArray[np.float64], NDArray[np.float64]]) -> NDArray[np.bool_]:
-    """A sample is an inlier when both its equations are (median/MAD, :mod:`~gcs_magcal.fit.robust`)."""
-    return inlier_mask(r[0], None, 1e-6) & inlier_mask(r[1], None, 1e-6)
+def _inliers(r: tuple[NDArray[np.float64], ...]) -> NDArray[np.bool_]:
+    """A sample is an inlier when each of its equations is (median/MAD, :mod:`~gcs_magcal.fit.robust`)."""
+    keep = np.ones(len(r[0]), dtype=bool)
+    for res in r:
+        keep &= inlier_mask(res, None, 1e-6)
+    return keep
 
 
 def _result(c: _Cand, x_all: NDArray, idx: NDArray, t: NDArray | None, motor_kind: str, note: str,

@@ -65,55 +65,49 @@ def shape_matrix(w: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.array([[w[0], w[3], w[4]], [w[3], w[1], w[5]], [w[4], w[5], w[2]]])
 
 
-def _sym_products(a: tuple, c: tuple) -> list:
-    """aᵀ E_jk c for the six symmetric unit matrices E_jk, per sample (component rows in, six rows out)."""
-    return [a[0] * c[0], a[1] * c[1], a[2] * c[2],
-            a[0] * c[1] + a[1] * c[0], a[0] * c[2] + a[2] * c[0], a[1] * c[2] + a[2] * c[1]]
-
-
-def _mat_rows(m: NDArray[np.float64], v: tuple) -> tuple:
-    """M v per sample for a symmetric 3 × 3 M and component rows v."""
-    return tuple(m[i, 0] * v[0] + m[i, 1] * v[1] + m[i, 2] * v[2] for i in range(3))
-
-
 def residuals_and_jacobian(xt: NDArray[np.float64], b: NDArray[np.float64],
                            w: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Approximate orthogonal distances d = f/g (N,) and their exact derivatives ∂d/∂(b, w) (9, N).
 
-    ``xt`` is the samples transposed, (3, N) contiguous (component rows keep numpy on unit strides).
+    ``xt`` is the samples transposed, (3, N) contiguous (component rows: every product below is
+    a 3 × 3 matrix times a 3 × N block, or elementwise on rows).
     v = x − b, y = Wv, ŷ = y/|y|, q = Wŷ, g = |q|, p = (I − ŷŷᵀ) W q̂ / |y|:
     ∂f = −qᵀdb + ŷᵀ dW v,  ∂g = −(Wp)ᵀdb + q̂ᵀ dW ŷ + pᵀ dW v,  ∂d = ∂f/g − f ∂g/g².
     Dropping ∂g would shift the fixed point by σ²/r (the mean residual would not be zero).
     """
     w_mat = shape_matrix(w)
     d, v, yh, inv_ny, q, inv_g = _distances_rows(xt, b, w_mat)
-    qh = (q[0] * inv_g, q[1] * inv_g, q[2] * inv_g)
-    wq = _mat_rows(w_mat, qh)
-    dot = yh[0] * wq[0] + yh[1] * wq[1] + yh[2] * wq[2]
-    p = ((wq[0] - yh[0] * dot) * inv_ny, (wq[1] - yh[1] * dot) * inv_ny, (wq[2] - yh[2] * dot) * inv_ny)
-    wp = _mat_rows(w_mat, p)
+    qh = q * inv_g
+    wq = w_mat @ qh
+    p = (wq - yh * _column_dot(yh, wq)) * inv_ny
     ds = d * inv_g
     jac = np.empty((9, len(d)))
-    for i in range(3):
-        np.subtract(wp[i] * ds, q[i] * inv_g, out=jac[i])
+    np.subtract((w_mat @ p) * ds, qh, out=jac[:3])
     # ∂d/∂W_jk = (ŷᵀE v − d (q̂ᵀE ŷ + pᵀE v))/g = αᵀE v − βᵀE ŷ with α = (ŷ − d p)/g, β = d q̂/g
-    # (E ↦ aᵀE c is bilinear): two products per entry instead of three
-    alpha = tuple(yh[k] * inv_g - p[k] * ds for k in range(3))
-    beta = tuple(qh[k] * ds for k in range(3))
-    for i, (f, h) in enumerate(zip(_sym_products(alpha, v), _sym_products(beta, yh), strict=True)):
-        np.subtract(f, h, out=jac[3 + i])
+    # (E ↦ aᵀE c is bilinear): two products per entry instead of three; aᵀE_jj c = a_j c_j and
+    # aᵀE_jk c = a_j c_k + a_k c_j for the off-diagonal entries (w = [W11, W22, W33, W12, W13, W23])
+    alpha = yh * inv_g - p * ds
+    beta = qh * ds
+    np.subtract(alpha * v, beta * yh, out=jac[3:6])
+    j, k = [0, 0, 1], [1, 2, 2]
+    jac[6:] = alpha[j] * v[k] + alpha[k] * v[j] - beta[j] * yh[k] - beta[k] * yh[j]
     return d, jac
+
+
+def _column_dot(a: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
+    """aᵢ · cᵢ for each column of two (3, N) blocks."""
+    return a[0] * c[0] + a[1] * c[1] + a[2] * c[2]
 
 
 def _distances_rows(xt: NDArray[np.float64], b: NDArray[np.float64], w_mat: NDArray[np.float64]) -> tuple:
     """d = (|y| − 1)/|Wŷ| on component rows, with the intermediates the Jacobian reuses."""
-    v = (xt[0] - b[0], xt[1] - b[1], xt[2] - b[2])
-    y = _mat_rows(w_mat, v)
-    ny = np.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+    v = xt - b[:, None]
+    y = w_mat @ v
+    ny = np.sqrt(_column_dot(y, y))
     inv_ny = 1.0 / ny
-    yh = (y[0] * inv_ny, y[1] * inv_ny, y[2] * inv_ny)
-    q = _mat_rows(w_mat, yh)
-    inv_g = 1.0 / np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+    yh = y * inv_ny
+    q = w_mat @ yh
+    inv_g = 1.0 / np.sqrt(_column_dot(q, q))
     return (ny - 1.0) * inv_g, v, yh, inv_ny, q, inv_g
 
 
@@ -138,6 +132,19 @@ def _logdet_gradient(w_mat: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.array([inv[0, 0], inv[1, 1], inv[2, 2], 2 * inv[0, 1], 2 * inv[0, 2], 2 * inv[1, 2]])
 
 
+def _held_factor(w_hat: NDArray[np.float64], model: ShapeModel) -> tuple[float, NDArray[np.float64]]:
+    """c = det(Ŵ)^(−1/3) / r_h and Ŵ, for a held radius."""
+    w_mat = shape_matrix(w_hat)
+    det = np.linalg.det(w_mat)
+    return float(np.sign(det) * abs(det) ** (-1.0 / 3.0) / model.held_radius), w_mat
+
+
+def _shape(phi: NDArray[np.float64], model: ShapeModel) -> NDArray[np.float64]:
+    """w(φ) (see :func:`_shape_and_lift`)."""
+    w_hat = model.basis @ phi
+    return w_hat if model.held_radius is None else _held_factor(w_hat, model)[0] * w_hat
+
+
 def _shape_and_lift(phi: NDArray[np.float64], model: ShapeModel) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """w(φ) and ∂(b, w)/∂(b, φ) (9 × n).
 
@@ -151,9 +158,7 @@ def _shape_and_lift(phi: NDArray[np.float64], model: ShapeModel) -> tuple[NDArra
     if model.held_radius is None:
         lift[3:, 3:] = model.basis
         return w_hat, lift
-    w_mat = shape_matrix(w_hat)
-    det = np.linalg.det(w_mat)
-    c = np.sign(det) * abs(det) ** (-1.0 / 3.0) / model.held_radius
+    c, w_mat = _held_factor(w_hat, model)
     lift[3:, 3:] = c * (np.eye(6) - np.outer(w_hat, _logdet_gradient(w_mat)) / 3.0) @ model.basis
     return c * w_hat, lift
 
@@ -169,8 +174,17 @@ def _system(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.flo
 def _cost(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel
           ) -> tuple[float, NDArray[np.float64]]:
     """Σ d² and d at (b, φ): what a trial step is judged by (no Jacobian: most trials are not taken)."""
-    d = _distances_rows(xt, b, shape_matrix(_shape_and_lift(phi, model)[0]))[0]
+    d = _distances_rows(xt, b, shape_matrix(_shape(phi, model)))[0]
     return float(d @ d), d
+
+
+def _damped_step(jtj: NDArray[np.float64], jtd: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
+    """The Levenberg–Marquardt step: (JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀd (Marquardt's scaling)."""
+    damped = jtj + lam * np.diag(np.diag(jtj) + 1e-12)
+    try:
+        return np.linalg.solve(damped, -jtd)
+    except np.linalg.LinAlgError:  # a parameter no sample moves: the least-squares step leaves it
+        return np.linalg.lstsq(damped, -jtd, rcond=None)[0]
 
 
 def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter: int = _MAX_ITER) -> MLFit:
@@ -187,7 +201,7 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
         jtd = j @ d
         improved = False
         while lam < 1e8:
-            step = np.linalg.lstsq(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtd, rcond=None)[0]
+            step = _damped_step(jtj, jtd, lam)
             b_new, phi_new = b + step[:3], phi + step[3:]
             cost_new, d_new = _cost(xt, b_new, phi_new, model)
             if np.isfinite(cost_new) and cost_new <= cost:

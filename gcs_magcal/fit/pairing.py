@@ -77,3 +77,18 @@ def fit_with_lag(time_s: NDArray[np.float64], motor: Series, fit_at: Callable[[N
     best = float(lags_s[int(np.argmin(scores))])
     full = np.arange(len(time_s))
     return best, fit_at(full, motor.at(time_s - best))[1]
+
+
+def gyro_heading(time_s: ArrayLike, body_rate_rad_s: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike) -> Series:
+    """The heading the gyros alone give, up to a constant (rad, unwrapped): the integral of the
+    Euler yaw rate ψ̇ = (q sin φ + r cos φ) / cos θ (body rates p, q, r; ZYX angles), by the
+    trapezoid rule. It never sees the compass, unlike the EKF's yaw, whose compass fusion moves
+    it by tens of degrees within seconds on a badly calibrated vehicle (SITL flight_box_B)."""
+    t = np.asarray(time_s, dtype=float)
+    w = np.asarray(body_rate_rad_s, dtype=float).reshape(-1, 3)
+    roll, pitch = np.asarray(roll_rad, dtype=float), np.asarray(pitch_rad, dtype=float)
+    order = np.argsort(t, kind="stable")
+    t, w, roll, pitch = t[order], w[order], roll[order], pitch[order]
+    rate = (w[:, 1] * np.sin(roll) + w[:, 2] * np.cos(roll)) / np.maximum(np.cos(pitch), 0.1)
+    heading = np.r_[0.0, np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t))]
+    return Series(t, heading)

@@ -55,7 +55,8 @@ _TELEMETRY_RATE_CALLS = {
     mavlink2.MAVLINK_MSG_ID_ATTITUDE: "set_rate_attitude_euler",
     mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: "set_rate_position",
 }
-_DIRECT_MESSAGES = ("SCALED_IMU2", "SCALED_IMU3")
+# compasses 2 and 3; the autopilot's HEARTBEAT for its armed flag (no upload while armed: upload.armed)
+_DIRECT_MESSAGES = ("SCALED_IMU2", "SCALED_IMU3", "HEARTBEAT")
 LIMITATIONS = (
     "MAVSDK's telemetry plugin streams only the first IMU message (SCALED_IMU / RAW_IMU): "
     "compasses 2 and 3 (SCALED_IMU2/SCALED_IMU3) come through MAVSDK's MavlinkDirect plugin",

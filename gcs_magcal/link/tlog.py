@@ -12,6 +12,7 @@ import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -128,19 +129,24 @@ def _same_epoch(buf: np.ndarray, cand: np.ndarray) -> np.ndarray:
 def _contiguous_chain(buf: np.ndarray, cand: np.ndarray, epoch: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """Fastest path for an undamaged tlog: (starts, lengths), or None to take the general one.
 
-    If the same-epoch candidates tile the file exactly — each frame ends 8 bytes before the
-    next one starts, the first at offset 8, the last at the end — they are the parse (tiling
-    is a proof, not a guess); otherwise the careful path decides.
+    If the same-epoch candidates tile the buffer exactly — each frame ends 8 bytes before the
+    next one starts, the first at offset 8 — they are the parse (tiling is a proof, not a
+    guess); otherwise the careful path decides. The last candidate may be a record the end of
+    the buffer cuts (a stretch of :func:`walk_windows`, or a recording stopped mid-record): it is
+    left out, and what follows the last whole record is judged as on the careful path.
     """
     n = len(buf)
     starts = cand[epoch]
-    if len(starts) == 0 or starts[0] != 8 or starts[-1] + 2 >= n:
+    if len(starts) == 0 or starts[0] != 8:
         return None
     length = _frame_geometry(buf, starts)
     end = starts + length
-    if end[-1] != n or not np.array_equal(end[:-1] + 8, starts[1:]) or not (length > 0).all():
+    whole = len(starts) - (1 if starts[-1] + 2 >= n or end[-1] > n else 0)
+    if whole == 0 or not (length[:whole] > 0).all() or not np.array_equal(end[:whole - 1] + 8, starts[1:whole]):
         return None
-    return starts, length
+    if whole < len(starts) and end[whole - 1] + 8 != starts[whole]:
+        return None
+    return starts[:whole], length[:whole]
 
 
 def _clean_chain(cand: np.ndarray, nxt: np.ndarray) -> np.ndarray | None:
@@ -195,6 +201,7 @@ def walk_records(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, WalkStats]:
     quick = _contiguous_chain(buf, cand, epoch)
     if quick is not None:
         stats.records = len(quick[0])
+        _judge_tail(buf, int(quick[0][-1] + quick[1][-1]), stats)
         return quick[0], quick[1], stats
     length = _frame_geometry(buf, cand)
     end = cand + length
@@ -209,7 +216,18 @@ def walk_records(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, WalkStats]:
         stats.records = len(clean)
         return cand[clean], length[clean], stats
     pieces = _careful_walk(cand, nxt, end, valid, epoch, stats)
-    covered_to = int(end[pieces[-1][-1]]) if pieces else 0
+    _judge_tail(buf, int(end[pieces[-1][-1]]) if pieces else 0, stats)
+    if not pieces:
+        return empty, empty, stats
+    chain = np.concatenate(pieces)
+    stats.records = len(chain)
+    return cand[chain], length[chain], stats
+
+
+def _judge_tail(buf: np.ndarray, covered_to: int, stats: WalkStats) -> None:
+    """What follows the last whole record (ending at ``covered_to``): a record the end cuts
+    (truncated: a crash, a copy in progress, a stretch's end) or bytes skipped."""
+    n = len(buf)
     tail = n - covered_to
     if tail > 0:
         magic_at = covered_to + 8
@@ -218,11 +236,6 @@ def walk_records(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, WalkStats]:
             stats.truncated_bytes = tail  # the recording stopped mid-record (a crash, a copy in progress)
         else:
             stats.skipped_bytes += tail
-    if not pieces:
-        return empty, empty, stats
-    chain = np.concatenate(pieces)
-    stats.records = len(chain)
-    return cand[chain], length[chain], stats
 
 
 def _careful_walk(cand: np.ndarray, nxt: np.ndarray, end: np.ndarray, valid: np.ndarray, epoch: np.ndarray,
@@ -311,6 +324,7 @@ _STRUCT_TO_NUMPY = {"Q": "<u8", "q": "<i8", "I": "<u4", "i": "<i4", "H": "<u2", 
                     "b": "i1", "f": "<f4", "d": "<f8", "c": "S1"}
 
 
+@cache
 def _payload_dtype(msg_class: Any) -> np.dtype:
     """numpy dtype of a message's wire payload (fields in wire order, packed, little-endian)."""
     tokens = re.findall(r"(\d*)([a-zA-Z])", msg_class.unpacker.format.lstrip("<"))
@@ -327,26 +341,44 @@ def _payload_dtype(msg_class: Any) -> np.dtype:
     return dtype
 
 
-def _x25_crc(windows: np.ndarray, offsets: np.ndarray, lengths: np.ndarray, crc_extra: int) -> np.ndarray:
-    """MAVLink's CRC-16/MCRF4XX of ``lengths[i]`` bytes at ``offsets[i]``, then crc_extra.
+def _crc_step(crc: np.ndarray, byte: np.ndarray) -> np.ndarray:
+    """One byte of MAVLink's CRC-16/MCRF4XX (pymavlink's x25crc.accumulate), elementwise."""
+    tmp = (byte ^ crc) & 0xFF
+    tmp ^= (tmp << 4) & 0xFF
+    return (crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)
+
+
+@cache
+def _crc_word_table() -> np.ndarray:
+    """The CRC after two bytes, as a 65 536-entry table of crc ⊕ (b0 | b1 << 8).
+
+    Two byte steps shift the whole 16-bit register out, so the register after them depends
+    only on crc ⊕ the little-endian word: one lookup replaces two steps."""
+    zero = np.uint16(0)
+    return _crc_step(_crc_step(np.arange(1 << 16, dtype=np.uint16), zero), zero)
+
+
+def _x25_crc(rows: np.ndarray, lengths: np.ndarray, crc_extra: int) -> np.ndarray:
+    """MAVLink's CRC-16/MCRF4XX of the first ``lengths[i]`` bytes of each row of ``rows``
+    (N, W) uint8, then crc_extra.
 
     Vectorised across the frames of each length (usually one or two per message type),
-    sequential over byte positions (≤ 265 steps); ``windows`` is a sliding-window view.
+    sequential over 16-bit words (≤ 133 lookups, :func:`_crc_word_table`).
     """
-    def step(crc: np.ndarray, byte: np.ndarray) -> np.ndarray:
-        tmp = (byte ^ crc) & 0xFF
-        tmp ^= (tmp << 4) & 0xFF
-        return (crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)
-
-    out = np.empty(len(offsets), np.uint16)
-    for length in np.unique(lengths).tolist():
-        group = np.flatnonzero(lengths == length)
-        # byte k of every frame in one contiguous row
-        block = np.ascontiguousarray(windows[offsets[group], :length].T, dtype=np.uint16)
-        crc = np.full(len(group), 0xFFFF, np.uint16)
-        for k in range(length):
-            crc = step(crc, block[k])
-        out[group] = step(crc, np.uint16(crc_extra))
+    table = _crc_word_table()
+    out = np.empty(len(rows), np.uint16)
+    seen = np.flatnonzero(np.bincount(lengths)).tolist() if len(lengths) else []
+    for length in seen:
+        group = slice(None) if len(seen) == 1 else np.flatnonzero(lengths == length)
+        block = rows[group, :length]
+        half = length // 2
+        words = block[:, :2 * half].copy().view("<u2").T.copy()  # word k of every frame in one contiguous row
+        crc = np.full(len(block), 0xFFFF, np.uint16)
+        for k in range(half):
+            crc = table.take(crc ^ words[k])
+        if length % 2:
+            crc = _crc_step(crc, block[:, -1].astype(np.uint16))
+        out[group] = _crc_step(crc, np.uint16(crc_extra))
     return out
 
 
@@ -392,27 +424,34 @@ def decode_frames(buf: np.ndarray, windows: np.ndarray, starts: np.ndarray, msg_
     Columns: ``t_us`` (tlog µs), ``sysid``, ``compid``, ``offset`` (file offset of the frame)
     and the message's fields.
     """
+    dtype = _payload_dtype(msg_class)
+    size = dtype.itemsize
     v2 = buf[starts] == _V2
     h = np.where(v2, 10, 6)
     p = buf[starts + 1].astype(np.int64)
-    dtype = _payload_dtype(msg_class)
-    size = dtype.itemsize
-    # CRC over bytes 1 … header+payload−1 of the frame, then crc_extra.
-    crc_at = starts + h + p
-    stored = buf[crc_at].astype(np.uint16) | (buf[crc_at + 1].astype(np.uint16) << 8)
-    good = _x25_crc(windows, starts + 1, h - 1 + p, msg_class.crc_extra) == stored
-    s, h, p = starts[good], h[good], p[good]
-    payload = windows[s + h, :size]  # a copy (fancy index); v1 and v2 headers differ: start per frame
-    for short in np.unique(p[p < size]).tolist():
+    end = h + p  # the CRC's offset in the frame
+    # every record whole in one gather: 8 timestamp bytes, header, payload, CRC
+    width = 8 + max(int(end.max()) + 2 if len(end) else 0, 10 + size)
+    rec = windows[starts - 8, :width]
+    row = np.arange(len(rec))
+    stored = rec[row, 8 + end].astype(np.uint16) | (rec[row, 9 + end].astype(np.uint16) << 8)
+    # CRC over bytes 1 … header+payload−1 of the frame, then crc_extra
+    good = _x25_crc(rec[:, 9:], end - 1, msg_class.crc_extra) == stored
+    if not good.all():
+        rec, starts, v2, p = rec[good], starts[good], v2[good], p[good]
+    if v2.all():
+        payload = rec[:, 18:18 + size].copy()
+    else:  # MAVLink 1 and 2 headers differ in length
+        payload = np.where(v2[:, None], rec[:, 18:18 + size], rec[:, 14:14 + size])
+    for short in np.flatnonzero(np.bincount(p[p < size]) if (p < size).any() else []).tolist():
         payload[p == short, short:] = 0  # MAVLink 2 trimmed trailing zeros: put them back
     records = payload.view(dtype).reshape(-1)
-    stamp = np.ascontiguousarray(windows[s - 8, :8])
-    cols = {"t_us": stamp.view(">u8").reshape(-1).astype(np.uint64),
-            "sysid": buf[s + np.where(h == 10, 5, 3)],
-            "compid": buf[s + np.where(h == 10, 6, 4)],
-            "offset": s + base}
+    cols = {"t_us": rec[:, :8].copy().view(">u8").reshape(-1).astype(np.uint64),
+            "sysid": np.where(v2, rec[:, 13], rec[:, 11]),
+            "compid": np.where(v2, rec[:, 14], rec[:, 12]),
+            "offset": starts + base}
     for field in dtype.names:
-        cols[field] = records[field].copy()
+        cols[field] = records[field]  # views of the payload copy: no second copy
     return good, cols
 
 
@@ -460,6 +499,15 @@ class RecordWindow:
     lengths: np.ndarray
     msgid: np.ndarray
     sysid: np.ndarray
+    file: np.ndarray | None = None  # the whole buffer buf is a view of
+
+    def frame_view(self) -> np.ndarray:
+        """A sliding-window view for :func:`decode_frames` over the stretch: over the file's own
+        bytes where a whole frame fits after the stretch, else over a padded copy (the end)."""
+        stop = self.base + len(self.buf) + _MAX_FRAME + 8
+        if self.file is not None and stop <= len(self.file):
+            return np.lib.stride_tricks.sliding_window_view(self.file[self.base:stop], _MAX_FRAME)
+        return padded_windows(self.buf)
 
     @property
     def end(self) -> int:
@@ -497,7 +545,7 @@ def walk_windows(buf: np.ndarray, stats: WalkStats, window_bytes: int = 1 << 22)
             stats.skipped_bytes += walk.skipped_bytes - (0 if walk.truncated_bytes else len(part) - covered)
         v2, msgid = _message_ids(part, starts)
         sysid = part[starts + np.where(v2, 5, 3)] if len(starts) else np.zeros(0, np.uint8)
-        yield RecordWindow(part, pos, starts, lengths, msgid, sysid)
+        yield RecordWindow(part, pos, starts, lengths, msgid, sysid, buf)
         if last:
             return
         pos += covered

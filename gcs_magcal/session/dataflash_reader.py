@@ -1,7 +1,7 @@
 """ArduPilot DataFlash logs (``.bin``), every generation → session events.
 
-Read with pymavlink's DFReader (the log's own FMT rows define every other row, so old and new
-layouts read alike). What the rows carry, by generation (AP_Logger LogStructure.h):
+The log's own FMT rows define every other row, so old and new layouts read alike. What the rows
+carry, by generation (AP_Logger LogStructure.h):
 
 * **time**: ``TimeUS`` (µs since boot, ArduPilot ≥ 3.3) or ``TimeMS`` (ms, older logs);
 * **magnetometer**: ``MAG`` with an instance column ``I`` (≥ 4.0), or ``MAG`` / ``MAG2`` /
@@ -14,23 +14,26 @@ layouts read alike). What the rows carry, by generation (AP_Logger LogStructure.
   throttle ``CTUN.ThO`` (0…1);
 * **position** ``GPS`` (Status ≥ 3, Lat/Lng/Alt) and **attitude** ``ATT`` (Roll/Pitch/Yaw °).
 
-Each reading is un-applied with the PARM values in force at its own time, after removing the
-motor term the row itself records (the exact offset the firmware added).
+Each reading is un-applied with the PARM values in force at its own time, the motor term the
+row itself records (the exact offset the firmware added) taken out where the firmware put it in:
+before the matrix before 4.0, after it since (``firmware.ardupilot``).
 
-DFReader prints its complaints about damaged bytes ("bad header", "Skipped N bad bytes" …) on
-stdout and stderr; here they are caught and only counted (``Recording.damaged``: damaged
-stretches skipped), and an exception inside DFReader skips ahead instead of ending the read.
+The rows are framed here, the way pymavlink's ``DFReader_binary._parse_next`` frames them (a row
+is ``A3 95``, a type some FMT row defined, then that FMT's length; anything else is skipped up
+to the next such header), but only the rows a reader asks for are decoded, with pymavlink's own
+``DFFormat`` / ``DFMessage`` (its column types and multipliers). A flight log is mostly rows no
+calibration reads (EKF, IMU, barometer …): framing them without decoding makes a read several
+times faster than DFReader's, and nothing is printed, so nothing reaches the user's screen.
+The damage met is counted instead (``Recording.damaged``: damaged stretches skipped).
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
+import array
 import math
-import os
-import sys
-import tempfile
-from collections.abc import Callable, Iterator, Mapping
+import mmap
+import struct
+from collections.abc import Callable, Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -41,114 +44,146 @@ from gcs_magcal.session import events as ev
 from gcs_magcal.session.recording import Recording, is_simulator_param
 
 _MG_TO_UT = 0.1
-_HEADER = b"\xa3\x95"
+_HEAD1, _HEAD2 = 0xA3, 0x95
+_HEADER = bytes((_HEAD1, _HEAD2))
+_FMT_TYPE = 0x80
 _MOTOR_COLUMNS = (("MOX", "MOY", "MOZ"), ("MOfsX", "MOfsY", "MOfsZ"))
 _INSTANCES = (0, 1, 2)  # ArduPilot's compass streams / COMPASS_* parameter sets
-_MAX_SKIPS = 10_000
-_MAX_JUMP_US = 60_000_000  # exceptions inside DFReader skipped over before the rest of the file is given up
-
-
-class _Complaints(io.StringIO):
-    """What DFReader prints, kept from the screen and counted as damaged stretches: one per
-    "Skipped N bad bytes" / failed parse while reading (the indexing pass's per-byte "bad header"
-    lines describe the same stretches; counted only if nothing else is)."""
-
-    def _lines(self) -> list[str]:
-        return [line for line in self.getvalue().splitlines() if line.strip() and "dfindexer" not in line
-                and "pip install" not in line]
-
-    def reading(self) -> int:
-        """Complaints of the reading pass (one per damaged stretch)."""
-        return sum(1 for line in self._lines() if line.startswith(("Skipped", "Failed to parse", "bad msg")))
-
-    def stretches(self) -> int:
-        return self.reading() or (1 if self._lines() else 0)
-
-
-@contextlib.contextmanager
-def _captured(sink: io.StringIO) -> Iterator[None]:
-    """What is printed meanwhile goes to ``sink``, not the screen: Python's ``print`` and also
-    what a C extension writes to file descriptors 1 and 2 (pymavlink's fast DataFlash indexer
-    reports every bad header byte that way)."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = [os.dup(1), os.dup(2)]
-    try:
-        with tempfile.TemporaryFile() as spool:
-            os.dup2(spool.fileno(), 1)
-            os.dup2(spool.fileno(), 2)
-            try:
-                with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
-                    yield
-            finally:
-                os.dup2(saved[0], 1)
-                os.dup2(saved[1], 2)
-                spool.seek(0)
-                sink.write(spool.read().decode("utf-8", "replace"))
-    finally:
-        for fd in saved:
-            os.close(fd)
+_MAG_KINDS = frozenset({"MAG", "MAG2", "MAG3"})
+#: the rows replay reads (MAG* always: their clock tells junk read as rows from real ones)
+REPLAY_KINDS = frozenset({"PARM", "GPS", "ATT", "BAT", "CTUN"}) | _MAG_KINDS
+_TAIL_BYTES = 528  # DFReader: "APM logs often contain garbage at end"; a skip this close to it is no stretch
+_MAX_JUMP_US = 60_000_000
 
 
 class DataFlashMessages:
-    """The rows of a DataFlash log, in order; ``complaints`` what the reader said of damage."""
+    """The rows of a DataFlash log, in order, as pymavlink ``DFMessage`` objects: those of
+    ``kinds`` (every row when None). The file is memory-mapped, never read whole.
 
-    def __init__(self, path: Path) -> None:
-        from pymavlink import DFReader
+    Damage is counted as it is met (``damaged``): a stretch skipped to the next row header, a row
+    whose FMT cannot frame it, a row cut short by junk, a run of magnetometer rows whose clock
+    cannot be right."""
 
+    def __init__(self, path: Path, kinds: Collection[str] | None = None) -> None:
         self.path = path
-        self.complaints = _Complaints()
-        self.skips = 0
+        self.kinds = None if kinds is None else frozenset(kinds) | _MAG_KINDS
+        self.stretches = 0  # skips to the next header (not at the end of the file), unframeable rows
+        self.tail_junk = False  # junk at the end of the file, or an FMT row that defines nothing
         self.implausible = 0  # stretches of rows whose time cannot be right (junk read as rows)
-        self.cut = 0  # rows cut by junk (each also makes DFReader skip bytes: the same stretch)
+        self.cut = 0  # rows cut by junk (each also makes the framing skip bytes: the same stretch)
+        self.offset = 0
         self._clock: int | None = None
         self._rejected = 0
-        with _captured(self.complaints):
-            try:
-                self.reader = DFReader.DFReader_binary(str(path))
-            except Exception as err:  # DFReader raises bare Exceptions on malformed FMT records
-                raise InputError(f"{path} is not a readable DataFlash log ({err})",
-                                 hint="download the log again from the vehicle") from None
+        try:
+            with open(path, "rb") as f:
+                self._size = f.seek(0, 2)
+        except OSError as err:
+            raise InputError(f"{path} is not a readable DataFlash log ({err.strerror or err})",
+                             hint="download the log again from the vehicle") from None
 
     @property
     def damaged(self) -> int:
-        return max(self.complaints.stretches(), self.cut) + self.skips + self.implausible
+        return max(self.stretches or int(self.tail_junk), self.cut) + self.implausible
 
     @property
     def fraction(self) -> float:
-        size = getattr(self.reader, "data_len", 0) or 1
-        return min(1.0, getattr(self.reader, "offset", 0) / size)
+        return min(1.0, self.offset / (self._size or 1))
 
     def __iter__(self) -> Iterator[Any]:
-        reader = self.reader
-        while True:
-            with contextlib.redirect_stdout(self.complaints), contextlib.redirect_stderr(self.complaints):
-                try:
-                    msg = reader.recv_msg()
-                except Exception:  # a damaged row DFReader cannot take apart: skip a byte, resynchronise
-                    self.skips += 1
-                    offset = int(getattr(reader, "offset", 0)) + 1
-                    if self.skips > _MAX_SKIPS or offset >= reader.data_len:
-                        return
-                    reader.offset, reader.remaining = offset, reader.data_len - offset
-                    continue
-            if msg is None:
-                return
-            if self._followed_by_a_row() and self._plausible(msg):
-                yield msg
+        if not self._size:
+            return
+        with open(self.path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            yield from self._rows(data)
 
-    def _followed_by_a_row(self) -> bool:
-        """DataFlash rows carry no checksum; a row that junk cut into is recognised by what
-        follows it: not the next row's ``A3 95`` header (nor the end of the file)."""
-        reader = self.reader
-        after = reader.data_map[reader.offset:reader.offset + 2]
-        if len(after) < 2 or after == _HEADER:
-            return True
-        self.cut += 1
-        return False
+    def _rows(self, data: mmap.mmap) -> Iterator[Any]:
+        """DFReader_binary._parse_next's framing: header, a known type, that type's length; a row
+        whose FMT's columns do not fill its length is skipped by its 3 header bytes."""
+        from pymavlink.DFReader import DFFormat, DFMessage
+
+        fmt_format = DFFormat(_FMT_TYPE, "FMT", 89, "BBnNZ", "Type,Length,Name,Format,Columns")
+        formats: dict[int, Any] = {}
+        lengths: dict[int, int] = {}  # type → row length, for the types whose FMT frames its rows
+        unframed: set[int] = set()  # types defined by an FMT whose columns are not its length
+        unpackers: dict[int, Callable[[bytes], tuple]] = {}
+        wanted: set[int] = set()
+
+        def define(fmt: Any) -> None:
+            t = fmt.type
+            formats[t] = fmt
+            size = struct.calcsize(fmt.msg_struct)
+            if size + 3 == fmt.len:
+                lengths[t], unpackers[t] = fmt.len, struct.Struct(fmt.msg_struct).unpack
+                unframed.discard(t)
+            else:
+                lengths.pop(t, None)
+                unframed.add(t)
+            if self.kinds is None or fmt.name in self.kinds or t == _FMT_TYPE:
+                wanted.add(t)
+            else:
+                wanted.discard(t)
+
+        define(fmt_format)
+        n, p = len(data), 0
+        while n - p >= 3:
+            t = data[p + 2]
+            if data[p] != _HEAD1 or data[p + 1] != _HEAD2 or (t not in lengths and t not in unframed):
+                p = self._resynchronise(data, p + 1, lengths, unframed)
+                continue
+            if t in unframed:  # DFReader: "Failed to parse", then on from the byte after the header
+                if n - p - 3 < _TAIL_BYTES:
+                    break
+                self.stretches += 1
+                p += 3
+                continue
+            length = lengths[t]
+            if n - p < length:
+                break  # a row cut by the end of the file
+            start, p = p, p + length
+            self.offset = p
+            # DataFlash rows carry no checksum: junk after a row may have cut into it
+            cut = n - p >= 2 and (data[p] != _HEAD1 or data[p + 1] != _HEAD2)
+            if t not in wanted:
+                self.cut += cut
+                continue
+            fmt = formats[t]
+            elements = list(unpackers[t](data[start + 3:p]))
+            for i in fmt.a_indexes:
+                elements[i] = array.array("h", elements[i])
+            if t == _FMT_TYPE:  # in force from here on, even when junk follows the row (as in DFReader)
+                defined = _format(elements, formats.get(elements[0]), DFFormat)
+                if defined is None:
+                    self.tail_junk = True  # DFReader: the FMT row is skipped by its header bytes
+                    p = start + 3
+                    continue
+                define(defined)
+            self.cut += cut
+            if cut:
+                continue
+            msg = DFMessage(fmt, elements, True, None)
+            if self._plausible(msg):
+                yield msg
+        self.offset = n
+
+    def _resynchronise(self, data: mmap.mmap, p: int, lengths: Mapping[int, int], unframed: set[int]) -> int:
+        """The next row header after damaged bytes at ``p - 1`` (the end of the file if none).
+        As in DFReader, each ``A3 95`` met ends a stretch, even one of a type no FMT defined
+        (rows of a type whose FMT was damaged are each a stretch)."""
+        n = len(data)
+        while True:
+            p = data.find(_HEADER, p)
+            if p < 0 or n - p < 3:
+                self.tail_junk = True
+                return n
+            if n - p >= _TAIL_BYTES:
+                self.stretches += 1
+            else:
+                self.tail_junk = True
+            if data[p + 2] in lengths or data[p + 2] in unframed:
+                return p
+            p += 1
 
     def _plausible(self, msg: Any) -> bool:
-        """False for a row read out of damaged bytes: DFReader resynchronises on any ``A3 95``
+        """False for a row read out of damaged bytes: the framing resynchronises on any ``A3 95``
         followed by a known type, so junk can pass as a row, but its time column is then random.
         A magnetometer row must not run backwards nor jump more than a minute ahead of the ones
         before it (a log is one boot: its clock only runs forward); after many rows that all
@@ -164,6 +199,24 @@ class DataFlashMessages:
             self.implausible += 1  # a new damaged stretch
         self._rejected += 1
         return False
+
+
+def _format(elements: list, old: Any, dfformat: Callable[..., Any]) -> Any:
+    """The DFFormat an FMT row defines (Type, Length, Name, Format, Columns); None for one that
+    cannot be (a format character pymavlink does not know, a length shorter than the header, not
+    one column name per format character, as AP_Logger's structure check demands; text where a
+    number should be)."""
+    from pymavlink.DFReader import FORMAT_TO_STRUCT, null_term
+
+    try:
+        ftype, length, name, form, columns = elements[:5]
+        form, name, columns = null_term(form), null_term(name), null_term(columns)
+        if not isinstance(ftype, int) or not isinstance(length, int) or length < 3 or \
+                any(c not in FORMAT_TO_STRUCT for c in form) or len(columns.split(",")) != max(1, len(form)):
+            return None
+        return dfformat(ftype, name, length, form, columns, oldfmt=old)
+    except Exception:  # DFFormat raises bare Exceptions on what damage makes of an FMT row
+        return None
 
 
 #: a century of uptime: a larger boot time is a damaged byte, not a clock
@@ -230,7 +283,7 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
     params = dict(initial_params)
     in_log: set[str] = set()
     instances: set[int] = set()
-    messages = DataFlashMessages(path)
+    messages = DataFlashMessages(path, ("PARM",))  # and the MAG rows, always read
     damaged_before_first_reading = None
     for msg in messages:
         kind = msg.get_type()
@@ -244,8 +297,7 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
             if instance is not None:
                 instances.add(instance)
                 if damaged_before_first_reading is None:  # the parameter block is before it
-                    damaged_before_first_reading = messages.skips + messages.implausible + messages.cut + \
-                        messages.complaints.reading()
+                    damaged_before_first_reading = messages.stretches + messages.implausible + messages.cut
     complete = bool(in_log) and not damaged_before_first_reading
     return Recording(path, "dataflash", get_firmware("ardupilot"), params, instances, params_complete=complete,
                      params_in_log=len(in_log), initial_params=dict(initial_params), damaged=messages.damaged)
@@ -258,10 +310,9 @@ def events(recording: Recording, *, progress: Callable[[float], None] | None = N
 
     firmware = recording.decoder_firmware()
     params: dict[str, float] = dict(recording.initial_params)
-    still_motor = MotorState(throttle=0.0, current_a=0.0)  # the logged motor term already is the motor term
     throttle: float | None = None
     current_a: float | None = None
-    messages = DataFlashMessages(recording.path)
+    messages = DataFlashMessages(recording.path, REPLAY_KINDS)
     for n, msg in enumerate(messages):
         if progress is not None and n % 20_000 == 0:
             progress(messages.fraction)
@@ -294,12 +345,12 @@ def events(recording: Recording, *, progress: Callable[[float], None] | None = N
             if not np.any(streamed):
                 continue  # an absent compass logs zeros
             motor_mg = _motor_term_mg(msg)
-            if motor_mg is None:  # no motor column: the firmware's own term from current / throttle
-                field, motor = streamed, MotorState(throttle=throttle, current_a=current_a)
-            else:
-                field, motor = streamed - motor_mg * _MG_TO_UT, still_motor
+            # the row's own motor column is the exact term; the firmware model puts it before M
+            # (before 4.0) or after it; without one, the term from current / throttle
+            motor = (MotorState(throttle=throttle, current_a=current_a) if motor_mg is None
+                     else MotorState(logged_term_mg=tuple(motor_mg.tolist())))
             try:
-                raw = firmware.unapply(field, params, instance, motor=motor)
+                raw = firmware.unapply(streamed, params, instance, motor=motor)
                 known, reason = True, None
             except (FirmwareError, ValueError, np.linalg.LinAlgError) as err:
                 raw, known, reason = streamed, False, str(err)

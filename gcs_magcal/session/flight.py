@@ -51,6 +51,7 @@ class VehicleState:
     height_m: Series | None = None  # above the take-off point
     gps_ok: Series | None = None  # 1 = 3D fix or better
     armed: Series | None = None
+    body_rate: Series | None = None  # gyros, body frame (p, q, r) rad/s: the heading change
 
     @property
     def climbed_m(self) -> float:
@@ -60,10 +61,21 @@ class VehicleState:
 
     @property
     def is_flight(self) -> bool:
-        """Armed (or drawing current) and climbing: a flight, not a calibration dance."""
-        powered = ((self.armed is not None and bool(np.any(self.armed.values > 0.5)))
-                   or (self.current_a is not None and bool(np.any(self.current_a.values > 1.0))))
-        return powered and self.climbed_m >= FLIGHT_CLIMB_M
+        """Climbed :data:`FLIGHT_CLIMB_M` *while* powered (armed, or drawing current): a flight.
+
+        Not a calibration dance, not a still vehicle whose height estimate wanders (PX4 SITL at
+        rest, disarmed: 0.9 m), not one armed on the bench and carried up the stairs disarmed.
+        Each height sample takes the arming and current last logged before it."""
+        h = self.height_m
+        if h is None or not len(h.values):
+            return False
+        powered = np.zeros(len(h.time_s), bool)
+        for series, above in ((self.armed, 0.5), (self.current_a, 1.0)):
+            if series is not None and len(series.values):
+                last = np.clip(np.searchsorted(series.time_s, h.time_s, side="right") - 1, 0, None)
+                powered |= series.values[last] > above
+        climb = h.values[powered]
+        return bool(len(climb)) and float(climb.max() - climb.min()) >= FLIGHT_CLIMB_M
 
 
 def read_vehicle_state(recording: Any) -> VehicleState:
@@ -121,13 +133,16 @@ def _tlog_state(path: Any, target_system: int) -> VehicleState:
                          sys_status["current_battery"] >= 0) if sys_status else None
     pos = cols["GLOBAL_POSITION_INT"]
     height = Series.of(pos["time_boot_ms"] * 1e-3, pos["relative_alt"] * 1e-3) if pos else None
+    att = cols["ATTITUDE"]
+    rates = Series.of(att["time_boot_ms"] * 1e-3, np.column_stack([att["rollspeed"], att["pitchspeed"],
+                                                                  att["yawspeed"]])) if att else None
     return VehicleState(
         current,
         series("VFR_HUD", cols["VFR_HUD"]["throttle"] / 100.0) if cols["VFR_HUD"] else None,
         height,
         series("GPS_RAW_INT", cols["GPS_RAW_INT"]["fix_type"] >= 3) if cols["GPS_RAW_INT"] else None,
         series("HEARTBEAT", (cols["HEARTBEAT"]["base_mode"] & _MAV_MODE_FLAG_SAFETY_ARMED) != 0)
-        if cols["HEARTBEAT"] else None)
+        if cols["HEARTBEAT"] else None, rates)
 
 
 def _clock_map(pairs: NDArray[np.float64]) -> Any:
@@ -144,25 +159,41 @@ def _clock_map(pairs: NDArray[np.float64]) -> Any:
 
 
 def _dataflash_state(path: Any) -> VehicleState:
-    from gcs_magcal.session.dataflash_reader import DataFlashMessages
+    from gcs_magcal.session.dataflash_reader import DataFlashMessages, _number, _time_us
 
-    current, throttle, height, gps = [], [], [], []
+    current, throttle, height, gps, gyro = [], [], [], [], []
     for msg in DataFlashMessages(path):
         kind = msg.get_type()
-        if kind not in ("BAT", "CTUN", "POS", "GPS"):
+        if kind not in ("BAT", "CTUN", "POS", "GPS", "IMU"):
             continue
-        t = msg.TimeUS * 1e-6
-        if kind == "BAT" and int(getattr(msg, "Inst", getattr(msg, "Instance", 0)) or 0) == 0:
-            current.append((t, float(msg.Curr)))
-        elif kind == "CTUN":
-            throttle.append((t, float(msg.ThO)))
-        elif kind == "POS" and hasattr(msg, "RelHomeAlt"):
-            height.append((t, float(msg.RelHomeAlt)))
-        elif kind == "GPS" and int(getattr(msg, "I", 0) or 0) == 0:
-            gps.append((t, float(msg.Status >= 3)))
+        stamp_us = _time_us(msg)  # TimeUS, or TimeMS before ArduPilot 3.3; None on a damaged row
+        if stamp_us is None:
+            continue
+        t = stamp_us * 1e-6
+        instance = _number(msg, "Inst") if kind == "BAT" else _number(msg, "I")
+        if kind == "BAT" and instance is None:
+            instance = _number(msg, "Instance")
+        if instance not in (None, 0.0):  # a second battery, GPS or IMU
+            continue
+        # a damaged row lacks its columns or holds text where a number should be: left out
+        # (plain replay reads this too, to say whether a log is a flight)
+        if kind == "BAT" and (value := _number(msg, "Curr")) is not None:
+            current.append((t, value))
+        elif kind == "CTUN" and (value := _number(msg, "ThO")) is not None:
+            throttle.append((t, value))
+        elif kind == "POS" and (value := _number(msg, "RelHomeAlt")) is not None:
+            height.append((t, value))
+        elif kind == "GPS" and (value := _number(msg, "Status")) is not None:
+            gps.append((t, float(value >= 3)))
+        elif kind == "IMU" and None not in (w := [_number(msg, c) for c in ("GyrX", "GyrY", "GyrZ")]):
+            gyro.append((t, *w))
     # DataFlash logs while armed (LOG_DISARMED 0): a BAT row drawing current says armed
     armed = [(t, float(c > 0.5)) for t, c in current]
-    return VehicleState(_series(current), _series(throttle), _series(height), _series(gps), _series(armed))
+    rates = None
+    if gyro:
+        g = np.asarray(gyro, dtype=float)
+        rates = Series.of(g[:, 0], g[:, 1:])
+    return VehicleState(_series(current), _series(throttle), _series(height), _series(gps), _series(armed), rates)
 
 
 def motor_kind(firmware_name: str, params: dict[str, float], state: VehicleState) -> str | None:
@@ -207,6 +238,22 @@ def _rates_dps(times_s: NDArray[np.float64], q: NDArray[np.float64]) -> Series:
     return Series.of(0.5 * (times_s[1:] + times_s[:-1]), rate)
 
 
+def _gyro_heading_at(rates: Series, att_t: NDArray[np.float64], att_q: NDArray[np.float64],
+                     t: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """The gyros' heading (rad, up to a constant) at the sample times ``t``
+    (:func:`gcs_magcal.fit.pairing.gyro_heading`, roll and pitch from the attitude log), or None
+    when the gyros do not span the samples."""
+    from gcs_magcal.fit.pairing import gyro_heading
+
+    if len(rates.time_s) < 2 or not np.all(rates.covers(t)):
+        return None
+    w, x, y, z = att_q.T
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    return gyro_heading(rates.time_s, rates.values, np.interp(rates.time_s, att_t, roll),
+                        np.interp(rates.time_s, att_t, pitch)).at(t)
+
+
 def body_to_fit_frame(firmware: Any, params: Any, index: int) -> NDArray[np.float64]:
     """Body → the frame a compass's samples are fitted in: T·R⁻¹ with R the mount in force and
     T = ``Mount.frame_rotation`` (ArduPilot: the body frame itself; PX4: the sensor frame)."""
@@ -243,7 +290,8 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     att_t, att_q = att_t[order], att_q[order]
     q, fresh_attitude = pair_attitudes(t * 1e6, att_t * 1e6, att_q)  # the rotation check's pairing
     rot = q_to_matrices(np.where(fresh_attitude[:, None], q, [1.0, 0, 0, 0]))
-    down = rot[:, 2, :] @ body_to_fit_frame(session.firmware, session.params, instance).T  # Rᵀ e_down
+    to_fit = body_to_fit_frame(session.firmware, session.params, instance)
+    down = rot[:, 2, :] @ to_fit.T  # Rᵀ e_down
     motor = None if kind is None else (state.current_a if kind == "current" else state.throttle)
     height = state.height_m
     mask, counts = flight_mask(
@@ -262,13 +310,15 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
                          hint="--flight needs a flight: above 3 m, turning slower than 30°/s; for a "
                               "calibration on the ground use replay without --flight")
     raw_m, down_m, t_m = raw[mask], down[mask], t[mask]
+    heading = None if state.body_rate is None else _gyro_heading_at(state.body_rate, att_t, att_q, t_m)
     yaw_m = np.arctan2(rot[mask, 1, 0], rot[mask, 0, 0])  # for the advice only, never the fit
     roll_m = np.arctan2(rot[mask, 2, 1], rot[mask, 2, 2])
     ned = np.asarray(session.field_ned_ut, dtype=float)
 
     def fit_at(idx: NDArray[np.int64], motor_input: NDArray[np.float64] | None) -> tuple[float, Any]:
         res = fit_aided(raw_m[idx], down_m[idx], ned, motor_input, motor_kind=kind or "current",
-                        excluded=counts)
+                        excluded=counts, heading_rad=None if heading is None else heading[idx],
+                        time_s=None if heading is None else t_m[idx], forward_axis=to_fit[:, 0])
         return res.noise_std, res
 
     if motor is None:
@@ -280,9 +330,15 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     return FlightFit(result, lag, raw_m, motor_input, counts, t_m, advice)
 
 
-def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str]) -> None:
+def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str],
+                 device_ids: Any = None) -> None:
     """Gate each flight fit and plan the writes (motor compensation included) into the session's
-    ``outcomes`` and ``plan``, as its own judgement would."""
+    ``outcomes`` and ``plan``, as its own judgement would.
+
+    ``device_ids`` (stream index → id): the compasses of another vehicle the plan is for
+    (``replay --flight --upload``, through ``session.rejudge``): a different id refuses, and the
+    rotation checks stay those of the recording (a vehicle told another mount is refused by the
+    session's rotation verdict)."""
     from gcs_magcal.coverage import CoverageMap
     from gcs_magcal.coverage_need import yaw_and_tilt
     from gcs_magcal.firmware import FirmwareError
@@ -322,7 +378,15 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
             outcome.warnings.append(result.motor_note)
         outcome.warnings += [f"next flight: {a}" for a in ff.advice]
         motor = None if result.compensation is None else (result.motor_kind, result.motor_vector, cal.matrix)
-        session.rotation_checks[index] = _rotation_check(session, index, ff)
+        if device_ids is None:
+            session.rotation_checks[index] = _rotation_check(session, index, ff)
+        else:
+            target_id = device_ids.get(index)
+            if target_id is None or (track.device_id and target_id != track.device_id):
+                outcome.accepted = False
+                outcome.reasons.append(f"the vehicle's compass {index} is device {target_id}, but the samples "
+                                       f"are from device {track.device_id}: this calibration belongs to another "
+                                       "compass")
         cal, rotation = session._apply_rotation_check(index, outcome, cal)  # the session's own verdict
         if rotation and motor is not None:
             outcome.warnings.append("the motor compensation is left out of the plan: the mount rotation "
@@ -397,5 +461,6 @@ def calibrate_from_state(session: Any, state: VehicleState) -> dict[str, Any]:
         except InputError as err:  # FitError is one: a refusal with its reason
             errors[index] = f"{err}: {err.hint}" if err.hint else str(err)
     judge_flight(session, fits, errors)
+    session.rejudge = lambda s, ids: judge_flight(s, fits, errors, device_ids=ids)  # replay --flight --upload
     return {"is_flight": state.is_flight, "climbed_m": round(state.climbed_m, 1), "motor_input": kind,
             "compasses": {str(i): flight_summary(f) for i, f in fits.items()}}

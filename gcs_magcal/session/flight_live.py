@@ -4,7 +4,8 @@ when collecting ends, and the wait for disarm before anything is written.
 :class:`FlightWatch` follows the messages the flight fit needs besides the compasses and the
 attitude (which the session keeps itself): battery current (BATTERY_STATUS of battery 0, else
 SYS_STATUS), throttle (VFR_HUD), height above the take-off point (GLOBAL_POSITION_INT
-``relative_alt``), the GPS fix (GPS_RAW_INT) and the armed flag (the autopilot's HEARTBEAT
+``relative_alt``), the GPS fix (GPS_RAW_INT), the body rates (ATTITUDE / ATTITUDE_QUATERNION
+``rollspeed`` … : the gyros' heading change) and the armed flag (the autopilot's HEARTBEAT
 ``base_mode`` bit 128). A message that carries no boot time gets the vehicle time of the latest
 one that did (the magnetometer stream's, at most a sample interval old; the fit finds the motor
 input's remaining delay itself, :func:`gcs_magcal.fit.pairing.fit_with_lag`). :meth:`state`
@@ -23,8 +24,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from gcs_magcal.attitude import q_from_euler
 from gcs_magcal.coach_flight import MIN_HEIGHT_M, FlightCoach
+from gcs_magcal.fit.pairing import Series
 from gcs_magcal.link.base import is_autopilot_heartbeat
 from gcs_magcal.session.flight import VehicleState, _series
 
@@ -53,6 +57,7 @@ class FlightWatch:
         self._rows: dict[str, list[tuple[float, float]]] = {k: [] for k in
                                                            ("battery", "sys_status", "throttle", "height", "gps",
                                                             "armed")}
+        self._rates: list[tuple[float, float, float, float]] = []  # time, p, q, r (rad/s)
         self._ground_m: float | None = None  # lowest relative_alt seen: the take-off point
         self._height_m: float | None = None
         self._quaternions = False  # ATTITUDE_QUATERNION arrives: ATTITUDE's Euler angles are not needed
@@ -83,10 +88,13 @@ class FlightWatch:
             self._rows["height"].append((t, rel))
             self.flew = self.flew or self.airborne
         elif kind == "ATTITUDE_QUATERNION":
-            self._quaternions = True
+            if not self._quaternions:  # from now on the rates come from here
+                self._quaternions, self._rates = True, []
             self.coach.observe_attitude(t, (msg.q1, msg.q2, msg.q3, msg.q4), self.airborne)
+            self._rates.append((t, msg.rollspeed, msg.pitchspeed, msg.yawspeed))
         elif kind == "ATTITUDE" and not self._quaternions:
             self.coach.observe_attitude(t, q_from_euler(msg.roll, msg.pitch, msg.yaw), self.airborne)
+            self._rates.append((t, msg.rollspeed, msg.pitchspeed, msg.yawspeed))
         elif kind == "BATTERY_STATUS" and msg.id == 0 and msg.current_battery >= 0:
             self._motor("battery", t, msg.current_battery * 0.01)
         elif kind == "SYS_STATUS" and msg.current_battery >= 0:
@@ -115,14 +123,18 @@ class FlightWatch:
         """Everything followed so far, as ``replay --flight`` reads it from a log."""
         rows = self._rows
         current = rows["battery"] or rows["sys_status"]
+        rates = None
+        if self._rates:
+            a = np.asarray(self._rates, dtype=float)
+            rates = Series.of(a[:, 0], a[:, 1:])
         return VehicleState(_series(current), _series(rows["throttle"]), _series(rows["height"]),
-                            _series(rows["gps"]), _series(rows["armed"]))
+                            _series(rows["gps"]), _series(rows["armed"]), rates)
 
 
 def wait_for_disarm(link: Any, say: Callable[[str], None], poll_s: float = 3.0) -> None:
     """Return once the vehicle's HEARTBEAT says disarmed; until then say so and keep waiting
     (Ctrl-C interrupts: nothing has been written)."""
-    from gcs_magcal.session.onboard_driver import vehicle_armed
+    from gcs_magcal.upload.armed import vehicle_armed
 
     armed = vehicle_armed(link, timeout_s=poll_s)
     if armed is False:

@@ -63,6 +63,21 @@ TERMINAL = frozenset({State.DONE, State.FAILED})
 
 #: int16 milligauss, the widest field any streamed magnetometer message can carry
 _SATURATION_UT = 3276.7
+#: sections lit before the live fit tries the soft iron (a third of the sphere; the coach judges the
+#: field strength from the same point on)
+_ELLIPSOID_MIN_SECTIONS = 24
+#: a new estimate moving the samples' directions less than this keeps the live fit's earlier sections
+_REBIN_DEG = 2.0
+
+
+def _moved_deg(coverage: Any, before: Calibration, after: Calibration) -> float:
+    """Largest angle (°) between the directions of the coverage's kept samples under two estimates."""
+    kept = coverage.kept_ut
+    if not len(kept):
+        return 0.0
+    a, b = before.correct(kept), after.correct(kept)
+    cos = np.einsum("ij,ij->i", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    return float(np.degrees(np.arccos(np.clip(np.nanmin(cos), -1.0, 1.0))))
 
 
 @dataclass(frozen=True)
@@ -176,7 +191,9 @@ class CompassTrack:
     coach: Any = None  # gcs_magcal.coach.Coach of this compass (None: not coached)
     advice: Any = None  # latest coach Advice
     rejected: Counter = field(default_factory=Counter)
-    fit_inputs: tuple | None = None  # what the last live fit was made of (samples, field)
+    fit_basis: tuple | None = None  # what the last live fit knew (CalibrationSession._fit_basis)
+    fit_lit_high: int = 0  # the most sections lit at a live fit so far
+    section_cache: tuple | None = None  # (section of each accepted sample binned so far, the estimate used)
     fit_samples_ut: NDArray[np.float64] | None = None  # what ``fit`` was fitted on (None: coverage.kept_ut)
     times_us: SampleStore = field(default_factory=lambda: SampleStore(None, np.int64))  # vehicle time (µs) of
     #                                           each accepted sample (pairs the attitude)
@@ -238,6 +255,8 @@ class CalibrationSession:
         #: replaces the final fit, rotation check and gate on entering FIT (calibrate --flight:
         #: session.flight.calibrate_from_state); it fills ``outcomes`` and ``plan``
         self.final_judge: Callable[[CalibrationSession], None] | None = None
+        #: replay --flight: re-judges the flight fits for another vehicle in :meth:`retarget`
+        self.rejudge: Callable[[CalibrationSession, Mapping[int, int | None]], None] | None = None
         self.failure: ev.Failed | None = None
         self.upload_result: ev.UploadFinished | None = None
         self.verify_result: ev.VerifyFinished | None = None
@@ -246,6 +265,7 @@ class CalibrationSession:
         self._collect_start_us: int | None = None
         self._first_reading_us: int | None = None  # vehicle time of the first reading of any compass
         self._silence_decided = False
+        self._param_changes = 0  # ParamEvents seen (heavy mode's live fit depends on the calibration in force)
 
     # -- transitions (the one place) ---------------------------------------------------------
     def _go(self, new: State, reason: str) -> None:
@@ -302,6 +322,7 @@ class CalibrationSession:
         if is_simulator_param(event.name):
             return
         self.params[event.name] = float(event.value)
+        self._param_changes += 1
         if self.tracks and ("ORIENT" in event.name or event.name.endswith("_ROT") or "EXTERN" in event.name):
             self._follow_mounts()
 
@@ -317,11 +338,14 @@ class CalibrationSession:
             frame = mount_in_force(self.firmware, self.params, index).frame_rotation
             if track.frame_rotation is not None and not np.allclose(frame, track.frame_rotation) and track.raw:
                 p = frame @ np.linalg.inv(track.frame_rotation)
-                track.raw = [p @ r for r in track.raw]
+                moved = SampleStore()
+                moved.extend(np.asarray(track.raw) @ p.T)
+                track.raw = moved
                 track.coverage = CoverageMap()
                 for r in track.raw:
                     track.coverage.add(r)
                 track.fit = None
+                track.section_cache = None
             track.frame_rotation = frame
 
     def _on_sample_event(self, event: ev.SampleEvent) -> None:
@@ -344,9 +368,18 @@ class CalibrationSession:
                 self.firmware_version[key] = getattr(event, key)
 
     def _on_onboard(self, event: ev.OnboardEvent) -> None:
+        """``--onboard``: collection ends when the autopilot's calibrator ends (its result or its
+        failure), whatever our coach says: our fit is made of what was collected, and the reason
+        states our coverage (PX4's six sides light only about 51 of 80 sections)."""
         self.onboard.handle(event)
-        if self.state is State.COLLECT and self.covered_at_us is not None and not self._onboard_pending():
-            self._go(State.FIT, "every compass is covered and the onboard calibrator has finished")
+        if self.state is State.COLLECT and self.config.onboard and self.onboard.state is not None \
+                and not self._onboard_pending():
+            speaking = [t for _, t in sorted(self.tracks.items()) if not t.silent]
+            ours = "every compass is covered" if speaking and all(t.done for t in speaking) else "our coverage: " + \
+                ", ".join(f"compass {t.instance} {t.coverage.n_lit}/80 sections" for t in speaking)
+            outcome = self.onboard.state if self.onboard.state != "started" else ", ".join(
+                sorted({r.status.replace("_", " ") for r in self.onboard.results.values()}))
+            self._go(State.FIT, f"the onboard calibrator has finished ({outcome}); {ours}")
 
     def _onboard_pending(self) -> bool:
         """``--onboard``: the autopilot's own calibrator is still running for a selected compass."""
@@ -465,12 +498,15 @@ class CalibrationSession:
     def coverage_need(self) -> Any:
         """The coverage the gate asks for (gcs_magcal.coverage_need): every orientation, or in
         heavy mode the sections a vehicle tilted at most ``max_tilt_deg`` can reach here — the
-        same rule the coach's tilt mode follows."""
-        from gcs_magcal.coverage_need import full_sphere, yaw_and_tilt
+        same rule the coach's tilt mode follows. PX4 ``--onboard``: the six sides its calibrator has
+        the pilot hold, each turned about the vertical (``coverage_need.six_sides``)."""
+        from gcs_magcal.coverage_need import full_sphere, six_sides, yaw_and_tilt
 
-        if not self.config.heavy:
-            return full_sphere()
-        return yaw_and_tilt(self.field_ned_ut, self.config.max_tilt_deg)
+        if self.config.heavy:
+            return yaw_and_tilt(self.field_ned_ut, self.config.max_tilt_deg)
+        if self.config.onboard and self.firmware.name == "px4":
+            return six_sides(self.field_ned_ut)
+        return full_sphere()
 
     # -- samples (the one place that decides) ------------------------------------------------
     def accept_sample(self, sample: Any) -> bool:
@@ -640,9 +676,11 @@ class CalibrationSession:
         return n_accepted
 
     # -- fitting -----------------------------------------------------------------------------
-    def fit_samples(self, track: CompassTrack, max_rows: int | None = None) -> NDArray[np.float64]:
+    def fit_samples(self, track: CompassTrack, max_rows: int | None = None, *,
+                    live: bool = False) -> NDArray[np.float64]:
         """The samples a fit of ``track`` is made on: every accepted sample, de-duplicated, evenly
-        spread (:func:`~gcs_magcal.coverage.even_rows`, at most ``max_rows``).
+        spread (:func:`~gcs_magcal.coverage.even_rows`, at most ``max_rows``; ``live``: the
+        sections as :meth:`_sections` keeps them between live fits).
 
         Not the coverage-thinned set: thinning at the onboard spacing keeps a few hundred of
         thousands, and the fit's variance falls as 1/N. A reading equal to the one before is the
@@ -650,22 +688,47 @@ class CalibrationSession:
         ardupilot-sitl README "Duplicate samples"): counted twice, it would claim a certainty the
         data do not hold.
         """
-        from gcs_magcal.coverage import even_rows, sections_of
+        from gcs_magcal.coverage import even_rows
         from gcs_magcal.fit import FitError, fit
 
-        raw = np.asarray(track.raw, dtype=float).reshape(-1, 3)  # a SampleStore, or rows a mount change rotated
-        if len(raw) > 1:
-            raw = raw[np.r_[True, np.any(raw[1:] != raw[:-1], axis=1)]]
+        raw = track.raw[:]
         if track.coverage.calibration is None and not self.config.heavy:
             # no live fit placed the sphere (an offline replay): raw directions are skewed by the
             # hard iron, so judge evenness on the thinned set's fit (it is small and cheap)
             with contextlib.suppress(FitError, ValueError, np.linalg.LinAlgError):  # the real fit says why
                 track.coverage.recentre(fit(track.coverage.kept_ut, field_strength=self.expected_strength_ut)
                                         .calibration)
-        return raw[even_rows(sections_of(track.coverage.directions(raw)), max_rows=max_rows)]
+        sections = self._sections(track, raw, exact=not live)
+        if len(raw) > 1:
+            new = np.r_[True, np.any(raw[1:] != raw[:-1], axis=1)]
+            raw, sections = raw[new], sections[new]
+        return raw[even_rows(sections, max_rows=max_rows)]
 
-    def _fit(self, track: CompassTrack, max_rows: int | None = None) -> Any:
-        """Fit one compass on :meth:`fit_samples` (raises the fit's FitError).
+    @staticmethod
+    def _sections(track: CompassTrack, raw: NDArray[np.float64], *, exact: bool) -> NDArray[np.int64]:
+        """The section of every accepted sample ``raw`` with the coverage's estimate. A live fit
+        bins only the samples that arrived since the one before while the estimate has moved by
+        less than :data:`_REBIN_DEG` (on the thinned samples' directions) from the one the
+        earlier samples were binned with: sections are ~25° wide and only spread the live fit's
+        weight, so re-binning thousands of samples each time would change a handful. ``exact``
+        (the final fit) bins every sample with the estimate in force."""
+        from gcs_magcal.coverage import sections_of
+
+        coverage = track.coverage
+        estimate = coverage.calibration
+        cached, binned_with = track.section_cache or (np.empty(0, dtype=np.int64), None)
+        start = len(cached) if len(cached) <= len(raw) else 0
+        if estimate is not binned_with and (exact or binned_with is None or estimate is None
+                                            or _moved_deg(coverage, binned_with, estimate) >= _REBIN_DEG):
+            start, binned_with = 0, estimate
+        sections = np.concatenate([cached[:start], sections_of(coverage.directions(raw[start:]))])
+        track.section_cache = (sections, binned_with)
+        return sections
+
+    def _fit(self, track: CompassTrack, max_rows: int | None = None, model: str = "auto", *,
+             live: bool = False) -> Any:
+        """Fit one compass on :meth:`fit_samples` (raises the fit's FitError); ``model`` narrows
+        what the vehicle's parameters can hold (the live fit's sphere-first stage).
 
         The field strength and inclination are IGRF's at the vehicle when its position is known
         (the inclination sets the predicted heading error the coach's completion waits on).
@@ -681,13 +744,14 @@ class CalibrationSession:
 
         # what the vehicle's parameters can hold (no DIA/ODI: offsets only; no ODIAG: a diagonal)
         capacity = self.firmware.model_capacity(self.params, track.instance)
-        model = "auto" if capacity == "full" else capacity
+        if model == "auto" or capacity == "offset":
+            model = "auto" if capacity == "full" else capacity
         track.fit_samples_ut = None
         if self.config.heavy:
             aided = self._aided_fit(track, model)
             if aided is not None:
                 return aided
-        samples = self.fit_samples(track, max_rows)
+        samples = self.fit_samples(track, max_rows, live=live)
         track.fit_samples_ut = samples
         if not self.config.heavy:
             return fit(samples, field_strength=self.expected_strength_ut, model=model,
@@ -723,17 +787,41 @@ class CalibrationSession:
             return None
         return result if result.worst_relative_std <= REL_STD_MAX else None
 
+    def _fit_basis(self, track: CompassTrack) -> tuple:
+        """What a live fit of ``track`` would know: its coverage map, the thinned (new-direction)
+        and accepted sample counts, the sections lit, the expected field, and (heavy mode, which
+        fits relative to the calibration in force) the parameter changes seen."""
+        return (id(track.coverage), track.coverage.n_kept, track.n_samples, track.coverage.n_lit,
+                None if self.field_ned_ut is None else tuple(self.field_ned_ut),
+                self._param_changes if self.config.heavy else 0)
+
+    @staticmethod
+    def _fit_due(track: CompassTrack, basis: tuple) -> bool:
+        """A live fit is worth its CPU only when the samples say something the last one did not
+        know: more sections lit than at any fit before, a tenth more thinned samples (new
+        directions), a quarter more samples in all (the variance falls as 1/N), a new coverage
+        map (a mount change), expected field, or calibration in force (heavy mode). Samples
+        piling up in directions already seen move the fit by less than its own uncertainty:
+        refitting on them every second was most of a live session's CPU."""
+        last = track.fit_basis
+        if last is None or basis[0] != last[0] or basis[4:] != last[4:]:
+            return True
+        return basis[1] >= 1.1 * last[1] or basis[2] >= 1.25 * last[2] or basis[3] > track.fit_lit_high
+
     def _live_fit(self, track: CompassTrack) -> None:
         from gcs_magcal.fit import FitError
 
-        # the fit depends on the samples and the expected field only (heavy mode: also on the
-        # calibration in force): with neither changed since the last one, it would be the same fit
-        inputs = (id(track.coverage), track.n_samples,
-                  None if self.field_ned_ut is None else tuple(self.field_ned_ut))
-        if track.coverage.n_kept >= self.config.min_fit_samples and (self.config.heavy or inputs != track.fit_inputs):
-            track.fit_inputs = inputs
+        basis = self._fit_basis(track)
+        if track.coverage.n_kept >= self.config.min_fit_samples and self._fit_due(track, basis):
+            track.fit_basis = basis
+            track.fit_lit_high = max(track.fit_lit_high, basis[3])
+            # sphere first, as ArduPilot's CompassCalibrator (its step one fits the sphere, step two
+            # the ellipsoid): on a few sections the soft iron is not determined, and the model
+            # selection tried and refused every richer model first, at many times the cost
+            early = not self.config.heavy and track.coverage.n_lit < _ELLIPSOID_MIN_SECTIONS
             try:
-                track.fit = self._fit(track, self.config.live_fit_max_samples)
+                track.fit = self._fit(track, self.config.live_fit_max_samples, "offset" if early else "auto",
+                                      live=True)
                 track.fit_error = None
                 track.coverage.recentre(track.fit.calibration)
             except FitError as err:
@@ -977,6 +1065,9 @@ class CalibrationSession:
         self.params_complete = bool(complete)
         self.firmware = self.firmware.for_vehicle(self.params, complete=self.params_complete)
         ids = {slot.stream_index: slot.device_id for slot in self.firmware.compass_slots(self.params)}
+        if self.rejudge is not None:
+            self.rejudge(self, ids)
+            return
         self._judge(device_ids=ids)
 
     # -- observation ---------------------------------------------------------------------------

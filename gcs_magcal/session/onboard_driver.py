@@ -24,9 +24,17 @@ functions of the session's :class:`~gcs_magcal.firmware.onboard.OnboardLog` and 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gcs_magcal.attitude import q_angle_deg, q_from_axis_angle, q_from_euler, q_mul, q_to_euler
+from gcs_magcal.coach import Advice, most_needed
+from gcs_magcal.coverage import NUM_SECTIONS, mask_from_bytes
 from gcs_magcal.errors import LinkError
 from gcs_magcal.firmware.onboard import (
     MAV_CMD_DO_ACCEPT_MAG_CAL,
@@ -36,15 +44,17 @@ from gcs_magcal.firmware.onboard import (
     MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_NAMES,
+    PX4_SIDE_EULER_DEG,
     PX4_SIDE_WORDS,
     OnboardLog,
 )
 from gcs_magcal.session import events as ev
+from gcs_magcal.upload.armed import vehicle_armed
 
 CHOICES = ("onboard", "ours", "cancel")
+MAG_CAL_RUNNING_STEP_TWO = 3  # MAG_CAL_STATUS
 #: vehicle time the onboard calibrator may take after our coach is satisfied
 DEFAULT_WAIT_S = 60.0
-_MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 #: state → the states it may go to (``_go`` refuses anything else)
 TRANSITIONS: dict[str, frozenset[str]] = {
@@ -62,6 +72,73 @@ def mask_of(indices: Sequence[int] | None, all_indices: Sequence[int]) -> int:
     return sum(1 << int(i) for i in indices)
 
 
+def onboard_mask(log: OnboardLog, index: int) -> NDArray[np.bool_] | None:
+    """The autopilot's latest completion mask of compass ``index``: MAG_CAL_PROGRESS.completion_mask,
+    bit ``s % 8`` of byte ``s // 8`` = section s of the 80-section grid of :mod:`gcs_magcal.coverage`
+    (AP_GeodesicGrid, CompassCalibrator::update_completion_mask), on the corrected body-frame field.
+    None: no progress heard for it (PX4 sends none). ArduPilot stops the progress of a compass that
+    has reported, so its last mask stays."""
+    event = log.progress.get(index)
+    data = {} if event is None else event.data or {}
+    return None if "completion_mask" not in data else mask_from_bytes(data["completion_mask"])
+
+
+def px4_step(log: OnboardLog) -> tuple[str, str | None, list[str]]:
+    """Where PX4's ``[cal]`` protocol is, from the lines since the last start: (phase, side, pending
+    sides). Phase: "starting", "hold" (hold a pending side still until PX4 detects it), "turn" (PX4
+    found ``side``: turn about the vertical with it down), or the run's end (done, failed, …)."""
+    if log.state in ("done", "failed", "cancelled", "refused"):
+        return str(log.state), None, []
+    phase, side, pending = "starting", None, []
+    for event in log.events:
+        data = event.data or {}
+        if event.kind == "started":
+            phase, side, pending = "starting", None, []
+        elif "pending" in data:
+            phase, side, pending = "hold", None, list(data["pending"])
+        elif event.kind == "status" and "orientation detected" in event.text:
+            phase, side = "turn", data.get("side")
+        elif event.kind == "status" and ("side done" in event.text or "already completed" in event.text):
+            pending = [s for s in pending if s != data.get("side")]
+            phase, side = "hold", None
+    return phase, side, pending
+
+
+def _side_attitude(side: str, heading_rad: float) -> NDArray[np.float64]:
+    roll, pitch = PX4_SIDE_EULER_DEG[side]
+    return q_from_euler(math.radians(roll), math.radians(pitch), heading_rad)
+
+
+def px4_advice(log: OnboardLog, attitude_q: ArrayLike | None, warnings: Sequence[str] = ()) -> Advice:
+    """PX4's side prompt as the coach's advice: "Hold the left side down, still (4 sides left)" with
+    the attitude of the nearest pending side as the target, then "Turn it slowly about the vertical,
+    keeping the left side down" (target: a quarter turn of heading on). Progress is PX4's own."""
+    phase, side, pending = px4_step(log)
+    event = log.progress.get(None)
+    progress = 0.0 if event is None else float(event.data.get("completion_pct", 0)) / 100.0
+    common = dict(warnings=list(warnings), progress=1.0 if phase == "done" else progress,
+                  reasons_not_done=() if phase == "done" else (f"PX4's calibrator is at {progress * 100:.0f}%",))
+    q_now = None if attitude_q is None else np.asarray(attitude_q, dtype=float)
+    left = f" ({len(pending)} side{'s' if len(pending) != 1 else ''} left)" if pending else ""
+    if phase == "done":
+        return Advice(q_now, "Done: hold still", 0.0, True, **common)
+    if phase == "turn" and side in PX4_SIDE_WORDS:
+        target = None if q_now is None else q_mul(q_from_axis_angle([0.0, 0.0, 1.0], math.pi / 2), q_now)
+        return Advice(target, f"Turn it slowly about the vertical, keeping {PX4_SIDE_WORDS[side]}{left}", 90.0,
+                      False, **common)
+    if phase == "hold" and pending:
+        sides = [s for s in pending if s in PX4_SIDE_EULER_DEG]
+        heading = 0.0 if q_now is None else q_to_euler(q_now)[2]
+        targets = {s: _side_attitude(s, heading) for s in sides}
+        nearest = sides[0] if q_now is None else min(sides, key=lambda s: q_angle_deg(q_now, targets[s]))
+        remaining = 180.0 if q_now is None else q_angle_deg(q_now, targets[nearest])
+        return Advice(targets[nearest], f"Hold {PX4_SIDE_WORDS[nearest]}, still{left}", remaining, False, **common)
+    if phase in ("failed", "cancelled", "refused"):
+        return Advice(None, f"PX4's calibration {phase}" + (f": {log.reason}" if log.reason else ""), 0.0, False,
+                      **common)
+    return Advice(None, "Hold the vehicle still on one of its six sides", 180.0, False, **common)
+
+
 def status_line(log: OnboardLog, autopilot: str, indices: Sequence[int]) -> str:
     """What the screen says of the onboard run: per-compass completion (ArduPilot), or PX4's side
     prompt in words ("hold the left side down")."""
@@ -74,27 +151,16 @@ def status_line(log: OnboardLog, autopilot: str, indices: Sequence[int]) -> str:
                 event = log.progress.get(i)
                 parts.append(f"{i}: {event.data.get('completion_pct', 0) if event else 0}%")
         return "onboard " + " · ".join(parts)
-    if log.state in ("done", "failed", "cancelled", "refused"):
-        return f"onboard {log.state}" + (f": {log.reason}" if log.reason else "")
-    pending: list[str] = []
-    last: ev.OnboardEvent | None = None
-    for event in log.events:
-        if event.kind == "started":
-            pending, last = [], None
-        data = event.data or {}
-        if "pending" in data:
-            pending = list(data["pending"])
-        if event.kind == "status" and "side done" in event.text:
-            pending = [s for s in pending if s != data.get("side")]
-        if event.kind in ("status", "progress"):
-            last = event
+    phase, side, pending = px4_step(log)
+    if phase not in ("starting", "hold", "turn"):
+        return f"onboard {phase}" + (f": {log.reason}" if log.reason else "")
     progress = log.progress.get(None)
     pct = f" ({progress.data['completion_pct']}%)" if progress is not None else ""
-    if last is not None and "orientation detected" in last.text:
-        return f"onboard: {last.data.get('side')} side found: turn the vehicle slowly, that side down{pct}"
+    if phase == "turn":
+        return f"onboard: {side} side found: turn the vehicle slowly, that side down{pct}"
     if pending:
         return f"onboard: hold {PX4_SIDE_WORDS.get(pending[0], pending[0])}, still ({len(pending)} sides left){pct}"
-    return "onboard: " + (last.text.removeprefix("[cal] ") if last is not None else "starting")
+    return "onboard: starting"
 
 
 def default_choice(compasses: Sequence[Mapping[str, Any]]) -> str:
@@ -195,6 +261,78 @@ class OnboardDriver:
     def status_line(self) -> str:
         return status_line(self.session.onboard, self.autopilot, self.indices)
 
+    # -- the coach and the views, from the autopilot's progress --------------------------------
+    def advices(self) -> dict[int, Advice]:
+        """Per compass, while the onboard calibrator runs (empty otherwise), the coach's advice from
+        the autopilot's own progress: ArduPilot toward the sections its completion mask lacks once
+        its calibrator is in step two (``Coach.advise_onboard``; done once the compass reported;
+        before, toward the emptiest place of ours); PX4 its side prompt
+        (:func:`px4_advice`, one for every compass: the protocol names none). Our coach's
+        warnings (turning too fast, a disturbance …) still apply."""
+        session = self.session
+        if self.state != "running":
+            return {}
+        log, q = session.onboard, session.attitude_q
+        if self.autopilot == "px4":
+            lead = session.lead_advice()
+            advice = px4_advice(log, q, () if lead is None else lead.warnings)
+            return {i: advice for i in self.indices}
+        out: dict[int, Advice] = {}
+        for i in self.indices:
+            track = session.tracks[i]
+            if track.coach is None:
+                continue
+            mask = onboard_mask(log, i)
+            event = log.progress.get(i)
+            pct = 0.0 if event is None else float(event.data.get("completion_pct", 0))
+            # In step one its fit has not run yet (offset 0, M = I): its mask is of the raw field, not
+            # of the directions ours are counted on, and any turning fills its 300 samples 22 mG
+            # apart. The mask guides from step two on (a fitted, corrected field, 6.3° apart).
+            step_two = event is not None and int(event.data.get("cal_status", 0)) == MAG_CAL_RUNNING_STEP_TWO
+            aim = mask if mask is not None and step_two else np.ones(NUM_SECTIONS, dtype=bool)
+            out[i] = track.coach.advise_onboard(track.coverage, aim, q, session.field_ned_ut, progress=pct / 100.0,
+                                                done=i in log.results, now_us=track.last_time_us)
+        return out
+
+    def lead_advice(self) -> Advice | None:
+        """The advice to show the pilot from :meth:`advices` (``coach.most_needed``), None when the
+        onboard calibrator is not running (our own coach's advice then applies)."""
+        advices = self.advices()
+        return most_needed(list(advices.values())) if advices else None
+
+    def masks(self) -> dict[int, NDArray[np.bool_]]:
+        """ArduPilot, while its calibrator runs: its completion mask per compass heard from (the views)."""
+        if self.autopilot == "px4" or self.state != "running":
+            return {}
+        return {i: m for i in self.indices if (m := onboard_mask(self.session.onboard, i)) is not None}
+
+    def overlay(self, status: Any) -> Any:
+        """The live snapshot (``ui.status.LiveStatus``) as the autopilot sees the run, while its
+        calibrator runs: the advice from :meth:`advices`; per compass its progress, done, and on
+        ArduPilot its coverage map replaced by the autopilot's mask (our samples drawn solid only
+        inside sections the autopilot has lit, so what it still lacks shows empty)."""
+        advices = self.advices()
+        if not advices:
+            return status
+        masks = self.masks()
+        compasses = []
+        for c in status.compasses:
+            advice = advices.get(c.instance)
+            if advice is None:
+                compasses.append(c)
+                continue
+            target = None if advice.target_direction is None else tuple(float(v) for v in advice.target_direction)
+            name = c.label or f"compass {c.instance}"
+            changes: dict[str, Any] = {"progress": advice.progress, "done": advice.done, "target_direction": target,
+                                       "label": f"{name} · PX4's sides" if self.autopilot == "px4" else
+                                       f"{name} · autopilot's map"}
+            if self.autopilot != "px4":
+                mask = masks.get(c.instance, np.zeros(NUM_SECTIONS, dtype=bool))
+                changes["mask"] = tuple(bool(m) for m in mask)
+                changes["display_mask"] = tuple(bool(d and mask[k // 4]) for k, d in enumerate(c.display_mask))
+            compasses.append(replace(c, **changes))
+        return replace(status, compasses=tuple(compasses), advice=most_needed(list(advices.values())))
+
     # -- the end -------------------------------------------------------------------------------
     def accept(self) -> bool:
         """Keep the onboard result: ArduPilot DO_ACCEPT_MAG_CAL and a read-back of what it saved;
@@ -292,13 +430,6 @@ def ask_choice(question: str, choices: Sequence[str], default: str, stream_in: A
         matches = [c for c in choices if c.startswith(answer)]
         if len(matches) == 1:
             return matches[0]
-
-
-def vehicle_armed(link: Any, timeout_s: float = 3.0) -> bool | None:
-    """The vehicle's armed flag from its next HEARTBEAT (None: none heard)."""
-    with link.subscribe({"HEARTBEAT"}) as sub:
-        msg = sub.get(timeout_s)
-    return None if msg is None else bool(msg.base_mode & _MAV_MODE_FLAG_SAFETY_ARMED)
 
 
 def offer_reboot(link: Any, log: OnboardLog, *, say: Callable[[str], None],

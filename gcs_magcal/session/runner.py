@@ -449,8 +449,10 @@ class SessionRunner:
         elapsed = 0.0 if start is None or now is None else max(0.0, (now - start) * 1e-6)  # vehicle time
         q = None if session.attitude_q is None else tuple(float(v) for v in session.attitude_q)
         advice = session.lead_advice() if flight_advice is None else flight_advice
-        return LiveStatus(state=session.state.value, compasses=tuple(compasses), advice=advice,
-                          attitude_q=q, elapsed_s=elapsed, autopilot=session.firmware.name, message=self._message)
+        status = LiveStatus(state=session.state.value, compasses=tuple(compasses), advice=advice,
+                            attitude_q=q, elapsed_s=elapsed, autopilot=session.firmware.name, message=self._message)
+        # --onboard: the coach and the maps follow the autopilot's own progress while it runs
+        return status if self.onboard is None else self.onboard.overlay(status)
 
     def _publish(self) -> None:
         session = self.session
@@ -472,6 +474,8 @@ class SessionRunner:
         t = status.elapsed_s
         for index, track in session.tracks.items():
             self.rerun.log_compass(t, index, track.coverage, track.fit)
+        for index, mask in ({} if self.onboard is None else self.onboard.masks()).items():
+            self.rerun.log_onboard_mask(t, index, mask)
         if session.attitude_q is not None:
             target = None if status.advice is None else status.advice.target_q
             self.rerun.log_attitude(t, session.attitude_q, target)
@@ -580,18 +584,31 @@ class SessionRunner:
         say_exported(self.say, self._exported)
 
     def _upload(self) -> None:
+        from gcs_magcal.upload.armed import VehicleArmedError
         from gcs_magcal.upload.writer import write_plan
 
         session = self.session
         assert session is not None
         if self.options.flight:
-            from gcs_magcal.session.flight_live import wait_for_disarm
+            from gcs_magcal.session.flight_live import FLIGHT_STREAM_RATES_HZ, wait_for_disarm
 
             wait_for_disarm(self.link, self.say)
+            # the check after the write un-applies COMPASS_MOT with the current (or the throttle);
+            # replay --flight --upload has asked for no stream yet
+            for name in ("SYS_STATUS", "VFR_HUD"):
+                self.link.set_message_rate(*FLIGHT_STREAM_RATES_HZ[name])
         self.say("writing parameters …")
         # the session's mapping may since have been bound to this vehicle's device ids (PX4 slots)
         self.link.firmware = session.firmware
-        report = write_plan(self.link, session.plan, url=self.options.url, progress=self.say)
+        try:
+            report = write_plan(self.link, session.plan, url=self.options.url, progress=self.say)
+        except VehicleArmedError as err:
+            if self._live_start_us is None:  # replay --upload: running it again is the way
+                raise
+            # the samples are in the session tlog: no need to collect them again
+            session.fail(str(err), f"land and disarm, then upload this session's result: gcs-magcal replay "
+                                   f"{self.tlog} --upload {self.options.url}", int(err.exit_code))
+            return
         self._write_report = report
         if report.interrupted:
             self._interrupted = True

@@ -42,8 +42,9 @@ _MAV_AUTOPILOT_INVALID = 8
 _MAV_TYPE_GCS = 6
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 _HASH_CHECK_INDEX = 65535  # PX4's _HASH_CHECK pseudo-parameter, outside the list
-# what a bulk-decoded row is (the rows of a stretch, in file order)
-_SAMPLE, _ATTITUDE, _POSITION, _MOTOR = 0, 1, 2, 3
+_MOTOR_TYPES = frozenset({"HEARTBEAT", "SYS_STATUS", "VFR_HUD"})
+_ATTITUDE_TYPES = frozenset({"ATTITUDE", "ATTITUDE_QUATERNION"})
+_MOTOR_TAIL = 16  # frames of a motor message decoded from the end when only its last state matters
 
 
 def _msg_id(name: str) -> int:
@@ -58,22 +59,21 @@ class _Frames:
     """The records of one stretch of the file, and decoding of the ones asked for."""
 
     def __init__(self, window: Any) -> None:
-        from gcs_magcal.link.tlog import padded_windows
-
         self.window = window
-        self._rows: np.ndarray | None = None
-        self._padded = padded_windows(window.buf) if len(window.starts) else None
+        self._padded = window.frame_view() if len(window.starts) else None
         self._parser = mavlink2.MAVLink(None)
 
-    def bulk(self, name: str, sysid: int | None) -> tuple[dict[str, np.ndarray], int]:
-        """Columns of the CRC-good ``name`` frames (of system ``sysid``), and how many were bad."""
+    def bulk(self, name: str, sysid: int | None, tail: int | None = None) -> tuple[dict[str, np.ndarray], int]:
+        """Columns of the CRC-good ``name`` frames (of system ``sysid``; the last ``tail`` of
+        them only, if given), and how many were bad."""
         from gcs_magcal.link.tlog import decode_frames
 
         w = self.window
         sel = w.msgid == _msg_id(name)
         if sysid is not None:
             sel &= w.sysid == sysid
-        good, cols = decode_frames(w.buf, self._padded, w.starts[sel], _class(name), base=w.base)
+        starts = w.starts[sel] if tail is None else w.starts[np.flatnonzero(sel)[-tail:]]
+        good, cols = decode_frames(w.buf, self._padded, starts, _class(name), base=w.base)
         return cols, int((~good).sum())
 
     def one(self, index: int) -> Any | None:
@@ -170,12 +170,56 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
                      damaged=stats.resyncs + bad + (1 if stats.truncated_bytes else 0))
 
 
+class _Rows:
+    """The bulk-decoded rows of one stretch of the file, per kind, each kind sorted by file
+    offset: samples, attitudes, positions, motor rows, and the vehicle clock (samples and every
+    attitude message: what sets MessageEvents.time_us)."""
+
+    def __init__(self) -> None:
+        empty_i = np.zeros(0, np.int64)
+        self.sample_offset, self.sample_time_us, self.instance = empty_i, empty_i, empty_i
+        self.streamed = np.zeros((0, 3))
+        self.att_offset, self.att_time_us = empty_i, empty_i
+        self.att_q, self.att_valid, self.att_quat = np.zeros((0, 4)), np.zeros(0, bool), np.zeros(0, bool)
+        self.pos_offset, self.pos = empty_i, np.zeros((0, 3))
+        self.motor_offset, self.motor_said = empty_i, np.zeros((0, 3))  # armed, current A, throttle; NaN: not said
+        self.clock_offset, self.clock_time_us = empty_i, empty_i
+
+    def sort_clock(self) -> None:
+        offset = np.concatenate([self.sample_offset, self.att_offset])
+        order = np.argsort(offset, kind="stable")
+        self.clock_offset = offset[order]
+        self.clock_time_us = np.concatenate([self.sample_time_us, self.att_time_us])[order]
+
+
+def _by_offset(parts: list[tuple[np.ndarray, ...]]) -> tuple[np.ndarray, ...]:
+    """Columns of several message types' rows, concatenated and sorted by file offset (column 0)."""
+    if len(parts) == 1:
+        return parts[0]
+    columns = [np.concatenate(c) for c in zip(*parts, strict=True)]
+    order = np.argsort(columns[0], kind="stable")
+    return tuple(c[order] for c in columns)
+
+
+#: commands whose COMMAND_LONG / COMMAND_ACK the onboard monitor follows (the others it ignores)
+def _calibration_commands() -> np.ndarray:
+    from gcs_magcal.firmware.onboard import (
+        MAV_CMD_DO_ACCEPT_MAG_CAL,
+        MAV_CMD_DO_CANCEL_MAG_CAL,
+        MAV_CMD_DO_START_MAG_CAL,
+        MAV_CMD_PREFLIGHT_CALIBRATION,
+    )
+
+    return np.array([MAV_CMD_PREFLIGHT_CALIBRATION, MAV_CMD_DO_START_MAG_CAL, MAV_CMD_DO_ACCEPT_MAG_CAL,
+                     MAV_CMD_DO_CANCEL_MAG_CAL])
+
+
 class _Reader:
     """The fast path's state across stretches (see the module docstring)."""
 
     def __init__(self, recording: Recording) -> None:
         from gcs_magcal.firmware import MagDecoder
-        from gcs_magcal.session.sources import MessageEvents, message_types
+        from gcs_magcal.session.sources import DECODER_TYPES, MessageEvents, message_types
 
         self.recording = recording
         firmware = recording.decoder_firmware()
@@ -186,205 +230,236 @@ class _Reader:
         wanted = message_types(firmware)
         self.mag_types = [m for m in firmware.mag_messages if m in wanted]
         self.state_types = [m for m in BULK_STATE_TYPES if m in wanted]
-        self.one_ids = np.array(sorted(_msg_id(m) for m in wanted - set(self.mag_types) - set(self.state_types)
-                                       if hasattr(mavlink2, f"MAVLINK_MSG_ID_{m}")), np.int64)
+        self.command_types = [m for m in ("COMMAND_LONG", "COMMAND_ACK") if m in wanted]
+        singles = wanted - set(self.mag_types) - set(self.state_types) - set(self.command_types)
+        self.one_ids = np.array(sorted(_msg_id(m) for m in singles if hasattr(mavlink2, f"MAVLINK_MSG_ID_{m}")),
+                                np.int64)
+        self.decoder_ids = np.array(sorted(_msg_id(m) for m in DECODER_TYPES
+                                           if hasattr(mavlink2, f"MAVLINK_MSG_ID_{m}")), np.int64)
+        self.calibration_commands = _calibration_commands()
         self.have_quaternion = False
 
     # -- one stretch of the file -------------------------------------------------------------
     def window_events(self, window: Any) -> Iterator[Any]:
         """The events of one stretch of the file. A message decoded one by one ends the batch of
         bulk rows before it only if it changes what the decoder knows (a parameter, a write
-        awaiting its echo, PX4's slot report) or gives events of its own; the others (a ground
-        station's commands, status texts that say nothing here …) leave the batch whole."""
-        from gcs_magcal.session.sources import DECODER_TYPES
-
+        awaiting its echo, PX4's slot report) or gives events of its own; the others (status texts
+        that say nothing here …) leave the batch whole. A ground station's commands and the
+        vehicle's acknowledgements are decoded one by one only for the calibration commands: the
+        onboard monitor ignores the others."""
         frames = _Frames(window)
         target = self.recording.target_system
-        rows = self._bulk_rows(frames, target)
-        code = rows["code"]
-        clocked = np.flatnonzero((code == _SAMPLE) | (code == _ATTITUDE))  # what sets the vehicle's clock
-        # MessageEvents ignores another system's messages but a command to the vehicle: not decoded
-        singles = np.flatnonzero(np.isin(window.msgid, self.one_ids)
-                                 & ((window.sysid == target) | (window.msgid == _msg_id("COMMAND_LONG"))))
-        # bulk rows before each single message (rows are sorted by file offset)
-        cuts = np.searchsorted(rows["offset"], window.starts[singles] + window.base).tolist()
-        decoder_ids = {_msg_id(m) for m in DECODER_TYPES if hasattr(mavlink2, f"MAVLINK_MSG_ID_{m}")}
-        start = 0
-        for cut, index in zip(cuts, singles.tolist(), strict=True):
+        singles = self._singles(frames, target)
+        decoder_single = np.isin(window.msgid[singles], self.decoder_ids) & (window.sysid[singles] == target)
+        rows = self._bulk_rows(frames, target, follow_motor=bool(decoder_single.any()))
+        cuts = (window.starts[singles] + window.base).tolist()
+        # the vehicle's latest time when each single message came
+        clock_at = (np.searchsorted(rows.clock_offset, cuts) - 1).tolist()
+        start = window.base
+        for index, cut, clock, to_decoder in zip(singles.tolist(), cuts, clock_at, decoder_single.tolist(),
+                                                 strict=True):
             msg = frames.one(index)
             if msg is None or is_simulator_message(msg):
                 continue
-            if int(window.msgid[index]) in decoder_ids and int(window.sysid[index]) == target:
+            if to_decoder:
                 yield from self._flush(rows, start, cut)
                 start = cut
                 yield from self.source.events(msg)
                 continue
-            before = int(np.searchsorted(clocked, cut)) - 1  # the vehicle's time when it came
-            if before >= 0 and clocked[before] >= start:
-                self.source.time_us = int(rows["time_us"][clocked[before]])
+            if clock >= 0 and rows.clock_offset[clock] >= start:
+                self.source.time_us = int(rows.clock_time_us[clock])
             said = list(self.source.events(msg))
             if said:
                 yield from self._flush(rows, start, cut)
                 start = cut
                 yield from said
-        yield from self._flush(rows, start, len(code))
+        yield from self._flush(rows, start, window.base + len(window.buf))
 
-    def _flush(self, rows: dict[str, np.ndarray], a: int, b: int) -> Iterator[ev.SampleBatch]:
+    def _singles(self, frames: _Frames, target: int) -> np.ndarray:
+        """Record indices of the messages decoded one by one, in file order. MessageEvents ignores
+        another system's messages but a command to the vehicle: those are not decoded."""
+        w = frames.window
+        sel = np.isin(w.msgid, self.one_ids) & (w.sysid == target)
+        for name in self.command_types:
+            cols, _ = frames.bulk(name, None if name == "COMMAND_LONG" else target)
+            wanted = cols["offset"][np.isin(cols["command"], self.calibration_commands)] - w.base
+            sel[np.searchsorted(w.starts, wanted)] = True
+        return np.flatnonzero(sel)
+
+    def _flush(self, rows: _Rows, a: int, b: int) -> Iterator[ev.SampleBatch]:
+        """The batch of the bulk rows at file offsets a … b−1, if any."""
         if b > a:
             batch = self._stretch(rows, a, b)
             if batch is not None:
                 yield batch
 
-    def _bulk_rows(self, frames: _Frames, target: int) -> dict[str, np.ndarray]:
-        """Every bulk-decoded row of the stretch, sorted by file offset, as flat columns."""
+    def _bulk_rows(self, frames: _Frames, target: int, follow_motor: bool) -> _Rows:
+        """Every bulk-decoded row of the stretch, per kind.
+
+        The motor rows (HEARTBEAT, SYS_STATUS, VFR_HUD) are many and only matter where the
+        un-apply depends on the motor state: when it depends on it for no compass streaming here
+        and no parameter can change that within the stretch (``follow_motor`` False), only the
+        state they leave at its end is needed, and only the last frames of each are decoded."""
         from gcs_magcal.firmware import mag_columns
 
-        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("offset", "code", "time_us", "instance", "vec",
-                                                              "q", "pos", "armed", "current", "throttle",
-                                                              "quat", "valid")}
-
-        def add(offset: np.ndarray, code: int, **cols: np.ndarray) -> None:
-            n = len(offset)
-            parts["offset"].append(offset)
-            parts["code"].append(np.full(n, code, np.int8))
-            defaults = {"time_us": np.zeros(n, np.int64), "instance": np.full(n, -1, np.int64),
-                        "vec": np.zeros((n, 3)), "q": np.zeros((n, 4)), "pos": np.zeros((n, 3)),
-                        "armed": np.full(n, -1, np.int8), "current": np.full(n, np.nan),
-                        "throttle": np.full(n, np.nan), "quat": np.zeros(n, bool), "valid": np.ones(n, bool)}
-            for key, default in defaults.items():
-                parts[key].append(cols.get(key, default))
-
+        rows = _Rows()
+        parts = []
         for message in self.mag_types:
             cols, _ = frames.bulk(message, target)
             index, time_us, streamed, present = mag_columns(self.firmware, message, cols)
-            add(cols["offset"][present], _SAMPLE, time_us=time_us[present],
-                instance=np.full(int(present.sum()), index, np.int64), vec=streamed[present])
+            parts.append((cols["offset"][present], time_us[present],
+                          np.full(int(present.sum()), index, np.int64), streamed[present]))
+        if parts:
+            rows.sample_offset, rows.sample_time_us, rows.instance, rows.streamed = _by_offset(parts)
+        present = np.unique(rows.instance).tolist()
+        follow_motor = follow_motor or any(self.decoder.motor_matters(i) for i in present)
+        att, pos, motor = [], [], []
         for message in self.state_types:
+            if message in _MOTOR_TYPES:
+                motor.append(self._motor_rows(frames, message, target, follow_motor))
+                continue
             cols, _ = frames.bulk(message, target)
-            self._state_rows(message, cols, add)
-        rows = {key: np.concatenate(value) if value else np.zeros(0) for key, value in parts.items()}
-        order = np.argsort(rows["offset"], kind="stable")
-        return {key: value[order] for key, value in rows.items()}
+            (att if message in _ATTITUDE_TYPES else pos).append(self._state_rows(message, cols))
+        if att:
+            rows.att_offset, rows.att_time_us, rows.att_q, rows.att_valid, rows.att_quat = _by_offset(att)
+        if pos:
+            rows.pos_offset, rows.pos = _by_offset(pos)
+        if motor:
+            rows.motor_offset, rows.motor_said = _by_offset(motor)
+        rows.sort_clock()
+        return rows
 
     @staticmethod
-    def _state_rows(message: str, cols: dict[str, np.ndarray], add: Callable[..., None]) -> None:
-        """The rows a state message gives (MessageEvents for attitude and position, MagDecoder
-        for arming, battery current and throttle)."""
+    def _motor_rows(frames: _Frames, message: str, target: int, follow: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(offset, said (N, 3): armed, current A, throttle, NaN where not said) of a motor
+        message, as MagDecoder.update_motor takes them; without ``follow``, only the last one that
+        says something (found among the last frames, or all of them if none does)."""
+        for tail in ((None,) if follow else (_MOTOR_TAIL, None)):
+            cols, _ = frames.bulk(message, target, tail=tail)
+            n = len(cols["offset"])
+            said = np.full((n, 3), np.nan)
+            if message == "HEARTBEAT":
+                own = (cols["autopilot"] != _MAV_AUTOPILOT_INVALID) & (cols["type"] != _MAV_TYPE_GCS)
+                said[:, 0] = ((cols["base_mode"] & _MAV_MODE_FLAG_SAFETY_ARMED) != 0)
+            elif message == "SYS_STATUS":
+                own = cols["current_battery"] >= 0  # cA; −1 = not measured
+                said[:, 1] = cols["current_battery"] / 100.0
+            else:  # VFR_HUD
+                own = np.ones(n, bool)
+                said[:, 2] = cols["throttle"] / 100.0
+            keep = np.flatnonzero(own)
+            if not follow:
+                keep = keep[-1:]
+            if len(keep) or tail is None:
+                return cols["offset"][keep], said[keep]
+        raise AssertionError("unreachable")
+
+    @staticmethod
+    def _state_rows(message: str, cols: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
+        """The rows an attitude or position message gives, as MessageEvents takes them:
+        attitudes (offset, time µs, q, valid, is a quaternion), positions (offset, lat/lon/alt)."""
         off = cols["offset"]
-        if message == "HEARTBEAT":
-            own = (cols["autopilot"] != _MAV_AUTOPILOT_INVALID) & (cols["type"] != _MAV_TYPE_GCS)
-            armed = ((cols["base_mode"] & _MAV_MODE_FLAG_SAFETY_ARMED) != 0).astype(np.int8)
-            add(off[own], _MOTOR, armed=armed[own])
-        elif message == "SYS_STATUS":
-            own = cols["current_battery"] >= 0  # cA; −1 = not measured
-            add(off[own], _MOTOR, current=cols["current_battery"][own] / 100.0)
-        elif message == "VFR_HUD":
-            add(off, _MOTOR, throttle=cols["throttle"] / 100.0)
-        elif message == "ATTITUDE_QUATERNION":
+        if message == "ATTITUDE_QUATERNION":
             q = np.stack([cols[f].astype(float) for f in ("q1", "q2", "q3", "q4")], axis=1)
             norm = np.linalg.norm(q, axis=1)
             with np.errstate(invalid="ignore", divide="ignore"):
                 q = q / norm[:, None]
             valid = np.isfinite(norm) & (norm > 0.5)
-            add(off, _ATTITUDE, time_us=cols["time_boot_ms"].astype(np.int64) * 1000, q=q,
-                quat=np.ones(len(off), bool), valid=valid)
-        elif message == "ATTITUDE":
+            return off, cols["time_boot_ms"].astype(np.int64) * 1000, q, valid, np.ones(len(off), bool)
+        if message == "ATTITUDE":
             from gcs_magcal.attitude import q_from_euler
 
             angles = [cols[f].astype(float) for f in ("roll", "pitch", "yaw")]
             valid = np.isfinite(np.stack(angles, axis=1)).all(axis=1)
             q = np.zeros((len(off), 4))
             q[valid] = q_from_euler(*(a[valid] for a in angles)).reshape(-1, 4)  # no cos(inf) warnings
-            add(off, _ATTITUDE, time_us=cols["time_boot_ms"].astype(np.int64) * 1000, q=q, valid=valid)
-        elif message in ("GLOBAL_POSITION_INT", "GPS_RAW_INT"):
-            own = (cols["lat"] != 0) | (cols["lon"] != 0) if message == "GLOBAL_POSITION_INT" \
-                else cols["fix_type"] >= 2
-            pos = np.stack([cols["lat"][own] * 1e-7, cols["lon"][own] * 1e-7, cols["alt"][own] * 1e-3], axis=1)
-            add(off[own], _POSITION, pos=pos)
+            return off, cols["time_boot_ms"].astype(np.int64) * 1000, q, valid, np.zeros(len(off), bool)
+        own = (cols["lat"] != 0) | (cols["lon"] != 0) if message == "GLOBAL_POSITION_INT" else cols["fix_type"] >= 2
+        pos = np.stack([cols["lat"][own] * 1e-7, cols["lon"][own] * 1e-7, cols["alt"][own] * 1e-3], axis=1)
+        return off[own], pos
 
-    def _stretch(self, rows: dict[str, np.ndarray], a: int, b: int) -> ev.SampleBatch | None:
-        """Rows a … b−1 (no one-by-one message among them) → a batch; the decoder's motor state
-        and the vehicle clock follow them."""
-        code = rows["code"][a:b]
-        time_us = rows["time_us"][a:b]
-        # the vehicle's latest time (MessageEvents.time_us): samples and every attitude message
-        clocked = np.flatnonzero((code == _SAMPLE) | (code == _ATTITUDE))
+    def _stretch(self, rows: _Rows, a: int, b: int) -> ev.SampleBatch | None:
+        """The rows at file offsets a … b−1 (no one-by-one message among them) → a batch; the
+        decoder's motor state and the vehicle clock follow them."""
+        s0, s1 = np.searchsorted(rows.sample_offset, [a, b]).tolist()
+        t0, t1 = np.searchsorted(rows.att_offset, [a, b]).tolist()
+        p0, p1 = np.searchsorted(rows.pos_offset, [a, b]).tolist()
+        m0, m1 = np.searchsorted(rows.motor_offset, [a, b]).tolist()
+        c0, c1 = np.searchsorted(rows.clock_offset, [a, b]).tolist()
+        if s0 == s1 and t0 == t1 and p0 == p1 and m0 == m1:
+            return None  # nothing in bulk between two messages decoded one by one
         # attitudes: a quaternion always (when valid); Euler angles until the first quaternion
-        att = np.flatnonzero(code == _ATTITUDE)
-        valid = rows["valid"][a:b][att]
-        quat = rows["quat"][a:b][att]
+        valid, quat = rows.att_valid[t0:t1], rows.att_quat[t0:t1]
         if quat.any():
             before = np.cumsum(quat) - quat > 0  # a quaternion came earlier in the stretch
             euler_ok = ~before & ~quat & (not self.have_quaternion)
             self.have_quaternion = True
         else:
-            euler_ok = np.full(len(att), not self.have_quaternion)
-        keep_att = att[valid & (quat | euler_ok)]
-        pos = np.flatnonzero(code == _POSITION)
-        raw, streamed, known, reasons, samples = self._samples(rows, a, b, code)
-        events = np.concatenate([samples, keep_att, pos])
-        if len(clocked):
-            self.source.time_us = int(time_us[clocked[-1]])
-        if not len(events):
+            euler_ok = np.full(len(quat), not self.have_quaternion)
+        keep_att = t0 + np.flatnonzero(valid & (quat | euler_ok))
+        raw, streamed, known, reasons = self._samples(rows, s0, s1, m0, m1)
+        if c1 > c0:
+            self.source.time_us = int(rows.clock_time_us[c1 - 1])
+        n = (s1 - s0) + len(keep_att) + (p1 - p0)
+        if not n:
             return None
-        kinds = np.concatenate([np.full(len(samples), ev.SampleBatch.SAMPLE, np.int8),
+        offsets = np.concatenate([rows.sample_offset[s0:s1], rows.att_offset[keep_att], rows.pos_offset[p0:p1]])
+        kinds = np.concatenate([np.full(s1 - s0, ev.SampleBatch.SAMPLE, np.int8),
                                 np.full(len(keep_att), ev.SampleBatch.ATTITUDE, np.int8),
-                                np.full(len(pos), ev.SampleBatch.POSITION, np.int8)])
-        order = kinds[np.argsort(events, kind="stable")]
-        return ev.SampleBatch(order=order, time_us=time_us[samples], instance=rows["instance"][a:b][samples],
-                              raw_ut=raw, streamed_ut=streamed, known=known, reasons=reasons,
-                              attitude_time_us=time_us[keep_att], attitude_q=rows["q"][a:b][keep_att],
-                              position=rows["pos"][a:b][pos])
+                                np.full(p1 - p0, ev.SampleBatch.POSITION, np.int8)])
+        return ev.SampleBatch(order=kinds[np.argsort(offsets, kind="stable")], time_us=rows.sample_time_us[s0:s1],
+                              instance=rows.instance[s0:s1], raw_ut=raw, streamed_ut=streamed, known=known,
+                              reasons=reasons, attitude_time_us=rows.att_time_us[keep_att],
+                              attitude_q=rows.att_q[keep_att], position=rows.pos[p0:p1])
 
-    def _samples(self, rows: dict[str, np.ndarray], a: int, b: int,
-                 code: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple | None, np.ndarray]:
+    def _samples(self, rows: _Rows, s0: int, s1: int, m0: int,
+                 m1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple | None]:
         """Un-apply the stretch's magnetometer rows with the calibration and motor state in force
-        at each (the motor state changes at HEARTBEAT / SYS_STATUS / VFR_HUD rows; the rows are
-        grouped by the state they were streamed in, one un-apply map per stream and state)."""
+        at each (the motor state changes at HEARTBEAT / SYS_STATUS / VFR_HUD rows; where it
+        matters, a stream's rows are grouped by the state they were streamed in, one un-apply map
+        per state; where it does not, any state gives the same map)."""
+        from gcs_magcal.firmware.base import MotorState
         from gcs_magcal.firmware.decoder import apply_affine
 
-        samples = np.flatnonzero(code == _SAMPLE)
-        motor = np.flatnonzero(code == _MOTOR)
-        instance = rows["instance"][a:b][samples]
-        streamed = rows["vec"][a:b][samples]
-        present = np.unique(instance).tolist()
-        states, final = self._motor_states(rows, a + motor)
-        if len(motor) and any(self.decoder.motor_matters(i) for i in present):
-            # the state each sample was streamed in: the one after the motor rows before it
-            codes, state_of = np.unique(states[np.searchsorted(motor, samples)], axis=0, return_inverse=True)
-            state_of = state_of.reshape(-1)
-        else:
-            codes, state_of = states[:1], np.zeros(len(samples), np.int64)
-        motors = [_motor_state(*row) for row in codes.tolist()]
+        instance = rows.instance[s0:s1]
+        streamed = rows.streamed[s0:s1]
+        states, final = self._motor_states(rows.motor_said[m0:m1])
         raw = np.empty_like(streamed)
-        known = np.ones(len(samples), bool)
+        known = np.ones(len(instance), bool)
         reasons: list[str | None] | None = None
-        group = state_of * 8 + instance  # ≤ 3 streams: one key per (state, stream)
-        keys, first, which = np.unique(group, return_index=True, return_inverse=True)
-        for g, k in enumerate(first.tolist()):
-            mine = np.flatnonzero(which == g) if len(keys) > 1 else np.arange(len(samples))
-            affine = self.decoder.affine_at(int(instance[k]), motors[int(state_of[k])])
-            if isinstance(affine, str):
-                raw[mine] = streamed[mine]
-                known[mine] = False
-                reasons = reasons or [None] * len(samples)
-                for j in mine.tolist():
-                    reasons[j] = affine
+        present = np.flatnonzero(np.bincount(instance)).tolist() if len(instance) else []
+        for index in present:
+            mine = np.flatnonzero(instance == index) if len(present) > 1 else np.arange(len(instance))
+            if m1 > m0 and self.decoder.motor_matters(index):
+                # the state each sample was streamed in: the one after the motor rows before it
+                before = np.searchsorted(rows.motor_offset[m0:m1], rows.sample_offset[s0:s1][mine])
+                codes, state_of = np.unique(states[before], axis=0, return_inverse=True)
+                groups = [(mine[state_of.reshape(-1) == g], _motor_state(*code)) for g, code in
+                          enumerate(codes.tolist())]
             else:
-                raw[mine] = apply_affine(affine, streamed[mine])
+                groups = [(mine, self.decoder.motor if self.decoder.motor_matters(index) else MotorState())]
+            for rows_of, motor in groups:
+                affine = self.decoder.affine_at(index, motor)
+                if isinstance(affine, str):
+                    raw[rows_of] = streamed[rows_of]
+                    known[rows_of] = False
+                    reasons = reasons or [None] * len(instance)
+                    for j in rows_of.tolist():
+                        reasons[j] = affine
+                else:
+                    raw[rows_of] = apply_affine(affine, streamed[rows_of])
         self.decoder.motor = final
-        return raw, streamed, known, None if reasons is None else tuple(reasons), samples
+        return raw, streamed, known, None if reasons is None else tuple(reasons)
 
-    def _motor_states(self, rows: dict[str, np.ndarray], motor_rows: np.ndarray) -> tuple[np.ndarray, Any]:
-        """The motor state (armed, current A, throttle; −1 / NaN unknown) in force from the start
-        of the stretch and after each motor row, (M + 1, 3), as MagDecoder.update_motor keeps it
+    def _motor_states(self, said: np.ndarray) -> tuple[np.ndarray, Any]:
+        """The motor state (armed, current A, throttle; NaN unknown) in force from the start of
+        the stretch and after each motor row, (M + 1, 3), as MagDecoder.update_motor keeps it
         (a row that does not say one of them keeps it), and the final MotorState."""
         m = self.decoder.motor
-        start = [-1.0 if m.armed is None else float(m.armed), np.nan if m.current_a is None else m.current_a,
+        start = [np.nan if m.armed is None else float(m.armed), np.nan if m.current_a is None else m.current_a,
                  np.nan if m.throttle is None else m.throttle]
-        said = np.stack([rows["armed"][motor_rows].astype(float), rows["current"][motor_rows],
-                         rows["throttle"][motor_rows]], axis=1)
-        said[:, 0][said[:, 0] < 0] = np.nan
+        if not len(said):
+            return np.array([start]), m
         table = np.vstack([start, said])
         for col in range(3):  # forward fill: the last value said before each row
             known = ~np.isnan(table[:, col])
@@ -398,7 +473,7 @@ def _motor_state(armed: float, current_a: float, throttle: float) -> Any:
 
     return MotorState(throttle=None if np.isnan(throttle) else throttle,
                       current_a=None if np.isnan(current_a) else current_a,
-                      armed=None if np.isnan(armed) or armed < 0 else bool(armed))
+                      armed=None if np.isnan(armed) else bool(armed))
 
 
 def events(recording: Recording, *, progress: Callable[[float], None] | None = None) -> Iterator[Any]:

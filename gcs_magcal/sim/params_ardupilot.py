@@ -1,7 +1,9 @@
 """ArduPilot's parameter table and parameter protocol (reference ardupilot.md §6, §9).
 
 * PARAM_REQUEST_LIST streams every parameter with its index; PARAM_REQUEST_READ by name
-  (index −1) or by index answers one PARAM_VALUE.
+  (index −1) or by index answers one PARAM_VALUE. Its param_index is the request's
+  (GCS_Param.cpp ``param_io_timer``: ``reply.param_index = req.param_index``), so a read by name
+  is answered with −1, 65535 on the wire, never the parameter's place in the list.
 * PARAM_SET (GCS_Param.cpp handle_param_set): found by name; unknown → PARAM_ERROR
   DOES_NOT_EXIST; NaN/Inf ignored; a write-protected name → "Param write denied" and an echo
   of the old value. The value is stored with C-cast semantics into the stored type (the
@@ -187,8 +189,8 @@ class ArduPilotParamProtocol:
                 out.reply(param_value(self.store, name, msg.param_index))
             return
         name = param_name(msg.param_id)
-        if name in self.store:
-            out.reply(param_value(self.store, name, self.store.index(name)))
+        if name in self.store:  # the reply carries the request's index −1 (param_io_timer), not the table's
+            out.reply(param_value(self.store, name, INDEX_NONE))
 
     def _set(self, msg: Any, out: Outbox) -> None:
         name = param_name(msg.param_id)

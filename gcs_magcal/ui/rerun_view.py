@@ -163,6 +163,7 @@ class RerunView:
             self.rec.save(str(self.path))
             self.message = f"rerun recording saved to {self.path}; open it with: rerun {self.path}"
         self._logged: dict[int, tuple[int, object, object]] = {}
+        self._logged_masks: dict[int, bytes] = {}  # the autopilot's mask last logged, per compass
         self.rec.send_blueprint(_blueprint())
         self._log_static()
 
@@ -222,6 +223,21 @@ class RerunView:
         )
         if fit_result is not None:
             rec.log(f"plots/{base}/residual_ut", rr.Scalars(float(fit_result.residual_rms)))
+
+    def log_onboard_mask(self, time_s: float, instance: int, mask) -> None:
+        """The autopilot's own coverage of one compass (``calibrate --onboard``: ArduPilot's
+        MAG_CAL_PROGRESS completion mask, 80 bools), on a shell just outside ours."""
+        m = np.asarray(mask, dtype=bool)
+        if self._logged_masks.get(instance) == m.tobytes():
+            return
+        self._logged_masks[instance] = m.tobytes()
+        self._time(time_s)
+        colours = np.repeat(np.where(m[:, None], _LIT, _DARK), 3, axis=0).astype(np.uint8)
+        self.rec.log(
+            f"corrected/compass{instance}/onboard_coverage",
+            self._rr.Mesh3D(vertex_positions=self._mesh_vertices * 1.03, triangle_indices=self._mesh_indices,
+                            vertex_colors=colours),
+        )
 
     def log_field(self, time_s: float, instance: int, field_ut: float) -> None:
         """|B| of the latest sample (corrected with the current estimate), µT."""

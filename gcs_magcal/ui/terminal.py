@@ -7,8 +7,8 @@ section shaded (▒), empty ones dotted, the coach's target marked ◆; a
 progress bar; samples, sample rate, residual and heading uncertainty. Above them the instruction
 in a large bold banner; below, the warnings.
 
-:class:`TerminalView` draws only the latest snapshot, on rich's own refresh thread (10 Hz), so
-it never falls behind the stream; on a non-terminal (a pipe, CI) it prints one plain progress
+:class:`TerminalView` draws only the latest snapshot, on its own thread (at most 4 Hz, and only
+when a new one came), so it never falls behind the stream; on a non-terminal (a pipe, CI) it prints one plain progress
 line a second instead, with the coach's instruction under it when that changes (80 columns).
 :func:`render_text` renders a snapshot to plain text at a given size (tests, docs/coach.md's
 capture).
@@ -27,7 +27,6 @@ import numpy as np
 from rich.console import Console, Group, RenderableType
 from rich.live import Live
 from rich.panel import Panel
-from rich.table import Table
 from rich.text import Text
 
 from gcs_magcal.coverage import display_cells_of
@@ -65,24 +64,39 @@ def _target_pos(target: tuple[float, float, float] | None, rows: int, cols: int,
     return (min(rows - 1, int((1 - x) / 2 * rows)), min(cols - 1, int((y + 1) / 2 * cols)))
 
 
+_STYLES = {TARGET: "bold yellow", " ": "", LIT: "green", SECTION: "green", EMPTY: "dim", "\n": ""}
+
+
 def _hemisphere(c: CompassStatus, rows: int, cols: int, sign: int) -> Text:
     cells = _hemisphere_cells(rows, cols, sign)
     mark = _target_pos(c.target_direction, rows, cols, sign)
-    t = Text()
+    chars = []
     for r, row in enumerate(cells):
         for col, cell in enumerate(row):
             if mark == (r, col):
-                t.append(TARGET, style="bold yellow")
+                chars.append(TARGET)
             elif cell < 0:
-                t.append(" ")
+                chars.append(" ")
             elif c.display_mask[cell]:
-                t.append(LIT, style="green")
+                chars.append(LIT)
             elif c.mask[cell // 4]:
-                t.append(SECTION, style="green")
+                chars.append(SECTION)
             else:
-                t.append(EMPTY, style="dim")
+                chars.append(EMPTY)
         if r < rows - 1:
-            t.append("\n")
+            chars.append("\n")
+    # one span per run of a style, not per character: rich renders spans, and a screen of three
+    # compasses has ~1300 characters of maps redrawn several times a second
+    t = Text()
+    run, style = "", None
+    for ch in chars:
+        if _STYLES[ch] != style and run:
+            t.append(run, style=style or None)
+            run = ""
+        style = _STYLES[ch]
+        run += ch
+    if run:
+        t.append(run, style=style or None)
     return t
 
 
@@ -97,26 +111,34 @@ def _fmt(v: float | None, fmt: str, unit: str) -> str:
     return "–" if v is None or not math.isfinite(v) else f"{v:{fmt}}{unit}"
 
 
-def _compass_block(c: CompassStatus, width: int, rows: int) -> RenderableType:
+def _fixed(t: Text, width: int) -> Text:
+    """``t`` cropped or padded to exactly ``width`` cells (one line of a compass column)."""
+    t.truncate(width, overflow="crop", pad=True)
+    return t
+
+
+def _compass_lines(c: CompassStatus, width: int, rows: int) -> list[Text]:
+    """One compass's column as lines of exactly ``width`` cells: title, the two hemispheres side
+    by side, their labels, the progress bar and two lines of figures. Lines, not nested tables:
+    the screen is redrawn several times a second, and rich lays out a table cell by cell."""
     cols = max(7, min(2 * rows + 1, (width - 1) // 2))
-    grid = Table.grid(padding=(0, 1))
-    grid.add_column(no_wrap=True)
-    grid.add_column(no_wrap=True)
-    grid.add_row(_hemisphere(c, rows, cols, +1), _hemisphere(c, rows, cols, -1))
-    grid.add_row(Text("belly".center(cols), style="dim"), Text("top".center(cols), style="dim"))
+    belly = _hemisphere(c, rows, cols, +1).split("\n")
+    top = _hemisphere(c, rows, cols, -1).split("\n")
     title = (c.label or f"compass {c.instance}") + (f"  id {c.device_id}" if c.device_id else "")
-    head = Text(title[:width], style="bold")
+    lines = [Text(title, style="bold")]
+    lines += [Text.assemble(b, " ", t) for b, t in zip(belly, top, strict=True)]
+    lines.append(Text("belly".center(cols) + " " + "top".center(cols), style="dim"))
     done = "  done" if c.done else ""
     bar = _bar(c.progress, max(4, width - 6))
     bar.append(f" {c.progress * 100:3.0f}%" + done, style="bold green" if c.done else "")
-    stats1 = Text(f"{c.sections_lit}/80 sect {c.kept} kept {c.rate_hz:.0f} Hz"[:width])
+    lines.append(bar)
     if c.silent:
-        stats1 = Text("sends no readings: left out"[:width], style="bold yellow")
-    stats2 = Text(
-        f"res {_fmt(c.residual_ut, '.2f', ' µT')}  hdg ±{_fmt(c.heading_error_deg, '.2f', '°')}"
-        f"  |B| {_fmt(c.field_ut, '.1f', '')}"[:width]
-    )
-    return Group(head, grid, bar, stats1, stats2)
+        lines.append(Text("sends no readings: left out", style="bold yellow"))
+    else:
+        lines.append(Text(f"{c.sections_lit}/80 sect {c.kept} kept {c.rate_hz:.0f} Hz"))
+    lines.append(Text(f"res {_fmt(c.residual_ut, '.2f', ' µT')}  hdg ±{_fmt(c.heading_error_deg, '.2f', '°')}"
+                      f"  |B| {_fmt(c.field_ut, '.1f', '')}"))
+    return [_fixed(line, width) for line in lines]
 
 
 def _banner(status: LiveStatus, width: int) -> RenderableType:
@@ -151,11 +173,8 @@ def build_screen(status: LiveStatus, width: int = 80, height: int = 24) -> Rende
     banner_lines = 2 + (math.ceil(len(status.advice.instruction) / (width - 4)) if status.advice else 1)
     parts: list[RenderableType] = [header, _banner(status, width)]
     if status.compasses:
-        row = Table.grid(padding=(0, 1))
-        for _ in status.compasses:
-            row.add_column(width=col_w - 1, no_wrap=True)
-        row.add_row(*[_compass_block(c, col_w - 1, rows) for c in status.compasses])
-        parts.append(row)
+        columns = [_compass_lines(c, col_w - 1, rows) for c in status.compasses]
+        parts += [Text(" ", no_wrap=True, overflow="crop").join(line) for line in zip(*columns, strict=True)]
     used = 1 + banner_lines + (rows + 5 if status.compasses else 0)
     warns: list[str] = []
     for c in status.compasses:
@@ -215,15 +234,20 @@ def plain_advice(status: LiveStatus) -> list[str]:
 class TerminalView:
     """Live screen on a terminal, plain lines (≤ 1 a second) otherwise. Use as a context manager.
 
-    ``update(status)`` only stores the snapshot; drawing happens on rich's refresh thread.
+    ``update(status)`` only stores the snapshot; a drawing thread redraws at most ``refresh_hz``
+    times a second, and only when a new snapshot came since the last drawing (a redraw costs
+    a few ms of CPU: at the stream's pace it would cost more than the session itself).
     """
 
-    def __init__(self, console: Console | None = None, *, refresh_hz: float = 10.0, file: IO[str] | None = None):
+    def __init__(self, console: Console | None = None, *, refresh_hz: float = 4.0, file: IO[str] | None = None):
         self.console = console or Console(file=file)
         self.refresh_hz = refresh_hz
         self._status: LiveStatus | None = None
+        self._drawn: LiveStatus | None = None  # the snapshot on the screen
         self._lock = threading.Lock()
         self._live: Live | None = None
+        self._stop = threading.Event()
+        self._drawer: threading.Thread | None = None
         self._last_line = -math.inf
         self._printed: tuple[str, list[str]] = ("", [])  # the last plain line and advice printed
 
@@ -233,7 +257,7 @@ class TerminalView:
 
     def _renderable(self) -> RenderableType:
         with self._lock:
-            status = self._status
+            status = self._drawn = self._status
         if status is None:
             return Text("waiting for the vehicle…")
         w, h = self.console.size
@@ -244,14 +268,25 @@ class TerminalView:
             self._live = Live(
                 get_renderable=self._renderable,
                 console=self.console,
-                refresh_per_second=self.refresh_hz,
+                auto_refresh=False,
                 screen=False,
                 transient=False,
                 redirect_stdout=False,
                 redirect_stderr=False,
             )
-            self._live.start()
+            self._live.start(refresh=True)
+            self._stop.clear()
+            self._drawer = threading.Thread(target=self._draw_loop, name="terminal-view", daemon=True)
+            self._drawer.start()
         return self
+
+    def _draw_loop(self) -> None:
+        live = self._live
+        while live is not None and not self._stop.wait(1.0 / self.refresh_hz):
+            with self._lock:
+                fresh = self._status is not self._drawn
+            if fresh:
+                live.refresh()
 
     def update(self, status: LiveStatus) -> None:
         with self._lock:
@@ -277,7 +312,11 @@ class TerminalView:
 
     def stop(self) -> None:
         if self._live is not None:
-            self._live.stop()
+            self._stop.set()
+            if self._drawer is not None:
+                self._drawer.join(timeout=2.0)
+                self._drawer = None
+            self._live.stop()  # draws the last snapshot
             self._live = None
         elif self._status is not None and not self.is_live:
             self._print_plain(self._status)

@@ -2,6 +2,7 @@
 
 Protocol (ardupilot.md §6, px4-gcs-peers.md last section):
 
+0. Refuse while the vehicle is armed (``armed.py``): its HEARTBEAT must say disarmed.
 1. Read every parameter the plan touches, fresh from the vehicle (not a cached list). If any
    cannot be read, stop: nothing has been written.
 2. Save those values to a timestamped backup (``backup.py``) and open the journal
@@ -31,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from gcs_magcal.errors import UploadError
+from gcs_magcal.upload.armed import refuse_if_armed
 from gcs_magcal.upload.backup import write_backup
 from gcs_magcal.upload.journal import Journal
 from gcs_magcal.upload.plan import ParamChange, UploadPlan, plan_from_values, same_value
@@ -191,13 +193,15 @@ def write_plan(link: Any, plan: UploadPlan, *, backup_dir: Path | None = None, u
                progress: Callable[[str], None] | None = None) -> WriteReport:
     """Back up, write, confirm and (on any failure) roll back ``plan`` over ``link``.
 
-    Raises :class:`~gcs_magcal.errors.UploadError` only before anything was written (the current
-    values could not be read, so no backup could be made); every later outcome is a
+    Raises :class:`~gcs_magcal.errors.UploadError` only before anything was written (the vehicle
+    is armed or its arming state unheard — :class:`~gcs_magcal.upload.armed.VehicleArmedError` —,
+    or the current values could not be read, so no backup could be made); every later outcome is a
     :class:`WriteReport` — call ``raise_for_failure()`` to turn a failure into an error, and
     say its ``summary()`` (``progress`` hears each step, not the outcome).
     """
     timing = timing or WriteTiming()
     say = progress or (lambda _text: None)
+    refuse_if_armed(link)
     names = plan.names
     start = time.monotonic()
     total_s = timing.total_s if timing.total_s is not None else 30.0 + timing.per_param_s * len(names)
