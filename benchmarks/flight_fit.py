@@ -1,6 +1,6 @@
 """Calibrating from a flight: the gravity-referenced fit against a MAGFit-style baseline.
 
-    python benchmarks/flight_fit.py [--trials 100] [--seed 1] [--skip-speed]
+    python benchmarks/flight_fit.py [--trials 100] [--seed 1] [--skip-speed] [--size-mb 100]
 
 (a) Monte-Carlo flights with known truth (``synthetic.flight_history``: box legs, banked
     circles both ways, climb and descent, current following thrust; and H4's scripted
@@ -13,7 +13,11 @@
     only to evaluate the heading after calibration.
 (c) Heavy mode with attitude: yaw + tilt ≤ 20°, 600 samples, σ 0.5 µT, H given
     (benchmarks/fit_accuracy.py's scenario; the attitude-free fit reaches 1.49° there).
-(d) Speed: 360 000 samples (2 h at 50 Hz) through fit_aided.
+(d) Speed: 360 000 samples (2 h at 50 Hz) through fit_aided, with and without the gyros' heading.
+(e) The whole ``gcs-magcal replay LOG --flight`` of a ~100 MB flight tlog (``long_flight_log``).
+
+"ours" is the fit the tool makes when the log has the gyros' rates (the heading equation too,
+its heading free per segment); "ours, yaw-free" the norm and vertical equations alone.
 
 The baseline re-implements the equation-error linear least squares of MAGFit / pymavlink
 ``magfit_WMM.py``: expected body field Rᵀ(roll, pitch, EKF yaw) · B_IGRF = A raw + d + m t,
@@ -29,7 +33,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -107,7 +111,7 @@ class Trial:
     motor_rel: dict[str, float]
     heading: dict[str, NDArray[np.float64]]
     before_deg: float
-    offset_std_ut: float = 0.0  # the aided fit's own predicted 1σ of |b| (√ trace of its covariance)
+    offset_std_ut: dict[str, float] = field(default_factory=dict)  # each aided fit's own √trace(Cov b)
 
 
 def _wrong_yaw_offset(true_cal: Calibration, comp: NDArray, ned: NDArray, current: float) -> Calibration:
@@ -123,13 +127,13 @@ def _wrong_yaw_offset(true_cal: Calibration, comp: NDArray, ned: NDArray, curren
     return Calibration(true_cal.offset + direction * lo, true_cal.matrix, true_cal.field_strength)
 
 
-def sim_flight_history(rng: np.random.Generator) -> dict[str, NDArray[np.float64]]:
+def sim_flight_history(rng: np.random.Generator, rate_hz: float = 10.0) -> dict[str, NDArray[np.float64]]:
     """H4's simulated quadcopter flight (``gcs_magcal.sim.motion.Flight``), airborne above 3 m,
-    at 10 Hz, with 1.5° of gusts on roll and pitch (the script itself is smooth)."""
+    at ``rate_hz``, with 1.5° of gusts on roll and pitch (the script itself is smooth)."""
     from gcs_magcal.sim.motion import FLIGHT_RATE_HZ, Flight
 
     fl = Flight()
-    step = int(FLIGHT_RATE_HZ // 10)
+    step = max(1, int(FLIGHT_RATE_HZ // rate_hz))
     keep = np.flatnonzero(-fl.position_ned_m[:, 2] > 3.0)[::step]
     rot = q_to_matrices(fl.q[keep])
     roll = np.arctan2(rot[:, 2, 1], rot[:, 2, 2]) + np.radians(1.5) * rng.standard_normal(len(keep))
@@ -138,9 +142,24 @@ def sim_flight_history(rng: np.random.Generator) -> dict[str, NDArray[np.float64
     return {"time_s": fl.t_s[keep], "roll": roll, "pitch": pitch, "yaw": yaw, "current_a": fl.current_a[keep]}
 
 
+#: the gyros' heading in the simulated flights: a constant rate bias up to this (°/s; the SITL
+#: IMU's is 0.19 °/s) and a random walk of this many °/√s
+GYRO_BIAS_DEG_S = 0.2
+GYRO_WALK_DEG_RT_S = 0.05
+
+
+def gyro_heading_of(rng: np.random.Generator, time_s: NDArray, true_yaw: NDArray) -> NDArray[np.float64]:
+    """What integrated gyros give: the true heading from an unknown start, with a constant bias
+    and a random walk. Never the compass, unlike the EKF yaw below."""
+    dt = np.diff(time_s, prepend=time_s[0])
+    walk = np.cumsum(np.radians(GYRO_WALK_DEG_RT_S) * np.sqrt(dt) * rng.standard_normal(len(time_s)))
+    bias = np.radians(rng.uniform(-GYRO_BIAS_DEG_S, GYRO_BIAS_DEG_S))
+    return rng.uniform(-np.pi, np.pi) + np.unwrap(true_yaw) + bias * (time_s - time_s[0]) + walk
+
+
 def simulated_trial(rng: np.random.Generator, ned: NDArray, noise_ut: float = 0.3, duration_s: float = 180.0,
-                    motion: str = "synthetic") -> Trial:
-    f = sim_flight_history(rng) if motion == "sim" else syn.flight_history(rng, duration_s, 10.0)
+                    motion: str = "synthetic", rate_hz: float = 10.0) -> Trial:
+    f = sim_flight_history(rng, rate_hz) if motion == "sim" else syn.flight_history(rng, duration_s, rate_hz)
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     e_true = (q * (1 + rng.uniform(-0.05, 0.05, 3))) @ q.T  # raw = E⁻¹ h + ...  (A = E)
     a_true = e_true
@@ -163,13 +182,16 @@ def simulated_trial(rng: np.random.Generator, ned: NDArray, noise_ut: float = 0.
     down = down_in_body(roll_m, pitch_m)
     yaw_err = _tilt_compensated_yaw(seen, roll_m, pitch_m) - _tilt_compensated_yaw(h, f["roll"], f["pitch"])
     yaw_ekf = f["yaw"] + yaw_err + np.radians(0.5) * rng.standard_normal(len(t))
-    ours = fit_aided(raw, down, ned, t)
+    gyro = gyro_heading_of(rng, f["time_s"], f["yaw"])
+    aided = {"ours": fit_aided(raw, down, ned, t, heading_rad=gyro, time_s=f["time_s"]),
+             "ours, yaw-free": fit_aided(raw, down, ned, t)}
     base_cal, base_comp = baseline_fit(raw, roll_m, pitch_m, yaw_ekf, ned, t)
-    ours_comp = ours.compensation if ours.compensation is not None else np.zeros(3)
-    fits = {"ours": (ours.calibration, ours_comp), "baseline": (base_cal, base_comp)}
+    fits = {name: (res.calibration, res.compensation if res.compensation is not None else np.zeros(3))
+            for name, res in aided.items()}
+    fits["baseline"] = (base_cal, base_comp)
     out = Trial({}, {}, {}, {}, float(np.max(np.abs(level_heading_errors(true_cal, comp_true, in_force,
                                                                           comp_true, hover, ned)))))
-    out.offset_std_ut = float(np.linalg.norm(ours.offset_std))
+    out.offset_std_ut = {name: float(np.linalg.norm(res.offset_std)) for name, res in aided.items()}
     currents = np.linspace(13.0, 46.0, 12)
     for name, (cal, comp) in fits.items():
         out.offset_err[name] = float(np.linalg.norm(cal.offset - b_true))
@@ -188,40 +210,57 @@ def _tilt_compensated_yaw(body: NDArray, roll: NDArray, pitch: NDArray) -> NDArr
     return np.arctan2(-hy, hx)
 
 
+FITS = ("ours", "ours, yaw-free", "baseline")
+
+
 def monte_carlo(trials: int, seed: int, ned: NDArray) -> list[str]:
     md = [f"## (a) Simulated flights: {trials} Monte-Carlo trials per row\n",
-          "10 Hz compass, roll/pitch noise 0.2°, soft iron ±5 %, offsets ±30 µT, motor term 0.5–2 µT/A, "
+          "Roll/pitch noise 0.2° (white, per sample), soft iron ±5 %, offsets ±30 µT, motor term 0.5–2 µT/A, "
           "current 13–46 A (`synthetic.flight_history`: four box legs, two circles banked both ways, climb, "
           "descent). Calibration in force: 30° of heading wrong at its worst heading; the baseline's yaw is "
-          "the EKF yaw that calibration produces (tilt-compensated heading + 0.5° noise). Heading errors: "
-          "level vehicle, 360°, at 12 currents 13–46 A. The first row carries the targets; the predicted "
-          "σ is the aided fit's own √trace(Cov b), median over the trials.\n",
-          "| flight, σ | fit | offset err p95 (µT) | predicted σ(b) (µT) | matrix err p95 | motor err p95 (%) "
+          "the EKF yaw that calibration produces (tilt-compensated heading + 0.5° noise). *ours*: the fit "
+          "the tool makes when the log has the gyros (ATTITUDE rates / IMU): norm, vertical and heading "
+          "equations, the heading free per 10 s segment, its change from the gyros (a bias up to "
+          f"±{GYRO_BIAS_DEG_S:g} °/s and a {GYRO_WALK_DEG_RT_S:g} °/√s random walk, both unknown to the fit); "
+          "*ours, yaw-free*: norm and vertical only (a log without rates). Heading errors: level vehicle, "
+          "360°, at 12 currents 13–46 A. The first row carries the targets; the predicted σ is the fit's "
+          "own √trace(Cov b), median over the trials.\n",
+          "ArduPilot's compass runs at 10 Hz (Copter reads it in its 10 Hz battery/compass task; the SITL "
+          "logs: MAG 10 Hz, RAW_IMU 20 Hz repeating values); PX4 publishes its magnetometers at about "
+          "50 Hz (SCALED_IMU / HIGHRES_IMU measured at 49.4 / 49.6 Hz on SITL, "
+          "`reference/px4-gcs-peers.md`). The 50 Hz rows keep the noise white per sample, which flatters "
+          "them: a real EKF's tilt error is correlated over seconds.\n",
+          "| flight, rate, σ | fit | offset err p95 (µT) | predicted σ(b) (µT) | matrix err p95 | motor err p95 (%) "
           "| heading p95 (°) | heading max (°) |",
           "|---|---|---:|---:|---:|---:|---:|---:|"]
     verdict = []
-    rows = [("180 s, σ 0.3 µT", 0.3, 180.0, "synthetic"), ("180 s, σ 0.15 µT", 0.15, 180.0, "synthetic"),
-            ("360 s, σ 0.3 µT", 0.3, 360.0, "synthetic")]
+    rows = [("180 s, 10 Hz, σ 0.3 µT", 0.3, 180.0, "synthetic", 10.0),
+            ("180 s, 10 Hz, σ 0.15 µT", 0.15, 180.0, "synthetic", 10.0),
+            ("360 s, 10 Hz, σ 0.3 µT", 0.3, 360.0, "synthetic", 10.0),
+            ("180 s, 50 Hz, σ 0.3 µT", 0.3, 180.0, "synthetic", 50.0)]
     with contextlib.suppress(ImportError):  # H4's simulated flight, when the sim has it
         from gcs_magcal.sim.motion import Flight  # noqa: F401
 
-        rows.append(("sim.motion.Flight, σ 0.3 µT", 0.3, 0.0, "sim"))
-    for label, noise, duration, motion in rows:
+        rows += [("sim.motion.Flight, 10 Hz, σ 0.3 µT", 0.3, 0.0, "sim", 10.0),
+                 ("sim.motion.Flight, 50 Hz, σ 0.3 µT", 0.3, 0.0, "sim", 50.0)]
+    for label, noise, duration, motion, rate in rows:
         rng = np.random.default_rng(seed)
-        res = [simulated_trial(rng, ned, noise, duration, motion) for _ in range(trials)]
+        res = [simulated_trial(rng, ned, noise, duration, motion, rate) for _ in range(trials)]
         summary = {}
-        for name in ("ours", "baseline"):
+        for name in FITS:
             off = np.percentile([r.offset_err[name] for r in res], 95)
             mat = np.percentile([r.matrix_err[name] for r in res], 95)
             mot = 100 * np.percentile([r.motor_rel[name] for r in res], 95)
             hd = np.concatenate([r.heading[name] for r in res])
             summary[name] = (off, mot, float(np.percentile(hd, 95)))
-            pred = f"{np.median([r.offset_std_ut for r in res]):.3f}" if name == "ours" else "—"
+            pred = f"{np.median([r.offset_std_ut[name] for r in res]):.3f}" if name != "baseline" else "—"
             md.append(f"| {label} | {name} | {off:.3f} | {pred} | {mat:.4f} | {mot:.2f} | "
                       f"{np.percentile(hd, 95):.3f} | {hd.max():.2f} |")
+        print(f"  {label}: done", flush=True)
         if not verdict:
             o, b = summary["ours"], summary["baseline"]
-            verdict = [f"- offset p95 {o[0]:.3f} µT ≤ 0.5 µT: **{_met(o[0] <= TARGETS['offset_ut'])}**",
+            verdict = [f"- offset p95 {o[0]:.3f} µT ≤ 0.5 µT: **{_met(o[0] <= TARGETS['offset_ut'])}** "
+                       f"(yaw-free: {summary['ours, yaw-free'][0]:.3f} µT)",
                        f"- motor term p95 {o[1]:.2f} % ≤ 5 %: **{_met(o[1] <= 100 * TARGETS['motor_rel'])}**",
                        f"- heading p95 {o[2]:.3f}° ≤ 1°: **{_met(o[2] <= TARGETS['heading_p95_deg'])}**",
                        f"- heading p95 ours / baseline = {o[2] / b[2]:.3f} ≤ 0.5: "
@@ -431,10 +470,12 @@ def sitl_rows(name: str) -> tuple[list[str], dict]:
         t1 = time.perf_counter()
         lag, ours = fit_ours(d)
         fit_s = time.perf_counter() - t1
-        ned = d["field"].ned_ut
+        _, yaw_free = fit_ours(dict(d), heading=False)
         base_cal, base_comp = baseline_fit(d["raw"][m], d["roll"][m], d["pitch"][m], d["yaw"][m], ned,
                                            d["current"][m])
-        for label, cal, comp in (("ours", ours.calibration, ours.compensation), ("baseline", base_cal, base_comp)):
+        for label, cal, comp in (("ours", ours.calibration, ours.compensation),
+                                 ("ours, yaw-free", yaw_free.calibration, yaw_free.compensation),
+                                 ("baseline", base_cal, base_comp)):
             comp = np.zeros(3) if comp is None else comp
             ofs_err = float(np.linalg.norm(-cal.offset / MG - want["ofs_mg"]))
             mot_rel = float(np.linalg.norm(comp / MG - want["mot_mg"]) / np.linalg.norm(want["mot_mg"]))
@@ -447,7 +488,7 @@ def sitl_rows(name: str) -> tuple[list[str], dict]:
                         f"(IGRF {ours.inclination_prior_deg:.2f}°), raw radius {ours.fitted_radius / MG:.1f} mG "
                         f"(IGRF {d['field'].strength_ut / MG:.1f}); current lag {1e3 * lag:.0f} ms; "
                         f"read {read_s:.2f} s, fit {1e3 * fit_s:.0f} ms"
-                        if label == "ours" else "EKF yaw") + " |")
+                        if label == "ours" else {"baseline": "EKF yaw"}.get(label, "no gyros")) + " |")
     return rows, figures
 
 
@@ -524,7 +565,9 @@ def heavy_section(trials: int, seed: int) -> list[str]:
             "", f"- aided heading p95 {pa:.3f}° ≤ 0.5°: **{_met(pa <= 0.5)}**\n"]
 
 
-def speed_section() -> list[str]:
+def speed_numbers() -> dict[str, list[float]]:
+    """fit_aided on 360 000 samples (2 h at 50 Hz, current fitted), with and without the gyros'
+    heading: three runs each, (wall, CPU) seconds."""
     rng = np.random.default_rng(3)
     f = syn.flight_history(rng, 7200.0, 50.0)
     ned = np.array([23.2, 5.3, -52.8])
@@ -532,18 +575,120 @@ def speed_section() -> list[str]:
     h = np.einsum("nji,j->ni", q_to_matrices(q_from_euler(f["roll"], f["pitch"], f["yaw"])), ned)
     raw = cal.uncorrect(h) + np.outer(f["current_a"], [0.6, -1.0, 0.4]) + rng.normal(scale=0.3, size=h.shape)
     g = down_in_body(f["roll"], f["pitch"])
-    wall, cpu = [], []
-    for _ in range(3):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fit_aided(raw, g, ned, f["current_a"])
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    med, med_cpu = float(np.median(wall)), float(np.median(cpu))
-    return ["## (d) Speed\n",
-            f"`fit_aided` on {len(raw):,} samples (2 h at 50 Hz, current fitted): median of 3 runs "
-            f"{med:.2f} s wall, {med_cpu:.2f} s CPU (this process; on a shared machine the wall time "
-            f"includes waiting for a core) ≤ 2 s: **{_met(med <= 2.0)}** (wall), "
-            f"**{_met(med_cpu <= 2.0)}** (CPU)\n"]
+    gyro = gyro_heading_of(rng, f["time_s"], f["yaw"])
+    out: dict[str, list[float]] = {}
+    for name, extra in (("heading", {"heading_rad": gyro, "time_s": f["time_s"]}), ("yaw-free", {})):
+        for _ in range(3):
+            t0, c0 = time.perf_counter(), time.process_time()
+            fit_aided(raw, g, ned, f["current_a"], **extra)
+            out.setdefault(name, []).extend([time.perf_counter() - t0, time.process_time() - c0])
+    return out
+
+
+def speed_section() -> list[str]:
+    """:func:`speed_numbers` in child processes: with OpenBLAS's default threads, and with one."""
+    import os
+    import subprocess
+
+    md = ["## (d) Speed\n",
+          "`fit_aided` on 360,000 samples (2 h at 50 Hz, current fitted), median of 3 runs, each in a child "
+          "process: wall time (on a shared machine it includes waiting for a core) and CPU time (all threads). "
+          "OpenBLAS's threads busy-wait on this loaded 2-core machine; with `OPENBLAS_NUM_THREADS=1` the same "
+          "fit takes a fraction of the CPU.\n",
+          "| fit | BLAS threads | wall (s) | CPU (s) |", "|---|---|---:|---:|"]
+    verdict = []
+    for threads in ("default", "1"):
+        env = dict(os.environ)
+        if threads == "1":
+            env["OPENBLAS_NUM_THREADS"] = "1"
+        done = subprocess.run([sys.executable, __file__, "--speed-child"], capture_output=True, text=True,
+                              env=env, timeout=900, check=True)
+        numbers = json.loads(done.stdout.strip().splitlines()[-1])
+        for name, runs in numbers.items():
+            wall, cpu = float(np.median(runs[0::2])), float(np.median(runs[1::2]))
+            md.append(f"| {name} | {threads} | {wall:.2f} | {cpu:.2f} |")
+            if name == "heading":
+                verdict.append(f"- with the gyros' heading, BLAS threads {threads}: {wall:.2f} s wall, {cpu:.2f} s "
+                               f"CPU ≤ 2 s: **{_met(wall <= 2.0)}** (wall), **{_met(cpu <= 2.0)}** (CPU)")
+    return [*md, "", *verdict, ""]
+
+
+WORK = Path("/tmp/gcs_magcal_bench")
+_PARAM_VALUE = 22
+
+
+def long_flight_log(path: Path, size_bytes: int, source: Path = DATA / "flight_box_A.tlog") -> int:
+    """A long flight tlog: ``source`` flown again and again until ``size_bytes``, every clock moved
+    on (the tlog's, and each message's boot time: ``time_boot_ms`` / ``time_usec``, re-packed), so
+    it reads as one flight on one boot; the parameters only in the first copy. Returns the copies.
+
+    (benchmarks/replay_speed.py moves only the tlog clock: its copies repeat the boot times, as
+    reboots would, which is no flight to fit.)"""
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+    conn = mavutil.mavlink_connection(str(source), dialect="ardupilotmega")
+    records = []
+    while (msg := conn.recv_msg()) is not None:
+        if msg.get_type() == "BAD_DATA":
+            continue
+        field_name = next((f for f in ("time_boot_ms", "time_usec") if f in msg.get_fieldnames()), None)
+        records.append((int(msg._timestamp * 1e6), msg, field_name, bytes(msg.get_msgbuf())))
+    span_us = records[-1][0] - records[0][0] + 1_000_000
+    packer = mav2.MAVLink(None)
+    copies = 0
+    with open(path, "wb") as out:
+        while out.tell() < size_bytes:
+            shift_us = copies * span_us
+            for stamp, msg, field_name, raw in records:
+                if copies and msg.get_msgId() == _PARAM_VALUE:
+                    continue
+                if copies and field_name is not None:
+                    value = getattr(msg, field_name)
+                    moved = value + (shift_us // 1000 if field_name == "time_boot_ms" else shift_us)
+                    wide = msg.fieldtypes[msg.get_fieldnames().index(field_name)] == "uint64_t"
+                    setattr(msg, field_name, moved if wide else moved % 2**32)  # a uint32 µs clock wraps
+                    packer.seq, packer.srcSystem, packer.srcComponent = (msg.get_seq(), msg.get_srcSystem(),
+                                                                         msg.get_srcComponent())
+                    raw = msg.pack(packer, force_mavlink1=raw[0] == 0xFE)
+                    setattr(msg, field_name, value)
+                out.write((stamp + shift_us).to_bytes(8, "big") + raw)
+            copies += 1
+    return copies
+
+
+def replay_flight_section(size_mb: float) -> list[str]:
+    """``gcs-magcal replay LOG --flight --json`` of a ~``size_mb`` flight tlog, in a child process
+    (its own CPU time and peak memory), and the fit alone of each compass inside it."""
+    import resource
+    import subprocess
+
+    WORK.mkdir(exist_ok=True)
+    path = WORK / f"flight_{size_mb:g}mb.tlog"
+    if not path.exists() or path.stat().st_size < size_mb * 2**20:
+        copies = long_flight_log(path, int(size_mb * 2**20))
+        print(f"generated {path} ({copies} copies)", flush=True)
+    cmd = [str(Path(sys.executable).with_name("gcs-magcal")), "replay", str(path), "--flight", "--json"]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    rss_mb = after.ru_maxrss / 1024
+    report = json.loads(done.stdout)
+    used = [c.get("samples_used") for c in report.get("flight", {}).get("compasses", {}).values()]
+    accepted = sum(bool(c.get("accepted")) for c in report["compasses"])
+    mb = path.stat().st_size / 2**20
+    return ["## (e) Whole `replay --flight` of a long flight log\n",
+            f"`gcs-magcal replay {path.name} --flight --json`: a {mb:.0f} MB tlog, `flight_box_A.tlog` flown "
+            f"{mb * 2**20 / (DATA / 'flight_box_A.tlog').stat().st_size:.0f} times over on one clock (every boot "
+            "time moved on: `long_flight_log`), three compasses, 10 Hz; the gyros' heading included. Child "
+            "process (OpenBLAS default threads), exit code "
+            f"{done.returncode}; {accepted} of {len(report['compasses'])} compasses accepted, samples used per "
+            f"compass {used}.\n",
+            f"- wall {wall:.2f} s, CPU {cpu:.2f} s, peak RSS {rss_mb:.0f} MB ≤ 10 s: **{_met(wall <= 10.0)}** (wall), "
+            f"**{_met(cpu <= 10.0)}** (CPU)\n"]
 
 
 def main() -> None:
@@ -551,13 +696,19 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--skip-speed", action="store_true")
+    ap.add_argument("--size-mb", type=float, default=100.0, help="the long flight log of (e)")
+    ap.add_argument("--speed-child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "flight_fit.md"))
     args = ap.parse_args()
+    if args.speed_child:
+        print(json.dumps(speed_numbers()))
+        return
     md = [header("Calibrating from a flight", f"python benchmarks/flight_fit.py --trials {args.trials} "
                  f"--seed {args.seed}" + (" --skip-speed" if args.skip_speed else ""))]
     ned = earth_field(-35.36326, 149.16524, 584.0, dt.date(2026, 12, 16)).ned_ut
     for section in (lambda: monte_carlo(args.trials, args.seed, ned), sitl_section,
-                    lambda: heavy_section(args.trials, args.seed)) + (() if args.skip_speed else (speed_section,)):
+                    lambda: heavy_section(args.trials, args.seed)) + (
+                        () if args.skip_speed else (speed_section, lambda: replay_flight_section(args.size_mb))):
         part = section()
         print("\n".join(part), flush=True)
         md.extend(part)

@@ -62,8 +62,9 @@ from fuzz_support import (  # noqa: E402
 
 RESULTS = HERE / "results" / "fuzz_replay.md"
 MEMORY_LIMIT_BYTES = 4 << 30  # per worker: a case that wants more is a crash (unbounded memory)
-#: modules whose crashes helper H1 (the readers) fixes; the rest are fixed where they are
-READER_MODULES = ("gcs_magcal/replay.py", "gcs_magcal/session/", "gcs_magcal/link/tlog.py")
+#: the readers (a crash there is a reader's fix); a crash elsewhere is fixed where it is
+READER_MODULES = ("gcs_magcal/replay.py", "gcs_magcal/session/tlog_reader.py", "gcs_magcal/session/dataflash_reader.py",
+                  "gcs_magcal/session/recording.py", "gcs_magcal/link/tlog.py")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -252,7 +253,7 @@ def _normalise(text: str) -> str:
 
 
 def _owner(where: str) -> str:
-    return "H1 (readers)" if where.startswith(READER_MODULES) else "fixed where it is (H5)"
+    return "the readers" if where.startswith(READER_MODULES) else "where it is"
 
 
 def _quantile(values: list[float], q: float) -> float:
@@ -261,7 +262,8 @@ def _quantile(values: list[float], q: float) -> float:
 
 
 def write_results(path: Path, command: str, outcomes: list[Outcome], sources: list, workers: int,
-                  timeout_s: float, wall_timeout_s: float, wall_s: float, requested: int, resumed: int = 0) -> None:
+                  timeout_s: float, wall_timeout_s: float, wall_s: float | None, requested: int, resumed: int = 0,
+                  resume: str | None = None) -> None:
     counts = Counter(o.verdict for o in outcomes)
     by_src: dict[str, Counter] = defaultdict(Counter)
     by_mut: dict[str, Counter] = defaultdict(Counter)
@@ -275,12 +277,16 @@ def write_results(path: Path, command: str, outcomes: list[Outcome], sources: li
     lines = [header("Fuzzed recordings through replay / fit", command)]
     stopped = f" (stopped after {len(outcomes)} of the {requested} asked for)" if len(outcomes) < requested else ""
     cpu_all = sum(o.cpu_seconds for o in outcomes)
-    took = (f"{cpu_all:.0f} s of CPU in all (the cases' own), {wall_s:.0f} s wall in the last session"
-            + (f", which resumed {resumed} cases from the checkpoint" if resumed else ""))
+    took = f"{cpu_all:.0f} s of CPU in all (the cases' own), " + (
+        "written from the checkpoint" if wall_s is None else
+        f"{wall_s:.0f} s wall in the last session" + (f", which resumed {resumed} cases" if resumed else ""))
+    pool = "" if wall_s is None else f"{workers} worker processes, "
     lines += [
-        f"{len(outcomes)} damaged recordings{stopped} from {len(sources)} sources, {workers} worker processes, "
+        f"{len(outcomes)} damaged recordings{stopped} from {len(sources)} sources, {pool}"
         f"{took}. Hang: more than {timeout_s:.0f} s CPU or {wall_timeout_s:.0f} s wall.",
         "",
+        *([f"**Not finished**: the checkpoint keeps the {len(outcomes)} cases done; the other "
+           f"{requested - len(outcomes)} run with `{resume}`.", ""] if stopped and resume else []),
         f"Per case (wall, in-process): mean {statistics.fmean(secs) if secs else 0:.2f} s, "
         f"median {_quantile(secs, 0.5):.2f} s, p95 {_quantile(secs, 0.95):.2f} s, max {max(secs, default=0):.2f} s; "
         f"CPU: mean {statistics.fmean(cpus) if cpus else 0:.2f} s, p95 {_quantile(cpus, 0.95):.2f} s, "
@@ -374,10 +380,13 @@ def main() -> int:
     if not args.no_run:
         outcomes += run_pool([c for c in todo if c not in done], args.workers, args.timeout, args.wall_timeout,
                              jsonl=args.checkpoint)
-    wall = time.perf_counter() - t0
+    wall = None if args.no_run else time.perf_counter() - t0
     command = "python benchmarks/fuzz_replay.py " + " ".join(sys.argv[1:])
+    only = f" --only {args.only}" if args.only else ""
+    resume = (f"nice -n 19 python benchmarks/fuzz_replay.py --cases {args.cases} --seed {args.seed}{only} "
+              f"--workers {args.workers} --checkpoint {args.checkpoint}") if args.checkpoint else None
     write_results(args.out, command.strip(), outcomes, sources, args.workers, args.timeout, args.wall_timeout, wall,
-                  len(todo), resumed=len(earlier))
+                  len(todo), resumed=len(earlier), resume=resume)
     counts = Counter(o.verdict for o in outcomes)
     print(f"{dict(counts)} in {wall or 0:.0f} s; results in {args.out}")
     return 0 if counts["crash"] == counts["hang"] == 0 else 1

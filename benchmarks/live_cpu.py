@@ -10,7 +10,8 @@ for). The session runs to its end (the coach says every compass is covered, the 
 to the upload). The CPU time of the calibrate process (user + system, from ``wait4``) over its
 wall time is the share of one core it used. ``--profile`` runs it under cProfile instead.
 
-Target (issue 10): < 25 % of one core (it was 49 %: 12.7 s CPU in 25.7 s).
+Target (issue 10): < 25 % of one core (it was 49 %: 12.7 s CPU in 25.7 s; 45 % before the live
+fit was scheduled on new information and the terminal view bounded to 4 redraws a second).
 """
 
 from __future__ import annotations
@@ -100,7 +101,9 @@ def main() -> None:
              f"(exit {result['exit']}{', upload declined' if result['answered'] else ''}).\n\n"
              "| wall s | CPU s (user + sys) | share of one core |\n|---:|---:|---:|\n"
              f"| {result['wall_s']:.1f} | {result['cpu_s']:.1f} | {100 * result['share']:.0f} % |\n\n"
-             f"Target < 25 % of one core (issue 10; 49 % before: 12.7 s CPU in 25.7 s). On a loaded machine "
+             f"Target < 25 % of one core (issue 10; 49 % at first: 12.7 s CPU in 25.7 s; 45 % before the live fit "
+             f"was scheduled on new information and the terminal view bounded to 4 redraws a second: 12.5 s CPU "
+             f"in 27.5 s). On a loaded machine "
              f"(see the load average above) the simulator falls behind `--speed`, the session takes longer in "
              f"wall time and the share reads low: compare the CPU seconds of the whole session as well.\n")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)

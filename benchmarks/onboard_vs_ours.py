@@ -272,7 +272,7 @@ def rows_of(report: dict, truth: dict, field: np.ndarray) -> list[dict]:
         ref = Calibration(np.asarray(true["offset_ut"]), np.asarray(true["matrix"]), float(np.linalg.norm(field)))
         onboard = entry.get("onboard") or {}
         row = {"ours_ut": None, "ours_deg": None, "onboard_ut": None, "onboard_deg": None,
-               "onboard_status": onboard.get("status")}
+               "onboard_status": onboard.get("status"), "ours_predicted_deg": entry.get("heading_error_deg")}
         for key, offset, matrix in (("ours", entry.get("offset_ut"), entry.get("matrix")),
                                     ("onboard", onboard.get("offset_ut"), onboard.get("matrix"))):
             if offset is None or matrix is None:
@@ -313,20 +313,25 @@ def _table_rows(lines: list[str], label: str, noise: float, runs: list[dict]) ->
     offered = {c: sum(run["default"] == c for run in runs) for c in ("ours", "onboard", "cancel")}
     lines.append(f"| | | onboard status seen: {', '.join(statuses)}; the onboard run ended the collection in "
                  f"{finished} / {len(runs)} runs; default offered: ours {offered['ours']}, onboard "
-                 f"{offered['onboard']}, cancel {offered['cancel']}; the default is the one nearer the truth "
-                 f"(worst heading of the run's compasses) in {sum(_default_right(run) for run in runs)} / "
-                 f"{len(runs)} | | | | | | | | | | | |")
+                 f"{offered['onboard']}, cancel {offered['cancel']}; the default is no worse against the truth than "
+                 f"the other (worst heading of the run's compasses, within our predicted ±) in "
+                 f"{sum(_default_right(run) for run in runs)} / {len(runs)}, strictly nearer the truth in "
+                 f"{sum(_default_right(run, within_predicted=False) for run in runs)} / {len(runs)} "
+                 "| | | | | | | | | | | |")
 
 
-def _default_right(run: dict) -> bool:
-    """The default offered is the result with the lower worst true heading error (cancel: neither exists)."""
+def _default_right(run: dict, *, within_predicted: bool = True) -> bool:
+    """The default offered is not the worse result against the truth (worst true heading error over the
+    run's compasses): by more than our largest predicted heading error (the margin the choice itself
+    works with: within it the two agree), or, ``within_predicted`` False, at all. Cancel: neither exists."""
     worst = {key: max((r[f"{key}_deg"] for r in run["rows"] if r[f"{key}_deg"] is not None), default=None)
              for key in ("ours", "onboard")}
     if run["default"] == "cancel":
         return worst["ours"] is None and worst["onboard"] is None
     other = "onboard" if run["default"] == "ours" else "ours"
     mine = worst[run["default"]]
-    return mine is not None and (worst[other] is None or mine <= worst[other])
+    margin = max((r["ours_predicted_deg"] or 0.0 for r in run["rows"]), default=0.0) if within_predicted else 0.0
+    return mine is not None and (worst[other] is None or mine <= worst[other] + margin)
 
 
 def main() -> int:
@@ -362,8 +367,9 @@ def main() -> int:
                  "| results / compasses | samples | sections | gate | vehicle s | CPU s | wall s |")
     lines.append("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     autopilots = args.autopilot or ("ardupilot", "px4")
-    cells = [(ap, noise, kind) for ap in autopilots for noise in NOISES_MG for kind in ("in-process", "link")
+    cells = [(ap, noise, kind) for kind in ("in-process", "link") for ap in autopilots for noise in NOISES_MG
              if (args.runs if kind == "in-process" else args.link_runs) > 0]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         futures = {}
         for ap, noise, kind in cells:
@@ -383,9 +389,9 @@ def main() -> int:
                     print(f"{ap} {kind} noise {noise} seed {seed}: {err!r}", file=sys.stderr)
                 print(f"{ap} {kind} noise {noise:g} mG seed {seed} done", file=sys.stderr, flush=True)
             _table_rows(lines, ap if kind == "in-process" else f"{ap} (link)", noise, runs)
+            args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")  # each cell as it is done
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     lines.append(f"\nCPU of every run together: {usage.ru_utime + usage.ru_stime:.0f} s.")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
     print("\n".join(lines))
     return 0

@@ -214,19 +214,22 @@ def every_dataset_section(datasets: Path) -> tuple[list[str], int]:
     lines = ["## Every dataset replays", "",
              "Every tlog and .bin through `replay FILE --json`, every CSV through `fit FILE --json` "
              "(gauss files with `--scale 100`).", "",
-             "| file | bytes | verdict | exit | message / result | time wall / CPU (s) |",
-             "|---|---:|---|---:|---|---:|"]
+             "| file | bytes | verdict | exit | message / result | flight log? | time wall / CPU (s) |",
+             "|---|---:|---|---:|---|---|---:|"]
     bad = 0
     for src in recording_sources(datasets, "datasets"):
         outcome = run(src.argv(src.path), src.name)
         bad += outcome.verdict not in ("report", "error")
         what = {"report": "report", "error": "refusal"}.get(outcome.verdict, f"**{outcome.verdict}**")
+        flight_log = "yes" if outcome.verdict == "report" and outcome.report.get("flight_log") else ""
         lines.append(f"| `{src.path.relative_to(datasets)}` | {src.path.stat().st_size} | {what} | "
                      f"{outcome.exit_code if outcome.exit_code is not None else '–'} | "
                      f"{_summary(outcome) if outcome.verdict in ('report', 'error') else outcome.detail[:200]} | "
-                     f"{_time(outcome)} |")
+                     f"{flight_log} | {_time(outcome)} |")
     verdict = "Every file ends" if bad == 0 else f"{bad} files do NOT end"
-    lines += ["", f"{verdict} in a report or one clear refusal.", ""]
+    lines += ["", f"{verdict} in a report or one clear refusal.",
+              "\"flight log?\": the plain replay's note that `--flight` calibrates from it, given only when the "
+              "vehicle climbed 3 m or more while armed or drawing current (the still PX4 session is not one).", ""]
     return lines, bad
 
 

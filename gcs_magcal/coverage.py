@@ -254,7 +254,7 @@ class CoverageMap:
         """Offer one raw sample (3,) µT; True if it was kept (far enough from every kept one)."""
         x = np.asarray(raw_ut, dtype=float).reshape(3)
         self.n_seen += 1
-        if not np.all(np.isfinite(x)):
+        if not all(map(math.isfinite, x.tolist())):
             self.n_rejected_nonfinite += 1
             return False
         if self._n and self._closer_than(x, (self._chord * self.radius_ut) ** 2, self._n):

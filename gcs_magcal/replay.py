@@ -22,12 +22,16 @@ __all__ = ["Recording", "detect_kind", "replay", "scan"]
 
 def replay(path: str | Path, *, config: SessionConfig | None = None,
            progress: Callable[[float], None] | None = None,
-           params_file: str | Path | None = None) -> tuple[CalibrationSession, Recording]:
+           params_file: str | Path | None = None,
+           final_judge: Callable[[CalibrationSession, Recording], None] | None = None,
+           ) -> tuple[CalibrationSession, Recording]:
     """Calibrate from a recording: returns the session (in REVIEW, or FAILED) and what was read.
 
     ``config.compasses`` selects compasses (default: every one that appears in the recording);
     ``progress(fraction)`` is called as the file is read; ``params_file``: the parameters in
-    force from the start (``--params FILE``, see :mod:`gcs_magcal.session.recording`).
+    force from the start (``--params FILE``, see :mod:`gcs_magcal.session.recording`);
+    ``final_judge(session, recording)`` replaces the session's final fit and judgement
+    (``replay --flight``: :func:`gcs_magcal.session.flight.calibrate_flight`).
     """
     recording = scan(path, params_file=params_file)
     config = config or SessionConfig()
@@ -46,6 +50,8 @@ def replay(path: str | Path, *, config: SessionConfig | None = None,
                              hint="choose one of those with --compass, or --compass all")
     config = dataclasses.replace(config, compasses=frozenset(wanted), live_fit=False, compasses_seen=True)
     session = CalibrationSession(recording.firmware, config=config)
+    if final_judge is not None:
+        session.final_judge = lambda s: final_judge(s, recording)
     session.handle(ev.Connected(recording.autopilot, 0))
     # the final parameters, so the compass slots open as after a live parameter download
     session.handle(ev.ParamsRead(dict(recording.params), complete=recording.params_complete))

@@ -12,7 +12,7 @@ run in-process through ``gcs_magcal.cli.main``; a case still running after 20 s 
 from __future__ import annotations
 
 import pytest
-from fuzz_support import ROOT, cases, recording_sources, reproducer, run_case, source
+from fuzz_support import ROOT, cases, recording_sources, reproducer, run_argv, run_case, source
 
 WINDOW_BYTES = 16_384
 N_CASES = 220
@@ -69,3 +69,17 @@ FOUND_BY_THE_BENCHMARK = (
 def test_cases_the_benchmark_found(case, tmp_path):
     outcome = run_case(case, tmp_path, timeout_s=20.0)
     assert outcome.verdict in ("report", "error"), f"{reproducer(case)}\n    {outcome.detail} {outcome.where}"
+
+
+@pytest.mark.parametrize(("rows", "said"), [
+    ("1,2,3\n4,5\n", "data row 2 has 2 column(s)"),
+    ("1,2,3\n4,5,\x01\x02" + "junk" * 20 + "\n", "data row 2, column 2: '\\x01\\x02junkjunk"),
+])
+def test_a_damaged_csv_row_is_named_not_a_python_message(tmp_path, rows, said):
+    """The fuzz benchmark's most frequent CSV refusal said "list index out of range" or quoted a
+    whole cell of junk; the error names the row and the column instead."""
+    path = tmp_path / "cut.csv"
+    path.write_text("x,y,z\n" + rows, encoding="utf-8")
+    outcome = run_argv(["fit", str(path), "--json"], "csv", timeout_s=20.0)
+    assert outcome.verdict == "error" and said in outcome.detail, outcome.detail
+    assert "index out of range" not in outcome.detail and len(outcome.detail) < 200

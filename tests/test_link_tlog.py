@@ -291,3 +291,19 @@ def test_windowed_walk_finds_the_records_of_the_whole_file_walk(window_bytes: in
         assert np.array_equal(np.concatenate([g[1] for g in got]), lengths)
         assert stats.records == whole.records and stats.truncated_bytes == whole.truncated_bytes
         assert stats.skipped_bytes == whole.skipped_bytes
+
+
+@pytest.mark.parametrize("name", ["ardusub-small.tlog", "px4_onboard_sides.tlog", "flight_box_B_trim.tlog"])
+@pytest.mark.parametrize("window_bytes", [12_345, 65_536])
+def test_a_stretch_cut_mid_record_is_walked_as_the_whole_file(name: str, window_bytes: int) -> None:
+    """Every stretch but the last ends inside a record. The stretch is still a clean tiling (the
+    fast path), and a stray 0xFD/0xFE in the cut record's payload is not taken for a frame: no
+    resynchronisation nor skipped bytes that the whole-file walk does not also report."""
+    from gcs_magcal.link.tlog import WalkStats, _read_buffer, walk_records, walk_windows
+
+    buf = _read_buffer(RECORDINGS / name)
+    starts, _, whole = walk_records(buf)
+    stats = WalkStats()
+    got = np.concatenate([w.base + w.starts for w in walk_windows(buf, stats, window_bytes=window_bytes)])
+    assert np.array_equal(got, starts)
+    assert (stats.resyncs, stats.skipped_bytes, stats.records) == (whole.resyncs, whole.skipped_bytes, whole.records)

@@ -122,3 +122,64 @@ def test_a_non_finite_attitude_is_dropped_without_a_warning(tmp_path):
     assert len(fast) == len(slow)
     for a, b in zip(fast, slow, strict=True):
         _same(a, b)
+
+
+SMALL_WINDOWS = ["ardupilot_onboard_accept.tlog", "px4_onboard_cal_protocol.tlog", "flight_box_B_trim.tlog",
+                 "ardusub-small.tlog"]
+
+
+@pytest.mark.parametrize("name", SMALL_WINDOWS)
+def test_small_stretches_give_the_reference_events(name, monkeypatch):
+    """The file read in 64 KB stretches (a long log's stretches in miniature): every stretch's
+    records, batches and one-by-one messages join up as the reference's single stream."""
+    monkeypatch.setattr(tlog_reader, "WINDOW_BYTES", 1 << 16)
+    recording = scan(RECORDINGS / name)
+    fast = list(_flat(tlog_reader.events(recording)))
+    slow = list(tlog_reader.reference_events(recording))
+    assert len(fast) == len(slow)
+    for a, b in zip(fast, slow, strict=True):
+        _same(a, b)
+
+
+def _with_param_at(source, tmp_path, fractions, name, value):
+    """``source`` with a vehicle PARAM_VALUE ``name`` = ``value`` inserted at each fraction of its records."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from gcs_magcal.link.tlog import _read_buffer, walk_records
+
+    buf = _read_buffer(source)
+    starts, lengths, _ = walk_records(buf)
+    records = [buf[s - 8:s + n].tobytes() for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)]
+    vehicle = scan(source)
+    mav = mavlink2.MAVLink(None, srcSystem=vehicle.target_system, srcComponent=vehicle.target_component)
+    write = mav.param_value_encode(name.encode(), value, 9, 0, 65535).pack(mav)
+    for at in sorted((int(f * len(records)) for f in fractions), reverse=True):
+        records.insert(at, records[at][:8] + write)
+    path = tmp_path / f"{source.stem}_{name}.tlog"
+    path.write_bytes(b"".join(records))
+    return path
+
+
+@pytest.mark.parametrize("fraction", [0.02, 0.5])
+def test_motor_compensation_switched_on_follows_the_current(tmp_path, monkeypatch, fraction):
+    """COMPASS_MOT_X set during a flight (MOTCT 2: per amp): from then on each sample is un-applied
+    with the battery current in force when it came. Before it, the reader follows only the motor
+    state each stretch ends with (the un-apply does not depend on it); that state must be the
+    reference's when the switch comes."""
+    monkeypatch.setattr(tlog_reader, "WINDOW_BYTES", 1 << 16)
+    path = _with_param_at(RECORDINGS / "ardupilot_flight.tlog", tmp_path, [fraction], "COMPASS_MOT_X", 25.0)
+    recording = scan(path)
+    fast = list(_flat(tlog_reader.events(recording)))
+    slow = list(tlog_reader.reference_events(recording))
+    assert len(fast) == len(slow)
+    for a, b in zip(fast, slow, strict=True):
+        _same(a, b)
+    from gcs_magcal.firmware.base import MotorState
+    from gcs_magcal.firmware.decoder import apply_affine
+
+    at = next(k for k, e in enumerate(fast) if isinstance(e, ev.ParamEvent) and e.name == "COMPASS_MOT_X")
+    after = [e.sample for e in fast[at:] if isinstance(e, ev.SampleEvent) and e.sample.instance == 0]
+    idle = recording.decoder_firmware().unapply_affine(recording.params, 0, motor=MotorState(0.0, 0.0, False))
+    streamed = np.array([s.streamed_ut for s in after])
+    motor_term = np.abs(np.array([s.raw_ut for s in after]) - apply_affine(idle, streamed))
+    assert motor_term.max() > 1.0  # µT: the current was flowing, so the test follows a motor state

@@ -101,10 +101,23 @@ def read_columns(path: Path, columns: str | None = None):
     idx = _column_indices(header, len(rows[0]) if rows else 0, columns, path)
     try:
         data = np.array([[float(r[i]) for i in idx] for r in rows], dtype=float)
-    except (ValueError, IndexError) as err:
-        raise InputError(f"{path}: every row needs numbers in columns {idx}: {err}",
-                         "check the delimiter and --columns") from err
+    except (ValueError, IndexError):
+        raise InputError(_bad_row(path, rows, idx), "check the delimiter and --columns") from None
     return data.reshape(-1, 3), None if header is None else [header[i] for i in idx]
+
+
+def _bad_row(path: Path, rows: list[list[str]], idx: list[int]) -> str:
+    """Which data row (1-based, blank and comment lines not counted) and column is not a number."""
+    for n, row in enumerate(rows, 1):
+        if len(row) <= max(idx):
+            return f"{path}: data row {n} has {len(row)} column(s); columns {idx} are read"
+        for i in idx:
+            try:
+                float(row[i])
+            except ValueError:
+                cell = row[i] if len(row[i]) <= 24 else row[i][:24] + "…"
+                return f"{path}: data row {n}, column {i}: {cell!r} is not a number"
+    return f"{path}: every row needs numbers in columns {idx}"
 
 
 @dataclass(frozen=True)

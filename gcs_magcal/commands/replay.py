@@ -6,6 +6,8 @@ rows in the recording) is un-applied, the samples go through the session's own a
 coverage, fit and gate, and the report is the one ``calibrate`` prints. ``--upload URL`` then
 sends the result to a vehicle: its parameters are read, the gate and the plan are redone for
 it (a compass with another device id is refused), and the same verified write and check follow.
+With ``--flight`` the flight fit replaces the session's own (:mod:`gcs_magcal.session.flight`)
+and the write waits for that vehicle to be disarmed, as ``calibrate --flight`` does.
 ``--export-param`` / ``--export-qgc`` write the accepted plan as Mission Planner / QGroundControl
 parameter files: the recording's plan, or with ``--upload`` the plan made for that vehicle.
 """
@@ -38,14 +40,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the vehicle's parameters (.param or QGC .params) in force from the start of "
                              "the recording, for logs without a parameter download")
     add_gate_arguments(parser)
-    parser.add_argument("--upload", metavar="URL", help="write the accepted calibration to the vehicle at URL")
+    parser.add_argument("--upload", metavar="URL", help="write the accepted calibration to the vehicle at URL "
+                                                        "(with --flight: once it is disarmed)")
     parser.add_argument("--baud", type=int, help="serial baud rate for --upload")
     add_signing_argument(parser, "with --upload: ")
     parser.add_argument("--yes", action="store_true", help="with --upload: write without asking")
     add_heavy_arguments(parser)
     parser.add_argument("--flight", action="store_true",
-                        help="calibrate from a flight log: roll, pitch, GPS position (IGRF field) and "
-                             "battery current give the offsets, matrix and motor compensation")
+                        help="calibrate from a flight log: roll, pitch, the gyros, GPS position (IGRF field) "
+                             "and battery current give the offsets, matrix and motor compensation")
     add_export_arguments(parser)
 
 
@@ -62,8 +65,16 @@ def run(args: argparse.Namespace) -> int:
     export_param, export_qgc = export_paths(args)
     config = session_config(args)
 
+    flight_entry: dict = {}
+
+    def judge_flight(session: object, recording: object) -> None:  # instead of the tumble fit
+        from gcs_magcal.session.flight import calibrate_flight
+
+        flight_entry.update(calibrate_flight(session, recording))
+
     with reading_progress(args.file) as progress:
-        session, recording = replay(args.file, config=config, progress=progress, params_file=args.params)
+        session, recording = replay(args.file, config=config, progress=progress, params_file=args.params,
+                                    final_judge=judge_flight if args.flight else None)
     extra = {"source": str(recording.path), "format": recording.kind, "recording": recording.describe()}
     if recording.damaged:
         print(f"{args.file.name}: {recording.damaged} damaged stretch{'es' if recording.damaged != 1 else ''} "
@@ -76,9 +87,7 @@ def run(args: argparse.Namespace) -> int:
             print(fit_width(f"  try: {failure.hint}"), file=sys.stderr)
         return int(failure.exit_code) if failure and failure.exit_code else int(ExitCode.INPUT)
     if args.flight:
-        from gcs_magcal.session.flight import calibrate_flight
-
-        extra["flight"] = calibrate_flight(session, recording)
+        extra["flight"] = flight_entry
     elif _is_flight_log(session, recording):
         extra["flight_log"] = True
         print(fit_width("note: this is a flight log; --flight calibrates from it"), file=out)

@@ -57,7 +57,7 @@ from numpy.typing import ArrayLike, NDArray
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.fit import quality, select
 from gcs_magcal.fit.errors import FitError, InsufficientCoverageError, NotPositiveDefiniteError, TooFewSamplesError
-from gcs_magcal.fit.ml import shape_matrix
+from gcs_magcal.fit.ml import damped_step, shape_matrix
 from gcs_magcal.fit.result import FitResult
 from gcs_magcal.fit.robust import MAX_ROUNDS, inlier_mask
 
@@ -69,7 +69,8 @@ _MEASURED_RATIO = 0.5
 #: Levenberg–Marquardt iterates on at most this many samples, then takes one Gauss–Newton step on all
 _SUBSAMPLE = 10_000
 _MAX_ITER = 50
-_TOL = 1e-10
+#: LM stops when an iteration lowers the cost by less than this fraction (about 1 % of a σ in θ)
+_TOL = 1e-9
 #: reweighting rounds at least (σ per sample depends on θ through A's gain)
 _MIN_ROUNDS = 3
 _MIN_SAMPLES = {"offset": 10, "diagonal": 16, "full": 24}
@@ -210,7 +211,7 @@ class _Data:
     def heading(self) -> bool:
         return self.seg is not None
 
-    def take(self, idx: NDArray[Any]) -> _Data:
+    def take(self, idx: NDArray[Any] | slice) -> _Data:
         def cols(a: NDArray | None) -> NDArray | None:
             return None if a is None else np.ascontiguousarray(a[..., idx])
 
@@ -261,10 +262,10 @@ class _Problem:
         b, a, k, inc = self.unpack(theta)
         xt, gt, t = d.x, d.g, d.t
         v = xt - b[:, None] - k[:, None] * t
-        c = a @ v
+        c = _mat(a, v)
         nc = np.sqrt(np.einsum("in,in->n", c, c))
         u_n = c / nc
-        au_n, au_v = a @ u_n, a @ gt  # A symmetric: ∂(uᵀ A v)/∂b = −A u
+        au_n, au_v = _mat(a, u_n), _mat(a, gt)  # A symmetric: ∂(uᵀ A v)/∂b = −A u
         w_n = 1.0 / (np.sqrt(np.einsum("in,in->n", au_n, au_n)) * sigma[0])
         w_v = 1.0 / (np.sqrt(np.einsum("in,in->n", au_v, au_v)) * sigma[1])
         n = d.n
@@ -277,7 +278,7 @@ class _Problem:
             beta = float(theta[-2])
             r[-2] = beta / _GYRO_BIAS_PRIOR
             p_h, e_h, starts = _heading_axes(c, d, beta)
-            au_h = a @ p_h
+            au_h = _mat(a, p_h)
             w_h = 1.0 / (np.sqrt(np.einsum("in,in->n", au_h, au_h)) * sigma[2])
             r[2 * n:3 * n] = np.einsum("in,in->n", c, p_h) * w_h
         if not jacobian:
@@ -287,10 +288,11 @@ class _Problem:
         # ∂g = q̂ᵀ dA ĝ. Without ∂g a flight's flat valley (offset z, A's scale, inclination) pulls
         # the solution towards a smaller A.
         q_n = au_n * (w_n * sigma[0])
-        p_n = (a @ q_n - u_n * np.einsum("in,in->n", u_n, a @ q_n)) / nc
+        aq_n = _mat(a, q_n)
+        p_n = (aq_n - u_n * np.einsum("in,in->n", u_n, aq_n)) / nc
         q_v = au_v * (w_v * sigma[1])
         d_n, d_v = r[:n] * (w_n * sigma[0]), r[n:2 * n] * (w_v * sigma[1])  # d/g
-        ap_n = a @ p_n
+        ap_n = _mat(a, p_n)
         jac = np.zeros((self.n_params, len(r)))
         ns = self.basis.shape[1]
         jac[:3, :n] = -au_n * w_n + d_n * ap_n
@@ -322,7 +324,7 @@ class _Problem:
         ψ_s (that of the vertical equation with ĝ → p̂; ∂r/∂β = h τ) and h_i = c · ê_i =
         ∂r_h,i/∂ψ_s. Then d = w r: ∂d = w ∂r − d ∂g/g, g = |A p̂|, ∂g = q̂ᵀ dA p̂."""
         ns = self.basis.shape[1]
-        au_h = a @ p_h
+        au_h = _mat(a, p_h)
         sym = _sym(p_h, v)
         parts = [-au_h, sym if ns == 6 else self.basis.T @ sym]
         h = np.einsum("in,in->n", c, e_h)
@@ -363,6 +365,33 @@ def _heading_axes(c: NDArray[np.float64], d: _Data, beta: float) -> tuple[NDArra
     return sp * d.f + cp * d.y, cp * d.f - sp * d.y, starts
 
 
+def _mat(a: NDArray[np.float64], x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """a (3, 3) times columns x (3, N), without BLAS: for a 3-row product OpenBLAS's threads cost
+    more than they save (on a loaded 2-core machine they busy-wait: 10× the CPU of one thread)."""
+    return np.einsum("ij,jn->in", a, x)
+
+
+#: columns per block of :func:`_gram`: 17 × 17 × 512 is below OpenBLAS's threading threshold
+_GRAM_BLOCK = 512
+
+
+def _gram(j: NDArray[np.float64], r: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(J Jᵀ, J r) summed over blocks of columns, each small enough for OpenBLAS to run on the
+    calling thread (see :func:`_mat`; the same sums, a tenth of the CPU on a shared machine)."""
+    info = np.zeros((j.shape[0], j.shape[0]))
+    grad = np.zeros(j.shape[0])
+    for start in range(0, j.shape[1], _GRAM_BLOCK):
+        block = j[:, start:start + _GRAM_BLOCK]
+        info += block @ block.T
+        grad += block @ r[start:start + _GRAM_BLOCK]
+    return info, grad
+
+
+def _ss(r: NDArray[np.float64]) -> float:
+    """rᵀr without BLAS (a threaded dot on long vectors, :func:`_mat`)."""
+    return float(np.einsum("i,i->", r, r))
+
+
 def _sym(a: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
     """aᵀ E_jk c per sample for the six symmetric unit matrices (xx, yy, zz, xy, xz, yz): (6, N)."""
     out = np.empty((6, a.shape[1]))
@@ -377,22 +406,16 @@ def _solve(p: _Problem, theta: NDArray[np.float64], d: _Data, sigma: tuple[Any, 
            max_iter: int) -> tuple[NDArray[np.float64], int]:
     """Levenberg–Marquardt with the σ held; returns θ and the iterations."""
     r, j = p.system(theta, d, sigma)
-    cost = float(r @ r)
+    cost = _ss(r)
     lam = 1e-4
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007 - reported
-        info = j @ j.T
-        grad = j @ r
+        info, grad = _gram(j, r)
         improved = False
         while lam < 1e8:
-            try:
-                step = np.linalg.solve(info + lam * np.diag(np.diag(info) + 1e-12), -grad)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            new = theta + step
+            new = theta + damped_step(info, grad, lam)
             r_new, _ = p.system(new, d, sigma, jacobian=False)
-            cost_new = float(r_new @ r_new)
+            cost_new = _ss(r_new)
             if np.isfinite(cost_new) and cost_new <= cost:
                 improved = True
                 break
@@ -401,10 +424,10 @@ def _solve(p: _Problem, theta: NDArray[np.float64], d: _Data, sigma: tuple[Any, 
             break
         converged = cost - cost_new <= _TOL * cost
         theta, cost = new, cost_new
+        if converged:  # the caller needs no Jacobian at θ
+            break
         r, j = p.system(theta, d, sigma)
         lam = max(lam / 10.0, 1e-12)
-        if converged:
-            break
     return theta, it
 
 
@@ -421,7 +444,8 @@ def _linear_start(x: NDArray, g: NDArray, t: NDArray | None, h_ut: float, b_down
     m[n:, :n_bk] = np.hstack(cols_s) / (2 * h_ut)
     m[n:, n_bk:] = np.column_stack(extra) / (2 * h_ut)
     rhs = np.r_[np.einsum("ij,ij->i", g, x) - b_down, (np.einsum("ij,ij->i", x, x) - h_ut**2) / (2 * h_ut)]
-    sol = np.linalg.lstsq(m.T @ m, m.T @ rhs, rcond=None)[0]  # normal equations: N can be large
+    mtm, mtr = _gram(np.ascontiguousarray(m.T), rhs)
+    sol = np.linalg.lstsq(mtm, mtr, rcond=None)[0]  # normal equations: N can be large
     return sol[:n_bk]
 
 
@@ -553,7 +577,7 @@ def _data(x: NDArray, g: NDArray, t: NDArray | None, psi: NDArray | None, times:
     tt = np.zeros(len(x)) if t is None else t
     if psi is None:
         return _Data(np.ascontiguousarray(x.T), gt, tt)
-    f = forward[:, None] - (forward @ gt) * gt
+    f = forward[:, None] - np.einsum("i,in->n", forward, gt) * gt
     f /= np.sqrt(np.einsum("in,in->n", f, f))
     y = np.cross(gt, f, axis=0)
     assert times is not None
@@ -590,14 +614,13 @@ def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool) 
         full_mask = _inliers(res) if robust else np.ones(n, dtype=bool)
     sigma = _masked(_sigma_of(res, noise_std, data), full_mask)
     dm = data.take(full_mask)
-    r, j = p.system(theta, dm, sigma)
-    info = j @ j.T
+    info, grad, cost, norm_ss = _normal_equations(p, theta, dm, sigma)
     cov = np.linalg.pinv(info)
     if len(work) < n:
-        step = -cov @ (j @ r)
+        step = -cov @ grad
         r_new, _ = p.system(theta + step, dm, sigma, jacobian=False)
-        if float(r_new @ r_new) <= float(r @ r):
-            theta, r = theta + step, r_new
+        if _ss(r_new) <= cost:
+            theta, norm_ss = theta + step, _ss(r_new[:dm.n])
             it_total += 1
     mask = full_mask
     _b, a, _k, _inc = p.unpack(theta)
@@ -605,8 +628,41 @@ def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool) 
         raise NotPositiveDefiniteError("the fitted matrix is not positive definite", _COVERAGE_HINT)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     worst = max(float(std[:3].max()) / p.h_ut, float(std[3:3 + ns].max()))
-    sn_raw = float(np.sqrt(np.mean((r[:dm.n] * sigma[0]) ** 2)))  # the norm's rows, back in raw units
+    sn_raw = float(np.sqrt(norm_ss / dm.n)) * float(sigma[0][0])  # the norm's rows, back in raw units
     return _Cand(p, theta, cov, mask, sn_raw if noise_std is None else noise_std, worst, it_total)
+
+
+#: the normal equations of the final step are summed over chunks of about this many samples
+_CHUNK = 16_384
+
+
+def _normal_equations(p: _Problem, theta: NDArray, d: _Data, sigma: tuple[NDArray, ...]
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
+    """(JJᵀ, J r, rᵀr, the norm rows' rᵀr) of the whitened system, summed over chunks of samples
+    (whole segments: the heading's projection couples a segment's samples), the priors once.
+    The Jacobian of every sample at once would be ~150 MB for a 2-hour flight."""
+    n = d.n
+    cuts = np.arange(0, n, _CHUNK)
+    if d.heading:
+        starts = d.segment_starts()
+        cuts = np.unique(starts[np.minimum(np.searchsorted(starts, cuts), len(starts) - 1)])
+    cuts = np.r_[cuts, n]
+    priors = 2 if d.heading else 1
+    info, grad = np.zeros((p.n_params, p.n_params)), np.zeros(p.n_params)
+    cost = norm_ss = 0.0
+    for k in range(len(cuts) - 1):
+        part = slice(int(cuts[k]), int(cuts[k + 1]))
+        chunk = d.take(part)
+        r, j = p.system(theta, chunk, tuple(s[part] for s in sigma))
+        assert j is not None
+        if k:
+            r, j = r[:-priors], j[:, :-priors]
+        block_info, block_grad = _gram(j, r)
+        info += block_info
+        grad += block_grad
+        cost += _ss(r)
+        norm_ss += _ss(r[:chunk.n])
+    return info, grad, cost, norm_ss
 
 
 def _masked(sigma: tuple[NDArray, ...], mask: NDArray[np.bool_]) -> tuple[NDArray, ...]:
@@ -674,7 +730,7 @@ def _result(c: _Cand, x_all: NDArray, idx: NDArray, t: NDArray | None, motor_kin
     mask_all[idx[c.mask]] = True
     t_used = np.zeros(int(c.mask.sum())) if t is None else t[c.mask]
     t_mean = float(np.mean(t_used)) if len(t_used) else 0.0
-    y = (x_all[mask_all] - b - np.outer(t_used, k)) @ a.T
+    y = np.einsum("ij,nj->ni", a, x_all[mask_all] - b - np.outer(t_used, k))
     mag = np.linalg.norm(y, axis=1) - h_ut
     inc_deg = math.degrees(inc)
     heading = quality.heading_error_deg(cal, cov12, inc_deg, motor_input=t_mean)

@@ -65,8 +65,8 @@ def shape_matrix(w: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.array([[w[0], w[3], w[4]], [w[3], w[1], w[5]], [w[4], w[5], w[2]]])
 
 
-def residuals_and_jacobian(xt: NDArray[np.float64], b: NDArray[np.float64],
-                           w: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def residuals_and_jacobian(xt: NDArray[np.float64], b: NDArray[np.float64], w: NDArray[np.float64],
+                           rows: tuple | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Approximate orthogonal distances d = f/g (N,) and their exact derivatives ∂d/∂(b, w) (9, N).
 
     ``xt`` is the samples transposed, (3, N) contiguous (component rows: every product below is
@@ -74,29 +74,43 @@ def residuals_and_jacobian(xt: NDArray[np.float64], b: NDArray[np.float64],
     v = x − b, y = Wv, ŷ = y/|y|, q = Wŷ, g = |q|, p = (I − ŷŷᵀ) W q̂ / |y|:
     ∂f = −qᵀdb + ŷᵀ dW v,  ∂g = −(Wp)ᵀdb + q̂ᵀ dW ŷ + pᵀ dW v,  ∂d = ∂f/g − f ∂g/g².
     Dropping ∂g would shift the fixed point by σ²/r (the mean residual would not be zero).
+    ``rows``: :func:`_distances_rows` at the same (b, w), if already computed (a trial step taken).
     """
     w_mat = shape_matrix(w)
-    d, v, yh, inv_ny, q, inv_g = _distances_rows(xt, b, w_mat)
+    d, v, yh, inv_ny, q, inv_g = _distances_rows(xt, b, w_mat) if rows is None else rows
+    # in place where a value is not needed again: a fit on many samples is bound by memory traffic
     qh = q * inv_g
     wq = w_mat @ qh
-    p = (wq - yh * _column_dot(yh, wq)) * inv_ny
+    wq -= yh * _column_dot(yh, wq)
+    p = np.multiply(wq, inv_ny, out=wq)
     ds = d * inv_g
     jac = np.empty((9, len(d)))
-    np.subtract((w_mat @ p) * ds, qh, out=jac[:3])
+    wp = w_mat @ p
+    wp *= ds
+    np.subtract(wp, qh, out=jac[:3])
     # ∂d/∂W_jk = (ŷᵀE v − d (q̂ᵀE ŷ + pᵀE v))/g = αᵀE v − βᵀE ŷ with α = (ŷ − d p)/g, β = d q̂/g
     # (E ↦ aᵀE c is bilinear): two products per entry instead of three; aᵀE_jj c = a_j c_j and
     # aᵀE_jk c = a_j c_k + a_k c_j for the off-diagonal entries (w = [W11, W22, W33, W12, W13, W23])
-    alpha = yh * inv_g - p * ds
-    beta = qh * ds
-    np.subtract(alpha * v, beta * yh, out=jac[3:6])
-    j, k = [0, 0, 1], [1, 2, 2]
-    jac[6:] = alpha[j] * v[k] + alpha[k] * v[j] - beta[j] * yh[k] - beta[k] * yh[j]
+    alpha = yh * inv_g
+    alpha -= np.multiply(p, ds, out=p)
+    beta = np.multiply(qh, ds, out=qh)
+    np.multiply(alpha, v, out=jac[3:6])
+    jac[3:6] -= beta * yh
+    for row, (j, k) in enumerate(((0, 1), (0, 2), (1, 2)), start=6):
+        out = jac[row]
+        np.multiply(alpha[j], v[k], out=out)
+        out += alpha[k] * v[j]
+        out -= beta[j] * yh[k]
+        out -= beta[k] * yh[j]
     return d, jac
 
 
 def _column_dot(a: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
     """aᵢ · cᵢ for each column of two (3, N) blocks."""
-    return a[0] * c[0] + a[1] * c[1] + a[2] * c[2]
+    out = a[0] * c[0]
+    out += a[1] * c[1]
+    out += a[2] * c[2]
+    return out
 
 
 def _distances_rows(xt: NDArray[np.float64], b: NDArray[np.float64], w_mat: NDArray[np.float64]) -> tuple:
@@ -105,10 +119,12 @@ def _distances_rows(xt: NDArray[np.float64], b: NDArray[np.float64], w_mat: NDAr
     y = w_mat @ v
     ny = np.sqrt(_column_dot(y, y))
     inv_ny = 1.0 / ny
-    yh = y * inv_ny
+    yh = np.multiply(y, inv_ny, out=y)
     q = w_mat @ yh
-    inv_g = 1.0 / np.sqrt(_column_dot(q, q))
-    return (ny - 1.0) * inv_g, v, yh, inv_ny, q, inv_g
+    inv_g = np.sqrt(_column_dot(q, q))
+    np.divide(1.0, inv_g, out=inv_g)
+    ny -= 1.0
+    return np.multiply(ny, inv_g, out=ny), v, yh, inv_ny, q, inv_g
 
 
 def distances(x: NDArray[np.float64], e: Ellipsoid) -> NDArray[np.float64]:
@@ -124,6 +140,7 @@ class MLFit:
     lift: NDArray[np.float64]  # (9, n) ∂(b, w)/∂(b, φ)
     residuals: NDArray[np.float64]  # (N,) d at the solution
     iterations: int
+    information: NDArray[np.float64] | None = None  # J Jᵀ (n, n), when refine computed it
 
 
 def _logdet_gradient(w_mat: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -163,23 +180,26 @@ def _shape_and_lift(phi: NDArray[np.float64], model: ShapeModel) -> tuple[NDArra
     return c * w_hat, lift
 
 
-def _system(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel
+def _system(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel,
+            rows: tuple | None = None
             ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Residuals d, Jacobian (n, N) in the model's parameters, the shape vector w, and the lift to (b, w)."""
     w, lift = _shape_and_lift(phi, model)
-    d, jac = residuals_and_jacobian(xt, b, w)
+    d, jac = residuals_and_jacobian(xt, b, w, rows)
     return d, (jac if model.name == "full" and model.held_radius is None else lift.T @ jac), w, lift
 
 
 def _cost(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel
-          ) -> tuple[float, NDArray[np.float64]]:
-    """Σ d² and d at (b, φ): what a trial step is judged by (no Jacobian: most trials are not taken)."""
-    d = _distances_rows(xt, b, shape_matrix(_shape(phi, model)))[0]
-    return float(d @ d), d
+          ) -> tuple[float, tuple]:
+    """Σ d² at (b, φ) and :func:`_distances_rows` there (d first): what a trial step is judged by
+    (no Jacobian: most trials are not taken; a taken one reuses the rows)."""
+    rows = _distances_rows(xt, b, shape_matrix(_shape(phi, model)))
+    return float(rows[0] @ rows[0]), rows
 
 
-def _damped_step(jtj: NDArray[np.float64], jtd: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
-    """The Levenberg–Marquardt step: (JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀd (Marquardt's scaling)."""
+def damped_step(jtj: NDArray[np.float64], jtd: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
+    """The Levenberg–Marquardt step: (JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀd (Marquardt's scaling; also
+    :mod:`~gcs_magcal.fit.aided`'s)."""
     damped = jtj + lam * np.diag(np.diag(jtj) + 1e-12)
     try:
         return np.linalg.solve(damped, -jtd)
@@ -196,14 +216,15 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
     cost = float(d @ d)
     lam = 1e-3
     it = 0
+    information = None  # J Jᵀ of the current J
     for it in range(1, max_iter + 1):  # noqa: B007 - reported as MLFit.iterations
-        jtj = j @ j.T
+        jtj = information = j @ j.T
         jtd = j @ d
         improved = False
         while lam < 1e8:
-            step = _damped_step(jtj, jtd, lam)
+            step = damped_step(jtj, jtd, lam)
             b_new, phi_new = b + step[:3], phi + step[3:]
-            cost_new, d_new = _cost(xt, b_new, phi_new, model)
+            cost_new, rows_new = _cost(xt, b_new, phi_new, model)
             if np.isfinite(cost_new) and cost_new <= cost:
                 improved = True
                 break
@@ -213,14 +234,16 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
         converged = cost - cost_new <= max(_TOL, _STAT_TOL / len(d)) * cost
         b, phi, cost = b_new, phi_new, cost_new
         if converged:  # the last step was negligible: its Jacobian is the one before it, to O(step)
-            d = d_new
+            d = rows_new[0]
             w, lift = _shape_and_lift(phi, model)
             break
-        d, j, w, lift = _system(xt, b, phi, model)
+        d, j, w, lift = _system(xt, b, phi, model, rows_new)
+        information = None
         lam = max(lam / 10.0, 1e-9)
-    return MLFit(Ellipsoid(b, shape_matrix(w)), model, j, lift, d, it)
+    return MLFit(Ellipsoid(b, shape_matrix(w)), model, j, lift, d, it, information)
 
 
 def covariance(fit: MLFit, noise_var: float) -> NDArray[np.float64]:
     """σ² (JᵀJ)⁻¹ for (b, w) (9 × 9); entries of parameters the model does not fit are zero."""
-    return fit.lift @ (noise_var * np.linalg.pinv(fit.jacobian @ fit.jacobian.T)) @ fit.lift.T
+    information = fit.information if fit.information is not None else fit.jacobian @ fit.jacobian.T
+    return fit.lift @ (noise_var * np.linalg.pinv(information)) @ fit.lift.T

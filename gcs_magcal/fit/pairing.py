@@ -63,20 +63,31 @@ def angle_at(series: Series, t: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def fit_with_lag(time_s: NDArray[np.float64], motor: Series, fit_at: Callable[[NDArray, NDArray], tuple[float, object]],
-                 lags_s: tuple[float, ...] = LAGS_S) -> tuple[float, object]:
+                 lags_s: tuple[float, ...] = LAGS_S,
+                 score_at: Callable[[NDArray, NDArray], float] | None = None) -> tuple[float, object]:
     """(best lag, its fit): ``fit_at(indices, motor_input)`` returns (norm scatter, fit) for the
-    samples ``indices`` with the motor input interpolated at their time minus the lag."""
+    samples ``indices`` with the motor input interpolated at their time minus the lag;
+    ``score_at`` (default: ``fit_at``'s scatter) scores a lag in the search, which may be a
+    cheaper fit. The scatter is smooth in the lag: every other lag of the grid is scored, then
+    the two beside the best."""
     step = max(1, len(time_s) // _LAG_SAMPLES)
     sub = np.arange(0, len(time_s), step)
-    scores = []
-    for lag in lags_s:
-        try:
-            scores.append(fit_at(sub, motor.at(time_s[sub] - lag))[0])
-        except FitError:  # refused at this lag
-            scores.append(np.inf)
-    best = float(lags_s[int(np.argmin(scores))])
+    scores: dict[int, float] = {}
+
+    def score(i: int) -> float:
+        if i not in scores:
+            motor_input = motor.at(time_s[sub] - lags_s[i])
+            try:
+                scores[i] = score_at(sub, motor_input) if score_at is not None else fit_at(sub, motor_input)[0]
+            except FitError:  # refused at this lag
+                scores[i] = np.inf
+        return scores[i]
+
+    coarse = min(range(0, len(lags_s), 2), key=score)
+    best = min((i for i in (coarse - 1, coarse, coarse + 1) if 0 <= i < len(lags_s)), key=score)
+    lag = float(lags_s[best])
     full = np.arange(len(time_s))
-    return best, fit_at(full, motor.at(time_s - best))[1]
+    return lag, fit_at(full, motor.at(time_s - lag))[1]
 
 
 def gyro_heading(time_s: ArrayLike, body_rate_rad_s: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike) -> Series:

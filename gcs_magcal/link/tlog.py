@@ -372,7 +372,8 @@ def _x25_crc(rows: np.ndarray, lengths: np.ndarray, crc_extra: int) -> np.ndarra
         group = slice(None) if len(seen) == 1 else np.flatnonzero(lengths == length)
         block = rows[group, :length]
         half = length // 2
-        words = block[:, :2 * half].copy().view("<u2").T.copy()  # word k of every frame in one contiguous row
+        # word k of every frame in one contiguous row
+        words = np.ascontiguousarray(block[:, :2 * half]).view("<u2").T.copy()
         crc = np.full(len(block), 0xFFFF, np.uint16)
         for k in range(half):
             crc = table.take(crc ^ words[k])
@@ -433,22 +434,28 @@ def decode_frames(buf: np.ndarray, windows: np.ndarray, starts: np.ndarray, msg_
     # every record whole in one gather: 8 timestamp bytes, header, payload, CRC
     width = 8 + max(int(end.max()) + 2 if len(end) else 0, 10 + size)
     rec = windows[starts - 8, :width]
-    row = np.arange(len(rec))
-    stored = rec[row, 8 + end].astype(np.uint16) | (rec[row, 9 + end].astype(np.uint16) << 8)
+    uniform = len(end) > 0 and bool(v2.all()) and end.min() == end.max()  # the usual case: one frame layout
+    if uniform:
+        stored = rec[:, 8 + end[0]].astype(np.uint16) | (rec[:, 9 + end[0]].astype(np.uint16) << 8)
+    else:
+        row = np.arange(len(rec))
+        stored = rec[row, 8 + end].astype(np.uint16) | (rec[row, 9 + end].astype(np.uint16) << 8)
     # CRC over bytes 1 … header+payload−1 of the frame, then crc_extra
     good = _x25_crc(rec[:, 9:], end - 1, msg_class.crc_extra) == stored
     if not good.all():
         rec, starts, v2, p = rec[good], starts[good], v2[good], p[good]
-    if v2.all():
+    all_v2 = uniform or bool(v2.all())
+    if all_v2:
         payload = rec[:, 18:18 + size].copy()
     else:  # MAVLink 1 and 2 headers differ in length
         payload = np.where(v2[:, None], rec[:, 18:18 + size], rec[:, 14:14 + size])
-    for short in np.flatnonzero(np.bincount(p[p < size]) if (p < size).any() else []).tolist():
-        payload[p == short, short:] = 0  # MAVLink 2 trimmed trailing zeros: put them back
+    if not uniform or p[:1].sum() < size:
+        for short in np.flatnonzero(np.bincount(p[p < size]) if (p < size).any() else []).tolist():
+            payload[p == short, short:] = 0  # MAVLink 2 trimmed trailing zeros: put them back
     records = payload.view(dtype).reshape(-1)
     cols = {"t_us": rec[:, :8].copy().view(">u8").reshape(-1).astype(np.uint64),
-            "sysid": np.where(v2, rec[:, 13], rec[:, 11]),
-            "compid": np.where(v2, rec[:, 14], rec[:, 12]),
+            "sysid": rec[:, 13] if all_v2 else np.where(v2, rec[:, 13], rec[:, 11]),
+            "compid": rec[:, 14] if all_v2 else np.where(v2, rec[:, 14], rec[:, 12]),
             "offset": starts + base}
     for field in dtype.names:
         cols[field] = records[field]  # views of the payload copy: no second copy

@@ -303,13 +303,64 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
                      params_in_log=len(in_log), initial_params=dict(initial_params), damaged=messages.damaged)
 
 
+class _Unapply:
+    """``firmware.unapply`` of one row, from maps computed once per compass and parameter set:
+    ``raw = L·streamed + c + K·term`` (µT; ``term`` the row's logged motor term, mG). Exact up to
+    rounding: both firmware models are affine in the field and add the motor term linearly
+    (see ``MagDecoder.motor_matters``), so L, c and K come from the firmware's own un-apply at a
+    zero and at unit terms. A row without a motor column is un-applied under its motor state
+    (from current / throttle), one map per state met. ``forget()`` on a parameter change."""
+
+    _MAX_MAPS = 4096  # a long flight's currents and throttles without end
+
+    def __init__(self, firmware: Any, params: Mapping[str, float]) -> None:
+        self.firmware, self.params = firmware, params
+        self._maps: dict[tuple[int, Any], tuple[np.ndarray, np.ndarray, np.ndarray | None] | str] = {}
+
+    def forget(self) -> None:
+        self._maps.clear()
+
+    def __call__(self, streamed_ut: np.ndarray, instance: int, motor_mg: np.ndarray | None,
+                 motor: Any) -> tuple[np.ndarray, bool, str | None]:
+        """(raw µT, known, why not)."""
+        from gcs_magcal.firmware.decoder import apply_affine
+
+        key = (instance, None if motor_mg is not None else motor)
+        found = self._maps.get(key)
+        if found is None:
+            if len(self._maps) >= self._MAX_MAPS:
+                self._maps.clear()
+            found = self._maps[key] = self._map(instance, motor_mg is not None, motor)
+        if isinstance(found, str):
+            return streamed_ut, False, found
+        L, c, K = found
+        raw = apply_affine((L, c), streamed_ut.reshape(1, 3))[0]
+        if K is not None:
+            raw = raw + apply_affine((K, np.zeros(3)), motor_mg.reshape(1, 3))[0]
+        return raw, True, None
+
+    def _map(self, instance: int, logged: bool, motor: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | str:
+        from gcs_magcal.firmware.base import FirmwareError, MotorState
+
+        try:
+            if not logged:
+                return (*self.firmware.unapply_affine(self.params, instance, motor=motor), None)
+            L, c = self.firmware.unapply_affine(self.params, instance, motor=MotorState(logged_term_mg=(0.0, 0.0, 0.0)))
+            unit_terms = [self.firmware.unapply(np.zeros(3), self.params, instance,
+                                                motor=MotorState(logged_term_mg=tuple(e))) for e in np.eye(3)]
+            return L, c, np.stack(unit_terms, axis=1) - c[:, None]
+        except (FirmwareError, ValueError, np.linalg.LinAlgError) as err:
+            return str(err)
+
+
 def events(recording: Recording, *, progress: Callable[[float], None] | None = None) -> Iterator[Any]:
     """Events of a DataFlash log: PARM → ParamEvent, MAG* → SampleEvent, GPS → position, ATT → attitude."""
     from gcs_magcal.attitude import q_from_euler
-    from gcs_magcal.firmware.base import FirmwareError, MotorState, Sample
+    from gcs_magcal.firmware.base import MotorState, Sample
 
     firmware = recording.decoder_firmware()
     params: dict[str, float] = dict(recording.initial_params)
+    unapply = _Unapply(firmware, params)
     throttle: float | None = None
     current_a: float | None = None
     messages = DataFlashMessages(recording.path, REPLAY_KINDS)
@@ -320,7 +371,9 @@ def events(recording: Recording, *, progress: Callable[[float], None] | None = N
         if kind == "PARM":
             parameter = _parameter(msg)
             if parameter is not None:
-                params[parameter[0]] = parameter[1]
+                if params.get(parameter[0]) != parameter[1]:
+                    params[parameter[0]] = parameter[1]
+                    unapply.forget()
                 yield ev.ParamEvent(*parameter)
         elif kind == "GPS":
             lat, lon, alt, status = (_number(msg, c) for c in ("Lat", "Lng", "Alt", "Status"))
@@ -347,13 +400,8 @@ def events(recording: Recording, *, progress: Callable[[float], None] | None = N
             motor_mg = _motor_term_mg(msg)
             # the row's own motor column is the exact term; the firmware model puts it before M
             # (before 4.0) or after it; without one, the term from current / throttle
-            motor = (MotorState(throttle=throttle, current_a=current_a) if motor_mg is None
-                     else MotorState(logged_term_mg=tuple(motor_mg.tolist())))
-            try:
-                raw = firmware.unapply(streamed, params, instance, motor=motor)
-                known, reason = True, None
-            except (FirmwareError, ValueError, np.linalg.LinAlgError) as err:
-                raw, known, reason = streamed, False, str(err)
+            motor = MotorState(throttle=throttle, current_a=current_a) if motor_mg is None else None
+            raw, known, reason = unapply(streamed, instance, motor_mg, motor)
             yield ev.SampleEvent(Sample(time_us, instance, np.asarray(raw, dtype=float), streamed, known, reason))
     if progress is not None:
         progress(1.0)

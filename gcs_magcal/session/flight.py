@@ -162,7 +162,7 @@ def _dataflash_state(path: Any) -> VehicleState:
     from gcs_magcal.session.dataflash_reader import DataFlashMessages, _number, _time_us
 
     current, throttle, height, gps, gyro = [], [], [], [], []
-    for msg in DataFlashMessages(path):
+    for msg in DataFlashMessages(path, ("BAT", "CTUN", "POS", "GPS", "IMU")):  # only these rows decoded
         kind = msg.get_type()
         if kind not in ("BAT", "CTUN", "POS", "GPS", "IMU"):
             continue
@@ -291,7 +291,7 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     q, fresh_attitude = pair_attitudes(t * 1e6, att_t * 1e6, att_q)  # the rotation check's pairing
     rot = q_to_matrices(np.where(fresh_attitude[:, None], q, [1.0, 0, 0, 0]))
     to_fit = body_to_fit_frame(session.firmware, session.params, instance)
-    down = rot[:, 2, :] @ to_fit.T  # Rᵀ e_down
+    down = np.einsum("ij,nj->ni", to_fit, rot[:, 2, :])  # Rᵀ e_down (einsum: no BLAS threads for 3 columns)
     motor = None if kind is None else (state.current_a if kind == "current" else state.throttle)
     height = state.height_m
     mask, counts = flight_mask(
@@ -310,7 +310,9 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
                          hint="--flight needs a flight: above 3 m, turning slower than 30°/s; for a "
                               "calibration on the ground use replay without --flight")
     raw_m, down_m, t_m = raw[mask], down[mask], t[mask]
-    heading = None if state.body_rate is None else _gyro_heading_at(state.body_rate, att_t, att_q, t_m)
+    # the gyros' heading, on one boot clock only (a log across a reboot repeats its times)
+    heading = None if state.body_rate is None or np.any(np.diff(t_m) <= 0) else \
+        _gyro_heading_at(state.body_rate, att_t, att_q, t_m)
     yaw_m = np.arctan2(rot[mask, 1, 0], rot[mask, 0, 0])  # for the advice only, never the fit
     roll_m = np.arctan2(rot[mask, 2, 1], rot[mask, 2, 2])
     ned = np.asarray(session.field_ned_ut, dtype=float)
@@ -321,10 +323,14 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
                         time_s=None if heading is None else t_m[idx], forward_axis=to_fit[:, 0])
         return res.noise_std, res
 
+    def score_at(idx: NDArray[np.int64], motor_input: NDArray[np.float64]) -> float:
+        # the norm's scatter needs no heading: the lag search fits without it (half the work)
+        return fit_aided(raw_m[idx], down_m[idx], ned, motor_input, motor_kind=kind or "current").noise_std
+
     if motor is None:
         lag, result, motor_input = 0.0, fit_at(np.arange(len(t_m)), None)[1], None
     else:
-        lag, result = fit_with_lag(t_m, motor, fit_at)
+        lag, result = fit_with_lag(t_m, motor, fit_at, score_at=score_at)
         motor_input = motor.at(t_m - lag)
     advice = flight_missing(yaw_m, roll_m, result.motor_vector is not None, kind)
     return FlightFit(result, lag, raw_m, motor_input, counts, t_m, advice)
@@ -359,8 +365,7 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
         result = ff.result
         cal = result.calibration
         coverage = CoverageMap(cal)
-        for r in ff.raw_without_motor[result.inliers]:
-            coverage.add(r)
+        coverage.extend(ff.raw_without_motor[result.inliers])
         outcome = CompassOutcome(index, track.device_id, ff.raw_without_motor, coverage.fraction,
                                  received=track.n_samples)
         outcomes.append(outcome)

@@ -10,8 +10,9 @@ for (connect, read parameters, ask the pilot, upload, verify) and reports back w
 
 Every compass is tracked in parallel (:class:`CompassTrack`): its accepted raw samples, its
 coverage map (which also thins the samples the fitter sees, for even weight over the sphere,
-ArduPilot's ``accept_sample`` rule), a live fit refreshed once a second of *vehicle* time, and
-the coach's advice. Collection ends when the coach says every selected compass is done, when
+ArduPilot's ``accept_sample`` rule), a live fit refreshed when the samples bring something new
+(at most once a second of *vehicle* time: :meth:`CalibrationSession._fit_due`), and the coach's
+advice, every second. Collection ends when the coach says every selected compass is done, when
 the pilot stops it, or when the recording ends; the final fit, the gate and the parameter plan
 are then computed on entering FIT.
 """
@@ -19,6 +20,7 @@ are then computed on entering FIT.
 from __future__ import annotations
 
 import contextlib
+import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -526,9 +528,9 @@ class CalibrationSession:
         reason = None
         if not sample.calibration_known:
             reason = "calibration in force unknown"
-        elif not np.all(np.isfinite(raw)):
+        elif not all(map(math.isfinite, raw.tolist())):  # plain floats: this runs for every live sample
             reason = "not finite"
-        elif np.any(np.abs(np.asarray(sample.streamed_ut, dtype=float)) >= _SATURATION_UT):
+        elif any(abs(v) >= _SATURATION_UT for v in np.asarray(sample.streamed_ut, dtype=float).reshape(3).tolist()):
             reason = "saturated"
         elif track.last_time_us is not None and int(sample.time_us) == track.last_time_us:
             reason = "duplicate"
@@ -802,10 +804,15 @@ class CalibrationSession:
         directions), a quarter more samples in all (the variance falls as 1/N), a new coverage
         map (a mount change), expected field, or calibration in force (heavy mode). Samples
         piling up in directions already seen move the fit by less than its own uncertainty:
-        refitting on them every second was most of a live session's CPU."""
+        refitting on them every second was most of a live session's CPU. Once the coach waits on
+        the fit alone (the coverage is there; its predicted heading error or its residual has not
+        settled), every new sample counts again."""
         last = track.fit_basis
         if last is None or basis[0] != last[0] or basis[4:] != last[4:]:
             return True
+        if basis[2] != last[2] and track.advice is not None and not track.advice.done and all(
+                r.startswith(("heading", "residual")) for r in track.advice.reasons_not_done):
+            return True  # the coach waits on the fit alone (its uncertainty, its residual settling)
         return basis[1] >= 1.1 * last[1] or basis[2] >= 1.25 * last[2] or basis[3] > track.fit_lit_high
 
     def _live_fit(self, track: CompassTrack) -> None:

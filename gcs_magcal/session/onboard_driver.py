@@ -18,6 +18,12 @@ cancel (the second, TEMPORARILY_REJECTED ACK is ignored, ``command_long`` return
 PX4 saves its own result when it says ``[cal] calibration done``; accepting it sends nothing, and
 declining it writes the values from before the run back. PX4 needs no reboot for CAL_MAG changes.
 
+While it runs, the coach and the views follow the autopilot's own progress (:meth:`OnboardDriver.overlay`):
+on ArduPilot the MAG_CAL_PROGRESS completion mask per compass (:func:`onboard_mask`, the same
+80-section grid as ours) replaces our coverage map and the coach aims at the sections it lacks;
+on PX4 its ``[cal]`` side prompts become the instruction (:func:`px4_advice`). The session ends
+collection when the onboard calibrator ends (``CalibrationSession._on_onboard``).
+
 The pure parts (what to show, which result is the default, whether a reboot is needed) are
 functions of the session's :class:`~gcs_magcal.firmware.onboard.OnboardLog` and the report.
 """
@@ -324,8 +330,8 @@ class OnboardDriver:
             target = None if advice.target_direction is None else tuple(float(v) for v in advice.target_direction)
             name = c.label or f"compass {c.instance}"
             changes: dict[str, Any] = {"progress": advice.progress, "done": advice.done, "target_direction": target,
-                                       "label": f"{name} · PX4's sides" if self.autopilot == "px4" else
-                                       f"{name} · autopilot's map"}
+                                       "label": f"{name} · PX4 sides" if self.autopilot == "px4" else
+                                       f"{name} · onboard"}
             if self.autopilot != "px4":
                 mask = masks.get(c.instance, np.zeros(NUM_SECTIONS, dtype=bool))
                 changes["mask"] = tuple(bool(m) for m in mask)

@@ -45,6 +45,8 @@ _HASH_CHECK_INDEX = 65535  # PX4's _HASH_CHECK pseudo-parameter, outside the lis
 _MOTOR_TYPES = frozenset({"HEARTBEAT", "SYS_STATUS", "VFR_HUD"})
 _ATTITUDE_TYPES = frozenset({"ATTITUDE", "ATTITUDE_QUATERNION"})
 _MOTOR_TAIL = 16  # frames of a motor message decoded from the end when only its last state matters
+#: the stretch of the file read at once (memory stays bounded whatever the file's size)
+WINDOW_BYTES = 1 << 22
 
 
 def _msg_id(name: str) -> int:
@@ -143,7 +145,7 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
     instances: set[int] = set()
     bad = 0
     stats = WalkStats()
-    for window in walk_windows(buf, stats):
+    for window in walk_windows(buf, stats, WINDOW_BYTES):
         frames = _Frames(window)
         cols, n_bad = frames.bulk("PARAM_VALUE", target)
         bad += n_bad
@@ -482,7 +484,7 @@ def events(recording: Recording, *, progress: Callable[[float], None] | None = N
 
     buf = _buffer(recording.path)
     reader = _Reader(recording)
-    for window in walk_windows(buf, WalkStats()):
+    for window in walk_windows(buf, WalkStats(), WINDOW_BYTES):
         yield from reader.window_events(window)
         if progress is not None:
             progress(window.end / max(1, len(buf)))

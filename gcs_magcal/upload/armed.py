@@ -16,7 +16,8 @@ from gcs_magcal.errors import UploadError
 from gcs_magcal.link.base import is_autopilot_heartbeat
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
-ARMED_CHECK_TIMEOUT_S = 3.0  # three missed 1 Hz heartbeats: the link is lost, not just slow
+#: five 1 Hz heartbeats: a link losing 30 % of its frames loses all five 0.2 % of the time
+ARMED_CHECK_TIMEOUT_S = 5.0
 
 
 class VehicleArmedError(UploadError):
