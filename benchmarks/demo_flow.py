@@ -59,6 +59,8 @@ def one_run(autopilot: str, seed: int, speed: float, scratch: Path) -> dict:
         "autopilot": autopilot, "seed": seed, "wall_s": wall_s, "exit": os.waitstatus_to_exitcode(status),
         "cpu_s": usage.ru_utime + usage.ru_stime, "compasses": len(compasses),
         "collect_vehicle_s": collect_vehicle_s, "collect_wall_s": collect_wall_s,
+        "rate_hz": (float(np.median([c["samples_received"] for c in compasses])) / collect_vehicle_s
+                    if collect_vehicle_s > 0 else float("nan")),
         "offset_err_ut": max(c["offset_error_ut"] for c in compasses),
         "matrix_err": max(float(np.max(np.abs(np.subtract(c["matrix"], c["truth"]["matrix"])))) for c in compasses),
         "heading_deg": max(c["heading_error_deg"] for c in compasses),
@@ -74,12 +76,13 @@ def _elapsed(line: str) -> float:
 def _table(rows: list[dict], speed: float) -> list[str]:
     lines = [f"### ×{speed:g} speed\n",
              "| autopilot | seed | compasses | wall s | CPU s | collect (vehicle s) | pace (vehicle s per wall s) | "
-             "offset err µT | matrix err | pred. heading ° | verified |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "samples per vehicle s | offset err µT | matrix err | pred. heading ° | verified |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         pace = r["collect_vehicle_s"] / r["collect_wall_s"] if r["collect_wall_s"] > 0 else float("nan")
         lines.append(f"| {r['autopilot']} | {r['seed']} | {r['compasses']} | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | "
-                     f"{r['collect_vehicle_s']:.0f} | {pace:.1f} | {r['offset_err_ut']:.3f} | {r['matrix_err']:.4f} | "
+                     f"{r['collect_vehicle_s']:.0f} | {pace:.1f} | {r['rate_hz']:.0f} | {r['offset_err_ut']:.3f} | "
+                     f"{r['matrix_err']:.4f} | "
                      f"{r['heading_deg']:.2f} | {'yes' if r['verified'] else 'NO'} |")
     walls = [r["wall_s"] for r in rows]
     lines.append(f"\nWall time: median {np.median(walls):.1f} s, worst {max(walls):.1f} s (limit 120 s); CPU "
@@ -110,7 +113,9 @@ def main() -> None:
              "(connect over TCP, read parameters, collect while the simulated pilot follows the coach, fit, gate, "
              "upload, verify). Collect = vehicle seconds on the screen's clock when the coach said done; pace = "
              "those over the wall seconds of the collect stage (≈ the speed when the tool keeps up with the "
-             "simulator); CPU = "
+             "simulator); samples per vehicle s = what one compass delivered (50 Hz asked for; the simulator runs in "
+             "the demo's process, and when the cores are busy it ticks less often per vehicle second, so collecting "
+             "takes more vehicle seconds while the tool still keeps up); CPU = "
              "user + system of the demo process (simulator included: it runs in the same process); errors are the "
              "worst compass of the run against the simulator's truth.\n"]
     for table in tables:

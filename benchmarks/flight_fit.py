@@ -593,8 +593,9 @@ def speed_section() -> list[str]:
     md = ["## (d) Speed\n",
           "`fit_aided` on 360,000 samples (2 h at 50 Hz, current fitted), median of 3 runs, each in a child "
           "process: wall time (on a shared machine it includes waiting for a core) and CPU time (all threads). "
-          "OpenBLAS's threads busy-wait on this loaded 2-core machine; with `OPENBLAS_NUM_THREADS=1` the same "
-          "fit takes a fraction of the CPU.\n",
+          "OpenBLAS's threads busy-wait on this loaded 2-core machine (a 17 × 10⁶ normal matrix took 10× the CPU "
+          "of one thread), so the fit keeps its products below OpenBLAS's threading threshold; the rows with "
+          "`OPENBLAS_NUM_THREADS=1` check that.\n",
           "| fit | BLAS threads | wall (s) | CPU (s) |", "|---|---|---:|---:|"]
     verdict = []
     for threads in ("default", "1"):

@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+_BLOCK = 4096  # samples corrected at once (see Calibration.correct)
+
 
 @dataclass(frozen=True, eq=False)
 class Calibration:
@@ -46,7 +48,14 @@ class Calibration:
     def correct(self, raw_ut: ArrayLike) -> NDArray[np.float64]:
         """Map raw readings (N, 3) or (3,) to the corrected field: A (raw − b)."""
         raw = np.asarray(raw_ut, dtype=float)
-        return (raw - self.offset) @ self.matrix.T
+        if raw.ndim != 2 or len(raw) <= _BLOCK:
+            return (raw - self.offset) @ self.matrix.T
+        # a long session's samples in blocks: one BLAS product over all of them is several times
+        # slower on a busy machine (its threads wait for cores; its temporaries are fresh memory)
+        out = np.empty_like(raw)
+        for start in range(0, len(raw), _BLOCK):
+            np.matmul(raw[start:start + _BLOCK] - self.offset, self.matrix.T, out=out[start:start + _BLOCK])
+        return out
 
     def uncorrect(self, corrected_ut: ArrayLike) -> NDArray[np.float64]:
         """Inverse of :meth:`correct`: raw = A⁻¹ corrected + b."""

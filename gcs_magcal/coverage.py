@@ -83,6 +83,7 @@ def _inverse_bases(tri: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.linalg.inv(np.swapaxes(tri, -1, -2))
 
 
+_SECTION_BLOCK = 4096  # vectors binned at once by sections_of
 _FACE_CENTRES_T = np.ascontiguousarray((TRIANGLES.mean(axis=1) / np.linalg.norm(TRIANGLES.mean(axis=1), axis=1,
                                                                                 keepdims=True)).T)
 _MID, _SECTION_TRIANGLES = _split(TRIANGLES)
@@ -111,17 +112,21 @@ def sections_of(vectors: ArrayLike) -> NDArray[np.int64]:
     """Geodesic section (0..79) of each vector (N, 3) or (3,); −1 for a zero or non-finite vector."""
     v = np.atleast_2d(np.asarray(vectors, dtype=float))
     out = np.full(len(v), -1, dtype=np.int64)
-    ok = np.all(np.isfinite(v), axis=1) & np.any(v != 0, axis=1)
-    if not np.any(ok):
-        return out
-    w = v[ok] if not ok.all() else v
-    # The face the ray crosses (all three coefficients ≥ 0) is the one whose centre is nearest:
-    # the icosahedron is regular, so the radial projections of its faces are the Voronoi cells of
-    # their centres. One 20-column product instead of 60 coefficients; a ray exactly on an edge
-    # takes the lower face.
-    face = np.argmax(w @ _FACE_CENTRES_T, axis=1)
-    m = _MID_INV[face]
-    out[ok] = 4 * face + _sub_index(m[:, :, 0] * w[:, 0:1] + m[:, :, 1] * w[:, 1:2] + m[:, :, 2] * w[:, 2:3])
+    # in blocks: a block's products stay in the cache, and one (N, 20) BLAS product of a long
+    # session's samples is several times slower (threads, fresh memory) on a busy machine
+    for start in range(0, len(v), _SECTION_BLOCK):
+        w = v[start:start + _SECTION_BLOCK]
+        ok = np.all(np.isfinite(w), axis=1) & np.any(w != 0, axis=1)
+        if not ok.all():
+            w = w[ok]
+        # The face the ray crosses (all three coefficients ≥ 0) is the one whose centre is nearest:
+        # the icosahedron is regular, so the radial projections of its faces are the Voronoi cells
+        # of their centres. One 20-column product instead of 60 coefficients; a ray exactly on an
+        # edge takes the lower face.
+        face = np.argmax(w @ _FACE_CENTRES_T, axis=1)
+        m = _MID_INV[face]
+        sections = 4 * face + _sub_index(m[:, :, 0] * w[:, 0:1] + m[:, :, 1] * w[:, 1:2] + m[:, :, 2] * w[:, 2:3])
+        out[start:start + _SECTION_BLOCK][ok] = sections
     return out
 
 

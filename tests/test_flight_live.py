@@ -153,3 +153,24 @@ def test_demo_flight_end_to_end(tmp_path, capsys, autopilot, names):
 def test_flight_refuses_the_options_it_cannot_combine(capsys):
     assert main(["calibrate", "tcp:127.0.0.1:9", "--flight", "--onboard"]) == int(ExitCode.INPUT)
     assert "--flight cannot be combined" in capsys.readouterr().err
+
+
+def test_flight_watch_keeps_the_body_rates_for_the_gyro_heading():
+    """The live state carries the gyros (ATTITUDE rollspeed…, vehicle time) as replay reads them
+    from a log; once ATTITUDE_QUATERNION arrives its rates are the ones kept."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    from gcs_magcal.session.flight_live import FlightWatch
+
+    watch = FlightWatch("ardupilot", {})
+    for i in range(3):
+        watch.observe(mav.MAVLink_attitude_message(1000 + 100 * i, 0.1, 0.0, 0.5, 0.01, 0.02, 0.3), None)
+    rates = watch.state().body_rate
+    assert rates is not None
+    np.testing.assert_allclose(rates.time_s, [1.0, 1.1, 1.2])
+    np.testing.assert_allclose(rates.values[0], [0.01, 0.02, 0.3], rtol=1e-6)
+    watch.observe(mav.MAVLink_attitude_quaternion_message(1300, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -0.2), None)
+    watch.observe(mav.MAVLink_attitude_message(1400, 0.1, 0.0, 0.5, 0.01, 0.02, 0.3), None)
+    rates = watch.state().body_rate
+    np.testing.assert_allclose(rates.time_s, [1.3])
+    np.testing.assert_allclose(rates.values[0], [0.0, 0.0, -0.2], rtol=1e-6)

@@ -16,7 +16,7 @@ cᵢ = A (rawᵢ − b − k tᵢ) must satisfy two yaw-free equations,
 
 Each is measured in raw-sensor units (Sampson): d = r/|∇_raw r|, with |∇_raw r_n| = |A ĉ|
 and |∇_raw r_v| = |A ĝ|; in corrected units a smaller A would shrink the noise and bias the
-fit towards it. θ = (b, A's free entries, k, I) minimises Σ (d_n/σ_n)² + (d_v/σ_v,i)² +
+fit towards it. θ = (b, A's free entries, k, [β,] I) minimises Σ (d_n/σ_n)² + (d_v/σ_v,i)² +
 ((I − I₀)/σ_I)² by Levenberg–Marquardt with the exact Jacobian (u = ĉ or ĝ, v = raw − b − k t,
 w = 1/(gσ), ∂d = w ∂r − d ∂g/g):
 
@@ -27,7 +27,19 @@ w = 1/(gσ), ∂d = w ∂r − d ∂g/g):
 σ_n is the sensor's noise; σ_v,i is estimated per window of consecutive samples and never
 below σ_n: the vertical equation also carries the attitude's error (B_h per radian of tilt),
 which an EKF makes in stretches (after a wrong heading, during accelerations). Both are
-re-estimated between rounds of the robust loop (median/MAD outliers of either equation).
+re-estimated between rounds of the robust loop (median/MAD outliers of any equation).
+
+With the gyros' heading Δᵢ (their integral, :func:`~gcs_magcal.fit.pairing.gyro_heading`: it
+never sees the compass) a third equation uses the horizontal components, the heading free per
+segment of :data:`SEGMENT_S` (declination included) and the gyros' rate bias β fitted:
+
+    r_h,i = cᵢ · p̂ᵢ = 0,   p̂ = sin ψ f̂ + cos ψ ŷ,   ψᵢ = ψ_s + Δᵢ + β τᵢ
+
+(f̂, ŷ the level axes: the nose projected on the horizontal plane and ĝ × f̂; τ the time from
+the segment's mean). ψ_s is profiled out (Σ_s r_h = 0, :func:`_heading_axes`), so the
+Jacobian is the vertical one with ĝ → p̂, less each segment's projection on ∂r/∂ψ_s
+(variable projection); its σ_h is estimated per segment like σ_v, and it also carries the
+tilt error, through B_down (tan I times the vertical's).
 
 H is held at the prior field strength (IGRF): an overall gain common to A and the field is
 not observable from a magnetometer, and ArduPilot's own calibrator anchors it the same way.

@@ -66,14 +66,16 @@ def shape_matrix(w: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def residuals_and_jacobian(xt: NDArray[np.float64], b: NDArray[np.float64], w: NDArray[np.float64],
+                           out: NDArray[np.float64] | None = None,
                            rows: tuple | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Approximate orthogonal distances d = f/g (N,) and their exact derivatives ∂d/∂(b, w) (9, N).
 
-    ``xt`` is the samples transposed, (3, N) contiguous (component rows: every product below is
-    a 3 × 3 matrix times a 3 × N block, or elementwise on rows).
+    ``xt`` is the samples transposed, (3, N) (component rows: every product below is a 3 × 3
+    matrix times a 3 × N block, or elementwise on rows).
     v = x − b, y = Wv, ŷ = y/|y|, q = Wŷ, g = |q|, p = (I − ŷŷᵀ) W q̂ / |y|:
     ∂f = −qᵀdb + ŷᵀ dW v,  ∂g = −(Wp)ᵀdb + q̂ᵀ dW ŷ + pᵀ dW v,  ∂d = ∂f/g − f ∂g/g².
     Dropping ∂g would shift the fixed point by σ²/r (the mean residual would not be zero).
+    ``out``: a (9, ≥ N) buffer to hold the Jacobian (reused across calls: no fresh memory);
     ``rows``: :func:`_distances_rows` at the same (b, w), if already computed (a trial step taken).
     """
     w_mat = shape_matrix(w)
@@ -84,7 +86,7 @@ def residuals_and_jacobian(xt: NDArray[np.float64], b: NDArray[np.float64], w: N
     wq -= yh * _column_dot(yh, wq)
     p = np.multiply(wq, inv_ny, out=wq)
     ds = d * inv_g
-    jac = np.empty((9, len(d)))
+    jac = np.empty((9, len(d))) if out is None else out[:, :len(d)]
     wp = w_mat @ p
     wp *= ds
     np.subtract(wp, qh, out=jac[:3])
@@ -127,20 +129,35 @@ def _distances_rows(xt: NDArray[np.float64], b: NDArray[np.float64], w_mat: NDAr
     return np.multiply(ny, inv_g, out=ny), v, yh, inv_ny, q, inv_g
 
 
+#: samples per block of the Jacobian and the cost (the ML subsample, ``core._ML_SUBSAMPLE``, is one
+#: block): a block's (3, 5000) temporaries (120 kB) stay in the cache and under glibc's 128 kB mmap
+#: threshold, where a (3, 100 000) one is fresh memory, page-faulted in on every use (that was most
+#: of a 100 000-sample fit on a loaded machine); the Jacobian is never held whole, only J Jᵀ and J d
+_BLOCK = 5000
+
+
+def _blocks(n: int) -> list[slice]:
+    """Blocks of at most :data:`_BLOCK` of n samples."""
+    return [slice(a, a + _BLOCK) for a in range(0, n, _BLOCK)]
+
+
 def distances(x: NDArray[np.float64], e: Ellipsoid) -> NDArray[np.float64]:
     """Approximate orthogonal distance of each sample to the ellipsoid (same units as x)."""
-    return _distances_rows(np.ascontiguousarray(np.asarray(x, dtype=float).T), e.offset, e.shape)[0]
+    xt = np.asarray(x, dtype=float).T
+    d = np.empty(xt.shape[1])
+    for block in _blocks(len(d)):  # block by block, as refine (no large temporaries)
+        d[block] = _distances_rows(xt[:, block], e.offset, e.shape)[0]
+    return d
 
 
 @dataclass(frozen=True)
 class MLFit:
     ellipsoid: Ellipsoid
     model: ShapeModel
-    jacobian: NDArray[np.float64]  # (n, N) ∂d/∂(b, φ) at the solution
+    information: NDArray[np.float64]  # (n, n) J Jᵀ, J = ∂d/∂(b, φ) at the solution
     lift: NDArray[np.float64]  # (9, n) ∂(b, w)/∂(b, φ)
     residuals: NDArray[np.float64]  # (N,) d at the solution
     iterations: int
-    information: NDArray[np.float64] | None = None  # J Jᵀ (n, n), when refine computed it
 
 
 def _logdet_gradient(w_mat: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -180,21 +197,42 @@ def _shape_and_lift(phi: NDArray[np.float64], model: ShapeModel) -> tuple[NDArra
     return c * w_hat, lift
 
 
-def _system(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel,
-            rows: tuple | None = None
-            ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Residuals d, Jacobian (n, N) in the model's parameters, the shape vector w, and the lift to (b, w)."""
+def _normal_equations(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64],
+                      model: ShapeModel, work: NDArray[np.float64],
+                      rows: tuple | None = None) -> tuple[NDArray[np.float64], ...]:
+    """Residuals d (N,), J Jᵀ and J d (J the Jacobian (n, N) in the model's parameters), the shape
+    vector w and the lift to (b, w), at (b, φ); ``work`` a (9 + n, :data:`_BLOCK`) buffer;
+    ``rows`` the distances' intermediates there when N is one block (:func:`_cost`)."""
     w, lift = _shape_and_lift(phi, model)
-    d, jac = residuals_and_jacobian(xt, b, w, rows)
-    return d, (jac if model.name == "full" and model.held_radius is None else lift.T @ jac), w, lift
+    lift_t = None if model.name == "full" and model.held_radius is None else lift.T
+    n = xt.shape[1]
+    d = np.empty(n)
+    jtj = np.zeros((lift.shape[1], lift.shape[1]))
+    jtd = np.zeros(lift.shape[1])
+    for block in _blocks(n):
+        d_block, jac = residuals_and_jacobian(xt[:, block], b, w, work[:9], rows)
+        if lift_t is not None:
+            jac = np.matmul(lift_t, jac, out=work[9:9 + lift_t.shape[0], :jac.shape[1]])
+        jtj += jac @ jac.T
+        jtd += jac @ d_block
+        d[block] = d_block
+    return d, jtj, jtd, w, lift
 
 
 def _cost(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], model: ShapeModel
-          ) -> tuple[float, tuple]:
-    """Σ d² at (b, φ) and :func:`_distances_rows` there (d first): what a trial step is judged by
-    (no Jacobian: most trials are not taken; a taken one reuses the rows)."""
-    rows = _distances_rows(xt, b, shape_matrix(_shape(phi, model)))
-    return float(rows[0] @ rows[0]), rows
+          ) -> tuple[float, NDArray[np.float64], tuple | None]:
+    """Σ d² and d at (b, φ): what a trial step is judged by (no Jacobian: most trials are not
+    taken); with the distances' intermediates when the samples are one block (a taken step's
+    Jacobian reuses them)."""
+    w_mat = shape_matrix(_shape(phi, model))
+    n = xt.shape[1]
+    if n <= _BLOCK:
+        rows = _distances_rows(xt, b, w_mat)
+        return float(rows[0] @ rows[0]), rows[0], rows
+    d = np.empty(n)
+    for block in _blocks(n):
+        d[block] = _distances_rows(xt[:, block], b, w_mat)[0]
+    return float(d @ d), d, None
 
 
 def damped_step(jtj: NDArray[np.float64], jtd: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
@@ -212,19 +250,17 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
     xt = np.ascontiguousarray(x.T)
     b = start.offset.copy()
     phi = model.phi(shape_vector(start.shape))
-    d, j, w, lift = _system(xt, b, phi, model)
+    work = np.empty((9 + 3 + model.basis.shape[1], min(_BLOCK, max(len(x), 1))))
+    d, jtj, jtd, w, lift = _normal_equations(xt, b, phi, model, work)
     cost = float(d @ d)
     lam = 1e-3
     it = 0
-    information = None  # J Jᵀ of the current J
     for it in range(1, max_iter + 1):  # noqa: B007 - reported as MLFit.iterations
-        jtj = information = j @ j.T
-        jtd = j @ d
         improved = False
         while lam < 1e8:
             step = damped_step(jtj, jtd, lam)
             b_new, phi_new = b + step[:3], phi + step[3:]
-            cost_new, rows_new = _cost(xt, b_new, phi_new, model)
+            cost_new, d_new, rows_new = _cost(xt, b_new, phi_new, model)
             if np.isfinite(cost_new) and cost_new <= cost:
                 improved = True
                 break
@@ -234,16 +270,14 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
         converged = cost - cost_new <= max(_TOL, _STAT_TOL / len(d)) * cost
         b, phi, cost = b_new, phi_new, cost_new
         if converged:  # the last step was negligible: its Jacobian is the one before it, to O(step)
-            d = rows_new[0]
+            d = d_new
             w, lift = _shape_and_lift(phi, model)
             break
-        d, j, w, lift = _system(xt, b, phi, model, rows_new)
-        information = None
+        d, jtj, jtd, w, lift = _normal_equations(xt, b, phi, model, work, rows_new)
         lam = max(lam / 10.0, 1e-9)
-    return MLFit(Ellipsoid(b, shape_matrix(w)), model, j, lift, d, it, information)
+    return MLFit(Ellipsoid(b, shape_matrix(w)), model, jtj, lift, d, it)
 
 
 def covariance(fit: MLFit, noise_var: float) -> NDArray[np.float64]:
     """σ² (JᵀJ)⁻¹ for (b, w) (9 × 9); entries of parameters the model does not fit are zero."""
-    information = fit.information if fit.information is not None else fit.jacobian @ fit.jacobian.T
-    return fit.lift @ (noise_var * np.linalg.pinv(information)) @ fit.lift.T
+    return fit.lift @ (noise_var * np.linalg.pinv(fit.information)) @ fit.lift.T
