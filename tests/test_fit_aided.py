@@ -256,3 +256,44 @@ def test_gyro_heading_integrates_the_euler_yaw_rate():
     rates = np.column_stack([np.zeros_like(t), yaw_rate * np.sin(roll), yaw_rate * np.cos(roll)])
     h = gyro_heading(t, rates, roll, pitch)
     assert h.at(np.array([10.0]))[0] - h.at(np.array([0.0]))[0] == pytest.approx(np.radians(200.0), rel=1e-6)
+
+
+def test_correlation_time_of_white_and_correlated_errors():
+    from gcs_magcal.fit.aided import correlation_time
+
+    rng = np.random.default_rng(0)
+    assert correlation_time(rng.standard_normal(5000)) == pytest.approx(1.0, abs=0.15)
+    ar = np.zeros(5000)
+    for i, w in enumerate(rng.standard_normal(5000)[1:], start=1):
+        ar[i] = 0.8 * ar[i - 1] + w
+    assert correlation_time(ar) == pytest.approx((1 + 0.8) / (1 - 0.8), rel=0.3)
+    # pairs never span two groups: equal neighbours that straddle a group boundary do not count
+    steps = np.repeat(rng.standard_normal(2500), 2)
+    assert correlation_time(steps) > 1.7
+    assert correlation_time(steps, (np.arange(5000) + 1) // 2) == pytest.approx(1.0, abs=0.15)
+
+
+def test_a_tilt_error_in_stretches_weighs_less_and_the_covariance_says_so():
+    """An EKF's roll/pitch error comes in stretches (correlated over seconds): the same 0.5° RMS as
+    white noise averages out far less. The vertical and heading equations' weights are divided by
+    their residuals' correlation time, so the predicted σ of the offsets grows to cover the error
+    (treated as independent, it would shrink below the white case's while the error grows)."""
+    raw, _down, current, truth, _k, _i, f = _flight(seed=3)
+    heading = _gyro_heading(f, np.random.default_rng(5))
+    rng = np.random.default_rng(7)
+    n, rho, tilt = len(raw), np.exp(-0.1 / 2.0), np.radians(0.5)
+
+    def stretches() -> np.ndarray:  # AR(1), unit variance, correlated over 2 s at 10 Hz
+        x = np.zeros(n)
+        for i, w in enumerate(rng.standard_normal(n)[1:], start=1):
+            x[i] = rho * x[i - 1] + np.sqrt(1 - rho**2) * w
+        return x
+
+    fits = {}
+    for kind, (er, ep) in (("white", (rng.standard_normal(n), rng.standard_normal(n))),
+                           ("stretches", (stretches(), stretches()))):
+        down = down_in_body(f["roll"] + tilt * er, f["pitch"] + tilt * ep)
+        fits[kind] = fit_aided(raw, down, NED_UT, current, heading_rad=heading, time_s=f["time_s"])
+    sigma = {k: np.linalg.norm(r.offset_std) for k, r in fits.items()}
+    assert sigma["stretches"] > 1.8 * sigma["white"]
+    assert np.linalg.norm(fits["stretches"].calibration.offset - truth.offset) < 2 * sigma["stretches"]

@@ -26,8 +26,13 @@ w = 1/(gσ), ∂d = w ∂r − d ∂g/g):
 
 σ_n is the sensor's noise; σ_v,i is estimated per window of consecutive samples and never
 below σ_n: the vertical equation also carries the attitude's error (B_h per radian of tilt),
-which an EKF makes in stretches (after a wrong heading, during accelerations). Both are
-re-estimated between rounds of the robust loop (median/MAD outliers of any equation).
+which an EKF makes in stretches (after a wrong heading, during accelerations). Each equation
+type's σ is then scaled by √τ, τ its whitened residuals' integrated autocorrelation time
+(:func:`correlation_time`): errors correlated over τ samples carry the information of 1/τ as
+many independent ones, so a log whose tilt error comes in stretches leans less on the
+vertical and heading equations (and says so in Cov), while white errors keep τ = 1 and the
+full weight. All are re-estimated between rounds of the robust loop (median/MAD outliers of
+any equation).
 
 With the gyros' heading Δᵢ (their integral, :func:`~gcs_magcal.fit.pairing.gyro_heading`: it
 never sees the compass) a third equation uses the horizontal components, the heading free per
@@ -46,7 +51,7 @@ not observable from a magnetometer, and ArduPilot's own calibrator anchors it th
 The inclination I is estimated, with the IGRF value I₀ as a prior of σ_I (local fields and a
 simulator's model differ from IGRF by a few %): tilt in the data determines it, a level flight
 leaves it at the prior. The raw radius H / det(A)^(1/3) is the field strength the sensor saw.
-Cov(θ) = (JᵀJ)⁻¹ of the whitened system at the solution (σ re-estimated from the inliers).
+Cov(θ) = (JᵀJ)⁻¹ of the whitened system at the solution (σ and τ re-estimated at the solution).
 
 The model (full / diagonal / offset = A a multiple of I) is chosen as in
 :mod:`~gcs_magcal.fit.select`: the richest whose every parameter has a predicted 1-σ within
@@ -701,7 +706,10 @@ def _sigma_of(res: tuple[NDArray[np.float64], ...], noise_std: float | None, d: 
     carries the attitude's error (B_h per radian of tilt), and an EKF's tilt error comes in
     stretches (after a wrong heading, during accelerations), so a window that disagrees weighs
     less. The heading's likewise per segment (n − 1 degrees of freedom: its heading is fitted),
-    which also carries the tilt error (× tan I) and the gyros' drift."""
+    which also carries the tilt error (× tan I) and the gyros' drift. Each type's σ is scaled by
+    the √ of its whitened residuals' correlation time (:func:`correlation_time`, pairs within a
+    heading segment when there are segments): a window's scatter says how large the error is,
+    τ how little of it averages out."""
     rn, rv = res[0], res[1]
     n = len(rn)
     sn = noise_std if noise_std is not None else max(float(np.sqrt(np.mean(rn**2))), 1e-6)
@@ -714,7 +722,40 @@ def _sigma_of(res: tuple[NDArray[np.float64], ...], noise_std: float | None, d: 
         sizes = np.diff(np.r_[starts, n])
         sh = np.sqrt(np.add.reduceat(res[2] ** 2, starts) / np.maximum(sizes - 1, 1))
         out.append(np.maximum(np.repeat(sh, sizes), sn))
-    return tuple(out)
+    return tuple(s * math.sqrt(correlation_time(r / s, d.seg)) for r, s in zip(res, out, strict=True))
+
+
+#: Sokal's window: the autocorrelations are summed up to the first lag M ≥ this many τ(M)
+_SOKAL_C = 5.0
+#: and never beyond this many lags
+_MAX_LAG = 200
+
+
+def correlation_time(z: ArrayLike, group: ArrayLike | None = None) -> float:
+    """Integrated autocorrelation time τ = 1 + 2 Σ_{k=1..M} ρ_k of the series ``z`` (≥ 1).
+
+    ρ_k over the pairs k samples apart within one ``group`` (a heading segment: the gaps between
+    them are stretches left out), M by Sokal's automatic window (the first M ≥ 5 τ(M)). n samples
+    whose errors are correlated over τ carry the information of n/τ independent ones: a weighted
+    least squares that treats them as independent is τ times too sure of itself, and leans on
+    the equation whose errors come in stretches (an EKF's tilt error) as if they averaged out.
+    τ is held at 1 for white errors (and for anti-correlated ones: no gain is claimed from them)."""
+    x = np.asarray(z, dtype=float).reshape(-1)
+    n = len(x)
+    g = np.zeros(n, dtype=np.int64) if group is None else np.asarray(group).reshape(-1)
+    c0 = _ss(x) / max(n, 1)
+    if n < 3 or c0 <= 0:
+        return 1.0
+    tau = 1.0
+    for k in range(1, min(_MAX_LAG, n - 1) + 1):
+        same = g[k:] == g[:-k]
+        pairs = int(np.count_nonzero(same))
+        if pairs == 0:
+            break
+        tau += 2.0 * float(np.einsum("i,i->", x[k:] * same, x[:-k])) / pairs / c0
+        if k >= _SOKAL_C * tau:
+            break
+    return max(tau, 1.0)
 
 
 def _inliers(r: tuple[NDArray[np.float64], ...]) -> NDArray[np.bool_]:
