@@ -6,6 +6,7 @@ real one (MAV_CMD_COMPONENT_ARM_DISARM over the link, real TCP sockets).
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
@@ -14,6 +15,8 @@ from test_upload_sim import FAST, assert_vehicle_holds, ideal_plan, vehicle
 
 from gcs_magcal.cli import main
 from gcs_magcal.errors import ExitCode
+from gcs_magcal.session.machine import SessionConfig
+from gcs_magcal.session.runner import LiveOptions, SessionRunner
 from gcs_magcal.sim import SimVehicle
 from gcs_magcal.upload.armed import VehicleArmedError, refuse_if_armed, vehicle_armed
 from gcs_magcal.upload.journal import find_interrupted
@@ -141,3 +144,22 @@ def test_the_mavsdk_backend_hears_the_armed_flag_too():
             assert vehicle_armed(link) is True
             with pytest.raises(VehicleArmedError, match="ARMED"):
                 refuse_if_armed(link)
+
+
+def test_the_pilot_hears_the_vehicle_is_armed_before_being_asked_to_write(tmp_path):
+    questions: list[tuple[str, str]] = []
+    said = io.StringIO()
+
+    def pilot(question: str) -> bool:
+        questions.append((question, said.getvalue()))
+        return False
+
+    with SimVehicle("ardupilot", seed=3, motion="tumble", speed=8.0) as sim:
+        sim.armed = True
+        before = sim.params
+        options = LiveOptions(url=f"tcp:127.0.0.1:{sim.listen_tcp()}", config=SessionConfig(max_collect_s=240.0),
+                              sessions_dir=tmp_path / "s")
+        SessionRunner(options, out=said, prompt=pilot).run()
+        assert sim.params == before
+    assert [q for q, _ in questions] == ["Write these parameters to the vehicle?"]
+    assert "ARMED: land and disarm" in " ".join(questions[0][1].split())

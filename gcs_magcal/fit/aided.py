@@ -734,28 +734,32 @@ _MAX_LAG = 200
 def correlation_time(z: ArrayLike, group: ArrayLike | None = None) -> float:
     """Integrated autocorrelation time τ = 1 + 2 Σ_{k=1..M} ρ_k of the series ``z`` (≥ 1).
 
-    ρ_k over the pairs k samples apart within one ``group`` (a heading segment: the gaps between
-    them are stretches left out), M by Sokal's automatic window (the first M ≥ 5 τ(M)). n samples
-    whose errors are correlated over τ carry the information of n/τ independent ones: a weighted
-    least squares that treats them as independent is τ times too sure of itself, and leans on
-    the equation whose errors come in stretches (an EKF's tilt error) as if they averaged out.
-    τ is held at 1 for white errors (and for anti-correlated ones: no gain is claimed from them)."""
+    ρ_k over the pairs k samples apart within one run of equal ``group`` (a heading segment: the
+    gaps between them are stretches left out), M by Sokal's automatic window (the first
+    M ≥ 5 τ(M)). n samples whose errors are correlated over τ carry the information of n/τ
+    independent ones: a weighted least squares that treats them as independent is τ times too
+    sure of itself, and leans on the equation whose errors come in stretches (an EKF's tilt
+    error) as if they averaged out. τ is held at 1 for white errors (and for anti-correlated
+    ones: no gain is claimed from them). The sums come from one FFT, each run followed by as
+    many zeros as the longest lag (:data:`_MAX_LAG`, or the longest run) so no pair spans two."""
     x = np.asarray(z, dtype=float).reshape(-1)
     n = len(x)
-    g = np.zeros(n, dtype=np.int64) if group is None else np.asarray(group).reshape(-1)
+    run = np.zeros(n, dtype=np.int64) if group is None else np.r_[0, np.cumsum(np.diff(np.asarray(group)) != 0)]
+    lags = min(_MAX_LAG, int(np.bincount(run).max()) - 1) if n else 0  # no pair is longer than a run
     c0 = _ss(x) / max(n, 1)
-    if n < 3 or c0 <= 0:
+    if lags < 1 or not c0 > 0:
         return 1.0
-    tau = 1.0
-    for k in range(1, min(_MAX_LAG, n - 1) + 1):
-        same = g[k:] == g[:-k]
-        pairs = int(np.count_nonzero(same))
-        if pairs == 0:
-            break
-        tau += 2.0 * float(np.einsum("i,i->", x[k:] * same, x[:-k])) / pairs / c0
-        if k >= _SOKAL_C * tau:
-            break
-    return max(tau, 1.0)
+    pos = np.arange(n) + lags * run
+    size = 1 << int(pos[-1] + lags).bit_length()  # ≥ the padded length + lags: no circular wrap
+    padded = np.zeros(size)
+    padded[pos] = x
+    sums = np.fft.irfft(np.abs(np.fft.rfft(padded)) ** 2, size)[1:lags + 1]
+    lengths = np.bincount(run)
+    pairs = np.maximum(lengths[:, None] - np.arange(1, lags + 1), 0).sum(axis=0)
+    rho = np.divide(sums, pairs * c0, out=np.zeros(lags), where=pairs > 0)
+    tau = 1.0 + 2.0 * np.cumsum(rho)
+    window = np.flatnonzero(np.arange(1, lags + 1) >= _SOKAL_C * tau)
+    return max(float(tau[window[0] if len(window) else -1]), 1.0)
 
 
 def _inliers(r: tuple[NDArray[np.float64], ...]) -> NDArray[np.bool_]:

@@ -502,11 +502,22 @@ class SessionRunner:
         if self.options.yes:
             session.handle(ev.ReviewDecision(True))
             return
+        if not self.options.flight and self._armed_now():
+            # said before the question, so a yes is not met by a refusal
+            self.say("the vehicle is ARMED: land and disarm it before answering yes; nothing is written "
+                     "while it is armed")
         answer = self.prompt("Write these parameters to the vehicle?")
         if answer is None:
             self.say("not asking: no terminal. Re-run with --yes to upload unattended; nothing was written.")
             answer = False
         session.handle(ev.ReviewDecision(bool(answer)))
+
+    def _armed_now(self) -> bool:
+        """Whether the vehicle's next heartbeat (within 2 s) says armed; the write itself checks
+        again (``upload.armed.refuse_if_armed``), this only warns before the question."""
+        from gcs_magcal.upload.armed import vehicle_armed
+
+        return self.link is not None and bool(vehicle_armed(self.link, timeout_s=2.0))
 
     def _review_onboard(self) -> None:
         """--onboard: keep the autopilot's result, upload ours (the normal gate / backup / verified

@@ -5,10 +5,13 @@ stretches of 4 MB (:func:`gcs_magcal.link.tlog.walk_windows`, so memory stays bo
 message id and system id of every record come from its header bytes. Then:
 
 * the magnetometer messages and the frequent state messages (attitude, position, HEARTBEAT,
-  SYS_STATUS, VFR_HUD) are decoded in bulk as numpy records (CRC-checked as pymavlink does);
+  SYS_STATUS, VFR_HUD) are decoded in bulk as numpy records (CRC-checked as pymavlink does),
+  each kind's rows kept in file order; the motor messages (HEARTBEAT, SYS_STATUS, VFR_HUD) only
+  from the end of a stretch when no compass's un-apply depends on the motor state there;
 * every other message the session reads (``session.sources.message_types``: parameters, the
-  onboard calibrator's traffic, status texts, commands …) is decoded by pymavlink and goes
-  through :class:`~gcs_magcal.session.sources.MessageEvents` exactly as on a live link;
+  onboard calibrator's traffic, status texts …) is decoded by pymavlink and goes through
+  :class:`~gcs_magcal.session.sources.MessageEvents` exactly as on a live link; COMMAND_LONG and
+  COMMAND_ACK only for the calibration commands (the onboard monitor ignores the others);
 * between two such messages the calibration in force is constant, and so is the motor state
   where the un-apply depends on it, so the magnetometer rows are un-applied per stretch with
   the decoder's affine (:meth:`~gcs_magcal.firmware.decoder.MagDecoder.unapply_rows`) and come
@@ -335,26 +338,18 @@ class _Reader:
     def _motor_rows(frames: _Frames, message: str, target: int, follow: bool) -> tuple[np.ndarray, np.ndarray]:
         """(offset, said (N, 3): armed, current A, throttle, NaN where not said) of a motor
         message, as MagDecoder.update_motor takes them; without ``follow``, only the last one that
-        says something (found among the last frames, or all of them if none does)."""
-        for tail in ((None,) if follow else (_MOTOR_TAIL, None)):
-            cols, _ = frames.bulk(message, target, tail=tail)
-            n = len(cols["offset"])
-            said = np.full((n, 3), np.nan)
-            if message == "HEARTBEAT":
-                own = (cols["autopilot"] != _MAV_AUTOPILOT_INVALID) & (cols["type"] != _MAV_TYPE_GCS)
-                said[:, 0] = ((cols["base_mode"] & _MAV_MODE_FLAG_SAFETY_ARMED) != 0)
-            elif message == "SYS_STATUS":
-                own = cols["current_battery"] >= 0  # cA; −1 = not measured
-                said[:, 1] = cols["current_battery"] / 100.0
-            else:  # VFR_HUD
-                own = np.ones(n, bool)
-                said[:, 2] = cols["throttle"] / 100.0
+        says something (found among the last frames, or among all of them if none of those does)."""
+        cols, _ = frames.bulk(message, target, tail=None if follow else _MOTOR_TAIL)
+        said, own = _motor_said(message, cols)
+        if follow:
             keep = np.flatnonzero(own)
-            if not follow:
-                keep = keep[-1:]
-            if len(keep) or tail is None:
-                return cols["offset"][keep], said[keep]
-        raise AssertionError("unreachable")
+        else:
+            keep = np.flatnonzero(own)[-1:]
+            if not len(keep):
+                cols, _ = frames.bulk(message, target)
+                said, own = _motor_said(message, cols)
+                keep = np.flatnonzero(own)[-1:]
+        return cols["offset"][keep], said[keep]
 
     @staticmethod
     def _state_rows(message: str, cols: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
@@ -468,6 +463,23 @@ class _Reader:
             known[0] = True
             table[:, col] = table[np.maximum.accumulate(np.where(known, np.arange(len(table)), 0)), col]
         return table, _motor_state(*table[-1].tolist())
+
+
+def _motor_said(message: str, cols: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """What each HEARTBEAT / SYS_STATUS / VFR_HUD row says of the motor state (armed, current A,
+    throttle; NaN: not said), and whether it says it (MagDecoder's rules)."""
+    n = len(cols["offset"])
+    said = np.full((n, 3), np.nan)
+    if message == "HEARTBEAT":
+        own = (cols["autopilot"] != _MAV_AUTOPILOT_INVALID) & (cols["type"] != _MAV_TYPE_GCS)
+        said[:, 0] = (cols["base_mode"] & _MAV_MODE_FLAG_SAFETY_ARMED) != 0
+    elif message == "SYS_STATUS":
+        own = cols["current_battery"] >= 0  # cA; −1 = not measured
+        said[:, 1] = cols["current_battery"] / 100.0
+    else:  # VFR_HUD
+        own = np.ones(n, bool)
+        said[:, 2] = cols["throttle"] / 100.0
+    return said, own
 
 
 def _motor_state(armed: float, current_a: float, throttle: float) -> Any:
