@@ -51,7 +51,7 @@ not observable from a magnetometer, and ArduPilot's own calibrator anchors it th
 The inclination I is estimated, with the IGRF value I₀ as a prior of σ_I (local fields and a
 simulator's model differ from IGRF by a few %): tilt in the data determines it, a level flight
 leaves it at the prior. The raw radius H / det(A)^(1/3) is the field strength the sensor saw.
-Cov(θ) = (JᵀJ)⁻¹ of the whitened system at the solution (σ and τ re-estimated at the solution).
+Cov(θ) = (JᵀJ)⁻¹ of the whitened system at the solution, σ and τ re-estimated there.
 
 The model (full / diagonal / offset = A a multiple of I) is chosen as in
 :mod:`~gcs_magcal.fit.select`: the richest whose every parameter has a predicted 1-σ within
