@@ -247,6 +247,35 @@ def test_px4_pilot_following_the_prompts_ends_with_px4_and_our_fit_passes():
 
 
 @pytest.mark.usefixtures("_private_dirs")
+def test_a_failed_px4_run_hands_over_to_our_coach_and_ends_with_our_result():
+    """The pilot ignores PX4's side prompts, so PX4 gives up ("This calibration requires
+    rotation"). Collection does not end there: our own coach takes over, the pilot follows it,
+    and the session ends when our coach is satisfied, with our fit accepted."""
+    holder = Snapshots()
+
+    def pilot(advice):
+        runner = holder.runner
+        if runner is not None and runner.session is not None and runner.session.onboard.state == "failed" \
+                and advice.target_q is not None:
+            sim.set_target_attitude(advice.target_q)
+
+    with SimVehicle("px4", seed=5, motion="follow", speed=SPEED) as sim:
+        options = LiveOptions(url=f"tcp:127.0.0.1:{sim.listen_tcp()}", onboard=True,
+                              config=SessionConfig(onboard=True, max_collect_s=300.0))
+        with open(os.devnull, "w") as quiet:
+            holder.runner = SessionRunner(options, out=quiet, prompt=lambda q: False, advice_observers=[pilot],
+                                          choose=lambda question, choices, default: "cancel")
+            result = holder.runner.run()
+    session, report = result.session, result.report
+    assert session.onboard.state == "failed"
+    ended = next(t.reason for t in session.transitions if t.new == State.FIT.value)
+    assert ended == "the coach says every compass is covered", ended
+    for entry in report["compasses"]:
+        assert entry["onboard"]["status"] == "failed"
+        assert entry["accepted"], entry["reasons"]
+
+
+@pytest.mark.usefixtures("_private_dirs")
 def test_ardupilot_screen_shows_the_autopilots_mask_and_the_coach_leads_it_to_the_end():
     """The maps on the screen are the autopilot's masks while its calibrator runs, the banner its
     progress; the pilot follows the screen. (How soon the autopilot finishes depends on how often

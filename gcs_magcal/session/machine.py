@@ -370,18 +370,31 @@ class CalibrationSession:
                 self.firmware_version[key] = getattr(event, key)
 
     def _on_onboard(self, event: ev.OnboardEvent) -> None:
-        """``--onboard``: collection ends when the autopilot's calibrator ends (its result or its
-        failure), whatever our coach says: our fit is made of what was collected, and the reason
-        states our coverage (PX4's six sides light only about 51 of 80 sections)."""
+        """``--onboard``: collection ends when the autopilot's calibrator ends with a result,
+        whatever our coach says: our fit is made of what was collected, and the reason states our
+        coverage (PX4's six sides light only about 51 of 80 sections). When it ends with no result
+        (failed, refused) before our coach is satisfied, collection goes on under our own coach, so
+        a failed onboard run still ends with our result (issue 13)."""
         self.onboard.handle(event)
         if self.state is State.COLLECT and self.config.onboard and self.onboard.state is not None \
                 and not self._onboard_pending():
             speaking = [t for _, t in sorted(self.tracks.items()) if not t.silent]
-            ours = "every compass is covered" if speaking and all(t.done for t in speaking) else "our coverage: " + \
+            covered = bool(speaking) and all(t.done for t in speaking)
+            if not covered and self.coach_factory is not None and self._onboard_failed():
+                return  # _on_sample ends collection once our coach says every compass is covered
+            ours = "every compass is covered" if covered else "our coverage: " + \
                 ", ".join(f"compass {t.instance} {t.coverage.n_lit}/80 sections" for t in speaking)
             outcome = self.onboard.state if self.onboard.state != "started" else ", ".join(
                 sorted({r.status.replace("_", " ") for r in self.onboard.results.values()}))
             self._go(State.FIT, f"the onboard calibrator has finished ({outcome}); {ours}")
+
+    def _onboard_failed(self) -> bool:
+        """The autopilot's run ended with no result: PX4 or ArduPilot said failed or refused the
+        start, or every ArduPilot report is a failure (a cancel is the pilot's, not a failure)."""
+        log = self.onboard
+        if log.state in ("failed", "refused"):
+            return True
+        return log.state == "started" and bool(log.results) and not any(r.succeeded for r in log.results.values())
 
     def _onboard_pending(self) -> bool:
         """``--onboard``: the autopilot's own calibrator is still running for a selected compass."""
