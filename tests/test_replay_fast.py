@@ -44,15 +44,26 @@ def _same(fast, slow):
         assert repr(fast) == repr(slow)
 
 
-@pytest.mark.parametrize("path", TLOGS, ids=[p.name for p in TLOGS])
-def test_fast_reader_gives_the_reference_events(path):
-    recording = scan(path)
-    fast = list(_flat(tlog_reader.events(recording)))
+def _assert_as_reference(fast, recording):
+    """The fast reader's events ``fast`` are the reference reader's, event for event."""
     slow = list(tlog_reader.reference_events(recording))
-    assert sum(isinstance(e, ev.SampleEvent) for e in fast) > 100
     assert len(fast) == len(slow)
     for a, b in zip(fast, slow, strict=True):
         _same(a, b)
+
+
+def _fast_events_as_reference(recording):
+    """The fast reader's events of ``recording`` (batches flattened), checked against the reference's."""
+    fast = list(_flat(tlog_reader.events(recording)))
+    _assert_as_reference(fast, recording)
+    return fast
+
+
+@pytest.mark.parametrize("path", TLOGS, ids=[p.name for p in TLOGS])
+def test_fast_reader_gives_the_reference_events(path):
+    recording = scan(path)
+    fast = _fast_events_as_reference(recording)
+    assert sum(isinstance(e, ev.SampleEvent) for e in fast) > 100
 
 
 def test_a_calibration_written_mid_log_splits_the_batches(tmp_path):
@@ -72,11 +83,7 @@ def test_a_calibration_written_mid_log_splits_the_batches(tmp_path):
     path = tmp_path / "change.tlog"
     path.write_bytes(b"".join(records[:middle]) + records[middle][:8] + write + b"".join(records[middle:]))
     recording = scan(path)
-    fast = list(_flat(tlog_reader.events(recording)))
-    slow = list(tlog_reader.reference_events(recording))
-    assert len(fast) == len(slow)
-    for a, b in zip(fast, slow, strict=True):
-        _same(a, b)
+    fast = _fast_events_as_reference(recording)
     at = next(k for k, e in enumerate(fast) if isinstance(e, ev.ParamEvent) and e.value == 123.0)
     before = next(e.sample for e in reversed(fast[:at]) if isinstance(e, ev.SampleEvent) and e.sample.instance == 0)
     after = next(e.sample for e in fast[at:] if isinstance(e, ev.SampleEvent) and e.sample.instance == 0)
@@ -118,10 +125,7 @@ def test_a_non_finite_attitude_is_dropped_without_a_warning(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         fast = list(_flat(tlog_reader.events(recording)))
-    slow = list(tlog_reader.reference_events(recording))
-    assert len(fast) == len(slow)
-    for a, b in zip(fast, slow, strict=True):
-        _same(a, b)
+    _assert_as_reference(fast, recording)
 
 
 SMALL_WINDOWS = ["ardupilot_onboard_accept.tlog", "px4_onboard_cal_protocol.tlog", "flight_box_B_trim.tlog",
@@ -133,12 +137,7 @@ def test_small_stretches_give_the_reference_events(name, monkeypatch):
     """The file read in 64 KB stretches (a long log's stretches in miniature): every stretch's
     records, batches and one-by-one messages join up as the reference's single stream."""
     monkeypatch.setattr(tlog_reader, "WINDOW_BYTES", 1 << 16)
-    recording = scan(RECORDINGS / name)
-    fast = list(_flat(tlog_reader.events(recording)))
-    slow = list(tlog_reader.reference_events(recording))
-    assert len(fast) == len(slow)
-    for a, b in zip(fast, slow, strict=True):
-        _same(a, b)
+    _fast_events_as_reference(scan(RECORDINGS / name))
 
 
 def _with_param_at(source, tmp_path, fractions, name, value):
@@ -169,11 +168,7 @@ def test_motor_compensation_switched_on_follows_the_current(tmp_path, monkeypatc
     monkeypatch.setattr(tlog_reader, "WINDOW_BYTES", 1 << 16)
     path = _with_param_at(RECORDINGS / "ardupilot_flight.tlog", tmp_path, [fraction], "COMPASS_MOT_X", 25.0)
     recording = scan(path)
-    fast = list(_flat(tlog_reader.events(recording)))
-    slow = list(tlog_reader.reference_events(recording))
-    assert len(fast) == len(slow)
-    for a, b in zip(fast, slow, strict=True):
-        _same(a, b)
+    fast = _fast_events_as_reference(recording)
     from gcs_magcal.firmware.base import MotorState
     from gcs_magcal.firmware.decoder import apply_affine
 
