@@ -31,7 +31,6 @@ so that early thinning errs on the side of keeping).
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -48,6 +47,9 @@ _A = 4 * math.pi / (3 * _F) + math.pi / 3
 DEFAULT_MIN_ANGLE_DEG = math.degrees(0.5 * math.acos(math.cos(_A) / (1 - math.cos(_A))))
 INITIAL_RADIUS_UT = 20.0
 _BLOCK = 256  # samples offered at once by extend
+_PAIRS_BLOCK = 1 << 16  # sample-to-kept distances computed at once
+_BAND = 1e-6  # relative: squared distances this close to the limit are decided by _chord_d2
+_ANCHOR_EVERY = 8  # extend measures the exact distance to the kept set of every 8th sample
 
 _G = (1 + math.sqrt(5)) / 2
 _FIRST_HALF = np.array(
@@ -196,11 +198,31 @@ def mask_from_bytes(data: ArrayLike | bytes) -> NDArray[np.bool_]:
     return np.array([bool(raw[s // 8] >> (s % 8) & 1) for s in range(NUM_SECTIONS)])
 
 
-def _chord_d2(d: NDArray[np.float64], calibration: Calibration | None) -> NDArray[np.float64]:
-    """Squared corrected chords |A d|² of differences ``d`` (M, 3) (|d|² without an estimate)."""
-    if calibration is not None:
-        d = d @ calibration.matrix.T
-    return np.einsum("ij,ij->i", d, d)
+def _chord_d2(raw_a: tuple[float, ...], raw_b: tuple[float, ...], m: tuple[float, ...] | None) -> float:
+    """|A (a − b)|² of two raw samples in plain floats: the thinning test's own arithmetic, which
+    every faster path defers to within ``_BAND`` of the limit (``m``: A row by row, None: A = I)."""
+    d0, d1, d2 = raw_a[0] - raw_b[0], raw_a[1] - raw_b[1], raw_a[2] - raw_b[2]
+    if m is not None:
+        d0, d1, d2 = (m[0] * d0 + m[1] * d1 + m[2] * d2, m[3] * d0 + m[4] * d1 + m[5] * d2,
+                      m[6] * d0 + m[7] * d1 + m[8] * d2)
+    return d0 * d0 + d1 * d1 + d2 * d2
+
+
+def _nearest(y: NDArray[np.float64], kept_y: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Squared distance from each row of ``y`` (N, 3) to the nearest row of ``kept_y`` (K, 3), and
+    that row, as |y|² + min (|k|² − 2 y·k): one matrix product per block. Its rounding (~1e-16 of
+    |y|²) is far inside ``_BAND`` of any chord the thinning uses."""
+    d2, which = np.empty(len(y)), np.empty(len(y), np.int64)
+    k2 = np.einsum("ij,ij->i", kept_y, kept_y)
+    twice_kept_t = -2.0 * kept_y.T
+    rows = max(1, _PAIRS_BLOCK // max(1, len(kept_y)))
+    for start in range(0, len(y), rows):
+        block = y[start:start + rows]
+        part = block @ twice_kept_t + k2
+        best = part.argmin(axis=1)
+        which[start:start + rows] = best
+        d2[start:start + rows] = part[np.arange(len(block)), best] + np.einsum("ij,ij->i", block, block)
+    return np.maximum(d2, 0.0, out=d2), which
 
 
 class CoverageMap:
@@ -224,9 +246,13 @@ class CoverageMap:
         self._counts = np.zeros(NUM_SECTIONS, dtype=np.int64)
         self._cell_counts = np.zeros(NUM_DISPLAY_CELLS, dtype=np.int64)
         self._dirty = True
-        self._tree: Any = None  # scipy k-d tree of the first _tree_n kept samples (extend)
-        self._tree_matrix = np.eye(3)
-        self._tree_n = 0
+        # the kept samples in the metric's frame (A·x), for the first _metric_n of them, and the
+        # last sample whose distance to the kept set add measured: (A·x, distance) (see add)
+        self._block = _BLOCK  # samples extend judges at once against the kept set
+        self._metric_kept = np.empty((256, 3))
+        self._metric_n = 0
+        self._anchor: tuple[tuple[float, float, float], float] | None = None
+        self._matrix_rows = self._rows_of(calibration)
 
     # -- the estimate ------------------------------------------------------------------------
     @property
@@ -242,6 +268,12 @@ class CoverageMap:
         """Adopt a new estimate and re-bin every kept sample (the kept set itself is unchanged)."""
         self._calibration = calibration
         self._dirty = True
+        self._metric_n, self._anchor = 0, None  # distances are measured anew in the new metric
+        self._matrix_rows = self._rows_of(calibration)
+
+    @staticmethod
+    def _rows_of(calibration: Calibration | None) -> tuple[float, ...] | None:
+        return None if calibration is None else tuple(float(v) for v in np.asarray(calibration.matrix).reshape(9))
 
     def refine(self, factor: float = math.sqrt(2), min_angle_floor_deg: float = 1.0) -> bool:
         """Shrink the thinning angle (default: half the area per kept sample) so that a covered
@@ -256,15 +288,35 @@ class CoverageMap:
 
     # -- samples -----------------------------------------------------------------------------
     def add(self, raw_ut: ArrayLike) -> bool:
-        """Offer one raw sample (3,) µT; True if it was kept (far enough from every kept one)."""
+        """Offer one raw sample (3,) µT; True if it was kept (far enough from every kept one).
+
+        The distance to the kept set, f(x) = min |A(x − k)|, is 1-Lipschitz and only falls as the
+        set grows, so f(x) ≤ f(a) + |A(x − a)| for the last sample a whose f was measured: while
+        that bound is below the chord, the sample is dropped without scanning the kept set (at a
+        stream's rate the vehicle turns a fraction of the chord between samples).
+        """
         x = np.asarray(raw_ut, dtype=float).reshape(3)
         self.n_seen += 1
-        if not all(map(math.isfinite, x.tolist())):
+        x0, x1, x2 = x.tolist()
+        if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)):
             self.n_rejected_nonfinite += 1
             return False
-        if self._n and self._closer_than(x, (self._chord * self.radius_ut) ** 2, self._n):
-            return False
+        m = self._matrix_rows
+        y = (x0, x1, x2) if m is None else (m[0] * x0 + m[1] * x1 + m[2] * x2, m[3] * x0 + m[4] * x1 + m[5] * x2,
+                                            m[6] * x0 + m[7] * x1 + m[8] * x2)
+        if self._n:
+            limit = (self._chord * self.radius_ut) ** 2
+            if self._anchor is not None:
+                (a0, a1, a2), f = self._anchor
+                if f + math.sqrt((y[0] - a0) ** 2 + (y[1] - a1) ** 2 + (y[2] - a2) ** 2) < \
+                        math.sqrt(limit) * (1 - _BAND):
+                    return False
+            d2 = float(_nearest(np.array([y]), self._metric(self._n))[0][0])
+            self._anchor = (y, math.sqrt(d2))
+            if self._decide(d2, x, limit, self._n):
+                return False
         self._keep(x)
+        self._anchor = (y, 0.0)
         return True
 
     def extend(self, raw_ut: ArrayLike) -> int:
@@ -272,84 +324,105 @@ class CoverageMap:
         :meth:`add` on each in turn, in bulk.
 
         A sample is dropped when it is closer than the chord to *any* kept sample, and the kept set
-        only grows, so the samples near one already kept are dropped at once: a k-d tree of the
-        kept samples in the metric's frame (A·x; the chord test is |A(x − y)| < chord·R) finds
-        them. Distances within 1e-9 of the limit are decided by :meth:`add`'s own arithmetic. The
-        few others are then offered one by one against the samples kept since the tree was built
-        (it is rebuilt as the kept set grows).
+        only grows, so in each block the samples near one kept before it are dropped at once. The
+        exact distance f to the kept set is measured for every ``_ANCHOR_EVERY``-th sample (the
+        anchors); a sample within chord − f(anchor) of its anchor is near by the triangle
+        inequality (consecutive samples lie close together), the others are measured too. The
+        few left, far from every sample kept before the block, are then judged in order.
         """
         x = np.asarray(raw_ut, dtype=float).reshape(-1, 3)
         finite = np.isfinite(x).all(axis=1)
         self.n_seen += int((~finite).sum())
         self.n_rejected_nonfinite += int((~finite).sum())
         x = x[finite]
-        n_kept, start, block = 0, 0, _BLOCK
+        n_kept, start = 0, 0
         while start < len(x):
+            block = self._block
             kept = self._extend_block(x[start:start + block])
             n_kept += kept
             start += block
-            # few new samples kept: the tree knows the sphere, so take bigger blocks
-            block = _BLOCK if kept * 16 > block else min(64 * _BLOCK, 2 * block)
+            # few new samples kept: the kept set knows the sphere, so take bigger blocks (from one
+            # call to the next too: a recording comes in many short batches)
+            self._block = _BLOCK if kept * 16 > block else min(64 * _BLOCK, 2 * block)
         return n_kept
 
     def _extend_block(self, x: NDArray[np.float64]) -> int:
         limit = (self._chord * self.radius_ut) ** 2
-        tree_n = self._tree_size()
-        if tree_n:
-            distance, _ = self._tree.query(x @ self._tree_matrix.T, k=1, distance_upper_bound=1.01 * math.sqrt(limit))
-            d2 = distance ** 2
-            near = d2 < limit * (1 - 1e-9)
-            border = np.flatnonzero(~near & (d2 <= limit * (1 + 1e-9)))
-            if len(border):
-                near[border] = [self._closer_than(row, limit, tree_n) for row in x[border]]
+        n_before = self._n
+        y = self._to_metric(x)
+        if n_before:
+            kept_y = self._metric(n_before)
+            # the kept sample nearest to each anchor is near the samples around it too
+            _, nearest = _nearest(y[anchors := np.arange(0, len(x), _ANCHOR_EVERY)], kept_y)
+            near = np.zeros(len(x), bool)
+            for owner in (np.arange(len(x)) // _ANCHOR_EVERY,  # the anchor before each sample, and after
+                          np.minimum(np.arange(len(x)) // _ANCHOR_EVERY + 1, len(anchors) - 1)):
+                d = y - kept_y[nearest[owner]]
+                near |= np.einsum("ij,ij->i", d, d) < limit * (1 - _BAND)
+            unsure = np.flatnonzero(~near)
+            if len(unsure):
+                d2, _ = _nearest(y[unsure], kept_y)
+                near[unsure] = d2 < limit
+                for k in np.flatnonzero(np.abs(d2 - limit) <= _BAND * limit).tolist():
+                    near[unsure[k]] = self._decide(float(d2[k]), x[unsure[k]], limit, n_before)
             self.n_seen += int(near.sum())
-            x = x[~near]
+            x, y = x[~near], y[~near]
         n_kept = 0
-        for start in range(0, len(x), _BLOCK):  # far from every sample in the tree: judged in order
-            n_kept += self._keep_greedily(x[start:start + _BLOCK], limit, tree_n)
+        for start in range(0, len(x), _BLOCK):  # far from every sample kept before: judged in order
+            n_kept += self._keep_greedily(x[start:start + _BLOCK], y[start:start + _BLOCK], limit, n_before)
         return n_kept
 
-    def _keep_greedily(self, x: NDArray[np.float64], limit: float, tree_n: int) -> int:
-        """Keep each of ``x`` in turn unless it is within the chord of one kept after the tree was
-        built or of one kept before it here: all those distances at once, then the greedy pass."""
+    def _keep_greedily(self, x: NDArray[np.float64], y: NDArray[np.float64], limit: float, n_before: int) -> int:
+        """Keep each of ``x`` (metric frame ``y``) in turn unless it is within the chord of one kept
+        since ``n_before`` or of one kept before it here: all those distances at once, then the
+        greedy pass."""
         self.n_seen += len(x)
-        near_new = self._close(x, self._kept[tree_n:self._n], limit).any(axis=1)
-        near_each = self._close(x, x, limit)
+        new_y = self._metric(self._n)[n_before:]
+        near_new = self._close(x, y, self._kept[n_before:self._n], new_y, limit).any(axis=1)
+        free = np.flatnonzero(~near_new)
+        near_each = self._close(x[free], y[free], x[free], y[free], limit)
         chosen: list[int] = []
-        for i in range(len(x)):
-            if not near_new[i] and not (chosen and near_each[i, chosen].any()):
-                chosen.append(i)
+        blocked = np.zeros(len(free), bool)  # near one chosen before (the chord test is symmetric)
+        for i in range(len(free)):
+            if not blocked[i]:
+                chosen.append(int(free[i]))
+                blocked |= near_each[i]
         for i in chosen:
             self._keep(x[i])
         return len(chosen)
 
-    def _close(self, x: NDArray[np.float64], kept: NDArray[np.float64], limit: float) -> NDArray[np.bool_]:
-        """(len(x), len(kept)): x[i] lies within the chord of kept[j], by :meth:`add`'s test (its
-        own arithmetic decides the distances within 1e-9 of the limit)."""
-        d = kept[None, :, :] - x[:, None, :]
-        if self._calibration is not None:
-            d = d @ self._calibration.matrix.T
+    def _close(self, x: NDArray[np.float64], y: NDArray[np.float64], kept: NDArray[np.float64],
+               kept_y: NDArray[np.float64], limit: float) -> NDArray[np.bool_]:
+        """(len(x), len(kept)): x[i] lies within the chord of kept[j] (metric frames y, kept_y)."""
+        d = kept_y[None, :, :] - y[:, None, :]
         d2 = np.einsum("ijk,ijk->ij", d, d)
         close = d2 < limit
-        for i, j in np.argwhere(np.abs(d2 - limit) <= 1e-9 * limit).tolist():
-            close[i, j] = bool(_chord_d2(kept[j:j + 1] - x[i], self._calibration)[0] < limit)
+        m = self._matrix_rows
+        for i, j in np.argwhere(np.abs(d2 - limit) <= _BAND * limit).tolist():
+            close[i, j] = _chord_d2(tuple(kept[j].tolist()), tuple(x[i].tolist()), m) < limit
         return close
 
-    def _tree_size(self) -> int:
-        """How many kept samples the k-d tree holds, rebuilt when the estimate changed or the kept
-        set grew by an eighth since."""
-        matrix = self._calibration.matrix if self._calibration is not None else np.eye(3)
-        stale = self._tree is None or not np.array_equal(matrix, self._tree_matrix)
-        if self._n and (stale or self._n - self._tree_n > max(32, self._tree_n // 8)):
-            from scipy.spatial import cKDTree
+    def _decide(self, d2_min: float, x: NDArray[np.float64], limit: float, stop: int) -> bool:
+        """Whether ``x`` lies within the chord of a kept sample ``0 … stop − 1``, given the nearest
+        squared distance measured in bulk: within ``_BAND`` of the limit, by :func:`_chord_d2`."""
+        if abs(d2_min - limit) > _BAND * limit:
+            return d2_min < limit
+        point, m = tuple(x.tolist()), self._matrix_rows
+        return any(_chord_d2(tuple(k), point, m) < limit for k in self._kept[:stop].tolist())
 
-            self._tree = cKDTree(self._kept[:self._n] @ matrix.T)
-            self._tree_matrix, self._tree_n = np.array(matrix), self._n
-        return self._tree_n if self._tree is not None and not stale else 0
+    def _to_metric(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return x if self._calibration is None else x @ np.asarray(self._calibration.matrix).T
 
-    def _closer_than(self, x: NDArray[np.float64], limit: float, stop: int, start: int = 0) -> bool:
-        """Whether ``x`` lies within the chord of a kept sample ``start … stop − 1`` (add's test)."""
-        return bool(np.min(_chord_d2(self._kept[start:stop] - x, self._calibration)) < limit)
+    def _metric(self, stop: int) -> NDArray[np.float64]:
+        """The first ``stop`` kept samples in the metric's frame, transforming only those new."""
+        if stop > self._metric_n:
+            if len(self._metric_kept) < len(self._kept):
+                grown = np.empty_like(self._kept)
+                grown[:self._metric_n] = self._metric_kept[:self._metric_n]
+                self._metric_kept = grown
+            self._metric_kept[self._metric_n:stop] = self._to_metric(self._kept[self._metric_n:stop])
+            self._metric_n = stop
+        return self._metric_kept[:stop]
 
     def _keep(self, x: NDArray[np.float64]) -> None:
         if self._n == len(self._kept):

@@ -94,3 +94,51 @@ def test_refine_shrinks_the_spacing_down_to_a_floor():
     while cov.refine():
         pass
     assert cov.min_angle_deg == 1.0
+
+
+def _tumble(rng: np.random.Generator, n: int, radius_ut: float = 40.0) -> np.ndarray:
+    """A slow random walk over the sphere, as a stream arrives: consecutive samples lie close."""
+    t = np.cumsum(rng.normal(0, 0.05, (n, 2)), axis=0)
+    v = np.c_[np.sin(t[:, 0]) * np.cos(t[:, 1]), np.sin(t[:, 0]) * np.sin(t[:, 1]), np.cos(t[:, 0])]
+    return radius_ut * v + np.array([10.0, -5.0, 3.0]) + rng.normal(0, 0.2, (n, 3))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_extend_decides_as_add_one_by_one(seed):
+    # extend's shortcuts (anchors, the triangle inequality, the greedy pass) must keep exactly
+    # the samples add keeps, in the same order, with the same counts; also after recentre/refine
+    rng = np.random.default_rng(seed)
+    raw = _tumble(rng, 5000)
+    raw[rng.choice(len(raw), 20, replace=False)] = np.nan
+    cal = None if seed == 0 else Calibration(np.array([10.0, -5.0, 3.0]), np.eye(3) + rng.normal(0, 0.05, (3, 3)),
+                                             40.0)
+    one, bulk = CoverageMap(cal), CoverageMap(cal)
+    kept_one = [one.add(r) for r in raw[:3000]]
+    kept_bulk = bulk.extend(raw[:1200]) + bulk.extend(raw[1200:3000])
+    assert sum(kept_one) == kept_bulk > 50
+    if seed == 3:
+        moved = Calibration(np.zeros(3), np.eye(3) * 1.1, 44.0)
+        one.recentre(moved)
+        bulk.recentre(moved)
+    one.refine()
+    bulk.refine()
+    kept_one += [one.add(r) for r in raw[3000:]]
+    kept_bulk += bulk.extend(raw[3000:])
+    assert np.array_equal(one.kept_ut, bulk.kept_ut)
+    assert (one.n_seen, one.n_rejected_nonfinite) == (bulk.n_seen, bulk.n_rejected_nonfinite) == (5000, 20)
+
+
+def test_samples_exactly_one_chord_away_are_decided_alike():
+    # at the limit the faster paths defer to one arithmetic: add and extend agree there too
+    cal = Calibration(np.zeros(3), np.eye(3), 50.0)
+    one, bulk = CoverageMap(cal), CoverageMap(cal)
+    chord = 2 * math.sin(math.radians(one.min_angle_deg) / 2) * 50.0
+    base = np.array([50.0, 0.0, 0.0])
+    # six points one chord (± a hair) from the first kept sample and from their neighbours
+    ring = [base + chord * (1 + s) * np.array([0.0, math.cos(a), math.sin(a)])
+            for a in np.radians(np.arange(0, 360, 60)) for s in (-1e-13, 0.0, 1e-13)]
+    assert one.add(base) and bulk.extend(base[None]) == 1
+    kept_one = [one.add(r) for r in ring]
+    bulk.extend(np.array(ring))
+    assert 1 < one.n_kept == bulk.n_kept == 1 + sum(kept_one)
+    assert np.array_equal(one.kept_ut, bulk.kept_ut)
