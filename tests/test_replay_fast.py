@@ -137,7 +137,15 @@ def test_small_stretches_give_the_reference_events(name, monkeypatch):
     """The file read in 64 KB stretches (a long log's stretches in miniature): every stretch's
     records, batches and one-by-one messages join up as the reference's single stream."""
     monkeypatch.setattr(tlog_reader, "WINDOW_BYTES", 1 << 16)
-    _fast_events_as_reference(scan(RECORDINGS / name))
+    recording = scan(RECORDINGS / name)
+    fast = _fast_events_as_reference(recording)
+    # the second pass reuses the first pass's walk; walking the file again gives the same
+    assert recording.record_index is not None
+    recording.record_index = None
+    again = list(_flat(tlog_reader.events(recording)))
+    assert len(again) == len(fast)
+    for a, b in zip(again, fast, strict=True):
+        _same(a, b)
 
 
 def _with_param_at(source, tmp_path, fractions, name, value):

@@ -58,6 +58,8 @@ class Recording:
     target_system: int = 0  # the vehicle's MAVLink system id (tlogs)
     target_component: int = 0
     damaged: int = 0  # damaged stretches skipped (resynchronisations, bad frames, reader complaints)
+    #: the reader's own walk of the file from the first pass, reused by the second (tlogs)
+    record_index: Any = field(default=None, repr=False, compare=False)
 
     @property
     def autopilot(self) -> str:

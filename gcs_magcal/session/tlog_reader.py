@@ -148,7 +148,9 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
     instances: set[int] = set()
     bad = 0
     stats = WalkStats()
+    walked = RecordIndex(len(buf))
     for window in walk_windows(buf, stats, WINDOW_BYTES):
+        walked.add(window)
         frames = _Frames(window)
         cols, n_bad = frames.bulk("PARAM_VALUE", target)
         bad += n_bad
@@ -172,7 +174,30 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
     complete = bool(counts) and list_complete(np.concatenate(counts), np.concatenate(indices))
     return Recording(path, "tlog", firmware, params, instances, params_complete=complete, params_in_log=len(in_log),
                      initial_params=dict(initial_params), target_system=target, target_component=component,
-                     damaged=stats.resyncs + bad + (1 if stats.truncated_bytes else 0))
+                     damaged=stats.resyncs + bad + (1 if stats.truncated_bytes else 0), record_index=walked)
+
+
+class RecordIndex:
+    """The first pass's walk of the records (their offsets, lengths, message and system ids per
+    stretch), kept for the second pass so that the file is walked once: 9 bytes a record
+    (~20 MB for a 100 MB tlog, next to the session's 32 bytes an accepted sample)."""
+
+    def __init__(self, size_bytes: int) -> None:
+        self.size_bytes = size_bytes
+        self._windows: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def add(self, window: Any) -> None:
+        msgid = window.msgid.astype(np.uint16 if not len(window.msgid) or window.msgid.max() < 1 << 16 else np.uint32)
+        self._windows.append((window.base, len(window.buf), window.starts.astype(np.uint32),
+                              window.lengths.astype(np.uint16), msgid, window.sysid))
+
+    def windows(self, buf: np.ndarray) -> Iterator[Any]:
+        """The stretches as :func:`~gcs_magcal.link.tlog.walk_windows` gave them, over ``buf``."""
+        from gcs_magcal.link.tlog import RecordWindow
+
+        for base, size, starts, lengths, msgid, sysid in self._windows:
+            yield RecordWindow(buf[base:base + size], base, starts.astype(np.int64), lengths.astype(np.int64),
+                               msgid.astype(np.int64), sysid, buf)
 
 
 class _Rows:
@@ -496,7 +521,10 @@ def events(recording: Recording, *, progress: Callable[[float], None] | None = N
 
     buf = _buffer(recording.path)
     reader = _Reader(recording)
-    for window in walk_windows(buf, WalkStats(), WINDOW_BYTES):
+    index = recording.record_index
+    walk = index.windows(buf) if isinstance(index, RecordIndex) and index.size_bytes == len(buf) else \
+        walk_windows(buf, WalkStats(), WINDOW_BYTES)
+    for window in walk:
         yield from reader.window_events(window)
         if progress is not None:
             progress(window.end / max(1, len(buf)))
