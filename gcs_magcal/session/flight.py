@@ -82,7 +82,7 @@ def read_vehicle_state(recording: Any) -> VehicleState:
     """One pass over the recording for the motor input, height, GPS fix and arming (see module)."""
     if recording.kind == "dataflash":
         return _dataflash_state(recording.path)
-    return _tlog_state(recording.path, int(getattr(recording, "target_system", 0) or 0))
+    return _tlog_state(recording, int(getattr(recording, "target_system", 0) or 0))
 
 
 def _series(rows: list[tuple[float, float]]) -> Series | None:
@@ -92,16 +92,17 @@ def _series(rows: list[tuple[float, float]]) -> Series | None:
     return Series.of(a[:, 0], a[:, 1])
 
 
-def _tlog_state(path: Any, target_system: int) -> VehicleState:
-    """The tlog's state messages in bulk (``link.tlog.scan_tlog``: nothing else is decoded)."""
-    from gcs_magcal.link.tlog import scan_tlog
+def _tlog_state(recording: Any, target_system: int) -> VehicleState:
+    """The tlog's state messages in bulk (``tlog_reader.bulk_messages``: nothing else is decoded,
+    over the first pass's walk of the file)."""
+    from gcs_magcal.session.tlog_reader import bulk_messages
 
     types = ("ATTITUDE", "SYS_STATUS", "BATTERY_STATUS", "VFR_HUD", "GLOBAL_POSITION_INT", "GPS_RAW_INT",
              "HEARTBEAT")
-    scan = scan_tlog(path, types)
+    messages = bulk_messages(recording, types)
     cols: dict[str, dict[str, NDArray[Any]]] = {}
     for name in types:
-        c = scan.messages.get(name) or {}
+        c = messages.get(name) or {}
         if not c or not len(c.get("t_us", ())):
             cols[name] = {}
             continue

@@ -517,17 +517,39 @@ def _motor_state(armed: float, current_a: float, throttle: float) -> Any:
 
 def events(recording: Recording, *, progress: Callable[[float], None] | None = None) -> Iterator[Any]:
     """The tlog's events in order, fast (see the module docstring); ``progress(fraction)``."""
-    from gcs_magcal.link.tlog import WalkStats, walk_windows
 
     buf = _buffer(recording.path)
     reader = _Reader(recording)
-    index = recording.record_index
-    walk = index.windows(buf) if isinstance(index, RecordIndex) and index.size_bytes == len(buf) else \
-        walk_windows(buf, WalkStats(), WINDOW_BYTES)
-    for window in walk:
+    for window in _windows(recording, buf):
         yield from reader.window_events(window)
         if progress is not None:
             progress(window.end / max(1, len(buf)))
+
+
+def _windows(recording: Recording, buf: np.ndarray) -> Iterator[Any]:
+    """The file's stretches: from the first pass's walk when it is of this very file, else walked."""
+    from gcs_magcal.link.tlog import WalkStats, walk_windows
+
+    index = recording.record_index
+    if isinstance(index, RecordIndex) and index.size_bytes == len(buf):
+        return index.windows(buf)
+    return walk_windows(buf, WalkStats(), WINDOW_BYTES)
+
+
+def bulk_messages(recording: Recording, types: tuple[str, ...]) -> dict[str, dict[str, np.ndarray]]:
+    """Every CRC-good frame of each of ``types`` (any system), as columns (``t_us``, ``sysid``,
+    ``compid``, ``offset`` and the message's fields) in file order: the state a flight fit reads,
+    in bulk, over the first pass's walk."""
+    buf = _buffer(recording.path)
+    parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in types}
+    for window in _windows(recording, buf):
+        frames = _Frames(window)
+        for name in types:
+            cols, _ = frames.bulk(name, None)
+            if len(cols["offset"]):
+                parts[name].append(cols)
+    return {name: {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]} if chunks else {}
+            for name, chunks in parts.items()}
 
 
 def reference_events(recording: Recording) -> Iterator[Any]:
