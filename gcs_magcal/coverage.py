@@ -393,9 +393,9 @@ class CoverageMap:
 
     def _close(self, x: NDArray[np.float64], y: NDArray[np.float64], kept: NDArray[np.float64],
                kept_y: NDArray[np.float64], limit: float) -> NDArray[np.bool_]:
-        """(len(x), len(kept)): x[i] lies within the chord of kept[j] (metric frames y, kept_y)."""
-        d = kept_y[None, :, :] - y[:, None, :]
-        d2 = np.einsum("ijk,ijk->ij", d, d)
+        """(len(x), len(kept)): x[i] lies within the chord of kept[j] (metric frames y, kept_y; the
+        squared distances as in :func:`_nearest`)."""
+        d2 = np.einsum("ij,ij->i", y, y)[:, None] + np.einsum("ij,ij->i", kept_y, kept_y) - 2.0 * (y @ kept_y.T)
         close = d2 < limit
         m = self._matrix_rows
         for i, j in np.argwhere(np.abs(d2 - limit) <= _BAND * limit).tolist():
