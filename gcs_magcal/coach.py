@@ -162,7 +162,8 @@ def most_needed(advices: Sequence[Advice]) -> Advice:
     pending = [a for a in advices if not a.done]
     return min(pending or advices, key=lambda a: a.progress)
 
-_OTHER_AXES = (np.array([1, 2]), np.array([0, 2]), np.array([0, 1]))  # per axis, the other two
+_OTHER_AXES = ((1, 2), (0, 2), (0, 1))  # per axis, the other two
+_EXTREMES = (("hi", "at_hi", 1.0), ("lo", "at_lo", -1.0))  # an axis's two extremes, and the sign above each
 
 class Coach:
     """Coaches one compass. Feed it samples and attitudes (vehicle timestamps), then ``advise``.
@@ -244,19 +245,23 @@ class Coach:
     ) -> None:
         """Note one sample (raw, fitting frame; ``streamed_ut`` as sent, for the int16 limit)."""
         x = np.asarray(raw_ut, dtype=float).reshape(3)
-        if not np.all(np.isfinite(x)):
+        if not all(map(math.isfinite, x.tolist())):  # plain floats: this runs for every sample
             return
         if self._last_sample_us is not None and time_us > self._last_sample_us:
             self._sample_dt_s.append((time_us - self._last_sample_us) * 1e-6)
         self._last_sample_us = time_us
         self._now_us = max(self._now_us or 0, time_us)
-        d = coverage.direction(x)
+        # the corrected field c = A (x − b) with the coverage's estimate, computed once: its direction
+        # (CoverageMap.direction's arithmetic) for the turning checks, its length for the field check
+        cal = coverage.calibration
+        c = cal.correct(x) if cal is not None else x
+        strength = math.sqrt(float(c @ c))
+        d = c / strength if strength > 0 else np.zeros(3)
         if self._anchor_dir is None or float(d @ self._anchor_dir) < _COS_5DEG:
             self._anchor_dir, self._moved_us = d, time_us
         if self._last_dir is not None:
             self._spacing_deg.append(math.degrees(math.acos(max(-1.0, min(1.0, float(d @ self._last_dir))))))
         self._last_dir = d
-        cal = coverage.calibration
         # The field strength is judged only once the estimate rests on a fair part of the sphere:
         # an early fit on a few sections is itself off by tens of per cent in places. What counts
         # is the sections lit when a fit's estimate arrived (what it was fitted on), not those lit
@@ -266,10 +271,10 @@ class Coach:
             self._estimate = cal
         if cal is not None and (coverage.n_lit if self._estimate_lit is None
                                 else self._estimate_lit) >= _MIN_SECTIONS_FOR_FIELD_CHECK:
-            self._field_ratio = float(np.linalg.norm(cal.correct(x))) / cal.field_strength
+            self._field_ratio = strength / cal.field_strength
             self._bad_field_run = self._bad_field_run + 1 if abs(self._field_ratio - 1) > 0.15 else 0
         s = x if streamed_ut is None else np.asarray(streamed_ut, dtype=float).reshape(3)
-        self._check_saturation(s, coverage.radius_ut)
+        self._check_saturation(s.tolist(), coverage.radius_ut)
 
     def observe_attitude(self, time_us: int, q: ArrayLike) -> None:
         """Note one attitude (ATTITUDE_QUATERNION, body → NED) for the turn rate."""
@@ -284,8 +289,8 @@ class Coach:
             self._anchor_q, self._moved_us = qa, time_us
         self._now_us = max(self._now_us or 0, time_us)
 
-    def _check_saturation(self, s: NDArray[np.float64], radius_ut: float) -> None:
-        values = s.tolist()  # plain floats: this runs for every sample
+    def _check_saturation(self, values: list[float], radius_ut: float) -> None:
+        """``values``: the reading as streamed (µT), plain floats: this runs for every sample."""
         for i, name in enumerate("XYZ"):
             v = values[i]
             if abs(v) >= INT16_LIMIT_UT - 0.1:
@@ -294,13 +299,13 @@ class Coach:
             # other axes move a lot, impossible for a real peak (there the field lies along the
             # axis and the others are still); judged only once the axis has swung.
             ext = self._extreme[i]
-            for key, sign in (("hi", 1.0), ("lo", -1.0)):
-                at = ext["at_" + key]
+            for key, at_key, sign in _EXTREMES:
+                at = ext[at_key]
                 if sign * (v - ext[key]) > _FLAT_TOL_UT:
                     ext[key] = v
                     at.clear()
                 if abs(v - ext[key]) <= _FLAT_TOL_UT:
-                    at.append(s[_OTHER_AXES[i]])
+                    at.append([values[j] for j in _OTHER_AXES[i]])
                     swept = ext["hi"] - ext["lo"] > 1.2 * radius_ut
                     if swept and len(at) >= 8 and np.ptp(np.array(at), axis=0).max() > 0.3 * radius_ut:
                         self._saturated.add(f"{name} axis flat-topped at {ext[key]:.1f} µT: the sensor saturates")

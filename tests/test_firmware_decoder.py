@@ -37,6 +37,23 @@ def test_mid_stream_calibration_change_is_followed():
     assert [s.time_us for s in out[:2]] == [0, 20_000]
 
 
+def test_parameters_outside_the_calibration_keep_the_un_apply_and_calibration_ones_change_it():
+    # ArduPilot echoes STAT_RUNTIME & co. all through a flight: they must not void the cached
+    # un-apply (a replay recomputed it for every stretch), while a COMPASS_* value still must
+    fw = get_firmware("ardupilot")
+    params = vehicle_params(0, ofs=(100, 200, 300))
+    dec = MagDecoder(fw, params)
+    kept = dec.affine_at(0, dec.motor)
+    dec.decode(param_value("STAT_RUNTIME", 1234.0))
+    assert dec.affine_at(0, dec.motor) is kept
+    dec.decode(param_value("COMPASS_OFS_X", -400.0))
+    moved = dec.affine_at(0, dec.motor)
+    assert moved is not kept and abs((moved[1] - kept[1])[0]) > 40  # µT: the 500 mG change of OFS_X
+    raw = np.array([10.0, 20.0, 30.0])
+    s = dec.decode(raw_imu(1, wire_field(raw, {**params, "COMPASS_OFS_X": -400.0})))
+    assert np.abs(s.raw_ut - raw).max() < 0.1
+
+
 def test_samples_between_a_write_and_its_echo_are_flagged():
     fw = get_firmware("ardupilot")
     p = {**vehicle_params(0), **vehicle_params(1)}

@@ -268,6 +268,8 @@ class Firmware(Protocol):
 
     def affects_unapply(self, name: str) -> set[int]: ...
 
+    def known_params(self) -> set[str]: ...
+
     def param_from_wire(self, value: float, param_type: int) -> float: ...
 
     def param_to_wire(self, value: float, param_type: int) -> float: ...
@@ -424,16 +426,16 @@ class FirmwareBase:
         firmware fills zeros when the compass is absent; Earth's field is never exactly 0) and
         a RAW_IMU from an IMU other than the first (its ``id`` extension field).
         """
-        index = self.mag_messages.get(msg.get_type())
+        kind = msg.get_type()
+        index = self.mag_messages.get(kind)
         if index is None:
             return None
-        if getattr(msg, "id", 0) not in (0, None) and msg.get_type() == "RAW_IMU":
+        if kind == "RAW_IMU" and getattr(msg, "id", 0) not in (0, None):
             return None
-        fields = self._instances[index]["fields"]
-        counts = np.array([getattr(msg, f) for f in fields], dtype=float)
-        if not np.any(counts):
+        counts = [float(getattr(msg, f)) for f in self._instances[index]["fields"]]
+        if not any(counts):
             return None
-        return index, counts_to_ut(counts, self._stream_scale, self._stream_rounding)
+        return index, np.array(counts_to_ut_row(counts, self._stream_scale, self._stream_rounding))
 
     def message_time_us(self, msg: Any) -> int:
         """Vehicle time of a magnetometer message in µs (time_usec, or time_boot_ms × 1000)."""
@@ -524,6 +526,14 @@ def counts_to_ut(counts: ArrayLike, ut_per_count: float, rounding: str) -> NDArr
     if rounding == "toward_zero":
         n = n + 0.5 * np.sign(n)
     return n * ut_per_count
+
+
+def counts_to_ut_row(counts: list[float], ut_per_count: float, rounding: str) -> list[float]:
+    """:func:`counts_to_ut` of one reading in plain floats (the live path, a message at a time):
+    the same operations in the same order, so the same bits."""
+    if rounding == "toward_zero":
+        return [(n + (0.5 if n > 0 else -0.5 if n < 0 else 0.0)) * ut_per_count for n in counts]
+    return [n * ut_per_count for n in counts]
 
 
 def quantize_int16_mg(field_mg: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -73,6 +73,16 @@ def apply_affine(affine: tuple[np.ndarray, np.ndarray], streamed_ut: np.ndarray)
     return s[:, 0:1] * L[:, 0] + s[:, 1:2] * L[:, 1] + s[:, 2:3] * L[:, 2] + c
 
 
+def apply_affine_row(affine_rows: tuple[list[list[float]], list[float]], streamed_ut: list[float]) -> list[float]:
+    """:func:`apply_affine` of one reading in plain floats (the live path, a message at a time):
+    the same products and sums in the same order, so the same bits."""
+    (l0, l1, l2), c = affine_rows
+    s0, s1, s2 = streamed_ut
+    return [s0 * l0[0] + s1 * l0[1] + s2 * l0[2] + c[0],
+            s0 * l1[0] + s1 * l1[1] + s2 * l1[2] + c[1],
+            s0 * l2[0] + s1 * l2[1] + s2 * l2[2] + c[2]]
+
+
 class MagDecoder:
     """Turns magnetometer messages into samples for one vehicle (pinned interface, BRIEF §4)."""
 
@@ -85,7 +95,9 @@ class MagDecoder:
         # Per (stream index, motor state), the un-apply as raw = L @ streamed + c, or why it is
         # unknown; dropped when a parameter changes.
         self._affine: dict[tuple[int, MotorState], tuple[np.ndarray, np.ndarray] | str] = {}
+        self._affine_rows: dict[tuple[int, MotorState], Any] = {}  # the same as plain floats, for decode
         self._motor_free: dict[int, bool] = {}  # stream index → its un-apply ignores the motor state
+        self._mapped = frozenset(firmware.known_params())
 
     def update_param(self, name: str, value: float) -> None:
         """Record a parameter value in force (from PARAM_VALUE, or a fetch)."""
@@ -94,8 +106,8 @@ class MagDecoder:
             return  # the value already in force (a parameter download): the cached un-applies hold
         self.params[name] = float(value)
         self._pending.pop(name, None)
-        self._affine.clear()
-        self._motor_free.clear()
+        if name in self._mapped:  # the un-apply reads only parameters the profile maps
+            self._forget()
 
     def expect_change(self, name: str) -> None:
         """A PARAM_SET of ``name`` went out: its compass is unknown until the echo."""
@@ -103,8 +115,13 @@ class MagDecoder:
         indices = self.firmware.affects_unapply(name)
         if indices:
             self._pending[name] = set(indices)
-            self._affine.clear()
-            self._motor_free.clear()
+            self._forget()
+
+    def _forget(self) -> None:
+        """The parameters in force changed: every cached un-apply is void."""
+        self._affine.clear()
+        self._affine_rows.clear()
+        self._motor_free.clear()
 
     def update_motor(self, *, throttle: float | None = None, current_a: float | None = None,
                      armed: bool | None = None) -> None:
@@ -149,8 +166,15 @@ class MagDecoder:
             return None
         index, streamed = decoded
         time_us = self.firmware.message_time_us(msg)
-        raw, known, reason = self.unapply_rows(index, streamed.reshape(1, 3))
-        return Sample(time_us, index, raw[0], streamed, known, reason)
+        key = (index, self.motor)
+        rows = self._affine_rows.get(key)
+        if rows is None:
+            affine = self.affine_at(index, self.motor)
+            rows = affine if isinstance(affine, str) else (affine[0].tolist(), affine[1].tolist())
+            self._affine_rows[key] = rows
+        if isinstance(rows, str):
+            return Sample(time_us, index, streamed.copy(), streamed, False, rows)
+        return Sample(time_us, index, np.array(apply_affine_row(rows, streamed.tolist())), streamed, True, None)
 
     def unapply_rows(self, index: int, streamed_ut: np.ndarray) -> tuple[np.ndarray, bool, str | None]:
         """The bulk form of :meth:`decode` for rows (N, 3) of stream ``index`` streamed while the
@@ -177,6 +201,7 @@ class MagDecoder:
                     affine = str(err)
             if len(self._affine) >= _MAX_CACHED:  # a long flight: currents and throttles without end
                 self._affine.clear()
+                self._affine_rows.clear()
             self._affine[key] = affine
         return affine
 

@@ -71,15 +71,15 @@ class Subscription:
         self.dropped = 0
         self.closed = False
 
-    def wants(self, msg: Any) -> bool:
-        return self.types is None or msg.get_type() in self.types
-
-    def offer(self, msg: Any) -> None:
+    def offer_many(self, msgs: Iterable[Any]) -> None:
+        """Queue ``msgs`` in order and wake the reader once (a live link's read burst)."""
         with self._cond:
-            if len(self._queue) >= self._maxsize:
-                self._queue.popleft()
-                self.dropped += 1
-            self._queue.append(msg)
+            queue = self._queue
+            for msg in msgs:
+                if len(queue) >= self._maxsize:
+                    queue.popleft()
+                    self.dropped += 1
+                queue.append(msg)
             self._cond.notify()
 
     def pending(self) -> int:
@@ -97,6 +97,17 @@ class Subscription:
             if not self._link.pump(self, deadline):
                 with self._cond:
                     return self._queue.popleft() if self._queue else None
+
+    def get_all(self, timeout_s: float | None = None) -> list[Any]:
+        """Every message queued now, in order, after waiting up to ``timeout_s`` for the first
+        (as :meth:`get`); [] when none came. One wake-up takes a whole read burst."""
+        first = self.get(timeout_s)
+        if first is None:
+            return []
+        with self._cond:
+            batch = [first, *self._queue]
+            self._queue.clear()
+        return batch
 
     def wait(self, timeout_s: float) -> bool:
         """Block on this queue until a message is offered or ``timeout_s`` passes (live links)."""
@@ -160,15 +171,26 @@ class Link:
         self._listeners.append(callback)
 
     def dispatch(self, msg: Any) -> None:
-        from_target = msg.get_srcSystem() == self.target_system
-        if from_target:
-            for listener in self._listeners:
-                listener(msg)
+        self.dispatch_many((msg,))
+
+    def dispatch_many(self, msgs: Iterable[Any]) -> None:
+        """Deliver received messages in order: each from the target to the listeners, then to
+        every subscription that wants it, each woken once for the lot (not once a message)."""
+        target, listeners = self.target_system, self._listeners
+        batch = []
+        for msg in msgs:
+            from_target = msg.get_srcSystem() == target
+            if from_target:
+                for listener in listeners:
+                    listener(msg)
+            batch.append((msg, msg.get_type(), from_target))
         with self._subs_lock:
             subs = list(self._subs)
         for sub in subs:
-            if (from_target or sub.any_system) and sub.wants(msg):
-                sub.offer(msg)
+            wanted = [msg for msg, kind, from_target in batch
+                      if (from_target or sub.any_system) and (sub.types is None or kind in sub.types)]
+            if wanted:
+                sub.offer_many(wanted)
 
     def pump(self, sub: Subscription, deadline: float | None) -> bool:
         """Make progress for a reader of ``sub`` until its queue fills or ``deadline``.

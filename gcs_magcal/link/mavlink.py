@@ -2,8 +2,11 @@
 
 Receiver thread: bytes from the transport → MAVLink 2 parser (ardupilotmega dialect, robust
 mode so a corrupt frame is counted and skipped, not fatal) → every frame to the tlog → the
-subscriptions. Sends go through one lock (pymavlink's packer keeps sequence and signing
-state) and are logged too, so a tlog holds the whole conversation.
+subscriptions. It reads at most every ``RX_BURST_S`` and hands each subscription what arrived
+meanwhile at once (one wake-up of its reader, not one a frame: at 3 compasses × 100 Hz the
+wake-ups, not the parsing, were most of the receiver's CPU), for at most that much latency.
+Sends go through one lock (pymavlink's packer keeps sequence and signing state) and are logged
+too, so a tlog holds the whole conversation.
 
 Connection: waits for an autopilot HEARTBEAT (a GCS, companion computer or peripheral
 heartbeat is not one), takes the first autopilot or the requested ``sysid`` as target, and
@@ -37,6 +40,7 @@ from gcs_magcal.link.url import Endpoint
 LOST_AFTER_S = 3.0
 REAPPLY_AFTER_GAP_S = 1.8  # two missed 1 Hz heartbeats: the vehicle may have rebooted
 HEARTBEAT_PERIOD_S = 1.0
+RX_BURST_S = 0.02  # the receiver reads at most this often: a burst per wake-up, not a frame
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink 2 signing timestamps count 10 µs from here
 
 
@@ -179,10 +183,16 @@ class MavlinkLink(Link):
             if not data:
                 continue
             self.stats["bytes"] += len(data)
+            burst = []
             msg = mav.parse_char(data)
             while msg is not None:
-                self._handle(msg)
+                if self._handle(msg):
+                    burst.append(msg)
                 msg = mav.parse_char(b"")
+            if burst:
+                self.dispatch_many(burst)
+            # what arrives meanwhile waits in the socket: read in bursts, the readers woken once each
+            self._closing.wait(RX_BURST_S)
 
     def _reconnect(self) -> None:
         self._connected = False
@@ -195,13 +205,14 @@ class MavlinkLink(Link):
                 self._connected = True
                 return
 
-    def _handle(self, msg: Any) -> None:
+    def _handle(self, msg: Any) -> bool:
+        """Count, log and follow the heartbeat of one received frame; False for a bad one."""
         if msg.get_type() == "BAD_DATA":
             if "signature" in str(getattr(msg, "reason", "")).lower():
                 self.stats["rejected"] += 1
             else:
                 self.stats["bad"] += 1
-            return
+            return False
         self.stats["frames"] += 1
         if self.tlog is not None:
             self.tlog.write(msg.get_msgbuf())
@@ -217,7 +228,7 @@ class MavlinkLink(Link):
                     # forgotten our stream rates. Re-sending the same intervals is harmless.
                     self._interrupted = False
                     self.rates.reapply()
-        self.dispatch(msg)
+        return True
 
     # --- sending ----------------------------------------------------------------------------
     def _write_frame(self, frame: bytes) -> None:

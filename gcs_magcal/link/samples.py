@@ -151,14 +151,10 @@ class SampleStream:
     def poll(self, timeout_s: float = 0.0) -> list[Sample]:
         """Samples received since the last call (waits up to ``timeout_s`` for the first message)."""
         out: list[Sample] = []
-        msg = self._sub.get(timeout_s)
-        while msg is not None:
+        for msg in self._sub.get_all(timeout_s):
             sample = self._handle(msg)
             if sample is not None:
                 out.append(sample)
-            if not self._sub.pending():
-                break
-            msg = self._sub.get(0.0)
         return out
 
     def __iter__(self) -> Iterator[Sample]:

@@ -19,6 +19,7 @@ from gcs_magcal.errors import LinkError
 from gcs_magcal.link.url import Endpoint
 
 _RECV_SIZE = 65536
+_UDP_BURST = 256  # datagrams taken per recv
 
 
 class TransportClosedError(Exception):
@@ -73,17 +74,22 @@ class UdpTransport(Transport):
                             hint="is another ground station already using this port?") from None
 
     def recv(self, timeout_s: float) -> bytes:
+        """The datagrams waiting, joined (at most ``_UDP_BURST``): a frame never spans two, so
+        the parser sees the same frames, and the receiver reads a burst per wake-up."""
         if not _wait_readable(self._sock, timeout_s):
             return b""
-        try:
-            data, addr = self._sock.recvfrom(_RECV_SIZE)
-        except ConnectionRefusedError:  # ICMP port unreachable from an earlier udpout send
-            return b""
-        except OSError:
-            raise TransportClosedError from None
-        if self.endpoint.kind == "udpin":
-            self._peer = addr  # reply to whoever talks to us, like SITL's GCS port
-        return data
+        chunks: list[bytes] = []
+        while len(chunks) < _UDP_BURST and (not chunks or _wait_readable(self._sock, 0.0)):
+            try:
+                data, addr = self._sock.recvfrom(_RECV_SIZE)
+            except ConnectionRefusedError:  # ICMP port unreachable from an earlier udpout send
+                break
+            except OSError:
+                raise TransportClosedError from None
+            chunks.append(data)
+            if self.endpoint.kind == "udpin":
+                self._peer = addr  # reply to whoever talks to us, like SITL's GCS port
+        return b"".join(chunks)
 
     def send(self, data: bytes) -> None:
         if self._peer is None:

@@ -538,26 +538,27 @@ class CalibrationSession:
             return False
         track.silent = False  # it speaks after all (a late start)
         raw = np.asarray(sample.raw_ut, dtype=float).reshape(3)
-        reason = None
+        time_us = int(sample.time_us)
+        reason = None  # plain floats below: this runs for every live sample
         if not sample.calibration_known:
             reason = "calibration in force unknown"
-        elif not all(map(math.isfinite, raw.tolist())):  # plain floats: this runs for every live sample
+        elif not all(map(math.isfinite, raw.tolist())):
             reason = "not finite"
         elif any(abs(v) >= _SATURATION_UT for v in np.asarray(sample.streamed_ut, dtype=float).reshape(3).tolist()):
             reason = "saturated"
-        elif track.last_time_us is not None and int(sample.time_us) == track.last_time_us:
+        elif time_us == track.last_time_us:
             reason = "duplicate"
         if reason is not None:
             track.rejected[reason] += 1
             return False
         track.raw.append(raw)
-        track.times_us.append(int(sample.time_us))
+        track.times_us.append(time_us)
         if track.first_time_us is None:
-            track.first_time_us = int(sample.time_us)
-        track.last_time_us = int(sample.time_us)
+            track.first_time_us = time_us
+        track.last_time_us = time_us
         track.coverage.add(raw)
         if track.coach is not None:
-            track.coach.observe_sample(int(sample.time_us), raw, track.coverage, streamed_ut=sample.streamed_ut)
+            track.coach.observe_sample(time_us, raw, track.coverage, streamed_ut=sample.streamed_ut)
         return True
 
     def _watch_silence(self, time_us: int) -> None:
@@ -633,10 +634,11 @@ class CalibrationSession:
         fixed = batch.position[np.any(batch.position[:, :2] != 0.0, axis=1)] if len(batch.position) else []
         if len(fixed):
             self._note_altitudes(fixed[:, 2])
-        for lat, lon, alt in batch.position.tolist():
-            if self.position is not None:
-                break
-            self._on_position(ev.PositionEvent(lat, lon, alt), noted=True)
+        if self.position is None:  # the first fix sets the field; the others only widen the altitudes
+            for lat, lon, alt in batch.position.tolist():
+                self._on_position(ev.PositionEvent(lat, lon, alt), noted=True)
+                if self.position is not None:
+                    break
 
     def accept_samples(self, batch: ev.SampleBatch, rows: NDArray[np.int64]) -> int:
         """:meth:`accept_sample` for the samples ``rows`` of a batch at once: the same rules, in
@@ -736,7 +738,11 @@ class CalibrationSession:
         if estimate is not binned_with and (exact or binned_with is None or estimate is None
                                             or _moved_deg(coverage, binned_with, estimate) >= _REBIN_DEG):
             start, binned_with = 0, estimate
-        sections = np.concatenate([cached[:start], sections_of(coverage.directions(raw[start:]))])
+        fresh = raw[start:]
+        # a reading equal to the one before is in its section (half of ArduPilot's RAW_IMU): bin each once
+        distinct = np.r_[True, np.any(fresh[1:] != fresh[:-1], axis=1)] if len(fresh) > 1 else np.ones(len(fresh), bool)
+        binned = sections_of(coverage.directions(fresh[distinct]))[np.cumsum(distinct) - 1]
+        sections = np.concatenate([cached[:start], binned])
         track.section_cache = (sections, binned_with)
         return sections
 
@@ -929,8 +935,12 @@ class CalibrationSession:
 
         self.rotation_checks = {}
         log = self.attitude_log
-        log_times, log_q = log.times_us, log.q  # once: a long log has ~300 k
+        log_times, log_q = log.times_us.astype(float), log.q  # once: a long log has ~300 k
+        if np.any(log_times[1:] < log_times[:-1]):  # in time order once, not once per compass
+            order = np.argsort(log_times, kind="stable")
+            log_times, log_q = log_times[order], log_q[order]
         prepared: dict[int, tuple[Any, NDArray[np.float64], NDArray[np.float64]]] = {}
+        pairings: dict = {}  # the lag search's, shared: compasses sampled at the same instants pair once
         for index, result in self.fits.items():
             track = self.tracks[index]
             mount = mount_in_force(self.firmware, self.params, index)
@@ -951,7 +961,7 @@ class CalibrationSession:
             self.rotation_checks[index] = check_rotation_timed(
                 times, corrected, log_times, log_q, self.field_ned_ut,
                 firmware=self.firmware.name, in_force=in_force, frame_rotation=mount.frame_rotation,
-                field_strength_ut=result.calibration.field_strength)
+                field_strength_ut=result.calibration.field_strength, pairings=pairings)
         # an external compass the inclination cannot settle (a yawed-only vehicle): an internal
         # compass the attitude does not contradict gives the heading (its rotation is the board's)
         references = [i for i, (m, _, _) in prepared.items() if m.external is False and m.rotation is not None

@@ -370,10 +370,13 @@ class SessionRunner:
         last_status = 0.0
         last_message = time.monotonic()
         while session.state is State.COLLECT:
-            msg = sub.get(timeout_s=0.05)
+            batch = sub.get_all(timeout_s=0.05)  # what arrived since the last wake-up, in order
             now = time.monotonic()
-            if msg is not None:
+            if batch:
                 last_message = now
+            for msg in batch:
+                if session.state is not State.COLLECT:
+                    break  # as one by one: what follows the end of collection is not read
                 for event in source.events(msg):
                     if self._live_start_us is None and isinstance(event, ev.SampleEvent):
                         self._live_start_us = int(event.sample.time_us)
@@ -385,7 +388,7 @@ class SessionRunner:
                     if self.onboard.overdue() and session.state is State.COLLECT:
                         session.handle(ev.StopCollect(f"the onboard calibrator did not finish within "
                                                       f"{self.onboard.wait_s:g} s of full coverage"))
-            elif now - last_message > self.options.link_lost_timeout_s:
+            if not batch and now - last_message > self.options.link_lost_timeout_s:
                 self._link_silent = True
                 session.handle(ev.LinkLostEvent(f"nothing heard for {self.options.link_lost_timeout_s:g} s"))
                 break
