@@ -59,6 +59,8 @@ MAX_ATTITUDE_GAP_US = 100_000
 TRIM_FRACTION = 0.1  # the largest 10 % of residuals are left out of each score (trimmed_rms)
 MAX_LAG_US = 300_000  # the widest timestamp skew between the magnetometer and attitude streams searched
 MAX_MAGNITUDE_ERROR = 0.05  # |corrected| off the fitted sphere by more: the fit's outliers (a disturbance)
+_ADVANCE_STEPS = 8  # attitudes stepped over between two lags before a fresh search (≥ 1 at 50 Hz and 20 ms)
+_BOUND_MARGIN_DEG = 1e-4  # rounding allowance of the lag search's bound (asin near ±1 loses ~1e-6°)
 
 
 @dataclass(frozen=True)
@@ -134,29 +136,49 @@ def pair_attitudes(sample_time_us: ArrayLike, attitude_time_us: ArrayLike, attit
     t = np.asarray(sample_time_us, dtype=float).reshape(-1)
     ta = np.asarray(attitude_time_us, dtype=float).reshape(-1)
     qa = np.asarray(attitude_q, dtype=float).reshape(-1, 4)
-    q = np.zeros((len(t), 4))
-    ok = np.zeros(len(t), dtype=bool)
     if len(ta) == 0 or len(t) == 0:
-        return q, ok
+        return np.zeros((len(t), 4)), np.zeros(len(t), dtype=bool)
     if not time_ordered:
         order = np.argsort(ta, kind="stable")
         ta, qa = ta[order], qa[order]
-    hi = np.clip(np.searchsorted(ta, t), 1, max(1, len(ta) - 1))
+    return _pair_at(t, ta, qa, np.searchsorted(ta, t), max_gap_us)
+
+
+def _pair_at(t: NDArray[np.float64], ta: NDArray[np.float64], qa: NDArray[np.float64], insert: NDArray[np.int64],
+             max_gap_us: float) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """:func:`pair_attitudes` given ``insert`` = ``searchsorted(ta, t)`` (attitudes in time order)."""
+    hi = np.clip(insert, 1, max(1, len(ta) - 1))
     lo = hi - 1
     if len(ta) == 1:
         lo = hi = np.zeros(len(t), dtype=int)
-    d_lo, d_hi = np.abs(t - ta[lo]), np.abs(ta[hi] - t)
-    both = (d_lo <= max_gap_us) & (d_hi <= max_gap_us) & (ta[hi] > ta[lo]) & (t >= ta[lo]) & (t <= ta[hi])
-    span = np.where(ta[hi] > ta[lo], ta[hi] - ta[lo], 1.0)
-    frac = np.clip((t - ta[lo]) / span, 0.0, 1.0)[:, None]
-    q_hi = qa[hi] * np.sign(np.sum(qa[lo] * qa[hi], axis=1, keepdims=True) + 1e-300)
-    q_interp = (1 - frac) * qa[lo] + frac * q_hi
-    nearest = np.where(d_lo <= d_hi, lo, hi)
-    q = np.where(both[:, None], q_interp, qa[nearest])
+    t_lo, t_hi, q_lo, q_hi = ta[lo], ta[hi], qa[lo], qa[hi]
+    d_lo, d_hi = np.abs(t - t_lo), np.abs(t_hi - t)
+    rising = t_hi > t_lo
+    both = (d_lo <= max_gap_us) & (d_hi <= max_gap_us) & rising & (t >= t_lo) & (t <= t_hi)
+    frac = np.clip((t - t_lo) / np.where(rising, t_hi - t_lo, 1.0), 0.0, 1.0)[:, None]
+    q_interp = (1 - frac) * q_lo + frac * (q_hi * np.sign(np.sum(q_lo * q_hi, axis=1, keepdims=True) + 1e-300))
+    q = np.where(both[:, None], q_interp, np.where((d_lo <= d_hi)[:, None], q_lo, q_hi))
     ok = both | (np.minimum(d_lo, d_hi) <= max_gap_us)
     norm = np.linalg.norm(q, axis=1, keepdims=True)
     q = np.where(norm > 0, q / np.where(norm > 0, norm, 1.0), q)
     return q, ok
+
+
+def _advance(ta: NDArray[np.float64], insert: NDArray[np.int64], t: NDArray[np.float64],
+             steps: int = _ADVANCE_STEPS) -> NDArray[np.int64]:
+    """``searchsorted(ta, t)`` from insertion points ``insert`` of earlier times (≤ the answer):
+    up to ``steps`` steps forward each, where a fresh binary search into a long log misses the
+    cache; a search for those still behind."""
+    last = len(ta) - 1
+    for _ in range(steps):
+        move = (insert <= last) & (ta[np.minimum(insert, last)] < t)
+        if not move.any():
+            return insert
+        insert = insert + move
+    behind = np.flatnonzero((insert <= last) & (ta[np.minimum(insert, last)] < t))
+    insert = insert.copy()
+    insert[behind] = np.searchsorted(ta, t[behind])  # a burst of attitudes between two lags
+    return insert
 
 
 def _as_matrices(attitude: ArrayLike) -> NDArray[np.float64]:
@@ -187,36 +209,27 @@ def residuals_deg(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: Arra
                   rotations: Sequence[NDArray[np.float64]], frame_rotation: ArrayLike | None = None,
                   heading_attitude: ArrayLike | None = None) -> NDArray[np.float64]:
     """δ_i(R) of the module docstring for every candidate: array (K, N), degrees."""
-    body = _body_directions(corrected_ut, rotations, frame_rotation)
+    body = _body_rows(corrected_ut, rotations, frame_rotation)
     f = np.asarray(field_ned_ut, dtype=float).reshape(3)
     if heading_attitude is not None:
         h = _as_matrices(heading_attitude)
-        earth = np.einsum("nij,knj->kni", h, body)
+        earth = np.einsum("nij,kjn->kni", h, body)
         cosang = np.clip(earth @ (f / np.linalg.norm(f)), -1.0, 1.0)
         return np.degrees(np.arccos(cosang))
-    return _inclination_residuals_deg(body, q_wxyz, f)
+    return _dip_residuals_deg(body, _down_body(q_wxyz), f)
 
 
-def _body_directions(corrected_ut: ArrayLike, rotations: Sequence[NDArray[np.float64]],
-                     frame_rotation: ArrayLike | None) -> NDArray[np.float64]:
-    """The unit body-frame field ``R T⁻¹ c_i / |…|`` each candidate predicts: (K, N, 3)."""
+def _body_rows(corrected_ut: ArrayLike, rotations: Sequence[NDArray[np.float64]],
+               frame_rotation: ArrayLike | None) -> NDArray[np.float64]:
+    """The unit body-frame field ``R T⁻¹ c_i / |…|`` each candidate predicts, on component rows
+    (K, 3, N): one (3, 3) × (3, N) product per candidate, and the dot products below run on
+    unit strides."""
     c = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
     t = np.eye(3) if frame_rotation is None else np.asarray(frame_rotation, dtype=float)
-    sensor = c @ np.linalg.inv(t).T  # T⁻¹ c_i
-    rs = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
-    body = np.einsum("kij,nj->kni", rs, sensor)
-    body /= np.linalg.norm(body, axis=2, keepdims=True)
+    sensor = np.linalg.inv(t) @ c.T  # T⁻¹ c_i
+    body = np.asarray(rotations, dtype=float).reshape(-1, 3, 3) @ sensor
+    body /= np.sqrt(body[:, 0] ** 2 + body[:, 1] ** 2 + body[:, 2] ** 2)[:, None, :]
     return body
-
-
-def _inclination_residuals_deg(body: NDArray[np.float64], q_wxyz: ArrayLike,
-                               field_ned_ut: NDArray[np.float64]) -> NDArray[np.float64]:
-    return _dip_residuals_deg(_component_rows(body), _down_body(q_wxyz), field_ned_ut)
-
-
-def _component_rows(body: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(K, N, 3) → (K, 3, N) contiguous: the dot products below run on unit strides."""
-    return np.ascontiguousarray(body.transpose(0, 2, 1))
 
 
 def _down_body(q_wxyz: ArrayLike) -> NDArray[np.float64]:
@@ -329,7 +342,7 @@ def trimmed_rms(residuals: ArrayLike, trim: float = TRIM_FRACTION) -> NDArray[np
 
 def check_rotation_timed(sample_time_us: ArrayLike, corrected_ut: ArrayLike, attitude_time_us: ArrayLike,
                          attitude_q: ArrayLike, field_ned_ut: ArrayLike, *, max_lag_us: int = MAX_LAG_US,
-                         step_us: int = 20_000, **kw: Any) -> RotationCheck:
+                         step_us: int = 20_000, pairings: dict | None = None, **kw: Any) -> RotationCheck:
     """:func:`check_rotation` on samples and an attitude stream with their own timestamps.
 
     The two streams' clocks may be skewed (ArduPilot SITL's RAW_IMU trails ATTITUDE by 50–100
@@ -337,7 +350,9 @@ def check_rotation_timed(sample_time_us: ArrayLike, corrected_ut: ArrayLike, att
     attitude at t + τ, τ in ±``max_lag_us``, and τ is the one giving the smallest score of any
     candidate: a free time shift cannot make a wrong mount fit a tumble, whose residual is
     systematic, but it removes the skew from the right one. Samples with no attitude within
-    100 ms of t + τ are counted as stale.
+    100 ms of t + τ are counted as stale. ``pairings``: a dict shared by calls with the same
+    attitude stream, where the lag search keeps its pairings: compasses sampled at the same
+    instants (ArduPilot's SCALED_IMU2 and 3) are paired once.
     """
     t = np.asarray(sample_time_us, dtype=float).reshape(-1)
     c = np.asarray(corrected_ut, dtype=float).reshape(-1, 3)
@@ -349,28 +364,99 @@ def check_rotation_timed(sample_time_us: ArrayLike, corrected_ut: ArrayLike, att
     frame = kw.get("frame_rotation")
     if frame is None:
         frame = np.eye(3) if in_force is None or in_force.matrix is None else in_force.matrix
-    best_lag, best_score = 0, np.inf
+    best_lag = 0
     if in_force is None or in_force.matrix is not None:
-        body = _component_rows(_body_directions(c, [r.matrix for r in candidates(firmware)], frame))  # every lag's
-        f = np.asarray(field_ned_ut, dtype=float).reshape(3)
-        for lag in range(-max_lag_us, max_lag_us + 1, step_us):
-            q, ok = pair_attitudes(t + lag, ta, qa, time_ordered=True)
-            n_ok = np.count_nonzero(ok)
-            if n_ok < MIN_SAMPLES:
-                continue
-            if n_ok == len(ok):  # every sample paired (the usual case): no copy of the candidates' fields
-                residuals = _dip_residuals_deg(body, _down_body(q), f)
-            else:
-                residuals = _dip_residuals_deg(body[:, :, ok], _down_body(q[ok]), f)
-            score = float(trimmed_rms(residuals).min())
-            if score < best_score - 1e-9 or (abs(score - best_score) <= 1e-9 and abs(lag) < abs(best_lag)):
-                best_lag, best_score = lag, score
+        body = _body_rows(c, [r.matrix for r in candidates(firmware)], frame)  # every lag's
+        best_lag = _best_lag(t, body, ta, qa, np.asarray(field_ned_ut, dtype=float).reshape(3),
+                             np.arange(-max_lag_us, max_lag_us + 1, step_us), pairings)
     q, ok = pair_attitudes(t + best_lag, ta, qa, time_ordered=True)
     if kw.get("heading_attitude") is not None:
         kw["heading_attitude"] = _as_matrices(kw["heading_attitude"])[ok]
     check = check_rotation(c[ok], q[ok], field_ned_ut, stale_attitude=int(np.count_nonzero(~ok)), **kw)
     check.attitude_lag_ms = best_lag / 1000.0
     return check
+
+
+def _best_lag(t: NDArray[np.float64], body: NDArray[np.float64], ta: NDArray[np.float64], qa: NDArray[np.float64],
+              field_ned_ut: NDArray[np.float64], lags: NDArray[np.int64], pairings: dict | None = None) -> int:
+    """The lag τ (µs, one of ``lags``, ascending) whose pairing gives the smallest score of any
+    candidate (``body`` their unit fields, (K, 3, N)); a tie (within 1e-9°) goes to the smaller |τ|.
+
+    Exhaustive over lags, pruned over candidates. Shifting the attitude turns each sample's down
+    direction by some angle a_i, which changes every candidate's dip residual by at most a_i
+    (both are angles to the same unit vector). With S_j the sum of a candidate's j smallest
+    squared residuals at τ = 0, a score over n samples at τ, j of them among those paired at 0,
+    is at least (√S_j − √Σa_i²)/√n (triangle inequality on those j). A candidate whose bound is
+    above the best score already seen cannot be the best at τ, so only the few near the best
+    (the mount in force and its look-alikes) are scored at each lag, not all ~40. ``pairings``
+    (see :func:`check_rotation_timed`) keeps each lag's down directions by sample times.
+    """
+    def paired(lag: int) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        nonlocal insert, dense
+        if lag in memo:
+            return memo[lag]
+        if lag == 0:
+            at = np.searchsorted(ta, t)
+        elif insert is None:
+            insert = at = np.searchsorted(ta, t + lag)
+        else:  # from the last lag paired here (a lower bound of the answer: the lags ascend)
+            moved = insert
+            insert = at = _advance(ta, insert, t + lag, 0 if dense else _ADVANCE_STEPS)
+            dense = dense or int((insert - moved).max(initial=0)) > _ADVANCE_STEPS
+        q, ok = _pair_at(t + lag, ta, qa, at, MAX_ATTITUDE_GAP_US)
+        memo[lag] = _down_body(q), ok
+        return memo[lag]
+
+    def residuals(down: NDArray[np.float64], ok: NDArray[np.bool_], which: NDArray[np.int64] | None = None
+                  ) -> NDArray[np.float64]:
+        rows = body if which is None else body[which]
+        if not ok.all():
+            rows, down = rows[:, :, ok], down[ok]
+        return _dip_residuals_deg(rows, down, field_ned_ut)
+
+    if len(ta) == 0 or len(t) == 0:
+        return 0
+    if np.any(t[1:] < t[:-1]):  # scores do not depend on the samples' order; the searches do
+        order = np.argsort(t, kind="stable")
+        t, body = t[order], body[:, :, order]
+    memo: dict = {} if pairings is None else pairings.setdefault(t.tobytes(), {})
+    insert: NDArray[np.int64] | None = None  # where the last lag's times go in the attitude log
+    dense = False  # more attitudes between two lags than _advance steps over: search each time
+    down_0, ok_0 = paired(0)
+    ref = None
+    if np.count_nonzero(ok_0) >= MIN_SAMPLES:
+        res_0 = residuals(down_0, ok_0)
+        score_0 = float(trimmed_rms(res_0).min())
+        # S_j for every j, each candidate: cumulative sums of its sorted squared residuals
+        ref = np.concatenate([np.zeros((len(res_0), 1)), np.cumsum(np.sort(res_0 * res_0, axis=1), axis=1)], axis=1)
+        root_ref = np.sqrt(ref)
+    seen = np.inf if ref is None else score_0  # the best score known so far, at any lag
+    best_lag, best_score = 0, np.inf
+    for lag in lags.tolist():
+        if lag == 0 and ref is not None:
+            score = score_0
+        else:
+            down, ok = paired(lag)
+            n_ok = np.count_nonzero(ok)
+            if n_ok < MIN_SAMPLES:
+                continue
+            which = None
+            if ref is not None:
+                n = max(1, round(n_ok * (1.0 - TRIM_FRACTION)))  # trimmed_rms's count
+                common = ok & ok_0
+                j = n - int(np.count_nonzero(ok & ~ok_0))  # of the n kept, at least j were paired at 0
+                if j > 0:
+                    chord = np.linalg.norm(down[common] - down_0[common], axis=1)
+                    turn = np.degrees(np.sqrt(np.sum((2.0 * np.arcsin(np.minimum(0.5 * chord, 1.0))) ** 2)))
+                    bound = np.maximum(root_ref[:, j] - turn, 0.0) / np.sqrt(n)
+                    which = np.flatnonzero(bound - _BOUND_MARGIN_DEG <= seen)
+                    if not len(which):
+                        continue  # every candidate here scores above one already seen: not the best lag
+            score = float(trimmed_rms(residuals(down, ok, which)).min())
+        seen = min(seen, score)
+        if score < best_score - 1e-9 or (abs(score - best_score) <= 1e-9 and abs(lag) < abs(best_lag)):
+            best_lag, best_score = lag, score
+    return best_lag
 
 
 def check_with_reference(sample_time_us: ArrayLike, corrected_ut: ArrayLike, attitude_time_us: ArrayLike,

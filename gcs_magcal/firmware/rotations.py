@@ -183,10 +183,13 @@ def candidates(firmware: str) -> list[Rotation]:
 @functools.cache
 def _distinct(firmware: str) -> tuple[Rotation, ...]:  # the tables are fixed: compare their matrices once
     out: list[Rotation] = []
+    kept = np.empty((0, 3, 3))
     for value in sorted(TABLES[firmware]):
         rot = TABLES[firmware][value]
-        if not any(np.allclose(rot.matrix, kept.matrix, atol=1e-9) for kept in out):
+        # np.allclose(rot.matrix, k, atol=1e-9) against every kept k at once (one call, not ~900)
+        if not np.any(np.all(np.abs(rot.matrix - kept) <= 1e-9 + 1e-5 * np.abs(kept), axis=(1, 2))):
             out.append(rot)
+            kept = np.concatenate([kept, rot.matrix[None]])
     return tuple(out)
 
 

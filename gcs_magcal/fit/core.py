@@ -42,6 +42,9 @@ DEFAULT_INCLINATION_DEG = 60.0
 _STILL_SPREAD = 0.05
 #: above this many samples ML iterates on a fixed subsample, then polishes on all of them
 _ML_SUBSAMPLE = 5_000
+_ROUND_ITER = 8  # LM steps per robust round while the inliers still change
+#: model selection stops refining a candidate whose predicted relative σ passes this (10 × its bar)
+_GIVE_UP_REL_STD = 10 * select.REL_STD_MAX
 _POLISH_ITER = 10  # stops earlier once converged: 2 steps on a full sphere
 #: residuals below this fraction of the radius are never outliers (noise-free data has MAD ≈ 0)
 _RESIDUAL_FLOOR = 1e-6
@@ -101,19 +104,24 @@ def fit(samples_ut: ArrayLike, field_strength: float | None = None, model: str =
     else:
         plan = [(model, model == "offset" and field_strength is not None)]
     chosen, last, error = None, None, None
-    for name, held in plan:
+    selecting = model == "auto" and method == "ml"
+    starts: dict[str, tuple[Ellipsoid, NDArray[np.bool_]]] = {}  # ML's start per model, radius held or not
+    for i, (name, held) in enumerate(plan):
         if len(x) < MIN_SAMPLES[name]:
             continue
+        # a candidate that model selection would refuse may stop early, unless it is the last
+        # (whose uncertainty the coverage error reports)
+        give_up = _GIVE_UP_REL_STD if selecting and i < len(plan) - 1 else None
         try:
             cand = _fit_candidate(x_n, terms, method, ShapeModel.of(name, held_n if held else None),
-                                  noise_var_n, robust)
+                                  noise_var_n, robust, give_up, starts)
         except FitError as err:
             if len(plan) == 1:  # nothing to fall back to
                 raise
             error = err
             continue
         last = cand
-        if model != "auto" or method != "ml" or cand.worst_rel <= select.REL_STD_MAX:
+        if not selecting or cand.worst_rel <= select.REL_STD_MAX:
             chosen = cand
             break
     if chosen is None:
@@ -165,30 +173,50 @@ def _estimate(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, metho
 
 
 def _fit_candidate(x_n: NDArray[np.float64], terms: NDArray[np.float64] | None, method: str, model: ShapeModel,
-                   noise_var_n: float | None, use_robust: bool) -> _Candidate:
+                   noise_var_n: float | None, use_robust: bool, give_up_rel_std: float | None = None,
+                   starts: dict[str, tuple[Ellipsoid, NDArray[np.bool_]]] | None = None) -> _Candidate:
+    """One model's fit: the estimator, then rounds of outlier rejection on its residuals. While
+    the inliers still change, each round takes at most :data:`_ROUND_ITER` LM steps (a fit
+    pulled by outliers that the next round drops need not be converged); on settled inliers LM
+    converges (``give_up_rel_std``: :func:`~gcs_magcal.fit.ml.refine`'s early stop). ``starts``
+    keeps ML's start per model name across the candidates of one fit: ALS does not know about a
+    held radius, so both variants of a model start alike."""
     n = len(x_n)
     work = np.arange(n)
     if method == "ml" and n > _ML_SUBSAMPLE:
         work = np.sort(np.random.default_rng(0).choice(n, _ML_SUBSAMPLE, replace=False))
     xw = x_n[work]
-    estimate: Callable[[NDArray[np.float64], NDArray[np.float64] | None, Ellipsoid | None], MLFit]
+    estimate: Callable[[NDArray[np.float64], NDArray[np.float64] | None, Ellipsoid | None, bool], MLFit]
     if method == "ml":
-        start, start_mask = _robust_start(xw, terms if len(xw) == n else None, model, noise_var_n, use_robust)
+        starts = {} if starts is None else starts
+        if model.name not in starts:
+            starts[model.name] = _robust_start(xw, terms if len(xw) == n else None, model, noise_var_n, use_robust)
+        start, start_mask = starts[model.name]
 
-        def estimate(xs: NDArray[np.float64], _: NDArray[np.float64] | None, prev: Ellipsoid | None) -> MLFit:
-            return refine(xs, prev or start, model)
+        def estimate(xs: NDArray[np.float64], _: NDArray[np.float64] | None, prev: Ellipsoid | None,
+                     capped: bool) -> MLFit:
+            if capped:
+                return refine(xs, prev or start, model, _ROUND_ITER)
+            return refine(xs, prev or start, model, give_up_rel_std=give_up_rel_std)
     else:
-        def estimate(xs: NDArray[np.float64], t: NDArray[np.float64] | None, _: Ellipsoid | None) -> MLFit:
+        def estimate(xs: NDArray[np.float64], t: NDArray[np.float64] | None, _: Ellipsoid | None,
+                     capped: bool) -> MLFit:
             return refine(xs, _estimate(xs, t, method, model, noise_var_n), model, 0)  # Jacobian only
 
     mask = start_mask if method == "ml" else np.ones(len(xw), dtype=bool)
-    est = estimate(xw[mask], terms if mask.all() and len(xw) == n else None, None)
-    for _ in range(MAX_ROUNDS if use_robust else 0):
+    capped = use_robust
+    est = estimate(xw[mask], terms if mask.all() and len(xw) == n else None, None, capped)
+    rounds = 0
+    while use_robust and not est.gave_up:  # (not determined by these samples: more rounds would not change that)
         new = inlier_mask(distances(xw, est.ellipsoid), mask, _RESIDUAL_FLOOR * est.ellipsoid.radius)
-        if np.array_equal(new, mask):
-            break
-        mask = new
-        est = estimate(xw[mask], None, est.ellipsoid)
+        if np.array_equal(new, mask) or rounds >= MAX_ROUNDS:
+            if not capped or est.iterations < _ROUND_ITER:  # converged (a linear estimate: 0 steps)
+                break
+            capped = False  # the inliers settled: converge on them, then look at the residuals again
+        else:
+            mask = new
+            rounds += 1
+        est = estimate(xw[mask], None, est.ellipsoid, capped)
     if len(xw) < n:  # polish on every sample
         full_mask = (inlier_mask(distances(x_n, est.ellipsoid), None, _RESIDUAL_FLOOR * est.ellipsoid.radius)
                      if use_robust else np.ones(n, dtype=bool))

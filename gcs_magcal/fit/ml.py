@@ -17,18 +17,25 @@ At convergence σ̂² = Σd²/(N − p) and Cov(θ) = σ̂² (JᵀJ)⁻¹ (Gauss
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from gcs_magcal.fit.errors import NotPositiveDefiniteError
 from gcs_magcal.fit.quadric import Ellipsoid
+from gcs_magcal.fit.select import worst_relative_std
 
 _MAX_ITER = 50
 _TOL = 1e-9  # relative cost change that counts as converged
 #: also converged when the cost falls by less than this many noise variances (σ̂² ≈ cost/N): the
 #: parameters then move by about √(this) (3 %) of their own standard error, far below what matters
 _STAT_TOL = 1e-3
+#: refine(give_up_rel_std=…) looks at the uncertainty from this many steps on, every few steps (a
+#: determined fit converges in 2–6; one that walks off does so for its whole step cap)
+_GIVE_UP_AFTER = 10
+_GIVE_UP_EVERY = 5
 
 
 @dataclass(frozen=True)
@@ -51,6 +58,15 @@ class ShapeModel:
         if name not in bases:
             raise ValueError(f"unknown model {name!r}")
         return cls(name, bases[name], held_radius)
+
+    @functools.cached_property
+    def free_lift(self) -> NDArray[np.float64]:
+        """∂(b, w)/∂(b, φ) of a free radius, diag(I, P): the same at every φ (read only)."""
+        lift = np.zeros((9, 3 + self.basis.shape[1]))
+        lift[:3, :3] = np.eye(3)
+        lift[3:, 3:] = self.basis
+        lift.flags.writeable = False
+        return lift
 
     def phi(self, w: NDArray[np.float64]) -> NDArray[np.float64]:
         """Least-squares projection of a full shape vector onto the model (a starting point)."""
@@ -158,6 +174,7 @@ class MLFit:
     lift: NDArray[np.float64]  # (9, n) ∂(b, w)/∂(b, φ)
     residuals: NDArray[np.float64]  # (N,) d at the solution
     iterations: int
+    gave_up: bool = False  # stopped by ``give_up_rel_std``: the samples do not determine the model
 
 
 def _logdet_gradient(w_mat: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -187,11 +204,10 @@ def _shape_and_lift(phi: NDArray[np.float64], model: ShapeModel) -> tuple[NDArra
     (The overall scale of φ is then a free gauge direction, harmless to LM and to the pinv.)
     """
     w_hat = model.basis @ phi
+    if model.held_radius is None:
+        return w_hat, model.free_lift
     lift = np.zeros((9, 3 + model.basis.shape[1]))
     lift[:3, :3] = np.eye(3)
-    if model.held_radius is None:
-        lift[3:, 3:] = model.basis
-        return w_hat, lift
     c, w_mat = _held_factor(w_hat, model)
     lift[3:, 3:] = c * (np.eye(6) - np.outer(w_hat, _logdet_gradient(w_mat)) / 3.0) @ model.basis
     return c * w_hat, lift
@@ -238,15 +254,24 @@ def _cost(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float
 def damped_step(jtj: NDArray[np.float64], jtd: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
     """The Levenberg–Marquardt step: (JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀd (Marquardt's scaling; also
     :mod:`~gcs_magcal.fit.aided`'s)."""
-    damped = jtj + lam * np.diag(np.diag(jtj) + 1e-12)
+    damped = jtj.copy()
+    damped.flat[::len(jtj) + 1] += lam * (jtj.diagonal() + 1e-12)
     try:
         return np.linalg.solve(damped, -jtd)
     except np.linalg.LinAlgError:  # a parameter no sample moves: the least-squares step leaves it
         return np.linalg.lstsq(damped, -jtd, rcond=None)[0]
 
 
-def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter: int = _MAX_ITER) -> MLFit:
-    """Levenberg–Marquardt on Σ d_i² from ``start`` (normalised samples)."""
+def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter: int = _MAX_ITER, *,
+           give_up_rel_std: float | None = None) -> MLFit:
+    """Levenberg–Marquardt on Σ d_i² from ``start`` (normalised samples).
+
+    ``give_up_rel_std``: stop early once the predicted relative 1-σ of some parameter
+    (:func:`~gcs_magcal.fit.select.worst_relative_std` of σ̂² (JᵀJ)⁻¹, σ̂² = Σd²/(N − p)) is above
+    it after :data:`_GIVE_UP_AFTER` steps. Samples that do not determine the model (a ring for a
+    full ellipsoid) have their minimum far along a flat valley, and LM walks down it with growing
+    uncertainty until its step cap; model selection, which would refuse the result anyway, need
+    not wait for that."""
     xt = np.ascontiguousarray(x.T)
     b = start.offset.copy()
     phi = model.phi(shape_vector(start.shape))
@@ -254,8 +279,8 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
     d, jtj, jtd, w, lift = _normal_equations(xt, b, phi, model, work)
     cost = float(d @ d)
     lam = 1e-3
-    it = 0
-    for it in range(1, max_iter + 1):  # noqa: B007 - reported as MLFit.iterations
+    it, gave_up = 0, False
+    for it in range(1, max_iter + 1):
         improved = False
         while lam < 1e8:
             step = damped_step(jtj, jtd, lam)
@@ -275,7 +300,21 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
             break
         d, jtj, jtd, w, lift = _normal_equations(xt, b, phi, model, work, rows_new)
         lam = max(lam / 10.0, 1e-9)
-    return MLFit(Ellipsoid(b, shape_matrix(w)), model, jtj, lift, d, it)
+        if give_up_rel_std is not None and it >= _GIVE_UP_AFTER and it % _GIVE_UP_EVERY == 0 and \
+                _relative_std(b, w, lift, jtj, cost, len(d), model) > give_up_rel_std:
+            gave_up = True
+            break
+    return MLFit(Ellipsoid(b, shape_matrix(w)), model, jtj, lift, d, it, gave_up)
+
+
+def _relative_std(b: NDArray[np.float64], w: NDArray[np.float64], lift: NDArray[np.float64],
+                  jtj: NDArray[np.float64], cost: float, n: int, model: ShapeModel) -> float:
+    """The worst predicted relative 1-σ at (b, w) (what model selection judges a candidate by)."""
+    cov = lift @ (cost / max(n - model.n_params, 1) * np.linalg.pinv(jtj)) @ lift.T
+    try:
+        return worst_relative_std(cov, Ellipsoid(b, shape_matrix(w)))
+    except NotPositiveDefiniteError:  # a degenerate surface (det W = 0): nothing is determined
+        return np.inf
 
 
 def covariance(fit: MLFit, noise_var: float) -> NDArray[np.float64]:
