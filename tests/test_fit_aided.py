@@ -297,3 +297,52 @@ def test_a_tilt_error_in_stretches_weighs_less_and_the_covariance_says_so():
     sigma = {k: np.linalg.norm(r.offset_std) for k, r in fits.items()}
     assert sigma["stretches"] > 1.8 * sigma["white"]
     assert np.linalg.norm(fits["stretches"].calibration.offset - truth.offset) < 2 * sigma["stretches"]
+
+
+def test_white_tilt_noise_does_not_bias_the_down_axis_offset():
+    """Noise on roll/pitch is noise in the regressor ĝ (errors in variables): with the tilt term
+    held in the weights the fit shrinks what multiplies it, the vertical field in the heading
+    equation, and the weakly determined down-axis offset follows (−0.56 µT mean here, twenty
+    times the quiet sensor's noise). With the tilt term in G (it depends on θ) it is unbiased."""
+    z_errors = []
+    for seed in range(1, 5):
+        raw, _down, current, truth, _k, _i, f = _flight(seed=seed, noise_ut=0.05)
+        rng = np.random.default_rng(100 + seed)
+        heading = _gyro_heading(f, rng)
+        tilt = np.radians(0.5)
+        down = down_in_body(f["roll"] + tilt * rng.standard_normal(len(raw)),
+                            f["pitch"] + tilt * rng.standard_normal(len(raw)))
+        res = fit_aided(raw, down, NED_UT, current, heading_rad=heading, time_s=f["time_s"])
+        z_errors.append(res.calibration.offset[2] - truth.offset[2])
+        assert abs(z_errors[-1]) < 3 * res.offset_std[2] + 0.05
+    assert abs(np.mean(z_errors)) < 0.15
+
+
+def _correlation_time_by_definition(x: np.ndarray, group: np.ndarray) -> float:
+    """τ = 1 + 2 Σ ρ_k up to Sokal's window, each ρ_k summed pair by pair within a group."""
+    c0 = float(np.mean(x**2))
+    lags = min(200, int(np.bincount(np.unique(group, return_inverse=True)[1]).max()) - 1)
+    tau = 1.0
+    for k in range(1, lags + 1):
+        same = group[:-k] == group[k:]
+        tau += 2.0 * float(np.sum((x[:-k] * x[k:])[same])) / (int(same.sum()) * c0)
+        if k >= 5.0 * tau:
+            break
+    return max(tau, 1.0)
+
+
+def test_correlation_time_direct_and_fft_sums_agree_with_the_definition():
+    """The first lags are summed directly (where white residuals' window closes), longer windows
+    come from the FFT: both give τ as defined, pairs never crossing a group."""
+    from gcs_magcal.fit.aided import _DIRECT_LAGS, correlation_time
+
+    rng = np.random.default_rng(4)
+    group = np.repeat(np.arange(40), rng.integers(20, 150, 40))
+    n = len(group)
+    white = rng.standard_normal(n)
+    slow = np.zeros(n)  # AR(1) correlated over ~20 samples: its window closes past the direct lags
+    for i, w in enumerate(rng.standard_normal(n)[1:], start=1):
+        slow[i] = 0.95 * slow[i - 1] + w
+    for x in (white, slow):
+        assert correlation_time(x, group) == pytest.approx(_correlation_time_by_definition(x, group), rel=1e-9)
+    assert correlation_time(slow, group) > _DIRECT_LAGS / 5.0

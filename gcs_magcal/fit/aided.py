@@ -22,11 +22,20 @@ w = 1/(gσ), ∂d = w ∂r − d ∂g/g):
 
     ∂r/∂b = −A u,   ∂r/∂k = −t A u,   ∂r/∂A_jk = uᵀ E_jk v,   ∂r_v/∂I = −H cos I,
     ∂g_n = q̂ᵀ dA ĉ + pᵀ dA v − (A p)ᵀ (db + t dk),  q̂ = Aĉ/g_n,  p = (I − ĉĉᵀ) A q̂ / |c|,
-    ∂g_v = q̂_vᵀ dA ĝ,  q̂_v = Aĝ/g_v.
+    g_v ∂g_v = (Aĝ)ᵀ dA ĝ + κ (Pc)ᵀ (dA v − A (db + t dk)).
+
+The vertical and heading equations also carry the tilt error δ of ĝ: r_v moves by (P c)·δ
+(P = I − ĝĝᵀ: the horizontal field, B_h per radian) and r_h by −(c·ĝ)(p̂·δ) (B_down per
+radian). Its white part σ_t enters their g as noise does, g_v² = |Aĝ|² + κ|Pc|² and
+g_h² = |Ap̂|² + κ(c·ĝ)², κ = σ_t²/σ_n² estimated from the data (:func:`_sigma`). g must depend
+on θ: held, a noisy ĝ makes the fit shrink what multiplies it (errors in variables), and the
+offset along the down axis, weakly determined on a level flight, follows it (−0.15 µT mean on
+the benchmark's simulated flights with 0.2° of tilt noise; −0.03 µT with κ, −0.01 µT
+without tilt noise).
 
 σ_n is the sensor's noise; σ_v,i is estimated per window of consecutive samples and never
-below σ_n: the vertical equation also carries the attitude's error (B_h per radian of tilt),
-which an EKF makes in stretches (after a wrong heading, during accelerations). Each equation
+below σ_n: what the vertical's scatter has beyond the white tilt error is the attitude's error
+that an EKF makes in stretches (after a wrong heading, during accelerations). Each equation
 type's σ is then scaled by √τ, τ its whitened residuals' integrated autocorrelation time
 (:func:`correlation_time`): errors correlated over τ samples carry the information of 1/τ as
 many independent ones, so a log whose tilt error comes in stretches leans less on the
@@ -43,8 +52,8 @@ segment of :data:`SEGMENT_S` (declination included) and the gyros' rate bias β 
 (f̂, ŷ the level axes: the nose projected on the horizontal plane and ĝ × f̂; τ the time from
 the segment's mean). ψ_s is profiled out (Σ_s r_h = 0, :func:`_heading_axes`), so the
 Jacobian is the vertical one with ĝ → p̂, less each segment's projection on ∂r/∂ψ_s
-(variable projection); its σ_h is estimated per segment like σ_v, and it also carries the
-tilt error, through B_down (tan I times the vertical's).
+(variable projection); its σ_h is estimated per segment like σ_v (the gyros' drift), and its g
+carries the tilt error, through B_down (tan I times the vertical's).
 
 H is held at the prior field strength (IGRF): an overall gain common to A and the field is
 not observable from a magnetometer, and ArduPilot's own calibrator anchors it the same way.
@@ -219,6 +228,7 @@ class _Data:
     sd: NDArray[np.float64] | None = None
     seg: NDArray[np.int64] | None = None
     tau: NDArray[np.float64] | None = None  # time from the segment's mean time, s
+    _starts: NDArray[np.int64] | None = field(default=None, repr=False)
 
     @property
     def n(self) -> int:
@@ -237,7 +247,41 @@ class _Data:
 
     def segment_starts(self) -> NDArray[np.int64]:
         assert self.seg is not None
-        return np.flatnonzero(np.r_[True, np.diff(self.seg) != 0])
+        if self._starts is None:
+            self._starts = np.flatnonzero(np.r_[True, np.diff(self.seg) != 0])
+        return self._starts
+
+
+@dataclass
+class _Forward:
+    """Per sample at one θ (:meth:`_Problem.forward`): A, v = raw − b − k t, c = A v, |c|, ĉ, A ĉ,
+    A ĝ, c·ĝ, P c; each equation's numerator r and its G's parts: r_n, G_n = |A ĉ|; r_v,
+    |A ĝ|², |P c|²; with the heading, p̂, ê, r_h, |A p̂|², (c·ĝ)² (G² = first + κ second)."""
+
+    a: NDArray[np.float64]
+    v: NDArray[np.float64]
+    c: NDArray[np.float64]
+    nc: NDArray[np.float64]
+    u_n: NDArray[np.float64]
+    au_n: NDArray[np.float64]
+    au_v: NDArray[np.float64]
+    c_down: NDArray[np.float64]
+    pc: NDArray[np.float64]
+    r_n: NDArray[np.float64]
+    g_n: NDArray[np.float64]
+    r_v: NDArray[np.float64]
+    g_v2: NDArray[np.float64]
+    lever_v: NDArray[np.float64]
+    p_h: Any = None
+    e_h: Any = None
+    r_h: Any = None
+    g_h2: Any = None
+    lever_h: Any = None
+
+    def residuals(self, kappa: Any) -> tuple[NDArray[np.float64], ...]:
+        """d = r / G of each equation (raw-sensor units, µT) at the tilt term κ."""
+        out = (self.r_n / self.g_n, self.r_v / np.sqrt(self.g_v2 + kappa * self.lever_v))
+        return out if self.r_h is None else (*out, self.r_h / np.sqrt(self.g_h2 + kappa * self.lever_h))
 
 
 @dataclass
@@ -266,57 +310,85 @@ class _Problem:
         k = theta[3 + ns:6 + ns] if self.fit_motor else np.zeros(3)
         return b, a, k, float(theta[-1])
 
-    def system(self, theta: NDArray[np.float64], d: _Data, sigma: tuple[Any, ...], jacobian: bool = True
-               ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
-        """Residuals [d_n/σ_n, d_v/σ_v, (d_h/σ_h), prior] (2N + 1 or 3N + 1,) and, if asked, their
-        Jacobian (p, ·).
-
-        d = r / |∇_raw r| is each equation's residual in raw-sensor units (Sampson): |A ĉ| for
-        the norm, |A ĝ| for the vertical, |A p̂| for the heading. In corrected units a smaller A
-        would shrink the noise and the fit would be biased towards it (by 6 % on a flight's
-        near-planar samples). σ (raw units, scalars or N-arrays) is held; :func:`_sigma`
-        re-estimates it."""
+    def forward(self, theta: NDArray[np.float64], d: _Data) -> _Forward:
+        """The corrected field and the equations' numerators and gradient norms at θ (no σ)."""
         b, a, k, inc = self.unpack(theta)
-        xt, gt, t = d.x, d.g, d.t
-        v = xt - b[:, None] - k[:, None] * t
+        gt = d.g
+        v = d.x - b[:, None] - k[:, None] * d.t
         c = _mat(a, v)
         nc = np.sqrt(np.einsum("in,in->n", c, c))
         u_n = c / nc
         au_n, au_v = _mat(a, u_n), _mat(a, gt)  # A symmetric: ∂(uᵀ A v)/∂b = −A u
-        w_n = 1.0 / (np.sqrt(np.einsum("in,in->n", au_n, au_n)) * sigma[0])
-        w_v = 1.0 / (np.sqrt(np.einsum("in,in->n", au_v, au_v)) * sigma[1])
+        c_down = np.einsum("in,in->n", c, gt)
+        pc = c - c_down * gt  # the horizontal part of the corrected field
+        fw = _Forward(a, v, c, nc, u_n, au_n, au_v, c_down, pc, nc - self.h_ut,
+                      np.sqrt(np.einsum("in,in->n", au_n, au_n)), c_down - self.h_ut * math.sin(inc),
+                      np.einsum("in,in->n", au_v, au_v), np.einsum("in,in->n", pc, pc))
+        if d.heading:
+            fw.p_h, fw.e_h, _starts = _heading_axes(c, d, float(theta[-2]))
+            au_h = _mat(a, fw.p_h)
+            fw.r_h = np.einsum("in,in->n", c, fw.p_h)
+            fw.g_h2 = np.einsum("in,in->n", au_h, au_h)
+            fw.lever_h = c_down**2
+        return fw
+
+    def system(self, theta: NDArray[np.float64], d: _Data, sigma: tuple[Any, ...], jacobian: bool = True,
+               fw: _Forward | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        """Residuals [d_n/σ_n, d_v/σ_v, (d_h/σ_h), prior] (2N + 1 or 3N + 1,) and, if asked, their
+        Jacobian (p, ·). ``sigma`` = (σ_n, σ_v, (σ_h,) κ), held (:func:`_sigma` re-estimates them);
+        ``fw`` the :meth:`forward` of the same θ and samples when the caller has it.
+
+        d = r / G is each equation's residual in raw-sensor units (Sampson): G = |∇_raw r| for the
+        norm (|A ĉ|); for the vertical and the heading G also carries the tilt error δ of ĝ (per
+        axis σ_t, as sensor noise: κ = σ_t²/σ_n²), which moves r_v by (P c)·δ (P = I − ĝĝᵀ, the
+        horizontal field) and r_h by −(c·ĝ)(p̂·δ):
+
+            G_v² = |A ĝ|² + κ |P c|²,    G_h² = |A p̂|² + κ (c·ĝ)².
+
+        G depends on θ: with G held, a noisy ĝ would make the fit shrink what multiplies it (the
+        horizontal field for r_v, the vertical for r_h: errors in variables; see the module). In
+        corrected units a smaller A would shrink the noise likewise (by 6 % on a flight's
+        near-planar samples)."""
+        fw = self.forward(theta, d) if fw is None else fw
+        a, v, c, nc, u_n, au_n, au_v, c_down, pc = fw.a, fw.v, fw.c, fw.nc, fw.u_n, fw.au_n, fw.au_v, fw.c_down, fw.pc
+        inc = float(theta[-1])
+        kappa = sigma[-1]
+        gt, t = d.g, d.t
+        g_v = np.sqrt(fw.g_v2 + kappa * fw.lever_v)
+        w_n = 1.0 / (fw.g_n * sigma[0])
+        w_v = 1.0 / (g_v * sigma[1])
         n = d.n
         rows = 3 if d.heading else 2
         r = np.empty(rows * n + 1 + (1 if d.heading else 0))
-        r[:n] = (nc - self.h_ut) * w_n
-        r[n:2 * n] = (np.einsum("in,in->n", c, gt) - self.h_ut * math.sin(inc)) * w_v
+        r[:n] = fw.r_n * w_n
+        r[n:2 * n] = fw.r_v * w_v
         r[-1] = (inc - self.inc0) / self.inc_std
         if d.heading:
-            beta = float(theta[-2])
-            r[-2] = beta / _GYRO_BIAS_PRIOR
-            p_h, e_h, starts = _heading_axes(c, d, beta)
-            au_h = _mat(a, p_h)
-            w_h = 1.0 / (np.sqrt(np.einsum("in,in->n", au_h, au_h)) * sigma[2])
-            r[2 * n:3 * n] = np.einsum("in,in->n", c, p_h) * w_h
+            r[-2] = float(theta[-2]) / _GYRO_BIAS_PRIOR
+            p_h, e_h, starts = fw.p_h, fw.e_h, d.segment_starts()
+            g_h = np.sqrt(fw.g_h2 + kappa * fw.lever_h)
+            w_h = 1.0 / (g_h * sigma[2])
+            r[2 * n:3 * n] = fw.r_h * w_h
         if not jacobian:
             return r, None
-        # d = f w, w = 1/(g σ): ∂d = w ∂f − d ∂g/g. Norm: g = |q|, q = A ĉ, q̂ = q/g,
-        # p = (I − ĉĉᵀ) A q̂ / |c|: ∂g = q̂ᵀ dA ĉ + pᵀ dA v − (A p)ᵀ (db + t dk). Vertical: g = |A ĝ|,
-        # ∂g = q̂ᵀ dA ĝ. Without ∂g a flight's flat valley (offset z, A's scale, inclination) pulls
-        # the solution towards a smaller A.
+        # d = f w, w = 1/(G σ): ∂d = w ∂f − d ∂G/G. Norm: G = |q|, q = A ĉ, q̂ = q/G,
+        # p = (I − ĉĉᵀ) A q̂ / |c|: ∂G = q̂ᵀ dA ĉ + pᵀ dA v − (A p)ᵀ (db + t dk). Vertical:
+        # G ∂G = (Aĝ)ᵀ dA ĝ + κ (Pc)ᵀ (dA v − A (db + t dk)). Without ∂G a flight's flat valley
+        # (offset z, A's scale, inclination) pulls the solution towards a smaller A.
         q_n = au_n * (w_n * sigma[0])
         aq_n = _mat(a, q_n)
         p_n = (aq_n - u_n * np.einsum("in,in->n", u_n, aq_n)) / nc
-        q_v = au_v * (w_v * sigma[1])
-        d_n, d_v = r[:n] * (w_n * sigma[0]), r[n:2 * n] * (w_v * sigma[1])  # d/g
+        d_n = r[:n] * (w_n * sigma[0])  # d/G
+        dv_g2 = r[n:2 * n] / g_v**2  # d/G²
+        kpc = kappa * pc
         ap_n = _mat(a, p_n)
         jac = np.zeros((self.n_params, len(r)))
         ns = self.basis.shape[1]
         jac[:3, :n] = -au_n * w_n + d_n * ap_n
-        jac[:3, n:2 * n] = -au_v * w_v
+        jac[:3, n:2 * n] = -au_v * w_v + dv_g2 * _mat(a, kpc)
         # sym(·, ·) is bilinear: w sym(ĉ, v) − d (sym(q̂, ĉ) + sym(p, v)) = sym(wĉ − dp, v) − sym(dq̂, ĉ)
         shape = (_sym(u_n * w_n - d_n * p_n, v) - _sym(d_n * q_n, u_n),
-                 _sym(gt * w_v, v) - _sym(d_v * q_v, gt))
+                 _sym(gt * w_v - dv_g2 * kpc, v) - _sym(dv_g2 * au_v, gt))
         for cols, entries in zip((slice(0, n), slice(n, 2 * n)), shape, strict=True):
             jac[3:3 + ns, cols] = entries if ns == 6 else self.basis.T @ entries
         if self.fit_motor:
@@ -326,20 +398,21 @@ class _Problem:
         jac[-1, -1] = 1.0 / self.inc_std
         if d.heading:
             assert d.tau is not None
-            jac[:-1, 2 * n:3 * n] = self._heading_jacobian(a, v, t, d.tau, c, p_h, e_h, starts, w_h, sigma[2],
-                                                           r[2 * n:3 * n])
+            jac[:-1, 2 * n:3 * n] = self._heading_jacobian(a, v, t, d.tau, c, p_h, e_h, starts, w_h, g_h,
+                                                           r[2 * n:3 * n], kappa * c_down, au_v, gt)
             jac[-2, -2] = 1.0 / _GYRO_BIAS_PRIOR
         return r, jac
 
     def _heading_jacobian(self, a: NDArray, v: NDArray, t: NDArray, tau: NDArray, c: NDArray, p_h: NDArray,
-                          e_h: NDArray, starts: NDArray, w_h: NDArray, sigma_h: Any, r_h: NDArray
-                          ) -> NDArray[np.float64]:
+                          e_h: NDArray, starts: NDArray, w_h: NDArray, g_h: NDArray, r_h: NDArray,
+                          kc_down: Any, a_g: NDArray, g: NDArray) -> NDArray[np.float64]:
         """∂d_h/∂θ (p − 1, N: I does not enter) with each segment's heading ψ_s profiled out.
 
         r_h = c · p̂(ψ_s + Δ + β τ) with ψ_s(θ) the segment's heading where Σ_s r_h = 0
         (:func:`_heading_axes`): ∂r_h,i/∂θ = J_i − h_i Σ_s J / Σ_s h, J the derivative at a held
         ψ_s (that of the vertical equation with ĝ → p̂; ∂r/∂β = h τ) and h_i = c · ê_i =
-        ∂r_h,i/∂ψ_s. Then d = w r: ∂d = w ∂r − d ∂g/g, g = |A p̂|, ∂g = q̂ᵀ dA p̂."""
+        ∂r_h,i/∂ψ_s. Then d = w r: ∂d = w ∂r − d ∂G/G, G ∂G = (A p̂)ᵀ dA p̂ + κ (c·ĝ)(ĝᵀ dA v −
+        (A ĝ)ᵀ (db + t dk)) (``kc_down`` = κ c·ĝ, ``a_g`` = A ĝ)."""
         ns = self.basis.shape[1]
         au_h = _mat(a, p_h)
         sym = _sym(p_h, v)
@@ -353,9 +426,13 @@ class _Problem:
         ratio = np.add.reduceat(j, starts, axis=1) / np.add.reduceat(h, starts)
         j -= h * np.repeat(ratio, sizes, axis=1)
         j *= w_h
-        q_h = au_h * (w_h * sigma_h)
-        dg = _sym(r_h * (w_h * sigma_h) * q_h, p_h)  # (d/g) ∂g
+        dh_g2 = r_h / g_h**2  # d/G²
+        dg = _sym(dh_g2 * au_h, p_h) + _sym(dh_g2 * kc_down * g, v)  # (d/G) ∂G, A's entries
         j[3:3 + ns] -= dg if ns == 6 else self.basis.T @ dg
+        db = dh_g2 * kc_down * a_g  # −(d/G) ∂G/∂b
+        j[:3] += db
+        if self.fit_motor:
+            j[3 + ns:6 + ns] += db * t
         return j
 
 
@@ -370,15 +447,22 @@ def _heading_axes(c: NDArray[np.float64], d: _Data, beta: float) -> tuple[NDArra
     assert d.f is not None and d.y is not None and d.cd is not None and d.sd is not None and d.tau is not None
     hx = np.einsum("in,in->n", c, d.f)
     hy = np.einsum("in,in->n", c, d.y)
-    ramp = beta * d.tau
-    cr, sr = np.cos(ramp), np.sin(ramp)
-    cd, sd = d.cd * cr - d.sd * sr, d.sd * cr + d.cd * sr  # cos, sin of Δ + β τ
+    if beta:
+        ramp = beta * d.tau
+        cr, sr = np.cos(ramp), np.sin(ramp)
+        cd, sd = d.cd * cr - d.sd * sr, d.sd * cr + d.cd * sr  # cos, sin of Δ + β τ
+    else:
+        cd, sd = d.cd, d.sd
     alpha = hx * cd - hy * sd
     across = hx * sd + hy * cd
     starts = d.segment_starts()
-    psi_s = np.arctan2(-np.add.reduceat(across, starts), np.add.reduceat(alpha, starts))
-    psi = np.repeat(psi_s, np.diff(np.r_[starts, d.n])) + np.arctan2(sd, cd)
-    cp, sp = np.cos(psi), np.sin(psi)
+    sum_a, sum_b = np.add.reduceat(alpha, starts), -np.add.reduceat(across, starts)
+    norm = np.hypot(sum_a, sum_b)
+    zero = norm == 0.0  # atan2(0, 0) = 0
+    sizes = np.diff(np.r_[starts, d.n])
+    cs = np.repeat(np.where(zero, 1.0, sum_a / np.where(zero, 1.0, norm)), sizes)  # cos, sin of ψ_s
+    ss = np.repeat(np.where(zero, 0.0, sum_b / np.where(zero, 1.0, norm)), sizes)
+    cp, sp = cs * cd - ss * sd, ss * cd + cs * sd  # cos, sin of ψ = ψ_s + Δ + β τ
     return sp * d.f + cp * d.y, cp * d.f - sp * d.y, starts
 
 
@@ -431,7 +515,8 @@ def _solve(p: _Problem, theta: NDArray[np.float64], d: _Data, sigma: tuple[Any, 
         improved = False
         while lam < 1e8:
             new = theta + damped_step(info, grad, lam)
-            r_new, _ = p.system(new, d, sigma, jacobian=False)
+            fw = p.forward(new, d)
+            r_new, _ = p.system(new, d, sigma, jacobian=False, fw=fw)
             cost_new = _ss(r_new)
             if np.isfinite(cost_new) and cost_new <= cost:
                 improved = True
@@ -443,7 +528,7 @@ def _solve(p: _Problem, theta: NDArray[np.float64], d: _Data, sigma: tuple[Any, 
         theta, cost = new, cost_new
         if converged:  # the caller needs no Jacobian at θ
             break
-        r, j = p.system(theta, d, sigma)
+        r, j = p.system(theta, d, sigma, fw=fw)  # the accepted trial's forward pass
         lam = max(lam / 10.0, 1e-12)
     return theta, it
 
@@ -615,21 +700,23 @@ def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool) 
                   bk[3:6] if p.fit_motor else [], [0.0] if p.heading else [], p.inc0]
     mask = np.ones(len(work), dtype=bool)
     it_total = 0
+    fw = None  # the forward pass of θ over the working samples, once per round
     for rnd in range(_MIN_ROUNDS + (MAX_ROUNDS if robust else 0)):
-        sigma = _sigma(p, theta, dw, noise_std)
+        sigma, _res = _sigma(p, theta, dw, noise_std, fw)
         dm = dw.take(mask)
         theta, it = _solve(p, theta, dm, _masked(sigma, mask), _MAX_ITER)
         it_total += it
-        new = _inliers(_raw_residuals(p, theta, dw)) if robust else mask
+        fw = p.forward(theta, dw)
+        new = _inliers(fw.residuals(sigma[-1])) if robust else mask
         if rnd + 1 >= _MIN_ROUNDS and np.array_equal(new, mask):
             break
         mask = new
     full_mask = np.zeros(n, dtype=bool)
     full_mask[work[mask]] = True
-    res = _raw_residuals(p, theta, data)
+    sigma, res = _sigma(p, theta, data, noise_std, fw if dw is data else None)
     if len(work) < n:  # every sample: its inliers, and one Gauss–Newton step from the subsample's optimum
         full_mask = _inliers(res) if robust else np.ones(n, dtype=bool)
-    sigma = _masked(_sigma_of(res, noise_std, data), full_mask)
+    sigma = _masked(sigma, full_mask)
     dm = data.take(full_mask)
     info, grad, cost, norm_ss = _normal_equations(p, theta, dm, sigma)
     cov = np.linalg.pinv(info)
@@ -686,49 +773,58 @@ def _masked(sigma: tuple[NDArray, ...], mask: NDArray[np.bool_]) -> tuple[NDArra
     return tuple(s[mask] for s in sigma)
 
 
-def _raw_residuals(p: _Problem, theta: NDArray, d: _Data) -> tuple[NDArray[np.float64], ...]:
-    """Each equation's residuals in raw-sensor units (µT): norm, vertical (, heading)."""
+def _sigma(p: _Problem, theta: NDArray, d: _Data, noise_std: float | None, fw: _Forward | None = None
+           ) -> tuple[tuple[NDArray[np.float64], ...], tuple[NDArray[np.float64], ...]]:
+    """(σ_n, σ_v, (σ_h,) κ) per sample (raw units; :meth:`_Problem.system`) and the residuals
+    with that κ (:meth:`_Forward.residuals`); ``fw`` θ's forward pass over ``d`` when the caller has it.
+
+    σ_n is the sensor's noise (the norm's scatter, or ``noise_std``). κ = σ_t²/σ_n², σ_t the
+    tilt error's (white) part: what the scatter of the vertical (per window of
+    :data:`_ATTITUDE_WINDOW` samples) and of the heading (per segment, n − 1 degrees of freedom)
+    has beyond σ_n at κ = 0, divided by their levers |P c|²/|A ĝ|² and (c·ĝ)²/|A p̂|² (B_down²,
+    ~5× the vertical's B_h²: the segments measure σ_t more precisely), the median over windows
+    and segments (a stretch of bad attitude does not set it). What a window or segment has beyond
+    that stays in its held σ_v or σ_h (never below σ_n): an EKF's tilt error comes in stretches
+    (after a wrong heading, during accelerations), and the gyros' heading drifts, so such a
+    stretch weighs less without the fit being able to trade it for a larger field. Each type's
+    σ is scaled by the √ of its whitened residuals' correlation time (:func:`correlation_time`,
+    pairs within a heading segment when there are segments): a window's scatter says how large
+    the error is, τ how little of it averages out."""
+    fw = p.forward(theta, d) if fw is None else fw
+    res0 = fw.residuals(0.0)
     n = d.n
-    r, _ = p.system(theta, d, (1.0, 1.0, 1.0), jacobian=False)
-    return tuple(r[i * n:(i + 1) * n] for i in range(3 if d.heading else 2))
-
-
-def _sigma(p: _Problem, theta: NDArray, d: _Data, noise_std: float | None) -> tuple[NDArray[np.float64], ...]:
-    return _sigma_of(_raw_residuals(p, theta, d), noise_std, d)
-
-
-def _sigma_of(res: tuple[NDArray[np.float64], ...], noise_std: float | None, d: _Data
-              ) -> tuple[NDArray[np.float64], ...]:
-    """Per-sample σ of each equation (raw units) from its residuals.
-
-    The norm's is the sensor's noise (one value, or ``noise_std``). The vertical's is estimated
-    per window of :data:`_ATTITUDE_WINDOW` consecutive samples, never below the norm's: it also
-    carries the attitude's error (B_h per radian of tilt), and an EKF's tilt error comes in
-    stretches (after a wrong heading, during accelerations), so a window that disagrees weighs
-    less. The heading's likewise per segment (n − 1 degrees of freedom: its heading is fitted),
-    which also carries the tilt error (× tan I) and the gyros' drift. Each type's σ is scaled by
-    the √ of its whitened residuals' correlation time (:func:`correlation_time`, pairs within a
-    heading segment when there are segments): a window's scatter says how large the error is,
-    τ how little of it averages out."""
-    rn, rv = res[0], res[1]
-    n = len(rn)
-    sn = noise_std if noise_std is not None else max(float(np.sqrt(np.mean(rn**2))), 1e-6)
+    sn = noise_std if noise_std is not None else max(float(np.sqrt(np.mean(res0[0] ** 2))), 1e-6)
+    lever = fw.lever_v / fw.g_v2
     starts = np.arange(0, n, _ATTITUDE_WINDOW)
     sizes = np.diff(np.r_[starts, n])
-    sv = np.repeat(np.sqrt(np.add.reduceat(rv**2, starts) / sizes), sizes)
+    excess = np.add.reduceat(res0[1] ** 2, starts) / sizes - sn**2
+    ratio = excess / np.maximum(np.add.reduceat(lever, starts) / sizes, 1e-12)
+    if d.heading:
+        seg = d.segment_starts()
+        seg_sizes = np.diff(np.r_[seg, n])
+        lever_h = fw.lever_h / fw.g_h2
+        ok = seg_sizes >= 3
+        excess = (np.add.reduceat(res0[2] ** 2, seg) / np.maximum(seg_sizes - 1, 1) - sn**2)[ok]
+        ratio = np.r_[ratio, excess / np.maximum(np.add.reduceat(lever_h, seg)[ok] / seg_sizes[ok], 1e-12)]
+    kappa = max(float(np.median(ratio)), 0.0) / sn**2
+    res = fw.residuals(kappa)
+    sv = np.repeat(np.sqrt(np.add.reduceat(res[1] ** 2, starts) / sizes), sizes)
     out = [np.full(n, sn), np.maximum(sv, sn)]
-    if len(res) == 3:
+    if d.heading:
         starts = d.segment_starts()
         sizes = np.diff(np.r_[starts, n])
         sh = np.sqrt(np.add.reduceat(res[2] ** 2, starts) / np.maximum(sizes - 1, 1))
         out.append(np.maximum(np.repeat(sh, sizes), sn))
-    return tuple(s * math.sqrt(correlation_time(r / s, d.seg)) for r, s in zip(res, out, strict=True))
+    sigma = tuple(s * math.sqrt(correlation_time(r / s, d.seg)) for r, s in zip(res, out, strict=True))
+    return (*sigma, np.full(n, kappa)), res
 
 
 #: Sokal's window: the autocorrelations are summed up to the first lag M ≥ this many τ(M)
 _SOKAL_C = 5.0
 #: and never beyond this many lags
 _MAX_LAG = 200
+#: lags summed directly before the FFT is used (a window within them closes after a few products)
+_DIRECT_LAGS = 24
 
 
 def correlation_time(z: ArrayLike, group: ArrayLike | None = None) -> float:
@@ -740,8 +836,10 @@ def correlation_time(z: ArrayLike, group: ArrayLike | None = None) -> float:
     independent ones: a weighted least squares that treats them as independent is τ times too
     sure of itself, and leans on the equation whose errors come in stretches (an EKF's tilt
     error) as if they averaged out. τ is held at 1 for white errors (and for anti-correlated
-    ones: no gain is claimed from them). The sums come from one FFT, each run followed by as
-    many zeros as the longest lag (:data:`_MAX_LAG`, or the longest run) so no pair spans two."""
+    ones: no gain is claimed from them). Each run is followed by as many zeros as the longest
+    lag (:data:`_MAX_LAG`, or the longest run) so no pair spans two; the sums of the first
+    :data:`_DIRECT_LAGS` lags are direct products (the window of white or mildly correlated
+    errors closes there), the rest from one FFT."""
     x = np.asarray(z, dtype=float).reshape(-1)
     n = len(x)
     run = np.zeros(n, dtype=np.int64) if group is None else np.r_[0, np.cumsum(np.diff(np.asarray(group)) != 0)]
@@ -753,12 +851,19 @@ def correlation_time(z: ArrayLike, group: ArrayLike | None = None) -> float:
     size = 1 << int(pos[-1] + lags).bit_length()  # ≥ the padded length + lags: no circular wrap
     padded = np.zeros(size)
     padded[pos] = x
-    sums = np.fft.irfft(np.abs(np.fft.rfft(padded)) ** 2, size)[1:lags + 1]
     lengths = np.bincount(run)
     pairs = np.maximum(lengths[:, None] - np.arange(1, lags + 1), 0).sum(axis=0)
-    rho = np.divide(sums, pairs * c0, out=np.zeros(lags), where=pairs > 0)
-    tau = 1.0 + 2.0 * np.cumsum(rho)
-    window = np.flatnonzero(np.arange(1, lags + 1) >= _SOKAL_C * tau)
+    head = min(lags, _DIRECT_LAGS)
+    end = int(pos[-1]) + 1
+    sums = np.array([np.einsum("i,i->", padded[:end - k], padded[k:end]) for k in range(1, head + 1)])
+    for part in (head, lags):  # the window found among the direct lags is the same as among all
+        if part > head:
+            sums = np.fft.irfft(np.abs(np.fft.rfft(padded)) ** 2, size)[1:lags + 1]
+        rho = np.divide(sums, pairs[:part] * c0, out=np.zeros(part), where=pairs[:part] > 0)
+        tau = 1.0 + 2.0 * np.cumsum(rho)
+        window = np.flatnonzero(np.arange(1, part + 1) >= _SOKAL_C * tau)
+        if len(window) or part == lags:
+            break
     return max(float(tau[window[0] if len(window) else -1]), 1.0)
 
 

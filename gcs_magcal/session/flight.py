@@ -239,20 +239,45 @@ def _rates_dps(times_s: NDArray[np.float64], q: NDArray[np.float64]) -> Series:
     return Series.of(0.5 * (times_s[1:] + times_s[:-1]), rate)
 
 
-def _gyro_heading_at(rates: Series, att_t: NDArray[np.float64], att_q: NDArray[np.float64],
-                     t: NDArray[np.float64]) -> NDArray[np.float64] | None:
-    """The gyros' heading (rad, up to a constant) at the sample times ``t``
+def _gyro_heading(rates: Series, att_t: NDArray[np.float64], att_q: NDArray[np.float64]) -> Series | None:
+    """The gyros' heading (rad, up to a constant) over the log
     (:func:`gcs_magcal.fit.pairing.gyro_heading`, roll and pitch from the attitude log), or None
-    when the gyros do not span the samples."""
+    without two gyro samples."""
     from gcs_magcal.fit.pairing import gyro_heading
 
-    if len(rates.time_s) < 2 or not np.all(rates.covers(t)):
+    if len(rates.time_s) < 2:
         return None
     w, x, y, z = att_q.T
     roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
     return gyro_heading(rates.time_s, rates.values, np.interp(rates.time_s, att_t, roll),
-                        np.interp(rates.time_s, att_t, pitch)).at(t)
+                        np.interp(rates.time_s, att_t, pitch))
+
+
+@dataclass
+class _FlightAttitude:
+    """What every compass of one flight shares: the attitude log sorted in time (s, quaternions),
+    its angular rate and the gyros' heading (None without the gyros)."""
+
+    time_s: NDArray[np.float64]
+    q: NDArray[np.float64]
+    rate_dps: Series
+    heading: Series | None
+
+    @classmethod
+    def of(cls, log: Any, body_rate: Series | None) -> _FlightAttitude:
+        att_t = np.asarray(log.times_us, dtype=float) * 1e-6
+        att_q = np.asarray(log.q, dtype=float)
+        order = np.argsort(att_t, kind="stable")
+        att_t, att_q = att_t[order], att_q[order]
+        heading = None if body_rate is None else _gyro_heading(body_rate, att_t, att_q)
+        return cls(att_t, att_q, _rates_dps(att_t, att_q), heading)
+
+    def heading_at(self, t: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        """The gyros' heading at the sample times ``t``, or None when the gyros do not span them."""
+        if self.heading is None or not np.all(self.heading.covers(t)):
+            return None
+        return self.heading.at(t)
 
 
 def body_to_fit_frame(firmware: Any, params: Any, index: int) -> NDArray[np.float64]:
@@ -265,8 +290,10 @@ def body_to_fit_frame(firmware: Any, params: Any, index: int) -> NDArray[np.floa
     return mount.frame_rotation @ (np.eye(3) if matrix is None else np.asarray(matrix, dtype=float).T)
 
 
-def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | None) -> FlightFit:
-    """The flight fit of one compass (raises a FitError / InputError with a hint when it cannot)."""
+def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | None,
+               attitude: _FlightAttitude | None = None) -> FlightFit:
+    """The flight fit of one compass (raises a FitError / InputError with a hint when it cannot);
+    ``attitude`` what the flight's compasses share (made from the session's log when not given)."""
     from gcs_magcal.attitude import q_to_matrices
     from gcs_magcal.coach import flight_missing
     from gcs_magcal.errors import InputError
@@ -285,18 +312,15 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     t = np.asarray(track.times_us, dtype=float) * 1e-6 - _AVERAGING_DELAY_S.get(session.firmware.name, 0.0)
     fresh = np.r_[True, np.any(np.diff(raw, axis=0) != 0, axis=1)]  # a 20 Hz stream of a 10 Hz compass
     raw, t = raw[fresh], t[fresh]
-    att_t = np.asarray(log.times_us, dtype=float) * 1e-6
-    att_q = np.asarray(log.q, dtype=float)
-    order = np.argsort(att_t, kind="stable")
-    att_t, att_q = att_t[order], att_q[order]
-    q, fresh_attitude = pair_attitudes(t * 1e6, att_t * 1e6, att_q)  # the rotation check's pairing
+    attitude = attitude or _FlightAttitude.of(log, state.body_rate)
+    q, fresh_attitude = pair_attitudes(t * 1e6, attitude.time_s * 1e6, attitude.q)  # the rotation check's pairing
     rot = q_to_matrices(np.where(fresh_attitude[:, None], q, [1.0, 0, 0, 0]))
     to_fit = body_to_fit_frame(session.firmware, session.params, instance)
     down = np.einsum("ij,nj->ni", to_fit, rot[:, 2, :])  # Rᵀ e_down (einsum: no BLAS threads for 3 columns)
     motor = None if kind is None else (state.current_a if kind == "current" else state.throttle)
     height = state.height_m
     mask, counts = flight_mask(
-        len(t), rate_dps=_rates_dps(att_t, att_q).at(t),
+        len(t), rate_dps=attitude.rate_dps.at(t),
         height_m=None if height is None else height.at(t) - float(np.min(height.values)),
         gps_ok=None if state.gps_ok is None else state.gps_ok.at(t) > 0.5,
         attitude_age_s=np.where(fresh_attitude, 0.0, np.inf))
@@ -312,8 +336,7 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
                               "calibration on the ground use replay without --flight")
     raw_m, down_m, t_m = raw[mask], down[mask], t[mask]
     # the gyros' heading, on one boot clock only (a log across a reboot repeats its times)
-    heading = None if state.body_rate is None or np.any(np.diff(t_m) <= 0) else \
-        _gyro_heading_at(state.body_rate, att_t, att_q, t_m)
+    heading = None if np.any(np.diff(t_m) <= 0) else attitude.heading_at(t_m)
     yaw_m = np.arctan2(rot[mask, 1, 0], rot[mask, 0, 0])  # for the advice only, never the fit
     roll_m = np.arctan2(rot[mask, 2, 1], rot[mask, 2, 2])
     ned = np.asarray(session.field_ned_ut, dtype=float)
@@ -458,12 +481,15 @@ def calibrate_from_state(session: Any, state: VehicleState) -> dict[str, Any]:
     kind = motor_kind(session.firmware.name, session.params, state)
     fits: dict[int, FlightFit] = {}
     errors: dict[int, str] = {}
+    attitude = None
     for index, track in sorted(session.tracks.items()):
         if track.silent or not track.n_samples:
             errors[index] = f"{track.label or f'compass {index}'} sent no readings"
             continue
         try:
-            fits[index] = fit_flight(session, state, index, kind=kind)
+            if attitude is None and len(session.attitude_log) >= 2:
+                attitude = _FlightAttitude.of(session.attitude_log, state.body_rate)
+            fits[index] = fit_flight(session, state, index, kind=kind, attitude=attitude)
         except InputError as err:  # FitError is one: a refusal with its reason
             errors[index] = f"{err}: {err.hint}" if err.hint else str(err)
     judge_flight(session, fits, errors)
