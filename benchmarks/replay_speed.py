@@ -7,9 +7,13 @@ The tlog is a real recording (default: the ArduPilot SITL flight
 ``../shared/datasets/ardupilot-sitl/flight_box_A.tlog``, three compasses) concatenated with
 itself and re-timed until it reaches the size, as a 2-hour flight log would look: the first copy
 whole, with its parameter download, the following ones without PARAM_VALUEs (a flight log
-downloads the parameters once), every record's tlog timestamp moved on so time runs forward.
+downloads the parameters once), every record's tlog timestamp and the vehicle's own clock in it
+(``time_boot_ms`` / ``time_usec``, the frame's CRC recomputed) moved on, so both clocks run
+forward as in one long flight.
 
-Both sides run in their own process (so each one's peak RSS is its own) on the same file:
+Both sides run in their own process (so each one's peak RSS is its own) on the same file, with
+their imports done before the clock starts (the loop imports mavutil; replay first replays the
+source file once, for the modules it imports on first use):
 
 * **pymavlink**: ``mavutil.mavlink_connection(tlog).recv_match(type=[the magnetometer
   messages])`` until the end, counting the readings the session would get (the vehicle's
@@ -43,24 +47,79 @@ WORK = Path("/tmp/gcs_magcal_bench")
 PARAM_VALUE = 22
 
 
+def _time_fields(buf: np.ndarray, starts: np.ndarray, lengths: np.ndarray,
+                 msgid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per record: byte offset of its vehicle clock field in the frame (−1: none), its width
+    (4: time_boot_ms, 8: time_usec) and its unit in µs."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from gcs_magcal.link.tlog import _payload_dtype
+
+    where = np.full(len(starts), -1, np.int64)
+    width = np.zeros(len(starts), np.int64)
+    unit_us = np.zeros(len(starts), np.int64)
+    for mid in np.unique(msgid).tolist():
+        cls = mavlink2.mavlink_map.get(mid)
+        fields = _payload_dtype(cls).fields if cls is not None else {}
+        name = next((f for f in ("time_usec", "time_boot_ms") if f in fields), None)
+        if name is None:
+            continue
+        mine = msgid == mid
+        v2 = buf[starts[mine]] == 0xFD
+        payload_len = buf[starts[mine] + 1].astype(np.int64)
+        offset = fields[name][1]
+        size = fields[name][0].itemsize
+        present = payload_len >= offset + size  # MAVLink 2 trims a payload's trailing zeros
+        where[np.flatnonzero(mine)[present]] = (np.where(v2, 10, 6) + offset)[present]
+        width[mine], unit_us[mine] = size, 1 if name == "time_usec" else 1000
+    return where, width, unit_us
+
+
 def generate(source: Path, path: Path, size_bytes: int) -> int:
-    """Concatenate and re-time ``source`` up to ``size_bytes``; returns the number of copies."""
-    from gcs_magcal.link.tlog import _message_ids, _read_buffer, walk_records
+    """Concatenate ``source`` up to ``size_bytes``, each copy re-timed on both clocks: the tlog's
+    timestamps and the vehicle's own (``time_boot_ms`` / ``time_usec``, CRCs recomputed), so the
+    copies follow one another as one long flight would; only the first keeps its parameter
+    download. Returns the number of copies."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from gcs_magcal.link.tlog import _message_ids, _read_buffer, _x25_crc, walk_records
 
     buf = _read_buffer(source)
     starts, lengths, _ = walk_records(buf)
-    _, msgid = _message_ids(buf, starts)
+    v2, msgid = _message_ids(buf, starts)
+    if (buf[starts[v2] + 2] & 1).any():
+        raise SystemExit(f"{source} has signed frames: re-timing them would break their signatures")
     stamps = np.array([int(buf[s - 8:s].view(">u8")[0]) for s in starts.tolist()], np.int64)
-    span = int(stamps[-1] - stamps[0]) + 1_000_000
-    whole = np.ones(len(starts), bool)
-    flight = msgid != PARAM_VALUE
+    where, width, unit_us = _time_fields(buf, starts, lengths, msgid)
+    vehicle_us = np.array([int.from_bytes(buf[s + w:s + w + n].tobytes(), "little") * u if w >= 0 else 0
+                           for s, w, n, u in zip(starts.tolist(), where.tolist(), width.tolist(), unit_us.tolist(),
+                                                 strict=True)], np.int64)
+    span = max(int(stamps[-1] - stamps[0]), int(vehicle_us.max() - vehicle_us[where >= 0].min())) + 1_000_000
+    span -= span % 1000  # whole milliseconds, for time_boot_ms
     copies = 0
     with open(path, "wb") as out:
         while out.tell() < size_bytes:
-            keep = whole if copies == 0 else flight
+            keep = np.ones(len(starts), bool) if copies == 0 else msgid != PARAM_VALUE
+            s, n, t = starts[keep], lengths[keep], stamps[keep]
+            rec_at = np.concatenate([[0], np.cumsum(n + 8)[:-1]])  # record offsets in this copy
+            copy = np.concatenate([buf[a - 8:a + b] for a, b in zip(s.tolist(), n.tolist(), strict=True)])
             shift = copies * span
-            for s, n, t in zip(starts[keep].tolist(), lengths[keep].tolist(), stamps[keep].tolist(), strict=True):
-                out.write((t + shift).to_bytes(8, "big") + buf[s:s + n].tobytes())
+            copy[rec_at[:, None] + np.arange(8)] = ((t + shift)[:, None] >> (56 - 8 * np.arange(8))) & 0xFF
+            timed = np.flatnonzero(where[keep] >= 0)
+            for w in (4, 8):
+                sel = timed[width[keep][timed] == w]
+                at = rec_at[sel] + 8 + where[keep][sel]
+                raw = copy[at[:, None] + np.arange(w)].astype(np.uint64)
+                value = (raw << (8 * np.arange(w, dtype=np.uint64))).sum(axis=1)
+                value += np.uint64(shift) // unit_us[keep][sel].astype(np.uint64)
+                copy[at[:, None] + np.arange(w)] = (value[:, None] >> (8 * np.arange(w, dtype=np.uint64))) & 0xFF
+            frames = rec_at[timed] + 8
+            for mid, length in {(int(a), int(b)) for a, b in zip(msgid[keep][timed], n[timed], strict=True)}:
+                sel = frames[(msgid[keep][timed] == mid) & (n[timed] == length)]
+                rows = copy[sel[:, None] + np.arange(length)]
+                crc = _x25_crc(rows[:, 1:], np.full(len(sel), length - 3), mavlink2.mavlink_map[mid].crc_extra)
+                copy[sel + length - 2], copy[sel + length - 1] = crc & 0xFF, crc >> 8
+            out.write(copy.tobytes())
             copies += 1
     return copies
 
@@ -84,9 +143,11 @@ def pymavlink_loop(path: Path) -> dict:
             "messages": messages}
 
 
-def gcs_magcal_replay(path: Path) -> dict:
+def gcs_magcal_replay(path: Path, warm_up: Path) -> dict:
     from gcs_magcal.replay import replay
     from gcs_magcal.session.machine import CalibrationSession
+
+    replay(warm_up)  # the modules a replay imports on first use, as the loop imports mavutil first
 
     final = {"s": 0.0, "cpu_s": 0.0}
     final_fit = CalibrationSession._final_fit
@@ -109,14 +170,15 @@ def gcs_magcal_replay(path: Path) -> dict:
             "kept": sum(t.coverage.n_kept for t in session.tracks.values())}
 
 
-def _child(kind: str, path: Path) -> None:
-    result = (pymavlink_loop if kind == "pymavlink" else gcs_magcal_replay)(path)
+def _child(kind: str, path: Path, warm_up: Path) -> None:
+    result = pymavlink_loop(path) if kind == "pymavlink" else gcs_magcal_replay(path, warm_up)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps(result))
 
 
-def _run(kind: str, path: Path) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--child", kind, str(path)], check=True, capture_output=True,
+def _run(kind: str, path: Path, warm_up: Path) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", kind, str(path), str(warm_up)], check=True,
+                         capture_output=True,
                          text=True, cwd=ROOT)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -125,26 +187,27 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size-mb", type=float, default=100.0)
     parser.add_argument("--source", type=Path, default=DEFAULT_SOURCE)
-    parser.add_argument("--child", nargs=2, metavar=("KIND", "TLOG"), help=argparse.SUPPRESS)
+    parser.add_argument("--child", nargs=3, metavar=("KIND", "TLOG", "WARM_UP"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        _child(args.child[0], Path(args.child[1]))
+        _child(args.child[0], Path(args.child[1]), Path(args.child[2]))
         return
     WORK.mkdir(parents=True, exist_ok=True)
     path = WORK / "replay_speed.tlog"
     copies = generate(args.source, path, int(args.size_mb * 1e6))
     size_mb = path.stat().st_size / 1e6
     print(f"generated {size_mb:.1f} MB ({copies} copies of {args.source.name})", flush=True)
-    ours = _run("replay", path)
+    ours = _run("replay", path, args.source)
     print(f"replay: {ours}", flush=True)
-    base = _run("pymavlink", path)
+    base = _run("pymavlink", path, args.source)
     print(f"pymavlink: {base}", flush=True)
     ratio = base["seconds"] / ours["seconds"]
     cpu_ratio = base["cpu_s"] / ours["cpu_s"]
     text = header("replay speed", f"python benchmarks/replay_speed.py --size-mb {args.size_mb:g}")
     text += (f"File: {size_mb:.1f} MB tlog (`/tmp`), {copies} copies of `{args.source.name}` (real ArduPilot "
-             f"SITL flight, 3 compasses), re-timed, with one parameter download. Each side ran in its own "
-             f"process on the same file (page cache warm).\n\n"
+             f"SITL flight, 3 compasses), re-timed on the tlog's and the vehicle's clocks, with one parameter "
+             f"download. Each side ran in its own process on the same file (page cache warm), its imports done "
+             f"before the clock started.\n\n"
              "| reader | time s | CPU s | samples | peak RSS MB |\n|---|---:|---:|---:|---:|\n"
              f"| pymavlink `recv_match` loop over the magnetometer messages | {base['seconds']:.2f} | "
              f"{base['cpu_s']:.2f} | {base['samples']:,} | {base['peak_rss_mb']:.0f} |\n"
@@ -161,7 +224,8 @@ def main() -> None:
              f"{'agree' if base['samples'] == ours['samples'] else 'DIFFER'}; the session accepted "
              f"{ours['accepted']:,} of them (the others repeat a timestamp or come before the calibration "
              f"is known) and kept {ours['kept']:,} for the fit; it ended in {ours['state']}.\n\n"
-             "The reader walks the file in 4 MB stretches; its peak RSS counts the memory-mapped file's pages "
+             "The reader walks the file once, in 4 MB stretches, and keeps what the walk found for the second "
+             "pass (9 bytes a record); its peak RSS counts the memory-mapped file's pages "
              "(file-backed, given back under pressure) and the session's own per-sample records (every "
              "accepted sample with its time, every attitude, in growing numpy arrays: 32 and 40 bytes "
              "each). The final fit takes an evenly spread subset of at most "

@@ -648,33 +648,38 @@ class CalibrationSession:
         n_accepted = 0
         first = last = None  # batch rows of the first and last sample accepted
         instance = batch.instance[rows]
+        # the rules that look at one reading, for the whole batch at once (a sum is finite only
+        # if every component is; a non-finite reading is never counted as saturated)
+        finite_all = np.isfinite(batch.raw_ut[rows].sum(axis=1))
+        saturated_all = (np.abs(batch.streamed_ut[rows]) >= _SATURATION_UT).any(axis=1)
         for index in np.unique(instance).tolist():
-            sel = rows[instance == index]
+            mine = instance == index
+            sel = rows[mine]
             track = self.tracks.get(int(index))
             if track is None:
                 self.rejected["not selected"] += len(sel)
                 continue
             track.silent = False  # it speaks after all (a late start)
-            raw = batch.raw_ut[sel]
             known = batch.known[sel]
-            finite = np.isfinite(raw).all(axis=1)
-            saturated = (np.abs(batch.streamed_ut[sel]) >= _SATURATION_UT).any(axis=1)
+            finite, saturated = finite_all[mine], saturated_all[mine]
             ok = known & finite & ~saturated
-            times = batch.time_us[sel][ok]
+            good = sel[ok]
+            times = batch.time_us[good]
             previous = np.empty_like(times)
             if len(times):
                 previous[0] = times[0] - 1 if track.last_time_us is None else track.last_time_us
                 previous[1:] = times[:-1]
             duplicate = times == previous
-            for reason, count in (("calibration in force unknown", int((~known).sum())),
+            for reason, count in (("calibration in force unknown", len(known) - int(known.sum())),
                                   ("not finite", int((known & ~finite).sum())),
                                   ("saturated", int((known & finite & saturated).sum())),
                                   ("duplicate", int(duplicate.sum()))):
                 if count:
                     track.rejected[reason] += count
-            accepted = raw[ok][~duplicate]
-            if not len(accepted):
+            taken = good[~duplicate]
+            if not len(taken):
                 continue
+            accepted = batch.raw_ut[taken]
             stamps = times[~duplicate]
             track.raw.extend(accepted)
             track.times_us.extend(stamps)
@@ -683,7 +688,6 @@ class CalibrationSession:
             track.last_time_us = int(stamps[-1])
             track.coverage.extend(accepted)
             n_accepted += len(accepted)
-            taken = sel[ok][~duplicate]
             first, last = (int(taken[0]), int(taken[-1])) if first is None else (min(first, int(taken[0])),
                                                                                     max(last, int(taken[-1])))
         if first is not None:  # as _on_sample: the session's clock follows the accepted samples
