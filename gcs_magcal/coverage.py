@@ -49,6 +49,7 @@ INITIAL_RADIUS_UT = 20.0
 _BLOCK = 256  # samples offered at once by extend
 _PAIRS_BLOCK = 1 << 16  # sample-to-kept distances computed at once
 _BAND = 1e-6  # relative: squared distances this close to the limit are decided by _chord_d2
+_ROUNDING = 1e-12  # bound on the matrix-product distances' rounding, relative to |y|² + |k|²
 _ANCHOR_EVERY = 8  # extend measures the exact distance to the kept set of every 8th sample
 
 _G = (1 + math.sqrt(5)) / 2
@@ -208,12 +209,14 @@ def _chord_d2(raw_a: tuple[float, ...], raw_b: tuple[float, ...], m: tuple[float
     return d0 * d0 + d1 * d1 + d2 * d2
 
 
-def _nearest(y: NDArray[np.float64], kept_y: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Squared distance from each row of ``y`` (N, 3) to the nearest row of ``kept_y`` (K, 3), and
-    that row, as |y|² + min (|k|² − 2 y·k): one matrix product per block. Its rounding (~1e-16 of
-    |y|²) is far inside ``_BAND`` of any chord the thinning uses."""
+def _nearest(y: NDArray[np.float64], kept_y: NDArray[np.float64]
+             ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+    """Squared distance from each row of ``y`` (N, 3) to the nearest row of ``kept_y`` (K, 3), that
+    row, and a bound on the distance's rounding: |y|² + min (|k|² − 2 y·k), one matrix product
+    per block, whose rounding stays below ``_ROUNDING`` × (|y|² + max |k|²)."""
     d2, which = np.empty(len(y)), np.empty(len(y), np.int64)
     k2 = np.einsum("ij,ij->i", kept_y, kept_y)
+    y2 = np.einsum("ij,ij->i", y, y)
     twice_kept_t = -2.0 * kept_y.T
     rows = max(1, _PAIRS_BLOCK // max(1, len(kept_y)))
     for start in range(0, len(y), rows):
@@ -221,8 +224,8 @@ def _nearest(y: NDArray[np.float64], kept_y: NDArray[np.float64]) -> tuple[NDArr
         part = block @ twice_kept_t + k2
         best = part.argmin(axis=1)
         which[start:start + rows] = best
-        d2[start:start + rows] = part[np.arange(len(block)), best] + np.einsum("ij,ij->i", block, block)
-    return np.maximum(d2, 0.0, out=d2), which
+        d2[start:start + rows] = part[np.arange(len(block)), best] + y2[start:start + rows]
+    return d2, which, _ROUNDING * (y2 + (k2.max() if len(k2) else 0.0))
 
 
 class CoverageMap:
@@ -311,9 +314,10 @@ class CoverageMap:
                 if f + math.sqrt((y[0] - a0) ** 2 + (y[1] - a1) ** 2 + (y[2] - a2) ** 2) < \
                         math.sqrt(limit) * (1 - _BAND):
                     return False
-            d2 = float(_nearest(np.array([y]), self._metric(self._n))[0][0])
-            self._anchor = (y, math.sqrt(d2))
-            if self._decide(d2, x, limit, self._n):
+            d2s, _, rounding = _nearest(np.array([y]), self._metric(self._n))
+            d2 = float(d2s[0])
+            self._anchor = (y, math.sqrt(max(d2, 0.0) + float(rounding[0])))  # an upper bound, as the test needs
+            if self._decide(d2, x, limit, self._n, float(rounding[0])):
                 return False
         self._keep(x)
         self._anchor = (y, 0.0)
@@ -328,13 +332,20 @@ class CoverageMap:
         exact distance f to the kept set is measured for every ``_ANCHOR_EVERY``-th sample (the
         anchors); a sample within chord − f(anchor) of its anchor is near by the triangle
         inequality (consecutive samples lie close together), the others are measured too. The
-        few left, far from every sample kept before the block, are then judged in order.
+        few left, far from every sample kept before the block, are then judged in order. A
+        repeat of the sample before is dropped first.
         """
         x = np.asarray(raw_ut, dtype=float).reshape(-1, 3)
         finite = np.isfinite(x).all(axis=1)
         self.n_seen += int((~finite).sum())
         self.n_rejected_nonfinite += int((~finite).sum())
         x = x[finite]
+        if len(x) > 1 and self._chord * self.radius_ut > 0:
+            # a reading equal to the one before (ArduPilot sends each compass read twice) lies
+            # where that one was judged: kept (distance 0) or near one kept, so it adds nothing
+            repeat = np.r_[False, (x[1:] == x[:-1]).all(axis=1)]
+            self.n_seen += int(repeat.sum())
+            x = x[~repeat]
         n_kept, start = 0, 0
         while start < len(x):
             block = self._block
@@ -353,7 +364,7 @@ class CoverageMap:
         if n_before:
             kept_y = self._metric(n_before)
             # the kept sample nearest to each anchor is near the samples around it too
-            _, nearest = _nearest(y[anchors := np.arange(0, len(x), _ANCHOR_EVERY)], kept_y)
+            _, nearest, _ = _nearest(y[anchors := np.arange(0, len(x), _ANCHOR_EVERY)], kept_y)
             near = np.zeros(len(x), bool)
             for owner in (np.arange(len(x)) // _ANCHOR_EVERY,  # the anchor before each sample, and after
                           np.minimum(np.arange(len(x)) // _ANCHOR_EVERY + 1, len(anchors) - 1)):
@@ -361,10 +372,10 @@ class CoverageMap:
                 near |= np.einsum("ij,ij->i", d, d) < limit * (1 - _BAND)
             unsure = np.flatnonzero(~near)
             if len(unsure):
-                d2, _ = _nearest(y[unsure], kept_y)
+                d2, _, rounding = _nearest(y[unsure], kept_y)
                 near[unsure] = d2 < limit
-                for k in np.flatnonzero(np.abs(d2 - limit) <= _BAND * limit).tolist():
-                    near[unsure[k]] = self._decide(float(d2[k]), x[unsure[k]], limit, n_before)
+                for k in np.flatnonzero(np.abs(d2 - limit) <= _BAND * limit + rounding).tolist():
+                    near[unsure[k]] = self._decide(float(d2[k]), x[unsure[k]], limit, n_before, float(rounding[k]))
             self.n_seen += int(near.sum())
             x, y = x[~near], y[~near]
         n_kept = 0
@@ -395,17 +406,19 @@ class CoverageMap:
                kept_y: NDArray[np.float64], limit: float) -> NDArray[np.bool_]:
         """(len(x), len(kept)): x[i] lies within the chord of kept[j] (metric frames y, kept_y; the
         squared distances as in :func:`_nearest`)."""
-        d2 = np.einsum("ij,ij->i", y, y)[:, None] + np.einsum("ij,ij->i", kept_y, kept_y) - 2.0 * (y @ kept_y.T)
+        y2, k2 = np.einsum("ij,ij->i", y, y)[:, None], np.einsum("ij,ij->i", kept_y, kept_y)
+        d2 = y2 + k2 - 2.0 * (y @ kept_y.T)
         close = d2 < limit
         m = self._matrix_rows
-        for i, j in np.argwhere(np.abs(d2 - limit) <= _BAND * limit).tolist():
+        for i, j in np.argwhere(np.abs(d2 - limit) <= _BAND * limit + _ROUNDING * (y2 + k2)).tolist():
             close[i, j] = _chord_d2(tuple(kept[j].tolist()), tuple(x[i].tolist()), m) < limit
         return close
 
-    def _decide(self, d2_min: float, x: NDArray[np.float64], limit: float, stop: int) -> bool:
+    def _decide(self, d2_min: float, x: NDArray[np.float64], limit: float, stop: int, rounding: float) -> bool:
         """Whether ``x`` lies within the chord of a kept sample ``0 … stop − 1``, given the nearest
-        squared distance measured in bulk: within ``_BAND`` of the limit, by :func:`_chord_d2`."""
-        if abs(d2_min - limit) > _BAND * limit:
+        squared distance measured in bulk: within ``_BAND`` of the limit (or of the bulk
+        arithmetic's ``rounding``), by :func:`_chord_d2`."""
+        if abs(d2_min - limit) > _BAND * limit + rounding:
             return d2_min < limit
         point, m = tuple(x.tolist()), self._matrix_rows
         return any(_chord_d2(tuple(k), point, m) < limit for k in self._kept[:stop].tolist())

@@ -109,6 +109,8 @@ def test_extend_decides_as_add_one_by_one(seed):
     # the samples add keeps, in the same order, with the same counts; also after recentre/refine
     rng = np.random.default_rng(seed)
     raw = _tumble(rng, 5000)
+    if seed % 2:  # every reading sent twice, as ArduPilot's RAW_IMU does
+        raw = np.repeat(raw[:2500], 2, axis=0)
     raw[rng.choice(len(raw), 20, replace=False)] = np.nan
     cal = None if seed == 0 else Calibration(np.array([10.0, -5.0, 3.0]), np.eye(3) + rng.normal(0, 0.05, (3, 3)),
                                              40.0)
@@ -142,3 +144,9 @@ def test_samples_exactly_one_chord_away_are_decided_alike():
     bulk.extend(np.array(ring))
     assert 1 < one.n_kept == bulk.n_kept == 1 + sum(kept_one)
     assert np.array_equal(one.kept_ut, bulk.kept_ut)
+
+
+def test_without_a_spacing_every_repeat_is_kept_alike():
+    raw = np.repeat(_tumble(np.random.default_rng(5), 50), 2, axis=0)
+    one, bulk = CoverageMap(min_angle_deg=0.0), CoverageMap(min_angle_deg=0.0)
+    assert sum(one.add(r) for r in raw) == bulk.extend(raw) == 100

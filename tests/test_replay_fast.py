@@ -186,3 +186,28 @@ def test_motor_compensation_switched_on_follows_the_current(tmp_path, monkeypatc
     streamed = np.array([s.streamed_ut for s in after])
     motor_term = np.abs(np.array([s.raw_ut for s in after]) - apply_affine(idle, streamed))
     assert motor_term.max() > 1.0  # µT: the current was flowing, so the test follows a motor state
+
+
+def test_status_texts_read_in_bulk_keep_the_repeat_rule(tmp_path):
+    """Status texts that say nothing (EKF lane switches …) are read in bulk, not by pymavlink;
+    one between two equal compass lines must still make the second one news, as on a link."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from gcs_magcal.link.tlog import _read_buffer, walk_records
+
+    source = RECORDINGS / "ardupilot_onboard_accept.tlog"
+    buf = _read_buffer(source)
+    starts, lengths, _ = walk_records(buf)
+    records = [buf[s - 8:s + n].tobytes() for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)]
+    vehicle = scan(source)
+    mav = mavlink2.MAVLink(None, srcSystem=vehicle.target_system, srcComponent=vehicle.target_component)
+    line, noise = b"Mag(0) good orientation: 0 0.7", b"EKF3 IMU0 switching to compass 1"
+    texts = [line, noise, line, line, noise, noise, line]  # news: 1st, 3rd (after noise), 7th
+    at = len(records) // 2
+    for k, text in enumerate(texts):
+        records.insert(at + 2 * k, records[at + 2 * k][:8] + mav.statustext_encode(6, text).pack(mav))
+    path = tmp_path / "texts.tlog"
+    path.write_bytes(b"".join(records))
+    fast = _fast_events_as_reference(scan(path))
+    said = [e for e in fast if isinstance(e, ev.OnboardEvent) and e.text == line.decode()]
+    assert len(said) == 3

@@ -240,6 +240,24 @@ class OnboardMonitor:
         self._last_text = ""
         self._px4_reason = ""  # the un-prefixed "Failed: …" line that explains the next failure
 
+    def text_says_nothing(self, text: str) -> bool:
+        """Whether the vehicle's STATUSTEXT ``text`` (stripped as :meth:`observe` strips it) gives no
+        event and changes nothing but the repeat check, in any state: not a version, not a reboot
+        notice, not a compass's line (ArduPilot ``Mag(n) …``), not PX4's ``[cal]`` / ``Failed:``
+        protocol. A bulk reader need not decode it; :meth:`note_text` keeps the repeat check."""
+        if version_from_text(text) is not None:
+            return False
+        low = text.lower()
+        if "requires reboot" in low or "reboot required" in low:
+            return False
+        if self.autopilot == "ardupilot":
+            return _ARDUPILOT_MAG_TEXT.match(text) is None
+        return not text.startswith("Failed:") and not any(pattern.match(text) for pattern, _ in _PX4_TEXT)
+
+    def note_text(self, text: str) -> None:
+        """A STATUSTEXT that says nothing (:meth:`text_says_nothing`), seen without :meth:`observe`."""
+        self._last_text = text
+
     def observe(self, msg: Any, *, from_vehicle: bool, time_us: int | None = None) -> list[Any]:
         kind = msg.get_type()
         if kind == "COMMAND_LONG":

@@ -119,6 +119,13 @@ class MessageEvents:
         elif kind == "GPS_RAW_INT" and msg.fix_type >= 2:
             yield ev.PositionEvent(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
 
+    def note_text(self, text: str) -> None:
+        """The vehicle's STATUSTEXT ``text`` that says nothing here
+        (``OnboardMonitor.text_says_nothing``), read in bulk: counted and noted as :meth:`events`
+        would (it gives no event)."""
+        self.counts["STATUSTEXT"] = self.counts.get("STATUSTEXT", 0) + 1
+        self.onboard.note_text(text)
+
     def _device_ids_event(self, msg: Any) -> Iterator[Any]:
         """PX4: the report names the slot holding each stream's sensor (``device_ids_from_reports``)."""
         learn = getattr(self.firmware, "device_ids_from_reports", None)

@@ -262,6 +262,7 @@ class _Reader:
         self.state_types = [m for m in BULK_STATE_TYPES if m in wanted]
         self.command_types = [m for m in ("COMMAND_LONG", "COMMAND_ACK") if m in wanted]
         singles = wanted - set(self.mag_types) - set(self.state_types) - set(self.command_types)
+        self.single_types = frozenset(singles)
         self.one_ids = np.array(sorted(_msg_id(m) for m in singles if hasattr(mavlink2, f"MAVLINK_MSG_ID_{m}")),
                                 np.int64)
         self.decoder_ids = np.array(sorted(_msg_id(m) for m in DECODER_TYPES
@@ -286,8 +287,15 @@ class _Reader:
         # the vehicle's latest time when each single message came
         clock_at = (np.searchsorted(rows.clock_offset, cuts) - 1).tolist()
         start = window.base
+        inert = self._inert_texts(frames, target)
         for index, cut, clock, to_decoder in zip(singles.tolist(), cuts, clock_at, decoder_single.tolist(),
                                                  strict=True):
+            text = inert.get(cut)
+            if text is not None:  # a status text that says nothing here: no pymavlink decode
+                if clock >= 0 and rows.clock_offset[clock] >= start:
+                    self.source.time_us = int(rows.clock_time_us[clock])
+                self.source.note_text(text)
+                continue
             msg = frames.one(index)
             if msg is None or is_simulator_message(msg):
                 continue
@@ -304,6 +312,24 @@ class _Reader:
                 start = cut
                 yield from said
         yield from self._flush(rows, start, window.base + len(window.buf))
+
+    def _inert_texts(self, frames: _Frames, target: int) -> dict[int, str]:
+        """File offset → text of the vehicle's STATUSTEXTs that say nothing to the session
+        (``OnboardMonitor.text_says_nothing``; most of a flight's: "EKF3 IMU0 switching to compass
+        1" …), decoded in bulk. Only plain ASCII texts, whose string pymavlink's decode gives
+        alike (cut at the first NUL)."""
+        if "STATUSTEXT" not in self.single_types:
+            return {}
+        cols, _ = frames.bulk("STATUSTEXT", target)
+        out = {}
+        monitor = self.source.onboard
+        for offset, raw in zip(cols["offset"].tolist(), cols["text"].tolist(), strict=True):
+            cut = raw.split(b"\0", 1)[0]
+            if cut.isascii():
+                text = cut.decode("ascii").strip()
+                if monitor.text_says_nothing(text):
+                    out[offset] = text
+        return out
 
     def _singles(self, frames: _Frames, target: int) -> np.ndarray:
         """Record indices of the messages decoded one by one, in file order. MessageEvents ignores
