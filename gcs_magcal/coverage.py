@@ -47,6 +47,7 @@ _A = 4 * math.pi / (3 * _F) + math.pi / 3
 DEFAULT_MIN_ANGLE_DEG = math.degrees(0.5 * math.acos(math.cos(_A) / (1 - math.cos(_A))))
 INITIAL_RADIUS_UT = 20.0
 _BLOCK = 256  # samples offered at once by extend
+_OFFER_BATCH = 1 << 14  # samples offer queues before judging them
 _PAIRS_BLOCK = 1 << 16  # sample-to-kept distances computed at once
 _BAND = 1e-6  # relative: squared distances this close to the limit are decided by _chord_d2
 _ROUNDING = 1e-12  # bound on the matrix-product distances' rounding, relative to |y|² + |k|²
@@ -242,8 +243,10 @@ class CoverageMap:
         self._chord = 2 * math.sin(math.radians(self.min_angle_deg) / 2)
         self._kept = np.empty((256, 3))
         self._n = 0
-        self.n_seen = 0
-        self.n_rejected_nonfinite = 0
+        self._seen = 0
+        self._nonfinite = 0
+        self._offered: list[NDArray[np.float64]] = []  # queued by offer, judged before any read
+        self._n_offered = 0
         self._calibration = calibration
         self._cells = np.empty(0, dtype=np.int64)  # display cell of each kept sample binned so far
         self._counts = np.zeros(NUM_SECTIONS, dtype=np.int64)
@@ -269,6 +272,7 @@ class CoverageMap:
 
     def recentre(self, calibration: Calibration) -> None:
         """Adopt a new estimate and re-bin every kept sample (the kept set itself is unchanged)."""
+        self._judge_offered()
         self._calibration = calibration
         self._dirty = True
         self._metric_n, self._anchor = 0, None  # distances are measured anew in the new metric
@@ -282,6 +286,7 @@ class CoverageMap:
         """Shrink the thinning angle (default: half the area per kept sample) so that a covered
         sphere keeps collecting, for a noisy sensor whose fit needs more samples than the
         onboard spacing allows. Kept samples stay; returns False once at the floor."""
+        self._judge_offered()
         new = max(min_angle_floor_deg, self.min_angle_deg / factor)
         if new >= self.min_angle_deg:
             return False
@@ -299,10 +304,12 @@ class CoverageMap:
         stream's rate the vehicle turns a fraction of the chord between samples).
         """
         x = np.asarray(raw_ut, dtype=float).reshape(3)
-        self.n_seen += 1
+        if self._offered:
+            self._judge_offered()
+        self._seen += 1
         x0, x1, x2 = x.tolist()
         if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)):
-            self.n_rejected_nonfinite += 1
+            self._nonfinite += 1
             return False
         m = self._matrix_rows
         y = (x0, x1, x2) if m is None else (m[0] * x0 + m[1] * x1 + m[2] * x2, m[3] * x0 + m[4] * x1 + m[5] * x2,
@@ -335,16 +342,35 @@ class CoverageMap:
         few left, far from every sample kept before the block, are then judged in order. A
         repeat of the sample before is dropped first.
         """
-        x = np.asarray(raw_ut, dtype=float).reshape(-1, 3)
+        self._judge_offered()
+        return self._judge(np.asarray(raw_ut, dtype=float).reshape(-1, 3))
+
+    def offer(self, raw_ut: ArrayLike) -> None:
+        """Queue samples (N, 3) for :meth:`extend`, for a caller that needs no count back (a
+        replay's stretches): they are judged in order, in big blocks, before anything reads the
+        map or offers a sample otherwise, so every decision is :meth:`add`'s."""
+        x = np.array(raw_ut, dtype=float).reshape(-1, 3)
+        self._offered.append(x)
+        self._n_offered += len(x)
+        if self._n_offered >= _OFFER_BATCH:
+            self._judge_offered()
+
+    def _judge_offered(self) -> None:
+        if self._offered:
+            x = self._offered[0] if len(self._offered) == 1 else np.concatenate(self._offered)
+            self._offered, self._n_offered = [], 0
+            self._judge(x)
+
+    def _judge(self, x: NDArray[np.float64]) -> int:
         finite = np.isfinite(x).all(axis=1)
-        self.n_seen += int((~finite).sum())
-        self.n_rejected_nonfinite += int((~finite).sum())
+        self._seen += int((~finite).sum())
+        self._nonfinite += int((~finite).sum())
         x = x[finite]
         if len(x) > 1 and self._chord * self.radius_ut > 0:
             # a reading equal to the one before (ArduPilot sends each compass read twice) lies
             # where that one was judged: kept (distance 0) or near one kept, so it adds nothing
             repeat = np.r_[False, (x[1:] == x[:-1]).all(axis=1)]
-            self.n_seen += int(repeat.sum())
+            self._seen += int(repeat.sum())
             x = x[~repeat]
         n_kept, start = 0, 0
         while start < len(x):
@@ -376,7 +402,7 @@ class CoverageMap:
                 near[unsure] = d2 < limit
                 for k in np.flatnonzero(np.abs(d2 - limit) <= _BAND * limit + rounding).tolist():
                     near[unsure[k]] = self._decide(float(d2[k]), x[unsure[k]], limit, n_before, float(rounding[k]))
-            self.n_seen += int(near.sum())
+            self._seen += int(near.sum())
             x, y = x[~near], y[~near]
         n_kept = 0
         for start in range(0, len(x), _BLOCK):  # far from every sample kept before: judged in order
@@ -387,7 +413,7 @@ class CoverageMap:
         """Keep each of ``x`` (metric frame ``y``) in turn unless it is within the chord of one kept
         since ``n_before`` or of one kept before it here: all those distances at once, then the
         greedy pass."""
-        self.n_seen += len(x)
+        self._seen += len(x)
         new_y = self._metric(self._n)[n_before:]
         near_new = self._close(x, y, self._kept[n_before:self._n], new_y, limit).any(axis=1)
         free = np.flatnonzero(~near_new)
@@ -444,16 +470,31 @@ class CoverageMap:
         self._n += 1
 
     @property
+    def n_seen(self) -> int:
+        """Samples offered so far (kept, near one kept, or not finite)."""
+        self._judge_offered()
+        return self._seen
+
+    @property
+    def n_rejected_nonfinite(self) -> int:
+        self._judge_offered()
+        return self._nonfinite
+
+    @property
     def kept_ut(self) -> NDArray[np.float64]:
         """The kept raw samples (M, 3) µT, in arrival order (a copy)."""
+        self._judge_offered()
         return self._kept[: self._n].copy()
 
     @property
     def n_kept(self) -> int:
+        self._judge_offered()
         return self._n
 
     def directions(self, raw_ut: ArrayLike | None = None) -> NDArray[np.float64]:
         """Unit corrected directions A (raw − b)/|…| of ``raw_ut`` (default: the kept samples)."""
+        if raw_ut is None:
+            self._judge_offered()
         x = self._kept[: self._n] if raw_ut is None else np.atleast_2d(np.asarray(raw_ut, dtype=float))
         v = self._calibration.correct(x) if self._calibration is not None else x
         n = np.linalg.norm(v, axis=1, keepdims=True)
@@ -473,6 +514,7 @@ class CoverageMap:
         """Sections and display cells of the kept samples: all of them again after the estimate
         changed (``recentre``), else only those kept since, added to the counts (a sample's cell
         depends on it alone): asked after every sample, this stays O(new samples)."""
+        self._judge_offered()
         start = 0 if self._dirty else len(self._cells)
         if start == self._n and not self._dirty:
             return

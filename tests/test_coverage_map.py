@@ -150,3 +150,27 @@ def test_without_a_spacing_every_repeat_is_kept_alike():
     raw = np.repeat(_tumble(np.random.default_rng(5), 50), 2, axis=0)
     one, bulk = CoverageMap(min_angle_deg=0.0), CoverageMap(min_angle_deg=0.0)
     assert sum(one.add(r) for r in raw) == bulk.extend(raw) == 100
+
+
+def test_offered_samples_are_judged_before_any_read():
+    raw = _tumble(np.random.default_rng(6), 4000)
+    one, queued = CoverageMap(), CoverageMap()
+    for r in raw[:1500]:
+        one.add(r)
+    for start in range(0, 1500, 100):
+        queued.offer(raw[start:start + 100])
+    assert queued.n_kept == one.n_kept and queued.n_seen == 1500  # a read judges the queue
+    queued.offer(raw[1500:2000])
+    for r in raw[1500:2000]:
+        one.add(r)
+    assert queued.add(raw[2000]) == one.add(raw[2000])  # so does add, first
+    queued.offer(raw[2001:3000])
+    for r in raw[2001:3000]:
+        one.add(r)
+    moved = Calibration(np.array([10.0, -5.0, 3.0]), np.eye(3) * 1.05, 40.0)
+    queued.recentre(moved)  # the queue is judged under the estimate it was offered with
+    one.recentre(moved)
+    queued.offer(raw[3000:])
+    for r in raw[3000:]:
+        one.add(r)
+    assert np.array_equal(queued.kept_ut, one.kept_ut) and queued.n_seen == one.n_seen == 4000

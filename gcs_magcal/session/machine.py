@@ -652,7 +652,7 @@ class CalibrationSession:
         # if every component is; a non-finite reading is never counted as saturated)
         finite_all = np.isfinite(batch.raw_ut[rows].sum(axis=1))
         saturated_all = (np.abs(batch.streamed_ut[rows]) >= _SATURATION_UT).any(axis=1)
-        for index in np.unique(instance).tolist():
+        for index in (np.flatnonzero(np.bincount(instance)).tolist() if len(instance) else []):
             mine = instance == index
             sel = rows[mine]
             track = self.tracks.get(int(index))
@@ -686,7 +686,7 @@ class CalibrationSession:
             if track.first_time_us is None:
                 track.first_time_us = int(stamps[0])
             track.last_time_us = int(stamps[-1])
-            track.coverage.extend(accepted)
+            track.coverage.offer(accepted)
             n_accepted += len(accepted)
             first, last = (int(taken[0]), int(taken[-1])) if first is None else (min(first, int(taken[0])),
                                                                                     max(last, int(taken[-1])))

@@ -367,7 +367,7 @@ class _Reader:
                           np.full(int(present.sum()), index, np.int64), streamed[present]))
         if parts:
             rows.sample_offset, rows.sample_time_us, rows.instance, rows.streamed = _by_offset(parts)
-        present = np.unique(rows.instance).tolist()
+        present = np.flatnonzero(np.bincount(rows.instance)).tolist() if len(rows.instance) else []
         follow_motor = follow_motor or any(self.decoder.motor_matters(i) for i in present)
         att, pos, motor = [], [], []
         for message in self.state_types:
