@@ -1,6 +1,6 @@
 """Replay of a ~100 MB tlog vs a plain pymavlink ``recv_match`` loop over its magnetometer messages.
 
-Run: python benchmarks/replay_speed.py [--size-mb 100] [--source TLOG]
+Run: python benchmarks/replay_speed.py [--size-mb 100] [--source TLOG] [--runs 3]
 (writes benchmarks/results/replay_speed.md; the generated tlog goes to /tmp, not the repo)
 
 The tlog is a real recording (default: the ArduPilot SITL flight
@@ -183,10 +183,15 @@ def _run(kind: str, path: Path, warm_up: Path) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _cpu_list(runs: list[dict]) -> str:
+    return ", ".join(f"{r['cpu_s']:.2f}" for r in runs)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size-mb", type=float, default=100.0)
     parser.add_argument("--source", type=Path, default=DEFAULT_SOURCE)
+    parser.add_argument("--runs", type=int, default=3, help="runs of each side (the median is reported)")
     parser.add_argument("--child", nargs=3, metavar=("KIND", "TLOG", "WARM_UP"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -197,17 +202,22 @@ def main() -> None:
     copies = generate(args.source, path, int(args.size_mb * 1e6))
     size_mb = path.stat().st_size / 1e6
     print(f"generated {size_mb:.1f} MB ({copies} copies of {args.source.name})", flush=True)
-    ours = _run("replay", path, args.source)
-    print(f"replay: {ours}", flush=True)
-    base = _run("pymavlink", path, args.source)
-    print(f"pymavlink: {base}", flush=True)
+    runs: dict[str, list[dict]] = {"replay": [], "pymavlink": []}
+    for _ in range(args.runs):  # interleaved, so a change in the machine's speed hits both sides
+        for kind in runs:
+            runs[kind].append(_run(kind, path, args.source))
+            print(f"{kind}: {runs[kind][-1]}", flush=True)
+    ours = sorted(runs["replay"], key=lambda r: r["cpu_s"])[len(runs["replay"]) // 2]  # the median run
+    base = sorted(runs["pymavlink"], key=lambda r: r["cpu_s"])[len(runs["pymavlink"]) // 2]
     ratio = base["seconds"] / ours["seconds"]
     cpu_ratio = base["cpu_s"] / ours["cpu_s"]
-    text = header("replay speed", f"python benchmarks/replay_speed.py --size-mb {args.size_mb:g}")
+    text = header("replay speed", f"python benchmarks/replay_speed.py --size-mb {args.size_mb:g} --runs {args.runs}")
     text += (f"File: {size_mb:.1f} MB tlog (`/tmp`), {copies} copies of `{args.source.name}` (real ArduPilot "
              f"SITL flight, 3 compasses), re-timed on the tlog's and the vehicle's clocks, with one parameter "
              f"download. Each side ran in its own process on the same file (page cache warm), its imports done "
-             f"before the clock started.\n\n"
+             f"before the clock started, {args.runs} times, interleaved; the table gives each side's median "
+             f"run (by CPU time). All runs' CPU s: pymavlink "
+             f"{_cpu_list(runs['pymavlink'])}; replay {_cpu_list(runs['replay'])}.\n\n"
              "| reader | time s | CPU s | samples | peak RSS MB |\n|---|---:|---:|---:|---:|\n"
              f"| pymavlink `recv_match` loop over the magnetometer messages | {base['seconds']:.2f} | "
              f"{base['cpu_s']:.2f} | {base['samples']:,} | {base['peak_rss_mb']:.0f} |\n"
@@ -223,7 +233,8 @@ def main() -> None:
              f"{base['cpu_s'] / (ours['cpu_s'] - ours['final_cpu_s']):.1f}× CPU. Sample counts "
              f"{'agree' if base['samples'] == ours['samples'] else 'DIFFER'}; the session accepted "
              f"{ours['accepted']:,} of them (the others repeat a timestamp or come before the calibration "
-             f"is known) and kept {ours['kept']:,} for the fit; it ended in {ours['state']}.\n\n"
+             f"is known); {ours['kept']:,} were kept by coverage thinning (what measures coverage: the fit takes "
+             f"every distinct sample, evenly spread); it ended in {ours['state']}.\n\n"
              "The reader walks the file once, in 4 MB stretches, and keeps what the walk found for the second "
              "pass (9 bytes a record); its peak RSS counts the memory-mapped file's pages "
              "(file-backed, given back under pressure) and the session's own per-sample records (every "
