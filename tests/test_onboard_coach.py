@@ -247,6 +247,23 @@ def test_px4_pilot_following_the_prompts_ends_with_px4_and_our_fit_passes():
 
 
 @pytest.mark.usefixtures("_private_dirs")
+def test_after_px4_gives_up_the_gate_asks_for_what_our_coach_asks_for():
+    """While PX4's run lasts, the gate judges its six sides; once it failed and our coach took
+    over (whole sphere), the gate judges the whole sphere, or the coach's "covered" and the gate's
+    refusal could disagree (26 of the six sides' 36 sections lit by a covered sphere)."""
+    from gcs_magcal.firmware import get_firmware
+    from gcs_magcal.session import events as ev
+    from gcs_magcal.session.machine import CalibrationSession
+
+    session = CalibrationSession(get_firmware("px4"), config=SessionConfig(onboard=True),
+                                 coach_factory=lambda: Coach("full"))
+    assert session.coverage_need().n_reachable == six_sides(None).n_reachable < NUM_SECTIONS
+    session.onboard.handle(ev.OnboardEvent(0, "started", None, "[cal] calibration started: 2 mag", {}))
+    assert session.coverage_need().n_reachable < NUM_SECTIONS
+    session.onboard.handle(ev.OnboardEvent(1, "failed", None, "[cal] calibration failed: mag", {}))
+    assert session.coverage_need().n_reachable == NUM_SECTIONS
+
+
 def test_a_failed_px4_run_hands_over_to_our_coach_and_ends_with_our_result():
     """The pilot ignores PX4's side prompts, so PX4 gives up ("This calibration requires
     rotation"). Collection does not end there: our own coach takes over, the pilot follows it,

@@ -514,12 +514,15 @@ class CalibrationSession:
         """The coverage the gate asks for (gcs_magcal.coverage_need): every orientation, or in
         heavy mode the sections a vehicle tilted at most ``max_tilt_deg`` can reach here — the
         same rule the coach's tilt mode follows. PX4 ``--onboard``: the six sides its calibrator has
-        the pilot hold, each turned about the vertical (``coverage_need.six_sides``)."""
+        the pilot hold, each turned about the vertical (``coverage_need.six_sides``), unless that
+        run failed and our coach took over: then what our coach asks for, the whole sphere (the
+        six sides' sections are not a part of it the coach aims at)."""
         from gcs_magcal.coverage_need import full_sphere, six_sides, yaw_and_tilt
 
         if self.config.heavy:
             return yaw_and_tilt(self.field_ned_ut, self.config.max_tilt_deg)
-        if self.config.onboard and self.firmware.name == "px4":
+        ours_took_over = self.coach_factory is not None and self._onboard_failed()
+        if self.config.onboard and self.firmware.name == "px4" and not ours_took_over:
             return six_sides(self.field_ned_ut)
         return full_sphere()
 
