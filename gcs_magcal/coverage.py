@@ -252,9 +252,9 @@ class CoverageMap:
         self._counts = np.zeros(NUM_SECTIONS, dtype=np.int64)
         self._cell_counts = np.zeros(NUM_DISPLAY_CELLS, dtype=np.int64)
         self._dirty = True
+        self._block = _BLOCK  # samples extend judges at once against the kept set
         # the kept samples in the metric's frame (A·x), for the first _metric_n of them, and the
         # last sample whose distance to the kept set add measured: (A·x, distance) (see add)
-        self._block = _BLOCK  # samples extend judges at once against the kept set
         self._metric_kept = np.empty((256, 3))
         self._metric_n = 0
         self._anchor: tuple[tuple[float, float, float], float] | None = None

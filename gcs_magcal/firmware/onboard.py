@@ -345,6 +345,8 @@ class OnboardMonitor:
     def _statustext(self, text: str, time_us: int | None) -> list[Any]:
         repeat = text == self._last_text
         self._last_text = text
+        if self.text_says_nothing(text):  # the one rule a bulk reader skips texts by, on a link too
+            return []
         version = version_from_text(text)
         if version is not None:
             return [] if repeat else [ev.FirmwareVersionEvent(*version)]

@@ -543,7 +543,6 @@ def _motor_state(armed: float, current_a: float, throttle: float) -> Any:
 
 def events(recording: Recording, *, progress: Callable[[float], None] | None = None) -> Iterator[Any]:
     """The tlog's events in order, fast (see the module docstring); ``progress(fraction)``."""
-
     buf = _buffer(recording.path)
     reader = _Reader(recording)
     for window in _windows(recording, buf):
