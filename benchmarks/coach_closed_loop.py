@@ -31,8 +31,8 @@ from test_ui_terminal import snapshot  # noqa: E402
 
 from gcs_magcal import fit  # noqa: E402
 from gcs_magcal.calibration import Calibration  # noqa: E402
-from gcs_magcal.coach import Coach  # noqa: E402
-from gcs_magcal.coverage import CoverageMap  # noqa: E402
+from gcs_magcal.coach.coverage import CoverageMap  # noqa: E402
+from gcs_magcal.coach.tumble import Coach  # noqa: E402
 from gcs_magcal.ui.terminal import render_text  # noqa: E402
 
 

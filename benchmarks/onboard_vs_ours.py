@@ -163,12 +163,12 @@ class SteppedLink:
 
 def one_run(autopilot: str, seed: int, noise_mg: float, max_collect_s: float) -> dict:
     """One in-process run (see the module docstring)."""
+    from gcs_magcal import events as ev
     from gcs_magcal.firmware import MagDecoder, get_firmware
-    from gcs_magcal.session import events as ev
+    from gcs_magcal.firmware.messages import AUX_MESSAGE_IDS, MessageEvents
     from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
     from gcs_magcal.session.onboard_driver import OnboardDriver, default_choice
     from gcs_magcal.session.runner import LiveOptions, coach_factory_for
-    from gcs_magcal.session.sources import AUX_MESSAGE_IDS, MessageEvents
 
     wall0, cpu0 = time.monotonic(), time.process_time()
     vehicle = stepped_vehicle(autopilot, seed, noise_mg)

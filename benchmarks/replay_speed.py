@@ -53,14 +53,14 @@ def _time_fields(buf: np.ndarray, starts: np.ndarray, lengths: np.ndarray,
     (4: time_boot_ms, 8: time_usec) and its unit in µs."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-    from gcs_magcal.link.tlog import _payload_dtype
+    from gcs_magcal.logs.records import payload_dtype
 
     where = np.full(len(starts), -1, np.int64)
     width = np.zeros(len(starts), np.int64)
     unit_us = np.zeros(len(starts), np.int64)
     for mid in np.unique(msgid).tolist():
         cls = mavlink2.mavlink_map.get(mid)
-        fields = _payload_dtype(cls).fields if cls is not None else {}
+        fields = payload_dtype(cls).fields if cls is not None else {}
         name = next((f for f in ("time_usec", "time_boot_ms") if f in fields), None)
         if name is None:
             continue
@@ -82,11 +82,11 @@ def generate(source: Path, path: Path, size_bytes: int) -> int:
     download. Returns the number of copies."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-    from gcs_magcal.link.tlog import _message_ids, _read_buffer, _x25_crc, walk_records
+    from gcs_magcal.logs.records import message_ids, read_buffer, walk_records, x25_crc
 
-    buf = _read_buffer(source)
+    buf = read_buffer(source)
     starts, lengths, _ = walk_records(buf)
-    v2, msgid = _message_ids(buf, starts)
+    v2, msgid = message_ids(buf, starts)
     if (buf[starts[v2] + 2] & 1).any():
         raise SystemExit(f"{source} has signed frames: re-timing them would break their signatures")
     stamps = np.array([int(buf[s - 8:s].view(">u8")[0]) for s in starts.tolist()], np.int64)
@@ -117,7 +117,7 @@ def generate(source: Path, path: Path, size_bytes: int) -> int:
             for mid, length in {(int(a), int(b)) for a, b in zip(msgid[keep][timed], n[timed], strict=True)}:
                 sel = frames[(msgid[keep][timed] == mid) & (n[timed] == length)]
                 rows = copy[sel[:, None] + np.arange(length)]
-                crc = _x25_crc(rows[:, 1:], np.full(len(sel), length - 3), mavlink2.mavlink_map[mid].crc_extra)
+                crc = x25_crc(rows[:, 1:], np.full(len(sel), length - 3), mavlink2.mavlink_map[mid].crc_extra)
                 copy[sel + length - 2], copy[sel + length - 1] = crc & 0xFF, crc >> 8
             out.write(copy.tobytes())
             copies += 1

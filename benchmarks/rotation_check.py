@@ -36,11 +36,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import header
 
 from gcs_magcal.attitude import q_to_matrices
+from gcs_magcal.checks.gate import judge_rotation
+from gcs_magcal.checks.rotation import Mount, check_rotation, check_with_reference, reexpress
 from gcs_magcal.firmware import rotations as rot
 from gcs_magcal.fit import fit
 from gcs_magcal.fit.synthetic import random_attitudes, random_distortion
-from gcs_magcal.gate import judge_rotation
-from gcs_magcal.rotation_check import Mount, check_rotation, check_with_reference, reexpress
 
 RESULTS = Path(__file__).resolve().parent / "results" / "rotation_check.md"
 FIELD_NED_UT = np.array([21.5, 1.4, 43.3])  # Zurich, IGRF 2026

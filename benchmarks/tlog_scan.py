@@ -24,7 +24,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import header
 
-from gcs_magcal.link.tlog import SCAN_TYPES, TlogLink, scan_tlog, walk_records
+from gcs_magcal.link.tlog import TlogLink
+from gcs_magcal.logs.records import SCAN_TYPES, scan_tlog, walk_records
 
 T0_US = 1_765_000_000_000_000
 RESULTS = Path(__file__).resolve().parent / "results" / "tlog_scan.md"

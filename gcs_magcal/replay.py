@@ -1,7 +1,7 @@
 """Offline calibration: a recording → the session's own acceptance, coverage, fit and gate.
 
 The recording (a tlog from any ground station, or an ArduPilot DataFlash log) is read by
-:mod:`gcs_magcal.session.recording` (first pass, then its events in order, each sample
+:mod:`gcs_magcal.logs.recording` (first pass, then its events in order, each sample
 un-applied with the calibration in force at its own time) and fed to a
 :class:`~gcs_magcal.session.machine.CalibrationSession`, exactly as a live session is fed.
 """
@@ -12,10 +12,10 @@ import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 
+from gcs_magcal import events as ev
 from gcs_magcal.errors import InputError
-from gcs_magcal.session import events as ev
+from gcs_magcal.logs.recording import Recording, detect_kind, events, scan
 from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
-from gcs_magcal.session.recording import Recording, detect_kind, events, scan
 
 __all__ = ["Recording", "detect_kind", "replay", "scan"]
 
@@ -29,7 +29,7 @@ def replay(path: str | Path, *, config: SessionConfig | None = None,
 
     ``config.compasses`` selects compasses (default: every one that appears in the recording);
     ``progress(fraction)`` is called as the file is read; ``params_file``: the parameters in
-    force from the start (``--params FILE``, see :mod:`gcs_magcal.session.recording`);
+    force from the start (``--params FILE``, see :mod:`gcs_magcal.logs.recording`);
     ``final_judge(session, recording)`` replaces the session's final fit and judgement
     (``replay --flight``: :func:`gcs_magcal.session.flight.calibrate_flight`).
     """

@@ -53,7 +53,7 @@ class CompassOutcome:
     warnings: list[str] = field(default_factory=list)
     truth: Mapping[str, Any] | None = None  # demo only: the simulator's calibration + ideal params
     onboard: Mapping[str, Any] | None = None  # the autopilot's own result (OnboardLog.summary)
-    rotation: Any = None  # gcs_magcal.rotation_check.RotationCheck (None: no attitude was looked at)
+    rotation: Any = None  # gcs_magcal.checks.rotation.RotationCheck (None: no attitude was looked at)
     rotation_target: Any = None  # the rotation the plan writes (firmware.rotations.Rotation), if it changes
     rotation_calibration: Calibration | None = None  # the fit in the body frame of rotation_target
     silent: bool = False  # the parameters list it, but it sent no reading: left out, never planned
@@ -83,7 +83,7 @@ def level_heading_error_deg(reference: Calibration, other: Calibration,
 
 
 def _before(outcome: CompassOutcome, field_ned_ut: ArrayLike | None) -> dict[str, float | None]:
-    from gcs_magcal.gate import relative_spread
+    from gcs_magcal.checks.gate import relative_spread
 
     fit = outcome.fit
     if fit is None or outcome.current is None or len(outcome.raw_ut) == 0:
@@ -130,7 +130,7 @@ def onboard_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None
     as the reference; ``difference_ut`` = |b_onboard − b_ours|; ``residual_rms_ut`` = the onboard
     calibration's spread of |corrected| on our samples (inliers), scaled to our field strength.
     """
-    from gcs_magcal.gate import relative_spread
+    from gcs_magcal.checks.gate import relative_spread
 
     onboard = outcome.onboard
     if onboard is None:
@@ -166,7 +166,7 @@ def rotation_entry(outcome: CompassOutcome) -> dict[str, Any]:
     """The ``rotation`` object of a compass: ``in_force``, ``found``, ``changed``, ``checked`` (enum
     values with words, see rotation_check.to_json); when the plan changes the rotation, the
     offsets and matrix as written (``offset_ut`` / ``matrix``, in the new body frame)."""
-    from gcs_magcal.rotation_check import to_json
+    from gcs_magcal.checks.rotation import to_json
 
     if outcome.rotation is None:
         return {"checked": False, "status": "not_checked", "in_force": None, "found": None, "changed": False,

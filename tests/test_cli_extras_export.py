@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 
 from gcs_magcal.cli import main
+from gcs_magcal.logs.param_file import read_param_file
 from gcs_magcal.replay import replay
 from gcs_magcal.sim import SimVehicle
-from gcs_magcal.upload.backup import read_param_file
 
 RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
 #: 1 µT in each firmware's offset unit (ArduPilot mG, PX4 gauss)

@@ -28,8 +28,8 @@ from link_peers import SignedAutopilot
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from gcs_magcal.cli import main
+from gcs_magcal.logs.param_file import read_param_file
 from gcs_magcal.sim import SimVehicle
-from gcs_magcal.upload.backup import read_param_file
 
 KEY = bytes(range(100, 132))
 

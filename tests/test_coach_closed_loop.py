@@ -14,8 +14,8 @@ from test_coverage_tumbles import FIELD_NED_UT, TRUE_MATRIX, TRUE_OFFSET_UT, TRU
 from gcs_magcal import fit
 from gcs_magcal.attitude import q_from_euler, q_to_euler
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coach import Coach
-from gcs_magcal.coverage import CoverageMap
+from gcs_magcal.coach.coverage import CoverageMap
+from gcs_magcal.coach.tumble import Coach
 from gcs_magcal.fit import FitError
 
 RATE_HZ = 50

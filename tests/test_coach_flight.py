@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gcs_magcal.attitude import q_from_euler
-from gcs_magcal.coach_flight import MAX_RATE_DPS, MOTOR_HOLD_S, FlightCoach
+from gcs_magcal.coach.flight import MAX_RATE_DPS, MOTOR_HOLD_S, FlightCoach
 from gcs_magcal.fit import synthetic as syn
 
 

@@ -11,8 +11,8 @@ import pytest
 
 from gcs_magcal.attitude import q_angle_deg, q_from_euler, q_to_euler, q_to_matrix
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coach import Coach, describe_attitude
-from gcs_magcal.coverage import SECTION_CENTRES, CoverageMap
+from gcs_magcal.coach.coverage import SECTION_CENTRES, CoverageMap
+from gcs_magcal.coach.tumble import Coach, describe_attitude
 
 F = np.array([21.5, 1.5, 43.0])
 H = float(np.linalg.norm(F))

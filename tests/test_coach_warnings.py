@@ -6,8 +6,8 @@ import numpy as np
 
 from gcs_magcal.attitude import q_from_euler, q_to_matrix
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coach import Coach
-from gcs_magcal.coverage import CoverageMap
+from gcs_magcal.coach.coverage import CoverageMap
+from gcs_magcal.coach.tumble import Coach
 
 F = np.array([21.5, 1.5, 43.0])
 H = float(np.linalg.norm(F))

@@ -10,7 +10,7 @@ sub 3 (corner c), else y < 0 → sub 1 (corner a), else z < 0 → sub 2 (corner 
 import numpy as np
 import pytest
 
-from gcs_magcal.coverage import (
+from gcs_magcal.coach.coverage import (
     DISPLAY_CENTRES,
     SECTION_CENTRES,
     TRIANGLES,

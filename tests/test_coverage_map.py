@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coverage import DEFAULT_MIN_ANGLE_DEG, CoverageMap
+from gcs_magcal.coach.coverage import DEFAULT_MIN_ANGLE_DEG, CoverageMap
 
 
 def great_circle(step_deg: float, radius_ut: float = 50.0, offset=(0.0, 0.0, 0.0)) -> np.ndarray:

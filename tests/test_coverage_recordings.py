@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gcs_magcal import events as ev
 from gcs_magcal import fit
-from gcs_magcal.coach import Coach
-from gcs_magcal.coverage import CoverageMap
+from gcs_magcal.coach.coverage import CoverageMap
+from gcs_magcal.coach.tumble import Coach
 from gcs_magcal.fit import FitError
-from gcs_magcal.session import events as ev
-from gcs_magcal.session.recording import scan, single_events
+from gcs_magcal.logs.recording import scan, single_events
 
 RECORDINGS = Path(__file__).resolve().parent.parent / "recordings"
 

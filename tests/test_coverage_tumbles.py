@@ -15,8 +15,8 @@ import pytest
 from gcs_magcal import fit
 from gcs_magcal.attitude import q_from_euler, q_to_matrices
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coach import Coach
-from gcs_magcal.coverage import SECTION_CENTRES, CoverageMap
+from gcs_magcal.coach.coverage import SECTION_CENTRES, CoverageMap
+from gcs_magcal.coach.tumble import Coach
 from gcs_magcal.fit import FitError
 
 FIELD_NED_UT = np.array([21.5, 1.5, 43.0])  # about Zurich: 48 µT, 63° down

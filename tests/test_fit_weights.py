@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 from test_session_machine import TRUE, collecting, raw_samples, sample
 
-from gcs_magcal.coverage import NUM_SECTIONS, even_rows, sections_of
+from gcs_magcal import events as ev
+from gcs_magcal.coach.coverage import NUM_SECTIONS, even_rows, sections_of
 from gcs_magcal.fit import fit
 from gcs_magcal.fit import synthetic as syn
-from gcs_magcal.session import events as ev
 
 
 def test_even_rows_keeps_an_even_sphere_whole_and_caps_a_crowded_section():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gcs_magcal.coach import flight_missing
+from gcs_magcal.coach.tumble import flight_missing
 from gcs_magcal.fit import synthetic as syn
 
 

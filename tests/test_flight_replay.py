@@ -153,8 +153,8 @@ def test_flight_upload_is_refused_for_another_vehicles_compasses(capsys, tmp_pat
 
 
 def test_vehicle_state_of_the_flight_and_of_a_bench_log():
+    from gcs_magcal.logs.recording import scan
     from gcs_magcal.session.flight import read_vehicle_state
-    from gcs_magcal.session.recording import scan
 
     state = read_vehicle_state(scan(FLIGHT))
     assert state.is_flight and state.climbed_m > 60

@@ -9,8 +9,8 @@ import struct
 import pytest
 from fuzz_support import ROOT, run_argv
 
-from gcs_magcal.session.dataflash_reader import DataFlashMessages
-from gcs_magcal.session.recording import scan
+from gcs_magcal.logs.dataflash import DataFlashMessages
+from gcs_magcal.logs.recording import scan
 
 SOURCE = ROOT / "recordings" / "ardupilot_dataflash.bin"
 FMT_ROW = b"\xa3\x95\x80"

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from gcs_magcal.calibration import Calibration
+from gcs_magcal.checks.gate import GatePolicy, evaluate, firmware_limits, relative_spread
 from gcs_magcal.firmware import get_firmware
 from gcs_magcal.fit import fit
-from gcs_magcal.gate import GatePolicy, evaluate, firmware_limits, relative_spread
 
 H = 48.0
 AP = get_firmware("ardupilot")

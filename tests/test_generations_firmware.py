@@ -272,8 +272,8 @@ def test_px4_1_10_plan_and_match_slots_use_the_identity_for_missing_offdiagonals
 def test_the_gate_refuses_a_matrix_an_offsets_only_firmware_cannot_hold():
     """The session fits the model the vehicle can hold; a full fit reaching the gate anyway is
     refused in words (it would be stored without its matrix), even with force."""
+    from gcs_magcal.checks.gate import evaluate
     from gcs_magcal.fit import fit
-    from gcs_magcal.gate import evaluate
 
     rng = np.random.default_rng(4)
     d = rng.normal(size=(600, 3))

@@ -23,13 +23,13 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from gcs_magcal import events as ev
 from gcs_magcal.firmware import CalibrationUnknownError, MagDecoder
+from gcs_magcal.firmware.messages import MessageEvents, message_types
 from gcs_magcal.link import open_link
 from gcs_magcal.report import build_report, format_report
-from gcs_magcal.session import events as ev
 from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
 from gcs_magcal.session.runner import LiveOptions, SessionRunner
-from gcs_magcal.session.sources import MessageEvents, message_types
 from gcs_magcal.sim import SimVehicle
 from gcs_magcal.sim.truth import generate_truth
 

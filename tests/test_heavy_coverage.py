@@ -13,12 +13,12 @@ import pytest
 
 from gcs_magcal.attitude import q_from_euler, q_to_matrix
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coach import Coach
-from gcs_magcal.coverage import NUM_SECTIONS, SECTION_CENTRES, CoverageMap
-from gcs_magcal.coverage_need import full_sphere, tilted_attitudes, yaw_and_tilt
+from gcs_magcal.checks.gate import evaluate
+from gcs_magcal.coach.coverage import NUM_SECTIONS, SECTION_CENTRES, CoverageMap
+from gcs_magcal.coach.coverage_need import full_sphere, tilted_attitudes, yaw_and_tilt
+from gcs_magcal.coach.tumble import Coach
 from gcs_magcal.firmware import get_firmware
 from gcs_magcal.fit import fit_from_current
-from gcs_magcal.gate import evaluate
 from gcs_magcal.sim.frames import quat_to_dcm
 from gcs_magcal.sim.motion import HEAVY_MAX_TILT_DEG, Follow, limit_tilt, make_motion
 

@@ -15,7 +15,8 @@ from gcs_magcal.errors import InputError, LinkError
 from gcs_magcal.firmware import MagDecoder
 from gcs_magcal.link import open_link
 from gcs_magcal.link.samples import stream_samples
-from gcs_magcal.link.tlog import TlogLink, TlogWriter, scan_tlog
+from gcs_magcal.link.tlog import TlogLink, TlogWriter, reference_events
+from gcs_magcal.logs.records import scan_tlog
 from gcs_magcal.sim import SimVehicle
 
 T0_US = 1_765_000_000_000_000
@@ -194,12 +195,11 @@ def test_recordings_replay(path: Path) -> None:
         assert link.autopilot == meta["autopilot"]
     if meta.get("truncated_mid_frame"):
         assert scan.walk.truncated_bytes > 0 and link.stats["truncated_bytes"] > 0
-    from gcs_magcal.session import events as ev
-    from gcs_magcal.session import tlog_reader
-    from gcs_magcal.session.recording import scan as scan_recording
+    from gcs_magcal import events as ev
+    from gcs_magcal.logs.recording import scan as scan_recording
 
     # the reference reader: the firmware bound to the vehicle's list, as a session's decoder is
-    samples = [e.sample for e in tlog_reader.reference_events(scan_recording(path))
+    samples = [e.sample for e in reference_events(scan_recording(path))
                if isinstance(e, ev.SampleEvent) and e.sample.calibration_known]
     assert samples
     if meta.get("flight"):
@@ -278,9 +278,9 @@ def test_telemetry_attitude_from_euler_and_quaternion_agree() -> None:
 def test_windowed_walk_finds_the_records_of_the_whole_file_walk(window_bytes: int) -> None:
     """walk_windows (bounded memory) gives the records walk_records finds in the whole file,
     on a clean recording and on one with junk inserted and a record cut at the end."""
-    from gcs_magcal.link.tlog import WalkStats, _read_buffer, walk_records, walk_windows
+    from gcs_magcal.logs.records import WalkStats, read_buffer, walk_records, walk_windows
 
-    clean = _read_buffer(RECORDINGS / "ardupilot_3compass_tumble.tlog")
+    clean = read_buffer(RECORDINGS / "ardupilot_3compass_tumble.tlog")
     rng = np.random.default_rng(5)
     damaged = np.insert(clean, [20_000, 90_000, 150_000], rng.integers(0, 256, 3).astype(np.uint8))[:-5]
     for buf in (clean, damaged):
@@ -299,9 +299,9 @@ def test_a_stretch_cut_mid_record_is_walked_as_the_whole_file(name: str, window_
     """Every stretch but the last ends inside a record. The stretch is still a clean tiling (the
     fast path), and a stray 0xFD/0xFE in the cut record's payload is not taken for a frame: no
     resynchronisation nor skipped bytes that the whole-file walk does not also report."""
-    from gcs_magcal.link.tlog import WalkStats, _read_buffer, walk_records, walk_windows
+    from gcs_magcal.logs.records import WalkStats, read_buffer, walk_records, walk_windows
 
-    buf = _read_buffer(RECORDINGS / name)
+    buf = read_buffer(RECORDINGS / name)
     starts, _, whole = walk_records(buf)
     stats = WalkStats()
     got = np.concatenate([w.base + w.starts for w in walk_windows(buf, stats, window_bytes=window_bytes)])

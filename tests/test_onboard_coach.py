@@ -19,9 +19,9 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from gcs_magcal.attitude import q_from_euler, q_to_matrix
-from gcs_magcal.coach import Coach
-from gcs_magcal.coverage import NUM_SECTIONS, CoverageMap, sections_of
-from gcs_magcal.coverage_need import six_sides
+from gcs_magcal.coach.coverage import NUM_SECTIONS, CoverageMap, sections_of
+from gcs_magcal.coach.coverage_need import six_sides
+from gcs_magcal.coach.tumble import Coach
 from gcs_magcal.firmware.onboard import PX4_SIDE_EULER_DEG, OnboardLog, OnboardMonitor
 from gcs_magcal.session.machine import SessionConfig, State
 from gcs_magcal.session.onboard_driver import onboard_mask, px4_advice, px4_step
@@ -251,8 +251,8 @@ def test_after_px4_gives_up_the_gate_asks_for_what_our_coach_asks_for():
     """While PX4's run lasts, the gate judges its six sides; once it failed and our coach took
     over (whole sphere), the gate judges the whole sphere, or the coach's "covered" and the gate's
     refusal could disagree (26 of the six sides' 36 sections lit by a covered sphere)."""
+    from gcs_magcal import events as ev
     from gcs_magcal.firmware import get_firmware
-    from gcs_magcal.session import events as ev
     from gcs_magcal.session.machine import CalibrationSession
 
     session = CalibrationSession(get_firmware("px4"), config=SessionConfig(onboard=True),

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from gcs_magcal import events as ev
 from gcs_magcal.firmware import get_firmware
+from gcs_magcal.firmware.messages import MessageEvents
 from gcs_magcal.firmware.onboard import (
     MAV_CMD_DO_ACCEPT_MAG_CAL,
     MAV_CMD_DO_START_MAG_CAL,
@@ -20,8 +22,6 @@ from gcs_magcal.firmware.onboard import (
     version_from_flight_sw,
     version_from_text,
 )
-from gcs_magcal.session import events as ev
-from gcs_magcal.session.sources import MessageEvents
 
 _PARSER = mavlink2.MAVLink(None)
 
@@ -98,7 +98,7 @@ def test_ardupilot_refused_start_and_failed_report():
 
 
 def test_ardupilot_progress_carries_the_80_section_mask():
-    from gcs_magcal.coverage import mask_from_bytes
+    from gcs_magcal.coach.coverage import mask_from_bytes
 
     mask = [0xFF, 0x01] + [0] * 8
     msg = frame(mavlink2.MAVLink_mag_cal_progress_message(1, 7, 2, 1, 42, mask, 0, 0, 0))

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gcs_magcal import events as ev
 from gcs_magcal.errors import ExitCode
-from gcs_magcal.session import events as ev
 
 RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
 ACCEPT = RECORDINGS / "onboard_accept_tumble.tlog"
@@ -86,7 +86,7 @@ def test_our_offsets_match_the_truth_across_the_accept(accept_report):
 def test_samples_after_the_accept_are_unapplied_with_the_new_calibration(accept_report):
     """After DO_ACCEPT_MAG_CAL the stream carries the onboard correction; un-applied with it, those
     samples sit on the same sphere as the rest (with the old one they would be ~2 µT off)."""
-    from gcs_magcal.session.recording import scan, single_events
+    from gcs_magcal.logs.recording import scan, single_events
 
     session, _ = accept_report
     ours = session.fits[0].calibration

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import gcs_magcal.replay as replay_module
-from gcs_magcal.session.recording import single_events
+from gcs_magcal.logs.recording import single_events
 
 RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
 

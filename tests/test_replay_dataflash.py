@@ -26,9 +26,9 @@ def test_legacy_mag2_mag3_layout_gives_the_same_result(tmp_path):
 
 def test_each_sample_is_unapplied_with_the_calibration_then_in_force():
     """Un-applying every sample with the final PARM values only would mix two ellipsoids."""
+    from gcs_magcal import events as ev
     from gcs_magcal.fit import fit
-    from gcs_magcal.session import events as ev
-    from gcs_magcal.session.dataflash_reader import events as dataflash_events
+    from gcs_magcal.logs.dataflash import events as dataflash_events
 
     session, recording = replay(RECORDINGS / "ardupilot_dataflash.bin")
     truth = json.loads((RECORDINGS / "ardupilot_dataflash.json").read_text())

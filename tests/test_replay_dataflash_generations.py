@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from dataflash_support import RECORDINGS, dataflash_maker
 
+from gcs_magcal.logs.recording import scan
 from gcs_magcal.replay import replay
-from gcs_magcal.session.recording import scan
 
 
 @pytest.mark.parametrize("generation", ["3.2", "3.6", "4.x"])
@@ -86,7 +86,7 @@ def test_rows_whose_format_lacks_their_columns_are_skipped(tmp_path):
         log.write("MAG2", 2000 + k, 100 + k, 200, 300, 0, 0, 0, 0, 0, 0)
     log.close()
     recording = scan(path)
-    from gcs_magcal.session.dataflash_reader import events
+    from gcs_magcal.logs.dataflash import events
 
     samples = [e.sample for e in events(recording) if hasattr(e, "sample")]
     assert {s.instance for s in samples} == {1} and len(samples) == 50
@@ -136,7 +136,7 @@ def test_the_logged_motor_term_comes_out_where_the_firmware_put_it_in(tmp_path, 
     """Before 4.0 ArduPilot adds the motor term before the soft-iron matrix, since 4.0 after it
     (ardupilot.md §2.1). Each row's raw field must come back within the int16 truncation; taking
     the term out on the wrong side of M is off by (M − I)·MO, about 3 µT here."""
-    from gcs_magcal.session.dataflash_reader import events
+    from gcs_magcal.logs.dataflash import events
 
     rng = np.random.default_rng(4)
     raw_mg = rng.normal(0.0, 300.0, (40, 3))

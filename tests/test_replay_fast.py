@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs_magcal.session import events as ev
-from gcs_magcal.session import tlog_reader
-from gcs_magcal.session.recording import scan, single_events
+from gcs_magcal import events as ev
+from gcs_magcal.link.tlog import reference_events
+from gcs_magcal.logs import tlog as tlog_reader
+from gcs_magcal.logs.recording import scan, single_events
 
 RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
 TLOGS = sorted(RECORDINGS.glob("*.tlog"))
@@ -46,7 +47,7 @@ def _same(fast, slow):
 
 def _assert_as_reference(fast, recording):
     """The fast reader's events ``fast`` are the reference reader's, event for event."""
-    slow = list(tlog_reader.reference_events(recording))
+    slow = list(reference_events(recording))
     assert len(fast) == len(slow)
     for a, b in zip(fast, slow, strict=True):
         _same(a, b)
@@ -70,10 +71,10 @@ def test_a_calibration_written_mid_log_splits_the_batches(tmp_path):
     """Samples after a PARAM_VALUE that changes COMPASS_OFS_X are un-applied with the new value."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-    from gcs_magcal.link.tlog import _read_buffer, walk_records
+    from gcs_magcal.logs.records import read_buffer, walk_records
 
     source = RECORDINGS / "ardupilot_3compass_tumble.tlog"
-    buf = _read_buffer(source)
+    buf = read_buffer(source)
     starts, lengths, _ = walk_records(buf)
     records = [buf[s - 8:s + n].tobytes() for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)]
     middle = len(records) // 2
@@ -107,12 +108,12 @@ def test_a_non_finite_attitude_is_dropped_without_a_warning(tmp_path):
 
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-    from gcs_magcal.link.tlog import _message_ids, _read_buffer, walk_records
+    from gcs_magcal.logs.records import message_ids, read_buffer, walk_records
 
     source = RECORDINGS / "px4_2compass_tumble.tlog"
-    buf = _read_buffer(source)
+    buf = read_buffer(source)
     starts, lengths, _ = walk_records(buf)
-    _, msgid = _message_ids(buf, starts)
+    _, msgid = message_ids(buf, starts)
     records = [buf[s - 8:s + n].tobytes() for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)]
     k = int(np.flatnonzero(msgid == mavlink2.MAVLINK_MSG_ID_ATTITUDE)[len(records) // 10 % 50])
     parser = mavlink2.MAVLink(None)
@@ -152,9 +153,9 @@ def _with_param_at(source, tmp_path, fractions, name, value):
     """``source`` with a vehicle PARAM_VALUE ``name`` = ``value`` inserted at each fraction of its records."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-    from gcs_magcal.link.tlog import _read_buffer, walk_records
+    from gcs_magcal.logs.records import read_buffer, walk_records
 
-    buf = _read_buffer(source)
+    buf = read_buffer(source)
     starts, lengths, _ = walk_records(buf)
     records = [buf[s - 8:s + n].tobytes() for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)]
     vehicle = scan(source)
@@ -193,10 +194,10 @@ def test_status_texts_read_in_bulk_keep_the_repeat_rule(tmp_path):
     one between two equal compass lines must still make the second one news, as on a link."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-    from gcs_magcal.link.tlog import _read_buffer, walk_records
+    from gcs_magcal.logs.records import read_buffer, walk_records
 
     source = RECORDINGS / "ardupilot_onboard_accept.tlog"
-    buf = _read_buffer(source)
+    buf = read_buffer(source)
     starts, lengths, _ = walk_records(buf)
     records = [buf[s - 8:s + n].tobytes() for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)]
     vehicle = scan(source)

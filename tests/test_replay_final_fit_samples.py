@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs_magcal.coverage import even_rows, sections_of
+from gcs_magcal.coach.coverage import even_rows, sections_of
 from gcs_magcal.replay import replay
 from gcs_magcal.session.machine import SessionConfig
 

@@ -12,8 +12,8 @@ import pytest
 
 from gcs_magcal.cli import main
 from gcs_magcal.fit.pairing import Series
+from gcs_magcal.logs.recording import scan
 from gcs_magcal.session.flight import VehicleState, read_vehicle_state
-from gcs_magcal.session.recording import scan
 
 RECORDINGS = Path(__file__).resolve().parent.parent / "recordings"
 NOTE = "this is a flight log"

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from gcs_magcal.errors import InputError
-from gcs_magcal.link.tlog import _message_ids, _read_buffer, walk_records
+from gcs_magcal.logs.recording import scan
+from gcs_magcal.logs.records import message_ids, read_buffer, walk_records
 from gcs_magcal.replay import replay
-from gcs_magcal.session.recording import scan
 
 RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
 SOURCE = RECORDINGS / "no_onboard_tumble_precal.tlog"
@@ -22,9 +22,9 @@ PARAM_VALUE = 22
 
 
 def _without_param_values(src: Path, dst: Path) -> None:
-    buf = _read_buffer(src)
+    buf = read_buffer(src)
     starts, lengths, _ = walk_records(buf)
-    _, msgid = _message_ids(buf, starts)
+    _, msgid = message_ids(buf, starts)
     dst.write_bytes(b"".join(buf[s - 8:s + n].tobytes()
                              for s, n, m in zip(starts.tolist(), lengths.tolist(), msgid.tolist(), strict=True)
                              if m != PARAM_VALUE))

@@ -14,10 +14,8 @@ import pytest
 
 from gcs_magcal.attitude import q_from_axis_angle, q_to_matrices
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.firmware import rotations as rot
-from gcs_magcal.fit.synthetic import random_attitudes
-from gcs_magcal.gate import judge_rotation
-from gcs_magcal.rotation_check import (
+from gcs_magcal.checks.gate import judge_rotation
+from gcs_magcal.checks.rotation import (
     Mount,
     check_rotation,
     check_rotation_timed,
@@ -26,6 +24,8 @@ from gcs_magcal.rotation_check import (
     reexpress,
     triad_attitudes,
 )
+from gcs_magcal.firmware import rotations as rot
+from gcs_magcal.fit.synthetic import random_attitudes
 
 FIELD_NED_UT = np.array([21.5, 1.4, 43.3])
 

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from gcs_magcal.attitude import q_from_axis_angle, q_to_matrices
-from gcs_magcal.firmware import rotations as rot
-from gcs_magcal.rotation_check import (
+from gcs_magcal.checks.rotation import (
     MAX_LAG_US,
     MIN_SAMPLES,
     check_rotation_timed,
@@ -18,6 +17,7 @@ from gcs_magcal.rotation_check import (
     residuals_deg,
     trimmed_rms,
 )
+from gcs_magcal.firmware import rotations as rot
 
 FIELD_NED_UT = np.array([21.5, 1.4, 43.3])
 

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gcs_magcal import events as ev
 from gcs_magcal.cli import main
-from gcs_magcal.session import events as ev
-from gcs_magcal.session import recording as rec
+from gcs_magcal.logs import recording as rec
 from gcs_magcal.session.machine import CalibrationSession, SessionConfig
 from gcs_magcal.sim import SimVehicle
 from gcs_magcal.sim.truth import generate_truth

@@ -14,11 +14,11 @@ from test_firmware_wire import raw_imu, scaled_imu
 from test_session_machine import FIELD_NED_UT, PARAMS, TRUE, raw_samples, sample
 from test_ui_terminal import snapshot
 
-from gcs_magcal.coverage import NUM_DISPLAY_CELLS, CoverageMap, display_cells_of, sections_of
+from gcs_magcal import events as ev
+from gcs_magcal.coach.coverage import NUM_DISPLAY_CELLS, CoverageMap, display_cells_of, sections_of
 from gcs_magcal.firmware import MagDecoder, get_firmware
 from gcs_magcal.firmware.base import counts_to_ut, counts_to_ut_row
 from gcs_magcal.firmware.decoder import mag_columns
-from gcs_magcal.session import events as ev
 from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
 from gcs_magcal.session.runner import coach_factory_for
 from gcs_magcal.ui.terminal import TerminalView

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from gcs_magcal import events as ev
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.firmware import Sample, get_firmware
-from gcs_magcal.session import events as ev
 from gcs_magcal.session.machine import TRANSITIONS, CalibrationSession, SessionConfig, State
 
 FIELD_NED_UT = np.array([21.5, 1.4, 43.3])

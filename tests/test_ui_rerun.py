@@ -8,10 +8,10 @@ import rerun as rr
 from test_coverage_tumbles import FIELD_NED_UT, TRUTH, distort, tumble
 
 from gcs_magcal import fit
-from gcs_magcal.coverage import CoverageMap
+from gcs_magcal.coach.coverage import CoverageMap
+from gcs_magcal.session.status import LiveStatus, compass_status
 from gcs_magcal.ui import rerun_view
 from gcs_magcal.ui.rerun_view import RerunView, analytics_off_env, can_show_viewer
-from gcs_magcal.ui.status import LiveStatus, compass_status
 
 EXPECTED = {
     "/mag/compass0/raw",
@@ -42,7 +42,7 @@ def test_rrd_written_and_read_back(tmp_path):
             fr = fit(cov.kept_ut, field_strength=TRUTH.field_strength)
             cov.recentre(fr.calibration)
             for t in (0.5, 1.0):
-                view.log_compass(t, i, cov, fr)
+                view.log_compass(t, i, cov.kept_ut, cov.calibration, cov.mask, fr)
                 view.log_field(t, i, 48.0)
             view.log_status(LiveStatus("collect", (compass_status(i, cov, fr, field_ut=48.1),), elapsed_s=1.5))
         view.log_attitude(1.0, att[-1], att[0])

@@ -11,10 +11,10 @@ from test_coverage_tumbles import FIELD_NED_UT, TRUTH, distort, tumble
 from gcs_magcal import fit
 from gcs_magcal.attitude import q_from_euler
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coach import Coach
-from gcs_magcal.coverage import CoverageMap
+from gcs_magcal.coach.coverage import CoverageMap
+from gcs_magcal.coach.tumble import Coach
 from gcs_magcal.fit import fit_from_current
-from gcs_magcal.ui.status import CompassStatus, LiveStatus, compass_status
+from gcs_magcal.session.status import CompassStatus, LiveStatus, compass_status
 from gcs_magcal.ui.terminal import LIT, TARGET, TerminalView, plain_line, render_text
 
 

@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from gcs_magcal.upload.backup import ParamFileError, format_value, read_param_file, write_backup, write_param_file
+from gcs_magcal.logs.param_file import ParamFileError, read_param_file
+from gcs_magcal.upload.backup import format_value, write_backup, write_param_file
 from gcs_magcal.upload.export import export_mission_planner, export_qgc
 from gcs_magcal.upload.journal import Journal, clear_for_backup, find_interrupted, journal_path
 from gcs_magcal.upload.plan import plan_from_values, same_value, stored_value

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from test_upload_sim import FAST, assert_vehicle_holds, vehicle
 
-from gcs_magcal.coverage import CoverageMap
+from gcs_magcal.checks.gate import evaluate
+from gcs_magcal.coach.coverage import CoverageMap
 from gcs_magcal.firmware import MagDecoder
 from gcs_magcal.fit import fit
-from gcs_magcal.gate import evaluate
 from gcs_magcal.geomag import earth_field
 from gcs_magcal.link.samples import stream_samples
-from gcs_magcal.upload.backup import read_param_file
+from gcs_magcal.logs.param_file import read_param_file
 from gcs_magcal.upload.journal import find_interrupted
 from gcs_magcal.upload.plan import make_plan, same_value
 from gcs_magcal.upload.verify import notices, verify_field

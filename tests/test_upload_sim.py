@@ -16,8 +16,8 @@ from gcs_magcal.calibration import Calibration
 from gcs_magcal.cli import main
 from gcs_magcal.errors import ExitCode, UploadError
 from gcs_magcal.link import open_link
+from gcs_magcal.logs.param_file import read_param_file
 from gcs_magcal.sim import FaultConfig, SimVehicle
-from gcs_magcal.upload.backup import read_param_file
 from gcs_magcal.upload.journal import find_interrupted
 from gcs_magcal.upload.plan import make_plan, same_value
 from gcs_magcal.upload.writer import UploadFailedError, WriteTiming, read_all, restore_values, write_plan

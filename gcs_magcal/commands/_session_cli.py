@@ -106,12 +106,21 @@ def human_stream(args: argparse.Namespace) -> IO[str]:
     return sys.stderr if args.json else sys.stdout
 
 
-def terminal_views(args: argparse.Namespace) -> list[Any]:
+def session_views(args: argparse.Namespace) -> list[Any]:
+    """The views that watch a live session: the terminal, and rerun's 3-D view with ``--rerun``
+    or ``--rerun-save FILE`` (the session only publishes its status; it knows none of them)."""
     from rich.console import Console
 
     from gcs_magcal.ui.terminal import TerminalView
 
-    return [TerminalView(Console(file=human_stream(args)))]
+    views: list[Any] = [TerminalView(Console(file=human_stream(args)))]
+    if args.rerun or args.rerun_save is not None:
+        from gcs_magcal.ui.rerun_view import RerunView
+
+        rerun = RerunView(Path(args.rerun_save) if args.rerun_save else None)
+        print(rerun.message, file=human_stream(args), flush=True)
+        views.append(rerun)
+    return views
 
 
 def emit(args: argparse.Namespace, report: Mapping[str, Any], human: str | None = None) -> None:

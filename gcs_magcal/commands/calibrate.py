@@ -27,8 +27,8 @@ from gcs_magcal.commands._session_cli import (
     export_paths,
     human_stream,
     session_config,
+    session_views,
     signing_key,
-    terminal_views,
 )
 
 
@@ -76,11 +76,10 @@ def run(args: argparse.Namespace) -> int:
     if args.flight:  # the sphere fit's live refits mean nothing on a flight: the flight fit runs at the end
         config = dataclasses.replace(config, live_fit=False)
     options = LiveOptions(url=args.url, baud=args.baud, sysid=args.sysid, config=config, yes=args.yes,
-                          resume=args.resume, sessions_dir=args.sessions_dir, rerun=args.rerun,
-                          rerun_save=Path(args.rerun_save) if args.rerun_save else None, backend=args.backend,
+                          resume=args.resume, sessions_dir=args.sessions_dir, backend=args.backend,
                           signing_key=key, export_param=export_param, export_qgc=export_qgc, onboard=args.onboard,
                           flight=args.flight)
-    runner = SessionRunner(options, out=human_stream(args), views=terminal_views(args))
+    runner = SessionRunner(options, out=human_stream(args), views=session_views(args))
     result = runner.run()
     closing = f"session saved in {result.folder}"
     if result.session.failure is not None:

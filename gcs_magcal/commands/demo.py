@@ -29,7 +29,7 @@ from gcs_magcal.commands._session_cli import (
     export_paths,
     human_stream,
     positive_float,
-    terminal_views,
+    session_views,
 )
 
 
@@ -138,10 +138,9 @@ def run(args: argparse.Namespace) -> int:
         # a flight at 10 Hz: the rate ArduPilot reads its compasses at, and a fifth of the work
         options = LiveOptions(url=f"tcp:127.0.0.1:{port}", config=config, yes=True, flight=args.flight,
                               rate_hz=10.0 if args.flight else 50.0,
-                              sessions_dir=args.sessions_dir, rerun=args.rerun,
-                              rerun_save=Path(args.rerun_save) if args.rerun_save else None,
+                              sessions_dir=args.sessions_dir,
                               export_param=export_param, export_qgc=export_qgc)
-        runner = SessionRunner(options, out=out, views=terminal_views(args), advice_observers=[pilot],
+        runner = SessionRunner(options, out=out, views=session_views(args), advice_observers=[pilot],
                                truth=lambda _session: truth_by_instance(sim.truth))
         result = runner.run()
     emit(args, result.report, beside_truth(result.report))

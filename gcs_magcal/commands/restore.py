@@ -44,9 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from gcs_magcal.link import open_link
+    from gcs_magcal.logs.param_file import read_param_file
     from gcs_magcal.report import fit_width
     from gcs_magcal.upload.armed import refuse_if_armed
-    from gcs_magcal.upload.backup import read_param_file
     from gcs_magcal.upload.journal import clear_for_backup
     from gcs_magcal.upload.plan import plan_from_values
     from gcs_magcal.upload.writer import WriteTiming, read_all, restore_values

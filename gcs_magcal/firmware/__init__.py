@@ -9,6 +9,9 @@ from __future__ import annotations
 from functools import cache
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from gcs_magcal.events import Sample
 from gcs_magcal.firmware.ardupilot import ArduPilotFirmware
 from gcs_magcal.firmware.base import (
     CalibrationUnknownError,
@@ -17,7 +20,6 @@ from gcs_magcal.firmware.base import (
     Firmware,
     FirmwareError,
     MotorState,
-    Sample,
     SlotError,
     decode_device_id,
 )
@@ -35,6 +37,23 @@ def get_firmware(name: str) -> Firmware:
         return _FIRMWARES[str(name).lower()]()
     except KeyError:
         raise FirmwareError(f"unknown autopilot {name!r}", hint="use 'ardupilot' or 'px4'") from None
+
+
+# MAVLink types of the vehicle's own flight controller; a heartbeat from anything else
+# (a GCS, a companion computer, a gimbal, an onboard controller) is not the autopilot.
+_NOT_AUTOPILOT_TYPES = frozenset({
+    mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_TYPE_GIMBAL,
+    mavlink2.MAV_TYPE_ADSB, mavlink2.MAV_TYPE_CAMERA, mavlink2.MAV_TYPE_CHARGING_STATION,
+    mavlink2.MAV_TYPE_FLARM, mavlink2.MAV_TYPE_SERVO, mavlink2.MAV_TYPE_ODID,
+    mavlink2.MAV_TYPE_BATTERY, mavlink2.MAV_TYPE_PARACHUTE, mavlink2.MAV_TYPE_LOG,
+    mavlink2.MAV_TYPE_OSD, mavlink2.MAV_TYPE_IMU, mavlink2.MAV_TYPE_GPS, mavlink2.MAV_TYPE_WINCH,
+})
+
+
+def is_autopilot_heartbeat(msg: Any) -> bool:
+    """True for a HEARTBEAT sent by a flight controller (not a GCS, companion or peripheral)."""
+    return (msg.get_type() == "HEARTBEAT" and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID
+            and msg.type not in _NOT_AUTOPILOT_TYPES)
 
 
 def firmware_from_heartbeat(msg: Any) -> Firmware:

@@ -177,22 +177,6 @@ class CompassSlot:
         return f"compass {self.stream_index} ({self.message}): " + ", ".join(parts)
 
 
-@dataclass(frozen=True, eq=False)
-class Sample:
-    """One magnetometer reading: vehicle time, stream index, raw field in the fitting frame (µT),
-    the field as streamed (µT), and whether the calibration in force at that moment was known.
-
-    When ``calibration_known`` is False, ``raw_ut`` is just the streamed field and ``reason``
-    says what was missing; such samples must not be mixed with un-applied ones.
-    """
-
-    time_us: int
-    instance: int
-    raw_ut: NDArray[np.float64]
-    streamed_ut: NDArray[np.float64]
-    calibration_known: bool
-    reason: str | None = None
-
 
 # ---------------------------------------------------------------------------------------------
 # The protocol

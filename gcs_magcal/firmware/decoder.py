@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
+from gcs_magcal.events import Sample
 from gcs_magcal.firmware.base import (
     UT_PER_UNIT,
     CalibrationUnknownError,
     Firmware,
     MotorState,
-    Sample,
     counts_to_ut,
     stream_rounding,
 )

@@ -9,7 +9,7 @@ ArduPilot (AP_Compass_Calibration.cpp, ``shared/reference/ardupilot.md`` §1.7�
   DO_ACCEPT_MAG_CAL (42425) and DO_CANCEL_MAG_CAL (42426, p1 mask). The vehicle's COMMAND_ACK
   says whether it happened; a ground station's COMMAND_LONG in a tlog says who asked.
 * MAG_CAL_PROGRESS: completion_pct, completion_mask (10 bytes, the 80-section geodesic grid of
-  :mod:`gcs_magcal.coverage`), attempt, cal_status.
+  :mod:`gcs_magcal.coach.coverage`), attempt, cal_status.
 * MAG_CAL_REPORT (repeated at the stream rate until accepted or cancelled): cal_status,
   fitness (RMS residual, mG), ofs (mG), diag, offdiag, scale_factor, orientation. ArduPilot's
   correction is ``corrected = s·M (raw + OFS)``, so in our convention ``corrected = A (raw − b)``
@@ -33,7 +33,7 @@ PX4 (commander/mag_calibration.cpp, calibration_messages.h; observed in
 
 The firmware's version comes from AUTOPILOT_VERSION (``flight_sw_version`` = major·2²⁴ +
 minor·2¹⁶ + patch·2⁸ + FIRMWARE_VERSION_TYPE) or the version STATUSTEXT
-(``ArduCopter V4.7.0-dev (90700977)``): :class:`~gcs_magcal.session.events.FirmwareVersionEvent`.
+(``ArduCopter V4.7.0-dev (90700977)``): :class:`~gcs_magcal.events.FirmwareVersionEvent`.
 """
 
 from __future__ import annotations
@@ -46,9 +46,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gcs_magcal import events as ev
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.firmware.base import FirmwareError
-from gcs_magcal.session import events as ev
 
 MAV_CMD_PREFLIGHT_CALIBRATION = 241
 MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246

@@ -13,31 +13,11 @@ import collections
 import threading
 import time
 from collections.abc import Callable, Iterable
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-if TYPE_CHECKING:
-    from gcs_magcal.link.params import ParamClient
-
 MAV_RESULT_IN_PROGRESS = mavlink2.MAV_RESULT_IN_PROGRESS
-
-# MAVLink types of the vehicle's own flight controller; a heartbeat from anything else
-# (a GCS, a companion computer, a gimbal, an onboard controller) is not the autopilot.
-_NOT_AUTOPILOT_TYPES = frozenset({
-    mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_TYPE_GIMBAL,
-    mavlink2.MAV_TYPE_ADSB, mavlink2.MAV_TYPE_CAMERA, mavlink2.MAV_TYPE_CHARGING_STATION,
-    mavlink2.MAV_TYPE_FLARM, mavlink2.MAV_TYPE_SERVO, mavlink2.MAV_TYPE_ODID,
-    mavlink2.MAV_TYPE_BATTERY, mavlink2.MAV_TYPE_PARACHUTE, mavlink2.MAV_TYPE_LOG,
-    mavlink2.MAV_TYPE_OSD, mavlink2.MAV_TYPE_IMU, mavlink2.MAV_TYPE_GPS, mavlink2.MAV_TYPE_WINCH,
-})
-
-
-def is_autopilot_heartbeat(msg: Any) -> bool:
-    """True for a HEARTBEAT sent by a flight controller (not a GCS, companion or peripheral)."""
-    return (msg.get_type() == "HEARTBEAT" and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID
-            and msg.type not in _NOT_AUTOPILOT_TYPES)
-
 
 def describe_heartbeat_source(msg: Any) -> str:
     """'a ground station (system 255)' / 'a companion computer (system 1, component 191)' …"""
@@ -129,6 +109,19 @@ class Subscription:
         self.close()
 
 
+class ParamAccess(Protocol):
+    """What a link offers of the parameter protocol (:class:`gcs_magcal.link.params.ParamClient`
+    implements it over MAVLink; the capability sits on the transport, not inside it)."""
+
+    cache: dict[str, float]
+
+    def fetch_all(self, timeout_s: float = 30.0) -> dict[str, float]: ...
+
+    def read(self, names: Iterable[str], timeout_s: float = 5.0) -> dict[str, float | None]: ...
+
+    def set(self, name: str, value: float, *, timeout_s: float = 5.0, retries: int = 3) -> Any: ...
+
+
 class Link:
     """Base class of the pymavlink, tlog-replay and MAVSDK links (the pinned Link interface)."""
 
@@ -137,7 +130,7 @@ class Link:
     firmware: Any
     target_system: int
     target_component: int
-    params: ParamClient
+    params: ParamAccess
 
     def __init__(self, url: str) -> None:
         self.url = url

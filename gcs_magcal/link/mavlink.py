@@ -30,7 +30,8 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from gcs_magcal.errors import InputError, LinkError
-from gcs_magcal.link.base import Link, describe_heartbeat_source, is_autopilot_heartbeat
+from gcs_magcal.firmware import is_autopilot_heartbeat
+from gcs_magcal.link.base import Link, describe_heartbeat_source
 from gcs_magcal.link.params import ParamClient
 from gcs_magcal.link.rates import RateController
 from gcs_magcal.link.tlog import TlogWriter

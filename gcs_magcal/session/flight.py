@@ -95,7 +95,7 @@ def _series(rows: list[tuple[float, float]]) -> Series | None:
 def _tlog_state(recording: Any, target_system: int) -> VehicleState:
     """The tlog's state messages in bulk (``tlog_reader.bulk_messages``: nothing else is decoded,
     over the first pass's walk of the file)."""
-    from gcs_magcal.session.tlog_reader import bulk_messages
+    from gcs_magcal.logs.tlog import bulk_messages
 
     types = ("ATTITUDE", "SYS_STATUS", "BATTERY_STATUS", "VFR_HUD", "GLOBAL_POSITION_INT", "GPS_RAW_INT",
              "HEARTBEAT")
@@ -160,7 +160,7 @@ def _clock_map(pairs: NDArray[np.float64]) -> Any:
 
 
 def _dataflash_state(path: Any) -> VehicleState:
-    from gcs_magcal.session.dataflash_reader import DataFlashMessages, _number, _time_us
+    from gcs_magcal.logs.dataflash import DataFlashMessages, _number, _time_us
 
     current, throttle, height, gps, gyro = [], [], [], [], []
     for msg in DataFlashMessages(path, ("BAT", "CTUN", "POS", "GPS", "IMU")):  # only these rows decoded
@@ -283,7 +283,7 @@ class _FlightAttitude:
 def body_to_fit_frame(firmware: Any, params: Any, index: int) -> NDArray[np.float64]:
     """Body → the frame a compass's samples are fitted in: T·R⁻¹ with R the mount in force and
     T = ``Mount.frame_rotation`` (ArduPilot: the body frame itself; PX4: the sensor frame)."""
-    from gcs_magcal.rotation_check import mount_in_force
+    from gcs_magcal.checks.rotation import mount_in_force
 
     mount = mount_in_force(firmware, params, index)
     matrix = None if mount.rotation is None else mount.rotation.matrix
@@ -295,11 +295,11 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     """The flight fit of one compass (raises a FitError / InputError with a hint when it cannot);
     ``attitude`` what the flight's compasses share (made from the session's log when not given)."""
     from gcs_magcal.attitude import q_to_matrices
-    from gcs_magcal.coach import flight_missing
+    from gcs_magcal.checks.rotation import pair_attitudes
+    from gcs_magcal.coach.tumble import flight_missing
     from gcs_magcal.errors import InputError
     from gcs_magcal.fit.aided import fit_aided, flight_mask
     from gcs_magcal.fit.pairing import fit_with_lag
-    from gcs_magcal.rotation_check import pair_attitudes
 
     if session.field_ned_ut is None:
         raise InputError("the flight log has no GPS position, so the earth field is not known",
@@ -369,10 +369,10 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
     (``replay --flight --upload``, through ``session.rejudge``): a different id refuses, and the
     rotation checks stay those of the recording (a vehicle told another mount is refused by the
     session's rotation verdict)."""
-    from gcs_magcal.coverage import CoverageMap
-    from gcs_magcal.coverage_need import yaw_and_tilt
+    from gcs_magcal.checks.gate import evaluate
+    from gcs_magcal.coach.coverage import CoverageMap
+    from gcs_magcal.coach.coverage_need import yaw_and_tilt
     from gcs_magcal.firmware import FirmwareError
-    from gcs_magcal.gate import evaluate
     from gcs_magcal.report import CompassOutcome
     from gcs_magcal.upload.plan import make_plan
 
@@ -443,8 +443,8 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
 def _rotation_check(session: Any, index: int, ff: FlightFit) -> Any:
     """The mount-rotation check (rotation_check, the same as after a tumble) on the flight's
     samples, corrected with the flight fit, motor term removed, against the attitude."""
+    from gcs_magcal.checks.rotation import check_rotation_timed, mount_in_force
     from gcs_magcal.firmware.rotations import lookup
-    from gcs_magcal.rotation_check import check_rotation_timed, mount_in_force
 
     mount = mount_in_force(session.firmware, session.params, index)
     log = session.attitude_log

@@ -10,7 +10,7 @@ SYS_STATUS), throttle (VFR_HUD), height above the take-off point (GLOBAL_POSITIO
 one that did (the magnetometer stream's, at most a sample interval old; the fit finds the motor
 input's remaining delay itself, :func:`gcs_magcal.fit.pairing.fit_with_lag`). :meth:`state`
 returns them as the :class:`~gcs_magcal.session.flight.VehicleState` that ``replay --flight``
-reads from a log, so the live fit is the same code. The coach (:mod:`gcs_magcal.coach_flight`)
+reads from a log, so the live fit is the same code. The coach (:mod:`gcs_magcal.coach.flight`)
 sees the airborne attitudes and motor input as they arrive.
 
 Collecting ends when the coach says the flight has what the fit needs, or when the vehicle has
@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 
 from gcs_magcal.attitude import q_from_euler
-from gcs_magcal.coach_flight import MIN_HEIGHT_M, FlightCoach
+from gcs_magcal.coach.flight import MIN_HEIGHT_M, FlightCoach
+from gcs_magcal.firmware import is_autopilot_heartbeat
 from gcs_magcal.fit.pairing import Series
-from gcs_magcal.link.base import is_autopilot_heartbeat
 from gcs_magcal.session.flight import VehicleState, _series
 
 #: streams the flight fit needs besides the magnetometers, with the rate asked for (Hz)

@@ -20,7 +20,6 @@ are then computed on entering FIT.
 from __future__ import annotations
 
 import contextlib
-import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -30,11 +29,11 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
+from gcs_magcal import events as ev
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.errors import ExitCode
+from gcs_magcal.logs.summary import is_simulator_param
 from gcs_magcal.report import CompassOutcome
-from gcs_magcal.session import events as ev
-from gcs_magcal.session.recording import is_simulator_param
 
 
 class State(StrEnum):
@@ -183,14 +182,14 @@ class CompassTrack:
 
     instance: int
     device_id: int | None
-    coverage: Any  # gcs_magcal.coverage.CoverageMap
+    coverage: Any  # gcs_magcal.coach.coverage.CoverageMap
     raw: SampleStore = field(default_factory=lambda: SampleStore())  # every accepted raw sample
     first_time_us: int | None = None
     last_time_us: int | None = None
     last_fit_time_us: int | None = None
     fit: Any = None  # latest FitResult (live or final)
     fit_error: str | None = None
-    coach: Any = None  # gcs_magcal.coach.Coach of this compass (None: not coached)
+    coach: Any = None  # gcs_magcal.coach.tumble.Coach of this compass (None: not coached)
     advice: Any = None  # latest coach Advice
     rejected: Counter = field(default_factory=Counter)
     fit_basis: tuple | None = None  # what the last live fit knew (CalibrationSession._fit_basis)
@@ -230,7 +229,7 @@ class CalibrationSession:
                  field_ned_ut: NDArray[np.float64] | None = None) -> None:
         self.firmware = firmware
         self.config = config or SessionConfig()
-        self.coach_factory = coach_factory  # one gcs_magcal.coach.Coach per compass; None = no coaching
+        self.coach_factory = coach_factory  # one gcs_magcal.coach.tumble.Coach per compass; None = no coaching
         self.state = State.CONNECT
         self.params: dict[str, float] = {}
         self.tracks: dict[int, CompassTrack] = {}
@@ -238,7 +237,7 @@ class CalibrationSession:
         self.observers: list[Callable[[ev.Transition], None]] = []
         self.attitude_q: NDArray[np.float64] | None = None
         self.attitude_log = AttitudeLog()  # (vehicle µs, q) for the rotation check
-        self.rotation_checks: dict[int, Any] = {}  # gcs_magcal.rotation_check.RotationCheck per compass
+        self.rotation_checks: dict[int, Any] = {}  # gcs_magcal.checks.rotation.RotationCheck per compass
         self.position: tuple[float, float, float] | None = None
         self.altitude_range_m: tuple[float, float] | None = None  # lowest, highest position seen
         self.field_ned_ut = field_ned_ut
@@ -333,8 +332,8 @@ class CalibrationSession:
         (COMPASS_AUTO_ROT) or another GCS may change COMPASS_ORIENTn mid-session, and ArduPilot's
         samples after it are in the new body frame. The kept ones are moved there too,
         raw' = R_new R_old⁻¹ raw (rotation_check.reexpress's P), and the coverage rebuilt."""
-        from gcs_magcal.coverage import CoverageMap
-        from gcs_magcal.rotation_check import mount_in_force
+        from gcs_magcal.checks.rotation import mount_in_force
+        from gcs_magcal.coach.coverage import CoverageMap
 
         for index, track in self.tracks.items():
             frame = mount_in_force(self.firmware, self.params, index).frame_rotation
@@ -450,7 +449,7 @@ class CalibrationSession:
 
     # -- parameters and compasses ------------------------------------------------------------
     def _open_tracks(self) -> None:
-        from gcs_magcal.coverage import CoverageMap
+        from gcs_magcal.coach.coverage import CoverageMap
 
         slots = {slot.stream_index: slot for slot in self.firmware.compass_slots(self.params)
                  if slot.present or self.config.compasses_seen}
@@ -511,13 +510,13 @@ class CalibrationSession:
         return float(np.degrees(np.arctan2(f[2], np.hypot(f[0], f[1]))))
 
     def coverage_need(self) -> Any:
-        """The coverage the gate asks for (gcs_magcal.coverage_need): every orientation, or in
+        """The coverage the gate asks for (gcs_magcal.coach.coverage_need): every orientation, or in
         heavy mode the sections a vehicle tilted at most ``max_tilt_deg`` can reach here — the
         same rule the coach's tilt mode follows. PX4 ``--onboard``: the six sides its calibrator has
         the pilot hold, each turned about the vertical (``coverage_need.six_sides``), unless that
         run failed and our coach took over: then what our coach asks for, the whole sphere (the
         six sides' sections are not a part of it the coach aims at)."""
-        from gcs_magcal.coverage_need import full_sphere, six_sides, yaw_and_tilt
+        from gcs_magcal.coach.coverage_need import full_sphere, six_sides, yaw_and_tilt
 
         if self.config.heavy:
             return yaw_and_tilt(self.field_ned_ut, self.config.max_tilt_deg)
@@ -528,41 +527,81 @@ class CalibrationSession:
 
     # -- samples (the one place that decides) ------------------------------------------------
     def accept_sample(self, sample: Any) -> bool:
-        """Decide whether ``sample`` enters the session; count the reason when it does not.
+        """Whether one reading (a ``Sample``) enters the session: :meth:`accept_readings` with one row."""
+        return self.accept_readings(np.array([int(sample.instance)]), np.array([int(sample.time_us)]),
+                                    np.asarray(sample.raw_ut, dtype=float).reshape(1, 3),
+                                    np.asarray(sample.streamed_ut, dtype=float).reshape(1, 3),
+                                    np.array([bool(sample.calibration_known)])) == 1
 
-        Refused: compasses not being calibrated; samples whose calibration in force is unknown
-        (a replay before the first PARAM_VALUE — un-applying a guess would bias the fit); non-
-        finite values; a reading at the int16 limit of the message (a saturated axis); and a
-        repeat of the previous timestamp (a duplicated frame).
+    def accept_samples(self, batch: ev.SampleBatch, rows: NDArray[np.int64]) -> int:
+        """:meth:`accept_readings` for the samples ``rows`` of a recording's batch."""
+        return self.accept_readings(batch.instance[rows], batch.time_us[rows], batch.raw_ut[rows],
+                                    batch.streamed_ut[rows], batch.known[rows])
+
+    def accept_readings(self, instance: NDArray[np.int64], time_us: NDArray[np.int64], raw_ut: NDArray[np.float64],
+                        streamed_ut: NDArray[np.float64], known: NDArray[np.bool_]) -> int:
+        """Decide which readings, in arrival order, enter the session; count the reason of each
+        one that does not (the one place that decides: a live reading is a batch of one).
+
+        Refused, each under the first rule that applies: compasses not being calibrated; samples
+        whose calibration in force is unknown (a replay before the first PARAM_VALUE — un-applying
+        a guess would bias the fit); non-finite values; a reading at the int16 limit of the
+        message (a saturated axis); and a repeat of the previous candidate's timestamp (a
+        duplicated frame: within a run of equal stamps the first is taken and becomes the track's
+        last time, so the rule reduces to comparing neighbours). Returns how many were taken.
         """
-        track = self.tracks.get(int(sample.instance))
-        if track is None:
-            self.rejected["not selected"] += 1
-            return False
-        track.silent = False  # it speaks after all (a late start)
-        raw = np.asarray(sample.raw_ut, dtype=float).reshape(3)
-        time_us = int(sample.time_us)
-        reason = None  # plain floats below: this runs for every live sample
-        if not sample.calibration_known:
-            reason = "calibration in force unknown"
-        elif not all(map(math.isfinite, raw.tolist())):
-            reason = "not finite"
-        elif any(abs(v) >= _SATURATION_UT for v in np.asarray(sample.streamed_ut, dtype=float).reshape(3).tolist()):
-            reason = "saturated"
-        elif time_us == track.last_time_us:
-            reason = "duplicate"
-        if reason is not None:
-            track.rejected[reason] += 1
-            return False
-        track.raw.append(raw)
-        track.times_us.append(time_us)
-        if track.first_time_us is None:
-            track.first_time_us = time_us
-        track.last_time_us = time_us
-        track.coverage.add(raw)
-        if track.coach is not None:
-            track.coach.observe_sample(time_us, raw, track.coverage, streamed_ut=sample.streamed_ut)
-        return True
+        n_accepted = 0
+        first_row = last_row = None  # of the earliest and latest reading taken
+        # the rules that look at one reading, for all at once (a sum is finite only if every
+        # component is; a non-finite reading is never counted as saturated)
+        finite_all = np.isfinite(raw_ut.sum(axis=1))
+        saturated_all = (np.abs(streamed_ut) >= _SATURATION_UT).any(axis=1)
+        indices = [int(instance[0])] if len(instance) == 1 else np.flatnonzero(np.bincount(instance)).tolist()
+        for index in indices if len(instance) else []:
+            mine = instance == index
+            track = self.tracks.get(index)
+            if track is None:
+                self.rejected["not selected"] += int(mine.sum())
+                continue
+            track.silent = False  # it speaks after all (a late start)
+            known_m, finite, saturated = known[mine], finite_all[mine], saturated_all[mine]
+            ok = known_m & finite & ~saturated
+            times = time_us[mine][ok]
+            previous = np.empty_like(times)
+            if len(times):
+                previous[0] = times[0] - 1 if track.last_time_us is None else track.last_time_us
+                previous[1:] = times[:-1]
+            duplicate = times == previous
+            for reason, count in (("calibration in force unknown", len(known_m) - int(known_m.sum())),
+                                  ("not finite", int((known_m & ~finite).sum())),
+                                  ("saturated", int((known_m & finite & saturated).sum())),
+                                  ("duplicate", int(duplicate.sum()))):
+                if count:
+                    track.rejected[reason] += count
+            taken = np.flatnonzero(mine)[ok][~duplicate]
+            if not len(taken):
+                continue
+            accepted, stamps = raw_ut[taken], times[~duplicate]
+            track.raw.extend(accepted)
+            track.times_us.extend(stamps)
+            if track.first_time_us is None:
+                track.first_time_us = int(stamps[0])
+            track.last_time_us = int(stamps[-1])
+            if len(accepted) == 1:  # live: judged now, as the coach reads the map right after
+                track.coverage.add(accepted[0])
+            else:  # a recording: queued, judged in big blocks before anything reads the map
+                track.coverage.offer(accepted)
+            if track.coach is not None:
+                for row, stamp in zip(taken.tolist(), stamps.tolist(), strict=True):
+                    track.coach.observe_sample(stamp, raw_ut[row], track.coverage, streamed_ut=streamed_ut[row])
+            n_accepted += len(accepted)
+            first_row = int(taken[0]) if first_row is None else min(first_row, int(taken[0]))
+            last_row = int(taken[-1]) if last_row is None else max(last_row, int(taken[-1]))
+        if last_row is not None:  # the session's clock follows the accepted samples
+            self.last_time_us = int(time_us[last_row])
+            if self._collect_start_us is None:
+                self._collect_start_us = int(time_us[first_row])
+        return n_accepted
 
     def _watch_silence(self, time_us: int) -> None:
         """Call a compass silent once the others have streamed ``silent_after_s`` of vehicle time
@@ -590,9 +629,6 @@ class CalibrationSession:
         if not self.accept_sample(sample):
             return
         now = int(sample.time_us)
-        self.last_time_us = now
-        if self._collect_start_us is None:
-            self._collect_start_us = now
         track = self.tracks[int(sample.instance)]
         since_fit_us = None if track.last_fit_time_us is None else now - track.last_fit_time_us
         # a negative interval: the vehicle rebooted, or a resumed session's clock started again
@@ -643,67 +679,11 @@ class CalibrationSession:
                 if self.position is not None:
                     break
 
-    def accept_samples(self, batch: ev.SampleBatch, rows: NDArray[np.int64]) -> int:
-        """:meth:`accept_sample` for the samples ``rows`` of a batch at once: the same rules, in
-        the same order, the same counts. A duplicate is a repeat of the previous candidate's
-        timestamp: within a run of equal stamps the first is accepted and becomes the track's
-        last time, so the rule of one-by-one acceptance reduces to comparing neighbours."""
-        n_accepted = 0
-        first = last = None  # batch rows of the first and last sample accepted
-        instance = batch.instance[rows]
-        # the rules that look at one reading, for the whole batch at once (a sum is finite only
-        # if every component is; a non-finite reading is never counted as saturated)
-        finite_all = np.isfinite(batch.raw_ut[rows].sum(axis=1))
-        saturated_all = (np.abs(batch.streamed_ut[rows]) >= _SATURATION_UT).any(axis=1)
-        for index in (np.flatnonzero(np.bincount(instance)).tolist() if len(instance) else []):
-            mine = instance == index
-            sel = rows[mine]
-            track = self.tracks.get(int(index))
-            if track is None:
-                self.rejected["not selected"] += len(sel)
-                continue
-            track.silent = False  # it speaks after all (a late start)
-            known = batch.known[sel]
-            finite, saturated = finite_all[mine], saturated_all[mine]
-            ok = known & finite & ~saturated
-            good = sel[ok]
-            times = batch.time_us[good]
-            previous = np.empty_like(times)
-            if len(times):
-                previous[0] = times[0] - 1 if track.last_time_us is None else track.last_time_us
-                previous[1:] = times[:-1]
-            duplicate = times == previous
-            for reason, count in (("calibration in force unknown", len(known) - int(known.sum())),
-                                  ("not finite", int((known & ~finite).sum())),
-                                  ("saturated", int((known & finite & saturated).sum())),
-                                  ("duplicate", int(duplicate.sum()))):
-                if count:
-                    track.rejected[reason] += count
-            taken = good[~duplicate]
-            if not len(taken):
-                continue
-            accepted = batch.raw_ut[taken]
-            stamps = times[~duplicate]
-            track.raw.extend(accepted)
-            track.times_us.extend(stamps)
-            if track.first_time_us is None:
-                track.first_time_us = int(stamps[0])
-            track.last_time_us = int(stamps[-1])
-            track.coverage.offer(accepted)
-            n_accepted += len(accepted)
-            first, last = (int(taken[0]), int(taken[-1])) if first is None else (min(first, int(taken[0])),
-                                                                                    max(last, int(taken[-1])))
-        if first is not None:  # as _on_sample: the session's clock follows the accepted samples
-            self.last_time_us = int(batch.time_us[last])
-            if self._collect_start_us is None:
-                self._collect_start_us = int(batch.time_us[first])
-        return n_accepted
-
     # -- fitting -----------------------------------------------------------------------------
     def fit_samples(self, track: CompassTrack, max_rows: int | None = None, *,
                     live: bool = False) -> NDArray[np.float64]:
         """The samples a fit of ``track`` is made on: every accepted sample, de-duplicated, evenly
-        spread (:func:`~gcs_magcal.coverage.even_rows`, at most ``max_rows``; ``live``: the
+        spread (:func:`~gcs_magcal.coach.coverage.even_rows`, at most ``max_rows``; ``live``: the
         sections as :meth:`_sections` keeps them between live fits).
 
         Not the coverage-thinned set: thinning at the onboard spacing keeps a few hundred of
@@ -712,7 +692,7 @@ class CalibrationSession:
         ardupilot-sitl README "Duplicate samples"): counted twice, it would claim a certainty the
         data do not hold.
         """
-        from gcs_magcal.coverage import even_rows
+        from gcs_magcal.coach.coverage import even_rows
         from gcs_magcal.fit import FitError, fit
 
         raw = track.raw[:]
@@ -736,7 +716,7 @@ class CalibrationSession:
         earlier samples were binned with: sections are ~25° wide and only spread the live fit's
         weight, so re-binning thousands of samples each time would change a handful. ``exact``
         (the final fit) bins every sample with the estimate in force."""
-        from gcs_magcal.coverage import sections_of
+        from gcs_magcal.coach.coverage import sections_of
 
         coverage = track.coverage
         estimate = coverage.calibration
@@ -795,10 +775,10 @@ class CalibrationSession:
         """Heavy mode's gravity-referenced fit on every sample with a fresh attitude (the rotation
         check's pairing), or None: no attitude or position, or a fit unsure of some parameter."""
         from gcs_magcal.attitude import q_to_matrices
+        from gcs_magcal.checks.rotation import pair_attitudes
         from gcs_magcal.fit import FitError
         from gcs_magcal.fit.aided import fit_aided
         from gcs_magcal.fit.select import REL_STD_MAX
-        from gcs_magcal.rotation_check import pair_attitudes
         from gcs_magcal.session.flight import body_to_fit_frame
 
         if self.field_ned_ut is None or len(self.attitude_log) < 2 or not track.raw:
@@ -937,8 +917,8 @@ class CalibrationSession:
         Each accepted sample is corrected with the final fit and paired with the attitude at its
         vehicle time (interpolated, at most 100 ms away, after the streams' skew is taken out:
         rotation_check.check_rotation_timed; the others are counted as stale)."""
+        from gcs_magcal.checks.rotation import check_rotation_timed, check_with_reference, mount_in_force, not_checked
         from gcs_magcal.firmware.rotations import lookup
-        from gcs_magcal.rotation_check import check_rotation_timed, check_with_reference, mount_in_force, not_checked
 
         self.rotation_checks = {}
         log = self.attitude_log
@@ -996,8 +976,8 @@ class CalibrationSession:
         ``device_ids`` (stream index → id) are the compasses of the vehicle the plan is for, when
         it is not the one the samples came from (replay --upload): a different id refuses.
         """
+        from gcs_magcal.checks.gate import evaluate
         from gcs_magcal.firmware import FirmwareError
-        from gcs_magcal.gate import evaluate
         from gcs_magcal.upload.plan import make_plan
 
         outcomes = []
@@ -1064,9 +1044,9 @@ class CalibrationSession:
                               calibration: Calibration) -> tuple[Calibration, dict[int, tuple[str, int]]]:
         """Gate the mount rotation (gate.judge_rotation) and return the calibration to write, in the
         frame the firmware applies it, with the rotation change to write (if any)."""
+        from gcs_magcal.checks.gate import judge_rotation
+        from gcs_magcal.checks.rotation import mount_in_force, reexpress
         from gcs_magcal.firmware.rotations import same_rotation
-        from gcs_magcal.gate import judge_rotation
-        from gcs_magcal.rotation_check import mount_in_force, reexpress
 
         check = self.rotation_checks.get(index)
         outcome.rotation = check
@@ -1110,7 +1090,7 @@ class CalibrationSession:
     # -- observation ---------------------------------------------------------------------------
     def lead_advice(self) -> Any:
         """The advice to show the pilot: the least advanced compass not yet done (coach.most_needed)."""
-        from gcs_magcal.coach import most_needed
+        from gcs_magcal.coach.tumble import most_needed
 
         advices = [t.advice for t in self.tracks.values() if t.advice is not None]
         return most_needed(advices) if advices else None

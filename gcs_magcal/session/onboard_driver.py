@@ -38,9 +38,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gcs_magcal import events as ev
 from gcs_magcal.attitude import q_angle_deg, q_from_axis_angle, q_from_euler, q_mul, q_to_euler
-from gcs_magcal.coach import Advice, most_needed
-from gcs_magcal.coverage import NUM_SECTIONS, mask_from_bytes
+from gcs_magcal.coach.coverage import NUM_SECTIONS, mask_from_bytes
+from gcs_magcal.coach.tumble import Advice, most_needed
 from gcs_magcal.errors import LinkError
 from gcs_magcal.firmware.onboard import (
     MAV_CMD_DO_ACCEPT_MAG_CAL,
@@ -54,7 +55,6 @@ from gcs_magcal.firmware.onboard import (
     PX4_SIDE_WORDS,
     OnboardLog,
 )
-from gcs_magcal.session import events as ev
 from gcs_magcal.upload.armed import vehicle_armed
 
 CHOICES = ("onboard", "ours", "cancel")
@@ -80,7 +80,7 @@ def mask_of(indices: Sequence[int] | None, all_indices: Sequence[int]) -> int:
 
 def onboard_mask(log: OnboardLog, index: int) -> NDArray[np.bool_] | None:
     """The autopilot's latest completion mask of compass ``index``: MAG_CAL_PROGRESS.completion_mask,
-    bit ``s % 8`` of byte ``s // 8`` = section s of the 80-section grid of :mod:`gcs_magcal.coverage`
+    bit ``s % 8`` of byte ``s // 8`` = section s of the 80-section grid of :mod:`gcs_magcal.coach.coverage`
     (AP_GeodesicGrid, CompassCalibrator::update_completion_mask), on the corrected body-frame field.
     None: no progress heard for it (PX4 sends none). ArduPilot stops the progress of a compass that
     has reported, so its last mask stays."""
@@ -334,7 +334,8 @@ class OnboardDriver:
                                        f"{name} · onboard"}
             if self.autopilot != "px4":
                 mask = masks.get(c.instance, np.zeros(NUM_SECTIONS, dtype=bool))
-                changes["mask"] = tuple(bool(m) for m in mask)
+                changes["mask"] = changes["onboard_mask"] = tuple(bool(m) for m in mask)
+                changes["own_mask"] = c.mask
                 changes["display_mask"] = tuple(bool(d and mask[k // 4]) for k, d in enumerate(c.display_mask))
             compasses.append(replace(c, **changes))
         return replace(status, compasses=tuple(compasses), advice=most_needed(list(advices.values())))

@@ -3,7 +3,7 @@
 :class:`SessionRunner` connects (``open_link`` with the session tlog, so every frame is on disk
 as it arrives), reads the parameters, asks the vehicle for the magnetometer, attitude and
 position streams, feeds the :class:`~gcs_magcal.session.machine.CalibrationSession` from one
-ordered subscription, publishes a :class:`~gcs_magcal.ui.status.LiveStatus` to the views and the
+ordered subscription, publishes a :class:`~gcs_magcal.session.status.LiveStatus` to the views and the
 coach's advice to advice observers (a pilot's screen; in ``demo`` also the simulated pilot's
 hands), shows the report, asks yes/no, uploads through the upload module and verifies.
 
@@ -25,12 +25,13 @@ from typing import IO, Any
 
 import numpy as np
 
+from gcs_magcal import events as ev
 from gcs_magcal.errors import ExitCode, GcsMagcalError, LinkError
+from gcs_magcal.firmware.messages import AUX_MESSAGE_IDS, MessageEvents, message_types
 from gcs_magcal.report import build_report, fit_width, format_report
-from gcs_magcal.session import events as ev
 from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
 from gcs_magcal.session.onboard_driver import CHOICES, OnboardDriver, ask_choice, default_choice, offer_reboot
-from gcs_magcal.session.sources import AUX_MESSAGE_IDS, MessageEvents, message_types
+from gcs_magcal.session.status import LiveStatus, compass_status
 from gcs_magcal.session.store import (
     TLOG_NAME,
     ExportError,
@@ -55,8 +56,6 @@ class LiveOptions:
     yes: bool = False  # upload without asking
     resume: Path | None = None  # a previous session's tlog whose samples are re-read first
     sessions_dir: Path | None = None
-    rerun: bool = False
-    rerun_save: Path | None = None
     rate_hz: float = 50.0  # requested magnetometer rate
     heartbeat_timeout_s: float = 10.0
     param_timeout_s: float = 60.0
@@ -146,7 +145,6 @@ class SessionRunner:
         self.session: CalibrationSession | None = None
         self.folder: Path | None = None
         self.tlog: Path | None = None
-        self.rerun: Any = None
         self._write_report: Any = None
         self._verify_checks: list[Any] = []
         self._last_advice: Any = None
@@ -286,7 +284,7 @@ class SessionRunner:
 
     def _resume_one(self, tlog: Path, count: Callable[[], int]) -> None:
         """Re-read one earlier tlog's samples (un-applied with the calibration in force then)."""
-        from gcs_magcal.session.recording import scan, single_events
+        from gcs_magcal.logs.recording import scan, single_events
 
         session = self.session
         assert session is not None
@@ -334,11 +332,6 @@ class SessionRunner:
 
         session = self.session
         assert session is not None
-        if self.options.rerun or self.options.rerun_save is not None:
-            from gcs_magcal.ui.rerun_view import RerunView
-
-            self.rerun = RerunView(self.options.rerun_save)
-            self.say(self.rerun.message)
         source = MessageEvents(session.firmware, MagDecoder(session.firmware, session.params),
                                target_system=self.link.target_system)
         types = message_types(session.firmware)
@@ -433,8 +426,6 @@ class SessionRunner:
     # -- observation -------------------------------------------------------------------------
     def status(self) -> Any:
         """The LiveStatus snapshot of the session right now."""
-        from gcs_magcal.ui.status import LiveStatus, compass_status
-
         session = self.session
         assert session is not None
         compasses = []
@@ -468,20 +459,6 @@ class SessionRunner:
             self._last_advice = advice
             for observer in self.advice_observers:
                 observer(advice)
-        if self.rerun is not None:
-            self._log_rerun(status)
-
-    def _log_rerun(self, status: Any) -> None:
-        session = self.session
-        assert session is not None
-        t = status.elapsed_s
-        for index, track in session.tracks.items():
-            self.rerun.log_compass(t, index, track.coverage, track.fit)
-        for index, mask in ({} if self.onboard is None else self.onboard.masks()).items():
-            self.rerun.log_onboard_mask(t, index, mask)
-        if session.attitude_q is not None:
-            target = None if status.advice is None else status.advice.target_q
-            self.rerun.log_attitude(t, session.attitude_q, target)
 
     def _on_transition(self, transition: ev.Transition) -> None:
         # a failure's reason is the "error:" line the command ends with: said there, once
@@ -665,7 +642,7 @@ class SessionRunner:
 
     def _roll_back_after_write(self, why: str) -> None:
         """Put the backup back (Ctrl-C after a completed write: leave the vehicle as it was)."""
-        from gcs_magcal.upload.backup import read_param_file
+        from gcs_magcal.logs.param_file import read_param_file
         from gcs_magcal.upload.writer import restore_values
 
         session = self.session
@@ -703,8 +680,6 @@ class SessionRunner:
             except KeyboardInterrupt:
                 self._interrupted = True
             self.link.close()
-        if self.rerun is not None:
-            self.rerun.close()
 
     def _report(self, final: bool = True) -> dict[str, Any]:
         session = self.session
@@ -761,8 +736,8 @@ def say_exported(say: Callable[[str], None], exported: dict[str, str]) -> None:
 
 
 def coach_factory_for(config: SessionConfig) -> Callable[[], Any]:
-    """One Coach per compass; it asks for the coverage the gate needs (gcs_magcal.coverage_need)."""
-    from gcs_magcal.coach import Coach
+    """One Coach per compass; it asks for the coverage the gate needs (gcs_magcal.coach.coverage_need)."""
+    from gcs_magcal.coach.tumble import Coach
 
     if config.heavy:
         return lambda: Coach("tilt", max_tilt_deg=config.max_tilt_deg)

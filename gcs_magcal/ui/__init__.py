@@ -1,6 +1,3 @@
-"""The views: a status snapshot (:mod:`.status`) the session builds and the views draw
-(:mod:`.terminal` for a rich live screen or plain lines, :mod:`.rerun_view` for 3-D)."""
-
-from gcs_magcal.ui.status import CompassStatus, LiveStatus, compass_status
-
-__all__ = ["CompassStatus", "LiveStatus", "compass_status"]
+"""The views of a live session: :mod:`.terminal` (a rich live screen or plain lines) and
+:mod:`.rerun_view` (3-D). Each draws the status snapshot the session publishes
+(:mod:`gcs_magcal.session.status`); the commands choose which views watch a session."""

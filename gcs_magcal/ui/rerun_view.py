@@ -36,9 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs_magcal.coverage import NUM_SECTIONS, SECTION_TRIANGLES, CoverageMap
+from gcs_magcal.calibration import Calibration
+from gcs_magcal.coach.coverage import NUM_SECTIONS, SECTION_TRIANGLES
 from gcs_magcal.fit import FitResult
-from gcs_magcal.ui.status import LiveStatus
+from gcs_magcal.session.status import LiveStatus
 
 COMPASS_COLOURS = [(230, 80, 60), (60, 140, 230), (90, 200, 90), (220, 180, 40)]
 _LIT = (60, 200, 90, 200)
@@ -182,23 +183,23 @@ class RerunView:
     def _time(self, time_s: float) -> None:
         self.rec.set_time("vehicle_time", duration=float(time_s))
 
-    def log_compass(
-        self, time_s: float, instance: int, coverage: CoverageMap, fit_result: FitResult | None = None
-    ) -> None:
-        """The kept cloud, its correction and coverage, and the fit of one compass (only what
-        changed since the last call: the session calls this at its screen rate)."""
+    def log_compass(self, time_s: float, instance: int, kept_ut: np.ndarray, calibration: Calibration | None,
+                    mask: np.ndarray, fit_result: FitResult | None = None) -> None:
+        """The kept cloud (µT), its correction by ``calibration`` and its coverage ``mask`` (80
+        sections), and the fit of one compass (only what changed since the last call: the
+        session publishes at its screen rate)."""
         rr, rec = self._rr, self.rec
         self._time(time_s)
         colour = COMPASS_COLOURS[instance % len(COMPASS_COLOURS)]
         base = f"compass{instance}"
         last = self._logged.get(instance)
-        unchanged = last is not None and last[0] == coverage.n_kept
-        if unchanged and last[1] is coverage.calibration and last[2] is fit_result:
+        unchanged = last is not None and last[0] == len(kept_ut)
+        if unchanged and last[1] is calibration and last[2] is fit_result:
             return
-        self._logged[instance] = (coverage.n_kept, coverage.calibration, fit_result)
-        kept = coverage.kept_ut
+        self._logged[instance] = (len(kept_ut), calibration, fit_result)
+        kept = kept_ut
         rec.log(f"mag/{base}/raw", rr.Points3D(kept, colors=colour, radii=0.4))
-        cal = coverage.calibration
+        cal = calibration
         if cal is not None:
             rec.log(
                 f"corrected/{base}/samples",
@@ -215,7 +216,7 @@ class RerunView:
                     line_radii=0.15,
                 ),
             )
-        lit = coverage.mask
+        lit = np.asarray(mask, dtype=bool)
         colours = np.repeat(np.where(lit[:, None], _LIT, _DARK), 3, axis=0).astype(np.uint8)
         rec.log(
             f"corrected/{base}/coverage",
@@ -272,6 +273,26 @@ class RerunView:
         self._time(time_s)
         f = np.asarray(field_ned_ut, dtype=float)
         self.rec.log("vehicle/earth_field", self._rr.Arrows3D(vectors=[f / np.linalg.norm(f)], colors=[(90, 160, 250)]))
+
+    # -- as a view of the session's status (start / update / stop, as every view) -------------
+    def start(self) -> RerunView:
+        return self
+
+    def update(self, status: LiveStatus) -> None:
+        """Log one snapshot: each compass's cloud, fit and coverage (and the autopilot's own
+        coverage under ``--onboard``), |B| and heading uncertainty, the attitude and target."""
+        t = status.elapsed_s
+        for c in status.compasses:
+            if c.kept_ut is not None:
+                self.log_compass(t, c.instance, c.kept_ut, c.calibration, np.asarray(c.own_mask or c.mask), c.fit)
+            if c.onboard_mask is not None:
+                self.log_onboard_mask(t, c.instance, c.onboard_mask)
+        self.log_status(status)
+        if status.attitude_q is not None:
+            self.log_attitude(t, status.attitude_q, None if status.advice is None else status.advice.target_q)
+
+    def stop(self) -> None:
+        self.close()
 
     def close(self) -> None:
         """Flush and close the recording (the viewer, if spawned, stays open for the user)."""

@@ -29,9 +29,9 @@ from rich.live import Live
 from rich.panel import Panel
 from rich.text import Text
 
-from gcs_magcal.coverage import display_cells_of
+from gcs_magcal.coach.coverage import display_cells_of
 from gcs_magcal.report import wrap
-from gcs_magcal.ui.status import CompassStatus, LiveStatus
+from gcs_magcal.session.status import CompassStatus, LiveStatus
 
 LIT, SECTION, EMPTY, TARGET = "█", "▒", "·", "◆"
 
@@ -167,7 +167,7 @@ def build_screen(status: LiveStatus, width: int = 80, height: int = 24) -> Rende
     m, s = divmod(int(status.elapsed_s), 60)
     header.append(f"  {m:02d}:{s:02d}")
     if status.attitude_q is not None:
-        from gcs_magcal.coach import describe_attitude
+        from gcs_magcal.coach.tumble import describe_attitude
 
         header.append(f"  now: {describe_attitude(status.attitude_q)}", style="dim")
     banner_lines = 2 + (math.ceil(len(status.advice.instruction) / (width - 4)) if status.advice else 1)

@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 from gcs_magcal.errors import UploadError
-from gcs_magcal.link.base import is_autopilot_heartbeat
+from gcs_magcal.firmware import is_autopilot_heartbeat
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 #: five 1 Hz heartbeats: a link losing 30 % of its frames loses all five 0.2 % of the time

@@ -10,12 +10,12 @@ message id and system id of every record come from its header bytes. Then:
   from the end of a stretch when no compass's un-apply depends on the motor state there;
 * every other message the session reads (``session.sources.message_types``: parameters, the
   onboard calibrator's traffic, status texts …) is decoded by pymavlink and goes through
-  :class:`~gcs_magcal.session.sources.MessageEvents` exactly as on a live link; COMMAND_LONG and
+  :class:`~gcs_magcal.firmware.messages.MessageEvents` exactly as on a live link; COMMAND_LONG and
   COMMAND_ACK only for the calibration commands (the onboard monitor ignores the others);
 * between two such messages the calibration in force is constant, and so is the motor state
   where the un-apply depends on it, so the magnetometer rows are un-applied per stretch with
   the decoder's affine (:meth:`~gcs_magcal.firmware.decoder.MagDecoder.unapply_rows`) and come
-  out as one :class:`~gcs_magcal.session.events.SampleBatch`, in arrival order with the
+  out as one :class:`~gcs_magcal.events.SampleBatch`, in arrival order with the
   attitudes and positions between them.
 
 What comes out is what the live path (:func:`reference_events`: the tlog replayed as a link,
@@ -33,9 +33,19 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from gcs_magcal import events as ev
 from gcs_magcal.errors import GcsMagcalError, InputError
-from gcs_magcal.session import events as ev
-from gcs_magcal.session.recording import Recording, is_simulator_message, is_simulator_param
+from gcs_magcal.firmware import is_autopilot_heartbeat
+from gcs_magcal.logs.records import (
+    Frames,
+    RecordWindow,
+    WalkStats,
+    bulk_columns,
+    msg_id,
+    read_buffer,
+    walk_windows,
+)
+from gcs_magcal.logs.summary import Recording, is_simulator_message, is_simulator_param
 
 #: decoded in bulk besides the magnetometers (what MessageEvents / MagDecoder do with them is
 #: mirrored in _StateColumns); every other type the session reads is decoded one by one
@@ -52,62 +62,13 @@ _MOTOR_TAIL = 16  # frames of a motor message decoded from the end when only its
 WINDOW_BYTES = 1 << 22
 
 
-def _msg_id(name: str) -> int:
-    return int(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}"))
-
-
-def _class(name: str) -> Any:
-    return mavlink2.mavlink_map[_msg_id(name)]
-
-
-class _Frames:
-    """The records of one stretch of the file, and decoding of the ones asked for."""
-
-    def __init__(self, window: Any) -> None:
-        self.window = window
-        self._padded = window.frame_view() if len(window.starts) else None
-        self._parser = mavlink2.MAVLink(None)
-
-    def bulk(self, name: str, sysid: int | None, tail: int | None = None) -> tuple[dict[str, np.ndarray], int]:
-        """Columns of the CRC-good ``name`` frames (of system ``sysid``; the last ``tail`` of
-        them only, if given), and how many were bad."""
-        from gcs_magcal.link.tlog import decode_frames
-
-        w = self.window
-        sel = w.msgid == _msg_id(name)
-        if sysid is not None:
-            sel &= w.sysid == sysid
-        starts = w.starts[sel] if tail is None else w.starts[np.flatnonzero(sel)[-tail:]]
-        good, cols = decode_frames(w.buf, self._padded, starts, _class(name), base=w.base)
-        return cols, int((~good).sum())
-
-    def one(self, index: int) -> Any | None:
-        """Frame ``index`` of the stretch decoded by pymavlink (None if it does not decode)."""
-        w = self.window
-        start, length = int(w.starts[index]), int(w.lengths[index])
-        try:
-            msg = self._parser.decode(bytearray(w.buf[start:start + length].tobytes()))
-        except (mavlink2.MAVError, ValueError, IndexError, TypeError):
-            return None
-        msg._timestamp = int(w.buf[start - 8:start].view(">u8")[0]) / 1e6
-        return msg
-
-
-def _buffer(path: Path) -> np.ndarray:
-    from gcs_magcal.link.tlog import _read_buffer
-
-    return _read_buffer(path)
-
-
 def _first_autopilot_heartbeat(path: Path, buf: np.ndarray) -> Any:
-    from gcs_magcal.link.base import is_autopilot_heartbeat
-    from gcs_magcal.link.tlog import WalkStats, walk_windows
 
     records = 0
     for window in walk_windows(buf, WalkStats()):
         records += len(window.starts)
-        frames = _Frames(window)
-        for index in np.flatnonzero(window.msgid == _msg_id("HEARTBEAT")).tolist():
+        frames = Frames(window)
+        for index in np.flatnonzero(window.msgid == msg_id("HEARTBEAT")).tolist():
             msg = frames.one(index)
             if msg is not None and is_autopilot_heartbeat(msg):
                 return msg
@@ -133,9 +94,8 @@ def list_complete(count: np.ndarray, index: np.ndarray) -> bool:
 def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
     """First pass: firmware, vehicle, final parameters, completeness of the list, compasses."""
     from gcs_magcal.firmware import firmware_from_heartbeat, mag_columns
-    from gcs_magcal.link.tlog import WalkStats, walk_windows
 
-    buf = _buffer(path)
+    buf = read_buffer(path)
     heartbeat = _first_autopilot_heartbeat(path, buf)
     try:
         firmware = firmware_from_heartbeat(heartbeat)
@@ -151,7 +111,7 @@ def scan(path: Path, initial_params: Mapping[str, float]) -> Recording:
     walked = RecordIndex(len(buf))
     for window in walk_windows(buf, stats, WINDOW_BYTES):
         walked.add(window)
-        frames = _Frames(window)
+        frames = Frames(window)
         cols, n_bad = frames.bulk("PARAM_VALUE", target)
         bad += n_bad
         names = _param_names(cols["param_id"])
@@ -193,8 +153,6 @@ class RecordIndex:
 
     def windows(self, buf: np.ndarray) -> Iterator[Any]:
         """The stretches as :func:`~gcs_magcal.link.tlog.walk_windows` gave them, over ``buf``."""
-        from gcs_magcal.link.tlog import RecordWindow
-
         for base, size, starts, lengths, msgid, sysid in self._windows:
             yield RecordWindow(buf[base:base + size], base, starts.astype(np.int64), lengths.astype(np.int64),
                                msgid.astype(np.int64), sysid, buf)
@@ -249,7 +207,7 @@ class _Reader:
 
     def __init__(self, recording: Recording) -> None:
         from gcs_magcal.firmware import MagDecoder
-        from gcs_magcal.session.sources import DECODER_TYPES, MessageEvents, message_types
+        from gcs_magcal.firmware.messages import DECODER_TYPES, MessageEvents, message_types
 
         self.recording = recording
         firmware = recording.decoder_firmware()
@@ -263,9 +221,9 @@ class _Reader:
         self.command_types = [m for m in ("COMMAND_LONG", "COMMAND_ACK") if m in wanted]
         singles = wanted - set(self.mag_types) - set(self.state_types) - set(self.command_types)
         self.single_types = frozenset(singles)
-        self.one_ids = np.array(sorted(_msg_id(m) for m in singles if hasattr(mavlink2, f"MAVLINK_MSG_ID_{m}")),
+        self.one_ids = np.array(sorted(msg_id(m) for m in singles if hasattr(mavlink2, f"MAVLINK_MSG_ID_{m}")),
                                 np.int64)
-        self.decoder_ids = np.array(sorted(_msg_id(m) for m in DECODER_TYPES
+        self.decoder_ids = np.array(sorted(msg_id(m) for m in DECODER_TYPES
                                            if hasattr(mavlink2, f"MAVLINK_MSG_ID_{m}")), np.int64)
         self.calibration_commands = _calibration_commands()
         self.have_quaternion = False
@@ -278,7 +236,7 @@ class _Reader:
         that say nothing here …) leave the batch whole. A ground station's commands and the
         vehicle's acknowledgements are decoded one by one only for the calibration commands: the
         onboard monitor ignores the others."""
-        frames = _Frames(window)
+        frames = Frames(window)
         target = self.recording.target_system
         singles = self._singles(frames, target)
         decoder_single = np.isin(window.msgid[singles], self.decoder_ids) & (window.sysid[singles] == target)
@@ -313,7 +271,7 @@ class _Reader:
                 yield from said
         yield from self._flush(rows, start, window.base + len(window.buf))
 
-    def _inert_texts(self, frames: _Frames, target: int) -> dict[int, str]:
+    def _inert_texts(self, frames: Frames, target: int) -> dict[int, str]:
         """File offset → text of the vehicle's STATUSTEXTs that say nothing to the session
         (``OnboardMonitor.text_says_nothing``; most of a flight's: "EKF3 IMU0 switching to compass
         1" …), decoded in bulk. Only plain ASCII texts, whose string pymavlink's decode gives
@@ -331,7 +289,7 @@ class _Reader:
                     out[offset] = text
         return out
 
-    def _singles(self, frames: _Frames, target: int) -> np.ndarray:
+    def _singles(self, frames: Frames, target: int) -> np.ndarray:
         """Record indices of the messages decoded one by one, in file order. MessageEvents ignores
         another system's messages but a command to the vehicle: those are not decoded."""
         w = frames.window
@@ -349,7 +307,7 @@ class _Reader:
             if batch is not None:
                 yield batch
 
-    def _bulk_rows(self, frames: _Frames, target: int, follow_motor: bool) -> _Rows:
+    def _bulk_rows(self, frames: Frames, target: int, follow_motor: bool) -> _Rows:
         """Every bulk-decoded row of the stretch, per kind.
 
         The motor rows (HEARTBEAT, SYS_STATUS, VFR_HUD) are many and only matter where the
@@ -386,7 +344,7 @@ class _Reader:
         return rows
 
     @staticmethod
-    def _motor_rows(frames: _Frames, message: str, target: int, follow: bool) -> tuple[np.ndarray, np.ndarray]:
+    def _motor_rows(frames: Frames, message: str, target: int, follow: bool) -> tuple[np.ndarray, np.ndarray]:
         """(offset, said (N, 3): armed, current A, throttle, NaN where not said) of a motor
         message, as MagDecoder.update_motor takes them; without ``follow``, only the last one that
         says something (found among the last frames, or among all of them if none of those does)."""
@@ -543,7 +501,7 @@ def _motor_state(armed: float, current_a: float, throttle: float) -> Any:
 
 def events(recording: Recording, *, progress: Callable[[float], None] | None = None) -> Iterator[Any]:
     """The tlog's events in order, fast (see the module docstring); ``progress(fraction)``."""
-    buf = _buffer(recording.path)
+    buf = read_buffer(recording.path)
     reader = _Reader(recording)
     for window in _windows(recording, buf):
         yield from reader.window_events(window)
@@ -553,7 +511,6 @@ def events(recording: Recording, *, progress: Callable[[float], None] | None = N
 
 def _windows(recording: Recording, buf: np.ndarray) -> Iterator[Any]:
     """The file's stretches: from the first pass's walk when it is of this very file, else walked."""
-    from gcs_magcal.link.tlog import WalkStats, walk_windows
 
     index = recording.record_index
     if isinstance(index, RecordIndex) and index.size_bytes == len(buf):
@@ -565,34 +522,5 @@ def bulk_messages(recording: Recording, types: tuple[str, ...]) -> dict[str, dic
     """Every CRC-good frame of each of ``types`` (any system), as columns (``t_us``, ``sysid``,
     ``compid``, ``offset`` and the message's fields) in file order: the state a flight fit reads,
     in bulk, over the first pass's walk."""
-    buf = _buffer(recording.path)
-    parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in types}
-    for window in _windows(recording, buf):
-        frames = _Frames(window)
-        for name in types:
-            cols, _ = frames.bulk(name, None)
-            if len(cols["offset"]):
-                parts[name].append(cols)
-    return {name: {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]} if chunks else {}
-            for name, chunks in parts.items()}
+    return bulk_columns(_windows(recording, read_buffer(recording.path)), types)[0]
 
-
-def reference_events(recording: Recording) -> Iterator[Any]:
-    """The tlog's events as on a live link: replayed by :class:`~gcs_magcal.link.tlog.TlogLink`,
-    every frame decoded by pymavlink, each message through MessageEvents (slow; the reference
-    the fast path is tested against)."""
-    from gcs_magcal.firmware import MagDecoder
-    from gcs_magcal.link.tlog import TlogLink
-    from gcs_magcal.session.sources import MessageEvents, message_types
-
-    link = TlogLink(recording.path)
-    firmware = recording.decoder_firmware()
-    try:
-        source = MessageEvents(firmware, MagDecoder(firmware, recording.initial_params),
-                               target_system=link.target_system, params=recording.initial_params)
-        with link.subscribe(message_types(firmware), maxsize=100_000, any_system=True) as sub:
-            while (msg := sub.get(timeout_s=5.0)) is not None:
-                if not is_simulator_message(msg):
-                    yield from source.events(msg)
-    finally:
-        link.close()

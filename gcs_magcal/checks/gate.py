@@ -9,7 +9,7 @@ Pure logic (no I/O). A fit is accepted only when every check passes:
    means the ellipsoid model does not describe the data (something magnetic moved, or a field
    disturbance during collection).
 2. **Coverage** — enough of the 80 geodesic sections lit: the policy's fraction of all of them,
-   or, when the session passes a :class:`~gcs_magcal.coverage_need.CoverageNeed` and the mask,
+   or, when the session passes a :class:`~gcs_magcal.coach.coverage_need.CoverageNeed` and the mask,
    that need (a heavy vehicle: 75 % of the sections it can reach yawed and tilted — the same
    rule the coach follows).
 3. **Field strength** — the fitted radius (before anchoring) must lie inside the firmware's
@@ -27,7 +27,7 @@ Pure logic (no I/O). A fit is accepted only when every check passes:
    than a small margin; a refit that degrades a good calibration is refused.
 
 6. **Mount rotation** (:func:`judge_rotation`, on the session's
-   :mod:`~gcs_magcal.rotation_check` result): refused when no rotation of the enum makes the
+   :mod:`~gcs_magcal.checks.rotation` result): refused when no rotation of the enum makes the
    corrected field agree with the attitude and IGRF, when the one in force does not fit and
    several others do, or when an internal compass disagrees with the board rotation; a rotation
    found for an external compass is written instead of refused.
@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.coverage_need import COVERAGE_FRACTION, CoverageNeed
+from gcs_magcal.coach.coverage_need import COVERAGE_FRACTION, CoverageNeed
 from gcs_magcal.firmware.base import UT_PER_UNIT
 
 _MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]
@@ -322,7 +322,7 @@ class RotationDecision:
 
 
 def judge_rotation(check: Any, mount: Any, *, force: bool = False) -> RotationDecision:
-    """Turn a :class:`~gcs_magcal.rotation_check.RotationCheck` into refusals, warnings and the
+    """Turn a :class:`~gcs_magcal.checks.rotation.RotationCheck` into refusals, warnings and the
     rotation to write.
 
     * not checked: a warning says so (a CSV fit, no attitude, no position, a custom rotation);

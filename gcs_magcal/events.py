@@ -38,9 +38,26 @@ class ParamsRead:
     complete: bool = False
 
 
+@dataclass(frozen=True, eq=False)
+class Sample:
+    """One magnetometer reading: vehicle time, stream index, raw field in the fitting frame (µT),
+    the field as streamed (µT), and whether the calibration in force at that moment was known.
+
+    When ``calibration_known`` is False, ``raw_ut`` is just the streamed field and ``reason``
+    says what was missing; such samples must not be mixed with un-applied ones.
+    """
+
+    time_us: int
+    instance: int
+    raw_ut: NDArray[np.float64]
+    streamed_ut: NDArray[np.float64]
+    calibration_known: bool
+    reason: str | None = None
+
+
 @dataclass(frozen=True)
 class SampleEvent:
-    """One magnetometer reading decoded by ``gcs_magcal.firmware.MagDecoder`` (a ``Sample``)."""
+    """One magnetometer reading decoded by ``gcs_magcal.firmware.MagDecoder`` (a :class:`Sample`)."""
 
     sample: Any  # Sample(time_us, instance, raw_ut, streamed_ut, calibration_known)
 
@@ -77,8 +94,6 @@ class SampleBatch:
         return len(self.order)
 
     def events(self) -> Iterator[Any]:
-        from gcs_magcal.firmware.base import Sample
-
         n = {self.SAMPLE: 0, self.ATTITUDE: 0, self.POSITION: 0}
         for code in self.order.tolist():
             k = n[code]

@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
+from gcs_magcal import events as ev
 from gcs_magcal.errors import InputError
-from gcs_magcal.session import events as ev
-from gcs_magcal.session.recording import Recording, is_simulator_param
+from gcs_magcal.logs.summary import Recording, is_simulator_param
 
 _MG_TO_UT = 0.1
 _HEAD1, _HEAD2 = 0xA3, 0x95
@@ -356,7 +356,8 @@ class _Unapply:
 def events(recording: Recording, *, progress: Callable[[float], None] | None = None) -> Iterator[Any]:
     """Events of a DataFlash log: PARM → ParamEvent, MAG* → SampleEvent, GPS → position, ATT → attitude."""
     from gcs_magcal.attitude import q_from_euler
-    from gcs_magcal.firmware.base import MotorState, Sample
+    from gcs_magcal.events import Sample
+    from gcs_magcal.firmware.base import MotorState
 
     firmware = recording.decoder_firmware()
     params: dict[str, float] = dict(recording.initial_params)

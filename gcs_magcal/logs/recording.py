@@ -4,7 +4,7 @@
 the parameters in force at the end, whether the vehicle's whole parameter list is in it, and
 which compasses stream. :func:`events` then gives the recording's events in order, each sample
 un-applied with the calibration in force at its own time. The readers themselves are
-:mod:`~gcs_magcal.session.tlog_reader` and :mod:`~gcs_magcal.session.dataflash_reader`; replay
+:mod:`~gcs_magcal.logs.tlog` and :mod:`~gcs_magcal.logs.dataflash`; replay
 and ``calibrate --resume`` both read recordings through here.
 
 ``params_file`` (``replay --params FILE``): a Mission Planner / MAVProxy ``.param`` or a
@@ -18,70 +18,17 @@ make the list complete.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gcs_magcal import events as ev
 from gcs_magcal.errors import InputError
+from gcs_magcal.logs import dataflash as dataflash_reader
+from gcs_magcal.logs import tlog as tlog_reader
+from gcs_magcal.logs.param_file import read_param_file
+from gcs_magcal.logs.summary import Recording, is_simulator_param
 
 _DATAFLASH_MAGIC = b"\xa3\x95"
-_SIMULATOR_PREFIX = "SIM_"
-
-
-def is_simulator_param(name: str) -> bool:
-    """ArduPilot SITL's own parameters (``SIM_*``: the simulator's truth, not the vehicle's):
-    the readers leave them out, so nothing outside ``gcs_magcal.sim`` ever reads them."""
-    return name.startswith(_SIMULATOR_PREFIX)
-
-
-def is_simulator_message(msg: Any) -> bool:
-    """A PARAM_VALUE / PARAM_SET of a simulator parameter (see :func:`is_simulator_param`)."""
-    name = getattr(msg, "param_id", None)
-    if isinstance(name, bytes):
-        name = name.decode("ascii", "replace")
-    return isinstance(name, str) and is_simulator_param(name)
-
-
-@dataclass
-class Recording:
-    """What the first pass learnt about a recording."""
-
-    path: Path
-    kind: str  # "tlog" | "dataflash"
-    firmware: Any
-    params: dict[str, float]  # the values in force at the end (the file's, updated by the log's)
-    instances: set[int] = field(default_factory=set)  # magnetometer stream indices seen
-    params_complete: bool = False  # the recording holds the vehicle's whole parameter list
-    params_in_log: int = 0  # parameters the recording itself carried (PARAM_VALUE / PARM names)
-    params_file: Path | None = None  # --params FILE
-    initial_params: dict[str, float] = field(default_factory=dict)  # in force from the start (the file's)
-    target_system: int = 0  # the vehicle's MAVLink system id (tlogs)
-    target_component: int = 0
-    damaged: int = 0  # damaged stretches skipped (resynchronisations, bad frames, reader complaints)
-    #: the reader's own walk of the file from the first pass, reused by the second (tlogs)
-    record_index: Any = field(default=None, repr=False, compare=False)
-
-    @property
-    def autopilot(self) -> str:
-        return self.firmware.name
-
-    @property
-    def has_param_download(self) -> bool:
-        """The recording itself carries parameters (a download, or PARM rows)."""
-        return self.params_in_log > 0
-
-    def decoder_firmware(self) -> Any:
-        """The firmware mapping bound to this vehicle's parameter list (identity defaults for the
-        calibration parameters its generation lacks, when the list is complete)."""
-        bind = getattr(self.firmware, "for_vehicle", None)
-        return bind(self.params, complete=self.params_complete) if bind is not None else self.firmware
-
-    def describe(self) -> dict[str, Any]:
-        """The report's ``recording`` entry: what was read and what was skipped."""
-        return {"format": self.kind, "parameters_in_log": self.params_in_log,
-                "parameter_list_complete": self.params_complete,
-                "params_file": None if self.params_file is None else str(self.params_file),
-                "damaged_stretches_skipped": self.damaged}
 
 
 def detect_kind(path: Path) -> str:
@@ -107,8 +54,6 @@ def detect_kind(path: Path) -> str:
 
 def read_params_file(path: str | Path) -> dict[str, float]:
     """``--params FILE``: a Mission Planner / MAVProxy ``.param`` or QGroundControl ``.params``."""
-    from gcs_magcal.upload.backup import read_param_file
-
     path = Path(path)
     if not path.is_file():
         raise InputError(f"the parameter file {path} does not exist" if not path.exists()
@@ -119,8 +64,6 @@ def read_params_file(path: str | Path) -> dict[str, float]:
 
 def scan(path: str | Path, *, params_file: str | Path | None = None) -> Recording:
     """First pass over any recording (raises InputError when it is unusable)."""
-    from gcs_magcal.session import dataflash_reader, tlog_reader
-
     path = Path(path)
     kind = detect_kind(path)
     initial = read_params_file(params_file) if params_file is not None else {}
@@ -138,16 +81,12 @@ def events(recording: Recording, *, progress: Callable[[float], None] | None = N
     """The recording's events in order (tlogs in bulk: :class:`~.events.SampleBatch`; use
     :func:`single_events` where each sample must come on its own). ``progress(fraction)`` is
     called as the file is read."""
-    from gcs_magcal.session import dataflash_reader, tlog_reader
-
     reader = dataflash_reader if recording.kind == "dataflash" else tlog_reader
     return reader.events(recording, progress=progress)
 
 
 def single_events(recording: Recording) -> Iterator[Any]:
     """:func:`events` with every batch given event by event (for a live session's resume)."""
-    from gcs_magcal.session import events as ev
-
     for event in events(recording):
         if isinstance(event, ev.SampleBatch):
             yield from event.events()

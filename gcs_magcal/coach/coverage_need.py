@@ -1,7 +1,7 @@
 """How much of the sphere a calibration must cover: the one rule the coach and the gate share.
 
 Coverage is counted on ArduPilot's 80-section grid of body-field directions
-(:mod:`gcs_magcal.coverage`). A vehicle turned freely reaches all 80 sections. One that can only
+(:mod:`gcs_magcal.coach.coverage`). A vehicle turned freely reaches all 80 sections. One that can only
 be yawed and tipped (a heavy vehicle) reaches only the directions the earth field f takes in the
 body under those attitudes: with R = R_z(ψ) · R_k(θ) (yaw ψ, then a tilt θ ≤ θ_max about a
 horizontal axis k), the body field is Rᵀ f; θ is the angle between the body's down axis and the
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gcs_magcal.coverage import NUM_SECTIONS, sections_of
+from gcs_magcal.coach.coverage import NUM_SECTIONS, sections_of
 
 #: fraction of the reachable sections a calibration must light
 COVERAGE_FRACTION = 0.75

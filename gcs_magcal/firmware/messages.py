@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
+from gcs_magcal import events as ev
 from gcs_magcal.attitude import q_from_euler
 from gcs_magcal.firmware.onboard import OnboardMonitor
-from gcs_magcal.session import events as ev
 
 ATTITUDE_TYPES = frozenset({"ATTITUDE_QUATERNION", "ATTITUDE"})
 POSITION_TYPES = frozenset({"GLOBAL_POSITION_INT", "GPS_RAW_INT"})

@@ -2,7 +2,7 @@
 
 Geometry. With R the attitude (body → NED, quaternion [w, x, y, z]) and f the earth field in
 NED, the field seen in the body (fitting) frame is b = Rᵀ f. Coverage is kept on the directions
-of the corrected samples (:mod:`gcs_magcal.coverage`), so the pilot has to bring b onto the
+of the corrected samples (:mod:`gcs_magcal.coach.coverage`), so the pilot has to bring b onto the
 directions still missing. The coach picks a target direction u in the emptiest region (largest
 angle to every kept direction, within 20 % of the emptiest), the nearest one to the current b,
 and the rotation nearest to the current attitude that brings the field there: R_t = R Δ with
@@ -12,7 +12,7 @@ target body frame (g = R_tᵀ [0, 0, 1]: "nose down 45°", "roll onto the left s
 down"), plus the change of heading.
 
 Completion is decided by what the fit needs, not a sample count (all three): enough sections
-lit (the :class:`~gcs_magcal.coverage_need.CoverageNeed` the gate also judges by — 60 of 80 —
+lit (the :class:`~gcs_magcal.coach.coverage_need.CoverageNeed` the gate also judges by — 60 of 80 —
 plus a margin of two, each of the six half-spheres at least half lit so the fit is not
 one-sided; or nothing reachable left empty at the thinning spacing), the fit's predicted
 heading uncertainty ``FitResult.heading_error_deg`` below a threshold (default 0.5°), and the
@@ -47,8 +47,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gcs_magcal.attitude import q_angle_deg, q_from_axis_angle, q_mul, q_to_euler, q_to_matrix
-from gcs_magcal.coverage import DISPLAY_CENTRES, NUM_SECTIONS, SECTION_CENTRES, CoverageMap, sections_of
-from gcs_magcal.coverage_need import (
+from gcs_magcal.coach.coverage import DISPLAY_CENTRES, NUM_SECTIONS, SECTION_CENTRES, CoverageMap, sections_of
+from gcs_magcal.coach.coverage_need import (
     DEFAULT_FIELD_NED,
     CoverageNeed,
     body_field_directions,

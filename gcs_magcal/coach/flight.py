@@ -13,7 +13,7 @@ The flight fit (:mod:`gcs_magcal.fit.aided`) rests on two yaw-free equations per
   1.25·t₀ and ≥ 2 s below 0.75·t₀ gives Δt ≥ 0.5·t₀, so k is determined to a few % of the
   interference at hover whenever that interference stands out of the noise at all.
 
-Headings and banks are counted by :func:`gcs_magcal.coach.flight_missing` (the words of the
+Headings and banks are counted by :func:`gcs_magcal.coach.tumble.flight_missing` (the words of the
 replay report's "next flight" advice). Only what the fit will use is counted: airborne
 samples (armed, at least :data:`MIN_HEIGHT_M` above the take-off point) turning slower than
 :data:`MAX_RATE_DPS`, the limits of :func:`gcs_magcal.fit.aided.flight_mask`. The heading is
@@ -29,7 +29,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from gcs_magcal.coach import _FLIGHT_BANK_DEG, _FLIGHT_SECTOR_SAMPLES, Advice, flight_missing
+from gcs_magcal.coach.tumble import _FLIGHT_BANK_DEG, _FLIGHT_SECTOR_SAMPLES, Advice, flight_missing
 
 #: below this height above the take-off point samples are left out (fit.aided.flight_mask)
 MIN_HEIGHT_M = 3.0

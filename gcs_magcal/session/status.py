@@ -5,12 +5,14 @@ Views draw only the latest snapshot, so a slow screen never holds up the sample 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
-from gcs_magcal.coach import Advice
-from gcs_magcal.coverage import NUM_DISPLAY_CELLS, NUM_SECTIONS, CoverageMap
+from gcs_magcal.calibration import Calibration
+from gcs_magcal.coach.coverage import NUM_DISPLAY_CELLS, NUM_SECTIONS, CoverageMap
+from gcs_magcal.coach.tumble import Advice
 from gcs_magcal.fit import FitResult
 
 
@@ -35,6 +37,11 @@ class CompassStatus:
     warnings: tuple[str, ...] = ()
     target_direction: tuple[float, float, float] | None = None
     silent: bool = False  # listed by the parameters, but no reading came: left out of the session
+    kept_ut: NDArray[np.float64] | None = field(default=None, repr=False, compare=False)  # the kept cloud, µT
+    calibration: Calibration | None = field(default=None, repr=False, compare=False)  # what the coverage is judged with
+    fit: FitResult | None = field(default=None, repr=False, compare=False)
+    onboard_mask: tuple[bool, ...] | None = None  # --onboard, ArduPilot: the autopilot's own coverage
+    own_mask: tuple[bool, ...] | None = None  # ours, where ``mask`` shows the autopilot's instead
 
     @property
     def sections_lit(self) -> int:
@@ -89,4 +96,7 @@ def compass_status(
         warnings=tuple(advice.warnings) if advice is not None else (),
         target_direction=target,
         silent=bool(silent),
+        kept_ut=coverage.kept_ut,
+        calibration=coverage.calibration,
+        fit=fit_result,
     )
