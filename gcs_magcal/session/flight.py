@@ -374,6 +374,7 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
     from gcs_magcal.coach.coverage_need import yaw_and_tilt
     from gcs_magcal.firmware import FirmwareError
     from gcs_magcal.report import CompassOutcome
+    from gcs_magcal.session.mounts import apply_rotation_check
     from gcs_magcal.upload.plan import make_plan
 
     need = yaw_and_tilt(session.field_ned_ut, FLIGHT_TILT_DEG)
@@ -416,7 +417,7 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
                 outcome.reasons.append(f"the vehicle's compass {index} is device {target_id}, but the samples "
                                        f"are from device {track.device_id}: this calibration belongs to another "
                                        "compass")
-        cal, rotation = session._apply_rotation_check(index, outcome, cal)  # the session's own verdict
+        cal, rotation = apply_rotation_check(session, index, outcome, cal)  # the session's own verdict
         if rotation and motor is not None:
             outcome.warnings.append("the motor compensation is left out of the plan: the mount rotation "
                                     "changes; fly again with the new rotation to fit it")

@@ -2,8 +2,9 @@
 
 Modelled on ArduPilot's CompassCalibrator: :meth:`CalibrationSession._go` is the one place that
 changes state (and it refuses a transition the table :data:`TRANSITIONS` does not allow), and
-:meth:`CalibrationSession.accept_sample` is the one place that decides whether a sample enters
-the session. The machine is pure: it never touches a socket, a file or a screen. Events come in
+:meth:`CalibrationSession.accept_readings` is the one place that decides whether a sample enters
+the session (a live reading is a batch of one, a recording's stretch a batch of thousands).
+The machine is pure: it never touches a socket, a file or a screen. Events come in
 through :meth:`CalibrationSession.handle` — from a live link, a replayed tlog or a DataFlash log
 alike — and observers see every transition; the runner performs the slow actions a state asks
 for (connect, read parameters, ask the pilot, upload, verify) and reports back with an event.
@@ -15,6 +16,11 @@ ArduPilot's ``accept_sample`` rule), a live fit refreshed when the samples bring
 advice, every second. Collection ends when the coach says every selected compass is done, when
 the pilot stops it, or when the recording ends; the final fit, the gate and the parameter plan
 are then computed on entering FIT.
+
+The states and their table are in :mod:`.states`, what is kept per compass in :mod:`.tracks`;
+the rules of the modes live beside the machine, which calls them: :mod:`.heavy` (yaw and tilt
+only), :mod:`.onboard` (the autopilot's own calibrator alongside), :mod:`.flight` (the flight
+fit, through ``final_judge``) and :mod:`.mounts` (the mount in force and its check).
 """
 
 from __future__ import annotations
@@ -22,8 +28,7 @@ from __future__ import annotations
 import contextlib
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
-from enum import StrEnum
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
@@ -34,33 +39,11 @@ from gcs_magcal.calibration import Calibration
 from gcs_magcal.errors import ExitCode
 from gcs_magcal.logs.summary import is_simulator_param
 from gcs_magcal.report import CompassOutcome
-
-
-class State(StrEnum):
-    CONNECT = "connect"
-    READ_PARAMS = "read_parameters"
-    COLLECT = "collect"
-    FIT = "fit"
-    REVIEW = "review"
-    UPLOAD = "upload"
-    VERIFY = "verify"
-    DONE = "done"
-    FAILED = "failed"
-
-
-#: allowed transitions; FAILED is reachable from every non-terminal state
-TRANSITIONS: dict[State, frozenset[State]] = {
-    State.CONNECT: frozenset({State.READ_PARAMS}),
-    State.READ_PARAMS: frozenset({State.COLLECT}),
-    State.COLLECT: frozenset({State.FIT}),
-    State.FIT: frozenset({State.REVIEW}),
-    State.REVIEW: frozenset({State.UPLOAD, State.DONE}),
-    State.UPLOAD: frozenset({State.VERIFY}),
-    State.VERIFY: frozenset({State.DONE}),
-    State.DONE: frozenset(),
-    State.FAILED: frozenset(),
-}
-TERMINAL = frozenset({State.DONE, State.FAILED})
+from gcs_magcal.session import onboard as onboard_mode
+from gcs_magcal.session.heavy import aided_fit, kept_note
+from gcs_magcal.session.mounts import apply_rotation_check, check_rotations, follow_mounts
+from gcs_magcal.session.states import TERMINAL, TRANSITIONS, State
+from gcs_magcal.session.tracks import AttitudeLog, CompassTrack
 
 #: int16 milligauss, the widest field any streamed magnetometer message can carry
 _SATURATION_UT = 3276.7
@@ -102,123 +85,6 @@ class SessionConfig:
     #                               the parameters say (a log without COMPASS_DEV_ID, say)
     silent_after_s: float = 5.0  # vehicle time with readings from others before a compass that sent
     #                              none is called silent (left out, never holds the session open)
-
-
-class SampleStore:
-    """Accepted raw samples (µT) in one growing (N, 3) array: 24 bytes a sample, so a long
-    recording's samples stay small. Reads like a list of (3,) rows; ``np.asarray`` gives (N, 3).
-    ``width=None`` stores scalars instead (an (N,) array: the samples' times, say)."""
-
-    def __init__(self, width: int | None = 3, dtype: Any = float) -> None:
-        self._shape = () if width is None else (width,)
-        self._rows = np.empty((1024, *self._shape), dtype=dtype)
-        self._n = 0
-
-    def _reserve(self, extra: int) -> None:
-        if self._n + extra > len(self._rows):
-            grown = np.empty((max(2 * len(self._rows), self._n + extra), *self._shape), dtype=self._rows.dtype)
-            grown[:self._n] = self._rows[:self._n]
-            self._rows = grown
-
-    def append(self, row: Any) -> None:
-        self._reserve(1)
-        self._rows[self._n] = row
-        self._n += 1
-
-    def extend(self, rows: Any) -> None:
-        rows = np.asarray(rows, dtype=self._rows.dtype).reshape(-1, *self._shape)
-        self._reserve(len(rows))
-        self._rows[self._n:self._n + len(rows)] = rows
-        self._n += len(rows)
-
-    def __len__(self) -> int:
-        return self._n
-
-    def __getitem__(self, index: Any) -> Any:
-        return self._rows[:self._n][index]
-
-    def __iter__(self) -> Any:
-        return iter(self._rows[:self._n])
-
-    def __array__(self, dtype: Any = None, copy: Any = None) -> NDArray[Any]:
-        return self._rows[:self._n].astype(dtype or self._rows.dtype, copy=True)
-
-
-class AttitudeLog:
-    """The session's attitudes (vehicle µs, q_wxyz body → NED) in growing arrays (40 bytes
-    each; a 2-hour log has ~300 k). Iterates as ``(time_us, q)`` pairs; ``times_us`` and ``q``
-    are the arrays the rotation check pairs with."""
-
-    def __init__(self) -> None:
-        self._times = SampleStore(None, np.int64)
-        self._q = SampleStore(4)
-
-    def append(self, time_us: int, q_wxyz: Any) -> None:
-        self._times.append(time_us)
-        self._q.append(q_wxyz)
-
-    def extend(self, times_us: Any, q_wxyz: Any) -> None:
-        self._times.extend(times_us)
-        self._q.extend(q_wxyz)
-
-    @property
-    def times_us(self) -> NDArray[np.int64]:
-        return self._times[:]
-
-    @property
-    def q(self) -> NDArray[np.float64]:
-        return self._q[:]
-
-    def __len__(self) -> int:
-        return len(self._times)
-
-    def __iter__(self) -> Any:
-        return zip(self._times[:].tolist(), self._q[:], strict=True)
-
-
-@dataclass
-class CompassTrack:
-    """One compass being calibrated."""
-
-    instance: int
-    device_id: int | None
-    coverage: Any  # gcs_magcal.coach.coverage.CoverageMap
-    raw: SampleStore = field(default_factory=lambda: SampleStore())  # every accepted raw sample
-    first_time_us: int | None = None
-    last_time_us: int | None = None
-    last_fit_time_us: int | None = None
-    fit: Any = None  # latest FitResult (live or final)
-    fit_error: str | None = None
-    coach: Any = None  # gcs_magcal.coach.tumble.Coach of this compass (None: not coached)
-    advice: Any = None  # latest coach Advice
-    rejected: Counter = field(default_factory=Counter)
-    fit_basis: tuple | None = None  # what the last live fit knew (CalibrationSession._fit_basis)
-    fit_lit_high: int = 0  # the most sections lit at a live fit so far
-    section_cache: tuple | None = None  # (section of each accepted sample binned so far, the estimate used)
-    fit_samples_ut: NDArray[np.float64] | None = None  # what ``fit`` was fitted on (None: coverage.kept_ut)
-    times_us: SampleStore = field(default_factory=lambda: SampleStore(None, np.int64))  # vehicle time (µs) of
-    #                                           each accepted sample (pairs the attitude)
-    frame_rotation: NDArray[np.float64] | None = None  # sensor → the frame ``raw`` is in (the mount in force)
-    silent: bool = False  # listed by the parameters, but no reading arrived (see SessionConfig)
-    label: str = ""  # "compass 1 (CAL_MAG1, id 197644)", for what is said about it
-
-    @property
-    def n_samples(self) -> int:
-        return len(self.raw)
-
-    @property
-    def n_readings(self) -> int:
-        """Every reading of this compass that reached the session, accepted or not."""
-        return len(self.raw) + sum(self.rejected.values())
-
-    @property
-    def done(self) -> bool:
-        return bool(self.advice is not None and self.advice.done)
-
-    def rate_hz(self) -> float:
-        if self.first_time_us is None or self.last_time_us is None or self.last_time_us <= self.first_time_us:
-            return 0.0
-        return (len(self.raw) - 1) / ((self.last_time_us - self.first_time_us) * 1e-6)
 
 
 class CalibrationSession:
@@ -317,7 +183,7 @@ class CalibrationSession:
             # one it lacks takes its identity default (for the decoder too, which gets this firmware)
             self.firmware = self.firmware.for_vehicle(self.params, complete=self.params_complete)
             self._open_tracks()
-            self._follow_mounts()
+            follow_mounts(self)
 
     def _on_param(self, event: ev.ParamEvent) -> None:
         if is_simulator_param(event.name):
@@ -325,29 +191,7 @@ class CalibrationSession:
         self.params[event.name] = float(event.value)
         self._param_changes += 1
         if self.tracks and ("ORIENT" in event.name or event.name.endswith("_ROT") or "EXTERN" in event.name):
-            self._follow_mounts()
-
-    def _follow_mounts(self) -> None:
-        """Keep every track's samples in the frame of the mount in force: an onboard calibrator
-        (COMPASS_AUTO_ROT) or another GCS may change COMPASS_ORIENTn mid-session, and ArduPilot's
-        samples after it are in the new body frame. The kept ones are moved there too,
-        raw' = R_new R_old⁻¹ raw (rotation_check.reexpress's P), and the coverage rebuilt."""
-        from gcs_magcal.checks.rotation import mount_in_force
-        from gcs_magcal.coach.coverage import CoverageMap
-
-        for index, track in self.tracks.items():
-            frame = mount_in_force(self.firmware, self.params, index).frame_rotation
-            if track.frame_rotation is not None and not np.allclose(frame, track.frame_rotation) and track.raw:
-                p = frame @ np.linalg.inv(track.frame_rotation)
-                moved = SampleStore()
-                moved.extend(np.asarray(track.raw) @ p.T)
-                track.raw = moved
-                track.coverage = CoverageMap()
-                for r in track.raw:
-                    track.coverage.add(r)
-                track.fit = None
-                track.section_cache = None
-            track.frame_rotation = frame
+            follow_mounts(self)
 
     def _on_sample_event(self, event: ev.SampleEvent) -> None:
         if self.state is State.COLLECT:
@@ -369,36 +213,9 @@ class CalibrationSession:
                 self.firmware_version[key] = getattr(event, key)
 
     def _on_onboard(self, event: ev.OnboardEvent) -> None:
-        """``--onboard``: collection ends when the autopilot's calibrator ends with a result,
-        whatever our coach says: our fit is made of what was collected, and the reason states our
-        coverage (PX4's six sides light only about 51 of 80 sections). When it ends with no result
-        (failed, refused) before our coach is satisfied, collection goes on under our own coach, so
-        a failed onboard run still ends with our result (issue 13)."""
         self.onboard.handle(event)
-        if self.state is State.COLLECT and self.config.onboard and self.onboard.state is not None \
-                and not self._onboard_pending():
-            speaking = [t for _, t in sorted(self.tracks.items()) if not t.silent]
-            covered = bool(speaking) and all(t.done for t in speaking)
-            if not covered and self.coach_factory is not None and self._onboard_failed():
-                return  # _on_sample ends collection once our coach says every compass is covered
-            ours = "every compass is covered" if covered else "our coverage: " + \
-                ", ".join(f"compass {t.instance} {t.coverage.n_lit}/80 sections" for t in speaking)
-            outcome = self.onboard.state if self.onboard.state != "started" else ", ".join(
-                sorted({r.status.replace("_", " ") for r in self.onboard.results.values()}))
-            self._go(State.FIT, f"the onboard calibrator has finished ({outcome}); {ours}")
-
-    def _onboard_failed(self) -> bool:
-        """The autopilot's run ended with no result: PX4 or ArduPilot said failed or refused the
-        start, or every ArduPilot report is a failure (a cancel is the pilot's, not a failure)."""
-        log = self.onboard
-        if log.state in ("failed", "refused"):
-            return True
-        return log.state == "started" and bool(log.results) and not any(r.succeeded for r in log.results.values())
-
-    def _onboard_pending(self) -> bool:
-        """``--onboard``: the autopilot's own calibrator is still running for a selected compass."""
-        speaking = [i for i, t in self.tracks.items() if not t.silent]
-        return self.config.onboard and not self.onboard.finished(self.firmware.name, speaking)
+        if self.state is State.COLLECT and (reason := onboard_mode.end_of_collection(self)) is not None:
+            self._go(State.FIT, reason)
 
     def firmware_info(self) -> dict[str, Any]:
         """The report's top-level ``firmware``: the name and version the vehicle said (the
@@ -520,7 +337,7 @@ class CalibrationSession:
 
         if self.config.heavy:
             return yaw_and_tilt(self.field_ned_ut, self.config.max_tilt_deg)
-        ours_took_over = self.coach_factory is not None and self._onboard_failed()
+        ours_took_over = self.coach_factory is not None and onboard_mode.failed(self)
         if self.config.onboard and self.firmware.name == "px4" and not ours_took_over:
             return six_sides(self.field_ned_ut)
         return full_sphere()
@@ -638,7 +455,7 @@ class CalibrationSession:
             self._live_fit(track)
             speaking = [t for t in self.tracks.values() if not t.silent]
             if self.coach_factory is not None and speaking and all(t.done for t in speaking):
-                if self._onboard_pending():
+                if onboard_mode.pending(self):
                     self.covered_at_us = self.covered_at_us or now  # wait for the autopilot's own result
                 else:
                     self._go(State.FIT, "the coach says every compass is covered")
@@ -756,7 +573,7 @@ class CalibrationSession:
             model = "auto" if capacity == "full" else capacity
         track.fit_samples_ut = None
         if self.config.heavy:
-            aided = self._aided_fit(track, model)
+            aided = aided_fit(self, track, model)
             if aided is not None:
                 return aided
         samples = self.fit_samples(track, max_rows, live=live)
@@ -770,30 +587,6 @@ class CalibrationSession:
             current = Calibration(np.zeros(3), np.eye(3), self.expected_strength_ut or 1.0)
         return fit_from_current(samples, current, self.expected_strength_ut, model=model,
                                 inclination_deg=self.inclination_deg)
-
-    def _aided_fit(self, track: CompassTrack, model: str) -> Any:
-        """Heavy mode's gravity-referenced fit on every sample with a fresh attitude (the rotation
-        check's pairing), or None: no attitude or position, or a fit unsure of some parameter."""
-        from gcs_magcal.attitude import q_to_matrices
-        from gcs_magcal.checks.rotation import pair_attitudes
-        from gcs_magcal.fit import FitError
-        from gcs_magcal.fit.aided import fit_aided
-        from gcs_magcal.fit.select import REL_STD_MAX
-        from gcs_magcal.session.flight import body_to_fit_frame
-
-        if self.field_ned_ut is None or len(self.attitude_log) < 2 or not track.raw:
-            return None
-        q, fresh = pair_attitudes(track.times_us[:], self.attitude_log.times_us, self.attitude_log.q)
-        if fresh.sum() < self.config.min_fit_samples:
-            return None
-        raw = np.asarray(track.raw, dtype=float).reshape(-1, 3)
-        to_frame = body_to_fit_frame(self.firmware, self.params, track.instance)
-        down = q_to_matrices(q[fresh])[:, 2, :] @ to_frame.T  # Rᵀ e_down, in the samples' frame
-        try:
-            result = fit_aided(raw[fresh], down, self.field_ned_ut, model=model)
-        except FitError:
-            return None
-        return result if result.worst_relative_std <= REL_STD_MAX else None
 
     def _fit_basis(self, track: CompassTrack) -> tuple:
         """What a live fit of ``track`` would know: its coverage map, the thinned (new-direction)
@@ -904,71 +697,12 @@ class CalibrationSession:
             track.fit = result
             track.coverage.recentre(result.calibration)  # coverage is judged on the corrected sphere
             self.fits[index] = result
-        self._check_rotations()
+        check_rotations(self)
         self._judge()
         self._go(State.REVIEW, self._gate_summary())
 
     def _gate_summary(self) -> str:
         return f"{sum(o.accepted for o in self.outcomes)} of {len(self.outcomes)} compasses passed the gate"
-
-    def _check_rotations(self) -> None:
-        """Check every fitted compass's mount rotation against the attitude (rotation_check).
-
-        Each accepted sample is corrected with the final fit and paired with the attitude at its
-        vehicle time (interpolated, at most 100 ms away, after the streams' skew is taken out:
-        rotation_check.check_rotation_timed; the others are counted as stale)."""
-        from gcs_magcal.checks.rotation import check_rotation_timed, check_with_reference, mount_in_force, not_checked
-        from gcs_magcal.firmware.rotations import lookup
-
-        self.rotation_checks = {}
-        log = self.attitude_log
-        log_times, log_q = log.times_us.astype(float), log.q  # once: a long log has ~300 k
-        if np.any(log_times[1:] < log_times[:-1]):  # in time order once, not once per compass
-            order = np.argsort(log_times, kind="stable")
-            log_times, log_q = log_times[order], log_q[order]
-        prepared: dict[int, tuple[Any, NDArray[np.float64], NDArray[np.float64]]] = {}
-        pairings: dict = {}  # the lag search's, shared: compasses sampled at the same instants pair once
-        for index, result in self.fits.items():
-            track = self.tracks[index]
-            mount = mount_in_force(self.firmware, self.params, index)
-            if self.field_ned_ut is None:
-                self.rotation_checks[index] = not_checked(mount.rotation, "the vehicle's position is not known, so "
-                                                          "the field direction to compare with is not either")
-                continue
-            if not log:
-                self.rotation_checks[index] = not_checked(mount.rotation, "the session has no attitude")
-                continue
-            # bounded work on a long session: a few thousand samples spread evenly over it decide
-            # as well as all (a wrong mount is wrong on every sample; the scores are RMS and MAD)
-            keep = slice(None, None, max(1, len(track.times_us) // 3000))
-            times = track.times_us[keep].astype(float)
-            in_force = mount.rotation if mount.rotation is not None else lookup(self.firmware.name, 0)
-            corrected = result.calibration.correct(track.raw[keep])
-            prepared[index] = (mount, times, corrected)
-            self.rotation_checks[index] = check_rotation_timed(
-                times, corrected, log_times, log_q, self.field_ned_ut,
-                firmware=self.firmware.name, in_force=in_force, frame_rotation=mount.frame_rotation,
-                field_strength_ut=result.calibration.field_strength, pairings=pairings)
-        # an external compass the inclination cannot settle (a yawed-only vehicle): an internal
-        # compass the attitude does not contradict gives the heading (its rotation is the board's)
-        references = [i for i, (m, _, _) in prepared.items() if m.external is False and m.rotation is not None
-                      and m.rotation.matrix is not None and self.rotation_checks[i].checked
-                      and not self.rotation_checks[i].contradicts_in_force]
-        for index, (mount, times, corrected) in prepared.items():
-            check = self.rotation_checks[index]
-            others = [i for i in references if i != index]
-            if not (mount.external and check.status == "ambiguous" and others):
-                continue
-            ref = others[0]
-            ref_mount, ref_times, ref_corrected = prepared[ref]
-            ref_body = ref_corrected @ (ref_mount.rotation.matrix @ np.linalg.inv(ref_mount.frame_rotation)).T
-            self.rotation_checks[index] = check_with_reference(
-                times, corrected, log_times, log_q, self.field_ned_ut,
-                lag_us=check.attitude_lag_ms * 1000.0, reference_time_us=ref_times, reference_body_ut=ref_body,
-                reference_lag_us=self.rotation_checks[ref].attitude_lag_ms * 1000.0,
-                reference_name=self.tracks[ref].label or f"compass {ref}", firmware=self.firmware.name,
-                in_force=check.in_force, frame_rotation=mount.frame_rotation,
-                field_strength_ut=self.fits[index].calibration.field_strength)
 
     def _judge(self, device_ids: Mapping[int, int | None] | None = None) -> None:
         """Gate every fit against ``self.params`` and make the plan of the accepted ones.
@@ -1018,13 +752,13 @@ class CalibrationSession:
             if capacity_note is not None:
                 outcome.warnings.append(capacity_note)
             if self.config.heavy:
-                outcome.warnings.append(_kept_note(result))
+                outcome.warnings.append(kept_note(result))
             target_id = None if device_ids is None else device_ids.get(index)
             if device_ids is not None and (target_id is None or (track.device_id and target_id != track.device_id)):
                 outcome.accepted = False
                 outcome.reasons.append(f"the vehicle's compass {index} is device {target_id}, but the samples are "
                                        f"from device {track.device_id}: this calibration belongs to another compass")
-            calibration, rotation_write = self._apply_rotation_check(index, outcome, result.calibration)
+            calibration, rotation_write = apply_rotation_check(self, index, outcome, result.calibration)
             try:
                 single = make_plan(self.firmware, self.params, {index: calibration}, rotations=rotation_write)
             except FirmwareError as err:  # cannot be stored on this vehicle (not even with --force)
@@ -1039,39 +773,6 @@ class CalibrationSession:
                 rotation_writes.update(rotation_write)
         self.outcomes = outcomes
         self.plan = make_plan(self.firmware, self.params, accepted, rotations=rotation_writes) if accepted else None
-
-    def _apply_rotation_check(self, index: int, outcome: CompassOutcome,
-                              calibration: Calibration) -> tuple[Calibration, dict[int, tuple[str, int]]]:
-        """Gate the mount rotation (gate.judge_rotation) and return the calibration to write, in the
-        frame the firmware applies it, with the rotation change to write (if any)."""
-        from gcs_magcal.checks.gate import judge_rotation
-        from gcs_magcal.checks.rotation import mount_in_force, reexpress
-        from gcs_magcal.firmware.rotations import same_rotation
-
-        check = self.rotation_checks.get(index)
-        outcome.rotation = check
-        if check is None:
-            return calibration, {}
-        mount = mount_in_force(self.firmware, self.params, index)
-        if check.checked and mount.rotation is not None and not same_rotation(mount.rotation, check.in_force):
-            # replay --upload to a vehicle told another mount than the recording's: the fit's
-            # frame is not the one this vehicle applies
-            outcome.accepted = False
-            outcome.reasons.append(f"this vehicle's compass {index} has rotation {mount.rotation.describe()}, the "
-                                   f"recording's had {check.in_force.describe()}: the calibration is for another "
-                                   f"mounting")
-            return calibration, {}
-        verdict = judge_rotation(check, mount, force=self.config.force)
-        outcome.reasons += list(verdict.reasons)
-        outcome.warnings += list(verdict.warnings)
-        outcome.accepted = outcome.accepted and not verdict.reasons
-        if verdict.target is None:
-            return calibration, {}
-        outcome.rotation_target = verdict.target
-        if self.firmware.name == "ardupilot":  # OFS/DIA/ODI are in the body frame after ORIENT
-            calibration = reexpress(calibration, mount.frame_rotation, verdict.target.matrix)
-        outcome.rotation_calibration = calibration
-        return calibration, {index: (mount.param, verdict.target.value)}
 
     def retarget(self, params: Mapping[str, float], complete: bool = False) -> None:
         """In REVIEW: judge and plan the fits again for another vehicle's parameters (replay --upload);
@@ -1104,13 +805,3 @@ class CalibrationSession:
         ev.FirmwareVersionEvent: _on_firmware_version, ev.OnboardEvent: _on_onboard,
         ev.SampleBatch: _on_batch,
     }
-
-
-def _kept_note(result: Any) -> str:
-    """Heavy mode: which parameters the samples determined and which the current calibration keeps."""
-    kept = tuple(getattr(result, "kept_parameters", ()))
-    held = " with the field strength held at IGRF's" if getattr(result, "radius_held", False) else ""
-    if not kept:
-        return f"yaw-and-tilt: the samples determined every parameter (model {result.model}{held}); nothing kept"
-    return (f"yaw-and-tilt: the samples determined model {result.model}{held}; kept from the current "
-            f"calibration: {', '.join(kept)}")
