@@ -63,8 +63,7 @@ from fuzz_support import (  # noqa: E402
 RESULTS = HERE / "results" / "fuzz_replay.md"
 MEMORY_LIMIT_BYTES = 4 << 30  # per worker: a case that wants more is a crash (unbounded memory)
 #: the readers (a crash there is a reader's fix); a crash elsewhere is fixed where it is
-READER_MODULES = ("gcs_magcal/replay.py", "gcs_magcal/logs/tlog.py", "gcs_magcal/logs/dataflash.py",
-                  "gcs_magcal/logs/recording.py", "gcs_magcal/link/tlog.py")
+READER_MODULES = ("gcs_magcal/replay.py", "gcs_magcal/logs/", "gcs_magcal/link/tlog.py")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -122,3 +122,16 @@ def test_the_map_names_only_packages_that_exist():
     for unit, names in allowed.items():
         assert names <= set(allowed), f"{unit} names unknown packages {names - set(allowed)}"
     assert re.search(r"python -m gcs_magcal", (ROOT / "docs" / "development.md").read_text())
+
+
+def test_python_dash_m_is_the_command_line():
+    import subprocess
+    import sys
+
+    by_module = subprocess.run([sys.executable, "-m", "gcs_magcal", "--help"], capture_output=True, text=True,
+                               timeout=60, check=False)
+    from gcs_magcal.cli import build_parser
+
+    assert by_module.returncode == 0, by_module.stderr
+    assert by_module.stdout.split()[:2] == build_parser([]).format_help().split()[:2]
+    assert "replay" in by_module.stdout and "calibrate" in by_module.stdout
