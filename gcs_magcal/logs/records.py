@@ -491,7 +491,7 @@ class Frames:
 
     def __init__(self, window: RecordWindow) -> None:
         self.window = window
-        self._padded = window.frame_view() if len(window.starts) else None
+        self._padded = window.frame_view() if len(window.starts) else padded_windows(window.buf[:0])
         self._parser = mavlink2.MAVLink(None)
 
     def bulk(self, name: str, sysid: int | None, tail: int | None = None) -> tuple[dict[str, np.ndarray], int]:
