@@ -373,29 +373,34 @@ class CalibrationSession:
         # component is; a non-finite reading is never counted as saturated)
         finite_all = np.isfinite(raw_ut.sum(axis=1))
         saturated_all = (np.abs(streamed_ut) >= _SATURATION_UT).any(axis=1)
-        indices = [int(instance[0])] if len(instance) == 1 else np.flatnonzero(np.bincount(instance)).tolist()
-        for index in indices if len(instance) else []:
-            mine = instance == index
+        rows = np.arange(len(instance))
+        first = int(instance[0]) if len(instance) else 0
+        if len(instance) == 1 or (len(instance) and (instance == first).all()):
+            groups: list[tuple[int, Any]] = [(first, slice(None))]  # one compass (every live reading): no split
+        else:
+            groups = [(int(i), rows[instance == i]) for i in np.unique(instance).tolist()]
+        for index, sel in groups:
             track = self.tracks.get(index)
             if track is None:
-                self.rejected["not selected"] += int(mine.sum())
+                self.rejected["not selected"] += len(rows[sel])
                 continue
             track.silent = False  # it speaks after all (a late start)
-            known_m, finite, saturated = known[mine], finite_all[mine], saturated_all[mine]
+            known_m, finite, saturated = known[sel], finite_all[sel], saturated_all[sel]
             ok = known_m & finite & ~saturated
-            times = time_us[mine][ok]
+            times = time_us[sel][ok]
             previous = np.empty_like(times)
             if len(times):
                 previous[0] = times[0] - 1 if track.last_time_us is None else track.last_time_us
                 previous[1:] = times[:-1]
             duplicate = times == previous
-            for reason, count in (("calibration in force unknown", len(known_m) - int(known_m.sum())),
-                                  ("not finite", int((known_m & ~finite).sum())),
-                                  ("saturated", int((known_m & finite & saturated).sum())),
-                                  ("duplicate", int(duplicate.sum()))):
-                if count:
-                    track.rejected[reason] += count
-            taken = np.flatnonzero(mine)[ok][~duplicate]
+            if len(ok) - int(np.count_nonzero(ok)) or duplicate.any():
+                for reason, count in (("calibration in force unknown", len(known_m) - np.count_nonzero(known_m)),
+                                      ("not finite", np.count_nonzero(known_m & ~finite)),
+                                      ("saturated", np.count_nonzero(known_m & finite & saturated)),
+                                      ("duplicate", np.count_nonzero(duplicate))):
+                    if count:
+                        track.rejected[reason] += int(count)
+            taken = rows[sel][ok][~duplicate]
             if not len(taken):
                 continue
             accepted, stamps = raw_ut[taken], times[~duplicate]
