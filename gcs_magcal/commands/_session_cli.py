@@ -7,10 +7,12 @@ stderr); without it everything a pilot reads goes to stdout.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
-from collections.abc import Mapping
+import threading
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
@@ -112,6 +114,38 @@ def terminal_views(args: argparse.Namespace) -> list[Any]:
     from gcs_magcal.ui.terminal import TerminalView
 
     return [TerminalView(Console(file=human_stream(args)))]
+
+
+def _web_bind(text: str) -> Any:
+    from gcs_magcal.web.bind import parse_bind
+
+    return parse_bind(text)
+
+
+def add_web_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--web", nargs="?", const="127.0.0.1:8765", type=_web_bind, metavar="HOST:PORT",
+                        help="serve the coach as a live page for a phone (default 127.0.0.1:8765; a LAN address "
+                             "such as 0.0.0.0:8765 prints a link with a token and a QR code; docs/coach.md)")
+    parser.add_argument("--speak", action="store_true",
+                        help="say the instructions aloud on this computer (espeak-ng, where installed)")
+
+
+@contextlib.contextmanager
+def session_views(args: argparse.Namespace) -> Iterator[tuple[list[Any], threading.Event | None]]:
+    """The views that follow the whole session (``--web``'s page, ``--speak``), running for the
+    ``with`` block, and the event a page sets to stop collecting early."""
+    views: list[Any] = []
+    stop_request = threading.Event() if getattr(args, "web", None) is not None else None
+    with contextlib.ExitStack() as stack:
+        if getattr(args, "web", None) is not None:
+            from gcs_magcal.web.view import WebView
+
+            views.append(stack.enter_context(WebView(args.web, out=human_stream(args), stop_request=stop_request)))
+        if getattr(args, "speak", False):
+            from gcs_magcal.web.speaker import SpeakerView
+
+            views.append(stack.enter_context(SpeakerView(out=human_stream(args))))
+        yield views, stop_request
 
 
 def emit(args: argparse.Namespace, report: Mapping[str, Any], human: str | None = None) -> None:

@@ -23,10 +23,12 @@ from gcs_magcal.commands._session_cli import (
     add_heavy_arguments,
     add_output_arguments,
     add_signing_argument,
+    add_web_arguments,
     emit,
     export_paths,
     human_stream,
     session_config,
+    session_views,
     signing_key,
     terminal_views,
 )
@@ -42,6 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_gate_arguments(parser)
     parser.add_argument("--yes", action="store_true", help="upload without asking (unattended use)")
     add_output_arguments(parser)
+    add_web_arguments(parser)
     add_export_arguments(parser)
     parser.add_argument("--resume", metavar="TLOG", type=Path,
                         help="continue a session: re-read the samples of its tlog (and of every session it "
@@ -80,8 +83,10 @@ def run(args: argparse.Namespace) -> int:
                           rerun_save=Path(args.rerun_save) if args.rerun_save else None, backend=args.backend,
                           signing_key=key, export_param=export_param, export_qgc=export_qgc, onboard=args.onboard,
                           flight=args.flight)
-    runner = SessionRunner(options, out=human_stream(args), views=terminal_views(args))
-    result = runner.run()
+    with session_views(args) as (followers, stop_request):
+        runner = SessionRunner(options, out=human_stream(args), views=terminal_views(args),
+                               session_views=followers, stop_request=stop_request)
+        result = runner.run()
     closing = f"session saved in {result.folder}"
     if result.session.failure is not None:
         failure = result.session.failure

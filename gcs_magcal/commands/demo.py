@@ -25,10 +25,12 @@ from typing import Any
 from gcs_magcal.commands._session_cli import (
     add_export_arguments,
     add_output_arguments,
+    add_web_arguments,
     emit,
     export_paths,
     human_stream,
     positive_float,
+    session_views,
     terminal_views,
 )
 
@@ -37,6 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
                         help="firmware the simulated vehicle runs (default ardupilot, three compasses)")
     add_output_arguments(parser)
+    add_web_arguments(parser)
     add_export_arguments(parser)
     parser.add_argument("--speed", type=positive_float, default=4.0,
                         help="simulated time runs this many times faster than real time (default 4)")
@@ -141,9 +144,11 @@ def run(args: argparse.Namespace) -> int:
                               sessions_dir=args.sessions_dir, rerun=args.rerun,
                               rerun_save=Path(args.rerun_save) if args.rerun_save else None,
                               export_param=export_param, export_qgc=export_qgc)
-        runner = SessionRunner(options, out=out, views=terminal_views(args), advice_observers=[pilot],
-                               truth=lambda _session: truth_by_instance(sim.truth))
-        result = runner.run()
+        with session_views(args) as (followers, stop_request):
+            runner = SessionRunner(options, out=out, views=terminal_views(args), advice_observers=[pilot],
+                                   truth=lambda _session: truth_by_instance(sim.truth),
+                                   session_views=followers, stop_request=stop_request)
+            result = runner.run()
     emit(args, result.report, beside_truth(result.report))
     if args.json:
         print(beside_truth(result.report), file=out)

@@ -131,8 +131,13 @@ class SessionRunner:
                  advice_observers: list[Callable[[Any], None]] | None = None,
                  prompt: Callable[[str], bool | None] = ask_yes_no, stdin: IO[str] | None = None,
                  truth: Callable[[CalibrationSession], dict[int, dict[str, Any]]] | None = None,
-                 choose: Callable[[str, tuple[str, ...], str], str | None] = ask_choice) -> None:
+                 choose: Callable[[str, tuple[str, ...], str], str | None] = ask_choice,
+                 session_views: list[Any] | None = None, stop_request: threading.Event | None = None) -> None:
         self.options = options
+        # views that follow the whole session (the web page: fitting … verified), not only the
+        # collection; their owner starts and stops them. stop_request: set = stop collecting now.
+        self.session_views = list(session_views or [])
+        self.stop_request = stop_request
         self.choose = choose  # --onboard: which result to keep (onboard / ours / cancel)
         self.onboard: OnboardDriver | None = None
         self.out = out or sys.stderr
@@ -403,6 +408,8 @@ class SessionRunner:
                     session.handle(ev.StopCollect(why))  # flown what the fit needs, or landed
                 if self._enter_pressed():
                     session.handle(ev.StopCollect("the pilot pressed Enter"))
+                elif self.stop_request is not None and self.stop_request.is_set():
+                    session.handle(ev.StopCollect("stopped from the web page"))
         self._publish()
 
     def _judge_flight(self, session: CalibrationSession) -> None:
@@ -433,7 +440,7 @@ class SessionRunner:
     # -- observation -------------------------------------------------------------------------
     def status(self) -> Any:
         """The LiveStatus snapshot of the session right now."""
-        from gcs_magcal.ui.status import LiveStatus, compass_status
+        from gcs_magcal.ui.status import LiveStatus, compass_result, compass_status
 
         session = self.session
         assert session is not None
@@ -452,8 +459,10 @@ class SessionRunner:
         elapsed = 0.0 if start is None or now is None else max(0.0, (now - start) * 1e-6)  # vehicle time
         q = None if session.attitude_q is None else tuple(float(v) for v in session.attitude_q)
         advice = session.lead_advice() if flight_advice is None else flight_advice
+        verified = None if session.verify_result is None else bool(session.verify_result.ok)
         status = LiveStatus(state=session.state.value, compasses=tuple(compasses), advice=advice,
-                            attitude_q=q, elapsed_s=elapsed, autopilot=session.firmware.name, message=self._message)
+                            attitude_q=q, elapsed_s=elapsed, autopilot=session.firmware.name, message=self._message,
+                            results=tuple(compass_result(o) for o in session.outcomes), verified=verified)
         # --onboard: the coach and the maps follow the autopilot's own progress while it runs
         return status if self.onboard is None else self.onboard.overlay(status)
 
@@ -461,7 +470,7 @@ class SessionRunner:
         session = self.session
         assert session is not None
         status = self.status()
-        for view in self.views:
+        for view in (*self.views, *self.session_views):
             view.update(status)
         advice = status.advice
         if advice is not None and advice is not self._last_advice:
@@ -487,6 +496,10 @@ class SessionRunner:
         # a failure's reason is the "error:" line the command ends with: said there, once
         reason = "" if transition.new == State.FAILED.value else f" {transition.reason}"
         self.say(f"[{transition.old} → {transition.new}]{reason}")
+        if self.session_views:
+            status = self.status()
+            for view in self.session_views:
+                view.update(status)
 
     # -- review, upload, verify ----------------------------------------------------------------
     def _review(self) -> None:

@@ -6,6 +6,7 @@ Views draw only the latest snapshot, so a slow screen never holds up the sample 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -42,6 +43,16 @@ class CompassStatus:
 
 
 @dataclass(frozen=True)
+class CompassResult:
+    """One compass's verdict once the gate has judged it (the report's ``accepted`` / ``reasons``)."""
+
+    instance: int
+    accepted: bool
+    reasons: tuple[str, ...] = ()
+    heading_error_deg: float | None = None
+
+
+@dataclass(frozen=True)
 class LiveStatus:
     """The whole screen: session state, every compass, the advice to show, the attitude."""
 
@@ -52,6 +63,15 @@ class LiveStatus:
     elapsed_s: float = 0.0
     autopilot: str = ""
     message: str = ""
+    results: tuple[CompassResult, ...] = ()  # per compass, once fitted and gated
+    verified: bool | None = None  # after the write: whether the corrected field verified
+
+    @property
+    def instruction(self) -> str:
+        """The one instruction a screen shows: the coach's, else the status line or the state."""
+        if self.advice is not None:
+            return self.advice.instruction
+        return self.message or self.state.upper()
 
 
 def compass_status(
@@ -90,3 +110,12 @@ def compass_status(
         target_direction=target,
         silent=bool(silent),
     )
+
+
+def compass_result(outcome: Any) -> CompassResult:
+    """A :class:`CompassResult` from the session's outcome of one compass (report.CompassOutcome)."""
+    fit = outcome.fit
+    heading = None if fit is None else getattr(fit, "heading_error_deg", None)
+    return CompassResult(instance=int(outcome.instance), accepted=bool(outcome.accepted),
+                         reasons=tuple(str(r) for r in outcome.reasons),
+                         heading_error_deg=None if heading is None or not np.isfinite(heading) else float(heading))

@@ -142,12 +142,12 @@ def _compass_lines(c: CompassStatus, width: int, rows: int) -> list[Text]:
 
 
 def _banner(status: LiveStatus, width: int) -> RenderableType:
-    adv = status.advice
+    adv = status.advice  # the words are LiveStatus.instruction: the web page shows the same
     if adv is None:
-        text = Text(status.message or status.state.upper(), style="bold", justify="center")
+        text = Text(status.instruction, style="bold", justify="center")
         return Panel(text, style="bold white on blue", width=width)
     style = "bold black on green" if adv.done else "bold white on blue"
-    text = Text(adv.instruction.upper() if adv.done else adv.instruction, justify="center", style="bold")
+    text = Text(status.instruction.upper() if adv.done else status.instruction, justify="center", style="bold")
     return Panel(text, style=style, width=width)
 
 

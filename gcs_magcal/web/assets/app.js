@@ -1,0 +1,245 @@
+// gcs-magcal coach page: follows the session over a WebSocket, draws it, speaks it.
+// No library, no network but the ground station that served this page.
+(function () {
+  "use strict";
+  var query = location.search.indexOf("token=") >= 0 ? location.search : "";
+  var $ = function (id) { return document.getElementById(id); };
+  var cells = null;          // the 320 display cells' unit vectors (body frame)
+  var discMaps = {};         // canvas size + sign -> per-pixel cell index
+  var lastDoc = null;
+  var lastSpoken = 0;        // the newest utterance id said (or skipped)
+  var muted = true;          // sound starts off: browsers speak only after a tap
+  var backoff = 500;
+  var socket = null;
+
+  // ---------------------------------------------------------------- speech
+  function speak(text) {
+    if (!("speechSynthesis" in window)) return;
+    window.speechSynthesis.cancel();          // the newest words matter more
+    var u = new SpeechSynthesisUtterance(text);
+    u.rate = 1.0;
+    u.lang = "en";
+    window.speechSynthesis.speak(u);
+  }
+  $("sound").addEventListener("click", function () {
+    muted = !muted;
+    $("sound").setAttribute("aria-pressed", muted ? "false" : "true");
+    $("sound").textContent = muted ? "🔇 tap for sound" : "🔊 sound on";
+    if (muted) { if ("speechSynthesis" in window) window.speechSynthesis.cancel(); }
+    else if (lastDoc) speak(lastDoc.speech ? lastDoc.speech.text : lastDoc.instruction);
+  });
+  if (!("speechSynthesis" in window)) $("sound").textContent = "no speech here";
+
+  function maybeSpeak(doc) {
+    var s = doc.speech;
+    if (!s || s.id <= lastSpoken) return;
+    lastSpoken = s.id;
+    if (!muted && s.age_s < 6) speak(s.text);  // a page that catches up does not say old news
+  }
+
+  // ---------------------------------------------------------------- coverage discs
+  // Seen from above the vehicle, as on the terminal: up = nose (+x), right = right side (+y);
+  // "belly" holds the field directions with body z > 0, "top" those with z < 0.
+  function discMap(size, sign) {
+    var key = size + ":" + sign;
+    if (discMaps[key]) return discMaps[key];
+    var map = new Int16Array(size * size);
+    for (var r = 0; r < size; r++) {
+      var x = 1 - 2 * (r + 0.5) / size;
+      for (var c = 0; c < size; c++) {
+        var y = 2 * (c + 0.5) / size - 1, rr = x * x + y * y;
+        if (rr > 1) { map[r * size + c] = -1; continue; }
+        var z = sign * Math.sqrt(1 - rr), best = -2, bi = 0;
+        for (var i = 0; i < cells.length; i++) {
+          var d = cells[i][0] * x + cells[i][1] * y + cells[i][2] * z;
+          if (d > best) { best = d; bi = i; }
+        }
+        map[r * size + c] = bi;
+      }
+    }
+    return (discMaps[key] = map);
+  }
+  var LIT = [10, 125, 34], SECTION = [150, 215, 160], EMPTY = [215, 215, 215];
+  function drawDisc(canvas, c, sign) {
+    if (!cells) return;
+    var size = canvas.width, ctx = canvas.getContext("2d"), map = discMap(size, sign);
+    var img = ctx.createImageData(size, size), px = img.data;
+    for (var p = 0; p < map.length; p++) {
+      var cell = map[p];
+      if (cell < 0) continue;
+      var col = c.display_mask.charAt(cell) === "1" ? LIT : c.mask.charAt(cell >> 2) === "1" ? SECTION : EMPTY;
+      px[4 * p] = col[0]; px[4 * p + 1] = col[1]; px[4 * p + 2] = col[2]; px[4 * p + 3] = 255;
+    }
+    ctx.putImageData(img, 0, 0);
+    ctx.lineWidth = 2; ctx.strokeStyle = "#000";
+    ctx.beginPath(); ctx.arc(size / 2, size / 2, size / 2 - 1, 0, 2 * Math.PI); ctx.stroke();
+    var t = c.target_direction;
+    if (t && (t[2] >= 0 ? 1 : -1) === sign) {       // where the coach is sending the pilot
+      var tx = (t[1] + 1) / 2 * size, ty = (1 - t[0]) / 2 * size, s = size * 0.09;
+      ctx.beginPath(); ctx.moveTo(tx, ty - s); ctx.lineTo(tx + s, ty); ctx.lineTo(tx, ty + s); ctx.lineTo(tx - s, ty);
+      ctx.closePath(); ctx.fillStyle = "#ffd400"; ctx.fill(); ctx.lineWidth = 3; ctx.stroke();
+    }
+  }
+
+  // ---------------------------------------------------------------- pictogram of the turn
+  function qmul(a, b) {
+    return [a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3], a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+            a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1], a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]];
+  }
+  function yawOf(q) { return Math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] * q[2] + q[3] * q[3])); }
+  function rotate(q, v) {  // body -> NED
+    var p = qmul(qmul(q, [0, v[0], v[1], v[2]]), [q[0], -q[1], -q[2], -q[3]]);
+    return [p[1], p[2], p[3]];
+  }
+  function levelled(q, yaw) {  // the attitude with the heading taken out (the pilot's own view)
+    return qmul([Math.cos(-yaw / 2), 0, 0, Math.sin(-yaw / 2)], q);
+  }
+  var EL = 0.45;  // the camera looks from behind the vehicle and above, forward and down
+  function project(w, cx, cy, s) {
+    return [cx + s * w[1], cy + s * (w[2] * Math.cos(EL) - w[0] * Math.sin(EL))];
+  }
+  function drawVehicle(ctx, q, cx, cy, s, faint) {
+    var plate = [[0.55, 0], [0, 0.4], [-0.45, 0.4], [-0.45, -0.4], [0, -0.4]].map(function (p) {
+      return project(rotate(q, [p[0], p[1], 0]), cx, cy, s); });
+    var normal = rotate(q, [0, 0, -1]);  // the top's outward normal, NED
+    var towardCamera = -(normal[0] * Math.cos(EL) + normal[2] * Math.sin(EL));
+    ctx.beginPath();
+    plate.forEach(function (p, i) { if (i) ctx.lineTo(p[0], p[1]); else ctx.moveTo(p[0], p[1]); });
+    ctx.closePath();
+    ctx.fillStyle = faint ? "rgba(0,0,0,0.08)" : towardCamera >= 0 ? "#1f5fd1" : "#e07000";
+    ctx.fill();
+    ctx.lineWidth = faint ? 2 : 4; ctx.strokeStyle = faint ? "rgba(0,0,0,0.35)" : "#000"; ctx.stroke();
+    if (faint) return;
+    var nose = project(rotate(q, [0.95, 0, 0]), cx, cy, s), c0 = project(rotate(q, [0, 0, 0]), cx, cy, s);
+    ctx.beginPath(); ctx.moveTo(c0[0], c0[1]); ctx.lineTo(nose[0], nose[1]); ctx.lineWidth = 6; ctx.stroke();
+    ctx.beginPath(); ctx.arc(nose[0], nose[1], 7, 0, 2 * Math.PI); ctx.fillStyle = "#000"; ctx.fill();
+  }
+  function drawYaw(ctx, cx, cy, r, d) {  // a curved arrow for the change of heading
+    var dir = d > 0 ? 1 : -1, a0 = -Math.PI / 2, a1 = a0 + dir * Math.min(Math.abs(d), 2.6);
+    ctx.beginPath(); ctx.ellipse(cx, cy, r, r * 0.35, 0, dir > 0 ? a0 : a1, dir > 0 ? a1 : a0);
+    ctx.lineWidth = 6; ctx.strokeStyle = "#000"; ctx.stroke();
+    var hx = cx + r * Math.cos(a1), hy = cy + r * 0.35 * Math.sin(a1);
+    ctx.beginPath(); ctx.moveTo(hx, hy - 11); ctx.lineTo(hx + dir * 16, hy); ctx.lineTo(hx, hy + 11); ctx.closePath();
+    ctx.fillStyle = "#000"; ctx.fill();
+  }
+  function drawSymbol(ctx, w, h, kind) {
+    ctx.lineWidth = 12; ctx.strokeStyle = kind === "refused" ? "#c00" : kind === "verified" ? "#0a7d22" : "#000";
+    ctx.lineCap = "round"; ctx.beginPath();
+    var cx = w / 2, cy = h / 2;
+    if (kind === "verified") { ctx.moveTo(cx - 60, cy); ctx.lineTo(cx - 15, cy + 45); ctx.lineTo(cx + 70, cy - 55); }
+    else if (kind === "refused") { ctx.moveTo(cx - 50, cy - 50); ctx.lineTo(cx + 50, cy + 50);
+                                   ctx.moveTo(cx + 50, cy - 50); ctx.lineTo(cx - 50, cy + 50); }
+    else if (kind === "hold") { ctx.moveTo(cx - 25, cy - 50); ctx.lineTo(cx - 25, cy + 50);
+                                ctx.moveTo(cx + 25, cy - 50); ctx.lineTo(cx + 25, cy + 50); }
+    else { ctx.arc(cx, cy, 60, 0.3, 2 * Math.PI - 0.3); }  // turn / fly around
+    ctx.stroke();
+    if (kind === "turn") { ctx.beginPath(); ctx.moveTo(cx + 57, cy - 35); ctx.lineTo(cx + 57, cy - 5);
+                           ctx.lineTo(cx + 30, cy - 20); ctx.closePath(); ctx.fillStyle = "#000"; ctx.fill(); }
+    ctx.lineCap = "butt";
+  }
+  function drawPictogram(doc) {
+    var canvas = $("pictogram"), ctx = canvas.getContext("2d"), w = canvas.width, h = canvas.height;
+    ctx.clearRect(0, 0, w, h);
+    var adv = doc.advice, state = doc.state;
+    if (state === "verified" || state === "refused") return drawSymbol(ctx, w, h, state);
+    if (state !== "collecting" || !adv) return drawSymbol(ctx, w, h, state === "connecting" ? "turn" : "hold");
+    if (adv.done) return drawSymbol(ctx, w, h, "hold");
+    if (!adv.target_q) return drawSymbol(ctx, w, h, "turn");
+    var target = adv.target_q, now = doc.attitude_q, yaw = now ? yawOf(now) : yawOf(target);
+    if (now) drawVehicle(ctx, levelled(now, yaw), w / 2, h / 2 + 10, 120, true);
+    drawVehicle(ctx, levelled(target, yaw), w / 2, h / 2 + 10, 120, false);
+    if (now) {
+      var d = yawOf(target) - yaw;
+      d = Math.atan2(Math.sin(d), Math.cos(d));
+      if (Math.abs(d) > Math.PI / 6 && /yaw/.test(adv.instruction)) drawYaw(ctx, w / 2, h / 2 + 10, 150, d);
+    }
+  }
+
+  // ---------------------------------------------------------------- the page
+  function fmt(v, digits, unit) { return v === null || v === undefined ? "–" : v.toFixed(digits) + unit; }
+  function compassCard(c) {
+    var id = "compass-" + c.instance, card = $(id);
+    if (!card) {
+      card = document.createElement("div");
+      card.className = "compass"; card.id = id;
+      card.innerHTML = '<h2><span class="label"></span></h2><div class="discs">' +
+        '<div class="disc"><canvas width="96" height="96" class="belly"></canvas>belly</div>' +
+        '<div class="disc"><canvas width="96" height="96" class="top"></canvas>top</div></div>' +
+        '<div class="figures"></div><div class="verdict"></div>';
+      $("compasses").appendChild(card);
+    }
+    return card;
+  }
+  function render(doc) {
+    lastDoc = doc;
+    document.body.className = "state-" + doc.state;
+    $("state").textContent = doc.state;
+    $("instruction").textContent = doc.instruction;
+    var m = Math.floor((doc.elapsed_s || 0) / 60), s = Math.floor((doc.elapsed_s || 0) % 60);
+    $("clock").textContent = (m < 10 ? "0" : "") + m + ":" + (s < 10 ? "0" : "") + s;
+    var live = doc.compasses.filter(function (c) { return !c.silent; });
+    var progress = live.length ? live.reduce(function (a, c) { return a + c.progress; }, 0) / live.length : 0;
+    if (doc.state !== "collecting" && doc.state !== "connecting") progress = 1;
+    $("progress-bar").style.width = Math.round(progress * 100) + "%";
+    $("progress").setAttribute("aria-valuenow", Math.round(progress * 100));
+    $("now").textContent = doc.attitude && doc.state === "collecting" ? "now: " + doc.attitude : doc.message || "";
+    var warnings = (doc.advice && doc.state === "collecting") ? doc.advice.warnings : [];
+    var ul = $("warnings"); ul.innerHTML = "";
+    warnings.forEach(function (w) { var li = document.createElement("li"); li.textContent = "⚠ " + w; ul.appendChild(li); });
+    drawPictogram(doc);
+    var results = {};
+    doc.results.forEach(function (r) { results[r.instance] = r; });
+    doc.compasses.forEach(function (c) {
+      var card = compassCard(c);
+      card.classList.toggle("done", !!c.done);
+      card.querySelector(".label").textContent = c.label;
+      drawDisc(card.querySelector("canvas.belly"), c, 1);
+      drawDisc(card.querySelector("canvas.top"), c, -1);
+      card.querySelector(".figures").textContent = c.silent ? "sends no readings: left out" :
+        Math.round(c.progress * 100) + "%  " + c.sections_lit + "/80  hdg ±" + fmt(c.heading_error_deg, 2, "°");
+      var r = results[c.instance], v = card.querySelector(".verdict");
+      v.className = "verdict" + (r ? (r.accepted ? " accepted" : " refused") : "");
+      v.textContent = r ? (r.accepted ? "accepted" : "refused: " + r.reasons.join("; ")) : "";
+    });
+    var box = $("result"), done = ["verified", "refused", "done", "review", "writing", "verifying"];
+    box.hidden = done.indexOf(doc.state) < 0;
+    var n = doc.results.filter(function (r) { return r.accepted; }).length;
+    var summary = {verified: "verified: the calibration is written and good",
+                   refused: "refused: nothing more is written", done: "done: nothing was written",
+                   review: "answer at the ground station: write or not", writing: "writing the parameters…",
+                   verifying: "verifying: hold still"}[doc.state] || "";
+    box.innerHTML = "";
+    box.appendChild(document.createTextNode(summary));
+    var why = document.createElement("span"); why.className = "why";
+    why.textContent = doc.results.length ? n + " of " + doc.results.length + " compasses accepted" +
+      (doc.state === "refused" && doc.message ? " · " + doc.message : "") : doc.message || "";
+    box.appendChild(why);
+    $("stop").hidden = doc.state !== "collecting";
+    maybeSpeak(doc);
+    document.dispatchEvent(new CustomEvent("gcs-status", {detail: doc}));  // for tools: what was drawn
+  }
+
+  // ---------------------------------------------------------------- the connection
+  function linkState(ok) { $("link").className = ok ? "" : "lost"; document.body.classList.toggle("lost", !ok); }
+  function connect() {
+    var url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws" + query;
+    socket = new WebSocket(url);
+    socket.onopen = function () { backoff = 500; linkState(true); };
+    socket.onmessage = function (e) { render(JSON.parse(e.data)); };
+    socket.onclose = function () {            // reconnect; the first message then is the newest state
+      linkState(false);
+      setTimeout(connect, backoff);
+      backoff = Math.min(5000, backoff * 2);
+    };
+  }
+  $("stop").addEventListener("click", function () {
+    if (socket && socket.readyState === 1) socket.send(JSON.stringify({type: "stop"}));
+    $("stop").textContent = "stopping…";
+  });
+  fetch("/cells" + query).then(function (r) { return r.json(); }).then(function (c) {
+    cells = c;
+    if (lastDoc) render(lastDoc);
+  });
+  fetch("/status" + query).then(function (r) { return r.json(); }).then(function (d) { if (!lastDoc) render(d); });
+  connect();
+})();
