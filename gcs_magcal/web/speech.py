@@ -53,7 +53,7 @@ def spoken_phrase(text: str) -> str:
     words = re.sub(r"\s*;\s*", ". ", words)
     words = re.sub(r"\s*:\s*", ". ", words)
     words = re.sub(r"\s+", " ", words).strip(" .,")
-    return words[:1].upper() + words[1:]
+    return ". ".join(part[:1].upper() + part[1:] for part in words.split(". "))
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@
   $("sound").addEventListener("click", function () {
     muted = !muted;
     $("sound").setAttribute("aria-pressed", muted ? "false" : "true");
-    $("sound").textContent = muted ? "🔇 tap for sound" : "🔊 sound on";
+    $("sound").textContent = muted ? "sound off: tap" : "sound on";
     if (muted) { if ("speechSynthesis" in window) window.speechSynthesis.cancel(); }
     else if (lastDoc) speak(lastDoc.speech ? lastDoc.speech.text : lastDoc.instruction);
   });
@@ -86,15 +86,19 @@
     return [a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3], a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
             a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1], a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]];
   }
-  function yawOf(q) { return Math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] * q[2] + q[3] * q[3])); }
-  function rotate(q, v) {  // body -> NED
+    function rotate(q, v) {  // body -> NED
     var p = qmul(qmul(q, [0, v[0], v[1], v[2]]), [q[0], -q[1], -q[2], -q[3]]);
     return [p[1], p[2], p[3]];
   }
-  function levelled(q, yaw) {  // the attitude with the heading taken out (the pilot's own view)
-    return qmul([Math.cos(-yaw / 2), 0, 0, Math.sin(-yaw / 2)], q);
+  function levelled(q) {
+    // the attitude with the heading taken out, from where gravity falls in the body (as the
+    // instruction's words are): g = Rᵀ·down = [−sin θ, sin φ cos θ, cos φ cos θ] at zero yaw
+    var g = rotate([q[0], -q[1], -q[2], -q[3]], [0, 0, 1]);
+    var pitch = Math.asin(Math.max(-1, Math.min(1, -g[0]))), roll = Math.atan2(g[1], g[2]);
+    var qr = [Math.cos(roll / 2), Math.sin(roll / 2), 0, 0], qp = [Math.cos(pitch / 2), 0, Math.sin(pitch / 2), 0];
+    return qmul(qp, qr);
   }
-  var EL = 0.45;  // the camera looks from behind the vehicle and above, forward and down
+  var EL = 0.35;  // the camera looks from behind the vehicle and above, forward and down
   function project(w, cx, cy, s) {
     return [cx + s * w[1], cy + s * (w[2] * Math.cos(EL) - w[0] * Math.sin(EL))];
   }
@@ -113,6 +117,9 @@
     var nose = project(rotate(q, [0.95, 0, 0]), cx, cy, s), c0 = project(rotate(q, [0, 0, 0]), cx, cy, s);
     ctx.beginPath(); ctx.moveTo(c0[0], c0[1]); ctx.lineTo(nose[0], nose[1]); ctx.lineWidth = 6; ctx.stroke();
     ctx.beginPath(); ctx.arc(nose[0], nose[1], 7, 0, 2 * Math.PI); ctx.fillStyle = "#000"; ctx.fill();
+    ctx.font = "bold 22px sans-serif"; ctx.textAlign = "center"; ctx.textBaseline = "middle";
+    var lx = nose[0] + (nose[0] - c0[0]) * 0.35, ly = nose[1] + (nose[1] - c0[1]) * 0.35;
+    ctx.lineWidth = 5; ctx.strokeStyle = "#fff"; ctx.strokeText("nose", lx, ly); ctx.fillText("nose", lx, ly);
   }
   function drawYaw(ctx, cx, cy, r, d) {  // a curved arrow for the change of heading
     var dir = d > 0 ? 1 : -1, a0 = -Math.PI / 2, a1 = a0 + dir * Math.min(Math.abs(d), 2.6);
@@ -145,14 +152,11 @@
     if (state !== "collecting" || !adv) return drawSymbol(ctx, w, h, state === "connecting" ? "turn" : "hold");
     if (adv.done) return drawSymbol(ctx, w, h, "hold");
     if (!adv.target_q) return drawSymbol(ctx, w, h, "turn");
-    var target = adv.target_q, now = doc.attitude_q, yaw = now ? yawOf(now) : yawOf(target);
-    if (now) drawVehicle(ctx, levelled(now, yaw), w / 2, h / 2 + 10, 120, true);
-    drawVehicle(ctx, levelled(target, yaw), w / 2, h / 2 + 10, 120, false);
-    if (now) {
-      var d = yawOf(target) - yaw;
-      d = Math.atan2(Math.sin(d), Math.cos(d));
-      if (Math.abs(d) > Math.PI / 6 && /yaw/.test(adv.instruction)) drawYaw(ctx, w / 2, h / 2 + 10, 150, d);
-    }
+    var now = doc.attitude_q, cx = w / 2, cy = h / 2 + 5;
+    if (now) drawVehicle(ctx, levelled(now), cx, cy, 105, true);
+    drawVehicle(ctx, levelled(adv.target_q), cx, cy, 105, false);
+    var yaw = /yaw (left|right) (\d+)/.exec(adv.instruction);  // the turn the words ask for
+    if (yaw) drawYaw(ctx, cx, cy, 150, (yaw[1] === "right" ? 1 : -1) * Number(yaw[2]) * Math.PI / 180);
   }
 
   // ---------------------------------------------------------------- the page
@@ -196,7 +200,7 @@
       drawDisc(card.querySelector("canvas.belly"), c, 1);
       drawDisc(card.querySelector("canvas.top"), c, -1);
       card.querySelector(".figures").textContent = c.silent ? "sends no readings: left out" :
-        Math.round(c.progress * 100) + "%  " + c.sections_lit + "/80  hdg ±" + fmt(c.heading_error_deg, 2, "°");
+        Math.round(c.progress * 100) + "% · " + c.sections_lit + "/80\nheading ±" + fmt(c.heading_error_deg, 2, "°");
       var r = results[c.instance], v = card.querySelector(".verdict");
       v.className = "verdict" + (r ? (r.accepted ? " accepted" : " refused") : "");
       v.textContent = r ? (r.accepted ? "accepted" : "refused: " + r.reasons.join("; ")) : "";
