@@ -107,12 +107,15 @@ class DemoWeb:
     def instructions(self) -> list[tuple[float, str]]:
         """The instructions the terminal printed (plain mode: ``  → …``, wrapped lines rejoined)."""
         out: list[tuple[float, str]] = []
-        for t, line in self.lines:
+        following = False  # the line before was (part of) an instruction
+        for t, line in list(self.lines):
             if line.startswith("  → "):
                 out.append((t, line[4:]))
-            elif line.startswith("    ") and out and self.lines[self.lines.index((t, line)) - 1][1].startswith(
-                    ("  → ", "    ")) and not line.strip().startswith(("→", "warning")):
+                following = True
+            elif following and line.startswith("    ") and not line.startswith("     "):
                 out[-1] = (out[-1][0], out[-1][1] + " " + line.strip())
+            else:
+                following = False
         return out
 
     def finish(self, timeout_s: float = 240.0) -> int:
