@@ -32,11 +32,11 @@ COMMANDS: dict[str, Command] = {
     "demo": Command("gcs_magcal.commands.demo", "a whole simulated session", (
         ("gcs-magcal demo", "ArduPilot, three compasses, unattended"),
         ("gcs-magcal demo --autopilot px4 --seed 3", "PX4, another vehicle"),
-        ("gcs-magcal demo --heavy", "a vehicle that cannot be turned over"))),
+        ("gcs-magcal demo --web --speak", "the coach on a page (127.0.0.1:8765), spoken"))),
     "calibrate": Command("gcs_magcal.commands.calibrate", "calibrate a vehicle", (
         ("gcs-magcal calibrate /dev/ttyACM0", "USB cable"),
         ("gcs-magcal calibrate /dev/ttyUSB0 --baud 57600", "telemetry radio"),
-        ("gcs-magcal calibrate udpin:0.0.0.0:14550 --heavy", "UDP; yaw and tilt only"))),
+        ("gcs-magcal calibrate udpin:0.0.0.0:14550 --web 0.0.0.0:8765", "UDP; the coach on a phone (QR code)"))),
     "replay": Command("gcs_magcal.commands.replay", "calibrate from a log file", (
         ("gcs-magcal replay flight.tlog", "judge a recorded session"),
         ("gcs-magcal replay 00000042.BIN --export-param cal.param", "a DataFlash log, to a file"),
