@@ -63,10 +63,15 @@ def phone_browser(scale: float = 1.0, allow_host: str = "127.0.0.1") -> Any:
         opts.add_argument(arg)
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     driver = webdriver.Chrome(options=opts, service=Service(shutil.which("chromedriver") or "chromedriver"))
+    as_phone(driver, scale)
+    return driver
+
+
+def as_phone(driver: Any, scale: float = 1.0) -> None:
+    """The current window as a 390×844 phone, recording what its page draws (per window)."""
     driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride",
                            {"width": PHONE[0], "height": PHONE[1], "deviceScaleFactor": scale, "mobile": True})
     driver.execute_cdp_cmd("Page.addScriptToEvaluateOnNewDocument", {"source": RECORDER})
-    return driver
 
 
 class DemoWeb:
