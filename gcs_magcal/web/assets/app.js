@@ -19,6 +19,9 @@
     var u = new SpeechSynthesisUtterance(text);
     u.rate = 1.0;
     u.lang = "en";
+    // a voice of the phone itself: some browsers' default voices are online services
+    var voices = window.speechSynthesis.getVoices().filter(function (v) { return v.localService && /^en/i.test(v.lang); });
+    if (voices.length) u.voice = voices[0];
     window.speechSynthesis.speak(u);
   }
   $("sound").addEventListener("click", function () {
@@ -98,27 +101,49 @@
     var qr = [Math.cos(roll / 2), Math.sin(roll / 2), 0, 0], qp = [Math.cos(pitch / 2), 0, Math.sin(pitch / 2), 0];
     return qmul(qp, qr);
   }
-  var EL = 0.35;  // the camera looks from behind the vehicle and above, forward and down
-  function project(w, cx, cy, s) {
-    return [cx + s * w[1], cy + s * (w[2] * Math.cos(EL) - w[0] * Math.sin(EL))];
+  // The camera looks at the vehicle from behind, a little to its right and above (NED axes);
+  // nearly straight behind and well above, so a vehicle upside down shows its belly
+  var AZ = 0.2, EL = 0.8;
+  var VIEW = [Math.cos(EL) * Math.cos(AZ), -Math.cos(EL) * Math.sin(AZ), Math.sin(EL)];  // toward the vehicle
+  var RIGHT = (function () { var r = [-VIEW[1], VIEW[0], 0], n = Math.hypot(r[0], r[1]); return [r[0] / n, r[1] / n, 0]; })();
+  var DOWN = [VIEW[1] * RIGHT[2] - VIEW[2] * RIGHT[1], VIEW[2] * RIGHT[0] - VIEW[0] * RIGHT[2],
+              VIEW[0] * RIGHT[1] - VIEW[1] * RIGHT[0]];
+  function dot(a, b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+  function project(w, cx, cy, s) { return [cx + s * dot(w, RIGHT), cy + s * dot(w, DOWN)]; }
+  // a flat box: top blue, belly orange, right side green, left red; the nose (+x) has an arrow and a mast
+  var L = 0.55, W = 0.38, T = 0.12;
+  var FACES = [  // [outward normal (body), corners (body), colour]
+    [[0, 0, -1], [[L, W, -T], [L, -W, -T], [-L, -W, -T], [-L, W, -T]], "#1f5fd1"],
+    [[0, 0, 1], [[L, W, T], [-L, W, T], [-L, -W, T], [L, -W, T]], "#e07000"],
+    [[1, 0, 0], [[L, W, T], [L, -W, T], [L, -W, -T], [L, W, -T]], "#999"],
+    [[-1, 0, 0], [[-L, W, T], [-L, W, -T], [-L, -W, -T], [-L, -W, T]], "#bbb"],
+    [[0, 1, 0], [[L, W, T], [L, W, -T], [-L, W, -T], [-L, W, T]], "#18a018"],   // right: green, as a
+    [[0, -1, 0], [[L, -W, T], [-L, -W, T], [-L, -W, -T], [L, -W, -T]], "#d82020"]];  // left: red, nav light
+  function path(ctx, points) {
+    ctx.beginPath();
+    points.forEach(function (p, i) { if (i) ctx.lineTo(p[0], p[1]); else ctx.moveTo(p[0], p[1]); });
+    ctx.closePath();
   }
   function drawVehicle(ctx, q, cx, cy, s, faint) {
-    var plate = [[0.55, 0], [0, 0.4], [-0.45, 0.4], [-0.45, -0.4], [0, -0.4]].map(function (p) {
-      return project(rotate(q, [p[0], p[1], 0]), cx, cy, s); });
-    var normal = rotate(q, [0, 0, -1]);  // the top's outward normal, NED
-    var towardCamera = -(normal[0] * Math.cos(EL) + normal[2] * Math.sin(EL));
-    ctx.beginPath();
-    plate.forEach(function (p, i) { if (i) ctx.lineTo(p[0], p[1]); else ctx.moveTo(p[0], p[1]); });
-    ctx.closePath();
-    ctx.fillStyle = faint ? "rgba(0,0,0,0.08)" : towardCamera >= 0 ? "#1f5fd1" : "#e07000";
-    ctx.fill();
-    ctx.lineWidth = faint ? 2 : 4; ctx.strokeStyle = faint ? "rgba(0,0,0,0.35)" : "#000"; ctx.stroke();
+    var at = function (v) { return project(rotate(q, v), cx, cy, s); };
+    FACES.forEach(function (f, i) {
+      var seen = dot(rotate(q, f[0]), VIEW) < 0;
+      if (!seen && !faint) return;
+      path(ctx, f[1].map(at));
+      if (faint) { ctx.lineWidth = 2; ctx.strokeStyle = "rgba(0,0,0,0.25)"; ctx.stroke(); return; }
+      ctx.fillStyle = f[2]; ctx.fill(); ctx.lineWidth = 3; ctx.strokeStyle = "#000"; ctx.stroke();
+      if (i < 2) {  // the nose arrow on the top and on the belly
+        var z = i === 0 ? -T : T;
+        path(ctx, [[L * 0.9, 0, z], [L * 0.1, W * 0.6, z], [L * 0.25, 0, z], [L * 0.1, -W * 0.6, z]].map(at));
+        ctx.fillStyle = "#fff"; ctx.fill();
+      }
+    });
     if (faint) return;
-    var nose = project(rotate(q, [0.95, 0, 0]), cx, cy, s), c0 = project(rotate(q, [0, 0, 0]), cx, cy, s);
-    ctx.beginPath(); ctx.moveTo(c0[0], c0[1]); ctx.lineTo(nose[0], nose[1]); ctx.lineWidth = 6; ctx.stroke();
-    ctx.beginPath(); ctx.arc(nose[0], nose[1], 7, 0, 2 * Math.PI); ctx.fillStyle = "#000"; ctx.fill();
+    var c0 = at([L, 0, 0]), nose = at([L + 0.35, 0, 0]);
+    ctx.beginPath(); ctx.moveTo(c0[0], c0[1]); ctx.lineTo(nose[0], nose[1]); ctx.lineWidth = 5; ctx.stroke();
+    ctx.beginPath(); ctx.arc(nose[0], nose[1], 6, 0, 2 * Math.PI); ctx.fillStyle = "#000"; ctx.fill();
     ctx.font = "bold 22px sans-serif"; ctx.textAlign = "center"; ctx.textBaseline = "middle";
-    var lx = nose[0] + (nose[0] - c0[0]) * 0.35, ly = nose[1] + (nose[1] - c0[1]) * 0.35;
+    var lx = nose[0] + (nose[0] - c0[0]) * 0.9, ly = nose[1] + (nose[1] - c0[1]) * 0.9;
     ctx.lineWidth = 5; ctx.strokeStyle = "#fff"; ctx.strokeText("nose", lx, ly); ctx.fillText("nose", lx, ly);
   }
   function drawYaw(ctx, cx, cy, r, d) {  // a curved arrow for the change of heading
@@ -153,8 +178,8 @@
     if (adv.done) return drawSymbol(ctx, w, h, "hold");
     if (!adv.target_q) return drawSymbol(ctx, w, h, "turn");
     var now = doc.attitude_q, cx = w / 2, cy = h / 2 + 5;
-    if (now) drawVehicle(ctx, levelled(now), cx, cy, 105, true);
-    drawVehicle(ctx, levelled(adv.target_q), cx, cy, 105, false);
+    if (now) drawVehicle(ctx, levelled(now), cx, cy, 130, true);
+    drawVehicle(ctx, levelled(adv.target_q), cx, cy, 130, false);
     var yaw = /yaw (left|right) (\d+)/.exec(adv.instruction);  // the turn the words ask for
     if (yaw) drawYaw(ctx, cx, cy, 150, (yaw[1] === "right" ? 1 : -1) * Number(yaw[2]) * Math.PI / 180);
   }
