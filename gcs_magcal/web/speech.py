@@ -11,7 +11,8 @@ never disagree with the screen or with each other.
 Pacing (:class:`Announcer`): a new instruction is said once it has stood for
 :data:`STEADY_S` (the coach may flip between two near targets), and nothing is said sooner than
 :data:`MIN_GAP_S` after the last utterance; milestones wait their turn the same way, and a
-state change (fitting, verified, refused) is said as soon as the gap allows. Pure: statuses
+state change (fitting, writing) is said as soon as the gap allows — the end of the session
+(verified, refused) at once, since nothing comes after it. Pure: statuses
 and a clock in, utterances out.
 """
 
@@ -38,7 +39,11 @@ STATE_PHRASES = {
     "verifying": "Hold still: verifying",
     "verified": "Verified. The calibration is good",
     "refused": "Refused. See the ground station",
+    "done": "Finished. Nothing was written",
 }
+#: the states that end a session: said at once, whatever was said just before (nothing follows)
+FINAL_STATES = frozenset({"verified", "refused", "done"})
+_FINAL_PHRASES = frozenset(STATE_PHRASES[s] for s in FINAL_STATES)
 
 
 def spoken_phrase(text: str) -> str:
@@ -108,7 +113,8 @@ class Announcer:
         phrase = spoken_phrase(status.instruction) if state_word == "collecting" else ""
         if phrase != self._candidate[0]:
             self._candidate = (phrase, now_s)
-        if self.last is not None and now_s - self.last.at_s < self.min_gap_s:
+        final = any(kind == "state" and text in _FINAL_PHRASES for kind, text in self._pending)
+        if self.last is not None and now_s - self.last.at_s < self.min_gap_s and not final:
             return None
         if self._pending:
             # a state change first (it ends what came before), then the milestones in order
