@@ -207,3 +207,34 @@ def test_state_words_are_the_page_contract():
     assert page_state(dataclasses.replace(s, state="done", results=ok)) == "done"  # the pilot said no
     assert page_state(None) == "connecting"
     assert set(cases.values()) | {"verified", "done"} == set(STATE_WORDS)
+
+
+def test_a_page_that_needs_a_token_prints_its_link_and_a_qr_code_within_80_columns():
+    import io
+
+    out = io.StringIO()
+    view = WebView(WebBind("127.0.0.2", 0), out=out).start()  # not the default address: a token
+    try:
+        code, text = asyncio.run(get(view.url))
+        assert code == 200 and 'id="instruction"' in text
+        assert asyncio.run(get(view.url.split("?")[0]))[0] == 403
+    finally:
+        view.stop()
+    lines = out.getvalue().splitlines()
+    assert lines[0] == f"coach page: {view.url}" and f"?token={view.token}" in lines[0]
+    assert sum("█" in line for line in lines) > 15 and all(len(line) <= 80 for line in lines)
+    assert "0.0.0.0" not in page_url(WebBind("0.0.0.0", 8765), 8765, "t")  # a reachable address
+
+
+def test_the_command_line_says_when_the_port_is_taken(tmp_path):
+    import subprocess
+    import sys
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = subprocess.run([sys.executable, "-m", "gcs_magcal.cli", "demo", "--web", f"127.0.0.1:{port}",
+                               "--sessions-dir", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert f"127.0.0.1:{port}: the port is in use" in proc.stderr and f"--web 127.0.0.1:{port + 1}" in proc.stderr

@@ -31,14 +31,17 @@ from typing import Any
 
 from aiohttp import WSMsgType, web
 
-from gcs_magcal.errors import GcsMagcalError
+from gcs_magcal.errors import ExitCode, GcsMagcalError
 
 ASSETS = ("index.html", "app.js", "style.css")
 _TYPES = {"html": "text/html", "js": "text/javascript", "css": "text/css"}
 
 
 class WebPortError(GcsMagcalError):
-    """The page's address cannot be listened on (in use, or not this machine's)."""
+    """The page's address cannot be listened on (in use, or not this machine's): a choice on
+    the command line to change, before anything was done."""
+
+    exit_code = ExitCode.USAGE
 
 
 def _asset(name: str) -> bytes:
