@@ -7,11 +7,18 @@ what the ground station serves. One demo run; each test judges one thing it show
 with the reason, where Chromium or its driver is not installed (.ci/run installs them).
 """
 
+import dataclasses
+import io
 import urllib.error
 import urllib.request
 
 import pytest
+from test_web_server import snapshot
 from web_support import DemoWeb, chromium_missing, drawn, phone_browser, wait_until
+
+from gcs_magcal.ui.status import CompassResult
+from gcs_magcal.web.bind import WebBind
+from gcs_magcal.web.view import WebView
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -118,3 +125,28 @@ def test_a_phone_viewport_has_no_horizontal_scroll(run):
 def test_a_wrong_token_gets_nothing(run):
     assert run["wrong_token_codes"] == [403, 403, 403] and run["no_token_status"] == 403
     assert 'id="instruction"' not in run["wrong_token_page"] and "403" in run["wrong_token_page"]
+
+
+def test_a_page_that_lost_the_ground_station_reconnects_by_itself_and_catches_up():
+    reason = chromium_missing()
+    if reason is not None:
+        pytest.skip(f"no browser test: {reason}")
+    status = snapshot()
+    first = WebView(WebBind("127.0.0.1", 0), out=io.StringIO()).start()
+    port = first.server.port
+    first.update(status)
+    driver = phone_browser()
+    try:
+        driver.get(first.url)
+        assert wait_until(lambda: driver.find_element("id", "state").text == "collecting", 20)
+        first.stop()  # the ground station goes away (the laptop's WiFi, a restart) …
+        assert wait_until(lambda: "lost" in driver.find_element("id", "link").get_attribute("class"), 20)
+        again = WebView(WebBind("127.0.0.1", port), out=io.StringIO()).start()  # … and comes back
+        try:
+            again.update(dataclasses.replace(status, state="done", verified=True, results=(CompassResult(0, True),)))
+            assert wait_until(lambda: driver.find_element("id", "state").text == "verified", 30)
+            assert "lost" not in driver.find_element("id", "link").get_attribute("class")
+        finally:
+            again.stop()
+    finally:
+        driver.quit()

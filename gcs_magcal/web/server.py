@@ -125,7 +125,9 @@ class WebServer:
         self._fresh = asyncio.Event()
         self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
         await self._runner.setup()
-        site = web.TCPSite(self._runner, self.host, self.port, reuse_address=False)
+        # SO_REUSEADDR: a new session may listen at once where the last one's pages were
+        # connected (their sockets linger in TIME_WAIT); a port someone listens on stays refused
+        site = web.TCPSite(self._runner, self.host, self.port, reuse_address=True)
         try:
             await site.start()
         except OSError:
