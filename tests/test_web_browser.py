@@ -7,8 +7,10 @@ what the ground station serves. One demo run; each test judges one thing it show
 with the reason, where Chromium or its driver is not installed (.ci/run installs them).
 """
 
+import contextlib
 import dataclasses
 import io
+import subprocess
 import urllib.error
 import urllib.request
 
@@ -68,9 +70,14 @@ def run(tmp_path_factory):
         seen["resources"] = driver.execute_script(
             "return performance.getEntriesByType('resource').map(function (e) { return e.name; });")
         seen["origin"] = origin
-        # the wrong-token tab's 403s (its page and the icon a browser asks for) aside
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            demo.proc.wait(timeout=60)  # the demo ends by itself once verified
+        # the wrong-token tab's 403s (its page and the icon a browser asks for) aside, and the page
+        # trying to reconnect once the session has ended and the ground station closed the server
         seen["console"] = [e for e in driver.get_log("browser") if e.get("level") == "SEVERE"
-                           and not any(w in e.get("message", "") for w in ("not-the-token", "/favicon.ico"))]
+                           and not any(w in e.get("message", "") for w in ("not-the-token", "/favicon.ico"))
+                           and not ("WebSocket" in e.get("message", "") and "ERR_CONNECTION_REFUSED" in
+                                    e.get("message", "") and demo.proc.poll() is not None)]
     finally:
         if driver is not None:
             driver.quit()

@@ -75,10 +75,25 @@ class LiveStatus:
 
     @property
     def instruction(self) -> str:
-        """The one instruction a screen shows: the coach's, else the status line or the state."""
+        """The one instruction a screen shows: while collecting the coach's (else the status line
+        or the state); after it, what the person holding the vehicle does now."""
+        after = _AFTER_COLLECTION.get(self.state)
+        if after is not None:
+            return after[self.verified is True] if isinstance(after, tuple) else after
         if self.advice is not None:
             return self.advice.instruction
         return self.message or self.state.upper()
+
+
+#: the instruction once collection is over, per session state (done: (not verified, verified))
+_AFTER_COLLECTION: dict[str, str | tuple[str, str]] = {
+    "fit": "Hold still: fitting",
+    "review": "Put the vehicle down: the result is on the laptop",
+    "upload": "Writing the calibration: keep the vehicle powered",
+    "verify": "Hold the vehicle still: verifying",
+    "done": ("Done: nothing more to do", "Verified: the calibration is done"),
+    "failed": ("Stopped: see the laptop", "Stopped: see the laptop"),
+}
 
 
 def compass_status(
