@@ -82,7 +82,7 @@ def level_heading_error_deg(reference: Calibration, other: Calibration,
     return float(np.degrees(np.max(np.abs(error))))
 
 
-def _before(outcome: CompassOutcome, field_ned_ut: ArrayLike | None) -> dict[str, float | None]:
+def _before(outcome: CompassOutcome, field_ned_ut: ArrayLike | None) -> dict[str, Any]:
     from gcs_magcal.gate import relative_spread
 
     fit = outcome.fit
@@ -90,13 +90,35 @@ def _before(outcome: CompassOutcome, field_ned_ut: ArrayLike | None) -> dict[str
         return {"heading_error_deg": None, "residual_rms_ut": None}
     raw = outcome.raw_ut[np.asarray(fit.inliers, bool)] if len(fit.inliers) == len(outcome.raw_ut) else outcome.raw_ut
     strength = fit.calibration.field_strength
-    return {
+    flight = hasattr(fit, "effective_calibration")
+    out = {
         # a flight fit's truth at its mean current (its offset holds k·t̄); the in-force MOT is not counted
         "heading_error_deg": _finite(level_heading_error_deg(
-            fit.effective_calibration() if hasattr(fit, "effective_calibration") else fit.calibration,
+            fit.effective_calibration() if flight else fit.calibration,
             outcome.current, field_ned_ut, **_mount_frames(outcome))),
         "residual_rms_ut": _finite(relative_spread(outcome.current, raw) * strength),
     }
+    if flight:  # the same at zero current: the offsets' and matrix's share, without the motors'
+        out["heading_error_zero_current_deg"] = _finite(level_heading_error_deg(
+            fit.effective_calibration(0.0), outcome.current, field_ned_ut, **_mount_frames(outcome)))
+        out["mean_motor_input"] = _finite(fit.mean_motor_input)
+        out["motor_kind"] = fit.motor_kind
+    return out
+
+
+def now_line(compass: Mapping[str, Any]) -> str | None:
+    """Why a flight's heading error "now" is large, from the ``before`` fields: the motors' field
+    at the mean current (not compensated in force) against the offsets' share at zero current."""
+    before = compass.get("before") or {}
+    zero, mean = before.get("heading_error_zero_current_deg"), before.get("heading_error_deg")
+    if zero is None or mean is None or not before.get("motor_kind"):
+        return None
+    t_mean = before.get("mean_motor_input") or 0.0
+    at = f"{t_mean:.3g} A" if before["motor_kind"] == "current" else f"throttle {t_mean:.2f}"
+    why = (": the motors' field there, not compensated now, outweighs the horizontal field"
+           if mean >= 90.0 else " (the motors' field, not compensated now, included)")
+    zero_at = "0 A" if before["motor_kind"] == "current" else "zero throttle"
+    return f"{mean:.1f}° at the mean {at}{why}; {zero:.1f}° at {zero_at} (offsets and matrix alone)"
 
 
 def _mount_frames(outcome: CompassOutcome) -> dict[str, Any]:
@@ -365,6 +387,8 @@ def format_report(report: Mapping[str, Any]) -> str:
                 lines.extend(summary)
         if c.get("motor"):
             lines += wrap(motor_line(c["motor"]), "  ", " " * 17)
+        if (now := now_line(c)) is not None:
+            lines += wrap(now, "  now, why       ", " " * 17)
         if "truth" in c and c.get("offset_error_ut") is not None:
             lines.append("  truth offset   " + ", ".join(f"{o:+.2f}" for o in c["truth"]["offset_ut"])
                          + f" µT  (error {c['offset_error_ut']:.2f} µT)")
