@@ -267,6 +267,9 @@ def compass_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None
             "residual_rms_ut": _finite(fit.residual_rms),
             "offset_std_ut": _floats(fit.offset_std),
             "heading_error_deg": _finite(fit.heading_error_deg),
+            # the matrix's 1σ per entry, and why a σ is larger than the noise alone would give
+            "matrix_std": _floats(fit.matrix_std),
+            "sigma_notes": list(getattr(fit, "sigma_notes", ())),
         })
     entry["samples_received"] = int(outcome.received)
     entry["old_params"] = {k: float(v) for k, v in outcome.old_params.items()}
@@ -389,6 +392,8 @@ def format_report(report: Mapping[str, Any]) -> str:
             lines += wrap(motor_line(c["motor"]), "  ", " " * 17)
         if (now := now_line(c)) is not None:
             lines += wrap(now, "  now, why       ", " " * 17)
+        for note in c.get("sigma_notes") or []:
+            lines += wrap(f"σ is larger: {note}", "  ", " " * 17)
         if "truth" in c and c.get("offset_error_ut") is not None:
             lines.append("  truth offset   " + ", ".join(f"{o:+.2f}" for o in c["truth"]["offset_ut"])
                          + f" µT  (error {c['offset_error_ut']:.2f} µT)")

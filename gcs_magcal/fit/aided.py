@@ -136,6 +136,7 @@ class AidedFitResult(FitResult):
     inclination_prior_deg: float = float("nan")
     field_measured: bool = False
     excluded: dict[str, int] = field(default_factory=dict)
+    sigma_notes: tuple[str, ...] = ()
 
     def effective_calibration(self, motor_input: float | None = None) -> Calibration:
         """The plain calibration at a fixed current/throttle: b absorbs k·t (t̄ by default)."""
@@ -161,6 +162,7 @@ class AidedFitResult(FitResult):
             "measured": self.field_measured,
         }
         out["excluded"] = dict(self.excluded)
+        out["sigma_notes"] = list(self.sigma_notes)
         return out
 
 
@@ -659,6 +661,7 @@ class _Cand:
     sigma: float  # the sensor's noise (raw units, µT)
     worst_rel: float
     iterations: int
+    sigma_notes: tuple[str, ...] = ()
 
     @property
     def cov_motor_std(self) -> NDArray[np.float64]:
@@ -702,7 +705,7 @@ def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool) 
     it_total = 0
     fw = None  # the forward pass of θ over the working samples, once per round
     for rnd in range(_MIN_ROUNDS + (MAX_ROUNDS if robust else 0)):
-        sigma, _res = _sigma(p, theta, dw, noise_std, fw)
+        sigma, _res, _tau = _sigma(p, theta, dw, noise_std, fw)
         dm = dw.take(mask)
         theta, it = _solve(p, theta, dm, _masked(sigma, mask), _MAX_ITER)
         it_total += it
@@ -713,12 +716,12 @@ def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool) 
         mask = new
     full_mask = np.zeros(n, dtype=bool)
     full_mask[work[mask]] = True
-    sigma, res = _sigma(p, theta, data, noise_std, fw if dw is data else None)
+    sigma, res, taus = _sigma(p, theta, data, noise_std, fw if dw is data else None)
     if len(work) < n:  # every sample: its inliers, and one Gauss–Newton step from the subsample's optimum
         full_mask = _inliers(res) if robust else np.ones(n, dtype=bool)
     sigma = _masked(sigma, full_mask)
     dm = data.take(full_mask)
-    info, grad, cost, norm_ss = _normal_equations(p, theta, dm, sigma)
+    info, grad, cost, norm_ss, meat = _normal_equations(p, theta, dm, sigma, meat=True)
     cov = np.linalg.pinv(info)
     if len(work) < n:
         step = -cov @ grad
@@ -730,22 +733,33 @@ def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool) 
     _b, a, _k, _inc = p.unpack(theta)
     if np.linalg.eigvalsh(a)[0] <= 0:
         raise NotPositiveDefiniteError("the fitted matrix is not positive definite", _COVERAGE_HINT)
+    cov, grown = _sandwich(cov, meat)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     worst = max(float(std[:3].max()) / p.h_ut, float(std[3:3 + ns].max()))
     sn_raw = float(np.sqrt(norm_ss / dm.n)) * float(sigma[0][0])  # the norm's rows, back in raw units
-    return _Cand(p, theta, cov, mask, sn_raw if noise_std is None else noise_std, worst, it_total)
+    return _Cand(p, theta, cov, mask, sn_raw if noise_std is None else noise_std, worst, it_total,
+                 _sigma_notes(taus, float(grown[:3 + ns].max()), float(grown[3 + ns:6 + ns].max()) if p.fit_motor
+                              else 1.0, data.heading))
 
 
 #: the normal equations of the final step are summed over chunks of about this many samples
 _CHUNK = 16_384
 
 
-def _normal_equations(p: _Problem, theta: NDArray, d: _Data, sigma: tuple[NDArray, ...]
-                      ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
-    """(JJᵀ, J r, rᵀr, the norm rows' rᵀr) of the whitened system, summed over chunks of samples
-    (whole segments: the heading's projection couples a segment's samples), the priors once.
-    The Jacobian of every sample at once would be ~150 MB for a 2-hour flight."""
+def _normal_equations(p: _Problem, theta: NDArray, d: _Data, sigma: tuple[NDArray, ...], meat: bool = False
+                      ) -> tuple[NDArray[np.float64], ...]:
+    """(JJᵀ, J r, rᵀr, the norm rows' rᵀr[, M]) of the whitened system, summed over chunks of
+    samples (whole segments: the heading's projection couples a segment's samples), the priors
+    once. The Jacobian of every sample at once would be ~150 MB for a 2-hour flight.
+
+    ``meat``: also M = (1/L) Σ_w g_w g_wᵀ, g_w = Σ_{i in w} Σ_eq J_i r_i over every window w of
+    L = :func:`_sandwich_block` consecutive samples (priors left out): the score's scatter as the
+    data show it, whatever correlates the errors over less than L samples (the overlapping-
+    window form of the Bartlett-kernel Newey–West estimator; :func:`_sandwich`)."""
     n = d.n
+    block = _sandwich_block(n)
+    rows = 3 if d.heading else 2
+    m = np.zeros((p.n_params, p.n_params))
     cuts = np.arange(0, n, _CHUNK)
     if d.heading:
         starts = d.segment_starts()
@@ -766,7 +780,40 @@ def _normal_equations(p: _Problem, theta: NDArray, d: _Data, sigma: tuple[NDArra
         grad += block_grad
         cost += _ss(r)
         norm_ss += _ss(r[:chunk.n])
-    return info, grad, cost, norm_ss
+        if meat:
+            nc = chunk.n
+            per_sample = (j[:, :rows * nc] * r[:rows * nc]).reshape(p.n_params, rows, nc).sum(axis=1)
+            width = min(block, nc)
+            csum = np.concatenate([np.zeros((p.n_params, 1)), np.cumsum(per_sample, axis=1)], axis=1)
+            g = csum[:, width:] - csum[:, :-width]  # the score over every window of ``width`` samples
+            m += (g @ g.T) / width
+    return (info, grad, cost, norm_ss, m) if meat else (info, grad, cost, norm_ss)
+
+
+#: the sandwich's window: at least this many samples (10 s of a flight's 10 Hz: an EKF's tilt
+#: error wanders over seconds), and at most a tenth of the samples
+_SANDWICH_SAMPLES = 100
+
+
+def _sandwich_block(n: int) -> int:
+    """Samples per window of the sandwich's meat (:func:`_normal_equations`)."""
+    return max(1, min(_SANDWICH_SAMPLES, n // 10))
+
+
+def _sandwich(cov: NDArray[np.float64], meat: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(Cov', f): the covariance with each parameter's σ grown by f_i = √max(1, (C M C)_ii / C_ii).
+
+    C = (JᵀJ)⁻¹ is right when the whitened residuals are independent unit normals (the model and
+    its σ, τ hold); then M ≈ JᵀJ and C M C ≈ C. Errors the model does not explain (correlated over
+    more than τ says, interference not linear in the current, a lagging current, clocks apart)
+    show up in M, the score's scatter over windows of consecutive samples (a heteroscedasticity-
+    and autocorrelation-consistent "sandwich" covariance). It is used only to grow σ, never to
+    shrink it: M is itself uncertain (by ~√(2L/N)), and a smaller σ than the noise gives would be
+    a claim the data cannot back. Cov' = D C D, D = diag(f), keeps C's correlations."""
+    c = np.diag(cov)
+    robust = np.einsum("ij,jk,ki->i", cov, meat, cov)
+    f = np.sqrt(np.maximum(1.0, np.divide(robust, c, out=np.ones_like(c), where=c > 0)))
+    return cov * np.outer(f, f), f
 
 
 def _masked(sigma: tuple[NDArray, ...], mask: NDArray[np.bool_]) -> tuple[NDArray, ...]:
@@ -774,9 +821,10 @@ def _masked(sigma: tuple[NDArray, ...], mask: NDArray[np.bool_]) -> tuple[NDArra
 
 
 def _sigma(p: _Problem, theta: NDArray, d: _Data, noise_std: float | None, fw: _Forward | None = None
-           ) -> tuple[tuple[NDArray[np.float64], ...], tuple[NDArray[np.float64], ...]]:
-    """(σ_n, σ_v, (σ_h,) κ) per sample (raw units; :meth:`_Problem.system`) and the residuals
-    with that κ (:meth:`_Forward.residuals`); ``fw`` θ's forward pass over ``d`` when the caller has it.
+           ) -> tuple[tuple[NDArray[np.float64], ...], tuple[NDArray[np.float64], ...], tuple[float, ...]]:
+    """(σ_n, σ_v, (σ_h,) κ) per sample (raw units; :meth:`_Problem.system`), the residuals
+    with that κ (:meth:`_Forward.residuals`) and each equation type's correlation time τ;
+    ``fw`` θ's forward pass over ``d`` when the caller has it.
 
     σ_n is the sensor's noise (the norm's scatter, or ``noise_std``). κ = σ_t²/σ_n², σ_t the
     tilt error's (white) part: what the scatter of the vertical (per window of
@@ -815,8 +863,29 @@ def _sigma(p: _Problem, theta: NDArray, d: _Data, noise_std: float | None, fw: _
         sizes = np.diff(np.r_[starts, n])
         sh = np.sqrt(np.add.reduceat(res[2] ** 2, starts) / np.maximum(sizes - 1, 1))
         out.append(np.maximum(np.repeat(sh, sizes), sn))
-    sigma = tuple(s * math.sqrt(correlation_time(r / s, d.seg)) for r, s in zip(res, out, strict=True))
-    return (*sigma, np.full(n, kappa)), res
+    taus = tuple(correlation_time(r / s, d.seg) for r, s in zip(res, out, strict=True))
+    sigma = tuple(s * math.sqrt(tau) for s, tau in zip(out, taus, strict=True))
+    return (*sigma, np.full(n, kappa)), res, taus
+
+
+#: a σ grown by less than this factor is not worth a note
+_NOTE_FACTOR = 1.2
+
+
+def _sigma_notes(taus: tuple[float, ...], grown_cal: float, grown_motor: float, heading: bool) -> tuple[str, ...]:
+    """Why the stated σ is larger than the sensor's noise alone would give, in words (the
+    report's ``sigma_notes``): errors correlated over τ samples (:func:`correlation_time`), and
+    what the sandwich found beyond that (:func:`_sandwich`)."""
+    notes = []
+    names = ("norm", "vertical", "heading")[:3 if heading else 2]
+    slow = [f"{name} {tau:.1f}" for name, tau in zip(names, taus, strict=False) if tau >= _NOTE_FACTOR**2]
+    if slow:
+        notes.append("errors correlated over several samples (τ: " + ", ".join(slow) + "): σ × √τ")
+    grown = max(grown_cal, grown_motor)
+    if grown >= _NOTE_FACTOR:
+        notes.append(f"residuals the model does not explain (interference not linear in the current, "
+                     f"a lagging current, attitude errors): σ up to × {grown:.1f} (sandwich)")
+    return tuple(notes)
 
 
 #: Sokal's window: the autocorrelations are summed up to the first lag M ≥ this many τ(M)
@@ -931,4 +1000,5 @@ def _result(c: _Cand, x_all: NDArray, idx: NDArray, t: NDArray | None, motor_kin
         inclination_prior_deg=math.degrees(inc0),
         field_measured=inc_sd <= _MEASURED_RATIO * math.degrees(inc_std),
         excluded=dict(excluded),
+        sigma_notes=c.sigma_notes,
     )

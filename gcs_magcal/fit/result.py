@@ -40,6 +40,12 @@ class FitResult:
     kept_parameters: tuple[str, ...] = ()  # taken from a prior calibration (fit_from_current), in words
 
     @property
+    def matrix_std(self) -> NDArray[np.float64]:
+        """1σ of A's entries (3 × 3, symmetric; 0 where the model does not fit one), from the covariance."""
+        sd = np.sqrt(np.maximum(np.diag(self.covariance)[3:9], 0.0))
+        return np.array([[sd[0], sd[3], sd[4]], [sd[3], sd[1], sd[5]], [sd[4], sd[5], sd[2]]])
+
+    @property
     def n_used(self) -> int:
         """Inlier samples the calibration rests on."""
         return int(self.inliers.sum())
@@ -53,6 +59,7 @@ class FitResult:
             **self.calibration.to_dict(),
             "residual_rms_ut": self.residual_rms,
             "offset_std_ut": self.offset_std.tolist(),
+            "matrix_std": self.matrix_std.tolist(),
             "heading_error_deg": self.heading_error_deg,
             "noise_std_ut": self.noise_std,
             "fitted_radius_ut": self.fitted_radius,

@@ -1,0 +1,71 @@
+"""The stated σ grows, never shrinks, where the model cannot explain the data, and says why;
+the simulated logs carry what real logs do to a fit (fit.synthetic_log)."""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+
+import numpy as np
+
+from gcs_magcal.fit import synthetic_log as sl
+from gcs_magcal.fit.aided import _sandwich, correlation_time, down_in_body, fit_aided
+from gcs_magcal.fit.pairing import Series
+from gcs_magcal.geomag import earth_field
+
+NED = np.asarray(earth_field(-35.36, 149.17, 584.0, dt.date(2026, 1, 1)).ned_ut)
+
+
+def test_sandwich_only_grows_sigma():
+    rng = np.random.default_rng(3)
+    j = rng.normal(size=(4, 400))
+    cov = np.linalg.inv(j @ j.T)
+    small, f = _sandwich(cov, 0.25 * (j @ j.T))  # a meat smaller than the information: σ kept
+    assert np.allclose(small, cov) and np.all(f == 1.0)
+    big, f = _sandwich(cov, 4.0 * (j @ j.T))  # errors twice the model's: σ doubled
+    assert np.allclose(np.sqrt(np.diag(big)), 2 * np.sqrt(np.diag(cov))) and np.allclose(f, 2.0)
+
+
+def test_gauss_markov_has_its_std_and_correlation_time():
+    rng = np.random.default_rng(1)
+    x = sl.gauss_markov(rng, 200_000, 0.01, 2.0, 0.5)
+    assert abs(np.std(x) - 2.0) < 0.1
+    # integrated autocorrelation time of an AR(1) series: (1 + φ) / (1 − φ) samples
+    phi = np.exp(-0.01 / 0.5)
+    expected = (1 + phi**5) / (1 - phi**5)
+    assert abs(correlation_time(x[:20_000:5]) / expected - 1) < 0.35
+
+
+def test_logged_flight_has_the_real_logs_effects():
+    rng = np.random.default_rng(2)
+    motion = sl.smooth_flight(rng, duration_s=60.0)
+    truth = sl.random_truth(rng, quadratic=0.05)
+    eff = sl.ARDUPILOT_DATAFLASH
+    s = sl.log_session(rng, eff, motion["time_s"], motion["roll"], motion["pitch"], motion["yaw"],
+                       motion["current_a"], NED, truth, 0.3)
+    assert abs(np.median(np.diff(s.mag_t)) - 0.1) < 1e-9  # the compass at 10 Hz
+    assert np.allclose(s.raw_ut / 0.1, np.round(s.raw_ut / 0.1))  # int16 mG
+    # the attitude is stamped late against the compass by the skew
+    assert np.all(s.att_t - eff.clock_skew_s >= motion["time_s"][0]) and eff.clock_skew_s > 0
+    # the logged tilt is off by a slowly wandering error (correlated over seconds)
+    err = s.roll - np.interp(s.att_t - eff.clock_skew_s, motion["time_s"], motion["roll"])
+    assert 0.1 < np.degrees(np.std(err)) < 0.6 and correlation_time(err) > 5
+    # the current lags the truth
+    true_at = np.interp(s.cur_t, motion["time_s"], motion["current_a"])
+    assert np.corrcoef(np.diff(s.current_a), np.diff(true_at))[0, 1] < 0.99
+
+
+def test_flight_sigma_says_why_it_is_larger_than_the_noise():
+    rng = np.random.default_rng(5)
+    motion = sl.smooth_flight(rng)
+    eff = dataclasses.replace(sl.ARDUPILOT_DATAFLASH, tilt_error_deg=0.6)
+    truth = sl.random_truth(rng)
+    s = sl.log_session(rng, eff, motion["time_s"], motion["roll"], motion["pitch"], motion["yaw"],
+                       motion["current_a"], NED, truth, 0.3)
+    t = s.mag_t - eff.averaging_delay_s
+    keep = (t > s.att_t[0]) & (t < s.att_t[-1]) & (t > s.cur_t[0])
+    t = t[keep]
+    down = down_in_body(np.interp(t, s.att_t, s.roll), np.interp(t, s.att_t, s.pitch))
+    res = fit_aided(s.raw_ut[keep], down, NED, Series.of(s.cur_t, s.current_a).at(t))
+    assert res.sigma_notes and any("correlated" in n for n in res.sigma_notes)
+    assert "sigma_notes" in res.to_dict() and res.to_dict()["matrix_std"][0][0] > 0
