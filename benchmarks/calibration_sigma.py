@@ -45,7 +45,7 @@ from _machine import header  # noqa: E402
 from gcs_magcal import Calibration  # noqa: E402
 from gcs_magcal.fit import FitError, fit  # noqa: E402
 from gcs_magcal.fit import synthetic_log as sl  # noqa: E402
-from gcs_magcal.fit.aided import down_in_body, fit_aided  # noqa: E402
+from gcs_magcal.fit.aided import JACKKNIFE_BLOCKS, down_in_body, fit_aided  # noqa: E402
 from gcs_magcal.fit.pairing import Series, fit_with_lag  # noqa: E402
 from gcs_magcal.fit.select import REL_STD_MAX  # noqa: E402
 from gcs_magcal.geomag import earth_field  # noqa: E402
@@ -114,7 +114,8 @@ def flight_trial(rng: np.random.Generator, effects: sl.LogEffects, ned: NDArray,
     motor = Series.of(s.cur_t, s.current_a)
 
     def fit_at(idx, motor_input):
-        res = fit_aided(raw[idx], down[idx], ned, motor_input, heading_rad=heading[idx], time_s=t[idx])
+        res = fit_aided(raw[idx], down[idx], ned, motor_input, heading_rad=heading[idx], time_s=t[idx],
+                        jackknife_blocks=JACKKNIFE_BLOCKS)  # as session.flight's final fit
         return res.noise_std, res
 
     def score_at(idx, motor_input):

@@ -73,6 +73,7 @@ so the firmware's COMPASS_MOT is ``compensation = −A k``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -558,7 +559,8 @@ def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLi
               noise_std: float | None = None, robust: bool = True,
               inclination_prior_std_deg: float = INCLINATION_PRIOR_STD_DEG,
               excluded: dict[str, int] | None = None, heading_rad: ArrayLike | None = None,
-              time_s: ArrayLike | None = None, forward_axis: ArrayLike = (1.0, 0.0, 0.0)) -> AidedFitResult:
+              time_s: ArrayLike | None = None, forward_axis: ArrayLike = (1.0, 0.0, 0.0),
+              jackknife_blocks: int = 0) -> AidedFitResult:
     """Fit b, A, k and the inclination from raw samples paired with the gravity direction.
 
     ``samples_ut`` (N, 3) raw readings (calibration in force un-applied, motor term included);
@@ -570,7 +572,10 @@ def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLi
     (:func:`~gcs_magcal.fit.pairing.gyro_heading`) and ``time_s`` (N,, increasing) the sample
     times: with both, the heading equation is fitted too, its heading free per segment
     (:func:`heading_segments`) and the gyros' bias fitted; ``forward_axis`` the vehicle's nose
-    (body x) in the samples' frame, whose horizontal projection the heading is that of.
+    (body x) in the samples' frame, whose horizontal projection the heading is that of;
+    ``jackknife_blocks`` ≥ 2: the chosen model refitted that many times, each leaving out one
+    stretch of consecutive samples, and each σ grown to the refits' scatter when that is larger
+    (:func:`_jackknife`; a flight's final fit).
     """
     if motor_kind not in MOTOR_KINDS:
         raise FitError(f"unknown motor input {motor_kind!r}", f"use one of {', '.join(MOTOR_KINDS)}")
@@ -638,7 +643,50 @@ def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLi
         detail = "" if last is None else f" (best model still uncertain by {100 * last.worst_rel:.0f} %)"
         raise InsufficientCoverageError(f"the {len(xs)} flight samples do not determine a calibration{detail}",
                                         _COVERAGE_HINT)
+    if jackknife_blocks >= 2:
+        chosen = _jackknife(chosen, data, noise_std, jackknife_blocks)
     return _result(chosen, x, idx, ts, motor_kind, note, h_ut, inc0, inc_std, excluded or {})
+
+
+#: a flight's final fit is refitted this many times for its jackknife (session.flight)
+JACKKNIFE_BLOCKS = 10
+
+
+def _jackknife(c: _Cand, data: _Data, noise_std: float | None, blocks: int) -> _Cand:
+    """``c`` with each parameter's σ grown to the delete-a-block jackknife's when that is larger.
+
+    The samples are cut into ``blocks`` stretches of consecutive samples; the chosen model is
+    refitted without each in turn (from θ̂, on the inliers θ̂ kept), θ₋ⱼ, and
+    Var_J(θ) = (G − 1)/G Σ (θ₋ⱼ − θ̄)² (G the refits that succeeded). Unlike (JᵀJ)⁻¹, τ and the
+    sandwich, which see the residuals at one solution with its σ held, the refits also see what
+    moves the fit through its own estimates: the σ per window re-estimated, the tilt term κ,
+    errors correlated over more than a window (an EKF's tilt error over seconds: error/σ up to
+    1.5 on simulated flights without it, ≈ 1 with it). The stretches are long against those
+    correlations (18 s of a 3-minute flight), so a refit's change is the information that
+    stretch held. Only grows σ (D C D, as
+    :func:`_sandwich`): G ≈ 10 makes Var_J itself uncertain by ~45 %."""
+    cuts = np.linspace(0, data.n, blocks + 1).astype(int)
+    thetas = []
+    for j in range(blocks):
+        keep = c.mask.copy()  # the inliers the fit kept (its robust loop is not run again)
+        keep[cuts[j]:cuts[j + 1]] = False
+        try:
+            thetas.append(_fit_model(c.problem, data.take(keep), noise_std, False, start=c.theta).theta)
+        except (FitError, np.linalg.LinAlgError):
+            continue  # that stretch held what the model needs: its σ says so already
+    if len(thetas) < 3:
+        return c
+    th = np.array(thetas)
+    var = (len(th) - 1) / len(th) * np.sum((th - th.mean(axis=0)) ** 2, axis=0)
+    diag = np.diag(c.cov)
+    f = np.sqrt(np.maximum(1.0, np.divide(var, diag, out=np.ones_like(diag), where=diag > 0)))
+    ns = c.problem.basis.shape[1]
+    grown = float(f[:6 + ns if c.problem.fit_motor else 3 + ns].max())
+    notes = c.sigma_notes
+    if grown >= _NOTE_FACTOR:
+        notes = (*notes, f"the fit moves more than its noise says when a tenth of the samples is left out "
+                         f"(jackknife): σ up to × {grown:.1f}")
+    return dataclasses.replace(c, cov=c.cov * np.outer(f, f), sigma_notes=notes)
 
 
 _UNIT = {"current": "A", "throttle": "unit throttle"}
@@ -693,14 +741,19 @@ def _data(x: NDArray, g: NDArray, t: NDArray | None, psi: NDArray | None, times:
     return _Data(np.ascontiguousarray(x.T), gt, tt, f, y, np.cos(psi), np.sin(psi), seg, tau)
 
 
-def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool) -> _Cand:
+def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool,
+               start: NDArray[np.float64] | None = None) -> _Cand:
+    """One model's fit; ``start`` a θ to start from (else the linear start)."""
     n = data.n
     ns = p.basis.shape[1]
     work = np.arange(n) if n <= _SUBSAMPLE else np.sort(np.random.default_rng(0).choice(n, _SUBSAMPLE, False))
     dw = data.take(work) if len(work) < n else data
-    bk = _linear_start(dw.x.T, dw.g.T, dw.t if p.fit_motor else None, p.h_ut, p.h_ut * math.sin(p.inc0))
-    theta = np.r_[bk[:3], np.linalg.lstsq(p.basis, np.r_[1.0, 1, 1, 0, 0, 0], rcond=None)[0],
-                  bk[3:6] if p.fit_motor else [], [0.0] if p.heading else [], p.inc0]
+    if start is not None:
+        theta = start.copy()
+    else:
+        bk = _linear_start(dw.x.T, dw.g.T, dw.t if p.fit_motor else None, p.h_ut, p.h_ut * math.sin(p.inc0))
+        theta = np.r_[bk[:3], np.linalg.lstsq(p.basis, np.r_[1.0, 1, 1, 0, 0, 0], rcond=None)[0],
+                      bk[3:6] if p.fit_motor else [], [0.0] if p.heading else [], p.inc0]
     mask = np.ones(len(work), dtype=bool)
     it_total = 0
     fw = None  # the forward pass of θ over the working samples, once per round
@@ -856,13 +909,17 @@ def _sigma(p: _Problem, theta: NDArray, d: _Data, noise_std: float | None, fw: _
         ratio = np.r_[ratio, excess / np.maximum(np.add.reduceat(lever_h, seg)[ok] / seg_sizes[ok], 1e-12)]
     kappa = max(float(np.median(ratio)), 0.0) / sn**2
     res = fw.residuals(kappa)
-    sv = np.repeat(np.sqrt(np.add.reduceat(res[1] ** 2, starts) / sizes), sizes)
+    # a window's σ is never below the median window's: a window quiet by chance (a few
+    # independent errors when they are correlated over seconds) would otherwise weigh as if its
+    # luck were information, and the covariance claim it (error/σ up to 2 on simulated flights)
+    sv_w = np.sqrt(np.add.reduceat(res[1] ** 2, starts) / sizes)
+    sv = np.repeat(np.maximum(sv_w, np.median(sv_w)), sizes)
     out = [np.full(n, sn), np.maximum(sv, sn)]
     if d.heading:
         starts = d.segment_starts()
         sizes = np.diff(np.r_[starts, n])
         sh = np.sqrt(np.add.reduceat(res[2] ** 2, starts) / np.maximum(sizes - 1, 1))
-        out.append(np.maximum(np.repeat(sh, sizes), sn))
+        out.append(np.maximum(np.repeat(np.maximum(sh, np.median(sh)), sizes), sn))
     taus = tuple(correlation_time(r / s, d.seg) for r, s in zip(res, out, strict=True))
     sigma = tuple(s * math.sqrt(tau) for s, tau in zip(out, taus, strict=True))
     return (*sigma, np.full(n, kappa)), res, taus

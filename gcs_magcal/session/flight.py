@@ -297,7 +297,7 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     from gcs_magcal.attitude import q_to_matrices
     from gcs_magcal.coach import flight_missing
     from gcs_magcal.errors import InputError
-    from gcs_magcal.fit.aided import fit_aided, flight_mask
+    from gcs_magcal.fit.aided import JACKKNIFE_BLOCKS, fit_aided, flight_mask
     from gcs_magcal.fit.pairing import fit_with_lag
     from gcs_magcal.rotation_check import pair_attitudes
 
@@ -344,7 +344,8 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     def fit_at(idx: NDArray[np.int64], motor_input: NDArray[np.float64] | None) -> tuple[float, Any]:
         res = fit_aided(raw_m[idx], down_m[idx], ned, motor_input, motor_kind=kind or "current",
                         excluded=counts, heading_rad=None if heading is None else heading[idx],
-                        time_s=None if heading is None else t_m[idx], forward_axis=to_fit[:, 0])
+                        time_s=None if heading is None else t_m[idx], forward_axis=to_fit[:, 0],
+                        jackknife_blocks=JACKKNIFE_BLOCKS)
         return res.noise_std, res
 
     def score_at(idx: NDArray[np.int64], motor_input: NDArray[np.float64]) -> float:
