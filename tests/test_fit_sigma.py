@@ -69,3 +69,36 @@ def test_flight_sigma_says_why_it_is_larger_than_the_noise():
     res = fit_aided(s.raw_ut[keep], down, NED, Series.of(s.cur_t, s.current_a).at(t))
     assert res.sigma_notes and any("correlated" in n for n in res.sigma_notes)
     assert "sigma_notes" in res.to_dict() and res.to_dict()["matrix_std"][0][0] > 0
+
+
+def _flight_z(seed: int, trials: int, jackknife: int) -> np.ndarray:
+    """error/σ of the offsets and the motor vector over simulated DataFlash flights whose EKF
+    tilt error (0.5°) is correlated over 1.5 s."""
+    eff = dataclasses.replace(sl.ARDUPILOT_DATAFLASH, tilt_error_deg=0.5, tilt_corr_s=1.5, quadratic=0.0)
+    rng = np.random.default_rng(seed)
+    z = []
+    for _ in range(trials):
+        motion = sl.smooth_flight(rng)
+        truth = sl.random_truth(rng)
+        s = sl.log_session(rng, eff, motion["time_s"], motion["roll"], motion["pitch"], motion["yaw"],
+                           motion["current_a"], NED, truth, 0.3)
+        t = s.mag_t - eff.averaging_delay_s
+        keep = (t > s.att_t[0] + 1) & (t < s.att_t[-1] - 1)
+        t = t[keep]
+        down = down_in_body(np.interp(t, s.att_t, s.roll), np.interp(t, s.att_t, s.pitch))
+        current = np.interp(t - eff.current_lag_s, s.cur_t, s.current_a)
+        res = fit_aided(s.raw_ut[keep], down, NED, current, heading_rad=np.interp(t, s.heading_t, s.gyro_heading),
+                        time_s=t, jackknife_blocks=jackknife)
+        z += list((res.calibration.offset - truth.offset_ut) / res.offset_std)
+        z += list((res.motor_vector - truth.motor_ut_per_a) / res.motor_std)
+    return np.array(z)
+
+
+def test_flight_sigma_covers_the_truth_when_the_tilt_error_is_correlated():
+    # the flight's final fit (session.flight) refits without each tenth of the samples: its σ
+    # then covers what an EKF's wandering tilt does to the fit (σ from (JᵀJ)⁻¹ and τ alone did not:
+    # error/σ had an RMS of ~1.6 on these flights)
+    from gcs_magcal.fit.aided import JACKKNIFE_BLOCKS
+
+    z = _flight_z(11, 6, JACKKNIFE_BLOCKS)
+    assert np.sqrt(np.mean(z**2)) < 1.25 and np.mean(np.abs(z) <= 2) >= 0.9
