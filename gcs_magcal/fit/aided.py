@@ -84,7 +84,8 @@ from numpy.typing import ArrayLike, NDArray
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.fit import quality, select
 from gcs_magcal.fit.errors import FitError, InsufficientCoverageError, NotPositiveDefiniteError, TooFewSamplesError
-from gcs_magcal.fit.ml import damped_step, shape_matrix
+from gcs_magcal.fit.lm import levenberg_marquardt
+from gcs_magcal.fit.ml import shape_matrix
 from gcs_magcal.fit.result import FitResult
 from gcs_magcal.fit.robust import MAX_ROUNDS, inlier_mask
 
@@ -508,32 +509,22 @@ def _sym(a: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def _solve(p: _Problem, theta: NDArray[np.float64], d: _Data, sigma: tuple[Any, ...],
            max_iter: int) -> tuple[NDArray[np.float64], int]:
-    """Levenberg–Marquardt with the σ held; returns θ and the iterations."""
+    """Levenberg–Marquardt (:func:`~gcs_magcal.fit.lm.levenberg_marquardt`) with the σ held;
+    returns θ and the iterations."""
     r, j = p.system(theta, d, sigma)
-    cost = _ss(r)
-    lam = 1e-4
-    it = 0
-    for it in range(1, max_iter + 1):  # noqa: B007 - reported
-        info, grad = _gram(j, r)
-        improved = False
-        while lam < 1e8:
-            new = theta + damped_step(info, grad, lam)
-            fw = p.forward(new, d)
-            r_new, _ = p.system(new, d, sigma, jacobian=False, fw=fw)
-            cost_new = _ss(r_new)
-            if np.isfinite(cost_new) and cost_new <= cost:
-                improved = True
-                break
-            lam *= 10.0
-        if not improved:
-            break
-        converged = cost - cost_new <= _TOL * cost
-        theta, cost = new, cost_new
-        if converged:  # the caller needs no Jacobian at θ
-            break
-        r, j = p.system(theta, d, sigma, fw=fw)  # the accepted trial's forward pass
-        lam = max(lam / 10.0, 1e-12)
-    return theta, it
+
+    def trial(new: NDArray[np.float64]) -> tuple[float, _Forward]:
+        fw = p.forward(new, d)
+        r_new, _ = p.system(new, d, sigma, jacobian=False, fw=fw)
+        return _ss(r_new), fw
+
+    def normal(new: NDArray[np.float64], fw: _Forward) -> tuple[NDArray, NDArray]:
+        r_new, j_new = p.system(new, d, sigma, fw=fw)  # the accepted trial's forward pass
+        return _gram(j_new, r_new)
+
+    out = levenberg_marquardt(theta, _ss(r), _gram(j, r), trial=trial, normal=normal, max_iter=max_iter,
+                              lam=1e-4, lam_min=1e-12, tol=_TOL)
+    return out.theta, out.iterations
 
 
 def _linear_start(x: NDArray, g: NDArray, t: NDArray | None, h_ut: float, b_down: float) -> NDArray[np.float64]:

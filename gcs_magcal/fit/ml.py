@@ -19,11 +19,13 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gcs_magcal.fit.errors import NotPositiveDefiniteError
+from gcs_magcal.fit.lm import levenberg_marquardt
 from gcs_magcal.fit.quadric import Ellipsoid
 from gcs_magcal.fit.select import worst_relative_std
 
@@ -251,20 +253,10 @@ def _cost(xt: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float
     return float(d @ d), d, None
 
 
-def damped_step(jtj: NDArray[np.float64], jtd: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
-    """The Levenberg–Marquardt step: (JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀd (Marquardt's scaling; also
-    :mod:`~gcs_magcal.fit.aided`'s)."""
-    damped = jtj.copy()
-    damped.flat[::len(jtj) + 1] += lam * (jtj.diagonal() + 1e-12)
-    try:
-        return np.linalg.solve(damped, -jtd)
-    except np.linalg.LinAlgError:  # a parameter no sample moves: the least-squares step leaves it
-        return np.linalg.lstsq(damped, -jtd, rcond=None)[0]
-
-
 def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter: int = _MAX_ITER, *,
            give_up_rel_std: float | None = None) -> MLFit:
-    """Levenberg–Marquardt on Σ d_i² from ``start`` (normalised samples).
+    """Levenberg–Marquardt (:func:`~gcs_magcal.fit.lm.levenberg_marquardt`) on Σ d_i² from
+    ``start`` (normalised samples), θ = (b, φ).
 
     ``give_up_rel_std``: stop early once the predicted relative 1-σ of some parameter
     (:func:`~gcs_magcal.fit.select.worst_relative_std` of σ̂² (JᵀJ)⁻¹, σ̂² = Σd²/(N − p)) is above
@@ -273,38 +265,34 @@ def refine(x: NDArray[np.float64], start: Ellipsoid, model: ShapeModel, max_iter
     uncertainty until its step cap; model selection, which would refuse the result anyway, need
     not wait for that."""
     xt = np.ascontiguousarray(x.T)
-    b = start.offset.copy()
-    phi = model.phi(shape_vector(start.shape))
+    phi0 = model.phi(shape_vector(start.shape))
     work = np.empty((9 + 3 + model.basis.shape[1], min(_BLOCK, max(len(x), 1))))
-    d, jtj, jtd, w, lift = _normal_equations(xt, b, phi, model, work)
-    cost = float(d @ d)
-    lam = 1e-3
-    it, gave_up = 0, False
-    for it in range(1, max_iter + 1):
-        improved = False
-        while lam < 1e8:
-            step = damped_step(jtj, jtd, lam)
-            b_new, phi_new = b + step[:3], phi + step[3:]
-            cost_new, d_new, rows_new = _cost(xt, b_new, phi_new, model)
-            if np.isfinite(cost_new) and cost_new <= cost:
-                improved = True
-                break
-            lam *= 10.0
-        if not improved:
-            break
-        converged = cost - cost_new <= max(_TOL, _STAT_TOL / len(d)) * cost
-        b, phi, cost = b_new, phi_new, cost_new
-        if converged:  # the last step was negligible: its Jacobian is the one before it, to O(step)
-            d = d_new
-            w, lift = _shape_and_lift(phi, model)
-            break
-        d, jtj, jtd, w, lift = _normal_equations(xt, b, phi, model, work, rows_new)
-        lam = max(lam / 10.0, 1e-9)
-        if give_up_rel_std is not None and it >= _GIVE_UP_AFTER and it % _GIVE_UP_EVERY == 0 and \
-                _relative_std(b, w, lift, jtj, cost, len(d), model) > give_up_rel_std:
-            gave_up = True
-            break
-    return MLFit(Ellipsoid(b, shape_matrix(w)), model, jtj, lift, d, it, gave_up)
+    d, jtj, jtd, w, lift = _normal_equations(xt, start.offset.copy(), phi0, model, work)
+    # what the normal equations at the last accepted θ gave (the loop keeps only N and g)
+    at: dict[str, Any] = {"d": d, "jtj": jtj, "w": w, "lift": lift}
+
+    def trial(theta: NDArray[np.float64]) -> tuple[float, tuple]:
+        cost_new, d_new, rows_new = _cost(xt, theta[:3], theta[3:], model)
+        return cost_new, (d_new, rows_new)
+
+    def normal(theta: NDArray[np.float64], token: tuple) -> tuple[NDArray, NDArray]:
+        at["d"], at["jtj"], jtd_new, at["w"], at["lift"] = _normal_equations(xt, theta[:3], theta[3:], model, work,
+                                                                          token[1])
+        return at["jtj"], jtd_new
+
+    def stop(it: int, theta: NDArray[np.float64], cost: float) -> bool:
+        return give_up_rel_std is not None and it >= _GIVE_UP_AFTER and it % _GIVE_UP_EVERY == 0 and \
+            _relative_std(theta[:3], at["w"], at["lift"], at["jtj"], cost, len(at["d"]), model) > give_up_rel_std
+
+    out = levenberg_marquardt(np.r_[start.offset, phi0], float(d @ d), (jtj, jtd), trial=trial, normal=normal,
+                              max_iter=max_iter, lam=1e-3, lam_min=1e-9, tol=max(_TOL, _STAT_TOL / len(d)),
+                              stop=stop)
+    b, phi = out.theta[:3], out.theta[3:]
+    if out.converged:  # the last step was negligible: its Jacobian is the one before it, to O(step)
+        at["d"] = out.trial[0]
+        at["w"], at["lift"] = _shape_and_lift(phi, model)
+    return MLFit(Ellipsoid(b, shape_matrix(at["w"])), model, at["jtj"], at["lift"], at["d"], out.iterations,
+                 out.stopped)
 
 
 def _relative_std(b: NDArray[np.float64], w: NDArray[np.float64], lift: NDArray[np.float64],
