@@ -13,8 +13,8 @@ from __future__ import annotations
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ("fit_accuracy", "fit_speed", "fit_datasets", "flight_fit", "rotation_check", "onboard_vs_ours",
-         "sitl_accuracy", "replay_speed", "live_cpu", "fuzz_replay", "tlog_scan", "firmware_decode",
+ORDER = ("fit_accuracy", "fit_speed", "fit_datasets", "flight_fit", "calibration_sigma", "rotation_check",
+         "onboard_vs_ours", "sitl_accuracy", "replay_speed", "live_cpu", "fuzz_replay", "tlog_scan", "firmware_decode",
          "coach_closed_loop", "upload_faults", "demo_flow", "sim_soak")
 
 

@@ -69,7 +69,8 @@ class Outcome:
     def add(self, res, truth_b: NDArray, truth_a: NDArray, truth_k: NDArray | None) -> None:
         self.models[res.model] = self.models.get(res.model, 0) + 1
         for note in getattr(res, "sigma_notes", ()) or ():
-            self.notes[note] = self.notes.get(note, 0) + 1
+            kind = "jackknife" if "jackknife" in note else "sandwich" if "sandwich" in note else "τ"
+            self.notes[kind] = self.notes.get(kind, 0) + 1
         self.z["offset"] += list((res.calibration.offset - truth_b) / res.offset_std)
         sd = np.sqrt(np.maximum(np.diag(res.covariance)[3:9], 0.0))
         a = res.calibration.matrix
@@ -152,7 +153,8 @@ def rotation_trial(rng: np.random.Generator, effects: sl.LogEffects, ned: NDArra
             t = s.mag_t - effects.averaging_delay_s
             keep = (t > s.att_t[0]) & (t < s.att_t[-1])
             try:
-                res = fit_aided(s.raw_ut[keep], _down_at(s, t[keep]), ned)
+                res = fit_aided(s.raw_ut[keep], _down_at(s, t[keep]), ned,
+                                jackknife_blocks=JACKKNIFE_BLOCKS)  # as the session's final heavy fit
                 if res.worst_relative_std > REL_STD_MAX:
                     res = None
             except FitError:
@@ -188,7 +190,7 @@ def simulated(trials: int, seed: int) -> tuple[list[str], list[str]]:
              "0.3 A of noise. \"ideal\": the same rates, white noise only.", "",
              "| mode | log | sessions fitted | offset: ≤2σ % | ≤3σ % | max |z| | matrix: ≤2σ % | ≤3σ % | "
              "motor: ≤2σ % | ≤3σ % | heading: predicted covers % | predicted p95 (°) | measured p95 (°) | "
-             "σ notes | time (s) |",
+             "σ grown by (sessions) | CPU (s) |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
     verdict = []
     for mode in ("tumble", "heavy", "flight"):
@@ -205,7 +207,7 @@ def simulated(trials: int, seed: int) -> tuple[list[str], list[str]]:
             pred, meas = np.array(out.heading_pred), np.array(out.heading_meas)
             covers = f"{100 * np.mean(meas <= pred):.0f}" if len(pred) else "—"
             zo = out.z["offset"]
-            notes = ", ".join(f"{k} ({v})" for k, v in sorted(out.notes.items())) or "—"
+            notes = ", ".join(f"{k} {v}" for k, v in sorted(out.notes.items())) or "—"
             lines.append(
                 f"| {mode} | {effects.name} | {len(pred)} of {trials} | {_within(zo, 2)} | {_within(zo, 3)} | "
                 f"{np.max(np.abs(zo)) if zo else float('nan'):.1f} | {_within(out.z['matrix'], 2)} | "
@@ -261,7 +263,7 @@ def recordings(datasets: Path) -> tuple[list[str], list[str]]:
              "COMPASS_OFS against the ideal, in units of the stated σ (`offset_std_ut`), and the "
              "motor term against the ideal COMPASS_MOT in units of `motor.std`.", "",
              "| recording | compass | accepted | OFS error (mG) | σ (mG) | error/σ | max |z| | "
-             "MOT error/σ | σ notes |",
+             "MOT error/σ | σ grown by |",
              "|---|---:|---|---|---|---|---:|---|---|"]
     verdict: list[str] = []
     flights: dict[str, dict[int, tuple[NDArray, NDArray]]] = {}
@@ -294,7 +296,9 @@ def recordings(datasets: Path) -> tuple[list[str], list[str]]:
                 mot = ", ".join(f"{v:+.1f}" for v in zm)
                 if np.max(np.abs(zm)) > 3:
                     verdict.append(f"{path.name} compass {i}: COMPASS_MOT {np.max(np.abs(zm)):.1f}σ off")
-            notes = "; ".join(c.get("sigma_notes") or []) or "—"
+            notes = ", ".join(("jackknife" if "jackknife" in n else "sandwich" if "sandwich" in n else "τ")
+                              + " ×" + (n.rsplit("×", 1)[-1].split()[0] if "up to ×" in n else "√τ")
+                              for n in c.get("sigma_notes") or []) or "—"
             lines.append(f"| `{path.name}` | {i} | {'yes' if c['accepted'] else 'no'} | "
                          f"{', '.join(f'{v:+.2f}' for v in err)} | {', '.join(f'{v:.2f}' for v in sd)} | "
                          f"{', '.join(f'{v:+.1f}' for v in z)} | {np.max(np.abs(z)):.1f} | {mot or '—'} | {notes} |")

@@ -9,7 +9,7 @@ import datetime as dt
 import numpy as np
 
 from gcs_magcal.fit import synthetic_log as sl
-from gcs_magcal.fit.aided import _sandwich, correlation_time, down_in_body, fit_aided
+from gcs_magcal.fit.aided import _sandwich, correlation_time, covariance_at_least, down_in_body, fit_aided
 from gcs_magcal.fit.pairing import Series
 from gcs_magcal.geomag import earth_field
 
@@ -21,9 +21,23 @@ def test_sandwich_only_grows_sigma():
     j = rng.normal(size=(4, 400))
     cov = np.linalg.inv(j @ j.T)
     small, f = _sandwich(cov, 0.25 * (j @ j.T))  # a meat smaller than the information: σ kept
-    assert np.allclose(small, cov) and np.all(f == 1.0)
+    assert np.allclose(small, cov) and np.allclose(f, 1.0)
     big, f = _sandwich(cov, 4.0 * (j @ j.T))  # errors twice the model's: σ doubled
     assert np.allclose(np.sqrt(np.diag(big)), 2 * np.sqrt(np.diag(cov))) and np.allclose(f, 2.0)
+
+
+def test_grown_covariance_keeps_what_is_well_known():
+    # b and k strongly anticorrelated: b + k is known far better than either
+    cov = np.array([[1.0, -0.99], [-0.99, 1.0]])
+    other = np.diag([4.0, 1.0])  # a second estimate: b twice as uncertain, no correlation said
+    grown, f = covariance_at_least(cov, other)
+    assert np.all(np.linalg.eigvalsh(grown - cov) >= -1e-12)  # never below C
+    assert np.all(np.linalg.eigvalsh(grown - other) >= -1e-12)  # nor below the other
+    assert f[0] >= 2.0 - 1e-9
+    s = np.array([1.0, 1.0])
+    # the sum's variance is what the other says (5), not the 4.02 of scaling each σ alone and far
+    # below a scaled C's: D C D with D = diag(2, 1) would claim 1.04, smaller than the other's 5
+    assert abs(s @ grown @ s - 5.0) < 0.2
 
 
 def test_gauss_markov_has_its_std_and_correlation_time():

@@ -648,14 +648,14 @@ def _jackknife(c: _Cand, data: _Data, noise_std: float | None, blocks: int) -> _
 
     The samples are cut into ``blocks`` stretches of consecutive samples; the chosen model is
     refitted without each in turn (from θ̂, on the inliers θ̂ kept), θ₋ⱼ, and
-    Var_J(θ) = (G − 1)/G Σ (θ₋ⱼ − θ̄)² (G the refits that succeeded). Unlike (JᵀJ)⁻¹, τ and the
+    C_J = (G − 1)/G Σ (θ₋ⱼ − θ̄)(θ₋ⱼ − θ̄)ᵀ (G the refits that succeeded). Unlike (JᵀJ)⁻¹, τ and the
     sandwich, which see the residuals at one solution with its σ held, the refits also see what
     moves the fit through its own estimates: the σ per window re-estimated, the tilt term κ,
     errors correlated over more than a window (an EKF's tilt error over seconds: error/σ up to
     1.5 on simulated flights without it, ≈ 1 with it). The stretches are long against those
     correlations (18 s of a 3-minute flight), so a refit's change is the information that
-    stretch held. Only grows σ (D C D, as
-    :func:`_sandwich`): G ≈ 10 makes Var_J itself uncertain by ~45 %."""
+    stretch held. Only grows σ (:func:`covariance_at_least`): G ≈ 10 makes C_J itself uncertain
+    by ~45 %, and of rank G − 1."""
     cuts = np.linspace(0, data.n, blocks + 1).astype(int)
     thetas = []
     for j in range(blocks):
@@ -667,17 +667,15 @@ def _jackknife(c: _Cand, data: _Data, noise_std: float | None, blocks: int) -> _
             continue  # that stretch held what the model needs: its σ says so already
     if len(thetas) < 3:
         return c
-    th = np.array(thetas)
-    var = (len(th) - 1) / len(th) * np.sum((th - th.mean(axis=0)) ** 2, axis=0)
-    diag = np.diag(c.cov)
-    f = np.sqrt(np.maximum(1.0, np.divide(var, diag, out=np.ones_like(diag), where=diag > 0)))
+    dev = np.array(thetas) - np.mean(thetas, axis=0)
+    cov, f = covariance_at_least(c.cov, (len(dev) - 1) / len(dev) * dev.T @ dev)
     ns = c.problem.basis.shape[1]
     grown = float(f[:6 + ns if c.problem.fit_motor else 3 + ns].max())
     notes = c.sigma_notes
     if grown >= _NOTE_FACTOR:
         notes = (*notes, f"the fit moves more than its noise says when a tenth of the samples is left out "
                          f"(jackknife): σ up to × {grown:.1f}")
-    return dataclasses.replace(c, cov=c.cov * np.outer(f, f), sigma_notes=notes)
+    return dataclasses.replace(c, cov=cov, sigma_notes=notes)
 
 
 _UNIT = {"current": "A", "throttle": "unit throttle"}
@@ -844,8 +842,33 @@ def _sandwich_block(n: int) -> int:
     return max(1, min(_SANDWICH_SAMPLES, n // 10))
 
 
+def covariance_at_least(cov: NDArray[np.float64], other: NDArray[np.float64]
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(C', f): the smallest growth of C that is at least ``other`` in every direction, and
+    f_i = √(C'_ii / C_ii) per parameter (1 where C_ii = 0).
+
+    With C = R Rᵀ, W = R⁺ O R⁺ᵀ is the other covariance in C's whitened coordinates; its
+    eigenvalues λ < 1 are raised to 1: C' = R V max(Λ, 1) Vᵀ Rᵀ. Then C' ⪰ C and C' ⪰ O (on C's
+    support): no combination of the parameters is claimed better known than C says, and none
+    better than O says. Growing each σ alone (D C D) would break the correlations that make a
+    combination well known (the offset and the motor term at the mean current: the heading
+    predicted from them came out 2–4 × the measured one)."""
+    s_c, u = np.linalg.eigh(cov)
+    keep = s_c > max(float(s_c.max()), 0.0) * 1e-12
+    if not keep.any():
+        return cov, np.ones(len(cov))
+    root = u[:, keep] * np.sqrt(s_c[keep])
+    inv_root = (u[:, keep] / np.sqrt(s_c[keep])).T
+    lam, v = np.linalg.eigh(inv_root @ other @ inv_root.T)
+    grown = root @ ((v * np.maximum(lam, 1.0)) @ v.T) @ root.T
+    grown = 0.5 * (grown + grown.T)
+    c = np.diag(cov)
+    f = np.sqrt(np.maximum(1.0, np.divide(np.diag(grown), c, out=np.ones_like(c), where=c > 0)))
+    return grown, f
+
+
 def _sandwich(cov: NDArray[np.float64], meat: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(Cov', f): the covariance with each parameter's σ grown by f_i = √max(1, (C M C)_ii / C_ii).
+    """(Cov', f): C grown to the sandwich C M C where that is larger (:func:`covariance_at_least`).
 
     C = (JᵀJ)⁻¹ is right when the whitened residuals are independent unit normals (the model and
     its σ, τ hold); then M ≈ JᵀJ and C M C ≈ C. Errors the model does not explain (correlated over
@@ -853,11 +876,8 @@ def _sandwich(cov: NDArray[np.float64], meat: NDArray[np.float64]) -> tuple[NDAr
     show up in M, the score's scatter over windows of consecutive samples (a heteroscedasticity-
     and autocorrelation-consistent "sandwich" covariance). It is used only to grow σ, never to
     shrink it: M is itself uncertain (by ~√(2L/N)), and a smaller σ than the noise gives would be
-    a claim the data cannot back. Cov' = D C D, D = diag(f), keeps C's correlations."""
-    c = np.diag(cov)
-    robust = np.einsum("ij,jk,ki->i", cov, meat, cov)
-    f = np.sqrt(np.maximum(1.0, np.divide(robust, c, out=np.ones_like(c), where=c > 0)))
-    return cov * np.outer(f, f), f
+    a claim the data cannot back."""
+    return covariance_at_least(cov, cov @ meat @ cov)
 
 
 def _masked(sigma: tuple[NDArray, ...], mask: NDArray[np.bool_]) -> tuple[NDArray, ...]:

@@ -776,7 +776,7 @@ class CalibrationSession:
             model = "auto" if capacity == "full" else capacity
         track.fit_samples_ut = None
         if self.config.heavy:
-            aided = self._aided_fit(track, model)
+            aided = self._aided_fit(track, model, jackknife=not live)  # σ checked by refits: final fit only
             if aided is not None:
                 return aided
         samples = self.fit_samples(track, max_rows, live=live)
@@ -791,12 +791,12 @@ class CalibrationSession:
         return fit_from_current(samples, current, self.expected_strength_ut, model=model,
                                 inclination_deg=self.inclination_deg)
 
-    def _aided_fit(self, track: CompassTrack, model: str) -> Any:
+    def _aided_fit(self, track: CompassTrack, model: str, jackknife: bool = False) -> Any:
         """Heavy mode's gravity-referenced fit on every sample with a fresh attitude (the rotation
         check's pairing), or None: no attitude or position, or a fit unsure of some parameter."""
         from gcs_magcal.attitude import q_to_matrices
         from gcs_magcal.fit import FitError
-        from gcs_magcal.fit.aided import fit_aided
+        from gcs_magcal.fit.aided import JACKKNIFE_BLOCKS, fit_aided
         from gcs_magcal.fit.select import REL_STD_MAX
         from gcs_magcal.rotation_check import pair_attitudes
         from gcs_magcal.session.flight import body_to_fit_frame
@@ -810,7 +810,8 @@ class CalibrationSession:
         to_frame = body_to_fit_frame(self.firmware, self.params, track.instance)
         down = q_to_matrices(q[fresh])[:, 2, :] @ to_frame.T  # Rᵀ e_down, in the samples' frame
         try:
-            result = fit_aided(raw[fresh], down, self.field_ned_ut, model=model)
+            result = fit_aided(raw[fresh], down, self.field_ned_ut, model=model,
+                               jackknife_blocks=JACKKNIFE_BLOCKS if jackknife else 0)
         except FitError:
             return None
         return result if result.worst_relative_std <= REL_STD_MAX else None
