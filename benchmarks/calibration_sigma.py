@@ -258,15 +258,32 @@ def _ideal_offsets_mg(meta: dict, instance: int) -> NDArray | None:
 
 def recordings(datasets: Path) -> tuple[list[str], list[str]]:
     lines = ["## (b) Real-firmware recordings with truth", "",
-             "Every ArduPilot SITL recording in `../shared/datasets` with a JSON of its truth, through "
-             "`gcs-magcal replay FILE --json` (`--flight` for the flights). Per compass the planned "
-             "COMPASS_OFS against the ideal, in units of the stated σ (`offset_std_ut`), and the "
-             "motor term against the ideal COMPASS_MOT in units of `motor.std`.", "",
+             "Every ArduPilot and PX4 SITL recording in `../shared/datasets` with a JSON of its truth "
+             "(the PX4 session that never rotated has none), through `gcs-magcal replay FILE --json` "
+             "(`--flight` for the flights). Per compass the planned COMPASS_OFS / CAL_MAGn_OFF against "
+             "the ideal, in units of the stated σ (`offset_std_ut`), and the motor term against the "
+             "ideal COMPASS_MOT in units of `motor.std`.", "",
              "| recording | compass | accepted | OFS error (mG) | σ (mG) | error/σ | max |z| | "
              "MOT error/σ | σ grown by |",
              "|---|---:|---|---|---|---|---:|---|---|"]
     verdict: list[str] = []
     flights: dict[str, dict[int, tuple[NDArray, NDArray]]] = {}
+    for path in sorted((datasets / "px4-sitl").glob("*.tlog")):
+        meta = json.loads(path.with_suffix(".json").read_text())
+        ideal = meta.get("ideal_params")
+        rep = _replay(path, False) if ideal else None
+        for c in (rep or {}).get("compasses", []):
+            names = [f"CAL_MAG{c['instance']}_{a}OFF" for a in "XYZ"]
+            if not all(n in ideal and n in c.get("params", {}) for n in names) or c.get("offset_std_ut") is None:
+                continue
+            err = 1000.0 * (np.array([c["params"][n] for n in names]) - np.array([ideal[n] for n in names]))  # mG
+            sd = 10.0 * np.array(c["offset_std_ut"])
+            z = err / sd
+            lines.append(f"| `px4-sitl/{path.name}` | {c['instance']} | {'yes' if c['accepted'] else 'no'} | "
+                         f"{', '.join(f'{v:+.2f}' for v in err)} | {', '.join(f'{v:.2f}' for v in sd)} | "
+                         f"{', '.join(f'{v:+.1f}' for v in z)} | {np.max(np.abs(z)):.1f} | — | — |")
+            if np.max(np.abs(z)) > 3:
+                verdict.append(f"{path.name} compass {c['instance']}: CAL_MAG OFF {np.max(np.abs(z)):.1f}σ off")
     for path in sorted((datasets / "ardupilot-sitl").glob("*")):
         if path.suffix not in (".tlog", ".bin"):
             continue
@@ -299,7 +316,7 @@ def recordings(datasets: Path) -> tuple[list[str], list[str]]:
             notes = ", ".join(("jackknife" if "jackknife" in n else "sandwich" if "sandwich" in n else "τ")
                               + " ×" + (n.rsplit("×", 1)[-1].split()[0] if "up to ×" in n else "√τ")
                               for n in c.get("sigma_notes") or []) or "—"
-            lines.append(f"| `{path.name}` | {i} | {'yes' if c['accepted'] else 'no'} | "
+            lines.append(f"| `ardupilot-sitl/{path.name}` | {i} | {'yes' if c['accepted'] else 'no'} | "
                          f"{', '.join(f'{v:+.2f}' for v in err)} | {', '.join(f'{v:.2f}' for v in sd)} | "
                          f"{', '.join(f'{v:+.1f}' for v in z)} | {np.max(np.abs(z)):.1f} | {mot or '—'} | {notes} |")
             if np.max(np.abs(z)) > 3:
