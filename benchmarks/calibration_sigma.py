@@ -9,7 +9,8 @@
     tilt errors correlated over seconds, a skew between the attitude and compass clocks, the
     compass logged at 10 Hz as the mean of the readings since the last, current that lags and is
     noisy and read at 2–10 Hz, interference not exactly linear in current, int16 mG quantisation),
-    then fitted in-process as the session does (tumble: ``fit`` with the IGRF strength; heavy:
+    then fitted in-process as the session does (tumble: ``fit`` with the IGRF strength, an
+    averaged compass's shrink undone first (``fit.averaging``); heavy:
     the gravity-referenced ``fit_aided`` when it is sure of every parameter, else ``fit``;
     flight: ``fit_aided`` with the gyros' heading, the current's lag searched by ``fit_with_lag``).
     Per component z = (estimate − truth)/σ for the offset (``offset_std_ut``), the matrix entries
@@ -46,6 +47,7 @@ from gcs_magcal import Calibration  # noqa: E402
 from gcs_magcal.fit import FitError, fit  # noqa: E402
 from gcs_magcal.fit import synthetic_log as sl  # noqa: E402
 from gcs_magcal.fit.aided import JACKKNIFE_BLOCKS, down_in_body, fit_aided  # noqa: E402
+from gcs_magcal.fit.averaging import undo_averaging_shrink  # noqa: E402
 from gcs_magcal.fit.pairing import Series, fit_with_lag  # noqa: E402
 from gcs_magcal.fit.select import REL_STD_MAX  # noqa: E402
 from gcs_magcal.geomag import earth_field  # noqa: E402
@@ -160,7 +162,10 @@ def rotation_trial(rng: np.random.Generator, effects: sl.LogEffects, ned: NDArra
             except FitError:
                 res = None
         if res is None:
-            res = fit(s.raw_ut, field_strength=h, inclination_deg=inc)
+            raw = s.raw_ut
+            if effects.averaged:  # as the session's fit_samples: the averaging shrink undone
+                raw = undo_averaging_shrink(raw, s.mag_t, fit(raw, field_strength=h).calibration.offset)
+            res = fit(raw, field_strength=h, inclination_deg=inc)
     except FitError:
         out.refused += 1
         return
@@ -188,6 +193,9 @@ def simulated(trials: int, seed: int) -> tuple[list[str], list[str]]:
              "(the same, current 2 Hz, skew 30 ms), PX4 tlog (50 Hz readings, current 2 Hz); every "
              "log with a 0.3° EKF tilt error correlated over 3 s, the current lagging by 0.1 s with "
              "0.3 A of noise. \"ideal\": the same rates, white noise only.", "",
+             "The predicted heading error is 1.96 σ at the worst heading; the measured one is the worst "
+             "heading's error. An honest σ then covers the worst heading in 85–95 % of sessions, not 95 % "
+             "(an error that is a pure sinusoid in the heading has a Rayleigh-distributed maximum: 85 %).", "",
              "| mode | log | sessions fitted | offset: ≤2σ % | ≤3σ % | max |z| | matrix: ≤2σ % | ≤3σ % | "
              "motor: ≤2σ % | ≤3σ % | heading: predicted covers % | predicted p95 (°) | measured p95 (°) | "
              "σ grown by (sessions) | CPU (s) |",

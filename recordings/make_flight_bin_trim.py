@@ -5,8 +5,8 @@
 Keeps, record for record (the bytes as logged), only what a flight fit reads: the format rows
 (FMT, FMTU, UNIT, MULT), PARM (without the simulator's SIM_* truth), MAG, ATT, BAT, CTUN, POS,
 GPS, IMU, MSG, VER. SIM (the true attitude) and the rest are left out. Writes
-``flight_box_X_trim.bin`` next to this script (the tlog's JSON, ``make_flight_trim.py``, holds
-the ideal parameters).
+``flight_box_X_dataflash_trim.bin`` next to this script (its JSON sidecar, with the ideal
+parameters, is written by hand from the tlog trim's: ``make_flight_trim.py``).
 """
 
 from __future__ import annotations
@@ -34,5 +34,5 @@ def trim(src: Path, dst: Path) -> int:
 
 if __name__ == "__main__":
     src = Path(sys.argv[1])
-    dst = Path(__file__).resolve().parent / f"{src.stem}_trim.bin"
+    dst = Path(__file__).resolve().parent / f"{src.stem}_dataflash_trim.bin"
     print(f"{trim(src, dst)} records → {dst} ({dst.stat().st_size} bytes)")

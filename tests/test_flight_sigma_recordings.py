@@ -1,4 +1,5 @@
-"""The tlog and the DataFlash log of one real ArduPilot SITL flight (recordings/flight_box_A_trim.*:
+"""The tlog and the DataFlash log of one real ArduPilot SITL flight (recordings/flight_box_A_trim.tlog
+and flight_box_A_dataflash_trim.bin:
 about 15 mG/A of motor interference, 450 mG at hover against a 580 mG field; the simulator's
 truth left out of the copies, the ideal parameters in the JSON) give calibrations that agree
 within their stated σ, and each stated σ covers the truth."""
@@ -28,7 +29,7 @@ def _compass0(name: str) -> dict:
 
 @pytest.fixture(scope="module")
 def fits() -> dict[str, dict]:
-    return {suffix: _compass0(f"flight_box_A_trim.{suffix}") for suffix in ("bin", "tlog")}
+    return {"bin": _compass0("flight_box_A_dataflash_trim.bin"), "tlog": _compass0("flight_box_A_trim.tlog")}
 
 
 def _offsets_mg(c: dict) -> tuple[np.ndarray, np.ndarray]:

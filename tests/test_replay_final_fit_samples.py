@@ -1,9 +1,10 @@
 """The final fit's samples: every distinct reading binned once, as binning every reading would.
 
 ArduPilot's RAW_IMU at 20 Hz repeats its 10 Hz compass read (ardupilot-sitl README "Duplicate
-samples"): the final fit drops the repeats, and bins (for the even spread) only the distinct
-readings; a repeat's section is its predecessor's. The sections the live fits keep between fits
-must still cover every accepted sample.
+samples"): the final fit drops the repeats, undoes the averaging's shrink on the distinct
+readings (fit.averaging), and bins (for the even spread) only them; a repeat's section is its
+predecessor's. The sections the live fits keep between fits must still cover every accepted
+sample.
 """
 
 from pathlib import Path
@@ -11,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from gcs_magcal.coverage import even_rows, sections_of
+from gcs_magcal.fit.averaging import undo_averaging_shrink
 from gcs_magcal.replay import replay
 from gcs_magcal.session.machine import SessionConfig
 
@@ -28,5 +30,12 @@ def test_final_fit_samples_equal_binning_every_reading() -> None:
         v = binned_with.correct(raw)
         every = sections_of(v / np.linalg.norm(v, axis=1, keepdims=True))
         np.testing.assert_array_equal(cached, every)  # one section per accepted sample, as before
-        expected = raw[~repeat][even_rows(every[~repeat], max_rows=SessionConfig().final_fit_max_samples)]
-        np.testing.assert_array_equal(track.fit_samples_ut, expected)
+        rows = even_rows(every[~repeat], max_rows=SessionConfig().final_fit_max_samples)
+        # ArduPilot averages its compass over each read: a turning vehicle's values come out short,
+        # and are lengthened back about the centre (fit.averaging) by a few hundredths of a µT
+        times = np.asarray(track.times_us, dtype=float)[~repeat] * 1e-6
+        distinct = undo_averaging_shrink(raw[~repeat], times, track.coverage.calibration.offset)
+        # (about the centre in force when the final fit ran: the one after it differs by a little)
+        np.testing.assert_allclose(track.fit_samples_ut, distinct[rows], rtol=0, atol=1e-3)
+        moved = np.linalg.norm(distinct[rows] - raw[~repeat][rows], axis=1)
+        assert 0.0 < np.median(moved) < 0.1 and moved.max() < 3.0

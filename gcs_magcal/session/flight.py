@@ -31,6 +31,14 @@ from gcs_magcal.fit.pairing import Series
 #: ArduPilot's compass value is the mean of the driver's readings since the previous read
 #: (10 Hz): it describes the field about half an interval before it is logged
 _AVERAGING_DELAY_S = {"ardupilot": 0.05}
+
+
+def averages_readings(firmware_name: str) -> bool:
+    """Whether the firmware's compass value is the mean of the readings over its read interval
+    (then a turning vehicle's values are shorter: :mod:`gcs_magcal.fit.averaging`)."""
+    return firmware_name in _AVERAGING_DELAY_S
+
+
 #: a log is a flight when the vehicle climbed at least this much above its start
 FLIGHT_CLIMB_M = 3.0
 #: the coverage the gate asks of a flight: every heading (a full circle); what tilt must add is

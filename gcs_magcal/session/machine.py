@@ -714,6 +714,8 @@ class CalibrationSession:
         """
         from gcs_magcal.coverage import even_rows
         from gcs_magcal.fit import FitError, fit
+        from gcs_magcal.fit.averaging import undo_averaging_shrink
+        from gcs_magcal.session.flight import averages_readings
 
         raw = track.raw[:]
         if track.coverage.calibration is None and not self.config.heavy:
@@ -723,9 +725,14 @@ class CalibrationSession:
                 track.coverage.recentre(fit(track.coverage.kept_ut, field_strength=self.expected_strength_ut)
                                         .calibration)
         sections = self._sections(track, raw, exact=not live)
+        times = track.times_us[:] if len(track.times_us) == len(raw) else None
         if len(raw) > 1:
             new = np.r_[True, np.any(raw[1:] != raw[:-1], axis=1)]
             raw, sections = raw[new], sections[new]
+            times = None if times is None else times[new]
+        if times is not None and track.coverage.calibration is not None and averages_readings(self.firmware.name):
+            # a turning vehicle's averaged values are short (fit.averaging): lengthened back
+            raw = undo_averaging_shrink(raw, times * 1e-6, track.coverage.calibration.offset)
         return raw[even_rows(sections, max_rows=max_rows)]
 
     @staticmethod
