@@ -20,9 +20,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 #: the correction is left out where a neighbour is further than this many median intervals away
-#: (a gap: the chord would span it) or the sweep is above this many radians (not second order)
+#: (a gap: the chord would span it), where the sweep is above this many radians (140°/s at 10 Hz:
+#: not second order, or not a turn), and where the two sides' chords differ by more than this
+#: fraction (not a smooth turn: a glitch, a jump between poses)
 _MAX_GAP = 1.5
-_MAX_SWEEP_RAD = 0.5
+_MAX_SWEEP_RAD = 0.25
+_MAX_CHORD_MISMATCH = 0.5
 
 
 def undo_averaging_shrink(raw_ut: ArrayLike, time_s: ArrayLike, centre_ut: ArrayLike) -> NDArray[np.float64]:
@@ -41,6 +44,9 @@ def undo_averaging_shrink(raw_ut: ArrayLike, time_s: ArrayLike, centre_ut: Array
     ok = np.zeros(len(x), dtype=bool)
     if step > 0:
         ok[1:-1] = (dt[:-1] <= _MAX_GAP * step) & (dt[1:] <= _MAX_GAP * step)
-    ok &= (length > 0) & (chord <= _MAX_SWEEP_RAD * length)
+    side = np.linalg.norm(np.diff(v, axis=0), axis=1)  # |v_{i+1} − v_i|
+    before, after = np.r_[0.0, side], np.r_[side, 0.0]
+    smooth = np.abs(after - before) <= _MAX_CHORD_MISMATCH * np.maximum(np.maximum(after, before), 1e-12)
+    ok &= (length > 0) & (chord <= _MAX_SWEEP_RAD * length) & smooth
     grow = np.where(ok, chord**2 / (24.0 * np.where(length > 0, length, 1.0) ** 2), 0.0)
     return x + v * grow[:, None]
