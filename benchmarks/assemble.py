@@ -13,9 +13,9 @@ from __future__ import annotations
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ("fit_accuracy", "fit_speed", "fit_datasets", "flight_fit", "rotation_check", "onboard_vs_ours",
-         "sitl_accuracy", "replay_speed", "live_cpu", "fuzz_replay", "tlog_scan", "firmware_decode",
-         "coach_closed_loop", "web_latency", "upload_faults", "demo_flow", "sim_soak")
+ORDER = ("fit_accuracy", "fit_speed", "fit_datasets", "flight_fit", "calibration_sigma", "rotation_check",
+         "onboard_vs_ours", "sitl_accuracy", "replay_speed", "live_cpu", "layout_side_by_side", "fuzz_replay",
+         "tlog_scan", "firmware_decode", "coach_closed_loop", "web_latency", "upload_faults", "demo_flow", "sim_soak")
 
 
 def section(path: Path) -> str:

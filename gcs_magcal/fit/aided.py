@@ -73,6 +73,7 @@ so the firmware's COMPASS_MOT is ``compensation = −A k``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -83,7 +84,8 @@ from numpy.typing import ArrayLike, NDArray
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.fit import quality, select
 from gcs_magcal.fit.errors import FitError, InsufficientCoverageError, NotPositiveDefiniteError, TooFewSamplesError
-from gcs_magcal.fit.ml import damped_step, shape_matrix
+from gcs_magcal.fit.lm import levenberg_marquardt
+from gcs_magcal.fit.ml import shape_matrix
 from gcs_magcal.fit.result import FitResult
 from gcs_magcal.fit.robust import MAX_ROUNDS, inlier_mask
 
@@ -136,6 +138,7 @@ class AidedFitResult(FitResult):
     inclination_prior_deg: float = float("nan")
     field_measured: bool = False
     excluded: dict[str, int] = field(default_factory=dict)
+    sigma_notes: tuple[str, ...] = ()
 
     def effective_calibration(self, motor_input: float | None = None) -> Calibration:
         """The plain calibration at a fixed current/throttle: b absorbs k·t (t̄ by default)."""
@@ -161,6 +164,7 @@ class AidedFitResult(FitResult):
             "measured": self.field_measured,
         }
         out["excluded"] = dict(self.excluded)
+        out["sigma_notes"] = list(self.sigma_notes)
         return out
 
 
@@ -505,32 +509,22 @@ def _sym(a: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def _solve(p: _Problem, theta: NDArray[np.float64], d: _Data, sigma: tuple[Any, ...],
            max_iter: int) -> tuple[NDArray[np.float64], int]:
-    """Levenberg–Marquardt with the σ held; returns θ and the iterations."""
+    """Levenberg–Marquardt (:func:`~gcs_magcal.fit.lm.levenberg_marquardt`) with the σ held;
+    returns θ and the iterations."""
     r, j = p.system(theta, d, sigma)
-    cost = _ss(r)
-    lam = 1e-4
-    it = 0
-    for it in range(1, max_iter + 1):  # noqa: B007 - reported
-        info, grad = _gram(j, r)
-        improved = False
-        while lam < 1e8:
-            new = theta + damped_step(info, grad, lam)
-            fw = p.forward(new, d)
-            r_new, _ = p.system(new, d, sigma, jacobian=False, fw=fw)
-            cost_new = _ss(r_new)
-            if np.isfinite(cost_new) and cost_new <= cost:
-                improved = True
-                break
-            lam *= 10.0
-        if not improved:
-            break
-        converged = cost - cost_new <= _TOL * cost
-        theta, cost = new, cost_new
-        if converged:  # the caller needs no Jacobian at θ
-            break
-        r, j = p.system(theta, d, sigma, fw=fw)  # the accepted trial's forward pass
-        lam = max(lam / 10.0, 1e-12)
-    return theta, it
+
+    def trial(new: NDArray[np.float64]) -> tuple[float, _Forward]:
+        fw = p.forward(new, d)
+        r_new, _ = p.system(new, d, sigma, jacobian=False, fw=fw)
+        return _ss(r_new), fw
+
+    def normal(new: NDArray[np.float64], fw: _Forward) -> tuple[NDArray, NDArray]:
+        r_new, j_new = p.system(new, d, sigma, fw=fw)  # the accepted trial's forward pass
+        return _gram(j_new, r_new)
+
+    out = levenberg_marquardt(theta, _ss(r), _gram(j, r), trial=trial, normal=normal, max_iter=max_iter,
+                              lam=1e-4, lam_min=1e-12, tol=_TOL)
+    return out.theta, out.iterations
 
 
 def _linear_start(x: NDArray, g: NDArray, t: NDArray | None, h_ut: float, b_down: float) -> NDArray[np.float64]:
@@ -556,7 +550,8 @@ def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLi
               noise_std: float | None = None, robust: bool = True,
               inclination_prior_std_deg: float = INCLINATION_PRIOR_STD_DEG,
               excluded: dict[str, int] | None = None, heading_rad: ArrayLike | None = None,
-              time_s: ArrayLike | None = None, forward_axis: ArrayLike = (1.0, 0.0, 0.0)) -> AidedFitResult:
+              time_s: ArrayLike | None = None, forward_axis: ArrayLike = (1.0, 0.0, 0.0),
+              jackknife_blocks: int = 0) -> AidedFitResult:
     """Fit b, A, k and the inclination from raw samples paired with the gravity direction.
 
     ``samples_ut`` (N, 3) raw readings (calibration in force un-applied, motor term included);
@@ -568,7 +563,10 @@ def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLi
     (:func:`~gcs_magcal.fit.pairing.gyro_heading`) and ``time_s`` (N,, increasing) the sample
     times: with both, the heading equation is fitted too, its heading free per segment
     (:func:`heading_segments`) and the gyros' bias fitted; ``forward_axis`` the vehicle's nose
-    (body x) in the samples' frame, whose horizontal projection the heading is that of.
+    (body x) in the samples' frame, whose horizontal projection the heading is that of;
+    ``jackknife_blocks`` ≥ 2: the chosen model refitted that many times, each leaving out one
+    stretch of consecutive samples, and each σ grown to the refits' scatter when that is larger
+    (:func:`_jackknife`; a flight's final fit).
     """
     if motor_kind not in MOTOR_KINDS:
         raise FitError(f"unknown motor input {motor_kind!r}", f"use one of {', '.join(MOTOR_KINDS)}")
@@ -636,7 +634,48 @@ def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLi
         detail = "" if last is None else f" (best model still uncertain by {100 * last.worst_rel:.0f} %)"
         raise InsufficientCoverageError(f"the {len(xs)} flight samples do not determine a calibration{detail}",
                                         _COVERAGE_HINT)
+    if jackknife_blocks >= 2:
+        chosen = _jackknife(chosen, data, noise_std, jackknife_blocks)
     return _result(chosen, x, idx, ts, motor_kind, note, h_ut, inc0, inc_std, excluded or {})
+
+
+#: a flight's final fit is refitted this many times for its jackknife (session.flight)
+JACKKNIFE_BLOCKS = 10
+
+
+def _jackknife(c: _Cand, data: _Data, noise_std: float | None, blocks: int) -> _Cand:
+    """``c`` with each parameter's σ grown to the delete-a-block jackknife's when that is larger.
+
+    The samples are cut into ``blocks`` stretches of consecutive samples; the chosen model is
+    refitted without each in turn (from θ̂, on the inliers θ̂ kept), θ₋ⱼ, and
+    C_J = (G − 1)/G Σ (θ₋ⱼ − θ̄)(θ₋ⱼ − θ̄)ᵀ (G the refits that succeeded). Unlike (JᵀJ)⁻¹, τ and the
+    sandwich, which see the residuals at one solution with its σ held, the refits also see what
+    moves the fit through its own estimates: the σ per window re-estimated, the tilt term κ,
+    errors correlated over more than a window (an EKF's tilt error over seconds: error/σ up to
+    1.5 on simulated flights without it, ≈ 1 with it). The stretches are long against those
+    correlations (18 s of a 3-minute flight), so a refit's change is the information that
+    stretch held. Only grows σ (:func:`covariance_at_least`): G ≈ 10 makes C_J itself uncertain
+    by ~45 %, and of rank G − 1."""
+    cuts = np.linspace(0, data.n, blocks + 1).astype(int)
+    thetas = []
+    for j in range(blocks):
+        keep = c.mask.copy()  # the inliers the fit kept (its robust loop is not run again)
+        keep[cuts[j]:cuts[j + 1]] = False
+        try:
+            thetas.append(_fit_model(c.problem, data.take(keep), noise_std, False, start=c.theta).theta)
+        except (FitError, np.linalg.LinAlgError):
+            continue  # that stretch held what the model needs: its σ says so already
+    if len(thetas) < 3:
+        return c
+    dev = np.array(thetas) - np.mean(thetas, axis=0)
+    cov, f = covariance_at_least(c.cov, (len(dev) - 1) / len(dev) * dev.T @ dev)
+    ns = c.problem.basis.shape[1]
+    grown = float(f[:6 + ns if c.problem.fit_motor else 3 + ns].max())
+    notes = c.sigma_notes
+    if grown >= _NOTE_FACTOR:
+        notes = (*notes, f"the fit moves more than its noise says when a tenth of the samples is left out "
+                         f"(jackknife): σ up to × {grown:.1f}")
+    return dataclasses.replace(c, cov=cov, sigma_notes=notes)
 
 
 _UNIT = {"current": "A", "throttle": "unit throttle"}
@@ -659,6 +698,7 @@ class _Cand:
     sigma: float  # the sensor's noise (raw units, µT)
     worst_rel: float
     iterations: int
+    sigma_notes: tuple[str, ...] = ()
 
     @property
     def cov_motor_std(self) -> NDArray[np.float64]:
@@ -690,19 +730,24 @@ def _data(x: NDArray, g: NDArray, t: NDArray | None, psi: NDArray | None, times:
     return _Data(np.ascontiguousarray(x.T), gt, tt, f, y, np.cos(psi), np.sin(psi), seg, tau)
 
 
-def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool) -> _Cand:
+def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool,
+               start: NDArray[np.float64] | None = None) -> _Cand:
+    """One model's fit; ``start`` a θ to start from (else the linear start)."""
     n = data.n
     ns = p.basis.shape[1]
     work = np.arange(n) if n <= _SUBSAMPLE else np.sort(np.random.default_rng(0).choice(n, _SUBSAMPLE, False))
     dw = data.take(work) if len(work) < n else data
-    bk = _linear_start(dw.x.T, dw.g.T, dw.t if p.fit_motor else None, p.h_ut, p.h_ut * math.sin(p.inc0))
-    theta = np.r_[bk[:3], np.linalg.lstsq(p.basis, np.r_[1.0, 1, 1, 0, 0, 0], rcond=None)[0],
-                  bk[3:6] if p.fit_motor else [], [0.0] if p.heading else [], p.inc0]
+    if start is not None:
+        theta = start.copy()
+    else:
+        bk = _linear_start(dw.x.T, dw.g.T, dw.t if p.fit_motor else None, p.h_ut, p.h_ut * math.sin(p.inc0))
+        theta = np.r_[bk[:3], np.linalg.lstsq(p.basis, np.r_[1.0, 1, 1, 0, 0, 0], rcond=None)[0],
+                      bk[3:6] if p.fit_motor else [], [0.0] if p.heading else [], p.inc0]
     mask = np.ones(len(work), dtype=bool)
     it_total = 0
     fw = None  # the forward pass of θ over the working samples, once per round
     for rnd in range(_MIN_ROUNDS + (MAX_ROUNDS if robust else 0)):
-        sigma, _res = _sigma(p, theta, dw, noise_std, fw)
+        sigma, _res, _tau = _sigma(p, theta, dw, noise_std, fw)
         dm = dw.take(mask)
         theta, it = _solve(p, theta, dm, _masked(sigma, mask), _MAX_ITER)
         it_total += it
@@ -713,12 +758,12 @@ def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool) 
         mask = new
     full_mask = np.zeros(n, dtype=bool)
     full_mask[work[mask]] = True
-    sigma, res = _sigma(p, theta, data, noise_std, fw if dw is data else None)
+    sigma, res, taus = _sigma(p, theta, data, noise_std, fw if dw is data else None)
     if len(work) < n:  # every sample: its inliers, and one Gauss–Newton step from the subsample's optimum
         full_mask = _inliers(res) if robust else np.ones(n, dtype=bool)
     sigma = _masked(sigma, full_mask)
     dm = data.take(full_mask)
-    info, grad, cost, norm_ss = _normal_equations(p, theta, dm, sigma)
+    info, grad, cost, norm_ss, meat = _normal_equations(p, theta, dm, sigma, meat=True)
     cov = np.linalg.pinv(info)
     if len(work) < n:
         step = -cov @ grad
@@ -730,22 +775,33 @@ def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool) 
     _b, a, _k, _inc = p.unpack(theta)
     if np.linalg.eigvalsh(a)[0] <= 0:
         raise NotPositiveDefiniteError("the fitted matrix is not positive definite", _COVERAGE_HINT)
+    cov, grown = _sandwich(cov, meat)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     worst = max(float(std[:3].max()) / p.h_ut, float(std[3:3 + ns].max()))
     sn_raw = float(np.sqrt(norm_ss / dm.n)) * float(sigma[0][0])  # the norm's rows, back in raw units
-    return _Cand(p, theta, cov, mask, sn_raw if noise_std is None else noise_std, worst, it_total)
+    return _Cand(p, theta, cov, mask, sn_raw if noise_std is None else noise_std, worst, it_total,
+                 _sigma_notes(taus, float(grown[:3 + ns].max()), float(grown[3 + ns:6 + ns].max()) if p.fit_motor
+                              else 1.0, data.heading))
 
 
 #: the normal equations of the final step are summed over chunks of about this many samples
 _CHUNK = 16_384
 
 
-def _normal_equations(p: _Problem, theta: NDArray, d: _Data, sigma: tuple[NDArray, ...]
-                      ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
-    """(JJᵀ, J r, rᵀr, the norm rows' rᵀr) of the whitened system, summed over chunks of samples
-    (whole segments: the heading's projection couples a segment's samples), the priors once.
-    The Jacobian of every sample at once would be ~150 MB for a 2-hour flight."""
+def _normal_equations(p: _Problem, theta: NDArray, d: _Data, sigma: tuple[NDArray, ...], meat: bool = False
+                      ) -> tuple[NDArray[np.float64], ...]:
+    """(JJᵀ, J r, rᵀr, the norm rows' rᵀr[, M]) of the whitened system, summed over chunks of
+    samples (whole segments: the heading's projection couples a segment's samples), the priors
+    once. The Jacobian of every sample at once would be ~150 MB for a 2-hour flight.
+
+    ``meat``: also M = (1/L) Σ_w g_w g_wᵀ, g_w = Σ_{i in w} Σ_eq J_i r_i over every window w of
+    L = :func:`_sandwich_block` consecutive samples (priors left out): the score's scatter as the
+    data show it, whatever correlates the errors over less than L samples (the overlapping-
+    window form of the Bartlett-kernel Newey–West estimator; :func:`_sandwich`)."""
     n = d.n
+    block = _sandwich_block(n)
+    rows = 3 if d.heading else 2
+    m = np.zeros((p.n_params, p.n_params))
     cuts = np.arange(0, n, _CHUNK)
     if d.heading:
         starts = d.segment_starts()
@@ -766,7 +822,62 @@ def _normal_equations(p: _Problem, theta: NDArray, d: _Data, sigma: tuple[NDArra
         grad += block_grad
         cost += _ss(r)
         norm_ss += _ss(r[:chunk.n])
-    return info, grad, cost, norm_ss
+        if meat:
+            nc = chunk.n
+            per_sample = (j[:, :rows * nc] * r[:rows * nc]).reshape(p.n_params, rows, nc).sum(axis=1)
+            width = min(block, nc)
+            csum = np.concatenate([np.zeros((p.n_params, 1)), np.cumsum(per_sample, axis=1)], axis=1)
+            g = csum[:, width:] - csum[:, :-width]  # the score over every window of ``width`` samples
+            m += (g @ g.T) / width
+    return (info, grad, cost, norm_ss, m) if meat else (info, grad, cost, norm_ss)
+
+
+#: the sandwich's window: at least this many samples (10 s of a flight's 10 Hz: an EKF's tilt
+#: error wanders over seconds), and at most a tenth of the samples
+_SANDWICH_SAMPLES = 100
+
+
+def _sandwich_block(n: int) -> int:
+    """Samples per window of the sandwich's meat (:func:`_normal_equations`)."""
+    return max(1, min(_SANDWICH_SAMPLES, n // 10))
+
+
+def covariance_at_least(cov: NDArray[np.float64], other: NDArray[np.float64]
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(C', f): the smallest growth of C that is at least ``other`` in every direction, and
+    f_i = √(C'_ii / C_ii) per parameter (1 where C_ii = 0).
+
+    With C = R Rᵀ, W = R⁺ O R⁺ᵀ is the other covariance in C's whitened coordinates; its
+    eigenvalues λ < 1 are raised to 1: C' = R V max(Λ, 1) Vᵀ Rᵀ. Then C' ⪰ C and C' ⪰ O (on C's
+    support): no combination of the parameters is claimed better known than C says, and none
+    better than O says. Growing each σ alone (D C D) would break the correlations that make a
+    combination well known (the offset and the motor term at the mean current: the heading
+    predicted from them came out 2–4 × the measured one)."""
+    s_c, u = np.linalg.eigh(cov)
+    keep = s_c > max(float(s_c.max()), 0.0) * 1e-12
+    if not keep.any():
+        return cov, np.ones(len(cov))
+    root = u[:, keep] * np.sqrt(s_c[keep])
+    inv_root = (u[:, keep] / np.sqrt(s_c[keep])).T
+    lam, v = np.linalg.eigh(inv_root @ other @ inv_root.T)
+    grown = root @ ((v * np.maximum(lam, 1.0)) @ v.T) @ root.T
+    grown = 0.5 * (grown + grown.T)
+    c = np.diag(cov)
+    f = np.sqrt(np.maximum(1.0, np.divide(np.diag(grown), c, out=np.ones_like(c), where=c > 0)))
+    return grown, f
+
+
+def _sandwich(cov: NDArray[np.float64], meat: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(Cov', f): C grown to the sandwich C M C where that is larger (:func:`covariance_at_least`).
+
+    C = (JᵀJ)⁻¹ is right when the whitened residuals are independent unit normals (the model and
+    its σ, τ hold); then M ≈ JᵀJ and C M C ≈ C. Errors the model does not explain (correlated over
+    more than τ says, interference not linear in the current, a lagging current, clocks apart)
+    show up in M, the score's scatter over windows of consecutive samples (a heteroscedasticity-
+    and autocorrelation-consistent "sandwich" covariance). It is used only to grow σ, never to
+    shrink it: M is itself uncertain (by ~√(2L/N)), and a smaller σ than the noise gives would be
+    a claim the data cannot back."""
+    return covariance_at_least(cov, cov @ meat @ cov)
 
 
 def _masked(sigma: tuple[NDArray, ...], mask: NDArray[np.bool_]) -> tuple[NDArray, ...]:
@@ -774,9 +885,10 @@ def _masked(sigma: tuple[NDArray, ...], mask: NDArray[np.bool_]) -> tuple[NDArra
 
 
 def _sigma(p: _Problem, theta: NDArray, d: _Data, noise_std: float | None, fw: _Forward | None = None
-           ) -> tuple[tuple[NDArray[np.float64], ...], tuple[NDArray[np.float64], ...]]:
-    """(σ_n, σ_v, (σ_h,) κ) per sample (raw units; :meth:`_Problem.system`) and the residuals
-    with that κ (:meth:`_Forward.residuals`); ``fw`` θ's forward pass over ``d`` when the caller has it.
+           ) -> tuple[tuple[NDArray[np.float64], ...], tuple[NDArray[np.float64], ...], tuple[float, ...]]:
+    """(σ_n, σ_v, (σ_h,) κ) per sample (raw units; :meth:`_Problem.system`), the residuals
+    with that κ (:meth:`_Forward.residuals`) and each equation type's correlation time τ;
+    ``fw`` θ's forward pass over ``d`` when the caller has it.
 
     σ_n is the sensor's noise (the norm's scatter, or ``noise_std``). κ = σ_t²/σ_n², σ_t the
     tilt error's (white) part: what the scatter of the vertical (per window of
@@ -808,15 +920,40 @@ def _sigma(p: _Problem, theta: NDArray, d: _Data, noise_std: float | None, fw: _
         ratio = np.r_[ratio, excess / np.maximum(np.add.reduceat(lever_h, seg)[ok] / seg_sizes[ok], 1e-12)]
     kappa = max(float(np.median(ratio)), 0.0) / sn**2
     res = fw.residuals(kappa)
-    sv = np.repeat(np.sqrt(np.add.reduceat(res[1] ** 2, starts) / sizes), sizes)
+    # a window's σ is never below the median window's: a window quiet by chance (a few
+    # independent errors when they are correlated over seconds) would otherwise weigh as if its
+    # luck were information, and the covariance claim it (error/σ up to 2 on simulated flights)
+    sv_w = np.sqrt(np.add.reduceat(res[1] ** 2, starts) / sizes)
+    sv = np.repeat(np.maximum(sv_w, np.median(sv_w)), sizes)
     out = [np.full(n, sn), np.maximum(sv, sn)]
     if d.heading:
         starts = d.segment_starts()
         sizes = np.diff(np.r_[starts, n])
         sh = np.sqrt(np.add.reduceat(res[2] ** 2, starts) / np.maximum(sizes - 1, 1))
-        out.append(np.maximum(np.repeat(sh, sizes), sn))
-    sigma = tuple(s * math.sqrt(correlation_time(r / s, d.seg)) for r, s in zip(res, out, strict=True))
-    return (*sigma, np.full(n, kappa)), res
+        out.append(np.maximum(np.repeat(np.maximum(sh, np.median(sh)), sizes), sn))
+    taus = tuple(correlation_time(r / s, d.seg) for r, s in zip(res, out, strict=True))
+    sigma = tuple(s * math.sqrt(tau) for s, tau in zip(out, taus, strict=True))
+    return (*sigma, np.full(n, kappa)), res, taus
+
+
+#: a σ grown by less than this factor is not worth a note
+_NOTE_FACTOR = 1.2
+
+
+def _sigma_notes(taus: tuple[float, ...], grown_cal: float, grown_motor: float, heading: bool) -> tuple[str, ...]:
+    """Why the stated σ is larger than the sensor's noise alone would give, in words (the
+    report's ``sigma_notes``): errors correlated over τ samples (:func:`correlation_time`), and
+    what the sandwich found beyond that (:func:`_sandwich`)."""
+    notes = []
+    names = ("norm", "vertical", "heading")[:3 if heading else 2]
+    slow = [f"{name} {tau:.1f}" for name, tau in zip(names, taus, strict=False) if tau >= _NOTE_FACTOR**2]
+    if slow:
+        notes.append("errors correlated over several samples (τ: " + ", ".join(slow) + "): σ × √τ")
+    grown = max(grown_cal, grown_motor)
+    if grown >= _NOTE_FACTOR:
+        notes.append(f"residuals the model does not explain (interference not linear in the current, "
+                     f"a lagging current, attitude errors): σ up to × {grown:.1f} (sandwich)")
+    return tuple(notes)
 
 
 #: Sokal's window: the autocorrelations are summed up to the first lag M ≥ this many τ(M)
@@ -931,4 +1068,5 @@ def _result(c: _Cand, x_all: NDArray, idx: NDArray, t: NDArray | None, motor_kin
         inclination_prior_deg=math.degrees(inc0),
         field_measured=inc_sd <= _MEASURED_RATIO * math.degrees(inc_std),
         excluded=dict(excluded),
+        sigma_notes=c.sigma_notes,
     )

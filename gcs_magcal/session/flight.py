@@ -31,6 +31,14 @@ from gcs_magcal.fit.pairing import Series
 #: ArduPilot's compass value is the mean of the driver's readings since the previous read
 #: (10 Hz): it describes the field about half an interval before it is logged
 _AVERAGING_DELAY_S = {"ardupilot": 0.05}
+
+
+def averages_readings(firmware_name: str) -> bool:
+    """Whether the firmware's compass value is the mean of the readings over its read interval
+    (then a turning vehicle's values are shorter: :mod:`gcs_magcal.fit.averaging`)."""
+    return firmware_name in _AVERAGING_DELAY_S
+
+
 #: a log is a flight when the vehicle climbed at least this much above its start
 FLIGHT_CLIMB_M = 3.0
 #: the coverage the gate asks of a flight: every heading (a full circle); what tilt must add is
@@ -298,7 +306,7 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     from gcs_magcal.checks.rotation import pair_attitudes
     from gcs_magcal.coach.tumble import flight_missing
     from gcs_magcal.errors import InputError
-    from gcs_magcal.fit.aided import fit_aided, flight_mask
+    from gcs_magcal.fit.aided import JACKKNIFE_BLOCKS, fit_aided, flight_mask
     from gcs_magcal.fit.pairing import fit_with_lag
 
     if session.field_ned_ut is None:
@@ -344,7 +352,8 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     def fit_at(idx: NDArray[np.int64], motor_input: NDArray[np.float64] | None) -> tuple[float, Any]:
         res = fit_aided(raw_m[idx], down_m[idx], ned, motor_input, motor_kind=kind or "current",
                         excluded=counts, heading_rad=None if heading is None else heading[idx],
-                        time_s=None if heading is None else t_m[idx], forward_axis=to_fit[:, 0])
+                        time_s=None if heading is None else t_m[idx], forward_axis=to_fit[:, 0],
+                        jackknife_blocks=JACKKNIFE_BLOCKS)
         return res.noise_std, res
 
     def score_at(idx: NDArray[np.int64], motor_input: NDArray[np.float64]) -> float:

@@ -10,13 +10,14 @@ from typing import Any
 import numpy as np
 
 
-def aided_fit(session: Any, track: Any, model: str) -> Any:
+def aided_fit(session: Any, track: Any, model: str, jackknife: bool = False) -> Any:
     """Heavy mode's gravity-referenced fit on every sample with a fresh attitude (the rotation
-    check's pairing), or None: no attitude or position, or a fit unsure of some parameter."""
+    check's pairing), or None: no attitude or position, or a fit unsure of some parameter.
+    ``jackknife``: its σ checked by refits leaving out a tenth each (the final fit only)."""
     from gcs_magcal.attitude import q_to_matrices
     from gcs_magcal.checks.rotation import pair_attitudes
     from gcs_magcal.fit import FitError
-    from gcs_magcal.fit.aided import fit_aided
+    from gcs_magcal.fit.aided import JACKKNIFE_BLOCKS, fit_aided
     from gcs_magcal.fit.select import REL_STD_MAX
     from gcs_magcal.session.flight import body_to_fit_frame
 
@@ -29,7 +30,8 @@ def aided_fit(session: Any, track: Any, model: str) -> Any:
     to_frame = body_to_fit_frame(session.firmware, session.params, track.instance)
     down = q_to_matrices(q[fresh])[:, 2, :] @ to_frame.T  # Rᵀ e_down, in the samples' frame
     try:
-        result = fit_aided(raw[fresh], down, session.field_ned_ut, model=model)
+        result = fit_aided(raw[fresh], down, session.field_ned_ut, model=model,
+                           jackknife_blocks=JACKKNIFE_BLOCKS if jackknife else 0)
     except FitError:
         return None
     return result if result.worst_relative_std <= REL_STD_MAX else None
