@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gcs_magcal.calibration import Calibration
+from gcs_magcal.numbers import fmt
 
 #: a level vehicle's field when the position is unknown: 60° inclination, typical of mid latitudes
 _DEFAULT_FIELD_NED_UT = np.array([25.0, 0.0, 43.3])
@@ -57,6 +58,7 @@ class CompassOutcome:
     rotation_target: Any = None  # the rotation the plan writes (firmware.rotations.Rotation), if it changes
     rotation_calibration: Calibration | None = None  # the fit in the body frame of rotation_target
     silent: bool = False  # the parameters list it, but it sent no reading: left out, never planned
+    mount: Mapping[str, Any] | None = None  # firmware.mounts.MountLog.summary: changes, external evidence
 
 
 def level_heading_error_deg(reference: Calibration, other: Calibration,
@@ -173,6 +175,8 @@ def rotation_entry(outcome: CompassOutcome) -> dict[str, Any]:
                 "reason": "no fit" if outcome.fit is None else "no attitude with these samples"}
     entry = to_json(outcome.rotation)
     entry["changed"] = outcome.rotation_target is not None and bool(outcome.params)
+    if outcome.mount is not None:
+        entry["mount"] = dict(outcome.mount)
     if outcome.rotation_calibration is not None:
         entry["offset_ut"] = _floats(outcome.rotation_calibration.offset)
         entry["matrix"] = _floats(outcome.rotation_calibration.matrix)
@@ -192,10 +196,25 @@ def rotation_line(rotation: Mapping[str, Any]) -> str:
         tail = "changed" if rotation.get("changed") else "not changed"
         return head + f"{named(rotation['in_force'])} in force → {named(rotation['found'])} found: {tail}"
     if status == "confirmed":
-        return head + f"{named(rotation['in_force'])} confirmed by the attitude ({rotation['best_rms_deg']:.1f}° RMS)"
+        rms = fmt(rotation["best_rms_deg"], 1)
+        return head + f"{named(rotation['in_force'])} confirmed by the attitude ({rms}° RMS)"
     if status == "ambiguous":
         return head + f"{named(rotation['in_force'])} in force; {len(rotation['fitting'])} fit the attitude alike"
     return head + f"{named(rotation['in_force'])} in force; none fits the attitude"
+
+
+def mount_lines(mount: Mapping[str, Any]) -> list[str]:
+    """``mount          COMPASS_ORIENT 0 → 4 at 47.3 s: the onboard calibrator …`` per change,
+    then ``external       yes: …`` when a change or evidence other than COMPASS_EXTERNn decided."""
+    lines = []
+    for change in mount.get("changes") or []:
+        when = "" if change.get("time_s") is None else f" at {fmt(change['time_s'])} s"
+        lines.append(f"mount          {change['param']} {change['old']} → {change['new']}{when}: "
+                     f"{change['words']}")
+    if lines or mount.get("evidence_source") == "onboard":
+        answer = {True: "yes", False: "no", None: "not known"}[mount.get("external")]
+        lines.append(f"external       {answer}: {mount.get('external_evidence')}")
+    return lines
 
 
 _MOTOR_PARAM = re.compile(r"^(COMPASS\d?_MOT\d?_[XYZ]|COMPASS_MOTCT|CAL_MAG\d_[XYZ]COMP|CAL_MAG_COMP_TYP)$")
@@ -327,8 +346,13 @@ def _grouped(warnings: Sequence[str]) -> list[str]:
             for advice, subject in subjects.items()]
 
 
-def _num(value: float | None, fmt: str = ".2f", unit: str = "") -> str:
-    return "n/a" if value is None else f"{value:{fmt}}{unit}"
+def _pct(fraction: float | None) -> str:
+    """A fraction as a percentage with the digits that matter (0.004 → "0.4%")."""
+    return fmt(None if fraction is None else 100.0 * float(fraction), 0, unit="%")
+
+
+def _vec(values: Sequence[float], decimals: int = 2, sign: bool = True) -> str:
+    return ", ".join(fmt(v, decimals, sign=sign) for v in values)
 
 
 def format_report(report: Mapping[str, Any]) -> str:
@@ -342,18 +366,17 @@ def format_report(report: Mapping[str, Any]) -> str:
         lines.append(f"Compass {c['instance']}{dev}: {verdict}")
         if not c.get("silent"):
             lines.append(f"  samples        {c['samples']} fitted (of {c.get('samples_received', c['samples'])} "
-                         f"received), {c['coverage']:.0%} of directions covered")
+                         f"received), {_pct(c['coverage'])} of directions covered")
         before = c.get("before") or {}
         if c["model"] is not None:
             std = c["offset_std_ut"]
             summary = (
-                f"  heading error  {_num(before.get('heading_error_deg'), '.1f', '°')} now → "
-                f"{_num(c['heading_error_deg'], '.2f', '°')} predicted after",
-                f"  residual       {_num(before.get('residual_rms_ut'), '.2f', ' µT')} now → "
-                f"{_num(c['residual_rms_ut'], '.2f', ' µT')} after",
-                "  offset         " + ", ".join(f"{o:+.2f}" for o in c["offset_ut"])
-                + " µT  ± " + ", ".join(f"{s:.2f}" for s in std) + " µT (1σ)",
-                f"  field          {c['field_strength_ut']:.1f} µT, model {c['model']}",
+                f"  heading error  {fmt(before.get('heading_error_deg'), 1, unit='°')} now → "
+                f"{fmt(c['heading_error_deg'], 2, unit='°')} predicted after",
+                f"  residual       {fmt(before.get('residual_rms_ut'), 2, unit=' µT')} now → "
+                f"{fmt(c['residual_rms_ut'], 2, unit=' µT')} after",
+                "  offset         " + _vec(c["offset_ut"]) + " µT  ± " + _vec(std, sign=False) + " µT (1σ)",
+                f"  field          {fmt(c['field_strength_ut'], 1)} µT, model {c['model']}",
             )
             if summary in summaries:
                 # two streams with the very same readings (SITL's identical compasses 2 and 3,
@@ -366,12 +389,14 @@ def format_report(report: Mapping[str, Any]) -> str:
         if c.get("motor"):
             lines += wrap(motor_line(c["motor"]), "  ", " " * 17)
         if "truth" in c and c.get("offset_error_ut") is not None:
-            lines.append("  truth offset   " + ", ".join(f"{o:+.2f}" for o in c["truth"]["offset_ut"])
-                         + f" µT  (error {c['offset_error_ut']:.2f} µT)")
+            lines.append("  truth offset   " + _vec(c["truth"]["offset_ut"])
+                         + f" µT  (error {fmt(c['offset_error_ut'])} µT)")
         if c.get("onboard"):
             lines.extend(_onboard_lines(c, c["onboard"]))
         if c.get("rotation") and not c.get("silent"):
             lines += wrap(rotation_line(c["rotation"]), "  ", " " * 17)
+            for line in mount_lines(c["rotation"].get("mount") or {}):
+                lines += wrap(line, "  ", " " * 17)
         for reason in c["reasons"]:
             lines += wrap(f"✗ {reason}", "  ", "    ")
         for warning in _grouped(c.get("warnings", [])):
@@ -381,7 +406,7 @@ def format_report(report: Mapping[str, Any]) -> str:
             old = c.get("old_params", {})
             for name, value in c["params"].items():
                 was = old.get(name)
-                lines.append(f"    {name:<18} {_num(was, '.4g'):>10} → {value:.4g}")
+                lines.append(f"    {name:<18} {fmt(was, significant=4):>10} → {fmt(value, significant=4)}")
     if "uploaded" in report:
         lines.append("")
         lines.append(f"uploaded: {'yes' if report['uploaded'] else 'no'}"
@@ -395,11 +420,11 @@ def motor_line(m: Mapping[str, Any]) -> str:
     if m.get("compensation_ut") is None:
         head = f"motor          not fitted: {m.get('note') or 'no motor input'}"
     else:
-        comp = ", ".join(f"{10 * v:+.2f}" for v in m["compensation_ut"])
+        comp = _vec([10 * v for v in m["compensation_ut"]])
         head = f"motor          compensation {comp} mG per {unit} (from the {m['type']})"
     inc, igrf = m.get("inclination_deg"), m.get("inclination_igrf_deg")
     if inc is not None and igrf is not None:
-        head += f"; inclination {inc:.2f}° (IGRF {igrf:.2f}°)"
+        head += f"; inclination {fmt(inc)}° (IGRF {fmt(igrf)}°)"
     left = ", ".join(f"{v} {k}" for k, v in (m.get("excluded") or {}).items() if v)
     return head + (f"; left out: {left}" if left else "")
 
@@ -407,7 +432,7 @@ def motor_line(m: Mapping[str, Any]) -> str:
 def _onboard_lines(c: Mapping[str, Any], o: Mapping[str, Any]) -> list[str]:
     """The onboard result beside ours, and which is better and why (each line ≤ 78 columns)."""
     status = str(o.get("status") or "unknown").replace("_", " ")
-    fitness = "" if o.get("fitness") is None else f", fitness {o['fitness']:.2f} mG"
+    fitness = "" if o.get("fitness") is None else f", fitness {fmt(o['fitness'])} mG"
     saved = ", accepted" if o.get("accepted") else ""
     lines = [f"  onboard        {status}{fitness}{saved}"]
     for n, attempt in enumerate(o.get("attempts") or [], 1):
@@ -415,15 +440,15 @@ def _onboard_lines(c: Mapping[str, Any], o: Mapping[str, Any]) -> list[str]:
         lines.append(f"  attempt {n:<6} {attempt['outcome']}{why}"[:78])
     if o.get("offset_ut") is None:
         return [*lines, "  verdict        no onboard result to compare with ours"]
-    lines.append("  onboard offset " + ", ".join(f"{v:+.2f}" for v in o["offset_ut"])
-                 + f" µT (ours {_num(o.get('difference_ut'), '.2f', ' µT')} away)")
+    lines.append("  onboard offset " + _vec(o["offset_ut"])
+                 + f" µT (ours {fmt(o.get('difference_ut'), unit=' µT')} away)")
     ours = c.get("heading_error_deg")
     theirs = o.get("heading_error_deg")
-    lines.append(f"  heading        ours ±{_num(ours, '.2f', '°')} predicted; "
-                 f"onboard {_num(theirs, '.2f', '°')} from ours")
+    lines.append(f"  heading        ours ±{fmt(ours, unit='°')} predicted; "
+                 f"onboard {fmt(theirs, unit='°')} from ours")
     if o.get("residual_rms_ut") is not None and c.get("residual_rms_ut") is not None:
-        lines.append(f"  residual       ours {c['residual_rms_ut']:.2f} µT; "
-                     f"onboard {o['residual_rms_ut']:.2f} µT (same samples)")
+        lines.append(f"  residual       ours {fmt(c['residual_rms_ut'])} µT; "
+                     f"onboard {fmt(o['residual_rms_ut'])} µT (same samples)")
     lines.append("  verdict        " + _onboard_verdict(c, o))
     return lines
 

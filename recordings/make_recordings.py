@@ -78,6 +78,9 @@ class Recording:
     soft_iron: str = "full"
     #: the compasses see a field proportional to the battery current (truth ``motor_mg_per_a``)
     motor_interference: bool = False
+    #: read only these parameters (PARAM_REQUEST_READ each, as the real-SITL recorder did) instead of
+    #: the full list: the log then lacks COMPASS_EXTERNn, COMPASS_AUTO_ROT and the rest
+    param_reads: tuple[str, ...] | None = None
 
 
 def _param_set(name: str, delta: float) -> Callable[[SimVehicle, Any], dict[str, Any]]:
@@ -174,6 +177,24 @@ RECORDINGS = [
               "the accept are corrected with the onboard result. The ground station's own frames are in the "
               "tlog, as in Mission Planner's and QGC's",
               extra_rates_hz={191: 5.0, 192: 1.0}, log_sent=True, tail_s=8.0,
+              events=[Event(10.0, "DO_START_MAG_CAL mask 0 (all), no retry/autosave/reboot",
+                            _command(42424, 0, 0, 0, 0, 0)),
+                      Event(13.0, "DO_ACCEPT_MAG_CAL mask 0, 3 s after every compass reported",
+                            _command(42425, 0, what=_onboard_reports),
+                            ready=lambda v: _onboard_finished(v) and v.sim_time_s >= _finished_at(v) + 3.0)]),
+    Recording("ardupilot_autorot_accept", "ardupilot", "tumble", 60.0, 11,
+              "ArduPilot, three compasses, tumbled; compass 0 (external) is mounted at yaw 180\u00b0 with "
+              "COMPASS_ORIENT 0 in force. The onboard calibrator (COMPASS_AUTO_ROT 2) is started at 10 s, finds "
+              "orientation 4 and re-fits in it (MAG_CAL_REPORT new_orientation 4); the ground station accepts "
+              "3 s after the last compass finished, and the vehicle saves COMPASS_ORIENT 4 with the offsets "
+              "(PARAM_VALUEs): from then on the mount in force is 4, and the plan must be for it. As in the "
+              "real-SITL recordings, the ground station read only the calibration parameters (no COMPASS_EXTERNn, "
+              "no COMPASS_AUTO_ROT): only the calibrator's fix says that compass 0 is external",
+              extra_rates_hz={191: 5.0, 192: 1.0}, log_sent=True, tail_s=8.0, mounts={0: (4, 0)},
+              param_reads=tuple(f"COMPASS_{p}{s}{a}" for s in ("", "2", "3")
+                                for p, a in [("OFS", "_X"), ("OFS", "_Y"), ("OFS", "_Z"), ("DIA", "_X"),
+                                             ("DIA", "_Y"), ("DIA", "_Z"), ("ODI", "_X"), ("ODI", "_Y"),
+                                             ("ODI", "_Z"), ("SCALE", ""), ("ORIENT", ""), ("DEV_ID", "")]),
               events=[Event(10.0, "DO_START_MAG_CAL mask 0 (all), no retry/autosave/reboot",
                             _command(42424, 0, 0, 0, 0, 0)),
                       Event(13.0, "DO_ACCEPT_MAG_CAL mask 0, 3 s after every compass reported",
@@ -278,8 +299,13 @@ def _record(rec: Recording) -> dict[str, Any]:
         pump(lambda: counts["HEARTBEAT"] > 0, 10.0)
         if rec.log_sent:  # as ground stations do on connect: ask what the autopilot is
             conn.mav.command_long_send(1, 1, 520, 0, 1, 0, 0, 0, 0, 0, 0)
-        conn.mav.param_request_list_send(1, 1)
-        n_params = len(vehicle.store.listed)
+        if rec.param_reads is None:
+            conn.mav.param_request_list_send(1, 1)
+            n_params = len(vehicle.store.listed)
+        else:
+            for name in rec.param_reads:
+                conn.mav.param_request_read_send(1, 1, name.encode(), -1)
+            n_params = len(rec.param_reads)
         pump(lambda: counts["PARAM_VALUE"] >= n_params, 20.0)
         if vehicle.personality.set_message_interval:
             for msg_id in MAG_IDS[rec.autopilot]:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "gcs_magcal"
-MODEL = ("calibration", "attitude", "geomag", "errors")
+MODEL = ("calibration", "attitude", "geomag", "errors", "numbers")
 
 
 def _import_map() -> dict[str, set[str]]:

@@ -38,6 +38,7 @@ from the firmware profile (``Firmware.limits``) and the vehicle's parameters, ne
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -48,6 +49,7 @@ from numpy.typing import ArrayLike
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.coach.coverage_need import COVERAGE_FRACTION, CoverageNeed
 from gcs_magcal.firmware.base import UT_PER_UNIT
+from gcs_magcal.numbers import fmt
 
 _MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]
 
@@ -102,6 +104,9 @@ class FirmwareLimits:
     radius_min_ut: float
     radius_max_ut: float
     fit_rms_max_ut: float | None
+    fit_param: str | None = None  # the parameter the fitness limit comes from (COMPASS_CAL_FIT)
+    fit_param_value: float | None = None  # its value, in its own unit (RMS mG)
+    fit_factor: float = 1.0  # the limit is this × the parameter (2: a secondary or internal compass)
 
 
 _UNIT_SUFFIXES = (("_ut", "uT"), ("_mg", "mG"), ("_g", "G"))
@@ -121,16 +126,19 @@ def firmware_limits(firmware: Any, params: Mapping[str, float], stream_index: in
     calibrator does (ardupilot.md §1.4)."""
     limits = firmware.limits
     fit_rms_max = None
+    factor = 1.0
     cal_fit = firmware.profile.globals.get("cal_fit")
     if cal_fit in params:
-        fit_rms_max = float(params[cal_fit]) * UT_PER_UNIT["mG"]
         external = firmware.names(params, stream_index).get("external")
         if stream_index > 0 or (external in params and params[external] == 0):
-            fit_rms_max *= 2.0
+            factor = 2.0
+        fit_rms_max = factor * float(params[cal_fit]) * UT_PER_UNIT["mG"]
     radius_min = _limit_ut(limits, "radius_min")
     radius_max = _limit_ut(limits, "radius_max")
     return FirmwareLimits(radius_min if radius_min is not None else 0.0,
-                          radius_max if radius_max is not None else float("inf"), fit_rms_max)
+                          radius_max if radius_max is not None else float("inf"), fit_rms_max,
+                          cal_fit if fit_rms_max is not None else None,
+                          float(params[cal_fit]) if fit_rms_max is not None else None, factor)
 
 
 def relative_spread(calibration: Calibration, raw_ut: ArrayLike) -> float:
@@ -198,21 +206,52 @@ def _current_calibration(firmware: Any, params: Mapping[str, float], stream_inde
 
 def _check_residual(result: Any, limits: FirmwareLimits, policy: GatePolicy,
                     sensor_noise_ut: float | None) -> Check:
+    """Residual RMS against max(floor, k·σ) and the firmware's fitness limit. A limit below the
+    noise floor of the readings (σ: the still period's noise, else the fit's σ̂; a residual
+    RMS of |corrected| − H cannot fall below it) can be met by no fit: the refusal then names
+    the parameter, its value, the floor and the value to set (the one our own bound needs)."""
     rms = float(result.residual_rms)
     sigma = sensor_noise_ut if sensor_noise_ut is not None else getattr(result, "noise_std", None)
+    known = sigma is not None and bool(np.isfinite(sigma))
     bound = policy.residual_floor_ut
     why = ""
-    if sigma is not None and np.isfinite(sigma):
+    if known:
         bound = max(bound, policy.residual_noise_factor * float(sigma))
-        why = f" ({policy.residual_noise_factor:g}× the sensor noise of {float(sigma):.2f} µT)"
-    if limits.fit_rms_max_ut is not None and limits.fit_rms_max_ut < bound:
-        bound, why = limits.fit_rms_max_ut, " (the firmware's own fit limit)"
+        source = "sensor noise" if sensor_noise_ut is not None else "noise the fit shows"
+        why = f" ({policy.residual_noise_factor:g}× the {source} of {fmt(float(sigma))} µT)"
+    own_bound = bound
+    firmware_bound = limits.fit_rms_max_ut is not None and limits.fit_rms_max_ut < bound
+    if firmware_bound:
+        bound, why = limits.fit_rms_max_ut, f" (the firmware's own fit limit, {_fit_param_words(limits)})"
     if np.isfinite(rms) and rms <= bound:
-        return Check("residual", True, f"fit residual {rms:.2f} µT is within {bound:.2f} µT{why}")
+        return Check("residual", True, f"fit residual {fmt(rms)} µT is within {fmt(bound)} µT{why}")
+    if firmware_bound and known and limits.fit_rms_max_ut < float(sigma) and rms <= own_bound:
+        # the parameter, not the surroundings: no fit of these readings can meet it
+        to_set = _round_up(own_bound / UT_PER_UNIT["mG"] / limits.fit_factor)
+        return Check("residual", False,
+                     f"{_fit_param_words(limits)} cannot be met: it allows a fit residual of "
+                     f"{fmt(limits.fit_rms_max_ut)} µT, below the noise floor these readings show "
+                     f"({fmt(float(sigma))} µT; this fit's residual is {fmt(rms)} µT, within the "
+                     f"{fmt(own_bound)} µT that noise allows): set {limits.fit_param} to {fmt(to_set)} "
+                     f"or more (ArduPilot's default is 16) and calibrate again")
     return Check("residual", False,
-                 f"the readings do not lie on one clean ellipsoid: fit residual {rms:.2f} µT is above "
-                 f"{bound:.2f} µT{why}; something magnetic may have moved near the compass, or the field "
+                 f"the readings do not lie on one clean ellipsoid: fit residual {fmt(rms)} µT is above "
+                 f"{fmt(bound)} µT{why}; something magnetic may have moved near the compass, or the field "
                  f"changed during the rotation — move away from steel, cars and power cables and try again")
+
+
+def _fit_param_words(limits: FirmwareLimits) -> str:
+    """``COMPASS_CAL_FIT = 0.001 (RMS mG, doubled for this compass)``."""
+    doubled = ", doubled for this compass" if limits.fit_factor != 1.0 else ""
+    return f"{limits.fit_param} = {fmt(limits.fit_param_value)} (RMS mG{doubled})"
+
+
+def _round_up(value: float) -> float:
+    """``value`` rounded up to two significant digits (a setting a pilot can type)."""
+    if not value > 0:
+        return value
+    step = 10.0 ** (math.floor(math.log10(value)) - 1)
+    return math.ceil(value / step - 1e-9) * step
 
 
 def _check_coverage(fraction: float, policy: GatePolicy) -> Check:

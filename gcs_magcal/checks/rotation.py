@@ -539,11 +539,13 @@ class Mount:
 _BOARD_PARAM = {"ardupilot": "AHRS_ORIENTATION", "px4": "SENS_BOARD_ROT"}
 
 
-def mount_in_force(firmware: Any, params: Any, stream_index: int) -> Mount:
+def mount_in_force(firmware: Any, params: Any, stream_index: int, mounts: Any = None) -> Mount:
     """The :class:`Mount` of compass ``stream_index`` as ``params`` say (ardupilot.md §2.1:
     external → COMPASS_ORIENTn, internal → AHRS_ORIENTATION, then OFS in the body frame;
     px4-gcs-peers.md §2.1: CAL_MAGn_ROT after the offsets and scales, −1 = internal → the board
-    rotation SENS_BOARD_ROT). A missing parameter reads as its default, 0 (none)."""
+    rotation SENS_BOARD_ROT). A missing parameter reads as its default, 0 (none). ``mounts``: the
+    session's :class:`~gcs_magcal.firmware.mounts.MountLog`, whose evidence (the onboard
+    calibrator's fix) says whether a compass is external when COMPASS_EXTERNn is not known."""
     from gcs_magcal.firmware.rotations import PX4_INTERNAL, lookup
 
     name = firmware.name
@@ -553,6 +555,8 @@ def mount_in_force(firmware: Any, params: Any, stream_index: int) -> Mount:
     board_rot = lookup(name, int(params.get(board, 0) or 0))
     if name == "ardupilot":
         external = None if slot is None else slot.external
+        if external is None and mounts is not None:
+            external = mounts.external(firmware, params, stream_index).external
         param = names.get("orientation") if external else None
         rotation = lookup(name, int(params.get(param, 0) or 0)) if param else board_rot
         frame = rotation.matrix if rotation.matrix is not None else np.eye(3)

@@ -280,12 +280,12 @@ class _FlightAttitude:
         return self.heading.at(t)
 
 
-def body_to_fit_frame(firmware: Any, params: Any, index: int) -> NDArray[np.float64]:
+def body_to_fit_frame(firmware: Any, params: Any, index: int, mounts: Any = None) -> NDArray[np.float64]:
     """Body → the frame a compass's samples are fitted in: T·R⁻¹ with R the mount in force and
     T = ``Mount.frame_rotation`` (ArduPilot: the body frame itself; PX4: the sensor frame)."""
     from gcs_magcal.checks.rotation import mount_in_force
 
-    mount = mount_in_force(firmware, params, index)
+    mount = mount_in_force(firmware, params, index, mounts)
     matrix = None if mount.rotation is None else mount.rotation.matrix
     return mount.frame_rotation @ (np.eye(3) if matrix is None else np.asarray(matrix, dtype=float).T)
 
@@ -315,7 +315,7 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     attitude = attitude or _FlightAttitude.of(log, state.body_rate)
     q, fresh_attitude = pair_attitudes(t * 1e6, attitude.time_s * 1e6, attitude.q)  # the rotation check's pairing
     rot = q_to_matrices(np.where(fresh_attitude[:, None], q, [1.0, 0, 0, 0]))
-    to_fit = body_to_fit_frame(session.firmware, session.params, instance)
+    to_fit = body_to_fit_frame(session.firmware, session.params, instance, getattr(session, "mounts", None))
     down = np.einsum("ij,nj->ni", to_fit, rot[:, 2, :])  # Rᵀ e_down (einsum: no BLAS threads for 3 columns)
     motor = None if kind is None else (state.current_a if kind == "current" else state.throttle)
     height = state.height_m
@@ -446,7 +446,7 @@ def _rotation_check(session: Any, index: int, ff: FlightFit) -> Any:
     from gcs_magcal.checks.rotation import check_rotation_timed, mount_in_force
     from gcs_magcal.firmware.rotations import lookup
 
-    mount = mount_in_force(session.firmware, session.params, index)
+    mount = mount_in_force(session.firmware, session.params, index, getattr(session, "mounts", None))
     log = session.attitude_log
     cal = ff.result.calibration
     in_force = mount.rotation if mount.rotation is not None else lookup(session.firmware.name, 0)

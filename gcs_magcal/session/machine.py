@@ -249,9 +249,11 @@ class CalibrationSession:
         self.reported_device_ids: dict[int, int] = {}  # stream index → device id, as the vehicle said
         self.params_complete = False  # the vehicle's whole parameter list was received (ParamsRead)
         self.firmware_version = {"name": "", "version": ""}  # as the vehicle said (FirmwareVersionEvent)
+        from gcs_magcal.firmware.mounts import MountLog
         from gcs_magcal.firmware.onboard import OnboardLog  # (firmware.onboard makes session events)
 
         self.onboard = OnboardLog()  # the autopilot's own calibrator, as seen on the link
+        self.mounts = MountLog(onboard=self.onboard)  # mount changes mid-log, evidence on external compasses
         self.covered_at_us: int | None = None  # --onboard: when the coach was satisfied, still waiting
         #: replaces the final fit, rotation check and gate on entering FIT (calibrate --flight:
         #: session.flight.calibrate_from_state); it fills ``outcomes`` and ``plan``
@@ -322,6 +324,7 @@ class CalibrationSession:
     def _on_param(self, event: ev.ParamEvent) -> None:
         if is_simulator_param(event.name):
             return
+        self.mounts.observe_param(self.firmware, self.params, event.name, float(event.value), self.last_time_us)
         self.params[event.name] = float(event.value)
         self._param_changes += 1
         if self.tracks and ("ORIENT" in event.name or event.name.endswith("_ROT") or "EXTERN" in event.name):
@@ -336,7 +339,7 @@ class CalibrationSession:
         from gcs_magcal.coach.coverage import CoverageMap
 
         for index, track in self.tracks.items():
-            frame = mount_in_force(self.firmware, self.params, index).frame_rotation
+            frame = mount_in_force(self.firmware, self.params, index, self.mounts).frame_rotation
             if track.frame_rotation is not None and not np.allclose(frame, track.frame_rotation) and track.raw:
                 p = frame @ np.linalg.inv(track.frame_rotation)
                 moved = SampleStore()
@@ -787,7 +790,7 @@ class CalibrationSession:
         if fresh.sum() < self.config.min_fit_samples:
             return None
         raw = np.asarray(track.raw, dtype=float).reshape(-1, 3)
-        to_frame = body_to_fit_frame(self.firmware, self.params, track.instance)
+        to_frame = body_to_fit_frame(self.firmware, self.params, track.instance, self.mounts)
         down = q_to_matrices(q[fresh])[:, 2, :] @ to_frame.T  # Rᵀ e_down, in the samples' frame
         try:
             result = fit_aided(raw[fresh], down, self.field_ned_ut, model=model)
@@ -930,7 +933,7 @@ class CalibrationSession:
         pairings: dict = {}  # the lag search's, shared: compasses sampled at the same instants pair once
         for index, result in self.fits.items():
             track = self.tracks[index]
-            mount = mount_in_force(self.firmware, self.params, index)
+            mount = mount_in_force(self.firmware, self.params, index, self.mounts)
             if self.field_ned_ut is None:
                 self.rotation_checks[index] = not_checked(mount.rotation, "the vehicle's position is not known, so "
                                                           "the field direction to compare with is not either")
@@ -998,6 +1001,7 @@ class CalibrationSession:
             except (KeyError, ValueError):
                 outcome.current = None
             outcome.onboard = self.onboard.summary(self.firmware, self.params, index)
+            outcome.mount = self.mounts.summary(self.firmware, self.params, index)
             result = self.fits.get(index)
             if result is None:
                 outcome.fit_error = self.fit_errors.get(index, "no fit")
@@ -1052,7 +1056,7 @@ class CalibrationSession:
         outcome.rotation = check
         if check is None:
             return calibration, {}
-        mount = mount_in_force(self.firmware, self.params, index)
+        mount = mount_in_force(self.firmware, self.params, index, self.mounts)
         if check.checked and mount.rotation is not None and not same_rotation(mount.rotation, check.in_force):
             # replay --upload to a vehicle told another mount than the recording's: the fit's
             # frame is not the one this vehicle applies

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -55,6 +55,7 @@ from gcs_magcal.firmware.onboard import (
     PX4_SIDE_WORDS,
     OnboardLog,
 )
+from gcs_magcal.numbers import fmt
 from gcs_magcal.upload.armed import vehicle_armed
 
 CHOICES = ("onboard", "ours", "cancel")
@@ -169,21 +170,66 @@ def status_line(log: OnboardLog, autopilot: str, indices: Sequence[int]) -> str:
     return "onboard: starting"
 
 
-def default_choice(compasses: Sequence[Mapping[str, Any]]) -> str:
-    """Which result the prompt offers first: the one that passes the gate with the lower predicted
-    level-heading error. Ours: the gate's verdict and the fit's own predicted error. The onboard
-    one: status success, and its heading error taken as its distance from ours
-    (``report.level_heading_error_deg``). Ties go to ours (it carries an uncertainty); neither
-    passing: cancel."""
-    ours_ok = bool(compasses) and all(c.get("accepted") for c in compasses)
-    onboard = [c.get("onboard") or {} for c in compasses]
-    onboard_ok = bool(compasses) and all(o.get("status") == "success" and o.get("calibration_known", True)
-                                         and o.get("offset_ut") is not None for o in onboard)
+@dataclass(frozen=True)
+class OnboardChoice:
+    """The default of the onboard question and why (the report's ``onboard_run.why``)."""
+
+    choice: str  # onboard | ours | cancel
+    why: str
+    ours_heading_deg: float | None  # the worst predicted level-heading error of our fits
+    onboard_heading_deg: float | None  # the worst level-heading difference of the onboard result from ours
+    compasses: tuple[int, ...] = ()  # the compasses judged (those that sent readings)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"default": self.choice, "why": self.why, "ours_heading_deg": self.ours_heading_deg,
+                "onboard_heading_deg": self.onboard_heading_deg, "compasses": list(self.compasses)}
+
+
+def choose_default(compasses: Sequence[Mapping[str, Any]]) -> OnboardChoice:
+    """Which result the prompt offers first (docs/onboard.md): the one that passes with the lower
+    predicted level-heading error. Ours: the gate's verdict and the fit's own predicted error.
+    The onboard one: status success, and its heading error taken as its distance from ours
+    (``report.level_heading_error_deg``), so it wins only when that is below our own
+    uncertainty. Only compasses that sent readings count (a silent slot has no fit of ours and
+    nothing to compare; counting it handed PX4 the choice, issue 19). A figure that is not known
+    never wins, ties go to ours (it carries an uncertainty); neither passing: cancel."""
+    speaking = [c for c in compasses if not c.get("silent")]
+    judged = tuple(int(c["instance"]) for c in speaking if c.get("instance") is not None)
+    ours_ok = bool(speaking) and all(c.get("accepted") for c in speaking)
+    onboard = [c.get("onboard") or {} for c in speaking]
+    onboard_ok = bool(speaking) and all(o.get("status") == "success" and o.get("calibration_known", True)
+                                        and o.get("offset_ut") is not None for o in onboard)
+    ours_deg = _worst([c.get("heading_error_deg") for c in speaking])
+    theirs_deg = _worst([o.get("heading_error_deg") for o in onboard])
     if ours_ok and onboard_ok:
-        ours = max(float(c.get("heading_error_deg") or 0.0) for c in compasses)
-        theirs = max(float(o.get("heading_error_deg") or 0.0) for o in onboard)
-        return "onboard" if theirs < ours else "ours"
-    return "ours" if ours_ok else "onboard" if onboard_ok else "cancel"
+        if ours_deg is not None and theirs_deg is not None and theirs_deg < ours_deg:
+            return OnboardChoice("onboard", f"both passed; the onboard result is {fmt(theirs_deg)}° from ours, "
+                                 f"within our predicted ±{fmt(ours_deg)}°", ours_deg, theirs_deg, judged)
+        if theirs_deg is None:
+            why = "both passed; the onboard result's heading error is not known, ours is"
+        else:
+            why = (f"both passed; ours predicts ±{fmt(ours_deg)}°, the onboard result is {fmt(theirs_deg)}° "
+                   f"from ours" if ours_deg is not None else "both passed; ours is preferred")
+        return OnboardChoice("ours", why, ours_deg, theirs_deg, judged)
+    if ours_ok:
+        return OnboardChoice("ours", "only ours passed (the onboard run did not succeed)", ours_deg, theirs_deg,
+                             judged)
+    if onboard_ok:
+        return OnboardChoice("onboard", "only the onboard result passed (ours was refused by the gate)", ours_deg,
+                             theirs_deg, judged)
+    return OnboardChoice("cancel", "neither passed", ours_deg, theirs_deg, judged)
+
+
+def default_choice(compasses: Sequence[Mapping[str, Any]]) -> str:
+    """The choice of :func:`choose_default`."""
+    return choose_default(compasses).choice
+
+
+def _worst(values: Sequence[Any]) -> float | None:
+    """The largest figure, None when any is missing (an unknown one cannot be compared)."""
+    if not values or any(v is None for v in values):
+        return None
+    return max(float(v) for v in values)
 
 
 def reboot_needed(log: OnboardLog, autopilot: str, *, started: bool = False) -> bool:
@@ -206,6 +252,7 @@ class OnboardDriver:
         self.state = "idle"
         self.history: list[str] = ["idle"]
         self.choice: str | None = None
+        self.decision: OnboardChoice | None = None  # the default offered and why (choose_default)
         self.before: dict[str, float] = {}  # PX4: the CAL_MAG values before the run (put back on "cancel")
         self.rebooted = False
 
@@ -409,6 +456,7 @@ class OnboardDriver:
     def to_dict(self) -> dict[str, Any]:
         limit = self.session.params.get("COMPASS_CAL_FIT") if self.autopilot != "px4" else None
         return {"state": self.state, "history": list(self.history), "choice": self.choice,
+                "why": None if self.decision is None else self.decision.to_dict(),
                 "fitness_limit_mg": None if limit is None else float(limit),
                 "reboot_required": reboot_needed(self.session.onboard, self.autopilot, started=self.started),
                 "rebooted": self.rebooted}

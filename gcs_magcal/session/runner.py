@@ -30,7 +30,7 @@ from gcs_magcal.errors import ExitCode, GcsMagcalError, LinkError
 from gcs_magcal.firmware.messages import AUX_MESSAGE_IDS, MessageEvents, message_types
 from gcs_magcal.report import build_report, fit_width, format_report
 from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
-from gcs_magcal.session.onboard_driver import CHOICES, OnboardDriver, ask_choice, default_choice, offer_reboot
+from gcs_magcal.session.onboard_driver import CHOICES, OnboardDriver, ask_choice, choose_default, offer_reboot
 from gcs_magcal.session.status import LiveStatus, compass_status
 from gcs_magcal.session.store import (
     TLOG_NAME,
@@ -512,8 +512,8 @@ class SessionRunner:
         onboard_ok = driver.state == "finished" and all(
             (c.get("onboard") or {}).get("status") == "success" for c in report["compasses"])
         choices = tuple(c for c in CHOICES if (c != "onboard" or onboard_ok) and (c != "ours" or session.plan))
-        default = default_choice(report["compasses"])
-        default = default if default in choices else "cancel"
+        driver.decision = choose_default(report["compasses"])
+        default = driver.decision.choice if driver.decision.choice in choices else "cancel"
         if self.options.yes:
             choice: str | None = default
         else:
