@@ -208,7 +208,7 @@ def mount_lines(mount: Mapping[str, Any]) -> list[str]:
     then ``external       yes: …`` when a change or evidence other than COMPASS_EXTERNn decided."""
     lines = []
     for change in mount.get("changes") or []:
-        when = "" if change.get("time_s") is None else f" at {fmt(change['time_s'])} s"
+        when = "" if change.get("time_s") is None else f" at {fmt(change['time_s'], 1)} s"
         lines.append(f"mount          {change['param']} {change['old']} → {change['new']}{when}: "
                      f"{change['words']}")
     if lines or mount.get("evidence_source") == "onboard":

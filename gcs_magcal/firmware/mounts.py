@@ -71,8 +71,8 @@ class MountLog:
         onboard = self.onboard
         self._note_onboard_fixes(firmware, params, onboard)
         old = params.get(name)
-        if old is None or int(old) == int(value):
-            return
+        if old is None or int(old) == int(value) or time_us is None:
+            return  # first read, no change, or before any reading (the parameters being read)
         index = self._orientation_slot(firmware, params, name)
         if index is None:
             return
