@@ -229,15 +229,16 @@ class Snapshots:
 
 @pytest.mark.usefixtures("_private_dirs")
 def test_px4_pilot_following_the_prompts_ends_with_px4_and_our_fit_passes():
-    """The pilot does what the screen says (PX4's side prompts); collection ends when PX4 says done,
-    though our own coach never is (six sides light under 60 sections); our fit is judged by the
-    six-sides coverage, passes, and the default is the result nearer the truth."""
+    """The pilot does what the screen says (PX4's side prompts); collection ends when PX4 says done;
+    our coach and our gate both judge by the six sides' coverage (six sides light under 60
+    sections: a whole-sphere coach would never be done), so when the coach says covered the
+    gate agrees; our fit passes, and the default is the result nearer the truth."""
     with SimVehicle("px4", seed=2, motion="follow", speed=SPEED) as sim:
         _, result = follow_run(sim)
         truth = {c["instance"]: c["calibration"] for c in sim.truth["compasses"]}
     session, report = result.session, result.report
     ended = next(t.reason for t in session.transitions if t.new == State.FIT.value)
-    assert ended.startswith("the onboard calibrator has finished (done); our coverage: compass 0 "), ended
+    assert ended.startswith("the onboard calibrator has finished (done); "), ended
     for entry in report["compasses"]:
         assert entry["onboard"]["status"] == "success"
         assert entry["accepted"], entry["reasons"]

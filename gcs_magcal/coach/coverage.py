@@ -134,6 +134,14 @@ def sections_of(vectors: ArrayLike) -> NDArray[np.int64]:
     return out
 
 
+def sections_lit(vectors: ArrayLike, min_count: int = 1) -> NDArray[np.bool_]:
+    """80 bools: the sections at least ``min_count`` of ``vectors`` fall in (every vector counts,
+    none is thinned away: a sliver of a section that only close neighbours reach stays lit)."""
+    sections = sections_of(vectors)
+    counts = np.bincount(sections[sections >= 0], minlength=NUM_SECTIONS)
+    return counts >= max(1, int(min_count))
+
+
 def section_of(vector: ArrayLike) -> int:
     """Geodesic section (0..79) of one vector, −1 for the zero vector (AP_GeodesicGrid::section)."""
     return int(sections_of(vector)[0])

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -28,6 +29,8 @@ from gcs_magcal.coach.coverage import NUM_SECTIONS, sections_of
 
 #: fraction of the reachable sections a calibration must light
 COVERAGE_FRACTION = 0.75
+#: sections the coaches ask for beyond the need (the final fit moves the centre a little)
+MARGIN_SECTIONS = 2
 # Where the field points when the session does not know (mid-northern latitudes, 60° down).
 DEFAULT_FIELD_NED = np.array([math.cos(math.radians(60)), 0.0, math.sin(math.radians(60))])
 
@@ -59,6 +62,11 @@ class CoverageNeed:
 
     def met(self, mask: ArrayLike) -> bool:
         return self.n_lit(mask) >= self.n_needed
+
+    def n_coached(self, margin: int = MARGIN_SECTIONS) -> int:
+        """Sections a coach asks for before it says done: the need plus a margin, at most all
+        reachable (so "done" always means :meth:`met` with room to spare)."""
+        return min(self.n_reachable, self.n_needed + margin)
 
     def describe(self) -> str:
         """The vehicle's freedom in the pilot's words."""
@@ -104,14 +112,41 @@ def yaw_and_tilt(field_ned_ut: ArrayLike | None, max_tilt_deg: float, *, frame_t
                  fraction: float = COVERAGE_FRACTION) -> CoverageNeed:
     """The need of a vehicle yawed freely and tilted at most ``max_tilt_deg`` in a field
     ``field_ned_ut`` (None: :data:`DEFAULT_FIELD_NED`). ``frame_to_body``: rotation from the
-    fitting frame (where coverage is counted) to the body, identity by default."""
-    f = DEFAULT_FIELD_NED if field_ned_ut is None else np.asarray(field_ned_ut, dtype=float)
-    u_body = body_field_directions(tilted_attitudes(max_tilt_deg), f)
+    fitting frame (where coverage is counted) to the body, identity by default. The same
+    arguments give the same need (cached: the coach and the gate ask for it often)."""
+    reachable = _reachable("tilt", _key(field_ned_ut), float(max_tilt_deg), _key(frame_to_body))
+    return CoverageNeed(reachable, fraction, float(max_tilt_deg))
+
+
+#: the coverage the gate asks of a flight (``calibrate --flight``): every heading of level flight,
+#: the sections the field sweeps at tilt 0; what tilt must add is judged by the fit itself
+FLIGHT_TILT_DEG = 0.0
+
+
+def flight(field_ned_ut: ArrayLike | None, fraction: float = COVERAGE_FRACTION) -> CoverageNeed:
+    """The need of a flight: :func:`yaw_and_tilt` at :data:`FLIGHT_TILT_DEG` (the gate and the
+    flight coach both count it)."""
+    return yaw_and_tilt(field_ned_ut, FLIGHT_TILT_DEG, fraction=fraction)
+
+
+def _key(array: ArrayLike | None) -> tuple[float, ...] | None:
+    return None if array is None else tuple(np.round(np.asarray(array, dtype=float).ravel(), 6).tolist())
+
+
+@lru_cache(maxsize=64)
+def _reachable(kind: str, field: tuple[float, ...] | None, degrees: float,
+               frame_to_body: tuple[float, ...] | None) -> NDArray[np.bool_]:
+    """The sections reachable (read-only, shared) for :func:`yaw_and_tilt` (``degrees``: the
+    tilt limit) / :func:`six_sides` (``degrees``: the yaw step)."""
+    f = DEFAULT_FIELD_NED if field is None else np.asarray(field, dtype=float)
+    q = tilted_attitudes(degrees) if kind == "tilt" else _six_sides_attitudes(degrees)
+    u_body = body_field_directions(q, f)
     u_fit = u_body if frame_to_body is None else u_body @ np.asarray(frame_to_body, dtype=float).reshape(3, 3)
     reachable = np.zeros(NUM_SECTIONS, dtype=bool)
     sections = sections_of(u_fit)
     reachable[sections[sections >= 0]] = True
-    return CoverageNeed(reachable, fraction, float(max_tilt_deg))
+    reachable.setflags(write=False)
+    return reachable
 
 
 #: the six sides PX4 asks for (detect_orientation), as ZYX roll and pitch in degrees: level, upside
@@ -123,7 +158,12 @@ def six_sides(field_ned_ut: ArrayLike | None, *, frame_to_body: ArrayLike | None
               fraction: float = COVERAGE_FRACTION, yaw_step_deg: float = 3.0) -> CoverageNeed:
     """The need of PX4's six-sides motion: each side down, turned through a full circle about the
     vertical (q = q_z(ψ) ⊗ q_side), in a field ``field_ned_ut`` (None: :data:`DEFAULT_FIELD_NED`)."""
-    f = DEFAULT_FIELD_NED if field_ned_ut is None else np.asarray(field_ned_ut, dtype=float)
+    reachable = _reachable("sides", _key(field_ned_ut), float(yaw_step_deg), _key(frame_to_body))
+    return CoverageNeed(reachable, fraction, None, "the six sides PX4 asks for, each turned about the vertical")
+
+
+def _six_sides_attitudes(yaw_step_deg: float = 3.0) -> NDArray[np.float64]:
+    """Each of PX4's six sides down, turned through a full circle about the vertical."""
     yaw = np.radians(np.arange(0.0, 360.0, yaw_step_deg))
     qs = []
     for roll_deg, pitch_deg in _SIX_SIDES_DEG:
@@ -133,9 +173,4 @@ def six_sides(field_ned_ut: ArrayLike | None, *, frame_to_body: ArrayLike | None
         cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
         w, x, y, z = side  # (cy, 0, 0, sy) ⊗ side
         qs.append(np.column_stack([cy * w - sy * z, cy * x - sy * y, cy * y + sy * x, cy * z + sy * w]))
-    u_body = body_field_directions(np.vstack(qs), f)
-    u_fit = u_body if frame_to_body is None else u_body @ np.asarray(frame_to_body, dtype=float).reshape(3, 3)
-    reachable = np.zeros(NUM_SECTIONS, dtype=bool)
-    sections = sections_of(u_fit)
-    reachable[sections[sections >= 0]] = True
-    return CoverageNeed(reachable, fraction, None, "the six sides PX4 asks for, each turned about the vertical")
+    return np.vstack(qs)

@@ -29,6 +29,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
+from gcs_magcal.coach import coverage_need
+from gcs_magcal.coach.coverage import NUM_SECTIONS, sections_lit
 from gcs_magcal.coach.tumble import _FLIGHT_BANK_DEG, _FLIGHT_SECTOR_SAMPLES, Advice, flight_missing
 
 #: below this height above the take-off point samples are left out (fit.aided.flight_mask)
@@ -60,6 +62,7 @@ class FlightCoach:
         self._motor_t: list[float] = []
         self._motor: list[float] = []
         self._last: tuple[float, np.ndarray] | None = None
+        self._q: list[np.ndarray] = []  # the counted attitudes (the level circle's coverage)
 
     def observe_attitude(self, time_s: float, q_wxyz: ArrayLike, airborne: bool) -> None:
         q = np.asarray(q_wxyz, dtype=float)
@@ -71,6 +74,7 @@ class FlightCoach:
         rate = math.degrees(2 * math.acos(min(1.0, abs(float(q @ last[1]))))) / (time_s - last[0])
         if rate > MAX_RATE_DPS:
             return
+        self._q.append(q)
         w, x, y, z = q
         self._yaw.append(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
         self._roll.append(math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)))
@@ -96,9 +100,30 @@ class FlightCoach:
         dt = np.minimum(np.diff(t, append=t[-1]), 1.0)  # a gap in the stream holds for at most 1 s
         return float(dt[v >= hover + span].sum()), float(dt[v <= hover - span].sum())
 
-    def missing(self) -> list[str]:
-        """What the flight still lacks, in the pilot's words (empty when it has everything)."""
+    def coverage_mask(self, field_ned_ut: ArrayLike | None = None) -> np.ndarray:
+        """80 bools: the sections the field lights at the counted attitudes (Rᵀ f, in the body),
+        in ``field_ned_ut`` (None: the default field, as the gate then uses). A section counts
+        with :data:`_FLIGHT_SECTOR_SAMPLES` attitudes in it, as a heading sector does: the gate
+        (``session.flight``) lights one with a single sample of the fit, so one the coach counts
+        is lit for the gate too."""
+        if not self._q:
+            return np.zeros(NUM_SECTIONS, dtype=bool)
+        f = coverage_need.DEFAULT_FIELD_NED if field_ned_ut is None else field_ned_ut
+        return sections_lit(coverage_need.body_field_directions(np.asarray(self._q), f), _FLIGHT_SECTOR_SAMPLES)
+
+    def missing(self, field_ned_ut: ArrayLike | None = None) -> list[str]:
+        """What the flight still lacks, in the pilot's words (empty when it has everything).
+        Besides the headings and banks, the gate's own coverage rule
+        (``coverage_need.flight``, the need plus the coaches' margin) on the counted attitudes,
+        so that the flight is never "done" while the gate would refuse it for coverage."""
         out = flight_missing(self._yaw, self._roll, motor_determined=True)
+        need = coverage_need.flight(field_ned_ut)
+        # no margin: the level circle has only about 6 sections, and the gate's 75 % of them is
+        # what a full circle flown with banks lights (the sections count 5 attitudes each instead)
+        lit, wanted = need.n_lit(self.coverage_mask(field_ned_ut)), need.n_coached(margin=0)
+        if self._q and lit < wanted and not any(m.startswith("fly a full circle") for m in out):
+            out.insert(0, f"fly more headings, level: {lit} of the {need.n_reachable} sections of the "
+                          f"level circle covered ({wanted} wanted)")
         if self.motor_kind is None:
             return out
         high_s, low_s = self._motor_held_s()
@@ -121,9 +146,9 @@ class FlightCoach:
             parts.append(0.5 * min(1.0, high_s / MOTOR_HOLD_S) + 0.5 * min(1.0, low_s / MOTOR_HOLD_S))
         return float(np.mean(parts))
 
-    def advice(self) -> Advice:
+    def advice(self, field_ned_ut: ArrayLike | None = None) -> Advice:
         """The screen's advice: what is missing (no target attitude: the pilot flies)."""
-        missing = self.missing()
+        missing = self.missing(field_ned_ut)
         if not missing:
             return Advice(None, "the flight has what the fit needs: fitting now; land and disarm to write",
                           0.0, True, progress=1.0)

@@ -50,6 +50,7 @@ from gcs_magcal.attitude import q_angle_deg, q_from_axis_angle, q_mul, q_to_eule
 from gcs_magcal.coach.coverage import DISPLAY_CENTRES, NUM_SECTIONS, SECTION_CENTRES, CoverageMap, sections_of
 from gcs_magcal.coach.coverage_need import (
     DEFAULT_FIELD_NED,
+    MARGIN_SECTIONS,
     CoverageNeed,
     body_field_directions,
     full_sphere,
@@ -180,7 +181,7 @@ class Coach:
         mode: str = "full",
         *,
         heading_threshold_deg: float = 0.5,
-        margin_sections: int = 2,
+        margin_sections: int = MARGIN_SECTIONS,
         min_half_fraction: float = 0.5,
         max_tilt_deg: float = 30.0,
         max_rate_deg_s: float = 180.0,
@@ -227,6 +228,7 @@ class Coach:
         self._need: tuple[bytes, CoverageNeed] | None = None
         self._refined_at_n = 0
         self._tilt_cand: tuple[bytes, NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._fine: tuple | None = None  # the need's attitude grid and its sections (_unlit_targets)
 
     def _to_fit(self, v_body: NDArray[np.float64]) -> NDArray[np.float64]:
         return v_body @ self._R_fb  # rows: R_fbᵀ v
@@ -359,6 +361,26 @@ class Coach:
             self._need = (key, yaw_and_tilt(f, self.max_tilt_deg, frame_to_body=self._R_fb))
         return self._need[1]
 
+    def _unlit_targets(self, need: CoverageNeed, mask: NDArray[np.bool_], f: NDArray[np.float64]
+                       ) -> tuple[NDArray[np.float64] | None, NDArray[np.float64]]:
+        """Candidates inside the reachable sections not lit yet: in tilt mode the attitudes of the
+        need's own grid (``tilted_attitudes``, the one ``yaw_and_tilt`` counts) whose field falls
+        there, else the display cells of those sections."""
+        dark = need.reachable & ~np.asarray(mask, dtype=bool)
+        if self.mode == "tilt":
+            key = (np.round(f, 3).tobytes(), self.max_tilt_deg)
+            if self._fine is None or self._fine[0] != key:
+                q = tilted_attitudes(self.max_tilt_deg)
+                u = self._to_fit(body_field_directions(q, f))
+                self._fine = (key, q, u, sections_of(u))
+            _, q, u, sections = self._fine
+            pick = (sections >= 0) & dark[np.maximum(sections, 0)]
+            if pick.any():
+                return q[pick], u[pick]
+            return self._tilt_candidates(f)
+        pick = dark[np.arange(len(DISPLAY_CENTRES)) // 4]
+        return None, DISPLAY_CENTRES[pick] if pick.any() else DISPLAY_CENTRES
+
     def reachable_sections(self, field_ned_ut: ArrayLike | None = None) -> NDArray[np.bool_]:
         """80 bools: sections the mode can reach (all in full mode)."""
         return self.coverage_need(field_ned_ut).reachable
@@ -371,13 +393,20 @@ class Coach:
         needed: int,
         lit: int,
         saturated: bool,
+        reachable: NDArray[np.bool_] | None = None,
     ) -> tuple[bool, float, tuple[str, ...]]:
-        """(done, progress 0..1, reasons not done). ``saturated``: nothing reachable is left empty."""
+        """(done, progress 0..1, reasons not done). ``saturated``: nothing reachable is left empty
+        at the thinning spacing. The sections needed are asked for even then: the gate counts
+        sections, and a sliver of a reachable section at the tilt limit can lie farther than
+        the spacing from every sample the pilot brought (issue 19: "covered", then refused for
+        16 of 22 sections); the advice then aims at those sections (:meth:`_unlit_targets`)."""
         reasons: list[str] = []
-        if lit < needed and not saturated:
+        if lit < needed:
             reasons.append(f"{needed - lit} more sections to cover")
         if self.mode == "full" and not saturated:
-            for name, half in _HALVES:
+            # each half of what can be reached (PX4's six sides reach only part of each half)
+            for name, whole_half in _HALVES:
+                half = whole_half if reachable is None else whole_half & reachable
                 if np.count_nonzero(mask & half) < self.min_half_fraction * np.count_nonzero(half):
                     reasons.append(f"the {name} half of the sphere is thin")
         herr = None if fit_result is None else fit_result.heading_error_deg
@@ -393,7 +422,7 @@ class Coach:
         )
         if not steady:
             reasons.append("residual not steady yet")
-        p_cov = 1.0 if saturated else min(1.0, lit / max(1, needed))
+        p_cov = min(1.0, lit / max(1, needed))
         p_head = 0.0
         if herr is not None and math.isfinite(herr):
             p_head = min(1.0, self.heading_threshold_deg / max(herr, 1e-9))
@@ -408,13 +437,17 @@ class Coach:
         field_ned_ut: ArrayLike | None = None,
         *,
         now_us: int | None = None,
+        need: CoverageNeed | None = None,
     ) -> Advice:
-        """The next target and instruction for this compass (pure given the observed streams)."""
+        """The next target and instruction for this compass (pure given the observed streams).
+        ``need``: the coverage the session's gate will judge by (``CalibrationSession.coverage_need``:
+        PX4's six sides with ``--onboard``), so that "done" is never said while the gate would
+        refuse for coverage; None: this mode's own (:meth:`coverage_need`)."""
         f = _unit(DEFAULT_FIELD_NED if field_ned_ut is None else field_ned_ut)
         q_now = None if attitude_q is None else _unit(attitude_q)
         mask = coverage.mask
-        need = self.coverage_need(field_ned_ut)
-        needed = min(need.n_reachable, need.n_needed + self.margin_sections)
+        need = self.coverage_need(field_ned_ut) if need is None else need
+        needed = need.n_coached(self.margin_sections)
         lit = need.n_lit(mask)
         # Candidate targets: body-field directions (and, in tilt mode, the attitudes giving them).
         if self.mode == "tilt":
@@ -423,7 +456,10 @@ class Coach:
             cand_q, cand = None, DISPLAY_CENTRES
         empt = _emptiness(cand, coverage.directions())
         saturated = coverage.n_kept > 0 and math.degrees(empt.max()) <= 2 * coverage.min_angle_deg
-        done, progress, reasons = self._completion(mask, fit_result, needed, lit, saturated)
+        done, progress, reasons = self._completion(mask, fit_result, needed, lit, saturated, need.reachable)
+        if saturated and lit < needed:  # aim at the reachable sections still dark
+            cand_q, cand = self._unlit_targets(need, mask, f)
+            empt = _emptiness(cand, coverage.directions())
         # Everything reachable is covered at this spacing but the fit is still too uncertain (a
         # noisy sensor): thin more finely so that turning on adds samples (again only once the
         # finer spacing has filled up: half as many samples more).

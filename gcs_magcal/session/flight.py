@@ -33,9 +33,6 @@ from gcs_magcal.fit.pairing import Series
 _AVERAGING_DELAY_S = {"ardupilot": 0.05}
 #: a log is a flight when the vehicle climbed at least this much above its start
 FLIGHT_CLIMB_M = 3.0
-#: the coverage the gate asks of a flight: every heading (a full circle); what tilt must add is
-#: judged by the fit itself (every parameter determined, fit.select.REL_STD_MAX)
-FLIGHT_TILT_DEG = 0.0
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 _MAV_TYPE_GCS = 6
 #: fewer usable samples than this: not a flight the fit can use
@@ -370,13 +367,13 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
     rotation checks stay those of the recording (a vehicle told another mount is refused by the
     session's rotation verdict)."""
     from gcs_magcal.checks.gate import evaluate
-    from gcs_magcal.coach.coverage import CoverageMap
-    from gcs_magcal.coach.coverage_need import yaw_and_tilt
+    from gcs_magcal.coach import coverage_need
+    from gcs_magcal.coach.coverage import CoverageMap, sections_lit
     from gcs_magcal.firmware import FirmwareError
     from gcs_magcal.report import CompassOutcome
     from gcs_magcal.upload.plan import make_plan
 
-    need = yaw_and_tilt(session.field_ned_ut, FLIGHT_TILT_DEG)
+    need = coverage_need.flight(session.field_ned_ut)  # the flight coach counts the same (coach.flight)
     outcomes, accepted, motors, rotations = [], {}, {}, {}
     for index, track in sorted(session.tracks.items()):
         ff = fits.get(index)
@@ -398,7 +395,8 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
         outcome.fit = result
         decision = evaluate(result, ff.raw_without_motor, firmware=session.firmware, params=session.params,
                             stream_index=index, coverage_fraction=coverage.fraction, coverage_need=need,
-                            coverage_mask=coverage.mask, expected_strength_ut=session.expected_strength_ut,
+                            coverage_mask=sections_lit(coverage.directions(ff.raw_without_motor[result.inliers])),
+                            expected_strength_ut=session.expected_strength_ut,
                             current=outcome.current, force=session.config.force)
         outcome.accepted = decision.accepted
         outcome.reasons = list(decision.reasons)

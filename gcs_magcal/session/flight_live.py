@@ -111,11 +111,12 @@ class FlightWatch:
         if key == watched:
             self.coach.observe_motor(t, value, self.airborne)
 
-    def stop_reason(self) -> str | None:
-        """Why collecting should end now (None: keep collecting)."""
+    def stop_reason(self, field_ned_ut: Any = None) -> str | None:
+        """Why collecting should end now (None: keep collecting); ``field_ned_ut``: the session's
+        field, which the coach's coverage rule counts in, as the gate does."""
         if self.flew and self.armed is False:
             return "the vehicle landed and disarmed"
-        if self.airborne and not self.coach.missing():
+        if self.airborne and not self.coach.missing(field_ned_ut):
             return "the flight has every heading, both banks and the motor change the fit needs"
         return None
 

@@ -846,7 +846,7 @@ class CalibrationSession:
                 track.fit_error = f"fit not possible yet ({err})"
         if track.coach is not None:
             track.advice = track.coach.advise(track.coverage, track.fit, self.attitude_q, self.field_ned_ut,
-                                              now_us=track.last_time_us)
+                                              now_us=track.last_time_us, need=self.coverage_need())
 
     def current_calibration(self, instance: int) -> Calibration:
         return self.firmware.current_calibration(self.params, instance)

@@ -392,7 +392,7 @@ class SessionRunner:
                                  if quiet_s > 2.0 else self.onboard.status_line() if self.onboard is not None
                                  else self._hint)
                 self._publish()
-                if self.flight is not None and (why := self.flight.stop_reason()) is not None:
+                if self.flight is not None and (why := self.flight.stop_reason(session.field_ned_ut)) is not None:
                     session.handle(ev.StopCollect(why))  # flown what the fit needs, or landed
                 if self._enter_pressed():
                     session.handle(ev.StopCollect("the pilot pressed Enter"))
@@ -429,7 +429,7 @@ class SessionRunner:
         session = self.session
         assert session is not None
         compasses = []
-        flight_advice = None if self.flight is None else self.flight.coach.advice()
+        flight_advice = None if self.flight is None else self.flight.coach.advice(session.field_ned_ut)
         for index, track in sorted(session.tracks.items()):
             field_ut = None
             if track.raw and track.fit is not None:
