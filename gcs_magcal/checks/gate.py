@@ -229,10 +229,11 @@ def _check_residual(result: Any, limits: FirmwareLimits, policy: GatePolicy,
         # the parameter, not the surroundings: no fit of these readings can meet it
         to_set = _round_up(own_bound / UT_PER_UNIT["mG"] / limits.fit_factor)
         return Check("residual", False,
-                     f"{_fit_param_words(limits)} cannot be met: it allows a fit residual of "
+                     f"the firmware's own fit limit, {_fit_param_words(limits)}, cannot be met: it allows a "
+                     f"fit residual of "
                      f"{fmt(limits.fit_rms_max_ut)} µT, below the noise floor these readings show "
                      f"({fmt(float(sigma))} µT; this fit's residual is {fmt(rms)} µT, within the "
-                     f"{fmt(own_bound)} µT that noise allows): set {limits.fit_param} to {fmt(to_set)} "
+                     f"{fmt(own_bound)} µT that noise allows): set {limits.fit_param} to {fmt(to_set, significant=4)} "
                      f"or more (ArduPilot's default is 16) and calibrate again")
     return Check("residual", False,
                  f"the readings do not lie on one clean ellipsoid: fit residual {fmt(rms)} µT is above "
@@ -243,7 +244,7 @@ def _check_residual(result: Any, limits: FirmwareLimits, policy: GatePolicy,
 def _fit_param_words(limits: FirmwareLimits) -> str:
     """``COMPASS_CAL_FIT = 0.001 (RMS mG, doubled for this compass)``."""
     doubled = ", doubled for this compass" if limits.fit_factor != 1.0 else ""
-    return f"{limits.fit_param} = {fmt(limits.fit_param_value)} (RMS mG{doubled})"
+    return f"{limits.fit_param} = {fmt(limits.fit_param_value, significant=4)} (RMS mG{doubled})"
 
 
 def _round_up(value: float) -> float:
