@@ -8,7 +8,7 @@ from __future__ import annotations
 import re
 
 import pytest
-from test_gate_checks import AP, AP_PARAMS, H, judge, samples
+from test_gate_checks import AP_PARAMS, judge, samples
 
 from gcs_magcal.numbers import fmt
 from gcs_magcal.report import format_report
@@ -51,8 +51,9 @@ def test_a_doubled_limit_is_said_and_set_for_the_parameter():
 
 
 @pytest.mark.parametrize(("value", "decimals", "text"), [
-    (0.001, 2, "0.001"), (0.0123, 2, "0.01"), (0.0123, 1, "0.012"), (0.03, 2, "0.03"), (0.0, 2, "0.00"), (-0.0, 2, "0.00"),
-    (1.234, 2, "1.23"), (-0.00012, 2, "-0.00012"), (0.04, 1, "0.04"), (0.4, 0, "0.4"), (None, 2, "n/a")])
+    (0.001, 2, "0.001"), (0.0123, 2, "0.01"), (0.0123, 1, "0.012"), (0.03, 2, "0.03"), (0.0, 2, "0.00"),
+    (-0.0, 2, "0.00"), (1.234, 2, "1.23"), (-0.00012, 2, "-0.00012"), (0.04, 1, "0.04"), (0.4, 0, "0.4"),
+    (None, 2, "n/a")])
 def test_fmt_never_hides_a_value_that_is_not_zero(value, decimals, text):
     assert fmt(value, decimals) == text
 
