@@ -31,6 +31,8 @@ from numpy.typing import ArrayLike, NDArray
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.numbers import fmt
 
+#: the onboard result agrees with ours within our predicted heading error, but never finer than this
+ONBOARD_AGREE_FLOOR_DEG = 0.1
 #: a level vehicle's field when the position is unknown: 60° inclination, typical of mid latitudes
 _DEFAULT_FIELD_NED_UT = np.array([25.0, 0.0, 43.3])
 
@@ -151,6 +153,9 @@ def onboard_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None
     if cal is not None and fit is not None:
         ours = fit.calibration
         entry["heading_error_deg"] = _finite(level_heading_error_deg(ours, cal, field_ned_ut))
+        if fit.heading_error_deg is not None and math.isfinite(fit.heading_error_deg):
+            # the two agree within our uncertainty, never finer than ONBOARD_AGREE_FLOOR_DEG
+            entry["agree_within_deg"] = max(float(fit.heading_error_deg), ONBOARD_AGREE_FLOOR_DEG)
         entry["difference_ut"] = _finite(np.linalg.norm(cal.offset - ours.offset))
         raw = outcome.raw_ut
         if len(fit.inliers) == len(raw):
@@ -199,7 +204,8 @@ def rotation_line(rotation: Mapping[str, Any]) -> str:
         rms = fmt(rotation["best_rms_deg"], 1)
         return head + f"{named(rotation['in_force'])} confirmed by the attitude ({rms}° RMS)"
     if status == "ambiguous":
-        return head + f"{named(rotation['in_force'])} in force; {len(rotation['fitting'])} fit the attitude alike"
+        alike = rotation.get("n_fitting", len(rotation["fitting"]))  # "fitting" holds at most 12
+        return head + f"{named(rotation['in_force'])} in force; {alike} fit the attitude alike"
     return head + f"{named(rotation['in_force'])} in force; none fits the attitude"
 
 
@@ -231,6 +237,7 @@ def motor_entry(outcome: CompassOutcome) -> dict[str, Any]:
         "vector": None if fit.motor_vector is None else _floats(fit.motor_vector),
         "std": None if fit.motor_std is None else _floats(fit.motor_std),
         "compensation_ut": None if fit.compensation is None else _floats(fit.compensation),
+        "compensation_mg": None if fit.compensation is None else _floats(10.0 * np.asarray(fit.compensation)),
         "params": {k: float(v) for k, v in outcome.params.items() if _MOTOR_PARAM.match(k)},
         "note": fit.motor_note or None,
         "inclination_deg": _finite(fit.inclination_deg),
@@ -420,7 +427,7 @@ def motor_line(m: Mapping[str, Any]) -> str:
     if m.get("compensation_ut") is None:
         head = f"motor          not fitted: {m.get('note') or 'no motor input'}"
     else:
-        comp = _vec([10 * v for v in m["compensation_ut"]])
+        comp = _vec(m["compensation_mg"])
         head = f"motor          compensation {comp} mG per {unit} (from the {m['type']})"
     inc, igrf = m.get("inclination_deg"), m.get("inclination_igrf_deg")
     if inc is not None and igrf is not None:
@@ -459,8 +466,9 @@ def _onboard_verdict(c: Mapping[str, Any], o: Mapping[str, Any]) -> str:
     ours, theirs = c.get("heading_error_deg"), o.get("heading_error_deg")
     if ours is None or theirs is None:
         return "no fit of ours to compare with"
-    if theirs <= max(ours, 0.1):
-        return f"they agree within our uncertainty (±{max(ours, 0.1):.2f}°)"
+    within = o.get("agree_within_deg", max(ours, ONBOARD_AGREE_FLOOR_DEG))
+    if theirs <= within:
+        return f"they agree within our uncertainty (±{fmt(within)}°)"
     worse = (o.get("residual_rms_ut") or 0.0) > 1.05 * (c.get("residual_rms_ut") or 0.0)
     why = "; fits our samples worse" if worse else ""
-    return f"{theirs:.2f}° off ours, beyond our ±{ours:.2f}°{why}"
+    return f"{fmt(theirs)}° off ours, beyond our ±{fmt(ours)}°{why}"

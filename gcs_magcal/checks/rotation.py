@@ -511,6 +511,7 @@ def to_json(check: RotationCheck | None) -> dict[str, Any] | None:
 
     return {"checked": check.checked, "status": check.status, "in_force": ent(check.in_force),
             "found": ent(check.found), "changed": False, "fitting": [ent(r) for r in check.fitting[:12]],
+            "n_fitting": len(check.fitting),
             "best_rms_deg": check.best_rms_deg(), "threshold_rms_deg": check.threshold_rms_deg,
             "sigma_deg": check.sigma_deg, "samples": check.samples,
             "stale_attitude": check.stale_attitude, "off_sphere": check.off_sphere,
