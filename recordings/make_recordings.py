@@ -345,6 +345,12 @@ def _sidecar(rec: Recording, result: dict[str, Any]) -> dict[str, Any]:
                        else f"CAL_MAG{c['slot']}_ROT")
         changes = [e for e in result["events"] if e.get("name") == mount_param]
         in_force = changes[-1]["new"] if changes else c.get("orientation_param", c["orientation"])
+        # an accepted onboard result that re-oriented the compass (COMPASS_AUTO_ROT) saved its ORIENT
+        for e in result["events"]:
+            if e.get("command") == 42425 and rec.autopilot == "ardupilot":
+                fixed = [r for r in e.get("onboard_reports", []) if r["compass_id"] == c["slot"]
+                         and r["cal_status"] == 4 and r["new_orientation"] != r["old_orientation"]]
+                in_force = fixed[-1]["new_orientation"] if fixed else in_force
         if in_force != c["orientation"]:  # the ideal parameters include the right mount rotation
             ideal[mount_param] = float(c["orientation"])
         compasses.append({
