@@ -39,3 +39,8 @@ def fmt(value: float | None, decimals: int = 2, *, sign: bool = False, unit: str
         text = text if len(text) >= keep else text.ljust(keep, "0")
         text = text.rstrip(".")
     return text + unit
+
+
+def pct(fraction: float | None, decimals: int = 0) -> str:
+    """A fraction as a percentage through :func:`fmt` (0.004 → "0.4%", 0.75 → "75%")."""
+    return fmt(None if fraction is None else 100.0 * float(fraction), decimals, unit="%")

@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gcs_magcal.calibration import Calibration
-from gcs_magcal.numbers import fmt
+from gcs_magcal.numbers import fmt, pct
 
 #: the onboard result agrees with ours within our predicted heading error, but never finer than this
 ONBOARD_AGREE_FLOOR_DEG = 0.1
@@ -353,11 +353,6 @@ def _grouped(warnings: Sequence[str]) -> list[str]:
             for advice, subject in subjects.items()]
 
 
-def _pct(fraction: float | None) -> str:
-    """A fraction as a percentage with the digits that matter (0.004 → "0.4%")."""
-    return fmt(None if fraction is None else 100.0 * float(fraction), 0, unit="%")
-
-
 def _vec(values: Sequence[float], decimals: int = 2, sign: bool = True) -> str:
     return ", ".join(fmt(v, decimals, sign=sign) for v in values)
 
@@ -373,7 +368,7 @@ def format_report(report: Mapping[str, Any]) -> str:
         lines.append(f"Compass {c['instance']}{dev}: {verdict}")
         if not c.get("silent"):
             lines.append(f"  samples        {c['samples']} fitted (of {c.get('samples_received', c['samples'])} "
-                         f"received), {_pct(c['coverage'])} of directions covered")
+                         f"received), {pct(c['coverage'])} of directions covered")
         before = c.get("before") or {}
         if c["model"] is not None:
             std = c["offset_std_ut"]

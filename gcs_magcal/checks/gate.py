@@ -49,7 +49,7 @@ from numpy.typing import ArrayLike
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.coach.coverage_need import COVERAGE_FRACTION, CoverageNeed
 from gcs_magcal.firmware.base import UT_PER_UNIT
-from gcs_magcal.numbers import fmt
+from gcs_magcal.numbers import fmt, pct
 
 _MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]
 
@@ -257,9 +257,9 @@ def _round_up(value: float) -> float:
 
 def _check_coverage(fraction: float, policy: GatePolicy) -> Check:
     if fraction >= policy.coverage_min:
-        return Check("coverage", True, f"{fraction:.0%} of all directions covered")
+        return Check("coverage", True, f"{pct(fraction)} of all directions covered")
     return Check("coverage", False,
-                 f"only {fraction:.0%} of all directions were covered ({policy.coverage_min:.0%} needed): "
+                 f"only {pct(fraction)} of all directions were covered ({pct(policy.coverage_min)} needed): "
                  f"keep rotating the vehicle through every orientation, including upside down and on each side")
 
 
@@ -272,7 +272,7 @@ def _check_coverage_need(need: CoverageNeed, mask: ArrayLike | None) -> Check:
         advice = "keep rotating the vehicle through every orientation, including upside down and on each side"
     else:
         where = f"of the {reachable} sections a vehicle can reach by {need.describe()}"
-        advice = (f"yaw it slowly through full turns, level and tilted up to {need.max_tilt_deg:.0f}° "
+        advice = (f"yaw it slowly through full turns, level and tilted up to {fmt(need.max_tilt_deg, 0)}° "
                   f"nose down, nose up and to each side")
     if lit >= needed:
         return Check("coverage", True, f"{lit} {where} covered ({needed} needed)")
@@ -285,21 +285,21 @@ def _check_strength(result: Any, limits: FirmwareLimits, policy: GatePolicy,
     checks = []
     if not (limits.radius_min_ut < radius < limits.radius_max_ut):
         checks.append(Check("radius", False,
-                            f"the measured field strength {radius:.1f} µT is outside what the firmware accepts "
-                            f"({limits.radius_min_ut:.0f}–{limits.radius_max_ut:.0f} µT): the compass is "
+                            f"the measured field strength {fmt(radius, 1)} µT is outside what the firmware accepts "
+                            f"({fmt(limits.radius_min_ut, 0)}–{fmt(limits.radius_max_ut, 0)} µT): the compass is "
                             f"probably saturated or next to a magnet"))
     else:
-        checks.append(Check("radius", True, f"measured field strength {radius:.1f} µT is plausible"))
+        checks.append(Check("radius", True, f"measured field strength {fmt(radius, 1)} µT is plausible"))
     if expected_ut is not None and expected_ut > 0:
         error = radius / expected_ut - 1.0
         ok = abs(error) <= policy.strength_tolerance
-        text = (f"the measured field strength {radius:.1f} µT is {abs(error):.0%} "
-                f"{'above' if error > 0 else 'below'} the {expected_ut:.1f} µT expected here (IGRF)")
+        text = (f"the measured field strength {fmt(radius, 1)} µT is {pct(abs(error))} "
+                f"{'above' if error > 0 else 'below'} the {fmt(expected_ut, 1)} µT expected here (IGRF)")
         if ok:
             checks.append(Check("strength", True, text))
         else:
             checks.append(Check("strength", False,
-                                f"{text}, more than the {policy.strength_tolerance:.0%} allowed: calibrate "
+                                f"{text}, more than the {pct(policy.strength_tolerance)} allowed: calibrate "
                                 f"away from buildings, vehicles and steel, or check the vehicle's GPS position"))
     return checks
 
@@ -322,7 +322,7 @@ def _check_firmware_window(cal: Calibration, firmware: Any, params: Mapping[str,
     if problems:
         checks.append(Check("firmware_window", False,
                             "the firmware would reject this calibration: " + "; ".join(problems)
-                            + f" — the compass sees a strong local distortion (offset {offset_mg:.0f} mG); "
+                            + f" — the compass sees a strong local distortion (offset {fmt(offset_mg, 0)} mG); "
                             "move it away from magnets, motors, steel and power wires"))
     else:
         checks.append(Check("firmware_window", True, "the parameters are inside the firmware's accepted window"))
@@ -342,10 +342,11 @@ def _check_not_worse(cal: Calibration, current: Calibration | None, raw: np.ndar
     bound = max(old * policy.worse_margin, old + policy.worse_floor)
     if new <= bound:
         return Check("not_worse", True,
-                     f"the field strength varies by {new:.1%} with the new calibration, {old:.1%} with the current one")
+                     f"the field strength varies by {pct(new, 1)} with the new calibration, "
+                     f"{pct(old, 1)} with the current one")
     return Check("not_worse", False,
                  f"the new calibration is worse than the one already on the vehicle: the field strength varies "
-                 f"by {new:.1%} with it but only {old:.1%} with the current one — keep the current calibration")
+                 f"by {pct(new, 1)} with it but only {pct(old, 1)} with the current one — keep the current calibration")
 
 
 @dataclass(frozen=True)

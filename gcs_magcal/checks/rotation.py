@@ -50,6 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from gcs_magcal.attitude import q_to_matrices
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.firmware.rotations import Rotation, candidates, canonical, same_rotation
+from gcs_magcal.numbers import fmt
 
 K_SIGMA = 3.0
 MAX_RMS_DEG = 5.0
@@ -302,19 +303,19 @@ def check_rotation(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: Arr
     if rms[best] > max_rms_deg:
         out.status, out.fitting = "no_fit", []
         out.reason = (f"no rotation makes the field's {what} agree with the attitude and IGRF (best "
-                      f"{cands[best].describe()}: {rms[best]:.1f}° RMS, more than {max_rms_deg:g}°): a magnetic "
+                      f"{cands[best].describe()}: {fmt(rms[best], 1)}° RMS, more than {max_rms_deg:g}°): a magnetic "
                       f"disturbance, a bad attitude, or a mounting the enum does not have")
         return out
     in_set = in_force is not None and any(same_rotation(r, in_force) for r in fitting)
     if len(fitting) == 1:
         found = canonical(fitting[0])
         if in_set:
-            out.reason = f"the rotation in force {in_force.describe()} fits ({rms[best]:.1f}° RMS {what} residual)"
+            out.reason = f"the rotation in force {in_force.describe()} fits ({fmt(rms[best], 1)}° RMS {what} residual)"
             return out
         out.status, out.found = "found", found
         in_force_rms = out.score_of(in_force) if in_force is not None else None
-        out.reason = (f"the field's {what} fits rotation {found.describe()} ({rms[best]:.1f}° RMS)"
-                      + (f", not {in_force.describe()} in force ({in_force_rms:.1f}° RMS)"
+        out.reason = (f"the field's {what} fits rotation {found.describe()} ({fmt(rms[best], 1)}° RMS)"
+                      + (f", not {in_force.describe()} in force ({fmt(in_force_rms, 1)}° RMS)"
                          if in_force_rms is not None else ""))
         return out
     out.status = "ambiguous"

@@ -56,6 +56,7 @@ from gcs_magcal.firmware.base import (
     symmetric_matrix,
 )
 from gcs_magcal.firmware.profile import load_profile
+from gcs_magcal.numbers import fmt
 
 _MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]  # 10
 # An exactly-zero OFS vector reads as "not calibrated" to ArduPilot (AP_Compass ``configured``);
@@ -377,16 +378,16 @@ class ArduPilotFirmware(FirmwareBase):
         ofs = np.array([merged.get(k, 0.0) for k in n["offset"]], dtype=float)
         for name, v in zip(n["offset"], ofs, strict=True):
             if abs(v) >= offs_max:
-                reasons.append(f"{name} = {v:.0f} mG is beyond COMPASS_OFFS_MAX ({offs_max:.0f} mG)")
+                reasons.append(f"{name} = {fmt(v, 0)} mG is beyond COMPASS_OFFS_MAX ({fmt(offs_max, 0)} mG)")
         if np.linalg.norm(ofs) > offs_max and not reasons:
-            reasons.append(f"the offset vector is {np.linalg.norm(ofs):.0f} mG long, beyond COMPASS_OFFS_MAX "
-                           f"({offs_max:.0f} mG): arming would fail")
+            reasons.append(f"the offset vector is {fmt(np.linalg.norm(ofs), 0)} mG long, beyond COMPASS_OFFS_MAX "
+                           f"({fmt(offs_max, 0)} mG): arming would fail")
         for name in n["diagonal"]:
             v = float(merged.get(name, 1.0))
             if not lim["diagonal_min"] < v < lim["diagonal_max"]:
-                reasons.append(f"{name} = {v:.3f} is outside ({lim['diagonal_min']}, {lim['diagonal_max']})")
+                reasons.append(f"{name} = {fmt(v, 3)} is outside ({lim['diagonal_min']}, {lim['diagonal_max']})")
         for name in n["offdiagonal"]:
             v = float(merged.get(name, 0.0))
             if abs(v) >= lim["offdiagonal_abs_max"]:
-                reasons.append(f"|{name}| = {abs(v):.3f} is not below {lim['offdiagonal_abs_max']}")
+                reasons.append(f"|{name}| = {fmt(abs(v), 3)} is not below {lim['offdiagonal_abs_max']}")
         return reasons

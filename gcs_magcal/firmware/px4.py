@@ -51,6 +51,7 @@ from gcs_magcal.firmware.base import (
     symmetric_matrix,
 )
 from gcs_magcal.firmware.profile import load_profile
+from gcs_magcal.numbers import fmt
 
 _UT_PER_G = UT_PER_UNIT["G"]  # 100
 _MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]  # 10
@@ -359,7 +360,7 @@ class PX4Firmware(FirmwareBase):
         for name in n["scale"]:
             v = float(merged.get(name, 1.0))
             if not lim["scale_min"] <= v <= lim["scale_max"]:
-                reasons.append(f"{name} = {v:.3f} is outside [{lim['scale_min']}, {lim['scale_max']}]")
+                reasons.append(f"{name} = {fmt(v, 3)} is outside [{lim['scale_min']}, {lim['scale_max']}]")
         d = [float(merged.get(name, 1.0)) for name in n["scale"]]
         o = [float(merged.get(name, 0.0)) for name in n["offdiagonal"]]
         S = np.array([[d[0], o[0], o[1]], [o[0], d[1], o[2]], [o[1], o[2], d[2]]])
@@ -390,12 +391,13 @@ class PX4Firmware(FirmwareBase):
                        "PX4 matches slots by device id, which the stream does not carry")
         off = np.array([float(merged.get(name, 0.0)) for name in n["offset"]])
         if np.linalg.norm(off) > lim["offset_warn_g"]:
-            out.append(f"offset length {np.linalg.norm(off):.2f} G exceeds {lim['offset_warn_g']} G (PX4 warns)")
+            out.append(f"offset length {fmt(np.linalg.norm(off))} G exceeds {lim['offset_warn_g']} G (PX4 warns)")
         for role, threshold in (("offset", lim["apply_threshold_offset_g"]), ("scale", lim["apply_threshold_scale"]),
                                 ("offdiagonal", lim["apply_threshold_scale"])):
             for name in n[role]:
                 if name in encoded and name in params:
                     delta = abs(float(encoded[name]) - float(params[name]))
                     if 0 < delta <= threshold:
-                        out.append(f"{name} changes by {delta:.4f} (≤ {threshold}): PX4 applies it only after a reboot")
+                        out.append(f"{name} changes by {fmt(delta, 4)} (≤ {threshold}): "
+                                   "PX4 applies it only after a reboot")
         return out
