@@ -111,3 +111,22 @@ def test_a_change_is_kept_with_its_cause_and_the_first_read_is_not_a_change():
     mounts.observe_param(firmware, PARAMS, "COMPASS_ORIENT", 4.0, 20_000_000)
     (change,) = mounts.changes
     assert (change.old, change.new, change.time_s, change.cause) == (0, 4, 20.0, "onboard")
+
+
+def test_a_reboot_and_px4s_own_result_are_said_as_the_cause():
+    firmware = get_firmware("ardupilot")
+    mounts = MountLog(onboard=OnboardLog())
+    mounts.observe_param(firmware, PARAMS, "COMPASS_OFS_X", 2.0, 60_000_000)
+    mounts.observe_param(firmware, PARAMS, "COMPASS_ORIENT", 6.0, 4_000_000)  # the clock started again
+    (change,) = mounts.changes
+    assert change.cause == "reboot" and "rebooted" in change.words
+    px4 = get_firmware("px4")
+    params = {"CAL_MAG0_ID": 396809, "CAL_MAG0_PRIO": 50, "CAL_MAG0_ROT": 0}
+    log = OnboardLog()
+    log.handle(ev.OnboardEvent(0, "started", None, "[cal] calibration started: 1 mag", {}))
+    px4_mounts = MountLog(onboard=log)
+    px4_mounts.observe_param(px4, params, "CAL_MAG0_ROT", 4.0, 30_000_000)
+    (change,) = px4_mounts.changes
+    assert (change.old, change.new, change.cause) == (0, 4, "onboard_px4")
+    assert px4_mounts.external(px4, {**params, "CAL_MAG0_ROT": 4}, 0).external is True
+    assert px4_mounts.external(px4, {**params, "CAL_MAG0_ROT": -1}, 0).external is False

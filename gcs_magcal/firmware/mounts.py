@@ -25,6 +25,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+#: a change this soon after the vehicle's clock started again came with the reboot
+REBOOT_WINDOW_US = 20_000_000
 #: COMPASS_AUTO_ROT's firmware default (HAL_COMPASS_AUTO_ROT_DEFAULT), when the log lacks it
 AUTO_ROT_DEFAULT = 2
 _INTERNAL_TEXT = re.compile(r"Mag\((\d+)\) internal bad orientation")
@@ -48,7 +50,7 @@ class MountChange:
     old: int
     new: int
     time_s: float | None  # vehicle time (s since boot) of the change, None if no time was seen yet
-    cause: str  # onboard | onboard_px4 | write
+    cause: str  # onboard | onboard_px4 | reboot | write
     words: str  # what changed it, for the pilot
 
     def describe(self) -> str:
@@ -64,12 +66,19 @@ class MountLog:
     changes: list[MountChange] = field(default_factory=list)
     #: stream index → the onboard calibrator's fix that showed it external (kept across runs)
     fixed_by_onboard: dict[int, str] = field(default_factory=dict)
+    _clock_us: int | None = None  # the latest vehicle time a parameter arrived at
+    _rebooted_us: int | None = None  # when the vehicle's clock went back (a reboot): values read then are its
 
     def observe_param(self, firmware: Any, params: Mapping[str, float], name: str, value: float,
                       time_us: int | None = None) -> None:
         """A PARAM_VALUE ``name`` = ``value`` arrives; ``params`` still hold the values before it."""
         onboard = self.onboard
         self._note_onboard_fixes(firmware, params, onboard)
+        if time_us is not None:
+            if self._clock_us is not None and time_us + 1_000_000 < self._clock_us:
+                self._rebooted_us = time_us  # the clock since boot started again
+                self._clock_us = time_us
+            self._clock_us = time_us if self._clock_us is None else max(self._clock_us, time_us)
         old = params.get(name)
         if old is None or int(old) == int(value) or time_us is None:
             return  # first read, no change, or before any reading (the parameters being read)
@@ -77,6 +86,8 @@ class MountLog:
         if index is None:
             return
         cause, words = self._cause(firmware, index, int(value), onboard)
+        if cause == "write" and self._rebooted_us is not None and time_us - self._rebooted_us < REBOOT_WINDOW_US:
+            cause, words = "reboot", "new values read after the vehicle rebooted (its clock started again)"
         time_s = None if time_us is None else time_us * 1e-6
         self.changes.append(MountChange(index, name, int(old), int(value), time_s, cause, words))
 
