@@ -208,8 +208,10 @@ def test_recordings_replay(path: Path) -> None:
         strength = spec.get("calibration", {}).get("field_strength_ut", meta.get("field_strength_ut"))
         if "calibration" not in spec or strength is None:
             continue
+        reoriented = any(r["new_orientation"] != r["old_orientation"] and r["compass_id"] == spec.get("slot")
+                         for e in meta.get("events", []) for r in e.get("onboard_reports", []))
         if spec.get("orientation_in_force", spec.get("orientation")) != spec.get("orientation") \
-                or "ORIENT" in json.dumps(meta.get("events", [])):
+                or "ORIENT" in json.dumps(meta.get("events", [])) or reoriented:
             continue  # a mount rotation wrong or changed in the log: the truth is in another frame
         cal = Calibration(np.array(spec["calibration"]["offset_ut"]), np.array(spec["calibration"]["matrix"]),
                           strength)
