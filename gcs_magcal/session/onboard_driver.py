@@ -360,7 +360,7 @@ class OnboardDriver:
         return {i: m for i in self.indices if (m := onboard_mask(self.session.onboard, i)) is not None}
 
     def overlay(self, status: Any) -> Any:
-        """The live snapshot (``ui.status.LiveStatus``) as the autopilot sees the run, while its
+        """The live snapshot (``session.status.LiveStatus``) as the autopilot sees the run, while its
         calibrator runs: the advice from :meth:`advices`; per compass its progress, done, and on
         ArduPilot its coverage map replaced by the autopilot's mask (our samples drawn solid only
         inside sections the autopilot has lit, so what it still lacks shows empty)."""
