@@ -33,6 +33,14 @@ def test_a_fit_limit_below_the_noise_floor_names_the_parameter_and_the_value_to_
         [(c.name, c.passed) for c in default.checks if c.name != "residual"]
 
 
+def test_a_limit_below_the_noise_and_a_bad_fit_say_both():
+    _, raw = samples([5.0, 5.0, 5.0], noise_ut=1.0)
+    _, decision = judge(raw, params={**AP_PARAMS, "COMPASS_CAL_FIT": 0.5}, sensor_noise_ut=0.1)
+    (reason,) = decision.reasons  # 0.05 µT allowed, below the 0.1 µT noise; the fit is 1 µT off besides
+    assert "COMPASS_CAL_FIT = 0.5 (RMS mG)" in reason and "cannot be met" in reason
+    assert "one clean ellipsoid" in reason and "something magnetic" in reason
+
+
 def test_a_limit_above_the_noise_still_blames_the_surroundings():
     _, raw = samples([5.0, 5.0, 5.0], noise_ut=1.0)
     _, decision = judge(raw, params={**AP_PARAMS, "COMPASS_CAL_FIT": 2.0}, sensor_noise_ut=0.1)

@@ -219,26 +219,30 @@ def _check_residual(result: Any, limits: FirmwareLimits, policy: GatePolicy,
         bound = max(bound, policy.residual_noise_factor * float(sigma))
         source = "sensor noise" if sensor_noise_ut is not None else "noise the fit shows"
         why = f" ({policy.residual_noise_factor:g}× the {source} of {fmt(float(sigma))} µT)"
-    own_bound = bound
+    own_bound, own_why = bound, why
     firmware_bound = limits.fit_rms_max_ut is not None and limits.fit_rms_max_ut < bound
     if firmware_bound:
         bound, why = limits.fit_rms_max_ut, f" (the firmware's own fit limit, {_fit_param_words(limits)})"
     if np.isfinite(rms) and rms <= bound:
         return Check("residual", True, f"fit residual {fmt(rms)} µT is within {fmt(bound)} µT{why}")
-    if firmware_bound and known and limits.fit_rms_max_ut < float(sigma) and rms <= own_bound:
+    surroundings = ("something magnetic may have moved near the compass, or the field changed during the "
+                    "rotation — move away from steel, cars and power cables and try again")
+    if firmware_bound and known and limits.fit_rms_max_ut < float(sigma):
         # the parameter, not the surroundings: no fit of these readings can meet it
         to_set = _round_up(own_bound / UT_PER_UNIT["mG"] / limits.fit_factor)
-        return Check("residual", False,
-                     f"the firmware's own fit limit, {_fit_param_words(limits)}, cannot be met: it allows a "
-                     f"fit residual of "
-                     f"{fmt(limits.fit_rms_max_ut)} µT, below the noise floor these readings show "
-                     f"({fmt(float(sigma))} µT; this fit's residual is {fmt(rms)} µT, within the "
-                     f"{fmt(own_bound)} µT that noise allows): set {limits.fit_param} to {fmt(to_set, significant=4)} "
-                     f"or more (ArduPilot's default is 16) and calibrate again")
+        unmet = (f"the firmware's own fit limit, {_fit_param_words(limits)}, cannot be met: it allows a fit "
+                 f"residual of {fmt(limits.fit_rms_max_ut)} µT, below the noise floor these readings show "
+                 f"({fmt(float(sigma))} µT): set {limits.fit_param} to {fmt(to_set, significant=4)} or more "
+                 f"(ArduPilot's default is 16) and calibrate again")
+        if np.isfinite(rms) and rms <= own_bound:
+            return Check("residual", False, f"{unmet}; this fit's residual, {fmt(rms)} µT, is within the "
+                                            f"{fmt(own_bound)} µT the noise allows")
+        return Check("residual", False, f"{unmet}; and the readings do not lie on one clean ellipsoid either: "
+                                        f"fit residual {fmt(rms)} µT is above {fmt(own_bound)} µT{own_why}; "
+                                        f"{surroundings}")
     return Check("residual", False,
                  f"the readings do not lie on one clean ellipsoid: fit residual {fmt(rms)} µT is above "
-                 f"{fmt(bound)} µT{why}; something magnetic may have moved near the compass, or the field "
-                 f"changed during the rotation — move away from steel, cars and power cables and try again")
+                 f"{fmt(bound)} µT{why}; {surroundings}")
 
 
 def _fit_param_words(limits: FirmwareLimits) -> str:
