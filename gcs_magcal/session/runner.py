@@ -537,7 +537,7 @@ class SessionRunner:
                 self.say("not asking: no terminal. Re-run with --yes to take the default; nothing was written.")
                 choice = "cancel"
         driver.choice = choice
-        self.say(f"keeping: {choice} (default {default})")
+        self.say(f"keeping: {choice} (default {default}): {driver.decision.why}")
         if choice == "onboard":
             if not driver.accept():
                 session.fail("the autopilot did not keep its own result", exit_code=int(ExitCode.UPLOAD))
