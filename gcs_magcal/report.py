@@ -29,7 +29,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gcs_magcal.calibration import Calibration
+from gcs_magcal.numbers import fmt, pct
 
+#: the onboard result agrees with ours within our predicted heading error, but never finer than this
+ONBOARD_AGREE_FLOOR_DEG = 0.1
 #: a level vehicle's field when the position is unknown: 60° inclination, typical of mid latitudes
 _DEFAULT_FIELD_NED_UT = np.array([25.0, 0.0, 43.3])
 
@@ -57,6 +60,7 @@ class CompassOutcome:
     rotation_target: Any = None  # the rotation the plan writes (firmware.rotations.Rotation), if it changes
     rotation_calibration: Calibration | None = None  # the fit in the body frame of rotation_target
     silent: bool = False  # the parameters list it, but it sent no reading: left out, never planned
+    mount: Mapping[str, Any] | None = None  # firmware.mounts.MountLog.summary: changes, external evidence
 
 
 def level_heading_error_deg(reference: Calibration, other: Calibration,
@@ -171,6 +175,9 @@ def onboard_entry(outcome: CompassOutcome, field_ned_ut: ArrayLike | None = None
     if cal is not None and fit is not None:
         ours = fit.calibration
         entry["heading_error_deg"] = _finite(level_heading_error_deg(ours, cal, field_ned_ut))
+        if fit.heading_error_deg is not None and math.isfinite(fit.heading_error_deg):
+            # the two agree within our uncertainty, never finer than ONBOARD_AGREE_FLOOR_DEG
+            entry["agree_within_deg"] = max(float(fit.heading_error_deg), ONBOARD_AGREE_FLOOR_DEG)
         entry["difference_ut"] = _finite(np.linalg.norm(cal.offset - ours.offset))
         raw = outcome.raw_ut
         if len(fit.inliers) == len(raw):
@@ -195,6 +202,8 @@ def rotation_entry(outcome: CompassOutcome) -> dict[str, Any]:
                 "reason": "no fit" if outcome.fit is None else "no attitude with these samples"}
     entry = to_json(outcome.rotation)
     entry["changed"] = outcome.rotation_target is not None and bool(outcome.params)
+    if outcome.mount is not None:
+        entry["mount"] = dict(outcome.mount)
     if outcome.rotation_calibration is not None:
         entry["offset_ut"] = _floats(outcome.rotation_calibration.offset)
         entry["matrix"] = _floats(outcome.rotation_calibration.matrix)
@@ -214,10 +223,26 @@ def rotation_line(rotation: Mapping[str, Any]) -> str:
         tail = "changed" if rotation.get("changed") else "not changed"
         return head + f"{named(rotation['in_force'])} in force → {named(rotation['found'])} found: {tail}"
     if status == "confirmed":
-        return head + f"{named(rotation['in_force'])} confirmed by the attitude ({rotation['best_rms_deg']:.1f}° RMS)"
+        rms = fmt(rotation["best_rms_deg"], 1)
+        return head + f"{named(rotation['in_force'])} confirmed by the attitude ({rms}° RMS)"
     if status == "ambiguous":
-        return head + f"{named(rotation['in_force'])} in force; {len(rotation['fitting'])} fit the attitude alike"
+        alike = rotation.get("n_fitting", len(rotation["fitting"]))  # "fitting" holds at most 12
+        return head + f"{named(rotation['in_force'])} in force; {alike} fit the attitude alike"
     return head + f"{named(rotation['in_force'])} in force; none fits the attitude"
+
+
+def mount_lines(mount: Mapping[str, Any]) -> list[str]:
+    """``mount          COMPASS_ORIENT 0 → 4 at 47.3 s: the onboard calibrator …`` per change,
+    then ``external       yes: …`` when a change or evidence other than COMPASS_EXTERNn decided."""
+    lines = []
+    for change in mount.get("changes") or []:
+        when = "" if change.get("time_s") is None else f" at {fmt(change['time_s'], 1)} s"
+        lines.append(f"mount          {change['param']} {change['old']} → {change['new']}{when}: "
+                     f"{change['words']}")
+    if lines or mount.get("evidence_source") == "onboard":
+        answer = {True: "yes", False: "no", None: "not known"}[mount.get("external")]
+        lines.append(f"external       {answer}: {mount.get('external_evidence')}")
+    return lines
 
 
 _MOTOR_PARAM = re.compile(r"^(COMPASS\d?_MOT\d?_[XYZ]|COMPASS_MOTCT|CAL_MAG\d_[XYZ]COMP|CAL_MAG_COMP_TYP)$")
@@ -234,6 +259,7 @@ def motor_entry(outcome: CompassOutcome) -> dict[str, Any]:
         "vector": None if fit.motor_vector is None else _floats(fit.motor_vector),
         "std": None if fit.motor_std is None else _floats(fit.motor_std),
         "compensation_ut": None if fit.compensation is None else _floats(fit.compensation),
+        "compensation_mg": None if fit.compensation is None else _floats(10.0 * np.asarray(fit.compensation)),
         "params": {k: float(v) for k, v in outcome.params.items() if _MOTOR_PARAM.match(k)},
         "note": fit.motor_note or None,
         "inclination_deg": _finite(fit.inclination_deg),
@@ -352,8 +378,8 @@ def _grouped(warnings: Sequence[str]) -> list[str]:
             for advice, subject in subjects.items()]
 
 
-def _num(value: float | None, fmt: str = ".2f", unit: str = "") -> str:
-    return "n/a" if value is None else f"{value:{fmt}}{unit}"
+def _vec(values: Sequence[float], decimals: int = 2, sign: bool = True) -> str:
+    return ", ".join(fmt(v, decimals, sign=sign) for v in values)
 
 
 def format_report(report: Mapping[str, Any]) -> str:
@@ -367,18 +393,17 @@ def format_report(report: Mapping[str, Any]) -> str:
         lines.append(f"Compass {c['instance']}{dev}: {verdict}")
         if not c.get("silent"):
             lines.append(f"  samples        {c['samples']} fitted (of {c.get('samples_received', c['samples'])} "
-                         f"received), {c['coverage']:.0%} of directions covered")
+                         f"received), {pct(c['coverage'])} of directions covered")
         before = c.get("before") or {}
         if c["model"] is not None:
             std = c["offset_std_ut"]
             summary = (
-                f"  heading error  {_num(before.get('heading_error_deg'), '.1f', '°')} now → "
-                f"{_num(c['heading_error_deg'], '.2f', '°')} predicted after",
-                f"  residual       {_num(before.get('residual_rms_ut'), '.2f', ' µT')} now → "
-                f"{_num(c['residual_rms_ut'], '.2f', ' µT')} after",
-                "  offset         " + ", ".join(f"{o:+.2f}" for o in c["offset_ut"])
-                + " µT  ± " + ", ".join(f"{s:.2f}" for s in std) + " µT (1σ)",
-                f"  field          {c['field_strength_ut']:.1f} µT, model {c['model']}",
+                f"  heading error  {fmt(before.get('heading_error_deg'), 1, unit='°')} now → "
+                f"{fmt(c['heading_error_deg'], 2, unit='°')} predicted after",
+                f"  residual       {fmt(before.get('residual_rms_ut'), 2, unit=' µT')} now → "
+                f"{fmt(c['residual_rms_ut'], 2, unit=' µT')} after",
+                "  offset         " + _vec(c["offset_ut"]) + " µT  ± " + _vec(std, sign=False) + " µT (1σ)",
+                f"  field          {fmt(c['field_strength_ut'], 1)} µT, model {c['model']}",
             )
             if summary in summaries:
                 # two streams with the very same readings (SITL's identical compasses 2 and 3,
@@ -395,12 +420,14 @@ def format_report(report: Mapping[str, Any]) -> str:
         for note in c.get("sigma_notes") or []:
             lines += wrap(f"σ is larger: {note}", "  ", " " * 17)
         if "truth" in c and c.get("offset_error_ut") is not None:
-            lines.append("  truth offset   " + ", ".join(f"{o:+.2f}" for o in c["truth"]["offset_ut"])
-                         + f" µT  (error {c['offset_error_ut']:.2f} µT)")
+            lines.append("  truth offset   " + _vec(c["truth"]["offset_ut"])
+                         + f" µT  (error {fmt(c['offset_error_ut'])} µT)")
         if c.get("onboard"):
             lines.extend(_onboard_lines(c, c["onboard"]))
         if c.get("rotation") and not c.get("silent"):
             lines += wrap(rotation_line(c["rotation"]), "  ", " " * 17)
+            for line in mount_lines(c["rotation"].get("mount") or {}):
+                lines += wrap(line, "  ", " " * 17)
         for reason in c["reasons"]:
             lines += wrap(f"✗ {reason}", "  ", "    ")
         for warning in _grouped(c.get("warnings", [])):
@@ -410,7 +437,7 @@ def format_report(report: Mapping[str, Any]) -> str:
             old = c.get("old_params", {})
             for name, value in c["params"].items():
                 was = old.get(name)
-                lines.append(f"    {name:<18} {_num(was, '.4g'):>10} → {value:.4g}")
+                lines.append(f"    {name:<18} {fmt(was, significant=4):>10} → {fmt(value, significant=4)}")
     if "uploaded" in report:
         lines.append("")
         lines.append(f"uploaded: {'yes' if report['uploaded'] else 'no'}"
@@ -424,11 +451,11 @@ def motor_line(m: Mapping[str, Any]) -> str:
     if m.get("compensation_ut") is None:
         head = f"motor          not fitted: {m.get('note') or 'no motor input'}"
     else:
-        comp = ", ".join(f"{10 * v:+.2f}" for v in m["compensation_ut"])
+        comp = _vec(m["compensation_mg"])
         head = f"motor          compensation {comp} mG per {unit} (from the {m['type']})"
     inc, igrf = m.get("inclination_deg"), m.get("inclination_igrf_deg")
     if inc is not None and igrf is not None:
-        head += f"; inclination {inc:.2f}° (IGRF {igrf:.2f}°)"
+        head += f"; inclination {fmt(inc)}° (IGRF {fmt(igrf)}°)"
     left = ", ".join(f"{v} {k}" for k, v in (m.get("excluded") or {}).items() if v)
     return head + (f"; left out: {left}" if left else "")
 
@@ -436,7 +463,7 @@ def motor_line(m: Mapping[str, Any]) -> str:
 def _onboard_lines(c: Mapping[str, Any], o: Mapping[str, Any]) -> list[str]:
     """The onboard result beside ours, and which is better and why (each line ≤ 78 columns)."""
     status = str(o.get("status") or "unknown").replace("_", " ")
-    fitness = "" if o.get("fitness") is None else f", fitness {o['fitness']:.2f} mG"
+    fitness = "" if o.get("fitness") is None else f", fitness {fmt(o['fitness'])} mG"
     saved = ", accepted" if o.get("accepted") else ""
     lines = [f"  onboard        {status}{fitness}{saved}"]
     for n, attempt in enumerate(o.get("attempts") or [], 1):
@@ -444,15 +471,15 @@ def _onboard_lines(c: Mapping[str, Any], o: Mapping[str, Any]) -> list[str]:
         lines.append(f"  attempt {n:<6} {attempt['outcome']}{why}"[:78])
     if o.get("offset_ut") is None:
         return [*lines, "  verdict        no onboard result to compare with ours"]
-    lines.append("  onboard offset " + ", ".join(f"{v:+.2f}" for v in o["offset_ut"])
-                 + f" µT (ours {_num(o.get('difference_ut'), '.2f', ' µT')} away)")
+    lines.append("  onboard offset " + _vec(o["offset_ut"])
+                 + f" µT (ours {fmt(o.get('difference_ut'), unit=' µT')} away)")
     ours = c.get("heading_error_deg")
     theirs = o.get("heading_error_deg")
-    lines.append(f"  heading        ours ±{_num(ours, '.2f', '°')} predicted; "
-                 f"onboard {_num(theirs, '.2f', '°')} from ours")
+    lines.append(f"  heading        ours ±{fmt(ours, unit='°')} predicted; "
+                 f"onboard {fmt(theirs, unit='°')} from ours")
     if o.get("residual_rms_ut") is not None and c.get("residual_rms_ut") is not None:
-        lines.append(f"  residual       ours {c['residual_rms_ut']:.2f} µT; "
-                     f"onboard {o['residual_rms_ut']:.2f} µT (same samples)")
+        lines.append(f"  residual       ours {fmt(c['residual_rms_ut'])} µT; "
+                     f"onboard {fmt(o['residual_rms_ut'])} µT (same samples)")
     lines.append("  verdict        " + _onboard_verdict(c, o))
     return lines
 
@@ -463,8 +490,9 @@ def _onboard_verdict(c: Mapping[str, Any], o: Mapping[str, Any]) -> str:
     ours, theirs = c.get("heading_error_deg"), o.get("heading_error_deg")
     if ours is None or theirs is None:
         return "no fit of ours to compare with"
-    if theirs <= max(ours, 0.1):
-        return f"they agree within our uncertainty (±{max(ours, 0.1):.2f}°)"
+    within = o.get("agree_within_deg", max(ours, ONBOARD_AGREE_FLOOR_DEG))
+    if theirs <= within:
+        return f"they agree within our uncertainty (±{fmt(within)}°)"
     worse = (o.get("residual_rms_ut") or 0.0) > 1.05 * (c.get("residual_rms_ut") or 0.0)
     why = "; fits our samples worse" if worse else ""
-    return f"{theirs:.2f}° off ours, beyond our ±{ours:.2f}°{why}"
+    return f"{fmt(theirs)}° off ours, beyond our ±{fmt(ours)}°{why}"

@@ -38,6 +38,7 @@ from the firmware profile (``Firmware.limits``) and the vehicle's parameters, ne
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -48,6 +49,7 @@ from numpy.typing import ArrayLike
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.coach.coverage_need import COVERAGE_FRACTION, CoverageNeed
 from gcs_magcal.firmware.base import UT_PER_UNIT
+from gcs_magcal.numbers import fmt, pct
 
 _MG_PER_UT = 1.0 / UT_PER_UNIT["mG"]
 
@@ -102,6 +104,9 @@ class FirmwareLimits:
     radius_min_ut: float
     radius_max_ut: float
     fit_rms_max_ut: float | None
+    fit_param: str | None = None  # the parameter the fitness limit comes from (COMPASS_CAL_FIT)
+    fit_param_value: float | None = None  # its value, in its own unit (RMS mG)
+    fit_factor: float = 1.0  # the limit is this × the parameter (2: a secondary or internal compass)
 
 
 _UNIT_SUFFIXES = (("_ut", "uT"), ("_mg", "mG"), ("_g", "G"))
@@ -121,16 +126,19 @@ def firmware_limits(firmware: Any, params: Mapping[str, float], stream_index: in
     calibrator does (ardupilot.md §1.4)."""
     limits = firmware.limits
     fit_rms_max = None
+    factor = 1.0
     cal_fit = firmware.profile.globals.get("cal_fit")
     if cal_fit in params:
-        fit_rms_max = float(params[cal_fit]) * UT_PER_UNIT["mG"]
         external = firmware.names(params, stream_index).get("external")
         if stream_index > 0 or (external in params and params[external] == 0):
-            fit_rms_max *= 2.0
+            factor = 2.0
+        fit_rms_max = factor * float(params[cal_fit]) * UT_PER_UNIT["mG"]
     radius_min = _limit_ut(limits, "radius_min")
     radius_max = _limit_ut(limits, "radius_max")
     return FirmwareLimits(radius_min if radius_min is not None else 0.0,
-                          radius_max if radius_max is not None else float("inf"), fit_rms_max)
+                          radius_max if radius_max is not None else float("inf"), fit_rms_max,
+                          cal_fit if fit_rms_max is not None else None,
+                          float(params[cal_fit]) if fit_rms_max is not None else None, factor)
 
 
 def relative_spread(calibration: Calibration, raw_ut: ArrayLike) -> float:
@@ -198,28 +206,64 @@ def _current_calibration(firmware: Any, params: Mapping[str, float], stream_inde
 
 def _check_residual(result: Any, limits: FirmwareLimits, policy: GatePolicy,
                     sensor_noise_ut: float | None) -> Check:
+    """Residual RMS against max(floor, k·σ) and the firmware's fitness limit. A limit below the
+    noise floor of the readings (σ: the still period's noise, else the fit's σ̂; a residual
+    RMS of |corrected| − H cannot fall below it) can be met by no fit: the refusal then names
+    the parameter, its value, the floor and the value to set (the one our own bound needs)."""
     rms = float(result.residual_rms)
     sigma = sensor_noise_ut if sensor_noise_ut is not None else getattr(result, "noise_std", None)
+    known = sigma is not None and bool(np.isfinite(sigma))
     bound = policy.residual_floor_ut
     why = ""
-    if sigma is not None and np.isfinite(sigma):
+    if known:
         bound = max(bound, policy.residual_noise_factor * float(sigma))
-        why = f" ({policy.residual_noise_factor:g}× the sensor noise of {float(sigma):.2f} µT)"
-    if limits.fit_rms_max_ut is not None and limits.fit_rms_max_ut < bound:
-        bound, why = limits.fit_rms_max_ut, " (the firmware's own fit limit)"
+        source = "sensor noise" if sensor_noise_ut is not None else "noise the fit shows"
+        why = f" ({policy.residual_noise_factor:g}× the {source} of {fmt(float(sigma))} µT)"
+    own_bound, own_why = bound, why
+    firmware_bound = limits.fit_rms_max_ut is not None and limits.fit_rms_max_ut < bound
+    if firmware_bound:
+        bound, why = limits.fit_rms_max_ut, f" (the firmware's own fit limit, {_fit_param_words(limits)})"
     if np.isfinite(rms) and rms <= bound:
-        return Check("residual", True, f"fit residual {rms:.2f} µT is within {bound:.2f} µT{why}")
+        return Check("residual", True, f"fit residual {fmt(rms)} µT is within {fmt(bound)} µT{why}")
+    surroundings = ("something magnetic may have moved near the compass, or the field changed during the "
+                    "rotation — move away from steel, cars and power cables and try again")
+    if firmware_bound and known and limits.fit_rms_max_ut < float(sigma):
+        # the parameter, not the surroundings: no fit of these readings can meet it
+        to_set = _round_up(own_bound / UT_PER_UNIT["mG"] / limits.fit_factor)
+        unmet = (f"the firmware's own fit limit, {_fit_param_words(limits)}, cannot be met: it allows a fit "
+                 f"residual of {fmt(limits.fit_rms_max_ut)} µT, below the noise floor these readings show "
+                 f"({fmt(float(sigma))} µT): set {limits.fit_param} to {fmt(to_set, significant=4)} or more "
+                 f"(ArduPilot's default is 16) and calibrate again")
+        if np.isfinite(rms) and rms <= own_bound:
+            return Check("residual", False, f"{unmet}; this fit's residual, {fmt(rms)} µT, is within the "
+                                            f"{fmt(own_bound)} µT the noise allows")
+        return Check("residual", False, f"{unmet}; and the readings do not lie on one clean ellipsoid either: "
+                                        f"fit residual {fmt(rms)} µT is above {fmt(own_bound)} µT{own_why}; "
+                                        f"{surroundings}")
     return Check("residual", False,
-                 f"the readings do not lie on one clean ellipsoid: fit residual {rms:.2f} µT is above "
-                 f"{bound:.2f} µT{why}; something magnetic may have moved near the compass, or the field "
-                 f"changed during the rotation — move away from steel, cars and power cables and try again")
+                 f"the readings do not lie on one clean ellipsoid: fit residual {fmt(rms)} µT is above "
+                 f"{fmt(bound)} µT{why}; {surroundings}")
+
+
+def _fit_param_words(limits: FirmwareLimits) -> str:
+    """``COMPASS_CAL_FIT = 0.001 (RMS mG, doubled for this compass)``."""
+    doubled = ", doubled for this compass" if limits.fit_factor != 1.0 else ""
+    return f"{limits.fit_param} = {fmt(limits.fit_param_value, significant=4)} (RMS mG{doubled})"
+
+
+def _round_up(value: float) -> float:
+    """``value`` rounded up to two significant digits (a setting a pilot can type)."""
+    if not value > 0:
+        return value
+    step = 10.0 ** (math.floor(math.log10(value)) - 1)
+    return math.ceil(value / step - 1e-9) * step
 
 
 def _check_coverage(fraction: float, policy: GatePolicy) -> Check:
     if fraction >= policy.coverage_min:
-        return Check("coverage", True, f"{fraction:.0%} of all directions covered")
+        return Check("coverage", True, f"{pct(fraction)} of all directions covered")
     return Check("coverage", False,
-                 f"only {fraction:.0%} of all directions were covered ({policy.coverage_min:.0%} needed): "
+                 f"only {pct(fraction)} of all directions were covered ({pct(policy.coverage_min)} needed): "
                  f"keep rotating the vehicle through every orientation, including upside down and on each side")
 
 
@@ -232,7 +276,7 @@ def _check_coverage_need(need: CoverageNeed, mask: ArrayLike | None) -> Check:
         advice = "keep rotating the vehicle through every orientation, including upside down and on each side"
     else:
         where = f"of the {reachable} sections a vehicle can reach by {need.describe()}"
-        advice = (f"yaw it slowly through full turns, level and tilted up to {need.max_tilt_deg:.0f}° "
+        advice = (f"yaw it slowly through full turns, level and tilted up to {fmt(need.max_tilt_deg, 0)}° "
                   f"nose down, nose up and to each side")
     if lit >= needed:
         return Check("coverage", True, f"{lit} {where} covered ({needed} needed)")
@@ -245,21 +289,21 @@ def _check_strength(result: Any, limits: FirmwareLimits, policy: GatePolicy,
     checks = []
     if not (limits.radius_min_ut < radius < limits.radius_max_ut):
         checks.append(Check("radius", False,
-                            f"the measured field strength {radius:.1f} µT is outside what the firmware accepts "
-                            f"({limits.radius_min_ut:.0f}–{limits.radius_max_ut:.0f} µT): the compass is "
+                            f"the measured field strength {fmt(radius, 1)} µT is outside what the firmware accepts "
+                            f"({fmt(limits.radius_min_ut, 0)}–{fmt(limits.radius_max_ut, 0)} µT): the compass is "
                             f"probably saturated or next to a magnet"))
     else:
-        checks.append(Check("radius", True, f"measured field strength {radius:.1f} µT is plausible"))
+        checks.append(Check("radius", True, f"measured field strength {fmt(radius, 1)} µT is plausible"))
     if expected_ut is not None and expected_ut > 0:
         error = radius / expected_ut - 1.0
         ok = abs(error) <= policy.strength_tolerance
-        text = (f"the measured field strength {radius:.1f} µT is {abs(error):.0%} "
-                f"{'above' if error > 0 else 'below'} the {expected_ut:.1f} µT expected here (IGRF)")
+        text = (f"the measured field strength {fmt(radius, 1)} µT is {pct(abs(error))} "
+                f"{'above' if error > 0 else 'below'} the {fmt(expected_ut, 1)} µT expected here (IGRF)")
         if ok:
             checks.append(Check("strength", True, text))
         else:
             checks.append(Check("strength", False,
-                                f"{text}, more than the {policy.strength_tolerance:.0%} allowed: calibrate "
+                                f"{text}, more than the {pct(policy.strength_tolerance)} allowed: calibrate "
                                 f"away from buildings, vehicles and steel, or check the vehicle's GPS position"))
     return checks
 
@@ -282,7 +326,7 @@ def _check_firmware_window(cal: Calibration, firmware: Any, params: Mapping[str,
     if problems:
         checks.append(Check("firmware_window", False,
                             "the firmware would reject this calibration: " + "; ".join(problems)
-                            + f" — the compass sees a strong local distortion (offset {offset_mg:.0f} mG); "
+                            + f" — the compass sees a strong local distortion (offset {fmt(offset_mg, 0)} mG); "
                             "move it away from magnets, motors, steel and power wires"))
     else:
         checks.append(Check("firmware_window", True, "the parameters are inside the firmware's accepted window"))
@@ -302,10 +346,11 @@ def _check_not_worse(cal: Calibration, current: Calibration | None, raw: np.ndar
     bound = max(old * policy.worse_margin, old + policy.worse_floor)
     if new <= bound:
         return Check("not_worse", True,
-                     f"the field strength varies by {new:.1%} with the new calibration, {old:.1%} with the current one")
+                     f"the field strength varies by {pct(new, 1)} with the new calibration, "
+                     f"{pct(old, 1)} with the current one")
     return Check("not_worse", False,
                  f"the new calibration is worse than the one already on the vehicle: the field strength varies "
-                 f"by {new:.1%} with it but only {old:.1%} with the current one — keep the current calibration")
+                 f"by {pct(new, 1)} with it but only {pct(old, 1)} with the current one — keep the current calibration")
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from gcs_magcal.attitude import q_to_matrices
 from gcs_magcal.calibration import Calibration
 from gcs_magcal.firmware.rotations import Rotation, candidates, canonical, same_rotation
+from gcs_magcal.numbers import fmt
 
 K_SIGMA = 3.0
 MAX_RMS_DEG = 5.0
@@ -302,19 +303,19 @@ def check_rotation(corrected_ut: ArrayLike, q_wxyz: ArrayLike, field_ned_ut: Arr
     if rms[best] > max_rms_deg:
         out.status, out.fitting = "no_fit", []
         out.reason = (f"no rotation makes the field's {what} agree with the attitude and IGRF (best "
-                      f"{cands[best].describe()}: {rms[best]:.1f}° RMS, more than {max_rms_deg:g}°): a magnetic "
+                      f"{cands[best].describe()}: {fmt(rms[best], 1)}° RMS, more than {max_rms_deg:g}°): a magnetic "
                       f"disturbance, a bad attitude, or a mounting the enum does not have")
         return out
     in_set = in_force is not None and any(same_rotation(r, in_force) for r in fitting)
     if len(fitting) == 1:
         found = canonical(fitting[0])
         if in_set:
-            out.reason = f"the rotation in force {in_force.describe()} fits ({rms[best]:.1f}° RMS {what} residual)"
+            out.reason = f"the rotation in force {in_force.describe()} fits ({fmt(rms[best], 1)}° RMS {what} residual)"
             return out
         out.status, out.found = "found", found
         in_force_rms = out.score_of(in_force) if in_force is not None else None
-        out.reason = (f"the field's {what} fits rotation {found.describe()} ({rms[best]:.1f}° RMS)"
-                      + (f", not {in_force.describe()} in force ({in_force_rms:.1f}° RMS)"
+        out.reason = (f"the field's {what} fits rotation {found.describe()} ({fmt(rms[best], 1)}° RMS)"
+                      + (f", not {in_force.describe()} in force ({fmt(in_force_rms, 1)}° RMS)"
                          if in_force_rms is not None else ""))
         return out
     out.status = "ambiguous"
@@ -511,6 +512,7 @@ def to_json(check: RotationCheck | None) -> dict[str, Any] | None:
 
     return {"checked": check.checked, "status": check.status, "in_force": ent(check.in_force),
             "found": ent(check.found), "changed": False, "fitting": [ent(r) for r in check.fitting[:12]],
+            "n_fitting": len(check.fitting),
             "best_rms_deg": check.best_rms_deg(), "threshold_rms_deg": check.threshold_rms_deg,
             "sigma_deg": check.sigma_deg, "samples": check.samples,
             "stale_attitude": check.stale_attitude, "off_sphere": check.off_sphere,
@@ -539,11 +541,13 @@ class Mount:
 _BOARD_PARAM = {"ardupilot": "AHRS_ORIENTATION", "px4": "SENS_BOARD_ROT"}
 
 
-def mount_in_force(firmware: Any, params: Any, stream_index: int) -> Mount:
+def mount_in_force(firmware: Any, params: Any, stream_index: int, mounts: Any = None) -> Mount:
     """The :class:`Mount` of compass ``stream_index`` as ``params`` say (ardupilot.md §2.1:
     external → COMPASS_ORIENTn, internal → AHRS_ORIENTATION, then OFS in the body frame;
     px4-gcs-peers.md §2.1: CAL_MAGn_ROT after the offsets and scales, −1 = internal → the board
-    rotation SENS_BOARD_ROT). A missing parameter reads as its default, 0 (none)."""
+    rotation SENS_BOARD_ROT). A missing parameter reads as its default, 0 (none). ``mounts``: the
+    session's :class:`~gcs_magcal.firmware.mounts.MountLog`, whose evidence (the onboard
+    calibrator's fix) says whether a compass is external when COMPASS_EXTERNn is not known."""
     from gcs_magcal.firmware.rotations import PX4_INTERNAL, lookup
 
     name = firmware.name
@@ -553,6 +557,8 @@ def mount_in_force(firmware: Any, params: Any, stream_index: int) -> Mount:
     board_rot = lookup(name, int(params.get(board, 0) or 0))
     if name == "ardupilot":
         external = None if slot is None else slot.external
+        if external is None and mounts is not None:
+            external = mounts.external(firmware, params, stream_index).external
         param = names.get("orientation") if external else None
         rotation = lookup(name, int(params.get(param, 0) or 0)) if param else board_rot
         frame = rotation.matrix if rotation.matrix is not None else np.eye(3)

@@ -41,9 +41,6 @@ def averages_readings(firmware_name: str) -> bool:
 
 #: a log is a flight when the vehicle climbed at least this much above its start
 FLIGHT_CLIMB_M = 3.0
-#: the coverage the gate asks of a flight: every heading (a full circle); what tilt must add is
-#: judged by the fit itself (every parameter determined, fit.select.REL_STD_MAX)
-FLIGHT_TILT_DEG = 0.0
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 _MAV_TYPE_GCS = 6
 #: fewer usable samples than this: not a flight the fit can use
@@ -288,12 +285,12 @@ class _FlightAttitude:
         return self.heading.at(t)
 
 
-def body_to_fit_frame(firmware: Any, params: Any, index: int) -> NDArray[np.float64]:
+def body_to_fit_frame(firmware: Any, params: Any, index: int, mounts: Any = None) -> NDArray[np.float64]:
     """Body → the frame a compass's samples are fitted in: T·R⁻¹ with R the mount in force and
     T = ``Mount.frame_rotation`` (ArduPilot: the body frame itself; PX4: the sensor frame)."""
     from gcs_magcal.checks.rotation import mount_in_force
 
-    mount = mount_in_force(firmware, params, index)
+    mount = mount_in_force(firmware, params, index, mounts)
     matrix = None if mount.rotation is None else mount.rotation.matrix
     return mount.frame_rotation @ (np.eye(3) if matrix is None else np.asarray(matrix, dtype=float).T)
 
@@ -323,7 +320,7 @@ def fit_flight(session: Any, state: VehicleState, instance: int, *, kind: str | 
     attitude = attitude or _FlightAttitude.of(log, state.body_rate)
     q, fresh_attitude = pair_attitudes(t * 1e6, attitude.time_s * 1e6, attitude.q)  # the rotation check's pairing
     rot = q_to_matrices(np.where(fresh_attitude[:, None], q, [1.0, 0, 0, 0]))
-    to_fit = body_to_fit_frame(session.firmware, session.params, instance)
+    to_fit = body_to_fit_frame(session.firmware, session.params, instance, getattr(session, "mounts", None))
     down = np.einsum("ij,nj->ni", to_fit, rot[:, 2, :])  # Rᵀ e_down (einsum: no BLAS threads for 3 columns)
     motor = None if kind is None else (state.current_a if kind == "current" else state.throttle)
     height = state.height_m
@@ -379,14 +376,14 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
     rotation checks stay those of the recording (a vehicle told another mount is refused by the
     session's rotation verdict)."""
     from gcs_magcal.checks.gate import evaluate
-    from gcs_magcal.coach.coverage import CoverageMap
-    from gcs_magcal.coach.coverage_need import yaw_and_tilt
+    from gcs_magcal.coach import coverage_need
+    from gcs_magcal.coach.coverage import CoverageMap, sections_lit
     from gcs_magcal.firmware import FirmwareError
     from gcs_magcal.report import CompassOutcome
     from gcs_magcal.session.mounts import apply_rotation_check
     from gcs_magcal.upload.plan import make_plan
 
-    need = yaw_and_tilt(session.field_ned_ut, FLIGHT_TILT_DEG)
+    need = coverage_need.flight(session.field_ned_ut)  # the flight coach counts the same (coach.flight)
     outcomes, accepted, motors, rotations = [], {}, {}, {}
     for index, track in sorted(session.tracks.items()):
         ff = fits.get(index)
@@ -408,7 +405,8 @@ def judge_flight(session: Any, fits: dict[int, FlightFit], errors: dict[int, str
         outcome.fit = result
         decision = evaluate(result, ff.raw_without_motor, firmware=session.firmware, params=session.params,
                             stream_index=index, coverage_fraction=coverage.fraction, coverage_need=need,
-                            coverage_mask=coverage.mask, expected_strength_ut=session.expected_strength_ut,
+                            coverage_mask=sections_lit(coverage.directions(ff.raw_without_motor[result.inliers])),
+                            expected_strength_ut=session.expected_strength_ut,
                             current=outcome.current, force=session.config.force)
         outcome.accepted = decision.accepted
         outcome.reasons = list(decision.reasons)
@@ -456,7 +454,7 @@ def _rotation_check(session: Any, index: int, ff: FlightFit) -> Any:
     from gcs_magcal.checks.rotation import check_rotation_timed, mount_in_force
     from gcs_magcal.firmware.rotations import lookup
 
-    mount = mount_in_force(session.firmware, session.params, index)
+    mount = mount_in_force(session.firmware, session.params, index, getattr(session, "mounts", None))
     log = session.attitude_log
     cal = ff.result.calibration
     in_force = mount.rotation if mount.rotation is not None else lookup(session.firmware.name, 0)

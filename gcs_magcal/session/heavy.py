@@ -27,7 +27,7 @@ def aided_fit(session: Any, track: Any, model: str, jackknife: bool = False) -> 
     if fresh.sum() < session.config.min_fit_samples:
         return None
     raw = np.asarray(track.raw, dtype=float).reshape(-1, 3)
-    to_frame = body_to_fit_frame(session.firmware, session.params, track.instance)
+    to_frame = body_to_fit_frame(session.firmware, session.params, track.instance, session.mounts)
     down = q_to_matrices(q[fresh])[:, 2, :] @ to_frame.T  # Rᵀ e_down, in the samples' frame
     try:
         result = fit_aided(raw[fresh], down, session.field_ned_ut, model=model,

@@ -115,9 +115,11 @@ class CalibrationSession:
         self.reported_device_ids: dict[int, int] = {}  # stream index → device id, as the vehicle said
         self.params_complete = False  # the vehicle's whole parameter list was received (ParamsRead)
         self.firmware_version = {"name": "", "version": ""}  # as the vehicle said (FirmwareVersionEvent)
+        from gcs_magcal.firmware.mounts import MountLog
         from gcs_magcal.firmware.onboard import OnboardLog  # (firmware.onboard makes session events)
 
         self.onboard = OnboardLog()  # the autopilot's own calibrator, as seen on the link
+        self.mounts = MountLog(onboard=self.onboard)  # mount changes mid-log, evidence on external compasses
         self.covered_at_us: int | None = None  # --onboard: when the coach was satisfied, still waiting
         #: replaces the final fit, rotation check and gate on entering FIT (calibrate --flight:
         #: session.flight.calibrate_from_state); it fills ``outcomes`` and ``plan``
@@ -188,6 +190,7 @@ class CalibrationSession:
     def _on_param(self, event: ev.ParamEvent) -> None:
         if is_simulator_param(event.name):
             return
+        self.mounts.observe_param(self.firmware, self.params, event.name, float(event.value), self.last_time_us)
         self.params[event.name] = float(event.value)
         self._param_changes += 1
         if self.tracks and ("ORIENT" in event.name or event.name.endswith("_ROT") or "EXTERN" in event.name):
@@ -648,7 +651,7 @@ class CalibrationSession:
                 track.fit_error = f"fit not possible yet ({err})"
         if track.coach is not None:
             track.advice = track.coach.advise(track.coverage, track.fit, self.attitude_q, self.field_ned_ut,
-                                              now_us=track.last_time_us)
+                                              now_us=track.last_time_us, need=self.coverage_need())
 
     def current_calibration(self, instance: int) -> Calibration:
         return self.firmware.current_calibration(self.params, instance)
@@ -744,6 +747,7 @@ class CalibrationSession:
             except (KeyError, ValueError):
                 outcome.current = None
             outcome.onboard = self.onboard.summary(self.firmware, self.params, index)
+            outcome.mount = self.mounts.summary(self.firmware, self.params, index)
             result = self.fits.get(index)
             if result is None:
                 outcome.fit_error = self.fit_errors.get(index, "no fit")

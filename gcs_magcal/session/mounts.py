@@ -23,7 +23,7 @@ def follow_mounts(session: Any) -> None:
     from gcs_magcal.coach.coverage import CoverageMap
 
     for index, track in session.tracks.items():
-        frame = mount_in_force(session.firmware, session.params, index).frame_rotation
+        frame = mount_in_force(session.firmware, session.params, index, session.mounts).frame_rotation
         if track.frame_rotation is not None and not np.allclose(frame, track.frame_rotation) and track.raw:
             p = frame @ np.linalg.inv(track.frame_rotation)
             moved = SampleStore()
@@ -56,7 +56,7 @@ def check_rotations(session: Any) -> None:
     pairings: dict = {}  # the lag search's, shared: compasses sampled at the same instants pair once
     for index, result in session.fits.items():
         track = session.tracks[index]
-        mount = mount_in_force(session.firmware, session.params, index)
+        mount = mount_in_force(session.firmware, session.params, index, session.mounts)
         if session.field_ned_ut is None:
             session.rotation_checks[index] = not_checked(mount.rotation, "the vehicle's position is not known, so "
                                                       "the field direction to compare with is not either")
@@ -109,7 +109,7 @@ def apply_rotation_check(session: Any, index: int, outcome: Any,
     outcome.rotation = check
     if check is None:
         return calibration, {}
-    mount = mount_in_force(session.firmware, session.params, index)
+    mount = mount_in_force(session.firmware, session.params, index, session.mounts)
     if check.checked and mount.rotation is not None and not same_rotation(mount.rotation, check.in_force):
         # replay --upload to a vehicle told another mount than the recording's: the fit's
         # frame is not the one this vehicle applies

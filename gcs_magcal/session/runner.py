@@ -30,7 +30,7 @@ from gcs_magcal.errors import ExitCode, GcsMagcalError, LinkError
 from gcs_magcal.firmware.messages import AUX_MESSAGE_IDS, MessageEvents, message_types
 from gcs_magcal.report import build_report, fit_width, format_report
 from gcs_magcal.session.machine import CalibrationSession, SessionConfig, State
-from gcs_magcal.session.onboard_driver import CHOICES, OnboardDriver, ask_choice, default_choice, offer_reboot
+from gcs_magcal.session.onboard_driver import CHOICES, OnboardDriver, ask_choice, choose_default, offer_reboot
 from gcs_magcal.session.status import LiveStatus, compass_result, compass_status
 from gcs_magcal.session.store import (
     TLOG_NAME,
@@ -397,7 +397,7 @@ class SessionRunner:
                                  if quiet_s > 2.0 else self.onboard.status_line() if self.onboard is not None
                                  else self._hint)
                 self._publish()
-                if self.flight is not None and (why := self.flight.stop_reason()) is not None:
+                if self.flight is not None and (why := self.flight.stop_reason(session.field_ned_ut)) is not None:
                     session.handle(ev.StopCollect(why))  # flown what the fit needs, or landed
                 if self._enter_pressed():
                     session.handle(ev.StopCollect("the pilot pressed Enter"))
@@ -436,7 +436,7 @@ class SessionRunner:
         session = self.session
         assert session is not None
         compasses = []
-        flight_advice = None if self.flight is None else self.flight.coach.advice()
+        flight_advice = None if self.flight is None else self.flight.coach.advice(session.field_ned_ut)
         for index, track in sorted(session.tracks.items()):
             field_ut = None
             if track.raw and track.fit is not None:
@@ -515,7 +515,8 @@ class SessionRunner:
     def _review_onboard(self) -> None:
         """--onboard: keep the autopilot's result, upload ours (the normal gate / backup / verified
         write), or neither; the default is the one with the lower predicted heading error
-        (``onboard_driver.default_choice``); ``--yes`` takes it, no terminal means neither."""
+        (``onboard_driver.choose_default``, its reason in the report); ``--yes`` takes it, no terminal means
+        neither."""
         session, driver = self.session, self.onboard
         assert session is not None and driver is not None
         driver.update()
@@ -525,8 +526,8 @@ class SessionRunner:
         onboard_ok = driver.state == "finished" and all(
             (c.get("onboard") or {}).get("status") == "success" for c in report["compasses"])
         choices = tuple(c for c in CHOICES if (c != "onboard" or onboard_ok) and (c != "ours" or session.plan))
-        default = default_choice(report["compasses"])
-        default = default if default in choices else "cancel"
+        driver.decision = choose_default(report["compasses"])
+        default = driver.decision.choice if driver.decision.choice in choices else "cancel"
         if self.options.yes:
             choice: str | None = default
         else:
@@ -536,7 +537,7 @@ class SessionRunner:
                 self.say("not asking: no terminal. Re-run with --yes to take the default; nothing was written.")
                 choice = "cancel"
         driver.choice = choice
-        self.say(f"keeping: {choice} (default {default})")
+        self.say(f"keeping: {choice} (default {default}): {driver.decision.why}")
         if choice == "onboard":
             if not driver.accept():
                 session.fail("the autopilot did not keep its own result", exit_code=int(ExitCode.UPLOAD))
