@@ -22,7 +22,7 @@ from gcs_magcal.cli import main
 from gcs_magcal.report import format_report
 
 RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
-NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?![\w.])")
+NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?(?![\w.])")
 #: numbers in the text that are labels, not figures: "attempt 2" (the n-th start)
 LABELS = re.compile(r"attempt \d+")
 
@@ -62,8 +62,9 @@ def _unexplained(report: dict) -> list[str]:
         if token.lstrip("+") in in_strings:
             continue
         value = float(token)
-        decimals = len(token.split(".")[1]) if "." in token else 0
-        tolerance = 0.5 * 10.0 ** -decimals + 1e-9
+        mantissa, _, exponent = token.partition("e")
+        decimals = len(mantissa.split(".")[1]) if "." in mantissa else 0
+        tolerance = 0.5 * 10.0 ** (int(exponent or 0) - decimals) + 1e-12
         percent = text[match.end():match.end() + 1] == "%"
         candidates = [100.0 * f for f in floats] if percent else floats
         # a figure printed to significant digits (the plan's ".4g") rounds at its own magnitude
