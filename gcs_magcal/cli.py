@@ -52,6 +52,10 @@ COMMANDS: dict[str, Command] = {
         ("gcs-magcal fit samples.csv", "unit from the header (x_gauss …)"),
         ("gcs-magcal fit raw.csv --lsb-per-gauss 1090", "raw sensor counts"),
         ("gcs-magcal fit log.csv --columns mx,my,mz --unit mG", "name the columns and unit"))),
+    "fleet": Command("gcs_magcal.commands.fleet", "compass health of a fleet", (
+        ("gcs-magcal fleet ingest logs/", "every new log, one worker a core"),
+        ("gcs-magcal fleet report --html fleet.html", "verdicts, and a page of trends"),
+        ("gcs-magcal fleet ingest /mnt/logs --scheduler tcp://head:8786", "on a Dask cluster"))),
 }
 
 
