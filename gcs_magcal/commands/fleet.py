@@ -42,11 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from gcs_magcal.errors import ExitCode
 
-    if args.workers is not None if args.fleet_command == "ingest" else False:
-        if args.workers < 1:
-            from gcs_magcal.errors import InputError
+    if args.fleet_command == "ingest" and args.workers is not None and args.workers < 1:
+        from gcs_magcal.errors import InputError
 
-            raise InputError(f"--workers must be at least 1, not {args.workers}", hint="leave it out: one per core")
+        raise InputError(f"--workers must be at least 1, not {args.workers}", hint="leave it out: one per core")
     code = _ingest(args) if args.fleet_command == "ingest" else _report(args)
     return int(ExitCode.OK) if code == 0 else code
 

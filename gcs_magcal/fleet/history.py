@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import itertools
 import math
 from collections import defaultdict
 from collections.abc import Sequence
@@ -278,7 +279,7 @@ def judge(series: Sequence[dict[str, Any]]) -> dict[str, Any]:
         if strength and igrf and abs(strength / igrf - 1.0) > STRENGTH_TOLERANCE:
             reasons.append(f"field strength {strength:.1f} µT against {igrf:.1f} µT expected (IGRF)")
     recals = []
-    for prev, cur in zip(series, series[1:], strict=False):
+    for prev, cur in itertools.pairwise(series):
         a, b = _arr(prev["in_force_offset_ut"]), _arr(cur["in_force_offset_ut"])
         if a is not None and b is not None and np.linalg.norm(b - a) >= RECAL_MIN_UT:
             recals.append(f"recalibrated between {_between(prev['start_time'], cur['start_time'])}")

@@ -114,7 +114,8 @@ def _client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
                 client = Client(scheduler, timeout="10s")
             except OSError as err:
                 raise InputError(f"no Dask scheduler answered at {scheduler} ({err})",
-                                 hint="start one with `dask scheduler` and `dask worker`, or leave out --scheduler")
+                                 hint="start one with `dask scheduler` and `dask worker`, "
+                                      "or leave out --scheduler") from None
             with client:
                 yield client
             return
@@ -240,7 +241,8 @@ def terminal_progress(every: int = 100) -> Progress:
     """A rich bar with ETA on a terminal (stderr), else a plain line per ``every`` logs."""
     if sys.stderr.isatty():
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress as Bar, TextColumn, TimeRemainingColumn
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
+        from rich.progress import Progress as Bar
 
         bar = Bar(TextColumn("analysing logs"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=Console(file=sys.stderr), transient=True)
