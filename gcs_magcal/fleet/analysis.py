@@ -233,6 +233,8 @@ def _compass_row(content_hash: str, outcome: Any, entry: Mapping[str, Any], trac
     row["in_force_offset_ut"] = None if current is None else [float(v) for v in current.offset]
     fit_result, motor, motor_std, motor_type = None, None, None, None
     currents = _currents_at(state, times) if len(times) else None
+    if currents is not None and np.ptp(currents) < MIN_MOTOR_RANGE_A:
+        currents = None  # a steady current (a simulator's constant, a bench supply): no motors cycling
     quiet = np.ones(len(raw), bool) if currents is None else currents < MOTORS_ON_A
     if flight:
         fit_result = outcome.fit

@@ -62,34 +62,47 @@ def _log_table(store: Any) -> list[dict[str, Any]]:
 
 def _canonical_vehicles(logs: Sequence[dict[str, Any]]) -> dict[str, str]:
     """hash → vehicle: a log identified by its compass ids takes the uid vehicle with the same
-    sysid and compass ids, when exactly one has them."""
-    by_devices: dict[tuple, set[str]] = defaultdict(set)
+    compass ids (and sysid, when the log says one), when exactly one has them."""
+    by_devices: dict[tuple, set[tuple[Any, str]]] = defaultdict(set)
     for log in logs:
-        if log["identity"] == "sysid|uid":
-            by_devices[(log["sysid"], tuple(log["devices"] or ()))].add(log["vehicle"])
+        if log["identity"] == "sysid|uid" and log["devices"]:
+            by_devices[tuple(log["devices"])].add((log["sysid"], log["vehicle"]))
     out = {}
     for log in logs:
-        names = by_devices.get((log["sysid"], tuple(log["devices"] or ())), set())
-        out[log["hash"]] = next(iter(names)) if log["identity"] != "sysid|uid" and len(names) == 1 \
-            else log["vehicle"]
+        out[log["hash"]] = log["vehicle"]
+        if log["identity"] == "sysid|uid" or not log["devices"]:
+            continue
+        names = {v for sysid, v in by_devices.get(tuple(log["devices"]), set())
+                 if log["sysid"] is None or sysid == log["sysid"]}
+        if len(names) == 1:
+            out[log["hash"]] = next(iter(names))
     return out
 
 
 def link_flights(store: Any) -> list[tuple[str, str, str]]:
-    """(hash, flight_id, role) of every readable log: overlapping logs of one vehicle are one flight."""
+    """(hash, flight_id, role) of every readable log. A log joins the earlier flight of its
+    vehicle it overlaps most in time that has no log of its kind yet (a tlog and a DataFlash
+    log of one flight; two tlogs are two flights, or one vehicle twice: said by the report)."""
     logs = _log_table(store)
     vehicle_of = _canonical_vehicles(logs)
     groups: list[list[dict[str, Any]]] = []
-    open_by_vehicle: dict[str, list[dict[str, Any]]] = {}
+    by_vehicle: dict[str, list[list[dict[str, Any]]]] = defaultdict(list)
     for log in logs:
         vehicle = vehicle_of[log["hash"]]
-        group = open_by_vehicle.get(vehicle)
-        if group is not None and log["start_time"] is not None and _overlaps(group, log):
-            group.append(log)
+        best, best_overlap = None, 0.0
+        if log["start_time"] is not None:
+            for group in by_vehicle[vehicle]:
+                if any(g["kind"] == log["kind"] for g in group):
+                    continue
+                overlap = max(_overlap_s(g, log) for g in group)
+                if overlap > best_overlap:
+                    best, best_overlap = group, overlap
+        if best is not None:
+            best.append(log)
             continue
         group = [log]
         groups.append(group)
-        open_by_vehicle[vehicle] = group
+        by_vehicle[vehicle].append(group)
     links = []
     for group in groups:
         ranked = sorted(group, key=lambda g: (g["sigma"] is None, g["sigma"] or 0.0, g["kind"] != "dataflash"))
@@ -100,10 +113,12 @@ def link_flights(store: Any) -> list[tuple[str, str, str]]:
     return links
 
 
-def _overlaps(group: Sequence[dict[str, Any]], log: dict[str, Any]) -> bool:
-    start, end = log["start_time"], log["end_time"] or log["start_time"]
-    return any(g["start_time"] is not None and start <= (g["end_time"] or g["start_time"]) and
-               g["start_time"] <= end for g in group)
+def _overlap_s(a: dict[str, Any], b: dict[str, Any]) -> float:
+    if a["start_time"] is None or b["start_time"] is None:
+        return 0.0
+    start = max(a["start_time"], b["start_time"])
+    end = min(a["end_time"] or a["start_time"], b["end_time"] or b["start_time"])
+    return (end - start).total_seconds()
 
 
 # -- change detection -----------------------------------------------------------------------
