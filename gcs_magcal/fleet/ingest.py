@@ -36,7 +36,7 @@ from gcs_magcal.fleet.store import Store
 DEFAULT_TIME_LIMIT_S = 300.0
 #: statuses a later run analyses again (a dead worker is not the log's fault)
 RETRY_STATUSES = ("worker died",)
-WRITE_EVERY_S = 2.0
+WRITE_EVERY_S = 1.0
 WRITE_EVERY_LOGS = 200
 
 
@@ -127,10 +127,12 @@ def _client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
 
 def ingest(paths: Sequence[str | Path], db: str | Path, *, workers: int | None = None,
            scheduler: str | None = None, time_limit_s: float = DEFAULT_TIME_LIMIT_S,
-           progress: Progress | None = None, on_client: Callable[[Any], None] | None = None) -> IngestSummary:
+           progress: Progress | None = None, on_client: Callable[[Any], None] | None = None,
+           analyse: Callable[[str, str], LogResult] = analyse_log) -> IngestSummary:
     """Analyse every new log under ``paths`` into the database ``db``; see the module docstring.
 
-    ``on_client(client)`` is called once the cluster is up (tests use it to kill a worker)."""
+    ``on_client(client)`` is called once the cluster is up (tests use it to kill a worker);
+    ``analyse(path, hash)`` is the task (tests wrap it to make one log hang)."""
     progress = progress or Progress()
     started = time.perf_counter()
     with Store(db) as store:
@@ -142,9 +144,10 @@ def ingest(paths: Sequence[str | Path], db: str | Path, *, workers: int | None =
                 with _client(workers, scheduler) as client:
                     summary.workers = sum(w.get("nthreads", 1) for w in
                                           client.scheduler_info()["workers"].values())
+                    client.run(_warm_up)  # the imports, before any log's clock starts
                     if on_client is not None:
                         on_client(client)
-                    _run(client, todo, store, run_id, summary, time_limit_s, progress)
+                    _run(client, todo, store, run_id, summary, time_limit_s, progress, analyse)
             store.set_flights(link_flights(store))
         finally:
             summary.seconds = time.perf_counter() - started
@@ -153,8 +156,15 @@ def ingest(paths: Sequence[str | Path], db: str | Path, *, workers: int | None =
     return summary
 
 
+def _warm_up() -> None:
+    import gcs_magcal.fit
+    import gcs_magcal.replay
+    import gcs_magcal.report
+    import gcs_magcal.session.flight  # noqa: F401
+
+
 def _run(client: Any, todo: list[tuple[Path, str]], store: Store, run_id: int, summary: IngestSummary,
-         time_limit_s: float, progress: Progress) -> None:
+         time_limit_s: float, progress: Progress, analyse: Callable[[str, str], LogResult]) -> None:
     from distributed import wait
 
     queue = list(reversed(todo))
@@ -184,7 +194,7 @@ def _run(client: Any, todo: list[tuple[Path, str]], store: Store, run_id: int, s
             width = slots()
             while queue and len(out) < width:
                 path, digest = queue.pop()
-                future = client.submit(analyse_log, str(path), digest, key=f"log-{digest}", pure=False)
+                future = client.submit(analyse, str(path), digest, key=f"log-{digest}", pure=False)
                 out[future] = (path, digest, time.monotonic())
             try:
                 finished, _ = wait(list(out), timeout=0.5, return_when="FIRST_COMPLETED")
@@ -237,8 +247,9 @@ def _stop_hung(client: Any, future: Any) -> None:
             client.restart_workers(workers, timeout=30)
 
 
-def terminal_progress(every: int = 100) -> Progress:
-    """A rich bar with ETA on a terminal (stderr), else a plain line per ``every`` logs."""
+def terminal_progress(every: int | None = None) -> Progress:
+    """A rich bar with ETA on a terminal (stderr), else a plain line per ``every`` logs (default:
+    a twentieth of them, between 1 and 100)."""
     if sys.stderr.isatty():
         from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
@@ -255,12 +266,15 @@ def terminal_progress(every: int = 100) -> Progress:
         return Progress(start, lambda done, total: bar.update(task[0], completed=done), bar.stop)
     t0: list[float] = []
 
+    step: list[int] = []
+
     def plain_start(total: int) -> None:
         t0.append(time.monotonic())
+        step.append(every or max(1, min(100, total // 20)))
         print(f"{total} logs to analyse", file=sys.stderr, flush=True)
 
     def plain_advance(done: int, total: int) -> None:
-        if done % every == 0 or done == total:
+        if done % step[0] == 0 or done == total:
             rate = done / max(1e-9, time.monotonic() - t0[0])
             left = (total - done) / rate if rate > 0 else 0.0
             print(f"{done}/{total} logs, {rate:.1f} logs/s, about {left:.0f} s left", file=sys.stderr, flush=True)
