@@ -111,8 +111,8 @@ def test_a_killed_worker_costs_only_its_log_and_is_retried(archive: Path, tmp_pa
 
 
 def hang_on_flight_02(path: str, digest: str):
-    """The real analysis, except that the logs named flight_02 hang (a log that never ends)."""
-    if path.endswith("flight_02.tlog"):
+    """The real analysis, except that one log hangs (as a log that never ends would)."""
+    if path.endswith("vehicle_001000/flight_02.tlog"):
         time.sleep(3600)
     return analyse_log(path, digest)
 
@@ -120,11 +120,11 @@ def hang_on_flight_02(path: str, digest: str):
 def test_a_hung_log_is_stopped_at_the_time_limit(archive: Path, tmp_path: Path) -> None:
     db = tmp_path / "fleet.duckdb"
     started = time.monotonic()
-    summary = ingest([archive], db, workers=2, time_limit_s=4.0, analyse=hang_on_flight_02)
-    assert time.monotonic() - started < 90
-    timeouts = sorted(Path(p).name for p, s, _ in _logs(db) if s == "timeout")
-    assert timeouts == ["flight_02.tlog"] * 3
-    assert summary.ingested == 12 and summary.failed == 3
+    summary = ingest([archive], db, workers=2, time_limit_s=2.0, analyse=hang_on_flight_02)
+    assert time.monotonic() - started < 60
+    timeouts = [p for p, s, _ in _logs(db) if s == "timeout"]
+    assert len(timeouts) == 1 and timeouts[0].endswith("vehicle_001000/flight_02.tlog")
+    assert summary.ingested == 14 and summary.failed == 1
 
 
 def test_a_run_killed_half_way_resumes(archive: Path, tmp_path: Path) -> None:
