@@ -64,7 +64,7 @@ class LogResult:
 def analyse_log(path: str | Path, content_hash: str) -> LogResult:
     """The rows of one log; never raises for a bad log: the error is the log's row."""
     path = Path(path)
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     log: dict[str, Any] = {"hash": content_hash, "path": str(path), "size_bytes": _size(path), "status": "ok",
                            "error": None}
     try:
@@ -77,6 +77,7 @@ def analyse_log(path: str | Path, content_hash: str) -> LogResult:
             f"{type(err).__name__}: {err} ({_where(err)})"
         rows = []
     log["seconds"] = time.perf_counter() - started
+    log["cpu_seconds"] = time.process_time() - cpu
     return LogResult(log, rows)
 
 

@@ -6,8 +6,10 @@
   worker process per core by default, or the cluster at ``scheduler`` (``tcp://HOST:8786``),
   whose workers open the logs by the paths given, so they must see the same files (a shared
   mount). One task per log: :func:`gcs_magcal.fleet.analysis.analyse_log` (path → rows).
-* **Bounded**: at most one task per worker thread is out at a time, so results never pile up
-  and the time since a task was handed out is the time it has been running.
+* **Bounded**: at most two tasks per worker thread are out at a time (one running, one ready
+  so no worker waits for the driver), so results never pile up; the scheduler hands a task to
+  a worker only when it has a free thread (worker saturation 1), so a task's clock starts when
+  the driver first sees it processing.
 * **A log costs only itself**: a task past ``time_limit_s`` is cancelled, its worker restarted,
   and the log recorded ``timeout``; a worker that dies takes its task with it (the scheduler is
   told to allow no retries) and that log is recorded ``worker died``: the next run retries
@@ -51,12 +53,14 @@ class IngestSummary:
     failed: int = 0
     workers: int = 0
     seconds: float = 0.0
+    analysis_seconds: float = 0.0  # first task handed out → last result in (no cluster start)
     failures: list[dict[str, str]] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         return {"db": self.db, "logs": {"found": self.found, "ingested": self.ingested, "skipped": self.skipped,
                                         "failed": self.failed},
                 "workers": self.workers, "seconds": round(self.seconds, 3),
+                "analysis_seconds": round(self.analysis_seconds, 3),
                 "logs_per_s": round(self.ingested / self.seconds, 3) if self.seconds > 0 else None,
                 "failures": self.failures}
 
@@ -108,6 +112,7 @@ def _client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
     with dask.config.set({"distributed.scheduler.allowed-failures": 0,
                           "distributed.worker.daemon": False,
                           "distributed.admin.tick.limit": "60s",
+                          "distributed.scheduler.worker-saturation": 1.0,
                           "logging.distributed": "error"}):
         if scheduler is not None:
             try:
@@ -168,7 +173,9 @@ def _run(client: Any, todo: list[tuple[Path, str]], store: Store, run_id: int, s
     from distributed import wait
 
     queue = list(reversed(todo))
-    out: dict[Any, tuple[Path, str, float]] = {}  # future → (path, hash, handed out at)
+    out: dict[Any, tuple[Path, str]] = {}  # future → (path, hash)
+    running_since: dict[str, float] = {}  # task key → when the driver first saw it processing
+    last_look = 0.0
     batch: list[LogResult] = []
     last_write = time.monotonic()
     done = 0
@@ -189,24 +196,34 @@ def _run(client: Any, todo: list[tuple[Path, str]], store: Store, run_id: int, s
             summary.ingested += 1
         progress.advance(done, len(todo))
 
+    width = 2 * slots()
+    first = time.perf_counter()
     try:
         while queue or out:
-            width = slots()
+            now = time.monotonic()
+            if now - last_look > 0.5:  # two scheduler calls, twice a second
+                width = 2 * slots()
+                busy = {k for keys in client.processing().values() for k in keys}
+                for key in busy:
+                    running_since.setdefault(key, now)
+                last_look = now
             while queue and len(out) < width:
                 path, digest = queue.pop()
                 future = client.submit(analyse, str(path), digest, key=f"log-{digest}", pure=False)
-                out[future] = (path, digest, time.monotonic())
+                out[future] = (path, digest)
             try:
                 finished, _ = wait(list(out), timeout=0.5, return_when="FIRST_COMPLETED")
             except TimeoutError:  # none finished in that time: look at the time limits
                 finished = set()
             for future in finished:
-                path, digest, _ = out.pop(future)
+                path, digest = out.pop(future)
+                running_since.pop(future.key, None)
                 record(_outcome(future, path, digest))
             now = time.monotonic()
-            for future, (path, digest, handed) in list(out.items()):
-                if now - handed > time_limit_s:
+            for future, (path, digest) in list(out.items()):
+                if now - running_since.get(future.key, now) > time_limit_s:
                     out.pop(future)
+                    running_since.pop(future.key, None)
                     _stop_hung(client, future)
                     record(_failed(path, digest, "timeout", f"the analysis took longer than {time_limit_s:g} s "
                                                             "and was stopped (its worker restarted)"))
@@ -218,6 +235,7 @@ def _run(client: Any, todo: list[tuple[Path, str]], store: Store, run_id: int, s
         for future in out:
             future.cancel()
         store.write_results(batch, run_id)  # what finished is kept, even on Ctrl-C
+        summary.analysis_seconds = time.perf_counter() - first
         progress.stop()
 
 

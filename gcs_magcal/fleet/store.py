@@ -32,7 +32,8 @@ LOG_COLUMNS: dict[str, str] = {
     "error": "VARCHAR", "kind": "VARCHAR", "firmware": "VARCHAR", "sysid": "INTEGER", "uid": "VARCHAR",
     "identity": "VARCHAR", "vehicle": "VARCHAR", "motion": "VARCHAR", "start_time": "TIMESTAMPTZ",
     "end_time": "TIMESTAMPTZ", "time_source": "VARCHAR", "damaged_stretches": "INTEGER",
-    "params_complete": "BOOLEAN", "note": "VARCHAR", "seconds": "DOUBLE", "ingested_at": "TIMESTAMPTZ",
+    "params_complete": "BOOLEAN", "note": "VARCHAR", "seconds": "DOUBLE", "cpu_seconds": "DOUBLE",
+    "ingested_at": "TIMESTAMPTZ",
     "run_id": "INTEGER", "flight_id": "VARCHAR", "flight_role": "VARCHAR",
 }
 ROW_COLUMNS: dict[str, str] = {
