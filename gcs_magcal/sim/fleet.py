@@ -216,16 +216,18 @@ def write_log(path: Path, plan: VehiclePlan, spec: dict[str, Any], params: dict[
 
 
 def write_archive(root: Path, n_vehicles: int, n_flights: int, seed: int = 0,
-                  position: tuple[float, float, float] = (47.397742, 8.545594, 488.0)) -> dict[str, Any]:
+                  position: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
+                  part: tuple[int, int] = (0, 1)) -> dict[str, Any]:
     """Write the archive under ``root/<vehicle>/flight_NN.tlog`` and ``root/truth.json``; returns
     the truth: per vehicle its kind, the event's flight and date, and every log's true offset
-    (body frame, µT, what a fresh fit should find)."""
+    (body frame, µT, what a fresh fit should find). ``part`` (k, n): only every n-th vehicle
+    from the k-th (n writers in parallel, each into its own ``root``)."""
     root.mkdir(parents=True, exist_ok=True)
     field = earth_field(position[0], position[1], position[2], START.date())
     strength = float(np.linalg.norm(field.ned_ut))
     truth: dict[str, Any] = {"field_ned_ut": field.ned_ut.tolist(), "tumble_s": TUMBLE_S, "hover_s": HOVER_S,
                              "vehicles": []}
-    for plan in plan_fleet(n_vehicles, n_flights, seed):
+    for plan in plan_fleet(n_vehicles, n_flights, seed)[part[0]::part[1]]:
         name = f"vehicle_{plan.uid & 0xFFFFFF:06d}"
         base = _chip(plan, field.ned_ut)
         logs = []
