@@ -267,7 +267,7 @@ def _stop_hung(client: Any, future: Any) -> None:
 
 def terminal_progress(every: int | None = None) -> Progress:
     """A rich bar with ETA on a terminal (stderr), else a plain line per ``every`` logs (default:
-    a twentieth of them, between 1 and 100)."""
+    a tenth of them, between 1 and 100)."""
     if sys.stderr.isatty():
         from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
@@ -288,7 +288,7 @@ def terminal_progress(every: int | None = None) -> Progress:
 
     def plain_start(total: int) -> None:
         t0.append(time.monotonic())
-        step.append(every or max(1, min(100, total // 20)))
+        step.append(every or max(1, min(100, total // 10)))
         print(f"{total} logs to analyse", file=sys.stderr, flush=True)
 
     def plain_advance(done: int, total: int) -> None:
