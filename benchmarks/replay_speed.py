@@ -23,6 +23,12 @@ source file once, for the modules it imports on first use):
   session's readings (accepted and refused).
 
 Target (issue 10): replay ≥ 20× faster, with the same sample count, memory bounded.
+
+``--continuous`` (issue 22) uses instead ONE continuous two-hour tumble at 100 Hz, three
+compasses, written by the simulated fleet's log writer (:func:`gcs_magcal.sim.fleet.write_log`:
+the simulator's chip model and ArduPilot compass pipeline, pymavlink framing): ~100 MB where
+every sample is new, so coverage thinning cannot lean on repeats
+(results in ``benchmarks/results/replay_speed_continuous.md``).
 """
 
 from __future__ import annotations
@@ -124,6 +130,30 @@ def generate(source: Path, path: Path, size_bytes: int) -> int:
     return copies
 
 
+CONTINUOUS_S = 7200.0
+CONTINUOUS_HZ = 100.0
+
+
+def generate_continuous(path: Path) -> None:
+    """One continuous two-hour tumble at 100 Hz, three compasses (cached: written once)."""
+    import datetime as dt
+
+    from gcs_magcal.geomag import earth_field
+    from gcs_magcal.sim import fleet
+    from gcs_magcal.sim.truth import generate_truth
+
+    if path.exists() and path.with_suffix(".done").exists():
+        return
+    start = dt.datetime(2026, 12, 1, 10, 0, tzinfo=dt.UTC)
+    truth = generate_truth("ardupilot", 22, date=start.date())
+    params = {k: v for spec in truth["compasses"] for k, v in spec["current_params"].items()}
+    field = earth_field(47.397742, 8.545594, 488.0, start.date())
+    plan = fleet.VehiclePlan(sysid=1, uid=0x5349_4D00_0000_2222, kind="clean", event_flight=None, seed=22)
+    fleet.write_log(path, plan, truth["compasses"], params, start, field.ned_ut, (47.397742, 8.545594, 488.0),
+                    seed=22, tumble_s=CONTINUOUS_S, hover_s=0.0, rate_hz=CONTINUOUS_HZ)
+    path.with_suffix(".done").write_text("")
+
+
 def pymavlink_loop(path: Path) -> dict:
     from pymavlink import mavutil
 
@@ -192,14 +222,22 @@ def main() -> None:
     parser.add_argument("--size-mb", type=float, default=100.0)
     parser.add_argument("--source", type=Path, default=DEFAULT_SOURCE)
     parser.add_argument("--runs", type=int, default=3, help="runs of each side (the median is reported)")
+    parser.add_argument("--continuous", action="store_true",
+                        help="one continuous two-hour 100 Hz tumble instead of copies of a real file")
     parser.add_argument("--child", nargs=3, metavar=("KIND", "TLOG", "WARM_UP"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         _child(args.child[0], Path(args.child[1]), Path(args.child[2]))
         return
     WORK.mkdir(parents=True, exist_ok=True)
-    path = WORK / "replay_speed.tlog"
-    copies = generate(args.source, path, int(args.size_mb * 1e6))
+    if args.continuous:
+        path = WORK / "replay_speed_continuous.tlog"
+        generate_continuous(path)
+        copies = 1
+        print(f"continuous tumble: {path.stat().st_size / 1e6:.1f} MB", flush=True)
+    else:
+        path = WORK / "replay_speed.tlog"
+        copies = generate(args.source, path, int(args.size_mb * 1e6))
     size_mb = path.stat().st_size / 1e6
     print(f"generated {size_mb:.1f} MB ({copies} copies of {args.source.name})", flush=True)
     runs: dict[str, list[dict]] = {"replay": [], "pymavlink": []}
@@ -211,10 +249,21 @@ def main() -> None:
     base = sorted(runs["pymavlink"], key=lambda r: r["cpu_s"])[len(runs["pymavlink"]) // 2]
     ratio = base["seconds"] / ours["seconds"]
     cpu_ratio = base["cpu_s"] / ours["cpu_s"]
-    text = header("replay speed", f"python benchmarks/replay_speed.py --size-mb {args.size_mb:g} --runs {args.runs}")
-    text += (f"File: {size_mb:.1f} MB tlog (`/tmp`), {copies} copies of `{args.source.name}` (real ArduPilot "
-             f"SITL flight, 3 compasses), re-timed on the tlog's and the vehicle's clocks, with one parameter "
-             f"download. Each side ran in its own process on the same file (page cache warm), its imports done "
+    if args.continuous:
+        text = header("replay speed, one continuous tumble",
+                      f"python benchmarks/replay_speed.py --continuous --runs {args.runs}")
+        text += (f"File: {size_mb:.1f} MB tlog (`/tmp`), ONE continuous {CONTINUOUS_S / 3600:g}-hour tumble at "
+                 f"{CONTINUOUS_HZ:g} Hz, 3 compasses (RAW_IMU, SCALED_IMU2, SCALED_IMU3), ATTITUDE at 10 Hz, one "
+                 "parameter download, written by `gcs_magcal.sim.fleet.write_log` (the simulator's chip model "
+                 "and ArduPilot compass pipeline, pymavlink framing, noise 0.3–0.6 µT): every sample is new, "
+                 "nothing repeats. ")
+    else:
+        text = header("replay speed", f"python benchmarks/replay_speed.py --size-mb {args.size_mb:g} "
+                                      f"--runs {args.runs}")
+        text += (f"File: {size_mb:.1f} MB tlog (`/tmp`), {copies} copies of `{args.source.name}` (real ArduPilot "
+                 f"SITL flight, 3 compasses), re-timed on the tlog's and the vehicle's clocks, with one parameter "
+                 f"download. ")
+    text += ("Each side ran in its own process on the same file (page cache warm), its imports done "
              f"before the clock started, {args.runs} times, interleaved; the table gives each side's median "
              f"run (by CPU time). All runs' CPU s: pymavlink "
              f"{_cpu_list(runs['pymavlink'])}; replay {_cpu_list(runs['replay'])}.\n\n"
@@ -242,8 +291,9 @@ def main() -> None:
              "each). The final fit takes an evenly spread subset of at most "
              "`SessionConfig.final_fit_max_samples` samples per compass, the mount-rotation check about "
              "3000.\n")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(text)
+    results = RESULTS.with_name("replay_speed_continuous.md") if args.continuous else RESULTS
+    results.parent.mkdir(parents=True, exist_ok=True)
+    results.write_text(text)
     print(text)
 
 

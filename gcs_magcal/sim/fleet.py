@@ -146,17 +146,28 @@ class _Writer:
         self._file.close()
 
 
-def write_log(path: Path, plan: VehiclePlan, spec: dict[str, Any], params: dict[str, float],
+_MAG_MESSAGES = (mavlink.MAVLink_raw_imu_message, mavlink.MAVLink_scaled_imu2_message,
+                 mavlink.MAVLink_scaled_imu3_message)
+_EXTERNAL = ("COMPASS_EXTERNAL", "COMPASS_EXTERN2", "COMPASS_EXTERN3")
+
+
+def write_log(path: Path, plan: VehiclePlan, specs: Sequence[dict[str, Any]], params: dict[str, float],
               start: dt.datetime, field_ned_ut: np.ndarray, position: tuple[float, float, float],
-              seed: int) -> None:
-    """One flight's tlog (see the module docstring)."""
+              seed: int, *, tumble_s: float = TUMBLE_S, hover_s: float = HOVER_S,
+              rate_hz: float = MAG_RATE_HZ) -> None:
+    """One flight's tlog (see the module docstring): up to three compasses (RAW_IMU, SCALED_IMU2,
+    SCALED_IMU3) at ``rate_hz``, ATTITUDE at 10 Hz at most, ``tumble_s`` of tumble then
+    ``hover_s`` of hover."""
     rng = np.random.default_rng(seed)
     store = params_ardupilot.new_store(None)
-    store.set_initial({"COMPASS_DEV_ID": spec["device_id"], "COMPASS_PRIO1_ID": spec["device_id"],
-                       "COMPASS_EXTERNAL": 1, "COMPASS_ORIENT": spec["orientation"], "COMPASS_MOTCT": 2,
-                       **{k: v for k, v in params.items() if k in store}})
-    mag = Magnetometer(spec, rng)
-    compasses = ArduPilotCompasses(store, [mag])
+    boot: dict[str, float] = {"COMPASS_MOTCT": 2}
+    for k, spec in enumerate(specs):
+        sfx = ("", "2", "3")[k]
+        boot.update({f"COMPASS_DEV_ID{sfx}": spec["device_id"], f"COMPASS_PRIO{k + 1}_ID": spec["device_id"],
+                     _EXTERNAL[k]: 1, f"COMPASS_ORIENT{sfx}": spec["orientation"]})
+    store.set_initial({**boot, **{k: v for k, v in params.items() if k in store}})
+    mags = [Magnetometer(spec, rng) for spec in specs]
+    compasses = ArduPilotCompasses(store, mags)
     compasses.boot()
     epoch_us = int(start.timestamp() * 1e6)
     boot_us = 60_000_000 + int(rng.integers(0, 10_000_000))  # the vehicle was on for a minute
@@ -177,22 +188,23 @@ def write_log(path: Path, plan: VehiclePlan, spec: dict[str, Any], params: dict[
     for index, name in enumerate(store.listed):
         t_us += 200
         out.write(t_us, params_ardupilot.param_value(store, name, index))
-    duration_s = TUMBLE_S + HOVER_S
     tumble = Tumble()
-    n = int(duration_s * MAG_RATE_HZ)
+    n = int((tumble_s + hover_s) * rate_hz)
+    per_second = max(1, round(rate_hz))
+    attitude_every = max(1, round(rate_hz / 10.0))
     for i in range(n):
-        t_s = i / MAG_RATE_HZ
+        t_s = i / rate_hz
         now_us = t_us + int(t_s * 1e6)
         vehicle_us = boot_us + int(t_s * 1e6)
-        hover = t_s >= TUMBLE_S
+        hover = t_s >= tumble_s
         if hover:
-            into = (t_s - TUMBLE_S) / HOVER_S
+            into = (t_s - tumble_s) / hover_s
             q = quat_from_euler(0.02 * math.sin(3 * t_s), 0.02 * math.cos(2 * t_s), math.radians(36.0 * t_s))
             current = HOVER_CURRENT_A[0] + (HOVER_CURRENT_A[1] - HOVER_CURRENT_A[0]) * into
         else:
             q = tumble.attitude(TUMBLE_SPEED * t_s)
             current = IDLE_CURRENT_A
-        if i % int(MAG_RATE_HZ) == 0:
+        if i % per_second == 0:
             out.write(now_us, heartbeat(hover))
             out.write(now_us, mavlink.MAVLink_system_time_message(now_us, vehicle_us // 1000))
             out.write(now_us, mavlink.MAVLink_gps_raw_int_message(
@@ -201,17 +213,22 @@ def write_log(path: Path, plan: VehiclePlan, spec: dict[str, Any], params: dict[
             out.write(now_us, mavlink.MAVLink_global_position_int_message(
                 vehicle_us // 1000, int(lat * 1e7), int(lon * 1e7), int((alt + rel) * 1000), int(rel * 1000),
                 0, 0, 0, 0))
-        if i % int(MAG_RATE_HZ // 2) == 0:
+        if i % max(1, per_second // 2) == 0:
             sensors = 0x2F | mavlink.MAV_SYS_STATUS_SENSOR_GPS
             out.write(now_us, mavlink.MAVLink_sys_status_message(sensors, sensors, sensors, 150,
                                                                  int(12600 - 20 * current), int(current * 100), 80,
                                                                  0, 0, 0, 0, 0, 0))
-        roll, pitch, yaw = quat_to_euler(q)
-        out.write(now_us, mavlink.MAVLink_attitude_message(vehicle_us // 1000, roll, pitch, yaw, 0.0, 0.0, 0.0))
+        if i % attitude_every == 0:
+            roll, pitch, yaw = quat_to_euler(q)
+            out.write(now_us, mavlink.MAVLink_attitude_message(vehicle_us // 1000, roll, pitch, yaw, 0.0, 0.0, 0.0))
         field_body = quat_to_dcm(q).T @ field_ned_ut
-        raw = mag.read(field_body, current)
-        mg = compasses.streamed(0, raw, current)
-        out.write(now_us + 500, mavlink.MAVLink_raw_imu_message(vehicle_us, 0, 0, -1000, 0, 0, 0, *mg, 0, 3500))
+        for k, mag in enumerate(mags):
+            mg = compasses.streamed(k, mag.read(field_body, current), current)
+            if k == 0:
+                msg = _MAG_MESSAGES[0](vehicle_us, 0, 0, -1000, 0, 0, 0, *mg, 0, 3500)
+            else:
+                msg = _MAG_MESSAGES[k](vehicle_us // 1000, 0, 0, -1000, 0, 0, 0, *mg, 3500)
+            out.write(now_us + 500, msg)
     out.close()
 
 
@@ -237,7 +254,7 @@ def write_archive(root: Path, n_vehicles: int, n_flights: int, seed: int = 0,
             params = params_in_force(plan, base, flight, strength)
             path = root / name / f"flight_{flight:02d}.tlog"
             path.parent.mkdir(parents=True, exist_ok=True)
-            write_log(path, plan, spec, params, when, field.ned_ut, position, seed=plan.seed * 1000 + flight)
+            write_log(path, plan, [spec], params, when, field.ned_ut, position, seed=plan.seed * 1000 + flight)
             offset = Magnetometer(spec, np.random.default_rng(0)).calibration("body", strength).offset
             logs.append({"log": str(path.relative_to(root)), "time": when.isoformat(),
                          "offset_ut": offset.tolist(), "motor_mg_per_a": spec["motor_mg_per_a"],
