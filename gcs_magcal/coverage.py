@@ -51,7 +51,6 @@ _OFFER_BATCH = 1 << 14  # samples offer queues before judging them
 _PAIRS_BLOCK = 1 << 16  # sample-to-kept distances computed at once
 _BAND = 1e-6  # relative: squared distances this close to the limit are decided by _chord_d2
 _ROUNDING = 1e-12  # bound on the matrix-product distances' rounding, relative to |y|² + |k|²
-_ANCHOR_EVERY = 8  # extend measures the exact distance to the kept set of every 8th sample
 
 _G = (1 + math.sqrt(5)) / 2
 _FIRST_HALF = np.array(
@@ -229,6 +228,47 @@ def _nearest(y: NDArray[np.float64], kept_y: NDArray[np.float64]
     return d2, which, _ROUNDING * (y2 + (k2.max() if len(k2) else 0.0))
 
 
+def _nearest_within(y: NDArray[np.float64], kept_y: NDArray[np.float64], radius: float) -> NDArray[np.float64]:
+    """Squared distance from each row of ``y`` (N, 3) to its nearest row of ``kept_y`` (K, 3)
+    when one lies within ``radius``; inf, or the distance to some farther row, otherwise.
+
+    A grid of cubes of side 2·radius holds the kept rows (sorted by cube): every row within
+    ``radius`` of a point lies in the 2 × 2 × 2 cubes around it (its own and the neighbour on
+    the side it is nearer to, per axis), so each point is compared with those few rows only,
+    whatever the size of the kept set or the speed of the motion. The distances are plain
+    differences, squared and summed.
+    """
+    n = len(y)
+    best = np.full(n, np.inf)
+    if not len(kept_y) or not n or not radius > 0:
+        return best
+    side = 2.0 * radius
+    kept_cell = np.floor(kept_y / side).astype(np.int64)
+    corner = np.floor(y / side - 0.5).astype(np.int64)  # the lower corner of each point's 2 × 2 × 2 cubes
+    low = np.minimum(kept_cell.min(axis=0), corner.min(axis=0))
+    span = np.maximum(kept_cell.max(axis=0), corner.max(axis=0) + 1) - low + 1
+    stride = np.array([span[1] * span[2], span[2], 1], dtype=np.int64)
+    kept_key = (kept_cell - low) @ stride
+    order = np.argsort(kept_key, kind="stable")
+    sorted_y = kept_y[order]
+    cubes, first, counts = np.unique(kept_key[order], return_index=True, return_counts=True)
+    base = (corner - low) @ stride
+    for offset in (0, 1, stride[1], stride[1] + 1, stride[0], stride[0] + 1, stride[0] + stride[1],
+                   stride[0] + stride[1] + 1):
+        key = base + offset
+        at = np.minimum(np.searchsorted(cubes, key), len(cubes) - 1)
+        hit = np.flatnonzero(cubes[at] == key)
+        if not len(hit):
+            continue
+        start, count = first[at[hit]], counts[at[hit]]
+        for j in range(int(count.max())):
+            more = np.flatnonzero(count > j)
+            rows = hit[more]
+            d = y[rows] - sorted_y[start[more] + j]
+            best[rows] = np.minimum(best[rows], np.einsum("ij,ij->i", d, d))
+    return best
+
+
 class CoverageMap:
     """Coverage of one compass: thinned samples, their sections and display cells.
 
@@ -335,12 +375,11 @@ class CoverageMap:
         :meth:`add` on each in turn, in bulk.
 
         A sample is dropped when it is closer than the chord to *any* kept sample, and the kept set
-        only grows, so in each block the samples near one kept before it are dropped at once. The
-        exact distance f to the kept set is measured for every ``_ANCHOR_EVERY``-th sample (the
-        anchors); a sample within chord − f(anchor) of its anchor is near by the triangle
-        inequality (consecutive samples lie close together), the others are measured too. The
-        few left, far from every sample kept before the block, are then judged in order. A
-        repeat of the sample before is dropped first.
+        only grows, so in each block the samples near one kept before it are dropped at once: the
+        kept samples near each one come from a grid (:func:`_nearest_within`), so the cost does
+        not grow with the kept set nor depend on the motion (a two-hour tumble's every sample is
+        new). The few left, far from every sample kept before the block, are then judged in
+        order. A repeat of the sample before is dropped first.
         """
         self._judge_offered()
         return self._judge(np.asarray(raw_ut, dtype=float).reshape(-1, 3))
@@ -389,19 +428,11 @@ class CoverageMap:
         y = self._to_metric(x)
         if n_before:
             kept_y = self._metric(n_before)
-            # the kept sample nearest to each anchor is near the samples around it too
-            _, nearest, _ = _nearest(y[anchors := np.arange(0, len(x), _ANCHOR_EVERY)], kept_y)
-            near = np.zeros(len(x), bool)
-            for owner in (np.arange(len(x)) // _ANCHOR_EVERY,  # the anchor before each sample, and after
-                          np.minimum(np.arange(len(x)) // _ANCHOR_EVERY + 1, len(anchors) - 1)):
-                d = y - kept_y[nearest[owner]]
-                near |= np.einsum("ij,ij->i", d, d) < limit * (1 - _BAND)
-            unsure = np.flatnonzero(~near)
-            if len(unsure):
-                d2, _, rounding = _nearest(y[unsure], kept_y)
-                near[unsure] = d2 < limit
-                for k in np.flatnonzero(np.abs(d2 - limit) <= _BAND * limit + rounding).tolist():
-                    near[unsure[k]] = self._decide(float(d2[k]), x[unsure[k]], limit, n_before, float(rounding[k]))
+            # every kept sample within the chord of each sample, from the grid: exact distances
+            d2 = _nearest_within(y, kept_y, math.sqrt(limit) * (1 + _BAND))
+            near = d2 < limit
+            for k in np.flatnonzero(np.abs(d2 - limit) <= _BAND * limit).tolist():
+                near[k] = self._decide(float(d2[k]), x[k], limit, n_before, 0.0)
             self._seen += int(near.sum())
             x, y = x[~near], y[~near]
         n_kept = 0
