@@ -123,7 +123,9 @@ def _analyse(path: Path, content_hash: str, log: dict[str, Any]) -> list[dict[st
         track = session.tracks.get(outcome.instance)
         rows.append(_compass_row(content_hash, outcome, entry, track, session, state, field_ned, flight))
     if not rows and failure is not None:
-        raise ValueError(failure)
+        from gcs_magcal.errors import InputError
+
+        raise InputError(failure)
     return rows
 
 

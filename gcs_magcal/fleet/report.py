@@ -142,17 +142,16 @@ def _svg(history: list[dict[str, Any]], events: list[dict[str, Any]], width: int
 def html_page(report: dict[str, Any]) -> str:
     """One page, no external resource: the fleet table, then a plot per vehicle and compass."""
     rows, plots = [], []
-    for vehicle in report["vehicles"]:
-        for c in vehicle["compasses"]:
-            name = html.escape(vehicle["vehicle"])
-            anchor = f"v{abs(hash((vehicle['vehicle'], c['instance']))) % 10**10}"
-            reasons = "<br>".join(html.escape(r) for r in c["reasons"])
-            rows.append(f'<tr><td><a href="#{anchor}">{name}</a></td><td>{c["instance"]}</td>'
-                        f'<td class="{c["verdict"]}">{c["verdict"]}</td><td>{len(c["history"])}</td>'
-                        f"<td>{reasons}</td></tr>")
-            plots.append(f'<section id="{anchor}"><h3>{name}, compass {c["instance"]}: '
-                         f'<span class="{c["verdict"]}">{c["verdict"]}</span></h3>'
-                         f"{_svg(c['history'], c['events'])}</section>")
+    for number, (vehicle, c) in enumerate((v, c) for v in report["vehicles"] for c in v["compasses"]):
+        name = html.escape(vehicle["vehicle"])
+        anchor = f"compass-{number}"
+        reasons = "<br>".join(html.escape(r) for r in c["reasons"])
+        rows.append(f'<tr><td><a href="#{anchor}">{name}</a></td><td>{c["instance"]}</td>'
+                    f'<td class="{c["verdict"]}">{c["verdict"]}</td><td>{len(c["history"])}</td>'
+                    f"<td>{reasons}</td></tr>")
+        plots.append(f'<section id="{anchor}"><h3>{name}, compass {c["instance"]}: '
+                     f'<span class="{c["verdict"]}">{c["verdict"]}</span></h3>'
+                     f"{_svg(c['history'], c['events'])}</section>")
     logs = report["logs"]
     summary = (f"{logs['ingested']} logs, {logs['flights']} flights, {logs['failed']} failed; "
                f"{sum(len(v['compasses']) for v in report['vehicles'])} compasses on "
