@@ -78,6 +78,7 @@ def table_lines(report: dict[str, Any]) -> list[str]:
 
 # -- HTML ----------------------------------------------------------------------------------
 _COLOURS = ("#c0392b", "#27ae60", "#2471a3")
+_MIN_SPAN_UT = 2.0  # the least height of a plot: about 2.5° of heading at 45 µT
 _PAGE = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>Fleet compass health</title>
 <style>
@@ -110,7 +111,10 @@ def _svg(history: list[dict[str, Any]], events: list[dict[str, Any]], width: int
     # each axis about its own median: the changes show, not the offsets' sizes
     centred = x - np.median(x, axis=0)
     lo_v, hi_v = float((centred - 2 * s).min()), float((centred + 2 * s).max())
-    span_v = max(hi_v - lo_v, 1e-3)
+    if hi_v - lo_v < _MIN_SPAN_UT:  # a steady compass looks steady, not its noise magnified
+        mid = (hi_v + lo_v) / 2
+        lo_v, hi_v = mid - _MIN_SPAN_UT / 2, mid + _MIN_SPAN_UT / 2
+    span_v = hi_v - lo_v
     px = lambda t: pad + (t - lo_t) / (hi_t - lo_t) * (width - 2 * pad)  # noqa: E731
     py = lambda v: height - pad / 2 - (v - lo_v) / span_v * (height - pad)  # noqa: E731
     parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
