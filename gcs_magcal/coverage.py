@@ -49,6 +49,7 @@ INITIAL_RADIUS_UT = 20.0
 _BLOCK = 256  # samples offered at once by extend
 _OFFER_BATCH = 1 << 14  # samples offer queues before judging them
 _PAIRS_BLOCK = 1 << 16  # sample-to-kept distances computed at once
+_PAIRS_DIRECT = 1 << 21  # up to this many sample-to-kept pairs: one matrix product, not the grid
 _BAND = 1e-6  # relative: squared distances this close to the limit are decided by _chord_d2
 _ROUNDING = 1e-12  # bound on the matrix-product distances' rounding, relative to |y|² + |k|²
 
@@ -269,6 +270,73 @@ def _nearest_within(y: NDArray[np.float64], kept_y: NDArray[np.float64], radius:
     return best
 
 
+class _Witnesses:
+    """Cubes of side chord/2, each with the kept sample nearest to its centre among those within
+    chord + half a cube's diagonal of it: the first candidate witness of a sample in that cube
+    (consecutive samples of a stream fall in the cubes of the samples kept around them, so one
+    look-up and one distance settle most). A witness only ever proves "near"; a sample it does
+    not settle is measured against the kept set (:func:`_nearest_within`)."""
+
+    _BITS = 21
+    _BIAS = 1 << 20
+
+    def __init__(self, chord_ut: float) -> None:
+        self.chord_ut = chord_ut
+        self.side = chord_ut / 2.0
+        self.reach = chord_ut + self.side * math.sqrt(3.0) / 2.0
+        self.n = 0  # kept samples entered
+        self.keys = np.empty(0, np.int64)
+        self.owner = np.empty(0, np.int64)
+        self.dist = np.empty(0)
+        width = math.ceil(2 * self.reach / self.side) + 1
+        grid = np.arange(width)
+        self._offsets = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), -1).reshape(-1, 3)
+
+    def _key(self, cells: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+        c = cells + self._BIAS
+        ok = ((c >= 0) & (c < (1 << self._BITS))).all(axis=1)
+        return (c[:, 0] << (2 * self._BITS)) | (c[:, 1] << self._BITS) | c[:, 2], ok
+
+    def update(self, kept_y: NDArray[np.float64]) -> None:
+        """Enter the kept samples from ``self.n`` to ``len(kept_y)``."""
+        new = kept_y[self.n:]
+        if not len(new):
+            return
+        base = np.floor((new - self.reach) / self.side).astype(np.int64)
+        cells = (base[:, None, :] + self._offsets[None]).reshape(-1, 3)
+        owner = np.repeat(np.arange(self.n, len(kept_y)), len(self._offsets))
+        d = np.linalg.norm((cells + 0.5) * self.side - kept_y[owner], axis=1)
+        keys, ok = self._key(cells)
+        keep = ok & (d <= self.reach)
+        keys, owner, d = keys[keep], owner[keep], d[keep]
+        order = np.lexsort((d, keys))  # the new entries only; then merged into the sorted table
+        keys, owner, d = keys[order], owner[order], d[order]
+        first = np.r_[True, keys[1:] != keys[:-1]]
+        keys, owner, d = keys[first], owner[first], d[first]
+        at = np.minimum(np.searchsorted(self.keys, keys), max(0, len(self.keys) - 1))
+        known = (self.keys[at] == keys) if len(self.keys) else np.zeros(len(keys), bool)
+        closer = known & (d < (self.dist[at] if len(self.keys) else d))
+        self.owner[at[closer]], self.dist[at[closer]] = owner[closer], d[closer]
+        fresh = ~known
+        where = np.searchsorted(self.keys, keys[fresh])
+        self.keys = np.insert(self.keys, where, keys[fresh])
+        self.owner = np.insert(self.owner, where, owner[fresh])
+        self.dist = np.insert(self.dist, where, d[fresh])
+        self.n = len(kept_y)
+
+    def near(self, y: NDArray[np.float64], kept_y: NDArray[np.float64], limit: float) -> NDArray[np.bool_]:
+        """Samples whose cube's witness lies within the chord (clear of the rounding band)."""
+        near = np.zeros(len(y), bool)
+        if not len(self.keys):
+            return near
+        keys, ok = self._key(np.floor(y / self.side).astype(np.int64))
+        at = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        hit = np.flatnonzero(ok & (self.keys[at] == keys))
+        d = y[hit] - kept_y[self.owner[at[hit]]]
+        near[hit] = np.einsum("ij,ij->i", d, d) < limit * (1 - _BAND)
+        return near
+
+
 class CoverageMap:
     """Coverage of one compass: thinned samples, their sections and display cells.
 
@@ -298,6 +366,7 @@ class CoverageMap:
         self._metric_kept = np.empty((256, 3))
         self._metric_n = 0
         self._anchor: tuple[tuple[float, float, float], float] | None = None
+        self._witnesses: _Witnesses | None = None  # extend's first candidates (the metric's frame)
         self._matrix_rows = self._rows_of(calibration)
 
     # -- the estimate ------------------------------------------------------------------------
@@ -316,6 +385,7 @@ class CoverageMap:
         self._calibration = calibration
         self._dirty = True
         self._metric_n, self._anchor = 0, None  # distances are measured anew in the new metric
+        self._witnesses = None
         self._matrix_rows = self._rows_of(calibration)
 
     @staticmethod
@@ -428,11 +498,20 @@ class CoverageMap:
         y = self._to_metric(x)
         if n_before:
             kept_y = self._metric(n_before)
-            # every kept sample within the chord of each sample, from the grid: exact distances
-            d2 = _nearest_within(y, kept_y, math.sqrt(limit) * (1 + _BAND))
-            near = d2 < limit
-            for k in np.flatnonzero(np.abs(d2 - limit) <= _BAND * limit).tolist():
-                near[k] = self._decide(float(d2[k]), x[k], limit, n_before, 0.0)
+            chord_ut = math.sqrt(limit)
+            if self._witnesses is None or self._witnesses.chord_ut != chord_ut or self._witnesses.n > n_before:
+                self._witnesses = _Witnesses(chord_ut)
+            self._witnesses.update(kept_y)
+            near = self._witnesses.near(y, kept_y, limit)
+            # the others against every kept sample: few of them, one matrix product; many, the grid
+            rest = np.flatnonzero(~near)
+            if len(rest) * len(kept_y) <= _PAIRS_DIRECT:
+                d2, _, rounding = _nearest(y[rest], kept_y)
+            else:
+                d2, rounding = _nearest_within(y[rest], kept_y, chord_ut * (1 + _BAND)), np.zeros(len(rest))
+            near[rest] = d2 < limit
+            for k in np.flatnonzero(np.abs(d2 - limit) <= _BAND * limit + rounding).tolist():
+                near[rest[k]] = self._decide(float(d2[k]), x[rest[k]], limit, n_before, float(rounding[k]))
             self._seen += int(near.sum())
             x, y = x[~near], y[~near]
         n_kept = 0
