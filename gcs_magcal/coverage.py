@@ -49,6 +49,7 @@ INITIAL_RADIUS_UT = 20.0
 _BLOCK = 256  # samples offered at once by extend
 _OFFER_BATCH = 1 << 14  # samples offer queues before judging them
 _PAIRS_BLOCK = 1 << 16  # sample-to-kept distances computed at once
+_WITNESS_LAG = 32  # samples kept before the witness cubes are brought up to date (they only prove "near")
 _PAIRS_DIRECT = 1 << 21  # up to this many sample-to-kept pairs: one matrix product, not the grid
 _BAND = 1e-6  # relative: squared distances this close to the limit are decided by _chord_d2
 _ROUNDING = 1e-12  # bound on the matrix-product distances' rounding, relative to |y|² + |k|²
@@ -271,7 +272,7 @@ def _nearest_within(y: NDArray[np.float64], kept_y: NDArray[np.float64], radius:
 
 
 class _Witnesses:
-    """Cubes of side chord/2, each with the kept sample nearest to its centre among those within
+    """Cubes of side ¾ chord, each with the kept sample nearest to its centre among those within
     chord + half a cube's diagonal of it: the first candidate witness of a sample in that cube
     (consecutive samples of a stream fall in the cubes of the samples kept around them, so one
     look-up and one distance settle most). A witness only ever proves "near"; a sample it does
@@ -282,7 +283,7 @@ class _Witnesses:
 
     def __init__(self, chord_ut: float) -> None:
         self.chord_ut = chord_ut
-        self.side = chord_ut / 2.0
+        self.side = 0.75 * chord_ut  # bigger: fewer cubes to enter a kept sample in, smaller: surer witnesses
         self.reach = chord_ut + self.side * math.sqrt(3.0) / 2.0
         self.n = 0  # kept samples entered
         self.keys = np.empty(0, np.int64)
@@ -501,7 +502,8 @@ class CoverageMap:
             chord_ut = math.sqrt(limit)
             if self._witnesses is None or self._witnesses.chord_ut != chord_ut or self._witnesses.n > n_before:
                 self._witnesses = _Witnesses(chord_ut)
-            self._witnesses.update(kept_y)
+            if n_before - self._witnesses.n >= _WITNESS_LAG or n_before < 4 * _WITNESS_LAG:
+                self._witnesses.update(kept_y)  # a few samples kept since only fall to the search
             near = self._witnesses.near(y, kept_y, limit)
             # the others against every kept sample: few of them, one matrix product; many, the grid
             rest = np.flatnonzero(~near)
