@@ -128,6 +128,8 @@ def main() -> None:
     parser.add_argument("--flights", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scaling-logs", type=int, default=400)
+    parser.add_argument("--scaling-only", action="store_true",
+                        help="only the 1 → 2 worker scaling, into results/fleet_scaling.md (a quiet moment)")
     args = parser.parse_args()
     from gcs_magcal.fleet.report import build, html_page
     from gcs_magcal.fleet.store import Store
@@ -157,6 +159,19 @@ def main() -> None:
         print(f"{workers} worker(s): {scaling[workers]}", flush=True)
     with Store(WORK / "scaling_1.duckdb", read_only=True) as store:
         (cpu_per_log, wall_per_log) = store.db.execute("SELECT avg(cpu_seconds), avg(seconds) FROM logs").fetchone()
+    if args.scaling_only:
+        speedup = scaling[1]["analysis_seconds"] / scaling[2]["analysis_seconds"]
+        text = header("fleet ingest scaling, 1 → 2 workers", f"python benchmarks/fleet.py --scaling-only "
+                      f"--scaling-logs {args.scaling_logs}")
+        text += (f"{len(subset)} logs of the simulated archive, ingested into fresh databases with 1 worker, then "
+                 f"2, in this one run: 1 worker {scaling[1]['analysis_seconds']:.1f} s (load average "
+                 f"{scaling[1]['load']:.1f} after), 2 workers {scaling[2]['analysis_seconds']:.1f} s (load "
+                 f"{scaling[2]['load']:.1f}): **speed-up {speedup:.2f}×** (target ≥ 1.8×); load average "
+                 f"{load_start:.2f} at the start on {os.cpu_count()} cores. Per log {cpu_per_log * 1e3:.0f} ms "
+                 f"CPU, {wall_per_log * 1e3:.0f} ms wall in the task.\n")
+        RESULTS.with_name("fleet_scaling.md").write_text(text)
+        print(text)
+        return
 
     # the whole archive on 2 workers
     full = ingest_into([root], WORK / "fleet.duckdb", 2)
