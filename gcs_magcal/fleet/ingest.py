@@ -175,6 +175,8 @@ def _run(client: Any, todo: list[tuple[Path, str]], store: Store, run_id: int, s
     queue = list(reversed(todo))
     out: dict[Any, tuple[Path, str]] = {}  # future → (path, hash)
     running_since: dict[str, float] = {}  # task key → when the driver first saw it processing
+    attempts: dict[str, int] = {}  # log hash → tasks submitted for it
+    collateral: set[str] = set()  # task keys lost with a worker restarted for another log
     last_look = 0.0
     batch: list[LogResult] = []
     last_write = time.monotonic()
@@ -209,7 +211,8 @@ def _run(client: Any, todo: list[tuple[Path, str]], store: Store, run_id: int, s
                 last_look = now
             while queue and len(out) < width:
                 path, digest = queue.pop()
-                future = client.submit(analyse, str(path), digest, key=f"log-{digest}", pure=False)
+                attempt = attempts[digest] = attempts.get(digest, 0) + 1
+                future = client.submit(analyse, str(path), digest, key=f"log-{digest}-{attempt}", pure=False)
                 out[future] = (path, digest)
             try:
                 finished, _ = wait(list(out), timeout=0.5, return_when="FIRST_COMPLETED")
@@ -218,13 +221,20 @@ def _run(client: Any, todo: list[tuple[Path, str]], store: Store, run_id: int, s
             for future in finished:
                 path, digest = out.pop(future)
                 running_since.pop(future.key, None)
-                record(_outcome(future, path, digest))
+                result = _outcome(future, path, digest)
+                if result.log["status"] == "worker died" and future.key in collateral:
+                    queue.append((path, digest))  # lost with a hung log's worker: run again
+                    continue
+                record(result)
             now = time.monotonic()
             for future, (path, digest) in list(out.items()):
                 if now - running_since.get(future.key, now) > time_limit_s:
                     out.pop(future)
                     running_since.pop(future.key, None)
-                    _stop_hung(client, future)
+                    collateral |= _stop_hung(client, future, [f for f in out if f is not future])
+                    # the restart held this loop: the others' clocks restart rather than count that
+                    now = time.monotonic()
+                    running_since.update(dict.fromkeys(running_since, now))
                     record(_failed(path, digest, "timeout", f"the analysis took longer than {time_limit_s:g} s "
                                                             "and was stopped (its worker restarted)"))
             if batch and (now - last_write > WRITE_EVERY_S or len(batch) >= WRITE_EVERY_LOGS):
@@ -254,15 +264,24 @@ def _outcome(future: Any, path: Path, digest: str) -> LogResult:
     return result
 
 
-def _stop_hung(client: Any, future: Any) -> None:
-    """Cancel a hung task and restart the worker running it (a thread cannot be stopped)."""
+def _stop_hung(client: Any, future: Any, others: Sequence[Any]) -> set[str]:
+    """Cancel a hung task and restart the worker running it (a thread cannot be stopped);
+    returns the keys of the other tasks that worker held (a result not yet fetched, one ready to
+    run): lost with it through no fault of their logs, so they are run again."""
     key = future.key
     processing = client.processing()
     workers = [w for w, keys in processing.items() if key in keys]
+    held = set()
+    with contextlib.suppress(Exception):
+        for other, where in client.who_has(list(others)).items():
+            if set(where) & set(workers):
+                held.add(other)
+    held |= {k for w in workers for k in processing.get(w, ()) if k != key}
     future.cancel()
     if workers:
         with contextlib.suppress(Exception):
             client.restart_workers(workers, timeout=30)
+    return held
 
 
 def terminal_progress(every: int | None = None) -> Progress:
