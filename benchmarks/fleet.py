@@ -210,7 +210,7 @@ def main() -> None:
              f"{sim_fleet.INTERFERENCE_MG_PER_A:g} mG/A, sensor noise ×{sim_fleet.FAILING_NOISE_FACTOR:g}, a stale "
              "calibration (offsets ~8 µT off) replaced by a good one; each on a flight between the 5th and the "
              "4th from last. Truth in the archive's `truth.json` only.\n\n")
-    text += "## Detection\n\n"
+    text += "### Detection\n\n"
     text += (f"**{det['found']} of {det['events']} injected events found within 2 flights** "
              f"(first flight after the change: "
              + ", ".join(f"{k} off: {n}" for k, n in sorted(det["late"].items())) + "); "
@@ -224,7 +224,7 @@ def main() -> None:
         text += f"| {cls} | " + " | ".join(str(det["confusion"][(cls, c)]) for c in cols) + " |\n"
     if det["misses"]:
         text += "\nMissed or false:\n\n" + "\n".join(f"- {m}" for m in det["misses"][:20]) + "\n"
-    text += "\n## Throughput and scaling\n\n"
+    text += "\n### Throughput and scaling\n\n"
     text += (f"Whole archive, 2 workers: {full['logs']['ingested']} logs in {full['analysis_seconds']:.1f} s of "
              f"analysis ({full['seconds']:.1f} s with the cluster's start and the hashing), "
              f"**{per_core:.2f} logs/s per core**; report of the whole database in {report_s:.1f} s.\n\n"
@@ -245,7 +245,7 @@ def main() -> None:
              "transaction a second writes hundreds of rows, and the result of a task is a few kB. At 64 "
              "workers and ~0.1 s a task the scheduler sees ~640 tasks/s, inside what one Dask scheduler "
              "handles (~5 000/s); for much shorter tasks, batch several logs per task.\n\n")
-    text += "## ../shared/datasets/\n\n"
+    text += "### ../shared/datasets/\n\n"
     text += (f"{ds['logs']['found']} logs found, {ds['logs']['ingested']} analysed, {ds['logs']['failed']} failed "
              f"(a row each, with the error): every real log ends in a row, none crashed the run. "
              f"{ds_report['logs']['flights']} flights: each tlog + DataFlash pair of one SITL flight "
