@@ -265,23 +265,17 @@ def _outcome(future: Any, path: Path, digest: str) -> LogResult:
 
 
 def _stop_hung(client: Any, future: Any, others: Sequence[Any]) -> set[str]:
-    """Cancel a hung task and restart the worker running it (a thread cannot be stopped);
-    returns the keys of the other tasks that worker held (a result not yet fetched, one ready to
-    run): lost with it through no fault of their logs, so they are run again."""
+    """Restart the worker running a hung task (a thread cannot be stopped), then cancel the task
+    (cancelled first, its thread would look free and be handed another log to lose); returns
+    the keys of the other tasks out at that moment: one that dies now was most likely lost
+    with that worker (a result not yet fetched, a task just handed to it), so it runs again."""
     key = future.key
-    processing = client.processing()
-    workers = [w for w, keys in processing.items() if key in keys]
-    held = set()
-    with contextlib.suppress(Exception):
-        for other, where in client.who_has(list(others)).items():
-            if set(where) & set(workers):
-                held.add(other)
-    held |= {k for w in workers for k in processing.get(w, ()) if k != key}
-    future.cancel()
+    workers = [w for w, keys in client.processing().items() if key in keys]
     if workers:
         with contextlib.suppress(Exception):
             client.restart_workers(workers, timeout=30)
-    return held
+    future.cancel()
+    return {f.key for f in others}
 
 
 def terminal_progress(every: int | None = None) -> Progress:
