@@ -49,9 +49,10 @@ INITIAL_RADIUS_UT = 20.0
 _BLOCK = 256  # samples offered at once by extend
 _OFFER_BATCH = 1 << 14  # samples offer queues before judging them
 _PAIRS_BLOCK = 1 << 16  # sample-to-kept distances computed at once
+_WITNESS_LAG = 32  # samples kept before the witness cubes are brought up to date (they only prove "near")
+_PAIRS_DIRECT = 1 << 21  # up to this many sample-to-kept pairs: one matrix product, not the grid
 _BAND = 1e-6  # relative: squared distances this close to the limit are decided by _chord_d2
 _ROUNDING = 1e-12  # bound on the matrix-product distances' rounding, relative to |y|² + |k|²
-_ANCHOR_EVERY = 8  # extend measures the exact distance to the kept set of every 8th sample
 
 _G = (1 + math.sqrt(5)) / 2
 _FIRST_HALF = np.array(
@@ -237,6 +238,114 @@ def _nearest(y: NDArray[np.float64], kept_y: NDArray[np.float64]
     return d2, which, _ROUNDING * (y2 + (k2.max() if len(k2) else 0.0))
 
 
+def _nearest_within(y: NDArray[np.float64], kept_y: NDArray[np.float64], radius: float) -> NDArray[np.float64]:
+    """Squared distance from each row of ``y`` (N, 3) to its nearest row of ``kept_y`` (K, 3)
+    when one lies within ``radius``; inf, or the distance to some farther row, otherwise.
+
+    A grid of cubes of side 2·radius holds the kept rows (sorted by cube): every row within
+    ``radius`` of a point lies in the 2 × 2 × 2 cubes around it (its own and the neighbour on
+    the side it is nearer to, per axis), so each point is compared with those few rows only,
+    whatever the size of the kept set or the speed of the motion. The distances are plain
+    differences, squared and summed.
+    """
+    n = len(y)
+    best = np.full(n, np.inf)
+    if not len(kept_y) or not n or not radius > 0:
+        return best
+    side = 2.0 * radius
+    kept_cell = np.floor(kept_y / side).astype(np.int64)
+    corner = np.floor(y / side - 0.5).astype(np.int64)  # the lower corner of each point's 2 × 2 × 2 cubes
+    low = np.minimum(kept_cell.min(axis=0), corner.min(axis=0))
+    span = np.maximum(kept_cell.max(axis=0), corner.max(axis=0) + 1) - low + 1
+    stride = np.array([span[1] * span[2], span[2], 1], dtype=np.int64)
+    kept_key = (kept_cell - low) @ stride
+    order = np.argsort(kept_key, kind="stable")
+    sorted_y = kept_y[order]
+    cubes, first, counts = np.unique(kept_key[order], return_index=True, return_counts=True)
+    base = (corner - low) @ stride
+    for offset in (0, 1, stride[1], stride[1] + 1, stride[0], stride[0] + 1, stride[0] + stride[1],
+                   stride[0] + stride[1] + 1):
+        key = base + offset
+        at = np.minimum(np.searchsorted(cubes, key), len(cubes) - 1)
+        hit = np.flatnonzero(cubes[at] == key)
+        if not len(hit):
+            continue
+        start, count = first[at[hit]], counts[at[hit]]
+        for j in range(int(count.max())):
+            more = np.flatnonzero(count > j)
+            rows = hit[more]
+            d = y[rows] - sorted_y[start[more] + j]
+            best[rows] = np.minimum(best[rows], np.einsum("ij,ij->i", d, d))
+    return best
+
+
+class _Witnesses:
+    """Cubes of side ¾ chord, each with the kept sample nearest to its centre among those within
+    chord + half a cube's diagonal of it: the first candidate witness of a sample in that cube
+    (consecutive samples of a stream fall in the cubes of the samples kept around them, so one
+    look-up and one distance settle most). A witness only ever proves "near"; a sample it does
+    not settle is measured against the kept set (:func:`_nearest_within`)."""
+
+    _BITS = 21
+    _BIAS = 1 << 20
+
+    def __init__(self, chord_ut: float) -> None:
+        self.chord_ut = chord_ut
+        self.side = 0.75 * chord_ut  # bigger: fewer cubes to enter a kept sample in, smaller: surer witnesses
+        self.reach = chord_ut + self.side * math.sqrt(3.0) / 2.0
+        self.n = 0  # kept samples entered
+        self.keys = np.empty(0, np.int64)
+        self.owner = np.empty(0, np.int64)
+        self.dist = np.empty(0)
+        width = math.ceil(2 * self.reach / self.side) + 1
+        grid = np.arange(width)
+        self._offsets = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), -1).reshape(-1, 3)
+
+    def _key(self, cells: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+        c = cells + self._BIAS
+        ok = ((c >= 0) & (c < (1 << self._BITS))).all(axis=1)
+        return (c[:, 0] << (2 * self._BITS)) | (c[:, 1] << self._BITS) | c[:, 2], ok
+
+    def update(self, kept_y: NDArray[np.float64]) -> None:
+        """Enter the kept samples from ``self.n`` to ``len(kept_y)``."""
+        new = kept_y[self.n:]
+        if not len(new):
+            return
+        base = np.floor((new - self.reach) / self.side).astype(np.int64)
+        cells = (base[:, None, :] + self._offsets[None]).reshape(-1, 3)
+        owner = np.repeat(np.arange(self.n, len(kept_y)), len(self._offsets))
+        d = np.linalg.norm((cells + 0.5) * self.side - kept_y[owner], axis=1)
+        keys, ok = self._key(cells)
+        keep = ok & (d <= self.reach)
+        keys, owner, d = keys[keep], owner[keep], d[keep]
+        order = np.lexsort((d, keys))  # the new entries only; then merged into the sorted table
+        keys, owner, d = keys[order], owner[order], d[order]
+        first = np.r_[True, keys[1:] != keys[:-1]]
+        keys, owner, d = keys[first], owner[first], d[first]
+        at = np.minimum(np.searchsorted(self.keys, keys), max(0, len(self.keys) - 1))
+        known = (self.keys[at] == keys) if len(self.keys) else np.zeros(len(keys), bool)
+        closer = known & (d < (self.dist[at] if len(self.keys) else d))
+        self.owner[at[closer]], self.dist[at[closer]] = owner[closer], d[closer]
+        fresh = ~known
+        where = np.searchsorted(self.keys, keys[fresh])
+        self.keys = np.insert(self.keys, where, keys[fresh])
+        self.owner = np.insert(self.owner, where, owner[fresh])
+        self.dist = np.insert(self.dist, where, d[fresh])
+        self.n = len(kept_y)
+
+    def near(self, y: NDArray[np.float64], kept_y: NDArray[np.float64], limit: float) -> NDArray[np.bool_]:
+        """Samples whose cube's witness lies within the chord (clear of the rounding band)."""
+        near = np.zeros(len(y), bool)
+        if not len(self.keys):
+            return near
+        keys, ok = self._key(np.floor(y / self.side).astype(np.int64))
+        at = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        hit = np.flatnonzero(ok & (self.keys[at] == keys))
+        d = y[hit] - kept_y[self.owner[at[hit]]]
+        near[hit] = np.einsum("ij,ij->i", d, d) < limit * (1 - _BAND)
+        return near
+
+
 class CoverageMap:
     """Coverage of one compass: thinned samples, their sections and display cells.
 
@@ -266,6 +375,7 @@ class CoverageMap:
         self._metric_kept = np.empty((256, 3))
         self._metric_n = 0
         self._anchor: tuple[tuple[float, float, float], float] | None = None
+        self._witnesses: _Witnesses | None = None  # extend's first candidates (the metric's frame)
         self._matrix_rows = self._rows_of(calibration)
 
     # -- the estimate ------------------------------------------------------------------------
@@ -284,6 +394,7 @@ class CoverageMap:
         self._calibration = calibration
         self._dirty = True
         self._metric_n, self._anchor = 0, None  # distances are measured anew in the new metric
+        self._witnesses = None
         self._matrix_rows = self._rows_of(calibration)
 
     @staticmethod
@@ -343,12 +454,11 @@ class CoverageMap:
         :meth:`add` on each in turn, in bulk.
 
         A sample is dropped when it is closer than the chord to *any* kept sample, and the kept set
-        only grows, so in each block the samples near one kept before it are dropped at once. The
-        exact distance f to the kept set is measured for every ``_ANCHOR_EVERY``-th sample (the
-        anchors); a sample within chord − f(anchor) of its anchor is near by the triangle
-        inequality (consecutive samples lie close together), the others are measured too. The
-        few left, far from every sample kept before the block, are then judged in order. A
-        repeat of the sample before is dropped first.
+        only grows, so in each block the samples near one kept before it are dropped at once: the
+        kept samples near each one come from a grid (:func:`_nearest_within`), so the cost does
+        not grow with the kept set nor depend on the motion (a two-hour tumble's every sample is
+        new). The few left, far from every sample kept before the block, are then judged in
+        order. A repeat of the sample before is dropped first.
         """
         self._judge_offered()
         return self._judge(np.asarray(raw_ut, dtype=float).reshape(-1, 3))
@@ -397,19 +507,21 @@ class CoverageMap:
         y = self._to_metric(x)
         if n_before:
             kept_y = self._metric(n_before)
-            # the kept sample nearest to each anchor is near the samples around it too
-            _, nearest, _ = _nearest(y[anchors := np.arange(0, len(x), _ANCHOR_EVERY)], kept_y)
-            near = np.zeros(len(x), bool)
-            for owner in (np.arange(len(x)) // _ANCHOR_EVERY,  # the anchor before each sample, and after
-                          np.minimum(np.arange(len(x)) // _ANCHOR_EVERY + 1, len(anchors) - 1)):
-                d = y - kept_y[nearest[owner]]
-                near |= np.einsum("ij,ij->i", d, d) < limit * (1 - _BAND)
-            unsure = np.flatnonzero(~near)
-            if len(unsure):
-                d2, _, rounding = _nearest(y[unsure], kept_y)
-                near[unsure] = d2 < limit
-                for k in np.flatnonzero(np.abs(d2 - limit) <= _BAND * limit + rounding).tolist():
-                    near[unsure[k]] = self._decide(float(d2[k]), x[unsure[k]], limit, n_before, float(rounding[k]))
+            chord_ut = math.sqrt(limit)
+            if self._witnesses is None or self._witnesses.chord_ut != chord_ut or self._witnesses.n > n_before:
+                self._witnesses = _Witnesses(chord_ut)
+            if n_before - self._witnesses.n >= _WITNESS_LAG or n_before < 4 * _WITNESS_LAG:
+                self._witnesses.update(kept_y)  # a few samples kept since only fall to the search
+            near = self._witnesses.near(y, kept_y, limit)
+            # the others against every kept sample: few of them, one matrix product; many, the grid
+            rest = np.flatnonzero(~near)
+            if len(rest) * len(kept_y) <= _PAIRS_DIRECT:
+                d2, _, rounding = _nearest(y[rest], kept_y)
+            else:
+                d2, rounding = _nearest_within(y[rest], kept_y, chord_ut * (1 + _BAND)), np.zeros(len(rest))
+            near[rest] = d2 < limit
+            for k in np.flatnonzero(np.abs(d2 - limit) <= _BAND * limit + rounding).tolist():
+                near[rest[k]] = self._decide(float(d2[k]), x[rest[k]], limit, n_before, float(rounding[k]))
             self._seen += int(near.sum())
             x, y = x[~near], y[~near]
         n_kept = 0

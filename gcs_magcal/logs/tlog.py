@@ -8,7 +8,7 @@ message id and system id of every record come from its header bytes. Then:
   SYS_STATUS, VFR_HUD) are decoded in bulk as numpy records (CRC-checked as pymavlink does),
   each kind's rows kept in file order; the motor messages (HEARTBEAT, SYS_STATUS, VFR_HUD) only
   from the end of a stretch when no compass's un-apply depends on the motor state there;
-* every other message the session reads (``session.sources.message_types``: parameters, the
+* every other message the session reads (``firmware.messages.message_types``: parameters, the
   onboard calibrator's traffic, status texts …) is decoded by pymavlink and goes through
   :class:`~gcs_magcal.firmware.messages.MessageEvents` exactly as on a live link; COMMAND_LONG and
   COMMAND_ACK only for the calibration commands (the onboard monitor ignores the others);
