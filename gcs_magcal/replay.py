@@ -24,6 +24,7 @@ def replay(path: str | Path, *, config: SessionConfig | None = None,
            progress: Callable[[float], None] | None = None,
            params_file: str | Path | None = None,
            final_judge: Callable[[CalibrationSession, Recording], None] | None = None,
+           recording: Recording | None = None,
            ) -> tuple[CalibrationSession, Recording]:
     """Calibrate from a recording: returns the session (in REVIEW, or FAILED) and what was read.
 
@@ -31,9 +32,12 @@ def replay(path: str | Path, *, config: SessionConfig | None = None,
     ``progress(fraction)`` is called as the file is read; ``params_file``: the parameters in
     force from the start (``--params FILE``, see :mod:`gcs_magcal.logs.recording`);
     ``final_judge(session, recording)`` replaces the session's final fit and judgement
-    (``replay --flight``: :func:`gcs_magcal.session.flight.calibrate_flight`).
+    (``replay --flight``: :func:`gcs_magcal.session.flight.calibrate_flight`);
+    ``recording``: the first pass's result when the caller already has it (``scan(path)``: the
+    fleet analysis reads the vehicle state from it before choosing the judgement), not read again.
     """
-    recording = scan(path, params_file=params_file)
+    if recording is None:
+        recording = scan(path, params_file=params_file)
     config = config or SessionConfig()
     if config.compasses is None:
         # every compass seen, and every one the parameters list: one that never streams is
