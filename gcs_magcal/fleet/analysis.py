@@ -44,6 +44,9 @@ MIN_FIT_SAMPLES = 100
 #: fewer powered samples (or a current range below this, A) than this: no motor regression
 MIN_MOTOR_SAMPLES = 30
 MIN_MOTOR_RANGE_A = 5.0
+#: the vehicle's own MAVLink system id, by firmware generation: ArduPilot 4.6 renamed
+#: SYSID_THISMAV to MAV_SYSID (a 4.6 DataFlash log has only the new name)
+SYSID_PARAMS = ("MAV_SYSID", "SYSID_THISMAV")
 _GPS_EPOCH = dt.datetime(1980, 1, 6, tzinfo=dt.UTC)
 _GPS_LEAP_S = 18
 
@@ -164,7 +167,8 @@ def _facts(recording: Any) -> dict[str, Any]:
         if beats is not None and len(beats):  # the ground station's clock (record stamps, µs)
             facts["log_clock_us"] = (int(beats[0]), int(beats[-1]))
     else:
-        facts["sysid"] = int(recording.params["SYSID_THISMAV"]) if "SYSID_THISMAV" in recording.params else None
+        name = next((n for n in SYSID_PARAMS if n in recording.params), None)
+        facts["sysid"] = int(recording.params[name]) if name is not None else None
         facts["gps_us"] = _dataflash_gps(recording.path)
     return facts
 

@@ -2,10 +2,11 @@
 
 **Flights.** Two logs are one flight when they come from the same vehicle (same sysid and the
 same compass device ids) and their times overlap: a ground station's tlog and the vehicle's
-DataFlash log, say. The flight is counted once; its verdict uses the source with the smaller
-offset σ (``flight_role`` ``primary``; the other ``secondary``), and when the two sources'
-offsets differ by more than :data:`DISAGREE_Z` σ that is said. A DataFlash log (no uid) takes
-the vehicle of the tlogs with its sysid and compass ids.
+DataFlash log, say. The flight is counted once. The log with the smaller mean offset σ is its
+``flight_role`` ``primary`` (the other ``secondary``); each compass's verdict uses, of the
+flight's sources, one that fitted that compass with the smaller σ (the report's ``source``), and
+when the two sources' offsets differ by more than :data:`DISAGREE_Z` σ that is said. A
+DataFlash log (no uid) takes the vehicle of the tlogs with its sysid and compass ids.
 
 **Change detection** on each compass's history (one point per flight, in time order), with each
 point's own σ (the fit's, widened by :data:`MODEL_FLOOR_UT` for what no fit states: the
@@ -218,13 +219,20 @@ def compass_history(store: Any) -> dict[tuple[str, int], list[dict[str, Any]]]:
         by_flight[(row["vehicle"], row["instance"], row["flight_id"] or row["hash"])].append(row)
     out: dict[tuple[str, int], list[dict[str, Any]]] = defaultdict(list)
     for (vehicle, instance, _), group in by_flight.items():
-        primary = next((g for g in group if g["flight_role"] == "primary"), group[0])
-        primary = dict(primary)
+        primary = dict(min(group, key=_source_rank))
         primary["other_sources"] = [g for g in group if g is not primary and g["hash"] != primary["hash"]]
         out[(vehicle, instance)].append(primary)
     for series in out.values():
         series.sort(key=lambda r: (r["start_time"] is None, r["start_time"] or dt.datetime.min.replace(tzinfo=dt.UTC)))
     return out
+
+
+def _source_rank(row: dict[str, Any]) -> tuple[bool, float, bool]:
+    """Which of a flight's sources a compass's verdict uses: one with a fit before one without
+    (a tlog may stream fewer compasses than the DataFlash log holds), then the smaller mean
+    offset σ, then the log the linker made primary."""
+    sigma = _arr(row["offset_std_ut"]) if _arr(row["offset_ut"]) is not None else None
+    return sigma is None, 0.0 if sigma is None else float(sigma.mean()), row["flight_role"] != "primary"
 
 
 def judge(series: Sequence[dict[str, Any]]) -> dict[str, Any]:
