@@ -268,7 +268,7 @@ def _flight_cost(logs: list[dict]) -> str:
     if not flights:
         return "no flight log was analysed."
     mean = sum(flights) / len(flights)
-    return (f"{mean:.0f} s each (two replays and the flight fit), so an archive of real 3-minute flights "
+    return (f"{mean:.0f} s each (one read, one replay and the flight fit), so an archive of real 3-minute flights "
             f"is ~{mean * 1e6 / 64 / 3600:.0f} hours for 10⁶ on 64 cores.")
 
 
