@@ -127,14 +127,19 @@ def test_a_hung_log_is_stopped_at_the_time_limit(archive: Path, tmp_path: Path) 
     assert summary.ingested == 14 and summary.failed == 1
 
 
-def test_a_run_killed_half_way_resumes(archive: Path, tmp_path: Path) -> None:
+def test_a_run_killed_half_way_resumes(tmp_path: Path) -> None:
+    # an archive of its own, big enough that the run outlasts a written batch (~1 s) on an idle
+    # machine: 15 simulated logs take ~0.6 s on 2 free cores and were all in before the kill
+    archive = tmp_path / "archive"
+    write_archive(archive, n_vehicles=4, n_flights=20, seed=2)
+    total = 80
     db = tmp_path / "fleet.duckdb"
     cmd = [sys.executable, "-m", "gcs_magcal.cli", "fleet", "ingest", str(archive), "--db", str(db), "--workers",
            "2"]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     first_done = None
     for line in proc.stderr:
-        if "/15 logs" in line:
+        if f"/{total} logs" in line:
             first_done = first_done or time.monotonic()
             done = int(line.split("/")[0])
             if done >= 9 and time.monotonic() - first_done > 1.2:  # a batch has been written
@@ -142,15 +147,15 @@ def test_a_run_killed_half_way_resumes(archive: Path, tmp_path: Path) -> None:
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     kept = _logs(db)  # the database opens, holding whole logs
-    assert 1 <= len(kept) < 15
+    assert 1 <= len(kept) < total
     with duckdb.connect(str(db), read_only=True) as con:
         orphans = con.execute("SELECT count(*) FROM compass_rows WHERE hash NOT IN (SELECT hash FROM logs)").fetchone()
         assert orphans == (0,)
     out = subprocess.run([*cmd, "--json"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
-    assert summary["logs"]["ingested"] == 15 - len(kept) and summary["logs"]["skipped"] == len(kept)
-    assert len(_logs(db)) == 15 and all(s == "ok" for _, s, _ in _logs(db))
+    assert summary["logs"]["ingested"] == total - len(kept) and summary["logs"]["skipped"] == len(kept)
+    assert len(_logs(db)) == total and all(s == "ok" for _, s, _ in _logs(db))
     report = subprocess.run([sys.executable, "-m", "gcs_magcal.cli", "fleet", "report", "--db", str(db)],
                             capture_output=True, text=True, timeout=60)
     assert report.returncode == 0 and "verdicts:" in report.stdout, report.stderr
