@@ -99,15 +99,15 @@ def _size(path: Path) -> int | None:
 def _analyse(path: Path, content_hash: str, log: dict[str, Any]) -> list[dict[str, Any]]:
     from gcs_magcal.replay import replay, scan
     from gcs_magcal.report import build_report
-    from gcs_magcal.session.flight import calibrate_flight, read_vehicle_state
+    from gcs_magcal.session.flight import calibrate_from_state, read_vehicle_state
 
     # one read of the log: the vehicle state (a flight or not) comes from the first pass, so the
     # replay runs once, with the flight fit of ``replay --flight`` as its judgement on a flight
-    # (the plain fit's result was never used for a flight's rows)
+    # (the plain fit's result was never used for a flight's rows), on the state already read
     recording = scan(path)
     state = read_vehicle_state(recording)
     flight = state.is_flight
-    judge = calibrate_flight if flight else None
+    judge = (lambda s, _r: calibrate_from_state(s, state)) if flight else None
     session, recording = replay(path, final_judge=judge, recording=recording)
     facts = _facts(recording)
     log.update({"kind": recording.kind, "firmware": _firmware(session), "sysid": facts["sysid"],
