@@ -44,6 +44,9 @@ MIN_FIT_SAMPLES = 100
 #: fewer powered samples (or a current range below this, A) than this: no motor regression
 MIN_MOTOR_SAMPLES = 30
 MIN_MOTOR_RANGE_A = 5.0
+#: the vehicle's own MAVLink system id, by firmware generation: ArduPilot 4.6 renamed
+#: SYSID_THISMAV to MAV_SYSID (a 4.6 DataFlash log has only the new name)
+SYSID_PARAMS = ("MAV_SYSID", "SYSID_THISMAV")
 _GPS_EPOCH = dt.datetime(1980, 1, 6, tzinfo=dt.UTC)
 _GPS_LEAP_S = 18
 
@@ -94,16 +97,18 @@ def _size(path: Path) -> int | None:
 
 
 def _analyse(path: Path, content_hash: str, log: dict[str, Any]) -> list[dict[str, Any]]:
-    from gcs_magcal.replay import replay
+    from gcs_magcal.replay import replay, scan
     from gcs_magcal.report import build_report
-    from gcs_magcal.session.flight import calibrate_flight, read_vehicle_state
+    from gcs_magcal.session.flight import calibrate_from_state, read_vehicle_state
 
-    session, recording = replay(path)
+    # one read of the log: the vehicle state (a flight or not) comes from the first pass, so the
+    # replay runs once, with the flight fit of ``replay --flight`` as its judgement on a flight
+    # (the plain fit's result was never used for a flight's rows), on the state already read
+    recording = scan(path)
     state = read_vehicle_state(recording)
     flight = state.is_flight
-    flight_entry: dict[str, Any] = {}
-    if flight:  # the flight fit, as replay --flight
-        session, recording = replay(path, final_judge=lambda s, r: flight_entry.update(calibrate_flight(s, r)))
+    judge = (lambda s, _r: calibrate_from_state(s, state)) if flight else None
+    session, recording = replay(path, final_judge=judge, recording=recording)
     facts = _facts(recording)
     log.update({"kind": recording.kind, "firmware": _firmware(session), "sysid": facts["sysid"],
                 "uid": facts["uid"], "motion": "flight" if flight else "tumble or bench",
@@ -162,7 +167,8 @@ def _facts(recording: Any) -> dict[str, Any]:
         if beats is not None and len(beats):  # the ground station's clock (record stamps, µs)
             facts["log_clock_us"] = (int(beats[0]), int(beats[-1]))
     else:
-        facts["sysid"] = int(recording.params["SYSID_THISMAV"]) if "SYSID_THISMAV" in recording.params else None
+        name = next((n for n in SYSID_PARAMS if n in recording.params), None)
+        facts["sysid"] = int(recording.params[name]) if name is not None else None
         facts["gps_us"] = _dataflash_gps(recording.path)
     return facts
 
