@@ -180,8 +180,9 @@ def test_heading_error_grows_with_the_motor_terms_uncertainty():
     cov[9:, 9:] = np.eye(3) * 0.01**2
     assert quality.heading_error_deg(cal, cov, 60.0, motor_input=0.0) == 0.0
     at_30 = quality.heading_error_deg(cal, cov, 60.0, motor_input=30.0)
-    # 0.3 µT of horizontal error on 25 µT of horizontal field: 1.96 · 0.69°
-    assert at_30 == pytest.approx(1.96 * np.degrees(0.3 / 25.0), rel=0.05)
+    # 0.3 µT of horizontal error on 25 µT of horizontal field, one sinusoid in the heading: its
+    # worst heading's 95 % bound is the Rayleigh quantile √(−2 ln 0.05) = 2.45 times 0.69°
+    assert at_30 == pytest.approx(np.sqrt(-2 * np.log(0.05)) * np.degrees(0.3 / 25.0), rel=0.05)
 
 
 def test_the_current_delay_is_found_from_the_data():
