@@ -193,9 +193,10 @@ def simulated(trials: int, seed: int) -> tuple[list[str], list[str]]:
              "(the same, current 2 Hz, skew 30 ms), PX4 tlog (50 Hz readings, current 2 Hz); every "
              "log with a 0.3° EKF tilt error correlated over 3 s, the current lagging by 0.1 s with "
              "0.3 A of noise. \"ideal\": the same rates, white noise only.", "",
-             "The predicted heading error is 1.96 σ at the worst heading; the measured one is the worst "
-             "heading's error. An honest σ then covers the worst heading in 85–95 % of sessions, not 95 % "
-             "(an error that is a pure sinusoid in the heading has a Rayleigh-distributed maximum: 85 %).", "",
+             "The predicted heading error is a 95 % bound on the worst level heading's error (the 95 % "
+             "quantile of max over ψ of |δψ(ψ)| under the fit's covariance, `fit.quality`); the measured "
+             "one is the worst level heading's error against the truth. An honest bound covers it in "
+             "about 95 % of sessions.", "",
              "| mode | log | sessions fitted | offset: ≤2σ % | ≤3σ % | max |z| | matrix: ≤2σ % | ≤3σ % | "
              "motor: ≤2σ % | ≤3σ % | heading: predicted covers % | predicted p95 (°) | measured p95 (°) | "
              "σ grown by (sessions) | CPU (s) |",
