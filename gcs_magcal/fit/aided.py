@@ -139,6 +139,7 @@ class AidedFitResult(FitResult):
     field_measured: bool = False
     excluded: dict[str, int] = field(default_factory=dict)
     sigma_notes: tuple[str, ...] = ()
+    covariance_all: NDArray[np.float64] | None = None  # 12 × 12: (b, A's six entries, k)
 
     def effective_calibration(self, motor_input: float | None = None) -> Calibration:
         """The plain calibration at a fixed current/throttle: b absorbs k·t (t̄ by default)."""
@@ -1069,4 +1070,5 @@ def _result(c: _Cand, x_all: NDArray, idx: NDArray, t: NDArray | None, motor_kin
         field_measured=inc_sd <= _MEASURED_RATIO * math.degrees(inc_std),
         excluded=dict(excluded),
         sigma_notes=c.sigma_notes,
+        covariance_all=cov12,
     )

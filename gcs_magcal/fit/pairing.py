@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gcs_magcal.fit import timing
 from gcs_magcal.fit.errors import FitError
 
 #: motor-input delays tried, seconds (input time = sample time − lag)
@@ -87,7 +88,17 @@ def fit_with_lag(time_s: NDArray[np.float64], motor: Series, fit_at: Callable[[N
     best = min((i for i in (coarse - 1, coarse, coarse + 1) if 0 <= i < len(lags_s)), key=score)
     lag = float(lags_s[best])
     full = np.arange(len(time_s))
-    return lag, fit_at(full, motor.at(time_s - lag))[1]
+    result = fit_at(full, motor.at(time_s - lag))[1]
+    if getattr(result, "covariance_all", None) is None or getattr(result, "motor_vector", None) is None:
+        return lag, result
+    # σ grown by the lag's own uncertainty (fit.timing): two refits beside it give dθ/dlag
+    try:
+        minus = fit_at(full, motor.at(time_s - lag + timing.STEP_S))[1]
+        plus = fit_at(full, motor.at(time_s - lag - timing.STEP_S))[1]
+    except FitError:
+        return lag, result
+    grid = float(np.min(np.diff(lags_s))) if len(lags_s) > 1 else 0.0
+    return lag, timing.with_timing_term(result, minus, plus, timing.STEP_S, timing.lag_std_s(motor.time_s, grid))
 
 
 def gyro_heading(time_s: ArrayLike, body_rate_rad_s: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike) -> Series:
