@@ -71,7 +71,7 @@ class Outcome:
     def add(self, res, truth_b: NDArray, truth_a: NDArray, truth_k: NDArray | None) -> None:
         self.models[res.model] = self.models.get(res.model, 0) + 1
         for note in getattr(res, "sigma_notes", ()) or ():
-            kind = "jackknife" if "jackknife" in note else "sandwich" if "sandwich" in note else "τ"
+            kind = _note_kind(note)
             self.notes[kind] = self.notes.get(kind, 0) + 1
         self.z["offset"] += list((res.calibration.offset - truth_b) / res.offset_std)
         sd = np.sqrt(np.maximum(np.diag(res.covariance)[3:9], 0.0))
@@ -82,6 +82,14 @@ class Outcome:
         self.z["matrix"] += list((est - tru)[fitted] / sd[fitted])
         if truth_k is not None and getattr(res, "motor_vector", None) is not None:
             self.z["motor"] += list((res.motor_vector - truth_k) / res.motor_std)
+
+
+def _note_kind(note: str) -> str:
+    """A sigma_notes entry's source, in one word (fit.aided, fit.timing)."""
+    for kind in ("jackknife", "sandwich", "timing"):
+        if kind in note:
+            return kind
+    return "τ"
 
 
 def _best_linear(truth: sl.Truth, current: NDArray) -> tuple[NDArray, NDArray]:
@@ -322,8 +330,7 @@ def recordings(datasets: Path) -> tuple[list[str], list[str]]:
                 mot = ", ".join(f"{v:+.1f}" for v in zm)
                 if np.max(np.abs(zm)) > 3:
                     verdict.append(f"{path.name} compass {i}: COMPASS_MOT {np.max(np.abs(zm)):.1f}σ off")
-            notes = ", ".join(("jackknife" if "jackknife" in n else "sandwich" if "sandwich" in n else "τ")
-                              + " ×" + (n.rsplit("×", 1)[-1].split()[0] if "up to ×" in n else "√τ")
+            notes = ", ".join(_note_kind(n) + " ×" + (n.rsplit("×", 1)[-1].split()[0] if "up to ×" in n else "√τ")
                               for n in c.get("sigma_notes") or []) or "—"
             lines.append(f"| `ardupilot-sitl/{path.name}` | {i} | {'yes' if c['accepted'] else 'no'} | "
                          f"{', '.join(f'{v:+.2f}' for v in err)} | {', '.join(f'{v:.2f}' for v in sd)} | "
