@@ -61,20 +61,26 @@ def _run(tree: Path, what: str, tlog: Path, warm: Path) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", default="2df8014", help="the commit before the move")
+    ap.add_argument("--after", default=None, help="the commit after the move (default: this checkout)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--size-mb", type=float, default=30.0)
     args = ap.parse_args()
     import replay_speed
 
-    base = Path(tempfile.gettempdir()) / f"gcs-magcal-base-{args.base}"
-    if not base.exists():
-        subprocess.run(["git", "worktree", "add", "--detach", str(base), args.base], cwd=ROOT, check=True,
-                       capture_output=True)
+    def checkout(commit: str) -> Path:
+        tree = Path(tempfile.gettempdir()) / f"gcs-magcal-base-{commit}"
+        if not tree.exists():
+            subprocess.run(["git", "worktree", "add", "--detach", str(tree), commit], cwd=ROOT, check=True,
+                           capture_output=True)
+        return tree
+
+    base = checkout(args.base)
+    after = ROOT if args.after is None else checkout(args.after)
     tlog = Path(tempfile.gettempdir()) / f"layout-side-by-side-{args.size_mb:g}mb.tlog"
     if not tlog.exists():
         replay_speed.generate(replay_speed.DEFAULT_SOURCE, tlog, int(args.size_mb * 1e6))
     warm = ROOT / "recordings" / "ardupilot_3compass_tumble.tlog"
-    trees = {"before": base, "after": ROOT}
+    trees = {"before": base, "after": after}
     figures: dict[str, dict[str, list[float]]] = {w: {t: [] for t in trees} for w in ("replay", "live", "fit")}
     for k in range(args.rounds):
         order = list(trees) if k % 2 == 0 else list(reversed(trees))
@@ -94,9 +100,9 @@ def main() -> None:
                     f"{', '.join(fmt.format(v) for v in runs['after'])} |")
     text = header("Layout before and after (issue 20)",
                   f"python benchmarks/layout_side_by_side.py --base {args.base} --rounds {args.rounds} "
-                  f"--size-mb {args.size_mb:g}")
+                  f"--size-mb {args.size_mb:g}" + (f" --after {args.after}" if args.after else ""))
     text += ("Median of the rounds, the two trees alternating in one run. Before: the tree at "
-             f"`{args.base}`; after: this checkout.\n\n"
+             f"`{args.base}`; after: {f'the tree at `{args.after}`' if args.after else 'this checkout'}.\n\n"
              "| measurement | unit | before | after | after / before | every round (before / after) |\n"
              "|---|---|---:|---:|---:|---|\n" + "\n".join(rows) + "\n")
     (HERE / "results" / "layout_side_by_side.md").write_text(text)
