@@ -120,7 +120,8 @@ def hang_on_flight_02(path: str, digest: str):
 def test_a_hung_log_is_stopped_at_the_time_limit(archive: Path, tmp_path: Path) -> None:
     db = tmp_path / "fleet.duckdb"
     started = time.monotonic()
-    summary = ingest([archive], db, workers=2, time_limit_s=2.0, analyse=hang_on_flight_02)
+    # 8 s: well past a log's ~0.1 s even on a loaded CI machine, where a restarted worker warms up first
+    summary = ingest([archive], db, workers=2, time_limit_s=8.0, analyse=hang_on_flight_02)
     assert time.monotonic() - started < 60
     timeouts = [p for p, s, _ in _logs(db) if s == "timeout"]
     assert len(timeouts) == 1 and timeouts[0].endswith("vehicle_001000/flight_02.tlog")

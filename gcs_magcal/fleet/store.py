@@ -107,7 +107,7 @@ class Store:
         entries = list(entries)
         if entries:
             with self._transaction():
-                self.db.executemany("INSERT OR REPLACE INTO files VALUES (?, ?, ?, ?)", entries)
+                self._insert("INSERT OR REPLACE INTO files", entries)
 
     def start_run(self, paths: Sequence[str], workers: int) -> int:
         with self._transaction():
@@ -134,11 +134,21 @@ class Store:
             return 0
         with self._transaction():
             # a log re-analysed (a retry after a dead worker) replaces its old row
-            self.db.executemany("DELETE FROM compass_rows WHERE hash = ?", [[log[0]] for log in logs])
-            self.db.executemany(f"INSERT OR REPLACE INTO logs VALUES ({', '.join('?' * len(LOG_COLUMNS))})", logs)
-            if rows:
-                self.db.executemany(f"INSERT INTO compass_rows VALUES ({', '.join('?' * len(ROW_COLUMNS))})", rows)
+            hashes = [log[0] for log in logs]
+            self.db.execute(f"DELETE FROM compass_rows WHERE hash IN ({', '.join('?' * len(hashes))})", hashes)
+            self._insert("INSERT OR REPLACE INTO logs", logs)
+            self._insert("INSERT INTO compass_rows", rows)
         return len(logs)
+
+    def _insert(self, statement: str, rows: Sequence[Sequence[Any]], per_statement: int = 256) -> None:
+        """``statement VALUES (…), (…), …``: many rows per statement. DuckDB's executemany runs one
+        statement a row (about 20 ms a log here, a sixth of a log's analysis), which held up the one
+        writer and with it the workers on a small machine."""
+        for start in range(0, len(rows), per_statement):
+            chunk = rows[start:start + per_statement]
+            one = f"({', '.join('?' * len(chunk[0]))})"
+            self.db.execute(f"{statement} VALUES {', '.join([one] * len(chunk))}",
+                            [value for row in chunk for value in row])
 
     def set_flights(self, links: Iterable[tuple[str, str, str]]) -> None:
         """(hash, flight_id, role) for every log; one transaction."""
