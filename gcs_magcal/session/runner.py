@@ -595,25 +595,35 @@ class SessionRunner:
         session = self.session
         assert session is not None
         if self.options.flight:
-            from gcs_magcal.session.flight_live import FLIGHT_STREAM_RATES_HZ, wait_for_disarm
+            from gcs_magcal.session.flight_live import FLIGHT_STREAM_RATES_HZ
 
-            wait_for_disarm(self.link, self.say)
             # the check after the write un-applies COMPASS_MOT with the current (or the throttle);
             # replay --flight --upload has asked for no stream yet
             for name in ("SYS_STATUS", "VFR_HUD"):
                 self.link.set_message_rate(*FLIGHT_STREAM_RATES_HZ[name])
-        self.say("writing parameters …")
         # the session's mapping may since have been bound to this vehicle's device ids (PX4 slots)
         self.link.firmware = session.firmware
-        try:
-            report = write_plan(self.link, session.plan, url=self.options.url, progress=self.say)
-        except VehicleArmedError as err:
-            if self._live_start_us is None:  # replay --upload: running it again is the way
-                raise
-            # the samples are in the session tlog: no need to collect them again
-            session.fail(str(err), f"land and disarm, then upload this session's result: gcs-magcal replay "
-                                   f"{self.tlog} --upload {self.options.url}", int(err.exit_code))
-            return
+        while True:
+            if self.options.flight:
+                from gcs_magcal.session.flight_live import wait_for_disarm
+
+                wait_for_disarm(self.link, self.say)
+            self.say("writing parameters …")
+            try:
+                report = write_plan(self.link, session.plan, url=self.options.url, progress=self.say)
+                break
+            except VehicleArmedError as err:
+                if self.options.flight and err.armed:
+                    # armed again between the disarm seen and the write's own check: nothing was
+                    # written; --flight writes once the vehicle is disarmed, so it waits again
+                    self.say("the vehicle is armed again: nothing was written")
+                    continue
+                if self._live_start_us is None:  # replay --upload: running it again is the way
+                    raise
+                # the samples are in the session tlog: no need to collect them again
+                session.fail(str(err), f"land and disarm, then upload this session's result: gcs-magcal replay "
+                                       f"{self.tlog} --upload {self.options.url}", int(err.exit_code))
+                return
         self._write_report = report
         if report.interrupted:
             self._interrupted = True

@@ -21,7 +21,12 @@ ARMED_CHECK_TIMEOUT_S = 5.0
 
 
 class VehicleArmedError(UploadError):
-    """The vehicle is armed (or its arming state cannot be heard), so nothing is written."""
+    """The vehicle is armed (or its arming state cannot be heard), so nothing is written.
+    ``armed``: True when the heartbeat said armed, None when no heartbeat came."""
+
+    def __init__(self, message: str, *, hint: str | None = None, armed: bool | None = True) -> None:
+        super().__init__(message, hint=hint)
+        self.armed = armed
 
 
 def vehicle_armed(link: Any, timeout_s: float = ARMED_CHECK_TIMEOUT_S) -> bool | None:
