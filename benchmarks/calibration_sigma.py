@@ -56,6 +56,7 @@ from gcs_magcal.report import level_heading_error_deg  # noqa: E402
 RESULTS = HERE / "results" / "calibration_sigma.md"
 DATASETS = HERE.parent.parent / "shared" / "datasets"
 NOISE_UT = {"ArduPilot DataFlash": 0.3, "ArduPilot tlog": 0.3, "PX4 tlog": 0.3}
+MODES = ("tumble", "heavy", "flight")
 _SUBSAMPLE_HZ = 10.0  # the tool's tumble fit thins by direction; the heavy/tumble rows use every sample
 
 
@@ -86,7 +87,7 @@ class Outcome:
 
 def _note_kind(note: str) -> str:
     """A sigma_notes entry's source, in one word (fit.aided, fit.timing)."""
-    for kind in ("jackknife", "sandwich", "timing"):
+    for kind in ("jackknife", "sandwich", "timing", "quadratic"):
         if kind in note:
             return kind
     return "τ"
@@ -189,7 +190,7 @@ def _within(z: list[float], k: float) -> str:
     return f"{100 * np.mean(np.abs(z) <= k):.1f}"
 
 
-def simulated(trials: int, seed: int) -> tuple[list[str], list[str]]:
+def simulated(trials: int, seed: int, modes: tuple[str, ...] = MODES) -> tuple[list[str], list[str]]:
     ned = np.asarray(earth_field(-35.36, 149.17, 584.0, dt.date(2026, 1, 1)).ned_ut, dtype=float)
     lines = ["## (a) Simulated sessions", "",
              f"{trials} sessions per row, σ 0.3 µT per axis at the driver's 100 Hz. Flight: "
@@ -210,7 +211,7 @@ def simulated(trials: int, seed: int) -> tuple[list[str], list[str]]:
              "σ grown by (sessions) | CPU (s) |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
     verdict = []
-    for mode in ("tumble", "heavy", "flight"):
+    for mode in modes:
         for effects in (*sl.LOGS, sl.ARDUPILOT_DATAFLASH.ideal()):
             rng = np.random.default_rng(seed)
             out = Outcome()
@@ -360,12 +361,16 @@ def main() -> int:
     ap.add_argument("--trials", type=int, default=40)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--skip-recordings", action="store_true")
+    ap.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES),
+                    help="simulated rows to run (e.g. --modes flight)")
     ap.add_argument("--datasets", type=Path, default=DATASETS)
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
     cmd = "python benchmarks/calibration_sigma.py" + (f" --trials {args.trials}" if args.trials != 40 else "")
     md = [header("Calibration σ: is the stated uncertainty honest?", cmd)]
-    sim_lines, verdict = simulated(args.trials, args.seed)
+    if args.modes != list(MODES):
+        cmd += " --modes " + " ".join(args.modes)
+    sim_lines, verdict = simulated(args.trials, args.seed, tuple(args.modes))
     rec_lines: list[str] = []
     if not args.skip_recordings and args.datasets.exists():
         rec_lines, rec_verdict = recordings(args.datasets)

@@ -116,3 +116,31 @@ def test_flight_sigma_covers_the_truth_when_the_tilt_error_is_correlated():
 
     z = _flight_z(11, 6, JACKKNIFE_BLOCKS)
     assert np.sqrt(np.mean(z**2)) < 1.25 and np.mean(np.abs(z) <= 2) >= 0.9
+
+
+def test_flight_sigma_covers_the_matrix_when_the_interference_is_not_linear_in_current():
+    # 3 % of the motor term quadratic in the current: the linear fit trades it for the matrix's
+    # off-diagonal entries, the same in every stretch (the jackknife cannot see it). Without the
+    # quadratic refit's shift in σ, error/σ of A_xy, A_xz, A_yz had an RMS of 1.8 here (max 3.8).
+    eff = dataclasses.replace(sl.ARDUPILOT_DATAFLASH.ideal(), quadratic=0.03)
+    rng = np.random.default_rng(3)
+    z, noted = [], 0
+    for _ in range(20):
+        motion = sl.smooth_flight(rng)
+        truth = sl.random_truth(rng, quadratic=0.03)
+        s = sl.log_session(rng, eff, motion["time_s"], motion["roll"], motion["pitch"], motion["yaw"],
+                           motion["current_a"], NED, truth, 0.3)
+        t = s.mag_t - eff.averaging_delay_s
+        keep = (t > s.att_t[0] + 1) & (t < s.att_t[-1] - 1)
+        t = t[keep]
+        down = down_in_body(np.interp(t, s.att_t, s.roll), np.interp(t, s.att_t, s.pitch))
+        current = np.interp(t - eff.current_lag_s, s.cur_t, s.current_a)
+        res = fit_aided(s.raw_ut[keep], down, NED, current,
+                        heading_rad=np.interp(t, s.heading_t, s.gyro_heading), time_s=t)
+        a, sd = res.calibration.matrix, np.sqrt(np.diag(res.covariance)[6:9])
+        err = np.array([a[0, 1], a[0, 2], a[1, 2]]) - truth.matrix[[0, 0, 1], [1, 2, 2]]
+        z += list(err / sd)
+        noted += any("interference not linear in current" in n for n in res.sigma_notes)
+    z = np.array(z)
+    assert np.sqrt(np.mean(z**2)) <= 1.15 and np.max(np.abs(z)) <= 3.0
+    assert noted >= 10

@@ -637,6 +637,8 @@ def fit_aided(samples_ut: ArrayLike, down_body: ArrayLike, earth_ned_ut: ArrayLi
                                         _COVERAGE_HINT)
     if jackknife_blocks >= 2:
         chosen = _jackknife(chosen, data, noise_std, jackknife_blocks)
+    if chosen.problem.fit_motor:
+        chosen = _nonlinear_current(chosen, data, noise_std)
     return _result(chosen, x, idx, ts, motor_kind, note, h_ut, inc0, inc_std, excluded or {})
 
 
@@ -676,6 +678,78 @@ def _jackknife(c: _Cand, data: _Data, noise_std: float | None, blocks: int) -> _
     if grown >= _NOTE_FACTOR:
         notes = (*notes, f"the fit moves more than its noise says when a tenth of the samples is left out "
                          f"(jackknife): σ up to × {grown:.1f}")
+    return dataclasses.replace(c, cov=cov, sigma_notes=notes)
+
+
+def _nonlinear_current(c: _Cand, data: _Data, noise_std: float | None) -> _Cand:
+    """``c`` with C' = C + g gᵀ, g the shift of θ when a quadratic current term is added.
+
+    Interference not linear in the current (wiring near saturation, ESC ripple) leaves a residual
+    k₂ q(t) with q = t² − (c₀ + c₁ t), the part of t² no offset and linear term can take (least
+    squares over the inliers: with it the extended model's b and k stay the best linear form).
+    Where the current goes with attitude (climbs, banked turns) the linear fit trades that residual
+    for the matrix: a bias, the same in every stretch, that neither the jackknife nor the sandwich
+    sees (the off-diagonal entries' error/σ had a std of 1.4 on simulated flights with 3 % of
+    quadratic interference, ≤ 1 without it). One Gauss–Newton step of the extended model from θ̂,
+    with J the Jacobian of θ and J₂ that of k₂ (whitened, σ held; J₂ from the same system with
+    x − k t as the raw field and q as the current):
+
+        H = J Jᵀ, B = J J₂ᵀ, S = J₂ J₂ᵀ − Bᵀ H⁻¹ B,
+        δk₂ = −S⁻¹ (J₂ r − Bᵀ H⁻¹ J r),    g = −H⁻¹ B δk₂,
+
+    g the move of θ that the quadratic term makes: bias plus noise (E[g gᵀ] = b bᵀ + H⁻¹ B S⁻¹
+    Bᵀ H⁻¹). The bias adds to the variance the other terms measured (MSE = C + b bᵀ), so g gᵀ is
+    added, not taken as a floor: σ only grows, most along the combinations the current moves."""
+    p, theta = c.problem, c.theta
+    ns = p.basis.shape[1]
+    kcols = slice(3 + ns, 6 + ns)
+    sigma = _masked(_sigma(p, theta, data, noise_std)[0], c.mask)
+    d = data.take(c.mask)
+    t = d.t
+    coef = np.linalg.lstsq(np.column_stack([np.ones(d.n), t]), t**2, rcond=None)[0]
+    q = t**2 - coef[0] - coef[1] * t
+    if not np.any(q):
+        return c
+    _b, _a, k, _inc = p.unpack(theta)
+    theta0 = theta.copy()
+    theta0[kcols] = 0.0
+    swapped = _Data(d.x - k[:, None] * t, d.g, q, d.f, d.y, d.cd, d.sd, d.seg, d.tau)
+    cuts = np.arange(0, d.n, _CHUNK)
+    if d.heading:
+        starts = d.segment_starts()
+        cuts = np.unique(starts[np.minimum(np.searchsorted(starts, cuts), len(starts) - 1)])
+    cuts = np.r_[cuts, d.n]
+    priors = 2 if d.heading else 1
+    h, b_ = np.zeros((p.n_params, p.n_params)), np.zeros((p.n_params, 3))
+    s2, gr, g2 = np.zeros((3, 3)), np.zeros(p.n_params), np.zeros(3)
+    for i in range(len(cuts) - 1):
+        part = slice(int(cuts[i]), int(cuts[i + 1]))
+        sg = tuple(s[part] for s in sigma)
+        r, j = p.system(theta, d.take(part), sg)
+        _r2, j_all = p.system(theta0, swapped.take(part), sg)
+        assert j is not None and j_all is not None
+        j2 = j_all[kcols]
+        if i:
+            r, j, j2 = r[:-priors], j[:, :-priors], j2[:, :-priors]
+        h += j @ j.T
+        b_ += j @ j2.T
+        s2 += j2 @ j2.T
+        gr += j @ r
+        g2 += j2 @ r
+    h_inv = np.linalg.pinv(h)
+    schur = s2 - b_.T @ h_inv @ b_
+    try:
+        dk2 = -np.linalg.solve(schur, g2 - b_.T @ h_inv @ gr)
+    except np.linalg.LinAlgError:
+        return c
+    g = -h_inv @ b_ @ dk2
+    cov = c.cov + np.outer(g, g)
+    old = np.diag(c.cov)[:6 + ns]
+    f = np.sqrt(np.divide(np.diag(cov)[:6 + ns], old, out=np.ones_like(old), where=old > 0))
+    notes = c.sigma_notes
+    if float(f.max()) >= 1.1:
+        notes = (*notes, f"interference not linear in current: a quadratic current term moves the "
+                         f"fit, σ up to × {float(f.max()):.1f}")
     return dataclasses.replace(c, cov=cov, sigma_notes=notes)
 
 
