@@ -85,15 +85,12 @@ def test_flight_sigma_says_why_it_is_larger_than_the_noise():
     assert "sigma_notes" in res.to_dict() and res.to_dict()["matrix_std"][0][0] > 0
 
 
-def _flight_z(seed: int, trials: int, jackknife: int) -> np.ndarray:
-    """error/σ of the offsets and the motor vector over simulated DataFlash flights whose EKF
-    tilt error (0.5°) is correlated over 1.5 s."""
-    eff = dataclasses.replace(sl.ARDUPILOT_DATAFLASH, tilt_error_deg=0.5, tilt_corr_s=1.5, quadratic=0.0)
+def _flights(eff: sl.LogEffects, seed: int, trials: int, jackknife: int, quadratic: float = 0.0):
+    """(fit, truth) of simulated flights logged with ``eff``, the current paired at its lag."""
     rng = np.random.default_rng(seed)
-    z = []
     for _ in range(trials):
         motion = sl.smooth_flight(rng)
-        truth = sl.random_truth(rng)
+        truth = sl.random_truth(rng, quadratic=quadratic)
         s = sl.log_session(rng, eff, motion["time_s"], motion["roll"], motion["pitch"], motion["yaw"],
                            motion["current_a"], NED, truth, 0.3)
         t = s.mag_t - eff.averaging_delay_s
@@ -101,8 +98,16 @@ def _flight_z(seed: int, trials: int, jackknife: int) -> np.ndarray:
         t = t[keep]
         down = down_in_body(np.interp(t, s.att_t, s.roll), np.interp(t, s.att_t, s.pitch))
         current = np.interp(t - eff.current_lag_s, s.cur_t, s.current_a)
-        res = fit_aided(s.raw_ut[keep], down, NED, current, heading_rad=np.interp(t, s.heading_t, s.gyro_heading),
-                        time_s=t, jackknife_blocks=jackknife)
+        yield fit_aided(s.raw_ut[keep], down, NED, current, heading_rad=np.interp(t, s.heading_t, s.gyro_heading),
+                        time_s=t, jackknife_blocks=jackknife), truth
+
+
+def _flight_z(seed: int, trials: int, jackknife: int) -> np.ndarray:
+    """error/σ of the offsets and the motor vector over simulated DataFlash flights whose EKF
+    tilt error (0.5°) is correlated over 1.5 s."""
+    eff = dataclasses.replace(sl.ARDUPILOT_DATAFLASH, tilt_error_deg=0.5, tilt_corr_s=1.5, quadratic=0.0)
+    z = []
+    for res, truth in _flights(eff, seed, trials, jackknife):
         z += list((res.calibration.offset - truth.offset_ut) / res.offset_std)
         z += list((res.motor_vector - truth.motor_ut_per_a) / res.motor_std)
     return np.array(z)
@@ -123,20 +128,8 @@ def test_flight_sigma_covers_the_matrix_when_the_interference_is_not_linear_in_c
     # off-diagonal entries, the same in every stretch (the jackknife cannot see it). Without the
     # quadratic refit's shift in σ, error/σ of A_xy, A_xz, A_yz had an RMS of 1.8 here (max 3.8).
     eff = dataclasses.replace(sl.ARDUPILOT_DATAFLASH.ideal(), quadratic=0.03)
-    rng = np.random.default_rng(3)
     z, noted = [], 0
-    for _ in range(20):
-        motion = sl.smooth_flight(rng)
-        truth = sl.random_truth(rng, quadratic=0.03)
-        s = sl.log_session(rng, eff, motion["time_s"], motion["roll"], motion["pitch"], motion["yaw"],
-                           motion["current_a"], NED, truth, 0.3)
-        t = s.mag_t - eff.averaging_delay_s
-        keep = (t > s.att_t[0] + 1) & (t < s.att_t[-1] - 1)
-        t = t[keep]
-        down = down_in_body(np.interp(t, s.att_t, s.roll), np.interp(t, s.att_t, s.pitch))
-        current = np.interp(t - eff.current_lag_s, s.cur_t, s.current_a)
-        res = fit_aided(s.raw_ut[keep], down, NED, current,
-                        heading_rad=np.interp(t, s.heading_t, s.gyro_heading), time_s=t)
+    for res, truth in _flights(eff, 3, 20, 0, quadratic=0.03):
         a, sd = res.calibration.matrix, np.sqrt(np.diag(res.covariance)[6:9])
         err = np.array([a[0, 1], a[0, 2], a[1, 2]]) - truth.matrix[[0, 0, 1], [1, 2, 2]]
         z += list(err / sd)

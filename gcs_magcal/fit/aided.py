@@ -714,11 +714,7 @@ def _nonlinear_current(c: _Cand, data: _Data, noise_std: float | None) -> _Cand:
     theta0 = theta.copy()
     theta0[kcols] = 0.0
     swapped = _Data(d.x - k[:, None] * t, d.g, q, d.f, d.y, d.cd, d.sd, d.seg, d.tau)
-    cuts = np.arange(0, d.n, _CHUNK)
-    if d.heading:
-        starts = d.segment_starts()
-        cuts = np.unique(starts[np.minimum(np.searchsorted(starts, cuts), len(starts) - 1)])
-    cuts = np.r_[cuts, d.n]
+    cuts = _chunk_cuts(d)
     priors = 2 if d.heading else 1
     h, b_ = np.zeros((p.n_params, p.n_params)), np.zeros((p.n_params, 3))
     s2, gr, g2 = np.zeros((3, 3)), np.zeros(p.n_params), np.zeros(3)
@@ -863,6 +859,16 @@ def _fit_model(p: _Problem, data: _Data, noise_std: float | None, robust: bool,
 _CHUNK = 16_384
 
 
+def _chunk_cuts(d: _Data) -> NDArray[np.int64]:
+    """Chunk bounds (0, …, N) of about :data:`_CHUNK` samples, each at a segment's start (the
+    heading's projection couples a segment's samples)."""
+    cuts = np.arange(0, d.n, _CHUNK)
+    if d.heading:
+        starts = d.segment_starts()
+        cuts = np.unique(starts[np.minimum(np.searchsorted(starts, cuts), len(starts) - 1)])
+    return np.r_[cuts, d.n]
+
+
 def _normal_equations(p: _Problem, theta: NDArray, d: _Data, sigma: tuple[NDArray, ...], meat: bool = False
                       ) -> tuple[NDArray[np.float64], ...]:
     """(JJᵀ, J r, rᵀr, the norm rows' rᵀr[, M]) of the whitened system, summed over chunks of
@@ -877,11 +883,7 @@ def _normal_equations(p: _Problem, theta: NDArray, d: _Data, sigma: tuple[NDArra
     block = _sandwich_block(n)
     rows = 3 if d.heading else 2
     m = np.zeros((p.n_params, p.n_params))
-    cuts = np.arange(0, n, _CHUNK)
-    if d.heading:
-        starts = d.segment_starts()
-        cuts = np.unique(starts[np.minimum(np.searchsorted(starts, cuts), len(starts) - 1)])
-    cuts = np.r_[cuts, n]
+    cuts = _chunk_cuts(d)
     priors = 2 if d.heading else 1
     info, grad = np.zeros((p.n_params, p.n_params)), np.zeros(p.n_params)
     cost = norm_ss = 0.0
