@@ -117,8 +117,7 @@ def test_no_module_imports_itself_round_a_circle():
 def test_the_map_names_only_packages_that_exist():
     allowed = _import_map()
     units = {_unit(m) for m in _modules()}
-    planned = {"fleet", "web"}  # rows ahead of their code are allowed while those packages land
-    assert set(allowed) - units - planned == set(), set(allowed) - units
+    assert set(allowed) == units, set(allowed) ^ units
     for unit, names in allowed.items():
         assert names <= set(allowed), f"{unit} names unknown packages {names - set(allowed)}"
     assert re.search(r"python -m gcs_magcal", (ROOT / "docs" / "development.md").read_text())
