@@ -22,6 +22,23 @@ RATE_HZ = 50
 DT_US = 1_000_000 // RATE_HZ
 
 
+def coach_step(coach: Coach, cov: CoverageMap, fr, q, t_us: int, k: int, rate_hz: int, rng, noise_ut: float,
+               truth: Calibration, model: str):
+    """One reading of the loop a session runs: the sample and the attitude to the coach, and the
+    live fit twice a second (kept while the directions are too few to fit). Returns the fit."""
+    raw = distort(q[None, :], rng, noise_ut, truth)[0]
+    cov.add(raw)
+    coach.observe_sample(t_us, raw, cov)
+    coach.observe_attitude(t_us, q)
+    if k % (rate_hz // 2) == 0 and cov.n_kept >= 30:
+        try:
+            fr = fit(cov.kept_ut, field_strength=truth.field_strength, model=model)
+            cov.recentre(fr.calibration)
+        except FitError:
+            pass  # not enough directions yet: keep turning
+    return fr
+
+
 def fly(
     coach: Coach,
     truth: Calibration,
@@ -37,16 +54,7 @@ def fly(
     q = q_from_euler(0.0, 0.0, 0.4)
     for k in range(int(limit_s * RATE_HZ)):
         t_us = k * DT_US
-        raw = distort(q[None, :], rng, noise_ut, truth)[0]
-        cov.add(raw)
-        coach.observe_sample(t_us, raw, cov)
-        coach.observe_attitude(t_us, q)
-        if k % (RATE_HZ // 2) == 0 and cov.n_kept >= 30:
-            try:
-                fr = fit(cov.kept_ut, field_strength=truth.field_strength, model=model)
-                cov.recentre(fr.calibration)
-            except FitError:
-                pass  # not enough directions yet: keep turning
+        fr = coach_step(coach, cov, fr, q, t_us, k, RATE_HZ, rng, noise_ut, truth, model)
         if k % (RATE_HZ // 5) == 0:
             advice = coach.advise(cov, fr, q, FIELD_NED_UT, now_us=t_us)
             if advice.done:

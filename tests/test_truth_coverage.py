@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 import pytest
+from test_coach_closed_loop import coach_step
 from test_coverage_tumbles import FIELD_NED_UT, TRUE_OFFSET_UT, TRUTH, distort, slerp_toward
 
 from gcs_magcal import fit
@@ -25,7 +26,6 @@ from gcs_magcal.coach import coverage_need
 from gcs_magcal.coach.coverage import CoverageMap, sections_lit
 from gcs_magcal.coach.flight import FlightCoach
 from gcs_magcal.coach.tumble import Coach
-from gcs_magcal.fit import FitError
 
 RATE_HZ = 20
 DT_US = 1_000_000 // RATE_HZ
@@ -53,16 +53,7 @@ def coach_until_done(coach: Coach, truth: Calibration, motion, need, *, model: s
     q = next(motion)
     for k in range(int(limit_s * RATE_HZ)):
         t_us = k * DT_US
-        raw = distort(q[None, :], rng, 0.1, truth)[0]
-        cov.add(raw)
-        coach.observe_sample(t_us, raw, cov)
-        coach.observe_attitude(t_us, q)
-        if k % (RATE_HZ // 2) == 0 and cov.n_kept >= 30:
-            try:
-                fr = fit(cov.kept_ut, field_strength=truth.field_strength, model=model)
-                cov.recentre(fr.calibration)
-            except FitError:
-                pass
+        fr = coach_step(coach, cov, fr, q, t_us, k, RATE_HZ, rng, 0.1, truth, model)
         if k % (RATE_HZ // 5) == 0:
             advice = coach.advise(cov, fr, q, FIELD_NED_UT, now_us=t_us, need=need)
             if advice.done:
