@@ -595,7 +595,7 @@ class SessionRunner:
         session = self.session
         assert session is not None
         if self.options.flight:
-            from gcs_magcal.session.flight_live import FLIGHT_STREAM_RATES_HZ
+            from gcs_magcal.session.flight_live import FLIGHT_STREAM_RATES_HZ, wait_for_disarm
 
             # the check after the write un-applies COMPASS_MOT with the current (or the throttle);
             # replay --flight --upload has asked for no stream yet
@@ -605,8 +605,6 @@ class SessionRunner:
         self.link.firmware = session.firmware
         while True:
             if self.options.flight:
-                from gcs_magcal.session.flight_live import wait_for_disarm
-
                 wait_for_disarm(self.link, self.say)
             self.say("writing parameters …")
             try:
