@@ -92,7 +92,7 @@ _AFTER_COLLECTION: dict[str, str | tuple[str, str]] = {
     "upload": "Writing the calibration: keep the vehicle powered",
     "verify": "Hold the vehicle still: verifying",
     "done": ("Done: nothing more to do", "Verified: the calibration is done"),
-    "failed": ("Stopped: see the laptop", "Stopped: see the laptop"),
+    "failed": "Stopped: see the laptop",
 }
 
 
